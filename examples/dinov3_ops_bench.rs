@@ -1,0 +1,66 @@
+//! Times the operations of one DINOv3 ViT-B/16 layer at batch 4 x 224x384 (1364 tokens), to see
+//! where the encoder's time goes. `cargo run --release --example dinov3_ops_bench`
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use unidwm::ops;
+
+fn time<T>(label: &str, flops: f64, mut f: impl FnMut() -> T) {
+    f();
+    let iters = 10;
+    let start = Instant::now();
+    for _ in 0..iters {
+        std::hint::black_box(f());
+    }
+    let s = start.elapsed().as_secs_f64() / iters as f64;
+    if flops > 0.0 {
+        println!(
+            "{label:<28} {:>8.2} ms  {:>6.1} GFLOP/s",
+            s * 1e3,
+            flops / s / 1e9
+        );
+    } else {
+        println!("{label:<28} {:>8.2} ms", s * 1e3);
+    }
+}
+
+fn main() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    let (b, t, d, i, h) = (4usize, 341usize, 768usize, 3072usize, 12usize);
+    let rows = (b * t) as f64;
+    let x = Tensor::randn(0f32, 1.0, (b, t, d), &dev)?;
+    let wqkv = Tensor::randn(0f32, 0.02, (3 * d, d), &dev)?;
+    let bqkv = Tensor::randn(0f32, 0.02, 3 * d, &dev)?;
+    let wo = Tensor::randn(0f32, 0.02, (d, d), &dev)?;
+    let bo = Tensor::randn(0f32, 0.02, d, &dev)?;
+    let wup = Tensor::randn(0f32, 0.02, (i, d), &dev)?;
+    let bup = Tensor::randn(0f32, 0.02, i, &dev)?;
+    let wdown = Tensor::randn(0f32, 0.02, (d, i), &dev)?;
+    let ln_w = Tensor::ones(d, candle_core::DType::F32, &dev)?;
+    let ln_b = Tensor::zeros(d, candle_core::DType::F32, &dev)?;
+    let qkv = ops::linear(&x, &wqkv, Some(&bqkv))?;
+    let cos = Tensor::randn(0f32, 1.0, (t - 5, d / h), &dev)?;
+    let sin = Tensor::randn(0f32, 1.0, (t - 5, d / h), &dev)?;
+    let up = ops::linear(&x, &wup, Some(&bup))?;
+    let attn_flops = (b * h) as f64 * 4.0 * (t * t) as f64 * (d / h) as f64;
+    time("layer_norm", 0.0, || {
+        ops::layer_norm(&x, &ln_w, &ln_b, 1e-5).unwrap()
+    });
+    time("qkv linear", 2.0 * rows * d as f64 * 3.0 * d as f64, || {
+        ops::linear(&x, &wqkv, Some(&bqkv)).unwrap()
+    });
+    time("packed attention", attn_flops, || {
+        ops::packed_self_attention(&qkv, h, 5, &cos, &sin).unwrap()
+    });
+    time("o_proj + residual", 2.0 * rows * (d * d) as f64, || {
+        ops::linear_residual(&x, &wo, Some(&bo), &x).unwrap()
+    });
+    time("up linear", 2.0 * rows * (d * i) as f64, || {
+        ops::linear(&x, &wup, Some(&bup)).unwrap()
+    });
+    time("gelu", 0.0, || ops::Unary::GeluErf.forward(&up).unwrap());
+    time("down + residual", 2.0 * rows * (d * i) as f64, || {
+        ops::linear_residual(&up, &wdown, None, &x).unwrap()
+    });
+    Ok(())
+}

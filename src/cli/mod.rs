@@ -1,0 +1,3 @@
+//! Subcommands of the `unidwm` binary, one module per group.
+
+pub mod world;

@@ -1,0 +1,457 @@
+//! World-model commands: `info`, `init`, `plan`, `reconstruct`, `predict` and `bench-world`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use clap::{Args, Subcommand};
+use image::RgbImage;
+
+use unidwm::embedded::{load_model, EMBEDDED_PRESET};
+use unidwm::export::{reconstruction_npz, reconstruction_ply};
+use unidwm::image_input::read_image;
+use unidwm::models::world_model::{
+    model_static_arch, parameter_counts, preset_static_encoder, StaticEncoderArch, WorldModel,
+    WorldModelConfig, COMPONENTS,
+};
+use unidwm::pipeline::{DrivingCommand, EgoInput, Pipeline, Request, SamplingOptions};
+use unidwm::rng::Rng;
+use unidwm::{Error, Result};
+
+
+#[derive(Args)]
+pub struct RequestArgs {
+    /// A model directory (from `unidwm init` or training); the embedded default model
+    /// (untrained `tiny`) when absent.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Driving command: left, straight, right or unknown.
+    #[arg(long, default_value = "unknown")]
+    command: String,
+    /// Ego status JSON: one object for every frame or an array with one per frame, each
+    /// `{"velocity": [vx, vy], "acceleration": [ax, ay], "command": "left"}` (all optional).
+    #[arg(long)]
+    ego: Option<PathBuf>,
+    /// Seed of the diffusion noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Euler steps of the frame DiT (default: the model's).
+    #[arg(long)]
+    frame_steps: Option<usize>,
+    /// Euler steps of the trajectory DiT (default: the model's).
+    #[arg(long)]
+    trajectory_steps: Option<usize>,
+    /// History frames (PNG or JPEG), oldest first.
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+}
+
+#[derive(Subcommand)]
+pub enum WorldCommand {
+    /// Print the parameter count of each component as JSON.
+    Info {
+        /// A preset: tiny, unidwm-dinov3-b, unidwm-dcae.
+        #[arg(long, required_unless_present = "model", conflicts_with = "model")]
+        preset: Option<String>,
+        /// A model directory.
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+    /// Write a model directory with seeded random weights (marked untrained).
+    Init {
+        #[arg(long)]
+        preset: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// A Hugging Face static encoder folder to reference instead of writing a random one.
+        #[arg(long)]
+        static_encoder: Option<PathBuf>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Plan a trajectory; prints `{"trajectory": {"poses": [[x, y, heading], ...],
+    /// "interval_s": 0.5}}`.
+    Plan(RequestArgs),
+    /// Reconstruct depth, points and confidences of every frame into `.npz` or `.ply`.
+    Reconstruct {
+        #[command(flatten)]
+        request: RequestArgs,
+        /// Output file: `.npz` (depth, depth_conf, points, points_conf, ego_poses) or `.ply`.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Predict future frames; writes `frame_K.png` and `depth_K.png` into `--out`.
+    Predict {
+        #[command(flatten)]
+        request: RequestArgs,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Future frames to generate.
+        #[arg(long, default_value_t = 1)]
+        frames: usize,
+    },
+    /// Time each stage of the world model on random inputs; prints JSON.
+    BenchWorld {
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// History frames at the preset's input size.
+        #[arg(long, default_value_t = 4)]
+        frames: usize,
+        /// Timed iterations per stage, after one warm-up.
+        #[arg(long, default_value_t = 3)]
+        iters: usize,
+        /// Frame DiT steps of the timed `predict` (default: the model's).
+        #[arg(long)]
+        frame_steps: Option<usize>,
+    },
+}
+
+pub fn run(cmd: WorldCommand) -> Result<()> {
+    match cmd {
+        WorldCommand::Info { preset, model } => info(preset.as_deref(), model.as_deref()),
+        WorldCommand::Init {
+            preset,
+            out,
+            static_encoder,
+            seed,
+        } => init(&preset, &out, static_encoder.as_deref(), seed),
+        WorldCommand::Plan(req) => {
+            let (pipeline, request) = prepare(&req)?;
+            let plan = pipeline.plan(&request)?;
+            println!("{}", to_json(&plan)?);
+            note_embedded(&req);
+            Ok(())
+        }
+        WorldCommand::Reconstruct { request, out } => {
+            reconstruct(&request, &out)?;
+            note_embedded(&request);
+            Ok(())
+        }
+        WorldCommand::Predict {
+            request,
+            out,
+            frames,
+        } => {
+            predict(&request, &out, frames)?;
+            note_embedded(&request);
+            Ok(())
+        }
+        WorldCommand::BenchWorld {
+            preset,
+            frames,
+            iters,
+            frame_steps,
+        } => bench(&preset, frames, iters, frame_steps),
+    }
+}
+
+fn to_json<T: serde::Serialize>(v: &T) -> Result<String> {
+    serde_json::to_string(v).map_err(|e| Error::invalid(format!("JSON output: {e}")))
+}
+
+fn preset_config(preset: &str) -> Result<(WorldModelConfig, StaticEncoderArch)> {
+    let arch = preset_static_encoder(preset)?;
+    let cfg = WorldModelConfig::preset(preset, &arch, "static_encoder")?;
+    Ok((cfg, arch))
+}
+
+fn info(preset: Option<&str>, model: Option<&Path>) -> Result<()> {
+    let (cfg, arch) = match (preset, model) {
+        (_, Some(dir)) => model_static_arch(dir)?,
+        (Some(p), None) => preset_config(p)?,
+        (None, None) => return Err(Error::invalid("info needs --preset or --model")),
+    };
+    let counts = parameter_counts(&cfg, &arch)?;
+    // Components in the documented order (a JSON map would sort them).
+    let components: Vec<String> = COMPONENTS
+        .iter()
+        .map(|c| format!("\"{c}\":{}", counts.get(*c).copied().unwrap_or(0)))
+        .collect();
+    println!(
+        "{{\"preset\":{},\"components\":{{{}}}}}",
+        to_json(&cfg.preset)?,
+        components.join(",")
+    );
+    Ok(())
+}
+
+fn init(preset: &str, out: &Path, static_dir: Option<&Path>, seed: u64) -> Result<()> {
+    let device = Device::Cpu;
+    let arch = match static_dir {
+        Some(dir) => StaticEncoderArch::read(dir)?,
+        None => preset_static_encoder(preset)?,
+    };
+    let enc_path = match static_dir {
+        Some(dir) => std::fs::canonicalize(dir)
+            .map_err(|e| Error::io(dir, e))?
+            .to_string_lossy()
+            .into_owned(),
+        None => "static_encoder".to_string(),
+    };
+    let mut cfg = WorldModelConfig::preset(preset, &arch, &enc_path)?;
+    cfg.seed = Some(seed);
+    if out.join("config.json").exists() {
+        return Err(Error::config(
+            out,
+            "already holds a model (config.json exists)",
+        ));
+    }
+    let created = WorldModel::random(cfg, &arch, static_dir, seed, &device)?;
+    WorldModel::save_created(&created, &arch, out)?;
+    println!(
+        "{}",
+        serde_json::json!({"model": out.display().to_string(), "preset": preset, "seed": seed, "trained": false})
+    );
+    Ok(())
+}
+
+/// After a successful request on the embedded model, says that its weights are untrained
+/// (after the output, so that a failure stays one line).
+fn note_embedded(args: &RequestArgs) {
+    if args.model.is_none() {
+        eprintln!(
+            "note: no --model given; used the embedded `{EMBEDDED_PRESET}` model, which is untrained (random weights)"
+        );
+    }
+}
+
+fn prepare(args: &RequestArgs) -> Result<(Pipeline, Request)> {
+    let command: DrivingCommand = args
+        .command
+        .parse()
+        .map_err(|e: Error| Error::invalid(format!("--command: {e}")))?;
+    let ego = match &args.ego {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+            EgoInput::from_json(&text, &format!("--ego {}", path.display()))?
+        }
+        None => EgoInput::default(),
+    };
+    let frames = args
+        .images
+        .iter()
+        .map(|p| read_image(p))
+        .collect::<Result<Vec<_>>>()?;
+    let pipeline = Pipeline::new(load_model(args.model.as_deref(), &Device::Cpu)?);
+    let request = Request {
+        frames,
+        ego,
+        command,
+        sampling: SamplingOptions {
+            seed: args.seed,
+            frame_steps: args.frame_steps,
+            trajectory_steps: args.trajectory_steps,
+        },
+    };
+    Ok((pipeline, request))
+}
+
+fn reconstruct(args: &RequestArgs, out: &Path) -> Result<()> {
+    let ext = out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    if !matches!(ext.as_deref(), Some("npz") | Some("ply")) {
+        return Err(Error::invalid(format!(
+            "--out {}: the extension must be .npz or .ply",
+            out.display()
+        )));
+    }
+    let (pipeline, request) = prepare(args)?;
+    let rec = pipeline.reconstruct(&request)?;
+    let n = rec.frames.len();
+    let (h, w) = (rec.frames[0].height, rec.frames[0].width);
+    let bytes = if ext.as_deref() == Some("npz") {
+        reconstruction_npz(&rec)?
+    } else {
+        reconstruction_ply(&rec, &request.frames, None)?
+    };
+    std::fs::write(out, bytes).map_err(|e| Error::io(out, e))?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "out": out.display().to_string(),
+            "frames": n,
+            "height": h,
+            "width": w,
+            "ego_poses": rec.ego_poses,
+        })
+    );
+    Ok(())
+}
+
+fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
+    img.save(path)
+        .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
+}
+
+/// Depth as an 8-bit grey image, near bright, scaled to the frame's range.
+fn depth_image(depth: &[f32], h: usize, w: usize) -> RgbImage {
+    let (lo, hi) = depth
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
+            (a.min(*v), b.max(*v))
+        });
+    let span = (hi - lo).max(f32::EPSILON);
+    let data: Vec<u8> = depth
+        .iter()
+        .flat_map(|d| {
+            let g = if d.is_finite() {
+                (255.0 * (1.0 - (d - lo) / span)).round() as u8
+            } else {
+                0
+            };
+            [g, g, g]
+        })
+        .collect();
+    RgbImage::from_raw(w as u32, h as u32, data).expect("depth image buffer matches its size")
+}
+
+fn predict(args: &RequestArgs, out: &Path, future: usize) -> Result<()> {
+    let (pipeline, request) = prepare(args)?;
+    let pred = pipeline.predict(&request, future)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let mut files = Vec::new();
+    for (k, f) in pred.frames.iter().enumerate() {
+        let img = f
+            .image
+            .to_image()
+            .ok_or_else(|| Error::invalid("predicted image has an inconsistent size"))?;
+        let frame_path = out.join(format!("frame_{k}.png"));
+        save_png(&img, &frame_path)?;
+        let g = &f.geometry;
+        let depth_path = out.join(format!("depth_{k}.png"));
+        save_png(&depth_image(&g.depth, g.height, g.width), &depth_path)?;
+        files.push(serde_json::json!({
+            "image": frame_path.display().to_string(),
+            "depth": depth_path.display().to_string(),
+            "ego_pose": f.ego_pose,
+        }));
+    }
+    println!(
+        "{}",
+        serde_json::json!({"frames": files, "trajectory": pred.trajectory})
+    );
+    Ok(())
+}
+
+/// Median seconds of `iters` runs after one warm-up.
+fn time<T>(iters: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
+    f()?;
+    let mut times = Vec::with_capacity(iters.max(1));
+    for _ in 0..iters.max(1) {
+        let start = Instant::now();
+        f()?;
+        times.push(start.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) -> Result<()> {
+    let device = Device::Cpu;
+    let (mut cfg, arch) = preset_config(preset)?;
+    cfg.seed = Some(0);
+    let start = Instant::now();
+    let model = WorldModel::random(cfg, &arch, None, 0, &device)?.model;
+    let init_s = start.elapsed().as_secs_f64();
+    let pipeline = Pipeline::new(model);
+    let cfg = pipeline.config().clone();
+    let (h, w) = (cfg.input.height, cfg.input.width);
+    let images: Vec<RgbImage> = (0..frames)
+        .map(|i| {
+            let data = Rng::new(i as u64)
+                .normals(h * w * 3)
+                .into_iter()
+                .map(|v| (128.0 + 40.0 * v).clamp(0.0, 255.0) as u8)
+                .collect();
+            RgbImage::from_raw(w as u32, h as u32, data).expect("image buffer matches its size")
+        })
+        .collect();
+    let request = Request {
+        frames: images,
+        ego: EgoInput::default(),
+        command: DrivingCommand::Straight,
+        sampling: SamplingOptions {
+            seed: 0,
+            frame_steps,
+            trajectory_steps: None,
+        },
+    };
+    let tokens = pipeline.static_tokens(&request.frames)?;
+    let (ego, command) = pipeline.ego_tensors(&request, frames)?;
+    let z = pipeline.dynamic(&tokens, &ego)?;
+    let last = z.narrow(1, frames - 1, 1)?;
+    let model = pipeline.model();
+    let ctx = model.frame_dit.context(&z, &command)?;
+    let tctx = model
+        .trajectory_dit
+        .context(&z.get(0)?.narrow(0, frames - 1, 1)?)?;
+    let pose = Tensor::zeros(
+        (1, cfg.trajectory_dit.poses, 3),
+        candle_core::DType::F32,
+        &device,
+    )?;
+    let steps = frame_steps.unwrap_or(cfg.sampling.frame_steps);
+    let mut stages = serde_json::Map::new();
+    let mut put = |name: &str, s: f64| {
+        stages.insert(name.to_string(), serde_json::json!((s * 1e4).round() / 1e4));
+    };
+    put(
+        "static_encoder",
+        time(iters, || pipeline.static_tokens(&request.frames))?,
+    );
+    put(
+        "dynamic_encoder",
+        time(iters, || pipeline.dynamic(&tokens, &ego))?,
+    );
+    put("geometry_decoder", time(iters, || pipeline.geometry(&z))?);
+    put(
+        "rgb_decoder_per_frame",
+        time(iters, || pipeline.rgb(&last))?,
+    );
+    put("ego_decoder", time(iters, || pipeline.ego_poses(&z))?);
+    put(
+        "frame_dit_context",
+        time(iters, || model.frame_dit.context(&z, &command))?,
+    );
+    put(
+        "frame_dit_step",
+        time(iters, || {
+            model.frame_dit.velocity(&last, 0.5, &command, &ctx)
+        })?,
+    );
+    put(
+        "trajectory_dit_step",
+        time(iters, || {
+            model.trajectory_dit.velocity(&pose, 0.5, &command, &tctx)
+        })?,
+    );
+    put("plan", time(iters, || pipeline.plan(&request))?);
+    put(
+        "reconstruct",
+        time(iters, || pipeline.reconstruct(&request))?,
+    );
+    put(
+        "predict_1_frame",
+        time(iters, || pipeline.predict(&request, 1))?,
+    );
+    let counts = parameter_counts(&cfg, &arch)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "preset": preset,
+            "frames": frames,
+            "input": [h, w],
+            "frame_steps": steps,
+            "trajectory_steps": cfg.sampling.trajectory_steps,
+            "threads": rayon::current_num_threads(),
+            "random_init_s": (init_s * 100.0).round() / 100.0,
+            "median_s": stages,
+            "parameters": counts,
+        })
+    );
+    Ok(())
+}

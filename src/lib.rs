@@ -1,0 +1,22 @@
+//! UniDWM: a driving world model served on Candle.
+//!
+//! Layers: [`models`] (network definitions loaded from checkpoints), [`static_encoder`]
+//! (frozen image encoders from Hugging Face folders), [`image_input`] (frame decoding and
+//! preprocessing), [`checkpoint`] (strict safetensors loading) and [`ops`] (fast CPU kernels).
+
+pub mod checkpoint;
+pub mod embedded;
+pub mod error;
+pub mod export;
+pub mod image_input;
+pub mod models;
+pub mod pipeline;
+// `#[macro_use]`: `with_best_simd!` from ops is used by the kernels in `conv`.
+#[macro_use]
+pub mod ops;
+pub mod conv;
+pub mod rng;
+pub mod static_encoder;
+pub mod weights;
+
+pub use error::{Error, Result};

@@ -1,0 +1,223 @@
+//! The `unidwm` command line.
+
+mod cli;
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use candle_core::{Device, Tensor};
+use clap::{Parser, Subcommand};
+
+use unidwm::image_input::read_image;
+use unidwm::static_encoder::StaticEncoder;
+use unidwm::{Error, Result};
+
+#[derive(Parser)]
+#[command(name = "unidwm", version, about = "UniDWM driving world model")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// `HxW`, for example `224x384`.
+#[derive(Clone, Copy, Debug)]
+struct Size {
+    height: usize,
+    width: usize,
+}
+
+fn parse_size(s: &str) -> std::result::Result<Size, String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}` is not HEIGHTxWIDTH, for example 224x384"))?;
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|n| *n > 0)
+            .ok_or_else(|| format!("`{s}` is not HEIGHTxWIDTH with positive integers"))
+    };
+    Ok(Size {
+        height: parse(h)?,
+        width: parse(w)?,
+    })
+}
+
+#[derive(Subcommand)]
+enum Command {
+    #[command(flatten)]
+    World(cli::world::WorldCommand),
+    /// Encode images with a static encoder from a Hugging Face folder.
+    Encode {
+        /// An unmodified Hugging Face model folder (config.json + safetensors).
+        #[arg(long)]
+        encoder: PathBuf,
+        /// Input size as HEIGHTxWIDTH.
+        #[arg(long, default_value = "224x384", value_parser = parse_size)]
+        size: Size,
+        /// Output safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Images to encode (PNG or JPEG), in order.
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+        /// Images per forward pass.
+        #[arg(long, default_value_t = 4)]
+        batch_size: usize,
+        /// Also decode the latents back to images (`reconstruction`, DC-AE only).
+        #[arg(long)]
+        decode: bool,
+    },
+    /// Time a static encoder's forward pass (and a DC-AE's decoder on the resulting latent);
+    /// prints JSON with the median seconds.
+    Bench {
+        /// An unmodified Hugging Face model folder.
+        #[arg(long)]
+        encoder: PathBuf,
+        /// A safetensors file holding `pixel_values` [N, 3, H, W]; random when absent.
+        #[arg(long)]
+        input: Option<PathBuf>,
+        /// Random input batch size (without --input).
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Random input size (without --input).
+        #[arg(long, default_value = "224x384", value_parser = parse_size)]
+        size: Size,
+        /// Timed iterations, after one warm-up.
+        #[arg(long, default_value_t = 5)]
+        iters: usize,
+    },
+}
+
+fn bench(
+    encoder_dir: &std::path::Path,
+    input: Option<&std::path::Path>,
+    batch: usize,
+    size: Size,
+    iters: usize,
+) -> Result<()> {
+    let device = Device::Cpu;
+    let encoder = StaticEncoder::load(encoder_dir, &device)?;
+    let pixels = match input {
+        Some(path) => {
+            let mut tensors = candle_core::safetensors::load(path, &device)
+                .map_err(|e| Error::config(path, format!("not a safetensors file ({e})")))?;
+            tensors
+                .remove("pixel_values")
+                .ok_or_else(|| Error::config(path, "no `pixel_values` tensor"))?
+        }
+        None => Tensor::randn(0f32, 1.0, (batch, 3, size.height, size.width), &device)?,
+    };
+    // One warm-up, then `iters` timed runs; returns the last output, the median and all times.
+    let time = |f: &dyn Fn() -> Result<Tensor>| -> Result<(Tensor, f64, Vec<f64>)> {
+        let mut out = f()?;
+        let mut times = Vec::with_capacity(iters);
+        for _ in 0..iters.max(1) {
+            let start = std::time::Instant::now();
+            out = f()?;
+            times.push(start.elapsed().as_secs_f64());
+        }
+        times.sort_by(f64::total_cmp);
+        Ok((out, times[times.len() / 2], times))
+    };
+    let (features, median, times) = time(&|| Ok(encoder.encode_pixels(&pixels)?.features))?;
+    let mut report = serde_json::json!({
+        "median_s": median,
+        "times_s": times,
+        "input_shape": pixels.dims(),
+        "threads": rayon::current_num_threads(),
+    });
+    if encoder.can_decode() {
+        let (_, median, times) = time(&|| encoder.decode(&features))?;
+        report["decode_median_s"] = median.into();
+        report["decode_times_s"] = times.into();
+        report["latent_shape"] = features.dims().into();
+    }
+    println!("{report}");
+    Ok(())
+}
+
+fn encode(
+    encoder_dir: &std::path::Path,
+    size: Size,
+    out: &std::path::Path,
+    images: &[PathBuf],
+    batch_size: usize,
+    decode: bool,
+) -> Result<()> {
+    let device = Device::Cpu;
+    let encoder = StaticEncoder::load(encoder_dir, &device)?;
+    if decode && !encoder.can_decode() {
+        return Err(Error::invalid(format!(
+            "--decode: {} is not a DC-AE (AutoencoderDC) folder; only DC-AE has a decoder",
+            encoder_dir.display()
+        )));
+    }
+    encoder
+        .check_input_size(size.height, size.width)
+        .map_err(|e| Error::invalid(format!("--size: {e}")))?;
+    let decoded = images
+        .iter()
+        .map(|p| read_image(p))
+        .collect::<Result<Vec<_>>>()?;
+    let mut features = Vec::new();
+    let mut reconstructions = Vec::new();
+    for chunk in decoded.chunks(batch_size.max(1)) {
+        let encoded = encoder.encode_images(chunk, size.height, size.width, &device)?;
+        if decode {
+            reconstructions.push(encoder.decode(&encoded.features)?);
+        }
+        features.push(encoded.features);
+    }
+    let features = Tensor::cat(&features, 0)?;
+    let mut tensors = HashMap::from([(encoder.output_name().to_string(), features)]);
+    if decode {
+        tensors.insert(
+            "reconstruction".to_string(),
+            Tensor::cat(&reconstructions, 0)?,
+        );
+    }
+    candle_core::safetensors::save(&tensors, out)
+        .map_err(|e| Error::io(out, std::io::Error::other(e.to_string())))?;
+    tracing::info!(out = %out.display(), images = images.len(), "wrote features");
+    Ok(())
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::World(c) => cli::world::run(c),
+        Command::Encode {
+            encoder,
+            size,
+            out,
+            images,
+            batch_size,
+            decode,
+        } => encode(&encoder, size, &out, &images, batch_size, decode),
+        Command::Bench {
+            encoder,
+            input,
+            batch,
+            size,
+            iters,
+        } => bench(&encoder, input.as_deref(), batch, size, iters),
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,190 @@
+//! Frame DiT (paper Sec. 3.5, Fig. 3): the velocity field of the next frame's latent given the
+//! history latent z^h and the navigation command. Alternating spatial and temporal DiT blocks
+//! as in the dynamic encoder, each with AdaLN modulation from the diffusion-time embedding
+//! plus the navigation embedding.
+//!
+//! History frames take part as clean frames (diffusion time 1) in the same sequence as the
+//! noisy frame, and temporal attention is causal, so their hidden states never depend on the
+//! noisy frame: they are computed once per generated frame ([`FrameDit::context`]) and every
+//! sampling step only runs the noisy frame, attending to the cached history keys and values.
+
+use candle_core::{Device, Module, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::models::blocks::{self, DitBlock, FinalLayer, KvPrefix, TimestepEmbedder};
+use crate::models::layers::{self, Linear};
+
+/// Navigation command one-hot: left, straight, right, unknown.
+pub const COMMAND_DIM: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameDitConfig {
+    pub latent_dim: usize,
+    pub width: usize,
+    /// Spatial-temporal layers (each one spatial and one temporal DiT block).
+    pub depth: usize,
+    pub heads: usize,
+    pub mlp_ratio: f64,
+}
+
+impl FrameDitConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        blocks::check_heads("frame_dit", self.width, self.heads)?;
+        if self.depth == 0 || !self.width.is_multiple_of(2) {
+            return Err("frame_dit: depth must be positive and width even".into());
+        }
+        Ok(())
+    }
+}
+
+struct Layer {
+    spatial: DitBlock,
+    temporal: DitBlock,
+}
+
+/// Per-layer temporal keys and values of the history frames.
+pub struct FrameContext {
+    kv: Vec<KvPrefix>,
+    frames: usize,
+    tokens: usize,
+}
+
+impl FrameContext {
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+}
+
+pub struct FrameDit {
+    cfg: FrameDitConfig,
+    in_proj: Linear,
+    t_embed: TimestepEmbedder,
+    nav_embed: Linear,
+    layers: Vec<Layer>,
+    final_layer: FinalLayer,
+}
+
+impl FrameDit {
+    pub fn new(cfg: &FrameDitConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(Error::invalid)?;
+        let d = cfg.width;
+        let layers = (0..cfg.depth)
+            .map(|i| {
+                let vb = vb.pp(format!("layers.{i}"));
+                Ok(Layer {
+                    spatial: DitBlock::new(d, cfg.heads, cfg.mlp_ratio, vb.pp("spatial"))?,
+                    temporal: DitBlock::new(d, cfg.heads, cfg.mlp_ratio, vb.pp("temporal"))?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            in_proj: layers::linear(cfg.latent_dim, d, true, vb.pp("in_proj"))?,
+            t_embed: TimestepEmbedder::new(d, vb.pp("t_embed"))?,
+            nav_embed: layers::linear(COMMAND_DIM, d, true, vb.pp("nav_embed"))?,
+            layers,
+            final_layer: FinalLayer::new(d, cfg.latent_dim, vb.pp("final_layer"))?,
+        })
+    }
+
+    /// SiLU of `t_embed(tau) + nav_embed(command)`, `[B, frames, d]`, one time per frame.
+    fn conditioning(&self, taus: &[f32], command: &Tensor, device: &Device) -> Result<Tensor> {
+        let t = self.t_embed.forward(taus, device)?.unsqueeze(0)?; // [1, m, d]
+        let nav = self.nav_embed.forward(command)?.unsqueeze(1)?; // [B, 1, d]
+        blocks::silu(&t.broadcast_add(&nav)?)
+    }
+
+    /// Runs frames `offset..offset + m` (`x`: `[B, m, T, c]`, `cond`: `[B, m, d]`) after the
+    /// frames in `prefix`; returns hidden states `[B, m, T, d]` and each temporal layer's own
+    /// keys and values.
+    fn run(
+        &self,
+        x: &Tensor,
+        cond: &Tensor,
+        prefix: Option<&FrameContext>,
+    ) -> Result<(Tensor, Vec<KvPrefix>)> {
+        let (_, m, t, c) = x.dims4()?;
+        if c != self.cfg.latent_dim {
+            return Err(Error::invalid(format!(
+                "frame DiT: latent has {c} channels, expected {}",
+                self.cfg.latent_dim
+            )));
+        }
+        if let Some(p) = prefix {
+            if p.tokens != t {
+                return Err(Error::invalid(format!(
+                    "frame DiT: {t} tokens per frame, the history has {}",
+                    p.tokens
+                )));
+            }
+        }
+        let offset = prefix.map_or(0, |p| p.frames);
+        let d = self.cfg.width;
+        let pos = blocks::frame_token_embedding(offset, m, t, d, x.device())?;
+        let mut h = self.in_proj.forward(x)?.broadcast_add(&pos)?;
+        let spatial_cond = cond.unsqueeze(2)?; // [B, m, 1, d]
+        let temporal_cond = cond.unsqueeze(1)?; // [B, 1, m, d]
+        let mut own = Vec::with_capacity(self.layers.len());
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.spatial.forward(&h, &spatial_cond, false)?;
+            let ht = blocks::to_temporal(&h)?;
+            let (ht, kv) = layer.temporal.forward_with_prefix(
+                &ht,
+                &temporal_cond,
+                true,
+                prefix.map(|p| &p.kv[i]),
+            )?;
+            own.push(kv);
+            h = blocks::from_temporal(&ht)?;
+        }
+        Ok((h, own))
+    }
+
+    /// The history's per-layer temporal keys and values. `history`: z^h `[B, n, T, c]`;
+    /// `command`: one-hot `[B, 4]`.
+    pub fn context(&self, history: &Tensor, command: &Tensor) -> Result<FrameContext> {
+        let (_, n, t, _) = history.dims4()?;
+        let cond = self.conditioning(&vec![1.0; n], command, history.device())?;
+        let (_, kv) = self.run(history, &cond, None)?;
+        Ok(FrameContext {
+            kv,
+            frames: n,
+            tokens: t,
+        })
+    }
+
+    /// Velocity for the noisy next frame `x`: `[B, 1, T, c]` at diffusion time `tau`.
+    pub fn velocity(
+        &self,
+        x: &Tensor,
+        tau: f32,
+        command: &Tensor,
+        context: &FrameContext,
+    ) -> Result<Tensor> {
+        let cond = self.conditioning(&[tau], command, x.device())?;
+        let (h, _) = self.run(x, &cond, Some(context))?;
+        self.final_layer.forward(&h, &cond.unsqueeze(2)?)
+    }
+
+    /// The same velocity computed without the cache, with history and noisy frame in one
+    /// sequence (the training-time form; used to check the cache).
+    pub fn velocity_joint(
+        &self,
+        history: &Tensor,
+        x: &Tensor,
+        tau: f32,
+        command: &Tensor,
+    ) -> Result<Tensor> {
+        let n = history.dim(1)?;
+        let mut taus = vec![1.0; n];
+        taus.push(tau);
+        let cond = self.conditioning(&taus, command, x.device())?;
+        let (h, _) = self.run(&Tensor::cat(&[history, x], 1)?, &cond, None)?;
+        let h = h.narrow(1, n, 1)?;
+        self.final_layer
+            .forward(&h, &cond.narrow(1, n, 1)?.unsqueeze(2)?)
+    }
+}

@@ -1,0 +1,1249 @@
+//! Fast CPU kernels for the operations where Candle's generic CPU path is slow: fused
+//! linear + bias, GELU / SiLU, LayerNorm and scaled-dot-product attention.
+//!
+//! Each public function takes the fast path for contiguous f32 tensors on the CPU that do not
+//! need gradients, and otherwise composes ordinary Candle operations (GPU, other dtypes,
+//! training), which also serve as the reference the fast paths are tested against.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, D};
+use rayon::prelude::*;
+
+type CResult<T> = candle_core::Result<T>;
+
+fn fast_path(tensors: &[&Tensor]) -> bool {
+    tensors
+        .iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
+}
+
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> CResult<&'a [f32]> {
+    let data = storage.as_slice::<f32>()?;
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{what} must be contiguous"),
+    }
+}
+
+/// Runs `body` compiled for AVX-512 when the CPU has it (Candle's own build targets baseline
+/// x86-64), so that plain loops over f32 slices vectorise 16 wide.
+macro_rules! with_best_simd {
+    ($body:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512dq,avx512vl,avx2,fma")]
+            unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+                f()
+            }
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+                f()
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports the enabled features (checked just above).
+                unsafe { avx512(|| $body) }
+            } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: as above.
+                unsafe { avx2(|| $body) }
+            } else {
+                $body
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $body
+        }
+    }};
+}
+
+/// Elements per parallel work item for elementwise kernels.
+const CHUNK: usize = 16 * 1024;
+
+/// exp(x) for f32, branch-free so that loops over it vectorise; relative error below 2 ulp
+/// over the range where the result is a normal number.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.3);
+    let n = (x * std::f32::consts::LOG2_E).round();
+    // Cody-Waite reduction: r = x - n ln2, with ln2 split in two for precision.
+    let r = n.mul_add(-0.693_145_75, x);
+    let r = n.mul_add(-1.428_606_8e-6, r);
+    // Minimax polynomial for exp on [-ln2/2, ln2/2].
+    let mut p = 1.987_569_1e-4f32;
+    p = p.mul_add(r, 1.398_199_9e-3);
+    p = p.mul_add(r, 8.333_452e-3);
+    p = p.mul_add(r, 4.166_579_6e-2);
+    p = p.mul_add(r, 1.666_666_5e-1);
+    p = p.mul_add(r, 0.5);
+    let p = (p * r).mul_add(r, r) + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// erf(x) as PyTorch's vectorised CPU kernel computes it (Abramowitz & Stegun 7.1.26), so
+/// GELU matches its numbers closely.
+#[inline(always)]
+fn erf_as_torch(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / 0.327_591_1f32.mul_add(a, 1.0);
+    let mut r = 1.061_405_4f32.mul_add(t, -1.453_152);
+    r = r.mul_add(t, 1.421_413_8);
+    r = r.mul_add(t, -0.284_496_74);
+    r = r.mul_add(t, 0.254_829_6);
+    let y = (-(t * fast_exp(-a * a))).mul_add(r, 1.0);
+    y.copysign(x)
+}
+
+#[inline(always)]
+fn gelu_erf_scalar(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf_as_torch(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[inline(always)]
+fn gelu_tanh_scalar(x: f32) -> f32 {
+    // tanh(u) = 1 - 2 / (exp(2u) + 1)
+    let u = 0.797_884_6 * (x + 0.044_715 * x * x * x);
+    let tanh = 1.0 - 2.0 / (fast_exp(2.0 * u) + 1.0);
+    0.5 * x * (1.0 + tanh)
+}
+
+#[inline(always)]
+fn silu_scalar(x: f32) -> f32 {
+    x / (1.0 + fast_exp(-x))
+}
+
+/// Elementwise activations with fast CPU kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unary {
+    GeluErf,
+    GeluTanh,
+    Silu,
+    Relu,
+}
+
+impl Unary {
+    fn apply_slice(self, src: &[f32], dst: &mut [f32]) {
+        with_best_simd!(match self {
+            Unary::GeluErf => src
+                .iter()
+                .zip(dst.iter_mut())
+                .for_each(|(s, d)| *d = gelu_erf_scalar(*s)),
+            Unary::GeluTanh => src
+                .iter()
+                .zip(dst.iter_mut())
+                .for_each(|(s, d)| *d = gelu_tanh_scalar(*s)),
+            Unary::Silu => src
+                .iter()
+                .zip(dst.iter_mut())
+                .for_each(|(s, d)| *d = silu_scalar(*s)),
+            Unary::Relu => src
+                .iter()
+                .zip(dst.iter_mut())
+                .for_each(|(s, d)| *d = s.max(0.0)),
+        })
+    }
+
+    /// The same function composed from Candle operations.
+    fn reference(self, x: &Tensor) -> CResult<Tensor> {
+        match self {
+            Unary::GeluErf => x.gelu_erf(),
+            Unary::GeluTanh => x.gelu(),
+            Unary::Silu => x.silu(),
+            Unary::Relu => x.relu(),
+        }
+    }
+
+    pub fn forward(self, x: &Tensor) -> CResult<Tensor> {
+        if fast_path(&[x]) {
+            x.contiguous()?.apply_op1_no_bwd(&self)
+        } else {
+            self.reference(x)
+        }
+    }
+}
+
+impl CustomOp1 for Unary {
+    fn name(&self) -> &'static str {
+        "unidwm-unary"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let src = f32_slice(storage, layout, "activation input")?;
+        let mut dst = vec![0f32; src.len()];
+        src.par_chunks(CHUNK)
+            .zip(dst.par_chunks_mut(CHUNK))
+            .for_each(|(s, d)| self.apply_slice(s, d));
+        Ok((CpuStorage::F32(dst), layout.shape().clone()))
+    }
+}
+
+/// LayerNorm over the last dimension with a two-pass (centred) variance, as PyTorch computes
+/// it; Candle's CPU kernel uses E[x^2] - E[x]^2, which loses precision on large activations.
+struct LayerNormOp {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "unidwm-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "layer norm input")?;
+        let weight = f32_slice(s2, l2, "layer norm weight")?;
+        let bias = f32_slice(s3, l3, "layer norm bias")?;
+        let dim = weight.len();
+        let eps = self.eps;
+        let mut dst = vec![0f32; x.len()];
+        let rows_per_task = (CHUNK / dim).max(1);
+        x.par_chunks(rows_per_task * dim)
+            .zip(dst.par_chunks_mut(rows_per_task * dim))
+            .for_each(|(xs, ds)| {
+                with_best_simd!(
+                    for (row, out) in xs.chunks_exact(dim).zip(ds.chunks_exact_mut(dim)) {
+                        let mean = lane_sum(row) / dim as f32;
+                        let mut var_lanes = [0f32; 16];
+                        for chunk in row.chunks(16) {
+                            for (l, v) in var_lanes.iter_mut().zip(chunk) {
+                                let c = v - mean;
+                                *l = c.mul_add(c, *l);
+                            }
+                        }
+                        let var = var_lanes.iter().sum::<f32>() / dim as f32;
+                        let inv_std = 1.0 / (var + eps).sqrt();
+                        for (((o, v), w), b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
+                            *o = ((v - mean) * inv_std).mul_add(*w, *b);
+                        }
+                    }
+                )
+            });
+        Ok((CpuStorage::F32(dst), l1.shape().clone()))
+    }
+}
+
+/// Sum in 16 independent lanes (vectorises, and is closer to PyTorch's pairwise-style sums
+/// than a single running total).
+#[inline(always)]
+fn lane_sum(xs: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    for chunk in xs.chunks(16) {
+        for (l, v) in lanes.iter_mut().zip(chunk) {
+            *l += v;
+        }
+    }
+    lanes.iter().sum()
+}
+
+/// LayerNorm over the last dimension.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResult<Tensor> {
+    if fast_path(&[x, weight, bias]) {
+        x.contiguous()?
+            .apply_op3_no_bwd(weight, bias, &LayerNormOp { eps: eps as f32 })
+    } else {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        centred
+            .broadcast_div(&(var + eps)?.sqrt()?)?
+            .broadcast_mul(weight)?
+            .broadcast_add(bias)
+    }
+}
+
+/// `y = x W^T + b` as one GEMM that accumulates onto the bias (no separate broadcast pass).
+struct LinearOp;
+
+/// What a linear layer's GEMM accumulates onto.
+#[derive(Clone, Copy)]
+enum Accumulate<'a> {
+    Nothing,
+    Bias(&'a [f32]),
+    /// A residual stream (same shape as the output), plus the bias if any.
+    Residual(&'a [f32], Option<&'a [f32]>),
+}
+
+fn linear_cpu(
+    x: &[f32],
+    xl: &Layout,
+    w: &[f32],
+    onto: Accumulate,
+    out_features: usize,
+) -> CResult<(CpuStorage, Shape)> {
+    let dims = xl.shape().dims();
+    let in_features = *dims.last().unwrap_or(&0);
+    let rows = xl.shape().elem_count() / in_features.max(1);
+    let mut dst = vec![0f32; rows * out_features];
+    let rows_per_task = (CHUNK / out_features.max(1)).max(1);
+    match onto {
+        Accumulate::Nothing => {}
+        Accumulate::Bias(b) => dst
+            .par_chunks_mut(out_features)
+            .for_each(|row| row.copy_from_slice(b)),
+        Accumulate::Residual(r, bias) => dst
+            .par_chunks_mut(rows_per_task * out_features)
+            .zip(r.par_chunks(rows_per_task * out_features))
+            .for_each(|(d, r)| match bias {
+                Some(b) => with_best_simd!(for (drow, rrow) in d
+                    .chunks_exact_mut(out_features)
+                    .zip(r.chunks_exact(out_features))
+                {
+                    for ((o, rv), bv) in drow.iter_mut().zip(rrow).zip(b) {
+                        *o = rv + bv;
+                    }
+                }),
+                None => d.copy_from_slice(r),
+            }),
+    }
+    if rows > 0 && out_features > 0 {
+        // SAFETY: the pointers cover `rows x in`, `out x in` and `rows x out` contiguous
+        // row-major buffers, matching the strides passed.
+        unsafe {
+            gemm::gemm(
+                rows,
+                out_features,
+                in_features,
+                dst.as_mut_ptr(),
+                1,
+                out_features as isize,
+                !matches!(onto, Accumulate::Nothing),
+                x.as_ptr(),
+                1,
+                in_features as isize,
+                // W is [out, in] row-major, so W^T has column stride `in` and row stride 1.
+                w.as_ptr(),
+                in_features as isize,
+                1,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm_parallelism(),
+            );
+        }
+    }
+    let mut out_dims = dims.to_vec();
+    *out_dims
+        .last_mut()
+        .expect("linear input has a last dimension") = out_features;
+    Ok((CpuStorage::F32(dst), Shape::from_dims(&out_dims)))
+}
+
+pub fn gemm_parallelism() -> gemm::Parallelism {
+    match rayon::current_num_threads() {
+        0 | 1 => gemm::Parallelism::None,
+        n => gemm::Parallelism::Rayon(n),
+    }
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "unidwm-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        linear_cpu(x, l1, w, Accumulate::Nothing, l2.dims()[0])
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "unidwm-linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        let b = f32_slice(s3, l3, "linear bias")?;
+        linear_cpu(x, l1, w, Accumulate::Bias(b), l2.dims()[0])
+    }
+}
+
+/// `x W^T + b` for `x` of any rank; `weight` is `[out, in]`.
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> CResult<Tensor> {
+    let mut all = vec![x, weight];
+    all.extend(bias);
+    if fast_path(&all) {
+        let x = x.contiguous()?;
+        let weight = weight.contiguous()?;
+        match bias {
+            Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &LinearOp),
+            None => x.apply_op2_no_bwd(&weight, &LinearOp),
+        }
+    } else {
+        let dims = x.dims().to_vec();
+        let in_features = *dims.last().unwrap_or(&0);
+        let rows = x.elem_count() / in_features.max(1);
+        let y = x.reshape((rows, in_features))?.matmul(&weight.t()?)?;
+        let y = match bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out_dims = dims;
+        *out_dims.last_mut().expect("rank >= 1") = weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+}
+
+/// `residual + x W^T + b` in one GEMM pass (the residual stream is the GEMM's accumulator).
+struct LinearResidualOp {
+    bias: Option<Vec<f32>>,
+}
+
+impl CustomOp3 for LinearResidualOp {
+    fn name(&self) -> &'static str {
+        "unidwm-linear-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        let r = f32_slice(s3, l3, "residual")?;
+        let onto = Accumulate::Residual(r, self.bias.as_deref());
+        linear_cpu(x, l1, w, onto, l2.dims()[0])
+    }
+}
+
+/// `residual + x W^T + b`; `residual` has the output's shape.
+pub fn linear_residual(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    residual: &Tensor,
+) -> CResult<Tensor> {
+    let mut all = vec![x, weight, residual];
+    all.extend(bias);
+    if fast_path(&all) {
+        let op = LinearResidualOp {
+            bias: bias.map(|b| b.to_vec1::<f32>()).transpose()?,
+        };
+        let y = x.contiguous()?.apply_op3_no_bwd(
+            &weight.contiguous()?,
+            &residual.contiguous()?,
+            &op,
+        )?;
+        if y.dims() != residual.dims() {
+            candle_core::bail!(
+                "linear_residual: output {:?} does not match residual {:?}",
+                y.dims(),
+                residual.dims()
+            );
+        }
+        Ok(y)
+    } else {
+        residual + linear(x, weight, bias)?
+    }
+}
+
+/// Scaled dot-product attention over `[..., T, d]` queries and `[..., S, d]` keys / values,
+/// one task per leading index, each running its own small GEMMs (no cross-thread split of
+/// tiny matrices).
+struct AttentionOp {
+    scale: f32,
+    causal: bool,
+}
+
+impl CustomOp3 for AttentionOp {
+    fn name(&self) -> &'static str {
+        "unidwm-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let q = f32_slice(s1, l1, "attention queries")?;
+        let k = f32_slice(s2, l2, "attention keys")?;
+        let v = f32_slice(s3, l3, "attention values")?;
+        let qd = l1.dims();
+        let r = qd.len();
+        let (t, d) = (qd[r - 2], qd[r - 1]);
+        let s = l2.dims()[r - 2];
+        let dv = l3.dims()[r - 1];
+        let batch = q.len() / (t * d).max(1);
+        let mut out = vec![0f32; batch * t * dv];
+        let (scale, causal) = (self.scale, self.causal);
+        out.par_chunks_mut(t * dv).enumerate().for_each_init(
+            || vec![0f32; t * s],
+            |scores, (bi, o)| {
+                let qb = &q[bi * t * d..(bi + 1) * t * d];
+                let kb = &k[bi * s * d..(bi + 1) * s * d];
+                let vb = &v[bi * s * dv..(bi + 1) * s * dv];
+                // SAFETY: buffers are contiguous row-major with the sizes used below.
+                unsafe {
+                    gemm::gemm(
+                        t,
+                        s,
+                        d,
+                        scores.as_mut_ptr(),
+                        1,
+                        s as isize,
+                        false,
+                        qb.as_ptr(),
+                        1,
+                        d as isize,
+                        kb.as_ptr(),
+                        d as isize,
+                        1,
+                        0.0,
+                        scale,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                with_best_simd!(for (i, row) in scores.chunks_exact_mut(s).enumerate() {
+                    // Query i sees keys up to i + (s - t) when causal.
+                    let visible = if causal { (i + 1 + s - t).min(s) } else { s };
+                    let (kept, masked) = row.split_at_mut(visible);
+                    masked.iter_mut().for_each(|x| *x = 0.0);
+                    let max = kept.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    kept.iter_mut().for_each(|x| *x = fast_exp(*x - max));
+                    let inv = 1.0 / lane_sum(kept);
+                    kept.iter_mut().for_each(|x| *x *= inv);
+                });
+                // SAFETY: as above.
+                unsafe {
+                    gemm::gemm(
+                        t,
+                        dv,
+                        s,
+                        o.as_mut_ptr(),
+                        1,
+                        dv as isize,
+                        false,
+                        scores.as_ptr(),
+                        1,
+                        s as isize,
+                        vb.as_ptr(),
+                        1,
+                        dv as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            },
+        );
+        let mut out_dims = qd.to_vec();
+        out_dims[r - 1] = dv;
+        Ok((CpuStorage::F32(out), Shape::from_dims(&out_dims)))
+    }
+}
+
+/// softmax(q k^T * scale [+ causal mask]) v. `causal` lets query i see keys `..= i + S - T`.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -> CResult<Tensor> {
+    if q.rank() < 2 || q.rank() != k.rank() || q.rank() != v.rank() {
+        candle_core::bail!("attention: q, k, v must have the same rank >= 2");
+    }
+    if fast_path(&[q, k, v]) {
+        q.contiguous()?.apply_op3_no_bwd(
+            &k.contiguous()?,
+            &v.contiguous()?,
+            &AttentionOp {
+                scale: scale as f32,
+                causal,
+            },
+        )
+    } else {
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let scores = if causal {
+            let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+            let mask: Vec<f32> = (0..t)
+                .flat_map(|i| {
+                    (0..s).map(move |j| {
+                        if j <= i + s - t {
+                            0.0
+                        } else {
+                            f32::NEG_INFINITY
+                        }
+                    })
+                })
+                .collect();
+            let mask = Tensor::from_vec(mask, (t, s), q.device())?.to_dtype(scores.dtype())?;
+            scores.broadcast_add(&mask)?
+        } else {
+            scores
+        };
+        candle_nn::ops::softmax_last_dim(&scores)?.matmul(v)
+    }
+}
+
+/// Per-row normalisation over the last dimension, optionally followed by a residual add.
+enum RowNorm {
+    /// diffusers' `RMSNorm`: `x * rsqrt(mean(x^2) + eps) * weight (+ bias)`.
+    Rms {
+        weight: Vec<f32>,
+        bias: Option<Vec<f32>>,
+        eps: f32,
+    },
+    /// `x * scale + shift` per channel (an inference BatchNorm folded into two vectors).
+    Affine { scale: Vec<f32>, shift: Vec<f32> },
+}
+
+impl RowNorm {
+    fn dim(&self) -> usize {
+        match self {
+            RowNorm::Rms { weight, .. } => weight.len(),
+            RowNorm::Affine { scale, .. } => scale.len(),
+        }
+    }
+
+    fn run(&self, x: &[f32], residual: Option<&[f32]>) -> Vec<f32> {
+        let dim = self.dim();
+        let mut dst = vec![0f32; x.len()];
+        let rows_per_task = (CHUNK / dim.max(1)).max(1);
+        let zero_bias = vec![0f32; dim];
+        dst.par_chunks_mut(rows_per_task * dim)
+            .enumerate()
+            .for_each(|(task, ds)| {
+                let start = task * rows_per_task * dim;
+                let xs = &x[start..start + ds.len()];
+                let rs = residual.map(|r| &r[start..start + ds.len()]);
+                with_best_simd!(for (ri, (row, out)) in xs
+                    .chunks_exact(dim)
+                    .zip(ds.chunks_exact_mut(dim))
+                    .enumerate()
+                {
+                    match self {
+                        RowNorm::Rms { weight, bias, eps } => {
+                            let mut lanes = [0f32; 16];
+                            for chunk in row.chunks(16) {
+                                for (l, v) in lanes.iter_mut().zip(chunk) {
+                                    *l = v.mul_add(*v, *l);
+                                }
+                            }
+                            let var = lanes.iter().sum::<f32>() / dim as f32;
+                            let inv = 1.0 / (var + eps).sqrt();
+                            let b = bias.as_deref().unwrap_or(&zero_bias);
+                            for (((o, v), w), b) in out.iter_mut().zip(row).zip(weight).zip(b) {
+                                *o = (v * inv).mul_add(*w, *b);
+                            }
+                        }
+                        RowNorm::Affine { scale, shift } => {
+                            for (((o, v), a), b) in out.iter_mut().zip(row).zip(scale).zip(shift) {
+                                *o = v.mul_add(*a, *b);
+                            }
+                        }
+                    }
+                    if let Some(rs) = rs {
+                        let r = &rs[ri * dim..(ri + 1) * dim];
+                        out.iter_mut().zip(r).for_each(|(o, r)| *o += r);
+                    }
+                })
+            });
+        dst
+    }
+}
+
+impl CustomOp1 for RowNorm {
+    fn name(&self) -> &'static str {
+        "unidwm-row-norm"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "norm input")?;
+        Ok((CpuStorage::F32(self.run(x, None)), layout.shape().clone()))
+    }
+}
+
+impl CustomOp2 for RowNorm {
+    fn name(&self) -> &'static str {
+        "unidwm-row-norm-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "norm input")?;
+        let r = f32_slice(s2, l2, "norm residual")?;
+        Ok((CpuStorage::F32(self.run(x, Some(r))), l1.shape().clone()))
+    }
+}
+
+fn row_norm_apply(x: &Tensor, op: RowNorm, residual: Option<&Tensor>) -> CResult<Tensor> {
+    let x = x.contiguous()?;
+    if x.dim(D::Minus1)? != op.dim() {
+        candle_core::bail!("norm over {} channels applied to {:?}", op.dim(), x.dims());
+    }
+    match residual {
+        Some(r) => {
+            if r.dims() != x.dims() {
+                candle_core::bail!("residual {:?} does not match {:?}", r.dims(), x.dims());
+            }
+            x.apply_op2_no_bwd(&r.contiguous()?, &op)
+        }
+        None => x.apply_op1_no_bwd(&op),
+    }
+}
+
+fn add_residual(y: Tensor, residual: Option<&Tensor>) -> CResult<Tensor> {
+    match residual {
+        Some(r) => y + r,
+        None => Ok(y),
+    }
+}
+
+/// RMSNorm over the last dimension as diffusers computes it (mean of squares in f32, weight,
+/// optional bias), then `+ residual` when given.
+pub fn rms_norm(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    eps: f64,
+    residual: Option<&Tensor>,
+) -> CResult<Tensor> {
+    let mut all = vec![x, weight];
+    all.extend(bias);
+    all.extend(residual);
+    if fast_path(&all) {
+        let op = RowNorm::Rms {
+            weight: weight.to_vec1()?,
+            bias: bias.map(|b| b.to_vec1()).transpose()?,
+            eps: eps as f32,
+        };
+        row_norm_apply(x, op, residual)
+    } else {
+        let var = x.sqr()?.mean_keepdim(D::Minus1)?;
+        let y = x
+            .broadcast_div(&(var + eps)?.sqrt()?)?
+            .broadcast_mul(weight)?;
+        let y = match bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        add_residual(y, residual)
+    }
+}
+
+/// `x * scale + shift` over the last dimension, then `+ residual` when given.
+pub fn channel_affine(
+    x: &Tensor,
+    scale: &Tensor,
+    shift: &Tensor,
+    residual: Option<&Tensor>,
+) -> CResult<Tensor> {
+    let mut all = vec![x, scale, shift];
+    all.extend(residual);
+    if fast_path(&all) {
+        let op = RowNorm::Affine {
+            scale: scale.to_vec1()?,
+            shift: shift.to_vec1()?,
+        };
+        row_norm_apply(x, op, residual)
+    } else {
+        add_residual(x.broadcast_mul(scale)?.broadcast_add(shift)?, residual)
+    }
+}
+
+/// `value * silu(gate)` where `value` and `gate` are the two halves of the last dimension
+/// (`torch.chunk(x, 2, dim)` then a SiLU gate).
+struct GluSilu;
+
+impl CustomOp1 for GluSilu {
+    fn name(&self) -> &'static str {
+        "unidwm-glu-silu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "gated input")?;
+        let mut dims = layout.dims().to_vec();
+        let two_h = *dims.last().unwrap_or(&0);
+        let h = two_h / 2;
+        let rows = x.len() / two_h.max(1);
+        let mut dst = vec![0f32; rows * h];
+        let rows_per_task = (CHUNK / two_h.max(1)).max(1);
+        dst.par_chunks_mut(rows_per_task * h)
+            .zip(x.par_chunks(rows_per_task * two_h))
+            .for_each(|(ds, xs)| {
+                with_best_simd!(
+                    for (o, row) in ds.chunks_exact_mut(h).zip(xs.chunks_exact(two_h)) {
+                        let (value, gate) = row.split_at(h);
+                        for ((o, v), g) in o.iter_mut().zip(value).zip(gate) {
+                            *o = v * silu_scalar(*g);
+                        }
+                    }
+                )
+            });
+        *dims.last_mut().expect("rank >= 1") = h;
+        Ok((CpuStorage::F32(dst), Shape::from_dims(&dims)))
+    }
+}
+
+/// `x[..., :h] * silu(x[..., h:])` for a last dimension of `2h`.
+pub fn glu_silu(x: &Tensor) -> CResult<Tensor> {
+    let two_h = x.dim(D::Minus1)?;
+    if two_h % 2 != 0 {
+        candle_core::bail!("glu_silu: odd last dimension {two_h}");
+    }
+    if fast_path(&[x]) {
+        x.contiguous()?.apply_op1_no_bwd(&GluSilu)
+    } else {
+        let h = two_h / 2;
+        x.narrow(D::Minus1, 0, h)?
+            .mul(&x.narrow(D::Minus1, h, h)?.silu()?)
+    }
+}
+
+/// Elementwise `a + b` for tensors of the same shape, multi-threaded.
+struct AddOp;
+
+impl CustomOp2 for AddOp {
+    fn name(&self) -> &'static str {
+        "unidwm-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let a = f32_slice(s1, l1, "add lhs")?;
+        let b = f32_slice(s2, l2, "add rhs")?;
+        let mut dst = vec![0f32; a.len()];
+        dst.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+            .for_each(|(d, (a, b))| {
+                d.iter_mut()
+                    .zip(a.iter().zip(b))
+                    .for_each(|(d, (a, b))| *d = a + b)
+            });
+        Ok((CpuStorage::F32(dst), l1.shape().clone()))
+    }
+}
+
+/// `a + b` (same shapes).
+pub fn add(a: &Tensor, b: &Tensor) -> CResult<Tensor> {
+    if a.dims() != b.dims() {
+        candle_core::bail!("add: shapes {:?} and {:?} differ", a.dims(), b.dims());
+    }
+    if fast_path(&[a, b]) {
+        a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddOp)
+    } else {
+        a + b
+    }
+}
+
+/// A raw output pointer that parallel tasks write disjoint parts of.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: only used for tasks that write disjoint index sets of one live buffer.
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+/// Multi-head self-attention straight from a packed `[B, T, 3*D]` q|k|v projection, with
+/// rotate-half rotary embeddings on all tokens from `prefix` on, writing `[B, T, D]` with heads
+/// side by side. One fused pass per (batch, head): no head split, RoPE or transpose copies.
+struct PackedSelfAttentionOp {
+    num_heads: usize,
+    prefix: usize,
+    scale: f32,
+}
+
+impl PackedSelfAttentionOp {
+    /// Rotates rows `prefix..` of `rows` (`[T, hd]`) in place: `x * cos + rotate_half(x) * sin`.
+    fn rope(&self, rows: &mut [f32], hd: usize, cos: &[f32], sin: &[f32]) {
+        let half = hd / 2;
+        for (p, row) in rows.chunks_exact_mut(hd).skip(self.prefix).enumerate() {
+            let (c, s) = (&cos[p * hd..(p + 1) * hd], &sin[p * hd..(p + 1) * hd]);
+            for j in 0..half {
+                let (x1, x2) = (row[j], row[j + half]);
+                row[j] = x1 * c[j] - x2 * s[j];
+                row[j + half] = x2 * c[j + half] + x1 * s[j + half];
+            }
+        }
+    }
+}
+
+impl CustomOp3 for PackedSelfAttentionOp {
+    fn name(&self) -> &'static str {
+        "unidwm-packed-self-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let qkv = f32_slice(s1, l1, "packed qkv")?;
+        let cos = f32_slice(s2, l2, "rope cos")?;
+        let sin = f32_slice(s3, l3, "rope sin")?;
+        let (b, t, d3) = l1.shape().dims3()?;
+        let d = d3 / 3;
+        let h = self.num_heads;
+        let hd = d / h;
+        if l2.dims() != [t - self.prefix, hd] || l3.dims() != l2.dims() {
+            candle_core::bail!(
+                "packed attention: rope tables must be [{}, {hd}]",
+                t - self.prefix
+            );
+        }
+        let mut out = vec![0f32; b * t * d];
+        let out_ptr = SharedOut(out.as_mut_ptr());
+        (0..b * h).into_par_iter().for_each_init(
+            || (vec![0f32; t * hd], vec![0f32; t * hd], vec![0f32; t * t]),
+            |(q, k, scores), task| {
+                let (bi, hi) = (task / h, task % h);
+                let base = bi * t * d3;
+                for r in 0..t {
+                    let row = base + r * d3 + hi * hd;
+                    q[r * hd..(r + 1) * hd].copy_from_slice(&qkv[row..row + hd]);
+                    k[r * hd..(r + 1) * hd].copy_from_slice(&qkv[row + d..row + d + hd]);
+                }
+                self.rope(q, hd, cos, sin);
+                self.rope(k, hd, cos, sin);
+                // SAFETY: q, k and scores are contiguous row-major [t, hd], [t, hd], [t, t].
+                unsafe {
+                    gemm::gemm(
+                        t,
+                        t,
+                        hd,
+                        scores.as_mut_ptr(),
+                        1,
+                        t as isize,
+                        false,
+                        q.as_ptr(),
+                        1,
+                        hd as isize,
+                        k.as_ptr(),
+                        hd as isize,
+                        1,
+                        0.0,
+                        self.scale,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                with_best_simd!(for row in scores.chunks_exact_mut(t) {
+                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    row.iter_mut().for_each(|x| *x = fast_exp(*x - max));
+                    let inv = 1.0 / lane_sum(row);
+                    row.iter_mut().for_each(|x| *x *= inv);
+                });
+                // SAFETY: v is read in place with row stride 3D; this task alone writes the
+                // [t, hd] block of `out` at rows of batch bi, columns of head hi.
+                unsafe {
+                    let v = qkv.as_ptr().add(base + 2 * d + hi * hd);
+                    let dst = { out_ptr }.0.add(bi * t * d + hi * hd);
+                    gemm::gemm(
+                        t,
+                        hd,
+                        t,
+                        dst,
+                        1,
+                        d as isize,
+                        false,
+                        scores.as_ptr(),
+                        1,
+                        t as isize,
+                        v,
+                        1,
+                        d3 as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[b, t, d])))
+    }
+}
+
+/// Self-attention from a packed q|k|v projection `[B, T, 3*D]`: RoPE (`cos`, `sin`:
+/// `[T - prefix, D/H]`, both halves equal) on tokens `prefix..`, softmax(q k^T / sqrt(hd)) v,
+/// heads concatenated: `[B, T, D]`.
+pub fn packed_self_attention(
+    qkv: &Tensor,
+    num_heads: usize,
+    prefix: usize,
+    cos: &Tensor,
+    sin: &Tensor,
+) -> CResult<Tensor> {
+    let (b, t, d3) = qkv.dims3()?;
+    let d = d3 / 3;
+    let hd = d / num_heads;
+    let scale = 1.0 / (hd as f64).sqrt();
+    if fast_path(&[qkv, cos, sin]) {
+        let op = PackedSelfAttentionOp {
+            num_heads,
+            prefix,
+            scale: scale as f32,
+        };
+        return qkv
+            .contiguous()?
+            .apply_op3_no_bwd(&cos.contiguous()?, &sin.contiguous()?, &op);
+    }
+    let heads = qkv
+        .reshape((b, t, 3, num_heads, hd))?
+        .permute((2, 0, 3, 1, 4))?;
+    let rope = |x: Tensor| -> CResult<Tensor> {
+        let half = hd / 2;
+        let rotated = candle_nn::rotary_emb::rope(
+            &x.narrow(2, prefix, t - prefix)?.contiguous()?,
+            &cos.narrow(1, 0, half)?.contiguous()?,
+            &sin.narrow(1, 0, half)?.contiguous()?,
+        )?;
+        if prefix == 0 {
+            Ok(rotated)
+        } else {
+            Tensor::cat(&[&x.narrow(2, 0, prefix)?, &rotated], 2)
+        }
+    };
+    let q = rope(heads.get(0)?.contiguous()?)?;
+    let k = rope(heads.get(1)?.contiguous()?)?;
+    let v = heads.get(2)?.contiguous()?;
+    attention(&q, &k, &v, scale, false)?
+        .transpose(1, 2)?
+        .reshape((b, t, d))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    fn randn(shape: &[usize], seed: u64) -> Tensor {
+        // A simple deterministic generator keeps the test independent of Candle's RNG.
+        let n: usize = shape.iter().product();
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let data: Vec<f32> = (0..n)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 6.0
+            })
+            .collect();
+        Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn exp_matches_std() {
+        for i in -8700..8800i32 {
+            let x = i as f32 * 0.01;
+            let (a, b) = (fast_exp(x), x.exp());
+            assert!(((a - b) / b).abs() < 3e-7, "exp({x}) = {a}, expected {b}");
+        }
+    }
+
+    #[test]
+    fn activations_match_candle() {
+        let x = randn(&[3, 1000], 1);
+        for op in [Unary::GeluErf, Unary::GeluTanh, Unary::Silu, Unary::Relu] {
+            let fast = op.forward(&x).unwrap();
+            let reference = op.reference(&x).unwrap();
+            assert!(max_abs_diff(&fast, &reference) < 2e-6, "{op:?}");
+        }
+    }
+
+    #[test]
+    fn layer_norm_matches_composition() {
+        let x = (randn(&[7, 96], 2) + 50.0).unwrap();
+        let w = randn(&[96], 3);
+        let b = randn(&[96], 4);
+        let fast = layer_norm(&x, &w, &b, 1e-5).unwrap();
+        let x64 = x.to_dtype(DType::F64).unwrap();
+        let mean = x64.mean_keepdim(D::Minus1).unwrap();
+        let c = x64.broadcast_sub(&mean).unwrap();
+        let var = c.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+        let reference = c
+            .broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+            .unwrap()
+            .broadcast_mul(&w.to_dtype(DType::F64).unwrap())
+            .unwrap()
+            .broadcast_add(&b.to_dtype(DType::F64).unwrap())
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-4);
+    }
+
+    #[test]
+    fn linear_matches_matmul() {
+        let x = randn(&[2, 5, 33], 5);
+        let w = randn(&[17, 33], 6);
+        let b = randn(&[17], 7);
+        let fast = linear(&x, &w, Some(&b)).unwrap();
+        let reference = x
+            .broadcast_matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-4);
+        let fast = linear(&x, &w, None).unwrap();
+        let reference = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-4);
+    }
+
+    #[test]
+    fn linear_residual_matches_composition() {
+        let x = randn(&[2, 5, 33], 11);
+        let w = randn(&[17, 33], 12);
+        let b = randn(&[17], 13);
+        let r = randn(&[2, 5, 17], 14);
+        for bias in [Some(&b), None] {
+            let fast = linear_residual(&x, &w, bias, &r).unwrap();
+            let reference = (&r + linear(&x, &w, bias).unwrap()).unwrap();
+            assert!(max_abs_diff(&fast, &reference) < 1e-5);
+        }
+    }
+
+    #[test]
+    fn packed_self_attention_matches_composition() {
+        let (b, t, heads, hd, prefix) = (2, 7, 3, 8, 2);
+        let qkv = randn(&[b, t, 3 * heads * hd], 15);
+        let angles = randn(&[t - prefix, hd / 2], 16);
+        let angles = Tensor::cat(&[&angles, &angles], 1).unwrap();
+        let (cos, sin) = (angles.cos().unwrap(), angles.sin().unwrap());
+        let fast = packed_self_attention(&qkv, heads, prefix, &cos, &sin).unwrap();
+        let f64s = |x: &Tensor| x.to_dtype(DType::F64).unwrap();
+        let reference = packed_self_attention(&f64s(&qkv), heads, prefix, &f64s(&cos), &f64s(&sin))
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        assert_eq!(fast.dims(), &[b, t, heads * hd]);
+        assert!(max_abs_diff(&fast, &reference) < 1e-5);
+    }
+
+    #[test]
+    fn attention_matches_composition() {
+        let q = randn(&[2, 3, 6, 8], 8);
+        let k = randn(&[2, 3, 6, 8], 9);
+        let v = randn(&[2, 3, 6, 5], 10);
+        for causal in [false, true] {
+            let fast = attention(&q, &k, &v, 0.3, causal).unwrap();
+            // Force the composed path by asking for it on an f64 copy.
+            let reference = attention(
+                &q.to_dtype(DType::F64).unwrap(),
+                &k.to_dtype(DType::F64).unwrap(),
+                &v.to_dtype(DType::F64).unwrap(),
+                0.3,
+                causal,
+            )
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+            assert!(max_abs_diff(&fast, &reference) < 1e-5, "causal={causal}");
+        }
+        // Causal: the first query sees only the first key, so its output is v[0].
+        let out = attention(&q, &k, &v, 0.3, true).unwrap();
+        let first = out.narrow(2, 0, 1).unwrap();
+        let v0 = v.narrow(2, 0, 1).unwrap();
+        assert!(max_abs_diff(&first, &v0) < 1e-6);
+    }
+
+    #[test]
+    fn channel_norms_match_compositions() {
+        let x = (randn(&[5, 3, 40], 11) + 2.0).unwrap();
+        let w = randn(&[40], 12);
+        let b = randn(&[40], 13);
+        let r = randn(&[5, 3, 40], 14);
+        for bias in [None, Some(&b)] {
+            for residual in [None, Some(&r)] {
+                let fast = rms_norm(&x, &w, bias, 1e-5, residual).unwrap();
+                let x64 = x.to_dtype(DType::F64).unwrap();
+                let to64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+                let reference = rms_norm(
+                    &x64,
+                    &to64(&w),
+                    bias.map(to64).as_ref(),
+                    1e-5,
+                    residual.map(to64).as_ref(),
+                )
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap();
+                assert!(max_abs_diff(&fast, &reference) < 1e-5);
+            }
+        }
+        let fast = channel_affine(&x, &w, &b, Some(&r)).unwrap();
+        let reference = ((x.broadcast_mul(&w).unwrap().broadcast_add(&b).unwrap()) + &r).unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-5);
+    }
+
+    #[test]
+    fn glu_silu_and_add_match_compositions() {
+        let x = randn(&[4, 2, 18], 15);
+        let fast = glu_silu(&x).unwrap();
+        let reference = x
+            .narrow(2, 0, 9)
+            .unwrap()
+            .mul(&x.narrow(2, 9, 9).unwrap().silu().unwrap())
+            .unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-5);
+        let y = randn(&[4, 2, 18], 16);
+        assert!(max_abs_diff(&add(&x, &y).unwrap(), &(&x + &y).unwrap()) < 1e-6);
+    }
+}

@@ -1,0 +1,170 @@
+//! Var builders that create weights instead of reading them: seeded random weights (for
+//! `unidwm init` and tests), and shape-only weights (for parameter counts without allocating a
+//! model). Both record every tensor the model asks for, under its checkpoint name, so a model's
+//! constructor is the single definition of its tensor names and shapes.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
+
+use crate::error::{Error, Result};
+use crate::rng::Rng;
+
+#[derive(Clone, Copy)]
+enum Mode {
+    Random { seed: u64 },
+    ShapeOnly,
+}
+
+struct CreatingBackend {
+    mode: Mode,
+    created: Arc<Mutex<BTreeMap<String, Tensor>>>,
+}
+
+/// The initial value of a tensor, from its name and shape: norms and layer scales start at one,
+/// biases at zero, everything else normal with std `1/sqrt(fan_in)` so that activations keep
+/// unit scale through random layers.
+fn random_tensor(
+    seed: u64,
+    name: &str,
+    shape: &Shape,
+    device: &Device,
+) -> candle_core::Result<Tensor> {
+    let dims = shape.dims();
+    let last = name.rsplit('.').next().unwrap_or(name);
+    if dims.len() == 1 && (last == "weight" || last == "lambda1") {
+        return Tensor::ones(shape, DType::F32, device);
+    }
+    if last == "bias" || (dims.len() == 1 && last.ends_with("_mean")) {
+        return Tensor::zeros(shape, DType::F32, device);
+    }
+    if dims.len() == 1 && last.ends_with("_var") {
+        return Tensor::ones(shape, DType::F32, device);
+    }
+    let fan_in: usize = dims.iter().skip(1).product::<usize>().max(1);
+    let std = 1.0 / (fan_in as f32).sqrt();
+    let values: Vec<f32> = Rng::for_name(seed, name)
+        .normals(shape.elem_count())
+        .into_iter()
+        .map(|v| v * std)
+        .collect();
+    Tensor::from_vec(values, shape, device)
+}
+
+impl SimpleBackend for CreatingBackend {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut created = self.created.lock().expect("weight recorder lock");
+        if let Some(t) = created.get(name) {
+            if t.dims() != s.dims() {
+                candle_core::bail!("tensor `{name}` requested with two shapes");
+            }
+            return t.to_dtype(dtype);
+        }
+        let t = match self.mode {
+            Mode::Random { seed } => random_tensor(seed, name, &s, dev)?,
+            // A zero-stride view: no memory for the values.
+            Mode::ShapeOnly => Tensor::zeros(1, DType::F32, dev)?
+                .reshape(vec![1; s.rank().max(1)])?
+                .broadcast_as(s.clone())?,
+        };
+        created.insert(name.to_string(), t.clone());
+        t.to_dtype(dtype)
+    }
+
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        candle_core::bail!("tensor `{name}` requested without a shape while creating weights")
+    }
+
+    fn contains_tensor(&self, _name: &str) -> bool {
+        false
+    }
+}
+
+/// The tensors a model asked for while it was built with [`WeightRecorder::var_builder`].
+#[derive(Clone)]
+pub struct WeightRecorder {
+    mode: Mode,
+    created: Arc<Mutex<BTreeMap<String, Tensor>>>,
+}
+
+impl WeightRecorder {
+    /// Seeded random weights: the same seed gives the same weights for every tensor name.
+    pub fn random(seed: u64) -> Self {
+        Self {
+            mode: Mode::Random { seed },
+            created: Default::default(),
+        }
+    }
+
+    /// Shapes only (the values are a zero view): for parameter counts.
+    pub fn shape_only() -> Self {
+        Self {
+            mode: Mode::ShapeOnly,
+            created: Default::default(),
+        }
+    }
+
+    pub fn var_builder(&self, device: &Device) -> VarBuilder<'static> {
+        let backend: Box<dyn SimpleBackend> = Box::new(CreatingBackend {
+            mode: self.mode,
+            created: self.created.clone(),
+        });
+        VarBuilder::from_backend(backend, DType::F32, device.clone())
+    }
+
+    /// Adds a tensor the model does not read but its checkpoint layout has.
+    pub fn insert(&self, name: &str, tensor: Tensor) {
+        let mut created = self.created.lock().expect("weight recorder lock");
+        created.insert(name.to_string(), tensor);
+    }
+
+    /// Number of scalar parameters created so far.
+    pub fn parameter_count(&self) -> usize {
+        let created = self.created.lock().expect("weight recorder lock");
+        created.values().map(|t| t.elem_count()).sum()
+    }
+
+    /// Names and shapes of the tensors, sorted by name.
+    pub fn shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let created = self.created.lock().expect("weight recorder lock");
+        created
+            .iter()
+            .map(|(k, t)| (k.clone(), t.dims().to_vec()))
+            .collect()
+    }
+
+    /// Writes the recorded tensors as one safetensors file.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        if matches!(self.mode, Mode::ShapeOnly) {
+            return Err(Error::invalid("shape-only weights cannot be saved"));
+        }
+        let created = self.created.lock().expect("weight recorder lock");
+        let tensors: Vec<(String, Tensor)> = created
+            .iter()
+            .map(|(k, t)| Ok((k.clone(), t.contiguous()?)))
+            .collect::<candle_core::Result<_>>()?;
+        candle_core::safetensors::save(
+            &tensors
+                .into_iter()
+                .collect::<std::collections::HashMap<_, _>>(),
+            path,
+        )
+        .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
+    }
+}

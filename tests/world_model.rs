@@ -1,0 +1,436 @@
+//! The world model on the `tiny` preset: shapes, the causal mask, the sampler, determinism,
+//! save/load, preset sizes and strict loading.
+
+mod common;
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
+use image::RgbImage;
+use unidwm::models::flow::{euler_sample, seeded_noise};
+use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
+use unidwm::pipeline::{DrivingCommand, EgoInput, EgoStatus, Pipeline, Request, SamplingOptions};
+
+fn tiny(seed: u64) -> Pipeline {
+    let arch = preset_static_encoder("tiny").unwrap();
+    let cfg = WorldModelConfig::preset("tiny", &arch, "static_encoder").unwrap();
+    Pipeline::new(
+        WorldModel::random(cfg, &arch, None, seed, &Device::Cpu)
+            .unwrap()
+            .model,
+    )
+}
+
+fn frames(n: usize) -> Vec<RgbImage> {
+    (0..n)
+        .map(|i| {
+            RgbImage::from_fn(96, 160, |x, y| {
+                image::Rgb([
+                    (x * 3 + i as u32 * 40) as u8,
+                    (y * 2) as u8,
+                    ((x + y) % 255) as u8,
+                ])
+            })
+        })
+        .collect()
+}
+
+fn request(n: usize, seed: u64) -> Request {
+    Request {
+        frames: frames(n),
+        ego: EgoInput::One(EgoStatus {
+            velocity: [5.0, 0.1],
+            acceleration: [0.2, 0.0],
+            command: None,
+        }),
+        command: DrivingCommand::Straight,
+        sampling: SamplingOptions {
+            seed,
+            frame_steps: Some(3),
+            trajectory_steps: None,
+        },
+    }
+}
+
+#[test]
+fn component_shapes() {
+    let p = tiny(1);
+    let cfg = p.config().clone();
+    let (gh, gw) = cfg.grid();
+    let (h, w) = (cfg.input.height, cfg.input.width);
+    let c = cfg.static_encoder.channels;
+    let req = request(3, 0);
+    let tokens = p.static_tokens(&req.frames).unwrap();
+    assert_eq!(tokens.dims(), &[1, 3, gh * gw, c]);
+    let enc = p.encode(&req).unwrap();
+    assert_eq!(enc.latent.dims(), &[1, 3, gh * gw + 1, c]);
+    let geo = p.geometry(&enc.latent).unwrap();
+    assert_eq!(geo.len(), 3);
+    for g in &geo {
+        assert_eq!((g.height, g.width), (h, w));
+        assert_eq!(g.depth.len(), h * w);
+        assert_eq!(g.points.len(), h * w * 3);
+        assert!(
+            g.depth.iter().all(|d| d.is_finite() && *d > 0.0),
+            "depth = exp(.) > 0"
+        );
+        assert!(
+            g.depth_conf.iter().chain(&g.points_conf).all(|c| *c > 1.0),
+            "conf = 1 + exp(.)"
+        );
+    }
+    assert_eq!(p.rgb(&enc.latent).unwrap().dims(), &[1, 3, 3, h, w]);
+    assert_eq!(p.ego_poses(&enc.latent).unwrap().len(), 3);
+    let plan = p.plan(&req).unwrap();
+    assert_eq!(plan.trajectory.poses.len(), 8);
+    assert_eq!(plan.trajectory.interval_s, 0.5);
+    assert!(plan
+        .trajectory
+        .poses
+        .iter()
+        .flatten()
+        .all(|v| v.is_finite()));
+    let pred = p.predict(&req, 2).unwrap();
+    assert_eq!(pred.frames.len(), 2);
+    assert_eq!(pred.frames[0].latent_shape, [gh * gw + 1, c]);
+    assert_eq!(pred.frames[0].image.data.len(), h * w * 3);
+    assert_ne!(pred.frames[0].latent, pred.frames[1].latent);
+}
+
+#[test]
+fn dynamic_encoder_is_causal_in_time() {
+    let p = tiny(2);
+    let req = request(4, 0);
+    let tokens = p.static_tokens(&req.frames).unwrap();
+    let (ego, _) = p.ego_tensors(&req, 4).unwrap();
+    let z = p.dynamic(&tokens, &ego).unwrap();
+    // Change frame 2 (tokens and ego status): frames 0 and 1 must not move, 2 and 3 must.
+    // (Noise, not a constant: LayerNorm would cancel a constant shift.)
+    let bump = seeded_noise(tokens.narrow(1, 2, 1).unwrap().dims(), 5, &Device::Cpu).unwrap();
+    let changed = Tensor::cat(
+        &[
+            &tokens.narrow(1, 0, 2).unwrap(),
+            &(tokens.narrow(1, 2, 1).unwrap() + bump).unwrap(),
+            &tokens.narrow(1, 3, 1).unwrap(),
+        ],
+        1,
+    )
+    .unwrap();
+    let z2 = p.dynamic(&changed, &ego).unwrap();
+    let frame = |z: &Tensor, i| z.narrow(1, i, 1).unwrap();
+    for i in 0..2 {
+        assert_eq!(
+            max_abs_diff(&frame(&z, i), &frame(&z2, i)),
+            0.0,
+            "frame {i} moved"
+        );
+    }
+    for i in 2..4 {
+        assert!(
+            max_abs_diff(&frame(&z, i), &frame(&z2, i)) > 1e-3,
+            "frame {i} did not move"
+        );
+    }
+}
+
+#[test]
+fn frame_dit_cache_matches_the_joint_sequence() {
+    let p = tiny(3);
+    let enc = p.encode(&request(3, 0)).unwrap();
+    let dit = &p.model().frame_dit;
+    let (_, _, t, c) = enc.latent.dims4().unwrap();
+    let x = seeded_noise((1, 1, t, c), 9, &Device::Cpu).unwrap();
+    let ctx = dit.context(&enc.latent, &enc.command).unwrap();
+    let cached = dit.velocity(&x, 0.3, &enc.command, &ctx).unwrap();
+    let joint = dit
+        .velocity_joint(&enc.latent, &x, 0.3, &enc.command)
+        .unwrap();
+    assert!(max_abs(&cached) > 1e-3);
+    assert!(
+        max_abs_diff(&cached, &joint) < 1e-4,
+        "{}",
+        max_abs_diff(&cached, &joint)
+    );
+    // The velocity depends on the history and on the command.
+    let other = DrivingCommand::Left.one_hot().to_vec();
+    let left = Tensor::from_vec(other, (1, 4), &Device::Cpu).unwrap();
+    let v_left = dit.velocity_joint(&enc.latent, &x, 0.3, &left).unwrap();
+    assert!(max_abs_diff(&cached, &v_left) > 1e-4);
+}
+
+#[test]
+fn euler_sampler_is_exact_on_analytic_fields() {
+    let dev = Device::Cpu;
+    let x0 = Tensor::new(&[[1.0f32, -2.0, 0.5]], &dev).unwrap();
+    let target = Tensor::new(&[[3.0f32, 4.0, -1.0]], &dev).unwrap();
+    // The rectified-flow velocity towards a single data point is constant along the straight
+    // path, so Euler lands on the point for any number of steps.
+    for steps in [1, 5, 100] {
+        let x = euler_sample(x0.clone(), steps, |x, tau| {
+            Ok(((&target - x)? / (1.0 - tau as f64))?)
+        })
+        .unwrap();
+        assert!(max_abs_diff(&x, &target) < 1e-5, "steps {steps}");
+    }
+    // v = tau: Euler sums tau_k / N over tau_k = k / N, that is (N - 1) / (2N).
+    let steps = 4;
+    let x = euler_sample(x0.zeros_like().unwrap(), steps, |x, tau| {
+        Ok((x.ones_like()? * tau as f64)?)
+    })
+    .unwrap();
+    let expected = (steps as f32 - 1.0) / (2.0 * steps as f32);
+    let got = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(got.iter().all(|v| (v - expected).abs() < 1e-6), "{got:?}");
+    assert!(euler_sample(x0, 0, |x, _| Ok(x.clone())).is_err());
+}
+
+#[test]
+fn outputs_are_deterministic_for_a_seed() {
+    let a = tiny(4);
+    let b = tiny(4);
+    let req = request(2, 11);
+    assert_eq!(a.plan(&req).unwrap(), b.plan(&req).unwrap());
+    let pa = a.predict(&req, 1).unwrap();
+    assert_eq!(pa, b.predict(&req, 1).unwrap());
+    let other = request(2, 12);
+    assert_ne!(a.plan(&req).unwrap(), a.plan(&other).unwrap());
+    assert_ne!(
+        pa.frames[0].latent,
+        a.predict(&other, 1).unwrap().frames[0].latent
+    );
+    // Other weights, other outputs.
+    assert_ne!(a.plan(&req).unwrap(), tiny(5).plan(&req).unwrap());
+}
+
+fn init_tiny(dir: &Path, seed: u64) {
+    let run = unidwm(&[
+        "init",
+        "--preset",
+        "tiny",
+        "--out",
+        dir.to_str().unwrap(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+}
+
+#[test]
+fn init_save_load_round_trip() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("m");
+    init_tiny(&dir, 6);
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["trained"], false);
+    assert_eq!(cfg["sampling"]["frame_steps"], 100);
+    assert_eq!(cfg["sampling"]["trajectory_steps"], 5);
+    let loaded = Pipeline::new(WorldModel::load(&dir, &Device::Cpu).unwrap());
+    let req = request(2, 0);
+    let fresh = tiny(6);
+    assert_eq!(loaded.plan(&req).unwrap(), fresh.plan(&req).unwrap());
+    assert_eq!(
+        loaded.reconstruct(&req).unwrap(),
+        fresh.reconstruct(&req).unwrap()
+    );
+    // The same counts from the directory as from the preset.
+    let from_dir = unidwm(&["info", "--model", dir.to_str().unwrap()]);
+    let from_preset = unidwm(&["info", "--preset", "tiny"]);
+    assert_eq!(from_dir.stdout, from_preset.stdout);
+}
+
+#[test]
+fn paper_presets_have_the_paper_sizes() {
+    for preset in ["unidwm-dinov3-b", "unidwm-dcae"] {
+        let run = unidwm(&["info", "--preset", preset]);
+        assert_eq!(run.code, Some(0), "{}", run.stderr);
+        let v: serde_json::Value = serde_json::from_str(&run.stdout).unwrap();
+        assert_eq!(v["preset"], preset);
+        let c = &v["components"];
+        for (name, paper) in [
+            ("dynamic_encoder", 170e6),
+            ("frame_dit", 459e6),
+            ("trajectory_dit", 33e6),
+        ] {
+            let n = c[name].as_f64().unwrap();
+            assert!((n / paper - 1.0).abs() < 0.1, "{preset} {name}: {n}");
+        }
+        for name in [
+            "static_encoder",
+            "geometry_decoder",
+            "rgb_decoder",
+            "ego_decoder",
+        ] {
+            assert!(c[name].as_u64().unwrap() > 1_000_000, "{preset} {name}");
+        }
+    }
+    let b = unidwm(&["info", "--preset", "unidwm-dinov3-b"]);
+    let v: serde_json::Value = serde_json::from_str(&b.stdout).unwrap();
+    // DINOv3 ViT-B/16 without its unused mask token.
+    assert_eq!(v["components"]["static_encoder"], 85_659_648);
+}
+
+#[test]
+fn strict_loading_lists_every_problem() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("m");
+    init_tiny(&dir, 7);
+    let file = dir.join("ego_decoder.safetensors");
+    let mut tensors = common::load_tensors(&file);
+    tensors.remove("head.weight").unwrap();
+    tensors.insert(
+        "head.bias".into(),
+        Tensor::zeros(5, DType::F32, &Device::Cpu).unwrap(),
+    );
+    tensors.insert(
+        "extra.weight".into(),
+        Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, &file).unwrap();
+    let img = common::fixtures().join("images").join("coffee.png");
+    let run = unidwm(&[
+        "plan",
+        "--model",
+        dir.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
+    assert_clean_failure(
+        &run,
+        &[
+            "ego_decoder.safetensors",
+            "missing tensor `head.weight`",
+            "`head.bias` has shape [5]",
+            "extra.weight",
+        ],
+    );
+}
+
+#[test]
+fn cli_runs_every_request_end_to_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("m");
+    init_tiny(&dir, 8);
+    let m = dir.to_str().unwrap();
+    let img = common::fixtures().join("images").join("coffee.png");
+    let img2 = common::fixtures().join("images").join("rocket.jpg");
+    let (i1, i2) = (img.to_str().unwrap(), img2.to_str().unwrap());
+    let ego = tmp.path().join("ego.json");
+    std::fs::write(
+        &ego,
+        r#"[{"velocity":[3,0]},{"velocity":[4,0.1],"acceleration":[0.5,0],"command":"left"}]"#,
+    )
+    .unwrap();
+    let ego = ego.to_str().unwrap();
+
+    let plan = unidwm(&[
+        "plan",
+        "--model",
+        m,
+        "--command",
+        "right",
+        "--ego",
+        ego,
+        i1,
+        i2,
+    ]);
+    assert_eq!(plan.code, Some(0), "{}", plan.stderr);
+    let v: serde_json::Value = serde_json::from_str(&plan.stdout).unwrap();
+    let poses = v["trajectory"]["poses"].as_array().unwrap();
+    assert_eq!(poses.len(), 8);
+    assert!(poses.iter().all(|p| p.as_array().unwrap().len() == 3));
+    assert_eq!(v["trajectory"]["interval_s"], 0.5);
+
+    let npz = tmp.path().join("r.npz");
+    let rec = unidwm(&[
+        "reconstruct",
+        "--model",
+        m,
+        "--out",
+        npz.to_str().unwrap(),
+        i1,
+        i2,
+    ]);
+    assert_eq!(rec.code, Some(0), "{}", rec.stderr);
+    let bytes = std::fs::read(&npz).unwrap();
+    assert_eq!(&bytes[..4], b"PK\x03\x04");
+    // depth 2x224x384, depth_conf, points x3, points_conf: 6 planes of f32 plus headers.
+    assert!(bytes.len() > 2 * 224 * 384 * 4 * 6);
+    let ply = tmp.path().join("r.ply");
+    let rec = unidwm(&[
+        "reconstruct",
+        "--model",
+        m,
+        "--out",
+        ply.to_str().unwrap(),
+        i1,
+    ]);
+    assert_eq!(rec.code, Some(0), "{}", rec.stderr);
+    let bytes = std::fs::read(&ply).unwrap();
+    assert!(bytes.starts_with(b"ply\nformat binary_little_endian 1.0\nelement vertex 86016\n"));
+
+    let out = tmp.path().join("pred");
+    let pred = unidwm(&[
+        "predict",
+        "--model",
+        m,
+        "--frame-steps",
+        "2",
+        "--frames",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        i1,
+        i2,
+    ]);
+    assert_eq!(pred.code, Some(0), "{}", pred.stderr);
+    for k in 0..2 {
+        let img = image::open(out.join(format!("frame_{k}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (384, 224));
+        assert!(out.join(format!("depth_{k}.png")).is_file());
+    }
+    let v: serde_json::Value = serde_json::from_str(&pred.stdout).unwrap();
+    assert_eq!(v["trajectory"]["poses"].as_array().unwrap().len(), 8);
+
+    // The embedded default model, reported as untrained.
+    let plan = unidwm(&["plan", i1]);
+    assert_eq!(plan.code, Some(0), "{}", plan.stderr);
+    assert!(plan.stderr.contains("untrained"));
+}
+
+#[test]
+fn bad_requests_fail_cleanly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let img = common::fixtures().join("images").join("coffee.png");
+    let i = img.to_str().unwrap();
+    assert_clean_failure(
+        &unidwm(&["plan", "--command", "north", i]),
+        &["--command", "north"],
+    );
+    let ego = tmp.path().join("ego.json");
+    std::fs::write(&ego, r#"{"velocity":[1,2],"speed":3}"#).unwrap();
+    let e = ego.to_str().unwrap();
+    assert_clean_failure(&unidwm(&["plan", "--ego", e, i]), &["--ego", "speed"]);
+    std::fs::write(&ego, r#"[{"velocity":[1,2]},{},{}]"#).unwrap();
+    assert_clean_failure(
+        &unidwm(&["plan", "--ego", e, i, i]),
+        &["3 statuses for 2 frames"],
+    );
+    std::fs::write(&ego, "{not json").unwrap();
+    assert_clean_failure(&unidwm(&["plan", "--ego", e, i]), &["invalid JSON"]);
+    assert_clean_failure(&unidwm(&["plan", i, i, i, i, i]), &["5 frames", "1 to 4"]);
+    assert_clean_failure(
+        &unidwm(&["info", "--preset", "huge"]),
+        &["unknown preset `huge`"],
+    );
+    let out = tmp.path().join("r.txt");
+    assert_clean_failure(
+        &unidwm(&["reconstruct", "--out", out.to_str().unwrap(), i]),
+        &[".npz or .ply"],
+    );
+    let missing = tmp.path().join("nope");
+    assert_clean_failure(
+        &unidwm(&["plan", "--model", missing.to_str().unwrap(), i]),
+        &["model directory not found"],
+    );
+}
