@@ -62,5 +62,19 @@ fn main() -> candle_core::Result<()> {
     time("down + residual", 2.0 * rows * (d * i) as f64, || {
         ops::linear_residual(&up, &wdown, None, &x).unwrap()
     });
+    // Layout experiment: the same products with the weight stored [in, out].
+    let x2 = x.reshape((b * t, d))?;
+    let up2 = up.reshape((b * t, i))?;
+    let wup_t = wup.t()?.contiguous()?;
+    let wdown_t = wdown.t()?.contiguous()?;
+    time("up, weight [in,out]", 2.0 * rows * (d * i) as f64, || {
+        x2.matmul(&wup_t).unwrap()
+    });
+    time("down, weight [in,out]", 2.0 * rows * (d * i) as f64, || {
+        up2.matmul(&wdown_t).unwrap()
+    });
+    time("down, weight [out,in]", 2.0 * rows * (d * i) as f64, || {
+        up2.matmul(&wdown.t().unwrap()).unwrap()
+    });
     Ok(())
 }

@@ -121,7 +121,7 @@ impl Conv2d {
             ConvForm::Torch(weight.contiguous()?)
         } else if kh == 1 {
             ConvForm::Linear(weight.reshape((co, ci))?.contiguous()?)
-        } else if kh == 3 && std::env::var("XROWS").is_err() {
+        } else if kh == 3 {
             ConvForm::Winograd(winograd_weights(weight)?)
         } else {
             ConvForm::Rows(weight.permute((2, 3, 1, 0))?.contiguous()?.reshape((
@@ -1009,37 +1009,12 @@ impl candle_core::CustomOp1 for BilinearOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use crate::test_util::{max_abs_diff, uniform};
 
     fn randn(shape: &[usize], seed: u64) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut state = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        let data: Vec<f32> = (0..n)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+        uniform(shape, seed, 1.0)
     }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        assert_eq!(a.dims(), b.dims());
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use candle_core::Device;
 
     #[test]
     fn depthwise_matches_candle_grouped_conv() {
@@ -1205,6 +1180,9 @@ mod tests {
         // Corners are copied exactly and the midpoint of a 2 -> 3 resize is the mean.
         let x = Tensor::from_vec(vec![1f32, 3.0], (1, 1, 2, 1), &Device::Cpu).unwrap();
         let y = resize_bilinear_align_corners(&x, 1, 3).unwrap();
-        assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), [1.0, 2.0, 3.0]);
+        assert_eq!(
+            y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            [1.0, 2.0, 3.0]
+        );
     }
 }

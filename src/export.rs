@@ -168,7 +168,10 @@ pub fn ply_bytes(points: &[[f32; 3]], colors: &[[u8; 3]]) -> Result<Vec<u8>> {
 pub fn reconstruction_npz(rec: &ReconstructResponse) -> Result<Vec<u8>> {
     let (n, h, w) = reconstruction_dims(rec)?;
     let cat = |f: fn(&FrameGeometry) -> &Vec<f32>| -> Vec<f32> {
-        rec.frames.iter().flat_map(|g| f(g).iter().copied()).collect()
+        rec.frames
+            .iter()
+            .flat_map(|g| f(g).iter().copied())
+            .collect()
     };
     let (depth, depth_conf) = (cat(|g| &g.depth), cat(|g| &g.depth_conf));
     let (points, points_conf) = (cat(|g| &g.points), cat(|g| &g.points_conf));

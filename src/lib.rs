@@ -16,7 +16,11 @@ pub mod pipeline;
 pub mod ops;
 pub mod conv;
 pub mod rng;
+pub mod server;
 pub mod static_encoder;
 pub mod weights;
+
+#[cfg(test)]
+mod test_util;
 
 pub use error::{Error, Result};

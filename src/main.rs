@@ -48,6 +48,8 @@ fn parse_size(s: &str) -> std::result::Result<Size, String> {
 enum Command {
     #[command(flatten)]
     World(cli::world::WorldCommand),
+    /// Serve the model over HTTP (task API, Open Inference Protocol) and gRPC.
+    Serve(unidwm::server::config::ServeArgs),
     /// Encode images with a static encoder from a Hugging Face folder.
     Encode {
         /// An unmodified Hugging Face model folder (config.json + safetensors).
@@ -187,6 +189,7 @@ fn encode(
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::World(c) => cli::world::run(c),
+        Command::Serve(args) => unidwm::server::serve(args),
         Command::Encode {
             encoder,
             size,

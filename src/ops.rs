@@ -1057,36 +1057,10 @@ pub fn packed_self_attention(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::test_util::{max_abs_diff, uniform};
 
     fn randn(shape: &[usize], seed: u64) -> Tensor {
-        // A simple deterministic generator keeps the test independent of Candle's RNG.
-        let n: usize = shape.iter().product();
-        let mut state = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        let data: Vec<f32> = (0..n)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 6.0
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+        uniform(shape, seed, 3.0)
     }
 
     #[test]

@@ -18,7 +18,6 @@ use unidwm::pipeline::{DrivingCommand, EgoInput, Pipeline, Request, SamplingOpti
 use unidwm::rng::Rng;
 use unidwm::{Error, Result};
 
-
 #[derive(Args)]
 pub struct RequestArgs {
     /// A model directory (from `unidwm init` or training); the embedded default model

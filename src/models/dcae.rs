@@ -1233,6 +1233,7 @@ impl candle_core::CustomOp1 for SanaAttentionOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::max_abs_diff;
     use candle_core::{DType, Device};
 
     #[test]
@@ -1245,16 +1246,7 @@ mod tests {
                 .unwrap()
                 .to_dtype(DType::F32)
                 .unwrap();
-            let err = (fast - reference)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let err = max_abs_diff(&fast, &reference);
             assert!(
                 err < 1e-4,
                 "h={h} w={w} linear={linear}: max abs error {err}"

@@ -50,6 +50,9 @@ pub struct FrameContext {
     kv: Vec<KvPrefix>,
     frames: usize,
     tokens: usize,
+    /// Position embedding of the frame after the history, `[1, T, d]`: the same for every
+    /// sampling step, so computed once (it is sin-cos of every token).
+    next_pos: Tensor,
 }
 
 impl FrameContext {
@@ -121,9 +124,13 @@ impl FrameDit {
                 )));
             }
         }
-        let offset = prefix.map_or(0, |p| p.frames);
-        let d = self.cfg.width;
-        let pos = blocks::frame_token_embedding(offset, m, t, d, x.device())?;
+        let pos = match prefix {
+            Some(p) if m == 1 => p.next_pos.clone(),
+            _ => {
+                let offset = prefix.map_or(0, |p| p.frames);
+                blocks::frame_token_embedding(offset, m, t, self.cfg.width, x.device())?
+            }
+        };
         let mut h = self.in_proj.forward(x)?.broadcast_add(&pos)?;
         let spatial_cond = cond.unsqueeze(2)?; // [B, m, 1, d]
         let temporal_cond = cond.unsqueeze(1)?; // [B, 1, m, d]
@@ -153,6 +160,7 @@ impl FrameDit {
             kv,
             frames: n,
             tokens: t,
+            next_pos: blocks::frame_token_embedding(n, 1, t, self.cfg.width, history.device())?,
         })
     }
 

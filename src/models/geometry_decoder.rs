@@ -10,7 +10,7 @@ use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::conv::resize_bilinear_align_corners;
+use crate::conv::{self, resize_bilinear_align_corners};
 use crate::error::{Error, Result};
 use crate::models::blocks::{self, Block, NORM_EPS};
 use crate::models::layers::{self, Conv2d, ConvSpec, LayerNorm, Linear};
@@ -102,29 +102,71 @@ impl Fusion {
     }
 }
 
-struct OutputHead {
-    conv1: Conv2d,
-    conv2: Conv2d,
+/// VGGT's depth head (2 outputs: depth, confidence) and point head (4: x, y, z, confidence),
+/// each `conv1` (3x3), ReLU, `conv2` (1x1), run as one: both `conv1`s read the same features,
+/// so they are one convolution to `2 * hidden` channels, and the two `conv2`s are one 1x1
+/// convolution with a block-diagonal weight (each head reads only its own hidden channels).
+struct OutputHeads {
+    conv1: conv::Conv2d,
+    conv2: Linear,
 }
 
-impl OutputHead {
-    fn new(in_ch: usize, hidden: usize, out: usize, vb: VarBuilder) -> Result<Self> {
+/// Output channels of the joint head: depth, depth confidence, points (3), point confidence.
+const HEAD_OUTPUTS: usize = 6;
+
+impl OutputHeads {
+    fn new(in_ch: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        let (depth, point) = (vb.pp("depth_head"), vb.pp("point_head"));
+        let conv1_part = |vb: VarBuilder| -> Result<(Tensor, Tensor)> {
+            Ok((
+                vb.get((hidden, in_ch, 3, 3), "weight")?,
+                vb.get(hidden, "bias")?,
+            ))
+        };
+        let (wd, bd) = conv1_part(depth.pp("conv1"))?;
+        let (wp, bp) = conv1_part(point.pp("conv1"))?;
+        let conv1 = conv::Conv2d::from_torch(
+            &Tensor::cat(&[&wd, &wp], 0)?,
+            Some(&Tensor::cat(&[&bd, &bp], 0)?),
+            1,
+        )?;
+        let conv2_part = |vb: VarBuilder, out: usize| -> Result<(Tensor, Tensor)> {
+            let w = vb
+                .get((out, hidden, 1, 1), "weight")?
+                .reshape((out, hidden))?;
+            Ok((w, vb.get(out, "bias")?))
+        };
+        let (wd, bd) = conv2_part(depth.pp("conv2"), 2)?;
+        let (wp, bp) = conv2_part(point.pp("conv2"), 4)?;
+        let zeros = |rows: usize| Tensor::zeros((rows, hidden), wd.dtype(), wd.device());
+        let weight = Tensor::cat(
+            &[
+                &Tensor::cat(&[&wd, &zeros(2)?], 1)?,
+                &Tensor::cat(&[&zeros(4)?, &wp], 1)?,
+            ],
+            0,
+        )?;
         Ok(Self {
-            conv1: Conv2d::new(in_ch, hidden, ConvSpec::same(3), vb.pp("conv1"))?,
-            conv2: Conv2d::new(hidden, out, ConvSpec::same(1), vb.pp("conv2"))?,
+            conv1,
+            conv2: Linear::from_weights(weight, Some(Tensor::cat(&[&bd, &bp], 0)?)),
         })
     }
 
+    /// `[N, H, W, C]` -> `[N, H, W, 6]`, before the output activations.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let t = std::time::Instant::now();
-        let a = self.conv1.forward(x)?;
-        let t1 = t.elapsed().as_secs_f64()*1e3;
-        let b = Unary::Relu.forward(&a)?;
-        let t2 = t.elapsed().as_secs_f64()*1e3;
-        let c = self.conv2.forward(&b);
-        eprintln!("HEAD conv1 {t1:.1} relu {t2:.1} conv2 {:.1} {:?}", t.elapsed().as_secs_f64()*1e3, x.dims());
-        c
+        let h = Unary::Relu.forward(&self.conv1.forward(x)?)?;
+        Ok(self.conv2.forward(&h)?)
     }
+}
+
+/// `1 + exp(x)`, the confidence activation.
+fn expp1(x: f32) -> f32 {
+    1.0 + x.exp()
+}
+
+/// `sign(x) (exp(|x|) - 1)`, the point activation.
+fn inv_log(x: f32) -> f32 {
+    x.signum() * x.abs().exp_m1()
 }
 
 pub struct GeometryDecoder {
@@ -137,18 +179,7 @@ pub struct GeometryDecoder {
     layer_rn: Vec<Conv2d>,
     refinenet: Vec<Fusion>,
     output_conv1: Conv2d,
-    depth_head: OutputHead,
-    point_head: OutputHead,
-}
-
-/// `1 + exp(x)`.
-fn expp1(x: &Tensor) -> Result<Tensor> {
-    Ok((x.exp()? + 1.0)?)
-}
-
-/// `sign(x) (exp(|x|) - 1)`.
-fn inv_log(x: &Tensor) -> Result<Tensor> {
-    Ok(x.sign()?.mul(&(x.abs()?.exp()? - 1.0)?)?)
+    heads: OutputHeads,
 }
 
 impl GeometryDecoder {
@@ -215,8 +246,7 @@ impl GeometryDecoder {
             layer_rn,
             refinenet,
             output_conv1: Conv2d::new(f, f / 2, ConvSpec::same(3), vb.pp("scratch.output_conv1"))?,
-            depth_head: OutputHead::new(f / 2, cfg.head_hidden, 2, vb.pp("depth_head"))?,
-            point_head: OutputHead::new(f / 2, cfg.head_hidden, 4, vb.pp("point_head"))?,
+            heads: OutputHeads::new(f / 2, cfg.head_hidden, vb)?,
         })
     }
 
@@ -236,8 +266,6 @@ impl GeometryDecoder {
             )));
         }
         let d = self.cfg.width;
-        let __t = std::time::Instant::now();
-        macro_rules! lap { ($n:expr) => { eprintln!("GEO {} {:.1}ms", $n, __t.elapsed().as_secs_f64()*1e3); } }
         let pos = blocks::frame_token_embedding(0, 1, t, d, z.device())?.squeeze(0)?;
         let mut x = self
             .in_proj
@@ -256,31 +284,98 @@ impl GeometryDecoder {
             };
             levels.push(self.layer_rn[i].forward(&h)?);
         }
-        lap!("levels");
         let size = |t: &Tensor| -> Result<(usize, usize)> { Ok((t.dim(1)?, t.dim(2)?)) };
         let mut path = self.refinenet[3].forward(&levels[3], None, size(&levels[2])?)?;
         path = self.refinenet[2].forward(&path, Some(&levels[2]), size(&levels[1])?)?;
         path = self.refinenet[1].forward(&path, Some(&levels[1]), size(&levels[0])?)?;
         let (h0, w0) = size(&levels[0])?;
         path = self.refinenet[0].forward(&path, Some(&levels[0]), (2 * h0, 2 * w0))?;
-        lap!("refine");
         let feat = self.output_conv1.forward(&path)?;
-        lap!("outconv1");
         let (h, w) = out_size;
         let feat = resize_bilinear_align_corners(&feat, h, w)?;
-        lap!("resize");
-        let depth = self.depth_head.forward(&feat)?; // [N, H, W, 2]
-        lap!("depthhead");
-        let points = self.point_head.forward(&feat)?; // [N, H, W, 4]
-        lap!("pointhead");
-        let frames = |x: Tensor| x.reshape((b, n, h, w));
-        let r = Geometry {
-            depth: frames(depth.narrow(3, 0, 1)?.exp()?)?,
-            depth_conf: frames(expp1(&depth.narrow(3, 1, 1)?)?)?,
-            points: inv_log(&points.narrow(3, 0, 3)?)?.reshape((b, n, h, w, 3))?,
-            points_conf: frames(expp1(&points.narrow(3, 3, 1)?)?)?,
-        };
-        lap!("acts");
-        Ok(r)
+        // One pass over the interleaved outputs (Candle's strided elementwise ops are slow).
+        let raw = self.heads.forward(&feat)?.flatten_all()?.to_vec1::<f32>()?;
+        let pixels = raw.len() / HEAD_OUTPUTS;
+        let (mut depth, mut depth_conf) = (Vec::with_capacity(pixels), Vec::with_capacity(pixels));
+        let (mut points, mut points_conf) =
+            (Vec::with_capacity(3 * pixels), Vec::with_capacity(pixels));
+        for o in raw.chunks_exact(HEAD_OUTPUTS) {
+            depth.push(o[0].exp());
+            depth_conf.push(expp1(o[1]));
+            points.extend(o[2..5].iter().map(|v| inv_log(*v)));
+            points_conf.push(expp1(o[5]));
+        }
+        let dev = z.device();
+        let frames = |v: Vec<f32>| Tensor::from_vec(v, (b, n, h, w), dev);
+        Ok(Geometry {
+            depth: frames(depth)?,
+            depth_conf: frames(depth_conf)?,
+            points: Tensor::from_vec(points, (b, n, h, w, 3), dev)?,
+            points_conf: frames(points_conf)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use candle_core::{DType, Device};
+
+    use super::*;
+    use crate::rng::Rng;
+    use crate::test_util::max_abs_diff;
+
+    fn randn(shape: &[usize], seed: u64) -> Tensor {
+        let n = shape.iter().product();
+        Tensor::from_vec(Rng::new(seed).normals(n), shape, &Device::Cpu).unwrap()
+    }
+
+    /// The joint head equals the two VGGT heads run apart with Candle's NCHW convolutions.
+    #[test]
+    fn joint_output_heads_match_separate_heads() {
+        let (cin, hidden) = (5, 3);
+        let mut tensors = HashMap::new();
+        let mut seed = 0;
+        for (head, out) in [("depth_head", 2), ("point_head", 4)] {
+            for (name, shape) in [
+                ("conv1.weight", vec![hidden, cin, 3, 3]),
+                ("conv1.bias", vec![hidden]),
+                ("conv2.weight", vec![out, hidden, 1, 1]),
+                ("conv2.bias", vec![out]),
+            ] {
+                seed += 1;
+                tensors.insert(format!("{head}.{name}"), randn(&shape, seed));
+            }
+        }
+        let vb = VarBuilder::from_tensors(tensors.clone(), DType::F32, &Device::Cpu);
+        let heads = OutputHeads::new(cin, hidden, vb).unwrap();
+        let x = randn(&[2, 6, 7, cin], 100);
+        let joint = heads.forward(&x).unwrap();
+        let nchw = x.permute((0, 3, 1, 2)).unwrap().contiguous().unwrap();
+        let separate: Vec<Tensor> = ["depth_head", "point_head"]
+            .iter()
+            .map(|head| {
+                let t = |n: &str| tensors[&format!("{head}.{n}")].clone();
+                let bias = |n: &str| t(n).reshape((1, (), 1, 1)).unwrap();
+                let h = nchw
+                    .conv2d(&t("conv1.weight"), 1, 1, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&bias("conv1.bias"))
+                    .unwrap()
+                    .relu()
+                    .unwrap();
+                h.conv2d(&t("conv2.weight"), 0, 1, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&bias("conv2.bias"))
+                    .unwrap()
+            })
+            .collect();
+        let reference = Tensor::cat(&separate, 1)
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap();
+        let err = max_abs_diff(&joint, &reference);
+        assert!(err < 1e-4, "max abs error {err}");
     }
 }

@@ -203,7 +203,7 @@ impl Conv2d {
     pub fn new(in_ch: usize, out_ch: usize, spec: ConvSpec, vb: VarBuilder) -> Result<Self> {
         let k = spec.kernel;
         if !spec.transposed {
-            if k % 2 == 0 || spec.padding != k / 2 {
+            if k.is_multiple_of(2) || spec.padding != k / 2 {
                 return Err(Error::invalid(format!(
                     "conv2d: kernel {k} with padding {} is not a \"same\" convolution",
                     spec.padding

@@ -1,0 +1,61 @@
+//! `unidwm serve` flags; each also reads an environment variable.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Args, Clone, Debug)]
+pub struct ServeArgs {
+    /// A model directory; the embedded default (untrained `tiny`) when absent.
+    #[arg(long, env = "UNIDWM_MODEL")]
+    pub model: Option<PathBuf>,
+    /// HTTP listen address (task endpoints, Open Inference Protocol REST, health, metrics).
+    #[arg(long, env = "UNIDWM_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// gRPC listen address (unidwm.v1.WorldModel, inference.GRPCInferenceService, health).
+    #[arg(long, env = "UNIDWM_GRPC_ADDR", default_value = "127.0.0.1:8081")]
+    pub grpc_addr: SocketAddr,
+    /// Most requests run together in one engine batch.
+    #[arg(long, env = "UNIDWM_MAX_BATCH", default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_batch: u64,
+    /// How long the engine waits for more compatible requests after the first of a batch. At 0
+    /// it still batches the requests that queued while the previous batch ran; on CPU a wait
+    /// costs latency and buys little throughput (docs/server.md, Load).
+    #[arg(long, env = "UNIDWM_BATCH_WINDOW_MS", default_value_t = 0)]
+    pub batch_window_ms: u64,
+    /// Requests waiting for the engine; one more is answered 429 / RESOURCE_EXHAUSTED.
+    #[arg(long, env = "UNIDWM_QUEUE_SIZE", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub queue_size: u64,
+    /// Largest request body (HTTP) and message (gRPC), in MiB.
+    #[arg(long, env = "UNIDWM_BODY_LIMIT_MB", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub body_limit_mb: u64,
+    /// Time from a request's arrival at the engine queue to its answer; 504 / DEADLINE_EXCEEDED
+    /// after.
+    #[arg(long, env = "UNIDWM_REQUEST_TIMEOUT_S", default_value_t = 60.0)]
+    pub request_timeout_s: f64,
+    /// Compute threads of the model; all cores when absent.
+    #[arg(long, env = "UNIDWM_THREADS")]
+    pub threads: Option<usize>,
+    /// On SIGTERM / Ctrl-C, how long accepted requests may take before the process exits.
+    #[arg(long, env = "UNIDWM_SHUTDOWN_GRACE_S", default_value_t = 30.0)]
+    pub shutdown_grace_s: f64,
+    /// Requests run through the model before readiness turns 200 (first-call costs).
+    #[arg(long, env = "UNIDWM_WARMUP_REQUESTS", default_value_t = 1)]
+    pub warmup_requests: usize,
+    /// Log lines as text or JSON (on stderr).
+    #[arg(long, env = "UNIDWM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+impl ServeArgs {
+    pub fn body_limit_bytes(&self) -> usize {
+        (self.body_limit_mb as usize).saturating_mul(1 << 20)
+    }
+}

@@ -1,0 +1,248 @@
+//! The HTTP router: task endpoints, Open Inference Protocol REST, health, metrics and OpenAPI,
+//! behind the middleware every request passes (request id, tracing, metrics, JSON errors,
+//! panic catching, body limit).
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, MatchedPath, State};
+use axum::http::{header, HeaderValue, Request, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use http_body_util::BodyExt;
+use serde_json::json;
+use tower::ServiceBuilder;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::limit::RequestBodyLimitLayer;
+use tower_http::request_id::{
+    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
+use tower_http::trace::{DefaultOnFailure, TraceLayer};
+
+use super::error::{ApiError, ErrorKind};
+use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
+use super::{oip_rest, openapi, tasks, AppState};
+
+pub const REQUEST_ID: &str = "x-request-id";
+
+pub fn router(state: AppState) -> Router {
+    let limit = state.body_limit;
+    Router::new()
+        .route("/v1/plan", post(tasks::plan))
+        .route("/v1/reconstruct", post(tasks::reconstruct))
+        .route("/v1/predict", post(tasks::predict))
+        .route("/v2/models/{name}/infer", post(oip_rest::infer_handler))
+        .route_layer(middleware::from_fn_with_state(state.clone(), refuse_when_draining))
+        .route("/health/live", get(live))
+        .route("/health/ready", get(ready))
+        .route("/metrics", get(metrics_text))
+        .route("/openapi.json", get(openapi::document))
+        .route("/v2", get(oip_rest::server_metadata))
+        .route("/v2/health/live", get(live))
+        .route("/v2/health/ready", get(ready))
+        .route("/v2/models/{name}", get(oip_rest::model_metadata))
+        .route("/v2/models/{name}/ready", get(oip_rest::model_ready))
+        .fallback(not_found)
+        .layer(
+            ServiceBuilder::new()
+                .layer(SetRequestIdLayer::new(
+                    header::HeaderName::from_static(REQUEST_ID),
+                    CountingRequestId::default(),
+                ))
+                .layer(PropagateRequestIdLayer::new(header::HeaderName::from_static(REQUEST_ID)))
+                .layer(TraceLayer::new_for_http().make_span_with(|req: &Request<Body>| {
+                    let id = req
+                        .headers()
+                        .get(REQUEST_ID)
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("");
+                    tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
+                })
+                // 503 while loading and 429 under load are expected; our 500s log themselves.
+                .on_failure(DefaultOnFailure::new().level(tracing::Level::DEBUG)))
+                .layer(middleware::from_fn(record_metrics))
+                .layer(middleware::from_fn(json_errors))
+                .layer(middleware::from_fn_with_state(limit, refuse_oversized))
+                .layer(CatchPanicLayer::custom(panic_response))
+                .layer(DefaultBodyLimit::max(limit))
+                .layer(RequestBodyLimitLayer::new(limit)),
+        )
+        .with_state(state)
+}
+
+/// Request ids for requests that come without one: process-unique, increasing.
+#[derive(Clone, Default)]
+struct CountingRequestId {
+    next: std::sync::Arc<AtomicU64>,
+}
+
+impl MakeRequestId for CountingRequestId {
+    fn make_request_id<B>(&mut self, _: &Request<B>) -> Option<RequestId> {
+        let n = self.next.fetch_add(1, Ordering::Relaxed);
+        HeaderValue::from_str(&format!("unidwm-{}-{n}", std::process::id()))
+            .ok()
+            .map(RequestId::new)
+    }
+}
+
+async fn live() -> Json<serde_json::Value> {
+    Json(json!({"live": true}))
+}
+
+async fn ready(State(state): State<AppState>) -> Response {
+    oip_rest::readiness(&state)
+}
+
+async fn metrics_text(State(state): State<AppState>) -> Response {
+    let mut response = state.metrics.render().into_response();
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/plain; version=0.0.4"),
+    );
+    response
+}
+
+async fn not_found(req: Request<Body>) -> ApiError {
+    ApiError::new(
+        ErrorKind::NotFound,
+        Some("path"),
+        format!("no endpoint {} {}", req.method(), req.uri().path()),
+    )
+}
+
+/// While shutting down, inference requests are refused (accepted ones still finish).
+async fn refuse_when_draining(
+    State(state): State<AppState>,
+    req: Request<Body>,
+    next: Next,
+) -> Response {
+    if state.is_draining() {
+        return ApiError::new(ErrorKind::Unavailable, None, "the server is shutting down")
+            .into_response();
+    }
+    next.run(req).await
+}
+
+async fn record_metrics(req: Request<Body>, next: Next) -> Response {
+    let endpoint = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".to_string());
+    let inference = req.method() == axum::http::Method::POST;
+    let start = Instant::now();
+    if inference {
+        metrics::gauge!(IN_FLIGHT).increment(1.0);
+    }
+    // Decrements even when the client leaves and the handler future is dropped.
+    struct InFlight(bool);
+    impl Drop for InFlight {
+        fn drop(&mut self) {
+            if self.0 {
+                metrics::gauge!(IN_FLIGHT).decrement(1.0);
+            }
+        }
+    }
+    let _guard = InFlight(inference);
+    let response = next.run(req).await;
+    let status = response.status().as_u16().to_string();
+    metrics::counter!(REQUESTS, "endpoint" => endpoint.clone(), "status" => status).increment(1);
+    metrics::histogram!(REQUEST_SECONDS, "endpoint" => endpoint)
+        .record(start.elapsed().as_secs_f64());
+    response
+}
+
+/// How much of a refused body is read and discarded, at most, before the connection closes.
+const DRAIN_CAP_BYTES: usize = 64 << 20;
+const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Refuses a body whose declared length is over the limit with 413, but reads (and discards) the
+/// body first, within a bound: a server that answers and closes while the client is still
+/// sending makes the client fail with a broken pipe before it ever reads the 413.
+async fn refuse_oversized(State(limit): State<usize>, req: Request<Body>, next: Next) -> Response {
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    if declared.is_none_or(|n| n <= limit) {
+        return next.run(req).await;
+    }
+    let mut body = req.into_body();
+    let deadline = tokio::time::Instant::now() + DRAIN_TIMEOUT;
+    let mut drained = 0usize;
+    while drained <= DRAIN_CAP_BYTES {
+        match tokio::time::timeout_at(deadline, body.frame()).await {
+            Ok(Some(Ok(frame))) => drained += frame.data_ref().map_or(0, |d| d.len()),
+            _ => break,
+        }
+    }
+    let mut response = ApiError::new(
+        ErrorKind::PayloadTooLarge,
+        Some("body"),
+        "the request body is over the server's body limit (--body-limit-mb)",
+    )
+    .into_response();
+    response.headers_mut().insert(
+        header::CONNECTION,
+        header::HeaderValue::from_static("close"),
+    );
+    response
+}
+
+/// Errors produced outside our handlers (body limit layer) get the same JSON body as ours.
+async fn json_errors(req: Request<Body>, next: Next) -> Response {
+    let response = next.run(req).await;
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
+    if response.status() == StatusCode::PAYLOAD_TOO_LARGE && !is_json {
+        return ApiError::new(
+            ErrorKind::PayloadTooLarge,
+            Some("body"),
+            "the request body is over the server's body limit (--body-limit-mb)",
+        )
+        .into_response();
+    }
+    response
+}
+
+fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    let what = panic
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| panic.downcast_ref::<&str>().copied())
+        .unwrap_or("unknown panic");
+    tracing::error!("a request handler panicked: {what}");
+    ApiError::internal(format!("internal error: {what}")).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tower::ServiceExt;
+
+    #[tokio::test]
+    async fn a_panicking_handler_answers_500_json() {
+        async fn boom() -> &'static str {
+            panic!("boom")
+        }
+        let app: Router = Router::new()
+            .route("/boom", get(boom))
+            .layer(CatchPanicLayer::custom(panic_response));
+        let response = app
+            .oneshot(Request::get("/boom").body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        assert_eq!(response.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        let body = axum::body::to_bytes(response.into_body(), 1 << 16)
+            .await
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert!(v["error"].as_str().unwrap().contains("boom"), "{v}");
+    }
+}

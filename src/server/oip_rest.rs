@@ -1,0 +1,215 @@
+//! Open Inference Protocol REST: `/v2`, health, model metadata and readiness, and
+//! `POST /v2/models/{name}/infer` with JSON tensors or the binary tensor extension.
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::{json, Value};
+
+use super::error::{ApiError, ErrorKind};
+use super::oip::{
+    check_model, data_from_json, data_to_json, infer, metadata_json, params_from_json, Data,
+    InTensor, Param, EXTENSIONS, MODEL_VERSION,
+};
+use super::tasks::read_body;
+use super::AppState;
+
+/// The binary extension's header: the length of the JSON part of the body.
+pub const HEADER_LENGTH: &str = "inference-header-content-length";
+
+pub async fn server_metadata() -> Json<Value> {
+    Json(json!({"name": "unidwm", "version": env!("CARGO_PKG_VERSION"), "extensions": EXTENSIONS}))
+}
+
+pub async fn model_metadata(State(state): State<AppState>, Path(name): Path<String>) -> Response {
+    match check_model(&state.engine, &name, "") {
+        Ok(Some(info)) => Json(metadata_json(info)).into_response(),
+        Ok(None) => ApiError::new(ErrorKind::Unavailable, None, "the model is still loading")
+            .into_response(),
+        Err(e) => e.into_response(),
+    }
+}
+
+pub async fn model_ready(State(state): State<AppState>, Path(name): Path<String>) -> Response {
+    match check_model(&state.engine, &name, "") {
+        Ok(_) => readiness(&state),
+        Err(e) => e.into_response(),
+    }
+}
+
+/// 200 `{"ready": true}` when the server can serve; 503 while loading or shutting down.
+pub fn readiness(state: &AppState) -> Response {
+    let ready = state.serving();
+    let status = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(json!({"ready": ready}))).into_response()
+}
+
+pub async fn infer_handler(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    infer_rest(state, name, headers, body)
+        .await
+        .unwrap_or_else(IntoResponse::into_response)
+}
+
+async fn infer_rest(
+    state: AppState,
+    name: String,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, ApiError> {
+    check_model(&state.engine, &name, "")?;
+    let bytes = read_body(body, state.body_limit).await?;
+    let json_len = match headers.get(HEADER_LENGTH) {
+        None => bytes.len(),
+        Some(v) => v
+            .to_str()
+            .ok()
+            .and_then(|s| s.trim().parse::<usize>().ok())
+            .filter(|n| *n <= bytes.len())
+            .ok_or_else(|| {
+                ApiError::bad_request(
+                    HEADER_LENGTH,
+                    format!(
+                        "{HEADER_LENGTH}: not a length within the {}-byte body",
+                        bytes.len()
+                    ),
+                )
+            })?,
+    };
+    let header: Value = serde_json::from_slice(&bytes[..json_len]).map_err(|e| {
+        ApiError::bad_request(
+            "body",
+            format!("the inference request is not valid JSON: {e}"),
+        )
+    })?;
+    let mut binary = &bytes[json_len..];
+    let inputs_json = header
+        .get("inputs")
+        .and_then(Value::as_array)
+        .ok_or_else(|| {
+            ApiError::bad_request("inputs", "the inference request has no `inputs` list")
+        })?;
+    let mut inputs = Vec::with_capacity(inputs_json.len());
+    for input in inputs_json {
+        let name = input
+            .get("name")
+            .and_then(Value::as_str)
+            .ok_or_else(|| ApiError::bad_request("inputs", "an input has no `name`"))?
+            .to_string();
+        let datatype = input
+            .get("datatype")
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_string();
+        let shape: Vec<i64> = input
+            .get("shape")
+            .and_then(Value::as_array)
+            .and_then(|s| s.iter().map(Value::as_i64).collect())
+            .ok_or_else(|| {
+                ApiError::bad_request(&name, format!("{name}: `shape` must be a list of integers"))
+            })?;
+        let count = shape
+            .iter()
+            .map(|d| (*d).max(0) as usize)
+            .product::<usize>();
+        let binary_size = input
+            .get("parameters")
+            .and_then(|p| p.get("binary_data_size"))
+            .and_then(Value::as_u64);
+        let data = match (binary_size, input.get("data")) {
+            (Some(size), _) => {
+                let size = size as usize;
+                if size > binary.len() {
+                    return Err(ApiError::bad_request(
+                        &name,
+                        format!("{name}: binary_data_size {size} runs past the body"),
+                    ));
+                }
+                let (mine, rest) = binary.split_at(size);
+                binary = rest;
+                Data::from_raw(&name, &datatype, mine, count)?
+            }
+            (None, Some(data)) => data_from_json(&name, &datatype, data)?,
+            (None, None) => {
+                return Err(ApiError::bad_request(
+                    &name,
+                    format!("{name}: neither `data` nor binary_data_size"),
+                ))
+            }
+        };
+        inputs.push(InTensor {
+            name,
+            datatype,
+            shape,
+            data,
+        });
+    }
+    let params = params_from_json(header.get("parameters"));
+    let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
+    let mut requested = Vec::new();
+    let mut binary_outputs = Vec::new();
+    if let Some(outputs) = header.get("outputs").and_then(Value::as_array) {
+        for o in outputs {
+            let name = o.get("name").and_then(Value::as_str).ok_or_else(|| {
+                ApiError::bad_request("outputs", "a requested output has no `name`")
+            })?;
+            requested.push(name.to_string());
+            if o.get("parameters")
+                .and_then(|p| p.get("binary_data"))
+                .and_then(Value::as_bool)
+                == Some(true)
+            {
+                binary_outputs.push(name.to_string());
+            }
+        }
+    }
+    let outputs = infer(&state.engine, inputs, &params, &requested).await?;
+    let mut json_outputs = Vec::with_capacity(outputs.len());
+    let mut tail = Vec::new();
+    for t in &outputs {
+        let mut o = json!({"name": t.name, "datatype": t.datatype, "shape": t.shape});
+        if all_binary || binary_outputs.iter().any(|b| b == t.name) {
+            let raw = t.data.to_raw();
+            o["parameters"] = json!({"binary_data_size": raw.len()});
+            tail.extend_from_slice(&raw);
+        } else {
+            o["data"] = data_to_json(&t.data);
+        }
+        json_outputs.push(o);
+    }
+    let mut response_json =
+        json!({"model_name": name, "model_version": MODEL_VERSION, "outputs": json_outputs});
+    if let Some(id) = header.get("id") {
+        response_json["id"] = id.clone();
+    }
+    let head = serde_json::to_vec(&response_json).map_err(|e| ApiError::internal(e.to_string()))?;
+    if tail.is_empty() {
+        let mut response = Body::from(head).into_response();
+        response.headers_mut().insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        );
+        return Ok(response);
+    }
+    let head_len = head.len();
+    let mut body = head;
+    body.extend_from_slice(&tail);
+    let mut response = Body::from(body).into_response();
+    let h = response.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
+    h.insert(HEADER_LENGTH, HeaderValue::from(head_len));
+    Ok(response)
+}

@@ -1,0 +1,93 @@
+//! Logs and Prometheus metrics: the series' names live here so that every recorder and the docs
+//! agree.
+
+use std::sync::OnceLock;
+
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+
+use super::config::LogFormat;
+
+pub const REQUESTS: &str = "unidwm_requests_total";
+pub const REQUEST_SECONDS: &str = "unidwm_request_duration_seconds";
+pub const QUEUE_SECONDS: &str = "unidwm_queue_wait_seconds";
+pub const STAGE_SECONDS: &str = "unidwm_stage_duration_seconds";
+pub const BATCH_SIZE: &str = "unidwm_batch_size";
+pub const BATCHES: &str = "unidwm_engine_batches_total";
+pub const QUEUE_DEPTH: &str = "unidwm_queue_depth";
+pub const IN_FLIGHT: &str = "unidwm_in_flight_requests";
+pub const DROPPED: &str = "unidwm_dropped_requests_total";
+pub const REJECTED: &str = "unidwm_rejected_requests_total";
+pub const MODEL_INFO: &str = "unidwm_model_info";
+
+const SECONDS_BUCKETS: &[f64] = &[
+    0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
+];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0, 64.0];
+
+/// Installs the process-wide Prometheus recorder once; later calls return the same handle.
+pub fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let recorder = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), SECONDS_BUCKETS)
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
+                })
+                .expect("bucket lists are non-empty")
+                .build_recorder();
+            let handle = recorder.handle();
+            // Fails only when another recorder is installed, which this process never does.
+            let _ = metrics::set_global_recorder(recorder);
+            describe();
+            // Gauges exist from the start, so that scrapes before any traffic see them.
+            metrics::gauge!(QUEUE_DEPTH).set(0.0);
+            metrics::gauge!(IN_FLIGHT).set(0.0);
+            handle
+        })
+        .clone()
+}
+
+fn describe() {
+    use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+    describe_counter!(REQUESTS, "Requests by endpoint and status code.");
+    describe_histogram!(
+        REQUEST_SECONDS,
+        Unit::Seconds,
+        "Time from request arrival to response, by endpoint."
+    );
+    describe_histogram!(
+        QUEUE_SECONDS,
+        Unit::Seconds,
+        "Time requests wait for the engine."
+    );
+    describe_histogram!(
+        STAGE_SECONDS,
+        Unit::Seconds,
+        "Time per stage: decode (images), inference (engine batch), encode (response)."
+    );
+    describe_histogram!(BATCH_SIZE, "Requests per engine batch.");
+    describe_counter!(BATCHES, "Engine batches run.");
+    describe_gauge!(QUEUE_DEPTH, "Requests waiting for the engine.");
+    describe_gauge!(IN_FLIGHT, "Inference requests being handled.");
+    describe_counter!(
+        DROPPED,
+        "Queued requests dropped because their client left or timed out."
+    );
+    describe_counter!(REJECTED, "Requests refused because the queue was full.");
+    describe_gauge!(MODEL_INFO, "The served model (value 1), with its labels.");
+}
+
+/// Structured logs on stderr; `RUST_LOG` filters (info by default).
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    // Fails only if a subscriber is already set (a test harness): keep that one.
+    let _ = match format {
+        LogFormat::Json => builder.json().try_init(),
+        LogFormat::Text => builder.try_init(),
+    };
+}

@@ -1,0 +1,36 @@
+//! Helpers shared by the library's unit tests.
+
+use candle_core::{Device, Tensor};
+
+/// The largest absolute element-wise difference of two tensors of the same shape.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shapes differ");
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// Deterministic values uniform in `[-half_width, half_width)` from a 64-bit LCG, independent
+/// of Candle's (unseedable on CPU) generator.
+pub fn uniform(shape: &[usize], seed: u64, half_width: f32) -> Tensor {
+    let n: usize = shape.iter().product();
+    let step = |s: u64| {
+        s.wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407)
+    };
+    let mut state = step(seed);
+    let data: Vec<f32> = (0..n)
+        .map(|_| {
+            state = step(state);
+            ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * half_width
+        })
+        .collect();
+    Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+}

@@ -1,0 +1,165 @@
+//! The engine behind `unidwm serve`, observed from outside: dynamic batching in /metrics, 429
+//! under a flood, 504 on timeout, dropped work for clients that left, graceful shutdown.
+
+mod server_support;
+
+use std::time::Duration;
+
+use server_support::{form, metric, metric_sum, Server};
+
+const A: &str = "astronaut_224x384.png";
+
+async fn plan(client: &reqwest::Client, server: &Server) -> u16 {
+    client
+        .post(server.url("/v1/plan"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .map(|r| r.status().as_u16())
+        .unwrap_or(0)
+}
+
+#[tokio::test]
+async fn concurrent_requests_run_in_fewer_batches() {
+    let server = Server::start(&["--max-batch", "8", "--batch-window-ms", "300"]).await;
+    let client = reqwest::Client::new();
+    let before = server.metrics().await;
+    let requests = 6;
+    let statuses = futures_join(requests, || plan(&client, &server)).await;
+    assert!(statuses.iter().all(|s| *s == 200), "{statuses:?}");
+    let after = server.metrics().await;
+    let batches = metric(&after, "unidwm_engine_batches_total{task=\"plan\"}")
+        - metric(&before, "unidwm_engine_batches_total{task=\"plan\"}");
+    let batched = metric_sum(&after, "unidwm_batch_size_sum{task=\"plan\"}")
+        - metric_sum(&before, "unidwm_batch_size_sum{task=\"plan\"}");
+    assert_eq!(batched, requests as f64, "every request ran once\n{after}");
+    assert!(
+        batches < requests as f64,
+        "{batches} batches for {requests} requests\n{after}"
+    );
+}
+
+#[tokio::test]
+async fn a_full_queue_answers_429_at_once() {
+    let server = Server::start(&[
+        "--queue-size",
+        "1",
+        "--max-batch",
+        "1",
+        "--batch-window-ms",
+        "0",
+    ])
+    .await;
+    let client = reqwest::Client::new();
+    let statuses = futures_join(10, || plan(&client, &server)).await;
+    let ok = statuses.iter().filter(|s| **s == 200).count();
+    let refused = statuses.iter().filter(|s| **s == 429).count();
+    assert_eq!(ok + refused, 10, "{statuses:?}");
+    assert!(ok >= 1 && refused >= 1, "{statuses:?}");
+    let text = server.metrics().await;
+    assert_eq!(
+        metric(&text, "unidwm_rejected_requests_total"),
+        refused as f64
+    );
+    assert!(
+        metric(
+            &text,
+            "unidwm_requests_total{endpoint=\"/v1/plan\",status=\"429\"}"
+        ) >= 1.0
+    );
+}
+
+#[tokio::test]
+async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
+    let server = Server::start(&[
+        "--request-timeout-s",
+        "0.3",
+        "--max-batch",
+        "1",
+        "--batch-window-ms",
+        "0",
+    ])
+    .await;
+    let client = reqwest::Client::new();
+    // A long predict occupies the engine past the timeout; the plans queued behind it time out
+    // (504) and are dropped unrun, as are those whose client gave up.
+    let slow = client
+        .post(server.url("/v1/predict?horizon=1&steps=3"))
+        .multipart(form(&[A], &[]))
+        .send();
+    let impatient = reqwest::Client::builder()
+        .timeout(Duration::from_millis(100))
+        .build()
+        .unwrap();
+    let (slow, late, gone) = tokio::join!(
+        slow,
+        async {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            plan(&client, &server).await
+        },
+        async {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            plan(&impatient, &server).await
+        }
+    );
+    assert_eq!(slow.unwrap().status(), 504);
+    assert_eq!(late, 504);
+    assert_eq!(gone, 0, "the impatient client gave up");
+    // The engine reaches the queued plans after the predict and skips them.
+    let mut dropped = 0.0;
+    for _ in 0..600 {
+        dropped = metric(&server.metrics().await, "unidwm_dropped_requests_total");
+        if dropped >= 2.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(dropped, 2.0);
+}
+
+#[tokio::test]
+async fn shutdown_answers_accepted_requests_then_exits() {
+    let mut server = Server::start(&["--shutdown-grace-s", "30", "--max-batch", "1"]).await;
+    let client = reqwest::Client::new();
+    let in_flight = {
+        let client = client.clone();
+        let url = server.url("/v1/predict?horizon=1&steps=1");
+        tokio::spawn(async move { client.post(url).multipart(form(&[A], &[])).send().await })
+    };
+    // Wait until the request is accepted (in flight) before signalling.
+    let mut accepted = false;
+    for _ in 0..200 {
+        if metric(&server.metrics().await, "unidwm_in_flight_requests") >= 1.0 {
+            accepted = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(accepted, "the predict request was never in flight");
+    server.terminate();
+    let response = in_flight
+        .await
+        .unwrap()
+        .expect("the accepted request is answered");
+    assert_eq!(response.status(), 200);
+    let status = tokio::task::spawn_blocking(move || {
+        let status = server.wait_exit(Duration::from_secs(20));
+        (status, server)
+    })
+    .await
+    .unwrap();
+    let (status, server) = status;
+    let status = status.expect("the server exits after answering");
+    assert!(status.success(), "{status}");
+    // Nothing listens any more.
+    assert!(client.get(server.url("/health/live")).send().await.is_err());
+}
+
+/// Runs `n` copies of a request future concurrently.
+async fn futures_join<F, Fut>(n: usize, make: F) -> Vec<u16>
+where
+    F: Fn() -> Fut,
+    Fut: std::future::Future<Output = u16>,
+{
+    futures_util::future::join_all((0..n).map(|_| make())).await
+}

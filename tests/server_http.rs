@@ -1,0 +1,434 @@
+//! The HTTP task API of `unidwm serve` against the real server on loopback: every endpoint and
+//! format, each error class, health, metrics and OpenAPI.
+
+mod server_support;
+
+use base64::Engine;
+use serde_json::{json, Value};
+use server_support::{form, image, metric, tensor, Server};
+use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
+use unidwm::server::proto::unidwm::{self as pb};
+
+const A: &str = "astronaut_224x384.png";
+
+async fn json_error(r: reqwest::Response, status: u16, field: &str) -> String {
+    let got = r.status().as_u16();
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(got, status, "{v}");
+    assert_eq!(v["field"], field, "{v}");
+    v["error"].as_str().unwrap().to_string()
+}
+
+#[tokio::test]
+async fn plan_from_multipart_and_json_with_request_id() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let r = client
+        .post(server.url("/v1/plan"))
+        .header("x-request-id", "trip-42")
+        .multipart(form(
+            &[A, "coffee.png", "rocket.jpg"],
+            &[
+                ("ego", r#"{"velocity":[5.0,0.0],"acceleration":[0.1,0.0]}"#),
+                ("command", "left"),
+            ],
+        ))
+        .send()
+        .await
+        .unwrap();
+    // Frames of different sizes are each resized, but must agree: coffee and rocket differ.
+    assert_eq!(r.status(), 422);
+    assert_eq!(r.headers()["x-request-id"], "trip-42");
+
+    let r = client
+        .post(server.url("/v1/plan"))
+        .header("x-request-id", "trip-43")
+        .multipart(form(&[A, A], &[("command", "left")]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["x-request-id"], "trip-43");
+    let v: Value = r.json().await.unwrap();
+    let poses = v["trajectory"]["poses"].as_array().unwrap();
+    assert_eq!(poses.len(), 8);
+    assert!(poses.iter().all(|p| p.as_array().unwrap().len() == 3));
+    assert_eq!(v["trajectory"]["interval_s"], 0.5);
+    assert_eq!(v["model"]["trained"], false);
+
+    // The same request as JSON gives the same trajectory (same seed).
+    let b64 = base64::engine::general_purpose::STANDARD.encode(image(A));
+    let r = client
+        .post(server.url("/v1/plan"))
+        .json(&json!({"frames": [b64, b64], "command": "left"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        r.headers().contains_key("x-request-id"),
+        "a generated id is echoed"
+    );
+    let w: Value = r.json().await.unwrap();
+    assert_eq!(w["trajectory"], v["trajectory"]);
+
+    // A per-frame ego list changes the input, and is accepted.
+    let r = client
+        .post(server.url("/v1/plan?seed=3"))
+        .json(&json!({"frames": [b64, b64], "ego": [{"velocity": [1, 0]}, {"velocity": [2, 0]}]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn reconstruct_in_json_npz_and_ply() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let post = |q: &str| {
+        client
+            .post(server.url(&format!("/v1/reconstruct{q}")))
+            .multipart(form(&[A, A], &[]))
+            .send()
+    };
+    let r = post("?format=json").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    let (shape, depth) = tensor(&v["depth"]);
+    assert_eq!(shape, [2, 224, 384]);
+    assert!(depth.iter().all(|d| d.is_finite()));
+    assert_eq!(tensor(&v["points"]).0, [2, 224, 384, 3]);
+    assert_eq!(tensor(&v["depth_conf"]).0, [2, 224, 384]);
+    assert_eq!(tensor(&v["points_conf"]).0, [2, 224, 384]);
+    assert_eq!(tensor(&v["ego_poses"]).0, [2, 3]);
+
+    let r = post("?format=npz").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let npz = r.bytes().await.unwrap();
+    assert_eq!(&npz[..4], b"PK\x03\x04");
+    for name in [
+        "depth.npy",
+        "points.npy",
+        "depth_conf.npy",
+        "points_conf.npy",
+        "ego_poses.npy",
+    ] {
+        assert!(
+            npz.windows(name.len()).any(|w| w == name.as_bytes()),
+            "{name} in the npz"
+        );
+    }
+
+    let vertices = |ply: &[u8]| -> usize {
+        let text = String::from_utf8_lossy(&ply[..200]);
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("element vertex"))
+            .unwrap()
+            .to_string();
+        line.rsplit(' ').next().unwrap().parse().unwrap()
+    };
+    let all = post("?format=ply").await.unwrap().bytes().await.unwrap();
+    assert!(all.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
+    assert!(String::from_utf8_lossy(&all[..300]).contains("property uchar red"));
+    let n_all = vertices(&all);
+    assert_eq!(n_all, 2 * 224 * 384);
+    // Confidences are 1 + exp(c) > 1, so a threshold between drops some points.
+    let (_, conf) = tensor(&v["points_conf"]);
+    let mut sorted = conf.clone();
+    sorted.sort_by(f32::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    let some = post(&format!("?format=ply&min_conf={median}"))
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let kept = vertices(&some);
+    assert!(kept < n_all && kept > 0, "{kept} of {n_all}");
+    assert_eq!(kept, conf.iter().filter(|c| **c >= median).count());
+}
+
+#[tokio::test]
+async fn predict_json_and_png() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let r = client
+        .post(server.url("/v1/predict?format=json&horizon=2&steps=1&seed=7"))
+        .multipart(form(&[A], &[("command", "straight")]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 2);
+    let png = base64::engine::general_purpose::STANDARD
+        .decode(frames[0]["png_b64"].as_str().unwrap())
+        .unwrap();
+    let img = image::load_from_memory(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (384, 224));
+    assert_eq!(tensor(&frames[1]["depth"]).0, [224, 384]);
+    assert_eq!(v["trajectory"]["poses"].as_array().unwrap().len(), 8);
+
+    let r = client
+        .post(server.url("/v1/predict?format=png&steps=1&seed=7"))
+        .multipart(form(&[A], &[("command", "straight")]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "image/png");
+    let bytes = r.bytes().await.unwrap();
+    // The same seed gives the same first frame.
+    assert_eq!(bytes.as_ref(), png.as_slice());
+}
+
+#[tokio::test]
+async fn each_error_class_has_its_status_and_field() {
+    let server = Server::start(&["--body-limit-mb", "1"]).await;
+    let client = reqwest::Client::new();
+    let plan =
+        |form: reqwest::multipart::Form| client.post(server.url("/v1/plan")).multipart(form).send();
+
+    let bad_image = reqwest::multipart::Form::new().part(
+        "frame",
+        reqwest::multipart::Part::bytes(b"not an image".to_vec()).file_name("x.png"),
+    );
+    let msg = json_error(plan(bad_image).await.unwrap(), 400, "frame").await;
+    assert!(msg.contains("x.png"), "{msg}");
+
+    let msg = json_error(
+        plan(form(&["coffee.png", "rocket.jpg"], &[]))
+            .await
+            .unwrap(),
+        422,
+        "frames",
+    )
+    .await;
+    assert!(msg.contains("differ in size"), "{msg}");
+    json_error(plan(form(&[A; 5], &[])).await.unwrap(), 422, "frames").await;
+    json_error(
+        plan(form(&[], &[("command", "left")])).await.unwrap(),
+        422,
+        "frames",
+    )
+    .await;
+
+    let ego_list = r#"[{"velocity":[1,0]},{"velocity":[1,0]},{"velocity":[1,0]}]"#;
+    json_error(
+        plan(form(&[A, A], &[("ego", ego_list)])).await.unwrap(),
+        422,
+        "ego",
+    )
+    .await;
+    json_error(
+        plan(form(&[A], &[("ego", r#"{"velocity":[1,2,3]}"#)]))
+            .await
+            .unwrap(),
+        422,
+        "ego",
+    )
+    .await;
+    json_error(
+        plan(form(&[A], &[("ego", "{velocity")])).await.unwrap(),
+        400,
+        "ego",
+    )
+    .await;
+    let msg = json_error(
+        plan(form(&[A], &[("command", "backwards")])).await.unwrap(),
+        400,
+        "command",
+    )
+    .await;
+    assert!(msg.contains("backwards"), "{msg}");
+
+    let r = client
+        .post(server.url("/v1/reconstruct?format=obj"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    json_error(r, 400, "format").await;
+    let r = client
+        .post(server.url("/v1/predict?horizon=0"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    json_error(r, 422, "horizon").await;
+    let r = client
+        .post(server.url("/v1/plan?sed=1"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    json_error(r, 400, "sed").await;
+
+    // 413 over the 1 MiB limit, both with a declared length and as JSON.
+    // (Their own client: the server closes a connection whose body it refused unread.)
+    let big = vec![0u8; 2 << 20];
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan"))
+        .multipart(
+            reqwest::multipart::Form::new()
+                .part("frame", reqwest::multipart::Part::bytes(big.clone())),
+        )
+        .send()
+        .await
+        .unwrap();
+    json_error(r, 413, "body").await;
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan"))
+        .header("content-type", "application/json")
+        .body(big)
+        .send()
+        .await
+        .unwrap();
+    json_error(r, 413, "body").await;
+
+    // gRPC messages have the same limit.
+    let mut world = WorldModelClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let input = pb::FrameInput {
+        frames: vec![vec![0u8; 2 << 20]],
+        ..Default::default()
+    };
+    let e = world
+        .plan(pb::PlanRequest { input: Some(input) })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
+    json_error(
+        client.get(server.url("/v1/nothing")).send().await.unwrap(),
+        404,
+        "path",
+    )
+    .await;
+    json_error(
+        client
+            .get(server.url("/v2/models/other"))
+            .send()
+            .await
+            .unwrap(),
+        404,
+        "model",
+    )
+    .await;
+
+    // The server is still up after all that.
+    let r = plan(form(&[A], &[])).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let text = server.metrics().await;
+    assert!(
+        metric(
+            &text,
+            "unidwm_requests_total{endpoint=\"/v1/plan\",status=\"422\"}"
+        ) >= 4.0,
+        "{text}"
+    );
+    assert!(
+        metric(
+            &text,
+            "unidwm_requests_total{endpoint=\"/v1/plan\",status=\"200\"}"
+        ) >= 1.0
+    );
+}
+
+#[tokio::test]
+async fn readiness_is_503_until_the_model_is_ready() {
+    // Warm-up requests keep the model from being ready for a while after the ports are bound.
+    let server = Server::spawn(&["--warmup-requests", "6"]);
+    let client = reqwest::Client::new();
+    let first = client
+        .get(server.url("/health/ready"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(first.status(), 503);
+    assert_eq!(
+        client
+            .get(server.url("/v2/health/ready"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        503
+    );
+    assert_eq!(
+        client
+            .get(server.url("/health/live"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    let r = client
+        .post(server.url("/v1/plan"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503, "requests before readiness are refused");
+    server.wait_ready().await;
+    assert_eq!(
+        client
+            .get(server.url("/v2/health/ready"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+
+    let text = server.metrics().await;
+    for series in [
+        "unidwm_model_info{",
+        "unidwm_queue_depth",
+        "unidwm_requests_total{",
+        "unidwm_request_duration_seconds_bucket{",
+    ] {
+        assert!(text.contains(series), "{series} in\n{text}");
+    }
+    let r = client
+        .post(server.url("/v1/plan"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let text = server.metrics().await;
+    for series in [
+        "unidwm_queue_wait_seconds_bucket",
+        "unidwm_stage_duration_seconds_bucket{stage=\"decode\"",
+        "unidwm_stage_duration_seconds_bucket{stage=\"inference\"",
+        "unidwm_batch_size_bucket",
+        "unidwm_in_flight_requests",
+    ] {
+        assert!(text.contains(series), "{series} in\n{text}");
+    }
+
+    let doc: Value = client
+        .get(server.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    for path in [
+        "/v1/plan",
+        "/v1/reconstruct",
+        "/v1/predict",
+        "/v2/models/{name}/infer",
+    ] {
+        assert!(
+            doc["paths"][path].is_object(),
+            "{path} in the OpenAPI document"
+        );
+    }
+}

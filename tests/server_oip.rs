@@ -1,0 +1,357 @@
+//! The Open Inference Protocol (REST with JSON and binary tensors, gRPC) and the unidwm.v1
+//! gRPC service and gRPC health, against the real server on loopback.
+
+mod server_support;
+
+use std::collections::HashMap;
+
+use serde_json::{json, Value};
+use server_support::{form, image, Server};
+use unidwm::server::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
+use unidwm::server::proto::inference::{
+    self as oip, infer_parameter::ParameterChoice, InferParameter,
+};
+use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
+use unidwm::server::proto::unidwm::{self as pb};
+
+const A: &str = "astronaut_224x384.png";
+
+/// The astronaut fixture as raw RGB, `[224, 384, 3]`.
+fn pixels() -> Vec<u8> {
+    image::load_from_memory(&image(A))
+        .unwrap()
+        .to_rgb8()
+        .into_raw()
+}
+
+#[tokio::test]
+async fn rest_metadata_health_and_json_infer() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let get = |p: &str| client.get(server.url(p)).send();
+    let v: Value = get("/v2").await.unwrap().json().await.unwrap();
+    assert_eq!(v["name"], "unidwm");
+    assert!(v["extensions"]
+        .as_array()
+        .unwrap()
+        .contains(&json!("binary_tensor_data")));
+    assert_eq!(get("/v2/health/live").await.unwrap().status(), 200);
+    assert_eq!(get("/v2/health/ready").await.unwrap().status(), 200);
+    assert_eq!(get("/v2/models/unidwm/ready").await.unwrap().status(), 200);
+    let meta: Value = get("/v2/models/unidwm")
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let names = |k: &str| -> Vec<String> {
+        meta[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| t["name"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(names("inputs"), ["FRAMES", "EGO", "COMMAND"]);
+    assert!(names("outputs").contains(&"TRAJECTORY".to_string()));
+    assert_eq!(meta["parameters"]["trained"], false);
+
+    // Two batch items at a quarter of the model's size: resized by the server.
+    let small = image::imageops::resize(
+        &image::load_from_memory(&image(A)).unwrap().to_rgb8(),
+        96,
+        56,
+        image::imageops::FilterType::Triangle,
+    )
+    .into_raw();
+    let frames: Vec<u8> = small.iter().chain(small.iter()).copied().collect();
+    let body = json!({
+        "id": "req-1",
+        "inputs": [
+            {"name": "FRAMES", "datatype": "UINT8", "shape": [2, 1, 56, 96, 3], "data": frames},
+            {"name": "EGO", "datatype": "FP32", "shape": [2, 4], "data": [[1, 0, 0, 0], [2, 0, 0, 0]]},
+            {"name": "COMMAND", "datatype": "BYTES", "shape": [1], "data": ["right"]}
+        ],
+    });
+    let r = client
+        .post(server.url("/v2/models/unidwm/infer"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["id"], "req-1");
+    assert_eq!(v["model_name"], "unidwm");
+    let out = &v["outputs"][0];
+    assert_eq!(out["name"], "TRAJECTORY");
+    assert_eq!(out["shape"], json!([2, 8, 3]));
+    assert_eq!(out["data"].as_array().unwrap().len(), 48);
+
+    // Unknown model and malformed tensors.
+    let r = client
+        .post(server.url("/v2/models/gpt/infer"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    let bad = json!({"inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 2, 2, 3], "data": [1, 2]}]});
+    let r = client
+        .post(server.url("/v2/models/unidwm/infer"))
+        .json(&bad)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["field"], "FRAMES", "{v}");
+    let nan = json!({"inputs": [
+        {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 1, 1, 3], "data": [1, 2, 3]},
+        {"name": "EGO", "datatype": "FP32", "shape": [1, 3], "data": [1, 2, 3]}
+    ]});
+    let r = client
+        .post(server.url("/v2/models/unidwm/infer"))
+        .json(&nan)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+}
+
+#[tokio::test]
+async fn rest_binary_tensor_extension() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let raw = pixels();
+    let head = json!({
+        "inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 224, 384, 3],
+                    "parameters": {"binary_data_size": raw.len()}}],
+        "outputs": [{"name": "TRAJECTORY", "parameters": {"binary_data": true}}],
+        "parameters": {"task": "plan"}
+    });
+    let head = serde_json::to_vec(&head).unwrap();
+    let mut body = head.clone();
+    body.extend_from_slice(&raw);
+    let r = client
+        .post(server.url("/v2/models/unidwm/infer"))
+        .header("Inference-Header-Content-Length", head.len())
+        .header("content-type", "application/octet-stream")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let json_len: usize = r.headers()["inference-header-content-length"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let bytes = r.bytes().await.unwrap();
+    let v: Value = serde_json::from_slice(&bytes[..json_len]).unwrap();
+    let out = &v["outputs"][0];
+    assert_eq!(out["parameters"]["binary_data_size"], 8 * 3 * 4);
+    let poses: Vec<f32> = bytes[json_len..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    assert_eq!(poses.len(), 24);
+
+    // The same frame through the task API plans the same trajectory.
+    let plan: Value = client
+        .post(server.url("/v1/plan"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let expected: Vec<f32> = plan["trajectory"]["poses"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| {
+            p.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(poses, expected);
+}
+
+fn string_param(s: &str) -> InferParameter {
+    InferParameter {
+        parameter_choice: Some(ParameterChoice::StringParam(s.into())),
+    }
+}
+
+#[tokio::test]
+async fn grpc_world_model_inference_service_and_health() {
+    let server = Server::start(&[]).await;
+    let mut world = WorldModelClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let input = pb::FrameInput {
+        frames: vec![image(A), image(A)],
+        ego: vec![pb::EgoStatus {
+            velocity: vec![3.0, 0.0],
+            acceleration: vec![],
+        }],
+        command: "straight".into(),
+        seed: 0,
+    };
+    let plan = world
+        .plan(pb::PlanRequest {
+            input: Some(input.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(plan.trajectory.unwrap().poses.len(), 8);
+    let rec = world
+        .reconstruct(pb::ReconstructRequest {
+            input: Some(input.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(rec.frames.len(), 2);
+    let depth = rec.frames[0].depth.as_ref().unwrap();
+    assert_eq!(depth.shape, [224, 384]);
+    assert_eq!(depth.data.len(), 224 * 384 * 4);
+    let pred = world
+        .predict(pb::PredictRequest {
+            input: Some(input.clone()),
+            horizon: 1,
+            steps: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(pred.frames[0].png.starts_with(b"\x89PNG"));
+
+    // Errors: INVALID_ARGUMENT naming the problem.
+    let mut bad = input.clone();
+    bad.command = "sideways".into();
+    let e = world
+        .plan(pb::PlanRequest { input: Some(bad) })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("sideways"), "{}", e.message());
+    let mut bad = input.clone();
+    bad.frames[1] = b"garbage".to_vec();
+    let e = world
+        .plan(pb::PlanRequest { input: Some(bad) })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    let mut bad = input.clone();
+    bad.ego[0].velocity = vec![f32::NAN, 0.0];
+    let e = world
+        .plan(pb::PlanRequest { input: Some(bad) })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("NaN"), "{}", e.message());
+
+    // Over tonic's 4 MiB default message limit: read (the limit is the body limit), then refused.
+    let big = pb::FrameInput {
+        frames: vec![vec![0u8; 5 << 20]],
+        ..input.clone()
+    };
+    let e = world
+        .plan(pb::PlanRequest { input: Some(big) })
+        .await
+        .unwrap_err();
+    assert_eq!(
+        e.code(),
+        tonic::Code::InvalidArgument,
+        "a 5 MiB message is read, then rejected as an image"
+    );
+
+    let mut oip_client = GrpcInferenceServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    assert!(
+        oip_client
+            .server_live(oip::ServerLiveRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .live
+    );
+    assert!(
+        oip_client
+            .server_ready(oip::ServerReadyRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
+    let meta = oip_client
+        .model_metadata(oip::ModelMetadataRequest {
+            name: "unidwm".into(),
+            version: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(meta.inputs[0].name, "FRAMES");
+    let e = oip_client
+        .model_ready(oip::ModelReadyRequest {
+            name: "nope".into(),
+            version: String::new(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound);
+    let raw = pixels();
+    let request = oip::ModelInferRequest {
+        model_name: "unidwm".into(),
+        id: "g1".into(),
+        parameters: HashMap::from([("task".to_string(), string_param("reconstruct"))]),
+        inputs: vec![oip::model_infer_request::InferInputTensor {
+            name: "FRAMES".into(),
+            datatype: "UINT8".into(),
+            shape: vec![1, 1, 224, 384, 3],
+            ..Default::default()
+        }],
+        outputs: vec![oip::model_infer_request::InferRequestedOutputTensor {
+            name: "EGO_POSES".into(),
+            ..Default::default()
+        }],
+        raw_input_contents: vec![raw],
+        ..Default::default()
+    };
+    let r = oip_client.model_infer(request).await.unwrap().into_inner();
+    assert_eq!(r.id, "g1");
+    assert_eq!(r.outputs.len(), 1);
+    assert_eq!(r.outputs[0].shape, [1, 1, 3]);
+    assert_eq!(r.raw_output_contents[0].len(), 12);
+
+    let channel = tonic::transport::Channel::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    for service in ["", "unidwm.v1.WorldModel", "inference.GRPCInferenceService"] {
+        let status = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .status;
+        assert_eq!(
+            status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32,
+            "{service}"
+        );
+    }
+}
