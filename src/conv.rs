@@ -17,23 +17,9 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::ops;
+use crate::ops::{self, f32_slice, fast_path};
 
 type CResult<T> = candle_core::Result<T>;
-
-fn fast_path(tensors: &[&Tensor]) -> bool {
-    tensors
-        .iter()
-        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
-}
-
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> CResult<&'a [f32]> {
-    let data = storage.as_slice::<f32>()?;
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("{what} must be contiguous"),
-    }
-}
 
 fn nhwc_to_nchw(x: &Tensor) -> CResult<Tensor> {
     x.permute((0, 3, 1, 2))?.contiguous()

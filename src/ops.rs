@@ -10,13 +10,20 @@ use rayon::prelude::*;
 
 type CResult<T> = candle_core::Result<T>;
 
-fn fast_path(tensors: &[&Tensor]) -> bool {
+/// Whether the fast CPU kernels apply: every tensor on the CPU, f32, and not tracked for
+/// gradients (the kernels have no backward pass).
+pub(crate) fn fast_path(tensors: &[&Tensor]) -> bool {
     tensors
         .iter()
         .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op())
 }
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> CResult<&'a [f32]> {
+/// The f32 elements of a contiguous CPU storage, or an error naming `what`.
+pub(crate) fn f32_slice<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> CResult<&'a [f32]> {
     let data = storage.as_slice::<f32>()?;
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
