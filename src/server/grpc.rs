@@ -5,7 +5,9 @@ use std::collections::HashMap;
 use std::io::Cursor;
 
 use tokio::sync::watch;
+use tonic::server::NamedService;
 use tonic::{Request as GrpcRequest, Response as GrpcResponse, Status};
+use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 use super::engine::{Output, Task};
@@ -21,6 +23,23 @@ use crate::pipeline::{EgoInput, EgoStatus, FrameGeometry, SamplingOptions, Traje
 use pb::world_model_server::{WorldModel, WorldModelServer};
 use pb_oip::grpc_inference_service_server::{GrpcInferenceService, GrpcInferenceServiceServer};
 
+/// Sets the overall status (`""`) and both services' to `status`.
+async fn set_health(reporter: &HealthReporter, status: ServingStatus) {
+    reporter.set_service_status("", status).await;
+    reporter
+        .set_service_status(
+            <WorldModelServer<WorldModelService> as NamedService>::NAME,
+            status,
+        )
+        .await;
+    reporter
+        .set_service_status(
+            <GrpcInferenceServiceServer<InferenceService> as NamedService>::NAME,
+            status,
+        )
+        .await;
+}
+
 pub async fn serve(
     state: AppState,
     listener: tokio::net::TcpListener,
@@ -28,15 +47,7 @@ pub async fn serve(
 ) -> Result<(), String> {
     let limit = state.body_limit;
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_service_status("", ServingStatus::NotServing)
-        .await;
-    reporter
-        .set_not_serving::<WorldModelServer<WorldModelService>>()
-        .await;
-    reporter
-        .set_not_serving::<GrpcInferenceServiceServer<InferenceService>>()
-        .await;
+    set_health(&reporter, ServingStatus::NotServing).await;
     // Health follows readiness: serving once the model is ready, not serving when draining.
     let watched = state.clone();
     let mut stop = shutdown.clone();
@@ -45,26 +56,10 @@ pub async fn serve(
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
         if !*stop.borrow() {
-            reporter
-                .set_service_status("", ServingStatus::Serving)
-                .await;
-            reporter
-                .set_serving::<WorldModelServer<WorldModelService>>()
-                .await;
-            reporter
-                .set_serving::<GrpcInferenceServiceServer<InferenceService>>()
-                .await;
+            set_health(&reporter, ServingStatus::Serving).await;
         }
         let _ = stop.wait_for(|s| *s).await;
-        reporter
-            .set_service_status("", ServingStatus::NotServing)
-            .await;
-        reporter
-            .set_not_serving::<WorldModelServer<WorldModelService>>()
-            .await;
-        reporter
-            .set_not_serving::<GrpcInferenceServiceServer<InferenceService>>()
-            .await;
+        set_health(&reporter, ServingStatus::NotServing).await;
     });
     let world = WorldModelServer::new(WorldModelService(state.clone()))
         .max_decoding_message_size(limit)
