@@ -138,6 +138,9 @@ impl Conv2d {
             x.contiguous()
         };
         match &self.form {
+            ConvForm::Torch(w) if x.device().is_cpu() && (x.track_op() || w.track_op()) => {
+                im2col_conv2d(x, w, &self.bias, self.stride)
+            }
             ConvForm::Torch(w) => {
                 let y = nhwc_to_nchw(x)?.conv2d(w, self.kernel / 2, self.stride, 1, 1)?;
                 let y = y.broadcast_add(&self.bias.reshape((1, self.out_channels, 1, 1))?)?;
@@ -153,6 +156,130 @@ impl Conv2d {
                 },
             ),
         }
+    }
+}
+
+/// A "same" convolution of `[N, H, W, C_in]` for training: an im2col kernel (with col2im as
+/// its backward pass) and one matmul, both differentiable. Candle's CPU `conv2d` backward runs
+/// a direct transposed convolution, and composing im2col from shifted views spends its time in
+/// strided copies. Stride `s` keeps every `s`-th output row / column.
+fn im2col_conv2d(x: &Tensor, weight: &Tensor, bias: &Tensor, stride: usize) -> CResult<Tensor> {
+    let (n, h, w, ci) = x.dims4()?;
+    let (co, _, k, _) = weight.dims4()?;
+    let cols = x
+        .contiguous()?
+        .apply_op1(Im2Col { kernel: k })?
+        .reshape((n * h * w, k * k * ci))?;
+    // [C_out, C_in, k, k] -> [(ky, kx, C_in), C_out], the column order of `cols`.
+    let wmat = weight.permute((2, 3, 1, 0))?.reshape((k * k * ci, co))?;
+    let y = cols
+        .matmul(&wmat)?
+        .broadcast_add(bias)?
+        .reshape((n, h, w, co))?;
+    if stride == 1 {
+        return Ok(y);
+    }
+    let keep = |len: usize| -> CResult<Tensor> {
+        let idx: Vec<u32> = (0..len).step_by(stride).map(|i| i as u32).collect();
+        Tensor::new(idx.as_slice(), x.device())
+    };
+    y.index_select(&keep(h)?, 1)?.index_select(&keep(w)?, 2)
+}
+
+/// `[N, H, W, C]` -> `[N, H, W, k*k*C]`: for each pixel, its `k x k` zero-padded neighbourhood
+/// (tap-major, channels inner).
+#[derive(Clone, Copy)]
+struct Im2Col {
+    kernel: usize,
+}
+
+/// The adjoint of [`Im2Col`]: sums each tap's columns back onto the pixel it was read from.
+#[derive(Clone, Copy)]
+struct Col2Im {
+    kernel: usize,
+}
+
+impl candle_core::CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "unidwm-im2col"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, "im2col input")?;
+        let (n, h, w, c) = layout.shape().dims4()?;
+        let k = self.kernel;
+        let p = (k / 2) as isize;
+        let row = w * k * k * c;
+        let mut out = vec![0f32; n * h * row];
+        out.par_chunks_mut(row).enumerate().for_each(|(ny, dst)| {
+            let (img, y) = (ny / h, ny % h);
+            for dy in 0..k {
+                let sy = y as isize + dy as isize - p;
+                if sy < 0 || sy >= h as isize {
+                    continue;
+                }
+                let src_row = &x[(img * h + sy as usize) * w * c..][..w * c];
+                for xo in 0..w {
+                    for dx in 0..k {
+                        let sx = xo as isize + dx as isize - p;
+                        if sx < 0 || sx >= w as isize {
+                            continue;
+                        }
+                        let o = (xo * k * k + dy * k + dx) * c;
+                        dst[o..o + c].copy_from_slice(&src_row[sx as usize * c..][..c]);
+                    }
+                }
+            }
+        });
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from_dims(&[n, h, w, k * k * c]),
+        ))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im {
+            kernel: self.kernel,
+        })?))
+    }
+}
+
+impl candle_core::CustomOp1 for Col2Im {
+    fn name(&self) -> &'static str {
+        "unidwm-col2im"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
+        let cols = f32_slice(storage, layout, "col2im input")?;
+        let (n, h, w, kkc) = layout.shape().dims4()?;
+        let k = self.kernel;
+        let c = kkc / (k * k);
+        let p = (k / 2) as isize;
+        let mut out = vec![0f32; n * h * w * c];
+        // Each output row gathers from the k input rows that read it (no write conflicts).
+        out.par_chunks_mut(w * c).enumerate().for_each(|(ny, dst)| {
+            let (img, sy) = (ny / h, ny % h);
+            for dy in 0..k {
+                let y = sy as isize - dy as isize + p;
+                if y < 0 || y >= h as isize {
+                    continue;
+                }
+                let src_row = &cols[(img * h + y as usize) * w * kkc..][..w * kkc];
+                for dx in 0..k {
+                    for sx in 0..w {
+                        let xo = sx as isize - dx as isize + p;
+                        if xo < 0 || xo >= w as isize {
+                            continue;
+                        }
+                        let o = (xo as usize * k * k + dy * k + dx) * c;
+                        for (d, s) in dst[sx * c..][..c].iter_mut().zip(&src_row[o..o + c]) {
+                            *d += s;
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[n, h, w, c])))
     }
 }
 
@@ -777,8 +904,26 @@ impl Rearrange {
         self.out_dims(x.dims())?;
         if fast_path(&[x]) {
             x.contiguous()?.apply_op1_no_bwd(&self)
+        } else if x.device().is_cpu() && x.dtype() == DType::F32 {
+            // Training: the same kernel, with its adjoint as the backward pass.
+            x.contiguous()?.apply_op1(self)
         } else {
             self.reference(x)
+        }
+    }
+
+    /// The adjoint rearrangement: `<adjoint(g), x> = <g, self(x)>`.
+    fn adjoint(self, grad: &Tensor) -> CResult<Tensor> {
+        let grad = grad.contiguous()?;
+        match self {
+            Rearrange::Unshuffle(f) => grad.apply_op1_no_bwd(&Rearrange::Shuffle(f)),
+            Rearrange::Shuffle(f) => grad.apply_op1_no_bwd(&Rearrange::Unshuffle(f)),
+            Rearrange::GroupMean(g) => {
+                grad.apply_op1_no_bwd(&Rearrange::RepeatInterleave(g))? / g as f64
+            }
+            Rearrange::RepeatInterleave(r) => {
+                grad.apply_op1_no_bwd(&Rearrange::GroupMean(r))? * r as f64
+            }
         }
     }
 }
@@ -786,6 +931,10 @@ impl Rearrange {
 impl candle_core::CustomOp1 for Rearrange {
     fn name(&self) -> &'static str {
         "unidwm-channel-last-rearrange"
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
+        Ok(Some(self.adjoint(grad)?))
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
@@ -933,9 +1082,38 @@ pub fn resize_bilinear_align_corners(x: &Tensor, h: usize, w: usize) -> CResult<
     }
     if fast_path(&[x]) {
         x.contiguous()?.apply_op1_no_bwd(&BilinearOp { h, w })
+    } else if x.track_op() {
+        // Candle's bilinear upsampling has no backward pass: two interpolation matmuls do.
+        let (n, _, _, c) = x.dims4()?;
+        let rows = interpolation_matrix(hi, h, x.device())?;
+        let cols = interpolation_matrix(wi, w, x.device())?;
+        let y = rows
+            .broadcast_matmul(&x.reshape((n, hi, wi * c))?)?
+            .reshape((n, h, wi, c))?;
+        let y = y.transpose(2, 3)?.broadcast_matmul(&cols.t()?)?;
+        y.transpose(2, 3)?.contiguous()
     } else {
         nchw_to_nhwc(&nhwc_to_nchw(x)?.upsample_bilinear2d(h, w, true)?)
     }
+}
+
+/// `[to, from]` weights of a 1-D linear resize with `align_corners=True`.
+fn interpolation_matrix(from: usize, to: usize, device: &candle_core::Device) -> CResult<Tensor> {
+    let mut m = vec![0f32; to * from];
+    let scale = if to > 1 {
+        (from - 1) as f64 / (to - 1) as f64
+    } else {
+        0.0
+    };
+    for i in 0..to {
+        let src = i as f64 * scale;
+        let lo = (src.floor() as usize).min(from - 1);
+        let hi = (lo + 1).min(from - 1);
+        let frac = (src - lo as f64) as f32;
+        m[i * from + lo] += 1.0 - frac;
+        m[i * from + hi] += frac;
+    }
+    Tensor::from_vec(m, (to, from), device)
 }
 
 struct BilinearOp {
@@ -1054,6 +1232,73 @@ mod tests {
                 .unwrap();
             let err = max_abs_diff(&fast, &reference);
             assert!(err < 1e-4, "k={k}: max abs error {err}");
+        }
+    }
+
+    /// The training convolution (im2col / col2im) gives Candle's values and gradients.
+    #[test]
+    fn training_conv_matches_candle_values_and_gradients() {
+        for (k, stride) in [(3, 1), (1, 1), (3, 2)] {
+            let (ci, co) = (3, 4);
+            let x = candle_core::Var::from_tensor(&randn(&[2, 5, 6, ci], 20)).unwrap();
+            let w = candle_core::Var::from_tensor(&randn(&[co, ci, k, k], 21)).unwrap();
+            let b = candle_core::Var::from_tensor(&randn(&[co], 22)).unwrap();
+            let probe = |y: &Tensor| randn(y.dims(), 23).mul(y).unwrap().sum_all().unwrap();
+            let ours = im2col_conv2d(&x, &w, &b, stride).unwrap();
+            let reference = nchw_to_nhwc(
+                &nhwc_to_nchw(&x)
+                    .unwrap()
+                    .conv2d(&w, k / 2, stride, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&b.reshape((1, co, 1, 1)).unwrap())
+                    .unwrap(),
+            )
+            .unwrap();
+            assert!(max_abs_diff(&ours, &reference) < 1e-4, "k={k} s={stride}");
+            if stride != 1 {
+                // Candle's own strided backward mis-sizes odd outputs; values suffice here.
+                continue;
+            }
+            let (g1, g2) = (
+                probe(&ours).backward().unwrap(),
+                probe(&reference).backward().unwrap(),
+            );
+            for v in [&x, &w, &b] {
+                let err = max_abs_diff(g1.get(v).unwrap(), g2.get(v).unwrap());
+                assert!(err < 1e-4, "k={k} s={stride}: gradient error {err}");
+            }
+        }
+    }
+
+    /// Each rearrangement's backward pass is its adjoint.
+    #[test]
+    fn rearrangement_gradients_match_candle_compositions() {
+        for op in [
+            Rearrange::Unshuffle(2),
+            Rearrange::Shuffle(2),
+            Rearrange::GroupMean(4),
+            Rearrange::RepeatInterleave(3),
+        ] {
+            let x = candle_core::Var::from_tensor(&randn(&[2, 4, 6, 8], 24)).unwrap();
+            let y = op.apply(&x).unwrap();
+            let r = op.reference(&x).unwrap();
+            let weights = randn(y.dims(), 25);
+            let g1 = y
+                .mul(&weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = r
+                .mul(&weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let err = max_abs_diff(g1.get(&x).unwrap(), g2.get(&x).unwrap());
+            assert!(err < 1e-5, "{op:?}: gradient error {err}");
         }
     }
 

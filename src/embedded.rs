@@ -1,22 +1,120 @@
-//! The embedded default model, served and used when no `--model` directory is given: until a
-//! trained default ships in `weights/`, the `tiny` preset with seeded random (untrained) weights.
+//! The embedded default model, served and used when no `--model` directory is given: the `sim`
+//! preset trained on the synthetic driving world (`unidwm train`), stored in f16 under
+//! `weights/default` and compiled into the binary, so a fresh install serves it with no files
+//! and no downloads.
+//!
+//! At first use the embedded files are written once to a cache directory named by their content
+//! hash, and loaded from there by the same strict loader as any model directory.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 
-use crate::error::Result;
-use crate::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
+use crate::error::{Error, Result};
+use crate::models::world_model::WorldModel;
 
-pub const EMBEDDED_PRESET: &str = "tiny";
-pub const EMBEDDED_SEED: u64 = 0;
+/// The embedded model's architecture preset.
+pub const EMBEDDED_PRESET: &str = "sim";
+
+/// The files of `weights/default`, by their path in a model directory.
+const FILES: &[(&str, &[u8])] = &[
+    (
+        "config.json",
+        include_bytes!("../weights/default/config.json"),
+    ),
+    (
+        "dynamic_encoder.safetensors",
+        include_bytes!("../weights/default/dynamic_encoder.safetensors"),
+    ),
+    (
+        "geometry_decoder.safetensors",
+        include_bytes!("../weights/default/geometry_decoder.safetensors"),
+    ),
+    (
+        "ego_decoder.safetensors",
+        include_bytes!("../weights/default/ego_decoder.safetensors"),
+    ),
+    (
+        "frame_dit.safetensors",
+        include_bytes!("../weights/default/frame_dit.safetensors"),
+    ),
+    (
+        "trajectory_dit.safetensors",
+        include_bytes!("../weights/default/trajectory_dit.safetensors"),
+    ),
+    (
+        "static_encoder/config.json",
+        include_bytes!("../weights/default/static_encoder/config.json"),
+    ),
+    (
+        "static_encoder/diffusion_pytorch_model.safetensors",
+        include_bytes!("../weights/default/static_encoder/diffusion_pytorch_model.safetensors"),
+    ),
+];
+
+/// 64-bit FNV-1a over every embedded file (names and contents).
+fn content_hash() -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for (name, bytes) in FILES {
+        for b in name.as_bytes().iter().chain(*bytes) {
+            h ^= u64::from(*b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// `$UNIDWM_CACHE_DIR`, else `$XDG_CACHE_HOME/unidwm`, else `~/.cache/unidwm`, else the system
+/// temporary directory.
+fn cache_root() -> PathBuf {
+    let var = |k: &str| {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    var("UNIDWM_CACHE_DIR")
+        .or_else(|| var("XDG_CACHE_HOME").map(|p| p.join("unidwm")))
+        .or_else(|| var("HOME").map(|p| p.join(".cache").join("unidwm")))
+        .unwrap_or_else(|| std::env::temp_dir().join("unidwm"))
+}
+
+/// The embedded model as a directory on disk (written on first use).
+pub fn embedded_model_dir() -> Result<PathBuf> {
+    let root = cache_root();
+    let dir = root.join(format!("default-{:016x}", content_hash()));
+    if dir.join("config.json").is_file() {
+        return Ok(dir);
+    }
+    // Written to a private directory and renamed into place, so that concurrent first starts
+    // never read a half-written model.
+    let staging = root.join(format!(
+        ".staging-{}-{:x}",
+        std::process::id(),
+        content_hash()
+    ));
+    for (name, bytes) in FILES {
+        let path = staging.join(name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        }
+        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+    }
+    if std::fs::rename(&staging, &dir).is_err() {
+        // Another process won the race: its copy is identical.
+        let _ = std::fs::remove_dir_all(&staging);
+        if !dir.join("config.json").is_file() {
+            return Err(Error::io(
+                &dir,
+                std::io::Error::other("could not write the embedded model"),
+            ));
+        }
+    }
+    Ok(dir)
+}
 
 /// The embedded default model.
 pub fn embedded_model(device: &Device) -> Result<WorldModel> {
-    let arch = preset_static_encoder(EMBEDDED_PRESET)?;
-    let mut cfg = WorldModelConfig::preset(EMBEDDED_PRESET, &arch, "static_encoder")?;
-    cfg.seed = Some(EMBEDDED_SEED);
-    Ok(WorldModel::random(cfg, &arch, None, EMBEDDED_SEED, device)?.model)
+    WorldModel::load(&embedded_model_dir()?, device)
 }
 
 /// The model in `dir`, or the embedded default when `dir` is `None`.
@@ -25,4 +123,12 @@ pub fn load_model(dir: Option<&Path>, device: &Device) -> Result<WorldModel> {
         Some(dir) => WorldModel::load(dir, device),
         None => embedded_model(device),
     }
+}
+
+/// Whether the embedded model is trained (the file in `weights/default` says so).
+pub fn embedded_is_trained() -> bool {
+    serde_json::from_slice::<serde_json::Value>(FILES[0].1)
+        .ok()
+        .and_then(|v| v.get("trained").and_then(|t| t.as_bool()))
+        .unwrap_or(false)
 }

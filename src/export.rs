@@ -32,7 +32,7 @@ fn crc32(data: &[u8]) -> u32 {
 }
 
 /// One `.npy` file (format 1.0) of little-endian f32 values.
-fn npy_f32(shape: &[usize], values: &[f32]) -> Vec<u8> {
+pub fn npy_f32(shape: &[usize], values: &[f32]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_str = if dims.len() == 1 {
         format!("({},)", dims[0])

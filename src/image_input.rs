@@ -237,6 +237,17 @@ fn to_planar_unit(image: &RgbImage) -> Vec<f32> {
     out
 }
 
+/// An RGB image resized as [`images_to_tensor`] resizes it, back in interleaved u8.
+pub fn resize_rgb(image: &RgbImage, height: usize, width: usize) -> Vec<u8> {
+    let size = (image.height() as usize, image.width() as usize);
+    let planar = resize_planar(&to_planar_unit(image), 3, size, (height, width));
+    let plane = height * width;
+    (0..plane)
+        .flat_map(|i| (0..3).map(move |c| (i, c)))
+        .map(|(i, c)| (planar[c * plane + i] * 255.0).round().clamp(0.0, 255.0) as u8)
+        .collect()
+}
+
 /// Rescales each image to [0, 1], resizes it to `height` x `width` (antialiased bilinear,
 /// skipped at the same size) and normalises it, as the transformers DINOv3 image processor does
 /// in that order; stacks them as f32 `[N, 3, H, W]`.

@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod embedded;
 pub mod error;
+pub mod eval;
 pub mod export;
 pub mod image_input;
 pub mod models;
@@ -17,7 +18,9 @@ pub mod ops;
 pub mod conv;
 pub mod rng;
 pub mod server;
+pub mod sim;
 pub mod static_encoder;
+pub mod train;
 pub mod weights;
 
 #[cfg(test)]

@@ -48,6 +48,12 @@ fn parse_size(s: &str) -> std::result::Result<Size, String> {
 enum Command {
     #[command(flatten)]
     World(cli::world::WorldCommand),
+    /// Train a model on the synthetic world (stages 0-2, resumable).
+    Train(cli::train::TrainArgs),
+    /// Render one synthetic driving sequence (frames, depth, ego data) into a folder.
+    Sim(cli::sim::SimArgs),
+    /// Evaluate a model and the planning baselines on held-out synthetic sequences; prints JSON.
+    Eval(cli::eval::EvalArgs),
     /// Serve the model over HTTP (task API, Open Inference Protocol) and gRPC.
     Serve(unidwm::server::config::ServeArgs),
     /// Encode images with a static encoder from a Hugging Face folder.
@@ -190,6 +196,9 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::World(c) => cli::world::run(c),
         Command::Serve(args) => unidwm::server::serve(args),
+        Command::Eval(args) => cli::eval::run(args),
+        Command::Sim(args) => cli::sim::run(args),
+        Command::Train(args) => cli::train::run(args),
         Command::Encode {
             encoder,
             size,

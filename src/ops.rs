@@ -613,7 +613,13 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -
         } else {
             scores
         };
-        candle_nn::ops::softmax_last_dim(&scores)?.matmul(v)
+        // Candle's fused softmax has no backward pass; the composed one is used for training.
+        let probs = if scores.track_op() {
+            candle_nn::ops::softmax(&scores, D::Minus1)?
+        } else {
+            candle_nn::ops::softmax_last_dim(&scores)?
+        };
+        probs.matmul(v)
     }
 }
 
@@ -1013,6 +1019,25 @@ impl CustomOp3 for PackedSelfAttentionOp {
     }
 }
 
+/// Applies rotate-half rotary embeddings to the last `P` tokens of `x` (`[B, H, T, d]`), leaving
+/// the first `prefix` tokens untouched. `cos`, `sin`: `[P, d]` with both halves equal.
+pub fn rope_suffix(x: &Tensor, prefix: usize, cos: &Tensor, sin: &Tensor) -> CResult<Tensor> {
+    let (_, _, t, d) = x.dims4()?;
+    let half = d / 2;
+    let suffix = x.narrow(2, prefix, t - prefix)?.contiguous()?;
+    let (cos, sin) = (cos.narrow(1, 0, half)?, sin.narrow(1, 0, half)?);
+    // Candle's fused kernel has no backward pass; the composed form is used for training.
+    let rotated = if suffix.track_op() {
+        candle_nn::rotary_emb::rope_slow(&suffix, &cos, &sin)?
+    } else {
+        candle_nn::rotary_emb::rope(&suffix, &cos.contiguous()?, &sin.contiguous()?)?
+    };
+    if prefix == 0 {
+        return Ok(rotated);
+    }
+    Tensor::cat(&[&x.narrow(2, 0, prefix)?, &rotated], 2)
+}
+
 /// Self-attention from a packed q|k|v projection `[B, T, 3*D]`: RoPE (`cos`, `sin`:
 /// `[T - prefix, D/H]`, both halves equal) on tokens `prefix..`, softmax(q k^T / sqrt(hd)) v,
 /// heads concatenated: `[B, T, D]`.
@@ -1040,21 +1065,8 @@ pub fn packed_self_attention(
     let heads = qkv
         .reshape((b, t, 3, num_heads, hd))?
         .permute((2, 0, 3, 1, 4))?;
-    let rope = |x: Tensor| -> CResult<Tensor> {
-        let half = hd / 2;
-        let rotated = candle_nn::rotary_emb::rope(
-            &x.narrow(2, prefix, t - prefix)?.contiguous()?,
-            &cos.narrow(1, 0, half)?.contiguous()?,
-            &sin.narrow(1, 0, half)?.contiguous()?,
-        )?;
-        if prefix == 0 {
-            Ok(rotated)
-        } else {
-            Tensor::cat(&[&x.narrow(2, 0, prefix)?, &rotated], 2)
-        }
-    };
-    let q = rope(heads.get(0)?.contiguous()?)?;
-    let k = rope(heads.get(1)?.contiguous()?)?;
+    let q = rope_suffix(&heads.get(0)?.contiguous()?, prefix, cos, sin)?;
+    let k = rope_suffix(&heads.get(1)?.contiguous()?, prefix, cos, sin)?;
     let v = heads.get(2)?.contiguous()?;
     attention(&q, &k, &v, scale, false)?
         .transpose(1, 2)?

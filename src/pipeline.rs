@@ -435,11 +435,11 @@ impl Pipeline {
         let ctx = dit.context(&z.get(0)?.narrow(0, n - 1, 1)?)?;
         let poses = cfg.trajectory_dit.poses;
         // Its own noise stream, apart from the frame DiT's.
-        let noise = seeded_noise(
+        let noise = (seeded_noise(
             (1, poses, 3),
             sampling.seed ^ 0x7261_6a65_6374_6f72,
             self.device(),
-        )?;
+        )? * f64::from(cfg.sampling.trajectory_temperature))?;
         let x = euler_sample(noise, steps, |x, tau| dit.velocity(x, tau, command, &ctx))?;
         let scale = Tensor::new(&cfg.trajectory.pose_scale, self.device())?;
         let rows = x.broadcast_mul(&scale)?.get(0)?.to_vec2::<f32>()?;
@@ -472,11 +472,11 @@ impl Pipeline {
         let mut out = Vec::with_capacity(count);
         for k in 0..count {
             let ctx = dit.context(&window, command)?;
-            let noise = seeded_noise(
+            let noise = (seeded_noise(
                 (1, 1, t, c),
                 sampling.seed.wrapping_add(k as u64),
                 self.device(),
-            )?;
+            )? * f64::from(cfg.sampling.frame_temperature))?;
             let next = euler_sample(noise, steps, |x, tau| dit.velocity(x, tau, command, &ctx))?;
             window = Tensor::cat(&[&window, &next], 1)?;
             let n = window.dim(1)?;

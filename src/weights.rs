@@ -149,6 +149,11 @@ impl WeightRecorder {
             .collect()
     }
 
+    /// The recorded tensors by name.
+    pub fn tensors(&self) -> BTreeMap<String, Tensor> {
+        self.created.lock().expect("weight recorder lock").clone()
+    }
+
     /// Writes the recorded tensors as one safetensors file.
     pub fn save(&self, path: &Path) -> Result<()> {
         if matches!(self.mode, Mode::ShapeOnly) {
@@ -167,4 +172,34 @@ impl WeightRecorder {
         )
         .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
     }
+}
+
+/// Copies the model directory `src` to `dst` with every safetensors tensor stored as `dtype`
+/// (for shipping: f16 halves the size; models load any float dtype as f32). Other files are
+/// copied as they are.
+pub fn pack_model_dir(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
+    std::fs::create_dir_all(dst).map_err(|e| Error::io(dst, e))?;
+    let entries = std::fs::read_dir(src).map_err(|e| Error::io(src, e))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| Error::io(src, e))?;
+        let path = entry.path();
+        let out = dst.join(entry.file_name());
+        if path.is_dir() {
+            if entry.file_name() != "checkpoint" {
+                pack_model_dir(&path, &out, dtype)?;
+            }
+        } else if path.extension().is_some_and(|e| e == "safetensors") {
+            let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
+                .map_err(|e| Error::io(&path, std::io::Error::other(e.to_string())))?;
+            let converted = tensors
+                .into_iter()
+                .map(|(k, t)| Ok((k, t.to_dtype(dtype)?)))
+                .collect::<Result<std::collections::HashMap<_, _>>>()?;
+            candle_core::safetensors::save(&converted, &out)
+                .map_err(|e| Error::io(&out, std::io::Error::other(e.to_string())))?;
+        } else {
+            std::fs::copy(&path, &out).map_err(|e| Error::io(&path, e))?;
+        }
+    }
+    Ok(())
 }

@@ -6,7 +6,7 @@ mod server_support;
 use std::collections::HashMap;
 
 use serde_json::{json, Value};
-use server_support::{form, image, Server};
+use server_support::{form, image, Server, MODEL_H, MODEL_W};
 use unidwm::server::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
 use unidwm::server::proto::inference::{
     self as oip, infer_parameter::ParameterChoice, InferParameter,
@@ -54,7 +54,7 @@ async fn rest_metadata_health_and_json_infer() {
     };
     assert_eq!(names("inputs"), ["FRAMES", "EGO", "COMMAND"]);
     assert!(names("outputs").contains(&"TRAJECTORY".to_string()));
-    assert_eq!(meta["parameters"]["trained"], false);
+    assert_eq!(meta["parameters"]["trained"], true);
 
     // Two batch items at a quarter of the model's size: resized by the server.
     let small = image::imageops::resize(
@@ -220,8 +220,8 @@ async fn grpc_world_model_inference_service_and_health() {
         .into_inner();
     assert_eq!(rec.frames.len(), 2);
     let depth = rec.frames[0].depth.as_ref().unwrap();
-    assert_eq!(depth.shape, [224, 384]);
-    assert_eq!(depth.data.len(), 224 * 384 * 4);
+    assert_eq!(depth.shape, [MODEL_H as i64, MODEL_W as i64]);
+    assert_eq!(depth.data.len(), MODEL_H * MODEL_W * 4);
     let pred = world
         .predict(pb::PredictRequest {
             input: Some(input.clone()),

@@ -392,10 +392,10 @@ fn cli_runs_every_request_end_to_end() {
     let v: serde_json::Value = serde_json::from_str(&pred.stdout).unwrap();
     assert_eq!(v["trajectory"]["poses"].as_array().unwrap().len(), 8);
 
-    // The embedded default model, reported as untrained.
+    // The embedded default model is the trained one: no untrained note.
     let plan = unidwm(&["plan", i1]);
     assert_eq!(plan.code, Some(0), "{}", plan.stderr);
-    assert!(plan.stderr.contains("untrained"));
+    assert!(!plan.stderr.contains("untrained"), "{}", plan.stderr);
 }
 
 #[test]

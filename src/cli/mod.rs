@@ -1,3 +1,6 @@
 //! Subcommands of the `unidwm` binary, one module per group.
 
+pub mod eval;
+pub mod sim;
+pub mod train;
 pub mod world;

@@ -90,6 +90,14 @@ pub enum WorldCommand {
         #[arg(long, default_value_t = 1)]
         frames: usize,
     },
+    /// Copy a model directory with its weights in f16 (half the size; loads as f32), as the
+    /// shipped default in `weights/default` is stored.
+    Pack {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Time each stage of the world model on random inputs; prints JSON.
     BenchWorld {
         #[arg(long, default_value = "tiny")]
@@ -115,6 +123,13 @@ pub fn run(cmd: WorldCommand) -> Result<()> {
             static_encoder,
             seed,
         } => init(&preset, &out, static_encoder.as_deref(), seed),
+        WorldCommand::Pack { model, out } => {
+            unidwm::weights::pack_model_dir(&model, &out, candle_core::DType::F16)?;
+            // The packed model must load as it will be served.
+            unidwm::models::world_model::WorldModel::load(&out, &candle_core::Device::Cpu)?;
+            eprintln!("packed {} into {} (f16)", model.display(), out.display());
+            Ok(())
+        }
         WorldCommand::Plan(req) => {
             let (pipeline, request) = prepare(&req)?;
             let plan = pipeline.plan(&request)?;
@@ -208,7 +223,7 @@ fn init(preset: &str, out: &Path, static_dir: Option<&Path>, seed: u64) -> Resul
 /// After a successful request on the embedded model, says that its weights are untrained
 /// (after the output, so that a failure stays one line).
 fn note_embedded(args: &RequestArgs) {
-    if args.model.is_none() {
+    if args.model.is_none() && !unidwm::embedded::embedded_is_trained() {
         eprintln!(
             "note: no --model given; used the embedded `{EMBEDDED_PRESET}` model, which is untrained (random weights)"
         );

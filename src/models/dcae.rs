@@ -10,7 +10,7 @@
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::conv::{self, Conv2d, DepthwiseConv2d, GroupedPointwise};
 use crate::error::{Error, Result};
@@ -18,7 +18,7 @@ use crate::models::layers::{self, Linear};
 use crate::ops::{self, Unary};
 
 /// A config field that is either one value for every stage or a list with one per stage.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum PerStage<T> {
     One(T),
@@ -40,7 +40,7 @@ impl<T: Clone> PerStage<T> {
 
 /// The fields of diffusers' `AutoencoderDC` config. Defaults are diffusers' own, so a
 /// `config.json` that omits a field means the same thing here.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DcAeConfig {
     #[serde(default = "d::in_channels")]
     pub in_channels: usize,

@@ -258,6 +258,41 @@ impl GeometryDecoder {
         grid: (usize, usize),
         out_size: (usize, usize),
     ) -> Result<Geometry> {
+        let (b, n, _, _) = z.dims4()?;
+        let (h, w) = out_size;
+        // One pass over the interleaved outputs (Candle's strided elementwise ops are slow).
+        let raw = self
+            .forward_raw(z, grid, out_size)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let pixels = raw.len() / HEAD_OUTPUTS;
+        let (mut depth, mut depth_conf) = (Vec::with_capacity(pixels), Vec::with_capacity(pixels));
+        let (mut points, mut points_conf) =
+            (Vec::with_capacity(3 * pixels), Vec::with_capacity(pixels));
+        for o in raw.chunks_exact(HEAD_OUTPUTS) {
+            depth.push(o[0].exp());
+            depth_conf.push(expp1(o[1]));
+            points.extend(o[2..5].iter().map(|v| inv_log(*v)));
+            points_conf.push(expp1(o[5]));
+        }
+        let dev = z.device();
+        let frames = |v: Vec<f32>| Tensor::from_vec(v, (b, n, h, w), dev);
+        Ok(Geometry {
+            depth: frames(depth)?,
+            depth_conf: frames(depth_conf)?,
+            points: Tensor::from_vec(points, (b, n, h, w, 3), dev)?,
+            points_conf: frames(points_conf)?,
+        })
+    }
+
+    /// The joint heads' outputs before activation, `[B * n, H, W, 6]` (depth, depth confidence,
+    /// points xyz, point confidence): the trainer applies the activations with tensor ops.
+    pub fn forward_raw(
+        &self,
+        z: &Tensor,
+        grid: (usize, usize),
+        out_size: (usize, usize),
+    ) -> Result<Tensor> {
         let (b, n, t, _) = z.dims4()?;
         let (gh, gw) = grid;
         if t != gh * gw + 1 {
@@ -291,28 +326,8 @@ impl GeometryDecoder {
         let (h0, w0) = size(&levels[0])?;
         path = self.refinenet[0].forward(&path, Some(&levels[0]), (2 * h0, 2 * w0))?;
         let feat = self.output_conv1.forward(&path)?;
-        let (h, w) = out_size;
-        let feat = resize_bilinear_align_corners(&feat, h, w)?;
-        // One pass over the interleaved outputs (Candle's strided elementwise ops are slow).
-        let raw = self.heads.forward(&feat)?.flatten_all()?.to_vec1::<f32>()?;
-        let pixels = raw.len() / HEAD_OUTPUTS;
-        let (mut depth, mut depth_conf) = (Vec::with_capacity(pixels), Vec::with_capacity(pixels));
-        let (mut points, mut points_conf) =
-            (Vec::with_capacity(3 * pixels), Vec::with_capacity(pixels));
-        for o in raw.chunks_exact(HEAD_OUTPUTS) {
-            depth.push(o[0].exp());
-            depth_conf.push(expp1(o[1]));
-            points.extend(o[2..5].iter().map(|v| inv_log(*v)));
-            points_conf.push(expp1(o[5]));
-        }
-        let dev = z.device();
-        let frames = |v: Vec<f32>| Tensor::from_vec(v, (b, n, h, w), dev);
-        Ok(Geometry {
-            depth: frames(depth)?,
-            depth_conf: frames(depth_conf)?,
-            points: Tensor::from_vec(points, (b, n, h, w, 3), dev)?,
-            points_conf: frames(points_conf)?,
-        })
+        let feat = resize_bilinear_align_corners(&feat, out_size.0, out_size.1)?;
+        self.heads.forward(&feat)
     }
 }
 

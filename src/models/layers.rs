@@ -124,20 +124,9 @@ impl Activation {
     }
 }
 
-/// Applies rotate-half rotary embeddings to the last `P` tokens of `x` (`[B, H, T, d]`), leaving
-/// the first `prefix` tokens untouched. `cos`, `sin`: `[P, d]` with both halves equal.
+/// Rotary embeddings on the last tokens of `x`; see [`ops::rope_suffix`].
 pub fn rope_suffix(x: &Tensor, prefix: usize, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    let (_, _, t, d) = x.dims4()?;
-    let half = d / 2;
-    let rotated = candle_nn::rotary_emb::rope(
-        &x.narrow(2, prefix, t - prefix)?.contiguous()?,
-        &cos.narrow(1, 0, half)?.contiguous()?,
-        &sin.narrow(1, 0, half)?.contiguous()?,
-    )?;
-    if prefix == 0 {
-        return Ok(rotated);
-    }
-    Ok(Tensor::cat(&[&x.narrow(2, 0, prefix)?, &rotated], 2)?)
+    Ok(ops::rope_suffix(x, prefix, cos, sin)?)
 }
 
 /// Scaled dot-product attention with the usual `1/sqrt(d)` scale.

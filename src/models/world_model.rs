@@ -30,7 +30,9 @@ use crate::weights::WeightRecorder;
 
 pub const FORMAT: &str = "unidwm";
 pub const FORMAT_VERSION: u32 = 1;
-pub const PRESETS: &[&str] = &["tiny", "unidwm-dinov3-b", "unidwm-dcae"];
+/// `sim` is the architecture of the trained default (`weights/`): a small DC-AE-layout
+/// autoencoder trained on the synthetic world, at 64x112 input.
+pub const PRESETS: &[&str] = &["tiny", "sim", "unidwm-dinov3-b", "unidwm-dcae"];
 
 /// The trained components, in the order `unidwm info` lists them; each is one safetensors file
 /// `{name}.safetensors` in the model directory (the DC-AE RGB decoder excepted).
@@ -87,13 +89,23 @@ pub struct InputSize {
     pub width: usize,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SamplingConfig {
     /// Euler steps of the frame DiT (paper: 100).
     pub frame_steps: usize,
     /// Euler steps of the trajectory DiT (paper: 5).
     pub trajectory_steps: usize,
+    /// Scale of the initial noise of the frame / trajectory sampler (the sampling temperature;
+    /// 1 samples the learned distribution, below 1 trades diversity for the likelier outcome).
+    #[serde(default = "unit")]
+    pub frame_temperature: f32,
+    #[serde(default = "unit")]
+    pub trajectory_temperature: f32,
+}
+
+fn unit() -> f32 {
+    1.0
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -146,7 +158,7 @@ impl StaticEncoderArch {
         Self::from_json(value).map_err(|e| Error::config(&path, e))
     }
 
-    fn from_json(value: serde_json::Value) -> std::result::Result<Self, String> {
+    pub fn from_json(value: serde_json::Value) -> std::result::Result<Self, String> {
         if value.get("_class_name").and_then(|v| v.as_str()) == Some("AutoencoderDC") {
             let cfg: DcAeConfig = serde_json::from_value(value).map_err(|e| e.to_string())?;
             cfg.validate()?;
@@ -184,14 +196,18 @@ impl StaticEncoderArch {
     }
 
     /// The folder's `config.json`, in the layout transformers / diffusers write.
-    fn hf_config(&self) -> serde_json::Value {
+    pub fn hf_config(&self) -> serde_json::Value {
         match self {
             Self::Dinov3(c) => dinov3_hf_config(c),
-            Self::DcAe(_) => dcae_f32c32_hf_config(),
+            Self::DcAe(c) => {
+                let mut v = serde_json::to_value(c).unwrap_or_default();
+                v["_class_name"] = "AutoencoderDC".into();
+                v
+            }
         }
     }
 
-    fn weights_name(&self) -> &'static str {
+    pub fn weights_name(&self) -> &'static str {
         match self {
             Self::Dinov3(_) => "model.safetensors",
             Self::DcAe(_) => "diffusion_pytorch_model.safetensors",
@@ -199,7 +215,7 @@ impl StaticEncoderArch {
     }
 
     /// Builds the encoder from `vb`; returns it with the checkpoint tensors it may leave unread.
-    fn build(&self, vb: VarBuilder) -> Result<(StaticEncoder, Vec<String>)> {
+    pub fn build(&self, vb: VarBuilder) -> Result<(StaticEncoder, Vec<String>)> {
         match self {
             Self::Dinov3(c) => Ok((
                 StaticEncoder::Dinov3(Dinov3::new(c, vb)?),
@@ -277,6 +293,34 @@ fn dcae_f32c32_hf_config() -> serde_json::Value {
     })
 }
 
+/// The trained default's static encoder: a DC-AE layout (ResBlocks, f16, 32 latent channels)
+/// small enough to train from scratch on this project's synthetic world.
+fn sim_dcae_hf_config() -> serde_json::Value {
+    let stages = 5;
+    serde_json::json!({
+        "_class_name": "AutoencoderDC",
+        "attention_head_dim": 32,
+        "decoder_act_fns": vec!["silu"; stages],
+        "decoder_block_out_channels": [16, 32, 64, 128, 128],
+        "decoder_block_types": vec!["ResBlock"; stages],
+        "decoder_layers_per_block": vec![1; stages],
+        "decoder_norm_types": vec!["rms_norm"; stages],
+        "decoder_qkv_multiscales": vec![Vec::<usize>::new(); stages],
+        "downsample_block_type": "pixel_unshuffle",
+        "encoder_block_out_channels": [16, 32, 64, 128, 128],
+        "encoder_block_types": vec!["ResBlock"; stages],
+        "encoder_layers_per_block": vec![1; stages],
+        "encoder_qkv_multiscales": vec![Vec::<usize>::new(); stages],
+        "in_channels": 3,
+        "latent_channels": 32,
+        "scaling_factor": 1.0,
+        "upsample_block_type": "pixel_shuffle",
+        "encoder_out_shortcut": true,
+        "decoder_in_shortcut": true,
+        "decoder_conv_act_fn": "relu"
+    })
+}
+
 fn tiny_dinov3() -> Dinov3Config {
     Dinov3Config {
         hidden_size: 64,
@@ -292,6 +336,8 @@ fn tiny_dinov3() -> Dinov3Config {
 pub fn preset_static_encoder(preset: &str) -> Result<StaticEncoderArch> {
     match preset {
         "tiny" => Ok(StaticEncoderArch::Dinov3(tiny_dinov3())),
+        "sim" => StaticEncoderArch::from_json(sim_dcae_hf_config())
+            .map_err(|e| Error::invalid(format!("built-in sim DC-AE config: {e}"))),
         "unidwm-dinov3-b" => Ok(StaticEncoderArch::Dinov3(Dinov3Config::vit_b16())),
         "unidwm-dcae" => StaticEncoderArch::from_json(dcae_f32c32_hf_config())
             .map_err(|e| Error::invalid(format!("built-in DC-AE config: {e}"))),
@@ -313,10 +359,15 @@ impl WorldModelConfig {
             return Err(unknown_preset(name));
         }
         let c = encoder.channels();
-        let paper = name != "tiny";
+        let paper = !matches!(name, "tiny" | "sim");
+        let sim = name == "sim";
         // Paper sizes (Sec. 4.1): dynamic encoder 12 layers / 170M, frame DiT 12 layers / 459M,
         // trajectory DiT 16 layers / 33M.
-        let (dyn_w, dyn_d, dyn_h) = if paper { (768, 12, 12) } else { (64, 2, 2) };
+        let (dyn_w, dyn_d, dyn_h) = match (paper, sim) {
+            (true, _) => (768, 12, 12),
+            (false, true) => (128, 4, 4),
+            (false, false) => (64, 2, 2),
+        };
         let (geo_w, geo_h) = if paper { (768, 12) } else { (64, 2) };
         let (feat, oc, hidden) = if paper {
             (256, [256, 512, 1024, 1024], 32)
@@ -324,8 +375,16 @@ impl WorldModelConfig {
             (32, [16, 32, 64, 64], 16)
         };
         let (ego_w, ego_h) = if paper { (512, 8) } else { (64, 2) };
-        let (fd_w, fd_d, fd_h) = if paper { (1024, 12, 16) } else { (64, 2, 2) };
-        let (td_w, td_d, td_h) = if paper { (336, 16, 8) } else { (64, 2, 2) };
+        let (fd_w, fd_d, fd_h) = match (paper, sim) {
+            (true, _) => (1024, 12, 16),
+            (false, true) => (128, 4, 4),
+            (false, false) => (64, 2, 2),
+        };
+        let (td_w, td_d, td_h) = match (paper, sim) {
+            (true, _) => (336, 16, 8),
+            (false, true) => (128, 4, 4),
+            (false, false) => (64, 2, 2),
+        };
         let rgb_decoder = match encoder.kind() {
             StaticEncoderKind::Dinov3 => RgbDecoderSection {
                 kind: RgbDecoderKind::PixelVit,
@@ -349,9 +408,17 @@ impl WorldModelConfig {
             preset: name.into(),
             trained: false,
             seed: None,
-            input: InputSize {
-                height: 224,
-                width: 384,
+            // NAVSIM's 224x384 (paper Sec. 4.1); the sim default trains at a quarter of the area.
+            input: if sim {
+                InputSize {
+                    height: 64,
+                    width: 112,
+                }
+            } else {
+                InputSize {
+                    height: 224,
+                    width: 384,
+                }
             },
             history_frames: 4,
             static_encoder: StaticEncoderSection {
@@ -402,6 +469,8 @@ impl WorldModelConfig {
             sampling: SamplingConfig {
                 frame_steps: 100,
                 trajectory_steps: 5,
+                frame_temperature: 1.0,
+                trajectory_temperature: 1.0,
             },
             trajectory: TrajectorySection {
                 interval_s: 0.5,
@@ -439,6 +508,13 @@ impl WorldModelConfig {
         }
         if self.sampling.frame_steps == 0 || self.sampling.trajectory_steps == 0 {
             return Err("`sampling` steps must be at least 1".into());
+        }
+        let temperatures = [
+            self.sampling.frame_temperature,
+            self.sampling.trajectory_temperature,
+        ];
+        if temperatures.iter().any(|t| !(t.is_finite() && *t >= 0.0)) {
+            return Err("`sampling` temperatures must be finite and non-negative".into());
         }
         let c = s.channels;
         let dims = [

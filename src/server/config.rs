@@ -13,7 +13,7 @@ pub enum LogFormat {
 
 #[derive(Args, Clone, Debug)]
 pub struct ServeArgs {
-    /// A model directory; the embedded default (untrained `tiny`) when absent.
+    /// A model directory; the embedded default (the trained `sim` model) when absent.
     #[arg(long, env = "UNIDWM_MODEL")]
     pub model: Option<PathBuf>,
     /// HTTP listen address (task endpoints, Open Inference Protocol REST, health, metrics).

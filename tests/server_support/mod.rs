@@ -6,6 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+/// The embedded default model's input size `(H, W)`: outputs come at this resolution.
+pub const MODEL_H: usize = 64;
+pub const MODEL_W: usize = 112;
+
 pub struct Server {
     child: Child,
     /// `http://127.0.0.1:PORT`

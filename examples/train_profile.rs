@@ -1,0 +1,59 @@
+//! Times the parts of one training step (data, forward, backward) per stage.
+use std::time::Instant;
+
+use candle_core::Device;
+use unidwm::train::{data, TrainOptions, Trainer};
+
+fn main() -> unidwm::Result<()> {
+    let dev = Device::Cpu;
+    let batches: Vec<data::Batch> = [2u64, 4, 16]
+        .iter()
+        .map(|&b| {
+            let seeds: Vec<u64> = (100..100 + b).collect();
+            let t = Instant::now();
+            let batch = data::batch(&seeds, 64, 112, &dev);
+            eprintln!("data {b} seqs: {:.2}s", t.elapsed().as_secs_f64());
+            batch
+        })
+        .collect::<unidwm::Result<_>>()?;
+    let t = Instant::now();
+    let _ = data::sample(5, 64, 112)?;
+    eprintln!("one sample: {:.2}s", t.elapsed().as_secs_f64());
+    let opts = TrainOptions {
+        out: std::env::temp_dir().join("unidwm-profile"),
+        preset: "sim".into(),
+        seed: 0,
+        batch_size: [2, 4, 16],
+        steps: [1, 1, 1],
+        lr: [1e-3; 3],
+        checkpoint_every: 100,
+        resume: false,
+        progress: false,
+    };
+    let mut trainer = Trainer::new(opts, &dev)?;
+    let steps: usize = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    for (stage, batch) in batches.iter().enumerate().skip(
+        std::env::args()
+            .nth(2)
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0),
+    ) {
+        if stage == 1 {
+            trainer.calibrate_scaling_factor()?;
+        }
+        let t = Instant::now();
+        let lr = if stage == 0 { 1e-3 } else { 3e-4 };
+        let losses = trainer.fit_batch(batch, stage, steps, lr)?;
+        eprintln!(
+            "stage {stage}: {steps} steps {:.2}s",
+            t.elapsed().as_secs_f64()
+        );
+        for l in losses {
+            eprintln!("  {:.4} {:?}", l.total, l.parts);
+        }
+    }
+    Ok(())
+}

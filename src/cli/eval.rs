@@ -1,0 +1,77 @@
+//! `unidwm eval`: the world model and the baselines on held-out sequences of the procedural
+//! driving world; prints one JSON object (see `unidwm::eval::EvalReport`).
+
+use std::path::PathBuf;
+
+use candle_core::Device;
+use clap::Args;
+
+use unidwm::embedded::load_model;
+use unidwm::eval::{self, EvalOptions, EGO_MLP_STEPS};
+use unidwm::pipeline::Pipeline;
+use unidwm::{Error, Result};
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A model directory; the embedded default model when absent.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Sequence seeds `A..B` (end exclusive), outside the training seeds 0..1000000.
+    #[arg(long)]
+    seeds: String,
+    /// Euler steps of the frame DiT (default: the model's).
+    #[arg(long)]
+    frame_steps: Option<usize>,
+    /// Euler steps of the trajectory DiT (default: the model's).
+    #[arg(long)]
+    trajectory_steps: Option<usize>,
+    /// Seed of the diffusion noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Sampling temperature of the frame DiT (default: the model's).
+    #[arg(long)]
+    frame_temperature: Option<f32>,
+    /// Sampling temperature of the trajectory DiT (default: the model's).
+    #[arg(long)]
+    trajectory_temperature: Option<f32>,
+    /// Training steps of the Ego-MLP baseline.
+    #[arg(long, default_value_t = EGO_MLP_STEPS)]
+    ego_mlp_steps: usize,
+    /// Evaluate on training seeds too (with a warning) instead of refusing.
+    #[arg(long)]
+    allow_train_seeds: bool,
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let seeds = eval::parse_seed_range(&args.seeds)?;
+    if args.frame_steps == Some(0) || args.trajectory_steps == Some(0) {
+        return Err(Error::invalid(
+            "--frame-steps / --trajectory-steps must be positive",
+        ));
+    }
+    let mut model = load_model(args.model.as_deref(), &Device::Cpu)?;
+    let sampling = &mut model.config.sampling;
+    sampling.frame_temperature = args.frame_temperature.unwrap_or(sampling.frame_temperature);
+    sampling.trajectory_temperature = args
+        .trajectory_temperature
+        .unwrap_or(sampling.trajectory_temperature);
+    model.config.validate().map_err(|e| {
+        Error::invalid(format!(
+            "--frame-temperature / --trajectory-temperature: {e}"
+        ))
+    })?;
+    let pipeline = Pipeline::new(model);
+    let opts = EvalOptions {
+        frame_steps: args.frame_steps,
+        trajectory_steps: args.trajectory_steps,
+        sampling_seed: args.seed,
+        ego_mlp_steps: args.ego_mlp_steps,
+        allow_train_seeds: args.allow_train_seeds,
+        ..EvalOptions::default()
+    };
+    let report = eval::run(&pipeline, seeds, &opts)?;
+    let json = serde_json::to_string_pretty(&report)
+        .map_err(|e| Error::invalid(format!("eval: cannot serialise the report ({e})")))?;
+    println!("{json}");
+    Ok(())
+}

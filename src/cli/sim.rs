@@ -1,0 +1,123 @@
+//! `unidwm sim`: render one synthetic sequence into a folder.
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+
+use unidwm::export::npy_f32;
+use unidwm::pipeline::DrivingCommand;
+use unidwm::sim::{generate, Camera, Frame, SimOptions};
+use unidwm::{Error, Result};
+
+#[derive(Args)]
+pub struct SimArgs {
+    /// Seed of the world, scenario and rendering.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (created when missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// Image size as HEIGHTxWIDTH.
+    #[arg(long, default_value = "128x224")]
+    size: String,
+    /// RGB anti-aliasing: supersample x supersample samples per pixel.
+    #[arg(long, default_value_t = 2)]
+    supersample: usize,
+    /// Force an intersection scenario with this turn: left, straight or right.
+    #[arg(long)]
+    command: Option<String>,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize)> {
+    let bad = || {
+        Error::invalid(format!(
+            "--size: `{s}` is not HEIGHTxWIDTH with positive integers, for example 128x224"
+        ))
+    };
+    let (h, w) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let parse = |v: &str| v.trim().parse::<usize>().ok().filter(|n| *n > 0);
+    Ok((parse(h).ok_or_else(bad)?, parse(w).ok_or_else(bad)?))
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+}
+
+fn write_frame(dir: &Path, png: &str, npy: &str, frame: &Frame) -> Result<()> {
+    let path = dir.join(png);
+    frame
+        .to_image()
+        .save(&path)
+        .map_err(|e| Error::io(&path, std::io::Error::other(e.to_string())))?;
+    write(
+        &dir.join(npy),
+        &npy_f32(&[frame.height, frame.width], &frame.depth),
+    )
+}
+
+pub fn run(args: SimArgs) -> Result<()> {
+    let (height, width) = parse_size(&args.size)?;
+    let command = match args.command.as_deref() {
+        None => None,
+        Some(c) => {
+            let c: DrivingCommand = c.parse()?;
+            if c == DrivingCommand::Unknown {
+                return Err(Error::invalid("--command: must be left, straight or right"));
+            }
+            Some(c)
+        }
+    };
+    let opts = SimOptions {
+        height,
+        width,
+        supersample: args.supersample,
+        command,
+    };
+    opts.validate()
+        .map_err(|e| Error::invalid(format!("{e} (--size / --supersample)")))?;
+    let start = std::time::Instant::now();
+    let seq = generate(args.seed, &opts)?;
+    let elapsed = start.elapsed().as_secs_f64();
+    let dir = &args.out;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut names = Vec::new();
+    for (i, frame) in seq.history.iter().enumerate() {
+        let png = format!("frame{i}.png");
+        write_frame(dir, &png, &format!("depth{i}.npy"), frame)?;
+        names.push(png);
+    }
+    write_frame(dir, "next.png", "next_depth.npy", &seq.next)?;
+    let cam = Camera::front(height, width);
+    let ego: Vec<serde_json::Value> = seq
+        .ego
+        .iter()
+        .map(|e| serde_json::json!({"velocity": e.velocity, "acceleration": e.acceleration}))
+        .collect();
+    let json = serde_json::json!({
+        "seed": seq.seed,
+        "command": seq.command.name(),
+        "ego": ego,
+        "future_poses": seq.future_poses,
+        "history_poses": seq.history_poses,
+        "frames": names,
+        "next": "next.png",
+        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
+    });
+    let text = serde_json::to_string_pretty(&json)
+        .map_err(|e| Error::invalid(format!("sequence.json: {e}")))?;
+    write(&dir.join("sequence.json"), text.as_bytes())?;
+    let last = seq.future_poses[seq.future_poses.len() - 1];
+    println!(
+        "seed {}: command {}, speed {:.1} m/s, pose at +4 s ({:.1}, {:.1}, {:.2} rad), \
+         {height}x{width} frames in {:.0} ms -> {}",
+        seq.seed,
+        seq.command.name(),
+        seq.ego[seq.ego.len() - 1].velocity[0],
+        last[0],
+        last[1],
+        last[2],
+        elapsed * 1e3,
+        dir.display()
+    );
+    Ok(())
+}

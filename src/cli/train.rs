@@ -1,0 +1,73 @@
+//! `unidwm train`: the training recipe of the shipped default, resumable.
+
+use std::path::PathBuf;
+
+use candle_core::Device;
+use clap::Args;
+
+use unidwm::train::{TrainOptions, Trainer};
+use unidwm::Result;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Output model directory (also holds `checkpoint/` while training).
+    #[arg(long)]
+    out: PathBuf,
+    /// Architecture preset (the shipped default is `sim`).
+    #[arg(long, default_value = "sim")]
+    preset: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Sequences per batch in stage 0 (it trains on all 5 frames of each).
+    #[arg(long, default_value_t = 2)]
+    batch_size0: usize,
+    /// Sequences per batch in stage 1.
+    #[arg(long, default_value_t = 4)]
+    batch_size1: usize,
+    /// Sequences per batch in stage 2 (geometry uses 8 of them, the flow losses all).
+    #[arg(long, default_value_t = 16)]
+    batch_size2: usize,
+    /// Steps of stage 0 (static autoencoder).
+    #[arg(long, default_value_t = 500)]
+    stage0_steps: usize,
+    /// Steps of stage 1 (dynamic encoder and decoders).
+    #[arg(long, default_value_t = 150)]
+    stage1_steps: usize,
+    /// Steps of stage 2 (everything plus both DiTs).
+    #[arg(long, default_value_t = 200)]
+    stage2_steps: usize,
+    /// Peak learning rate of stage 0.
+    #[arg(long, default_value_t = 2e-3)]
+    lr0: f64,
+    /// Peak learning rate of stages 1 and 2.
+    #[arg(long, default_value_t = 5e-4)]
+    lr: f64,
+    /// Write a checkpoint every this many steps.
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: usize,
+    /// Continue from the checkpoint in `--out`.
+    #[arg(long)]
+    resume: bool,
+    /// Log lines instead of progress bars.
+    #[arg(long)]
+    no_progress: bool,
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let opts = TrainOptions {
+        out: args.out.clone(),
+        preset: args.preset,
+        seed: args.seed,
+        batch_size: [args.batch_size0, args.batch_size1, args.batch_size2],
+        steps: [args.stage0_steps, args.stage1_steps, args.stage2_steps],
+        lr: [args.lr0, args.lr, args.lr],
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume,
+        progress: !args.no_progress,
+    };
+    let mut trainer = Trainer::new(opts, &Device::Cpu)?;
+    trainer.run()?;
+    let report = serde_json::json!({ "model": args.out, "stages": trainer.reports });
+    println!("{report}");
+    Ok(())
+}

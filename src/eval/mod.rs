@@ -1,0 +1,416 @@
+//! Evaluation of a world model on the procedural driving world ([`crate::sim`]): planning
+//! (ADE / FDE over 4 s), depth (AbsRel, delta1) and point maps (Chamfer) of the last history
+//! frame, and next-frame prediction (PSNR), next to baselines (constant velocity, an Ego-MLP
+//! trained on ego status only, copying the last frame).
+//!
+//! [`run`] is the library entry point of `unidwm eval`; its [`EvalReport`] serialises to the
+//! JSON the command prints.
+
+pub mod baselines;
+pub mod metrics;
+
+use std::ops::Range;
+use std::time::Instant;
+
+use image::RgbImage;
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::image_input::resize_rgb;
+use crate::pipeline::{to_rgb, EgoInput, EgoStatus, Pipeline, Request, SamplingOptions};
+use crate::sim::{self, Sequence};
+use crate::train;
+pub use crate::train::TRAIN_SEEDS;
+use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
+use metrics::{
+    chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator,
+    PlanningAccumulator, PsnrAccumulator, MAX_DEPTH,
+};
+
+/// Seeds of the Ego-MLP baseline's training data (inside [`TRAIN_SEEDS`]).
+pub const EGO_MLP_TRAIN_SEEDS: Range<u64> = 0..20_000;
+/// Training steps of the Ego-MLP baseline.
+pub const EGO_MLP_STEPS: usize = 4000;
+/// Seed of the Ego-MLP baseline's initialisation and batches.
+pub const EGO_MLP_SEED: u64 = 0;
+
+/// Options of [`run`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalOptions {
+    /// Euler steps of the frame DiT (the model's default when `None`).
+    pub frame_steps: Option<usize>,
+    /// Euler steps of the trajectory DiT (the model's default when `None`).
+    pub trajectory_steps: Option<usize>,
+    /// Seed of the diffusion noise.
+    pub sampling_seed: u64,
+    /// Training data and steps of the Ego-MLP baseline.
+    pub ego_mlp_train_seeds: Range<u64>,
+    pub ego_mlp_steps: usize,
+    /// Evaluate on seeds inside [`TRAIN_SEEDS`] (with a warning) instead of refusing.
+    pub allow_train_seeds: bool,
+    /// Print progress to stderr.
+    pub progress: bool,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            frame_steps: None,
+            trajectory_steps: None,
+            sampling_seed: 0,
+            ego_mlp_train_seeds: EGO_MLP_TRAIN_SEEDS,
+            ego_mlp_steps: EGO_MLP_STEPS,
+            allow_train_seeds: false,
+            progress: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AdeFde {
+    pub ade: f32,
+    pub fde: f32,
+}
+
+impl From<&PlanningAccumulator> for AdeFde {
+    fn from(acc: &PlanningAccumulator) -> Self {
+        let (ade, fde) = acc.mean();
+        Self { ade, fde }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PlanningBaselines {
+    pub constant_velocity: AdeFde,
+    pub ego_mlp: AdeFde,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PlanningReport {
+    /// Mean over sequences of the mean (ADE) / final (FDE) (x, y) error over 4 s, metres.
+    pub ade: f32,
+    pub fde: f32,
+    pub baselines: PlanningBaselines,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DepthReport {
+    /// Pixel-weighted over the data set, ground truth in (0, 80] m.
+    pub abs_rel: f32,
+    pub delta1: f32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NextFrameReport {
+    /// Mean of per-sequence PSNR (dB) of the predicted next frame.
+    pub psnr: f32,
+    /// The same for a copy of the last history frame.
+    pub copy_last_psnr: f32,
+}
+
+/// What `unidwm eval` prints (NaN values serialise as `null`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// `[A, B]`: the seeds `A..B` (end exclusive).
+    pub seeds: [u64; 2],
+    pub sequences: usize,
+    pub planning: PlanningReport,
+    pub depth: DepthReport,
+    /// Mean of per-sequence Chamfer distances (metres) between the predicted and the true
+    /// points of the last history frame, at pixels with valid ground truth.
+    pub points: Chamfer,
+    pub next_frame: NextFrameReport,
+}
+
+/// Parses `A..B` (end exclusive, `A < B`).
+pub fn parse_seed_range(s: &str) -> Result<Range<u64>> {
+    let bad = |why: &str| {
+        Error::invalid(format!(
+            "--seeds `{s}`: {why} (expected A..B, e.g. 1000000..1000100)"
+        ))
+    };
+    let (a, b) = s.split_once("..").ok_or_else(|| bad("no `..`"))?;
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<u64>()
+            .map_err(|_| bad(&format!("`{}` is not a non-negative integer", v.trim())))
+    };
+    let (a, b) = (parse(a)?, parse(b)?);
+    if a >= b {
+        return Err(bad("the range is empty (A must be less than B)"));
+    }
+    Ok(a..b)
+}
+
+fn overlaps(a: &Range<u64>, b: &Range<u64>) -> bool {
+    a.start < b.end && b.start < a.end
+}
+
+/// The ego status of the last [`HISTORY`] frames of a sequence as baseline input.
+fn ego_history(seq: &Sequence) -> Result<[[f32; 4]; HISTORY]> {
+    let n = seq.ego.len();
+    if n < HISTORY {
+        return Err(Error::invalid(format!(
+            "sequence {}: {n} history frames, the baselines need {HISTORY}",
+            seq.seed
+        )));
+    }
+    let mut out = [[0.0; 4]; HISTORY];
+    for (o, e) in out.iter_mut().zip(&seq.ego[n - HISTORY..]) {
+        *o = [
+            e.velocity[0],
+            e.velocity[1],
+            e.acceleration[0],
+            e.acceleration[1],
+        ];
+    }
+    Ok(out)
+}
+
+/// Ego-only training samples for the Ego-MLP from [`sim::generate_motion`] of `seeds`.
+pub fn ego_samples(seeds: Range<u64>) -> Result<Vec<EgoSample>> {
+    use rayon::prelude::*;
+    seeds
+        .into_par_iter()
+        .map(|seed| {
+            let m = sim::generate_motion(seed);
+            let n = m.ego.len();
+            if n < HISTORY {
+                return Err(Error::invalid(format!(
+                    "motion {seed}: {n} history frames, the Ego-MLP needs {HISTORY}"
+                )));
+            }
+            let ego = std::array::from_fn(|i| {
+                let e = &m.ego[n - HISTORY + i];
+                [
+                    e.velocity[0],
+                    e.velocity[1],
+                    e.acceleration[0],
+                    e.acceleration[1],
+                ]
+            });
+            Ok(EgoSample {
+                ego,
+                command: m.command,
+                future: m.future_poses,
+            })
+        })
+        .collect()
+}
+
+/// Evaluates `pipeline` on the sequences of `seeds` (see the module documentation).
+pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result<EvalReport> {
+    if seeds.is_empty() {
+        return Err(Error::invalid("eval: the seed range is empty"));
+    }
+    if overlaps(&seeds, &TRAIN_SEEDS) {
+        let msg = format!(
+            "eval: seeds {}..{} overlap the training seeds {}..{}",
+            seeds.start, seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
+        );
+        if !opts.allow_train_seeds {
+            return Err(Error::invalid(format!(
+                "{msg}; evaluate on seeds from {} on",
+                TRAIN_SEEDS.end
+            )));
+        }
+        eprintln!("warning: {msg}; the figures are not held-out");
+    }
+    let log = |msg: String| {
+        if opts.progress {
+            eprintln!("{msg}");
+        }
+    };
+    let start = Instant::now();
+
+    // Ego-MLP baseline, trained on ego status only.
+    let samples = ego_samples(opts.ego_mlp_train_seeds.clone())?;
+    log(format!(
+        "eval: {} Ego-MLP training samples in {:.1} s",
+        samples.len(),
+        start.elapsed().as_secs_f64()
+    ));
+    let t = Instant::now();
+    let ego_mlp = EgoMlp::train(&samples, EGO_MLP_SEED, opts.ego_mlp_steps)?;
+    log(format!(
+        "eval: Ego-MLP trained ({} steps) in {:.1} s, final loss {:?}",
+        opts.ego_mlp_steps,
+        t.elapsed().as_secs_f64(),
+        ego_mlp.loss_curve.last()
+    ));
+
+    let cfg = pipeline.config();
+    let sampling = SamplingOptions {
+        seed: opts.sampling_seed,
+        frame_steps: opts.frame_steps,
+        trajectory_steps: opts.trajectory_steps,
+    };
+    let history = cfg.history_frames;
+
+    let mut plan = PlanningAccumulator::default();
+    let mut cv = PlanningAccumulator::default();
+    let mut mlp = PlanningAccumulator::default();
+    let mut depth = DepthAccumulator::default();
+    let mut points = ChamferAccumulator::default();
+    let mut psnr = PsnrAccumulator::default();
+    let mut copy_psnr = PsnrAccumulator::default();
+    let total = seeds.end - seeds.start;
+    for (i, seed) in seeds.clone().enumerate() {
+        let t = Instant::now();
+        // The serving path: frames rendered at twice the input size, resized by the pipeline
+        // (as `unidwm sim` output is served); geometry exact at the input size.
+        let sample = train::data::sample(seed, cfg.input.height, cfg.input.width)?;
+        let seq = &sample.sequence;
+        let mut stages = vec![("sim", t.elapsed().as_secs_f64())];
+        let mut lap = |name: &'static str| {
+            let total: f64 = stages.iter().map(|s| s.1).sum();
+            stages.push((name, t.elapsed().as_secs_f64() - total));
+        };
+        let n = seq.history.len();
+        if n == 0 || n != seq.ego.len() {
+            return Err(Error::invalid(format!(
+                "sequence {seed}: {n} frames and {} ego states",
+                seq.ego.len()
+            )));
+        }
+        let first = n.saturating_sub(history);
+        let frames: Vec<RgbImage> = sample.images[first..n].to_vec();
+        let ego: Vec<EgoStatus> = seq.ego[first..]
+            .iter()
+            .map(|e| EgoStatus {
+                velocity: e.velocity,
+                acceleration: e.acceleration,
+                command: None,
+            })
+            .collect();
+        let request = Request {
+            frames,
+            ego: EgoInput::PerFrame(ego),
+            command: seq.command,
+            sampling,
+        };
+        let encoded = pipeline.encode(&request)?;
+        lap("encode");
+
+        // Planning: the trajectory DiT as `plan` runs it.
+        let poses = pipeline
+            .trajectory(&encoded.latent, &encoded.command, &sampling)?
+            .poses;
+        if poses.len() != seq.future_poses.len() {
+            return Err(Error::invalid(format!(
+                "the model plans {} poses, the data has {}",
+                poses.len(),
+                seq.future_poses.len()
+            )));
+        }
+        plan.add(&poses, &seq.future_poses);
+        lap("plan");
+        let ego_hist = ego_history(seq)?;
+        cv.add(&constant_velocity(&ego_hist), &seq.future_poses);
+        mlp.add(&ego_mlp.predict(&ego_hist, seq.command)?, &seq.future_poses);
+
+        // Geometry of the last history frame, as `reconstruct` gives it: the geometry decoder
+        // decodes each frame on its own (src/models/geometry_decoder.rs), so decoding the last
+        // frame alone gives the same output at a quarter of the cost. The model predicts points
+        // of every frame in the last frame's camera frame, so for the last frame they compare
+        // with its own camera-frame points.
+        let frames_in = encoded.latent.dim(1)?;
+        let last_z = encoded.latent.narrow(1, frames_in - 1, 1)?;
+        let geometry = pipeline.geometry(&last_z)?;
+        let pred = geometry
+            .first()
+            .ok_or_else(|| Error::invalid("the geometry decoder returned no frames"))?;
+        let gt = &seq.history[n - 1];
+        if (pred.height, pred.width) != (gt.height, gt.width) {
+            return Err(Error::invalid(format!(
+                "geometry is {}x{}, the frames are {}x{}",
+                pred.height, pred.width, gt.height, gt.width
+            )));
+        }
+        depth.add(&pred.depth, &gt.depth, MAX_DEPTH);
+        let valid: Vec<bool> = gt
+            .depth
+            .iter()
+            .map(|&d| depth_valid(d, MAX_DEPTH))
+            .collect();
+        points.add(chamfer(
+            &points_at(&pred.points, &valid),
+            &points_at(&gt.points, &valid),
+        ));
+
+        // Next frame, as `predict` with one future frame renders it (without decoding the
+        // geometry and ego pose of the new frame, which are not scored).
+        lap("geometry");
+        let next_z = pipeline.rollout(&encoded.latent, &encoded.command, 1, &sampling)?;
+        let next = to_rgb(&pipeline.rgb(&next_z[0])?.get(0)?.get(0)?)?;
+        if (next.height, next.width) != (seq.next.height, seq.next.width) {
+            return Err(Error::invalid(format!(
+                "the predicted frame is {}x{}, the next frame {}x{}",
+                next.height, next.width, seq.next.height, seq.next.width
+            )));
+        }
+        let (h, w) = (cfg.input.height, cfg.input.width);
+        let next_gt = resize_rgb(&sample.images[n], h, w);
+        psnr.add(&next.data, &next_gt);
+        copy_psnr.add(&resize_rgb(&sample.images[n - 1], h, w), &next_gt);
+        lap("next frame");
+
+        log(format!(
+            "eval: sequence {}/{total} (seed {seed}) in {:.2} s ({})",
+            i + 1,
+            t.elapsed().as_secs_f64(),
+            stages
+                .iter()
+                .map(|(name, s)| format!("{name} {s:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
+    let (ade, fde) = plan.mean();
+    log(format!(
+        "eval: {} sequences in {:.1} s",
+        plan.count(),
+        start.elapsed().as_secs_f64()
+    ));
+    Ok(EvalReport {
+        seeds: [seeds.start, seeds.end],
+        sequences: plan.count(),
+        planning: PlanningReport {
+            ade,
+            fde,
+            baselines: PlanningBaselines {
+                constant_velocity: (&cv).into(),
+                ego_mlp: (&mlp).into(),
+            },
+        },
+        depth: DepthReport {
+            abs_rel: depth.abs_rel(),
+            delta1: depth.delta1(),
+        },
+        points: points.mean(),
+        next_frame: NextFrameReport {
+            psnr: psnr.mean(),
+            copy_last_psnr: copy_psnr.mean(),
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_ranges_parse_or_explain() {
+        assert_eq!(
+            parse_seed_range("1000000..1000010").unwrap(),
+            1_000_000..1_000_010
+        );
+        assert_eq!(parse_seed_range(" 5 .. 7 ").unwrap(), 5..7);
+        for bad in ["5", "7..5", "5..5", "a..3", "-1..3", "1..=3", "1..", ""] {
+            let e = parse_seed_range(bad).unwrap_err().to_string();
+            assert!(e.contains("--seeds") && e.contains("A..B"), "{bad}: {e}");
+        }
+        assert!(overlaps(&(999_999..1_000_001), &TRAIN_SEEDS));
+        assert!(!overlaps(&(1_000_000..1_000_001), &TRAIN_SEEDS));
+    }
+}

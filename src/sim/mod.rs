@@ -1,0 +1,281 @@
+//! A procedural synthetic driving world, deterministic from a seed: a road network along the
+//! ego's route (straights, curves, 4-way junctions) with kerbs, sidewalks, buildings, street
+//! furniture and other vehicles; the ego driven by a kinematic bicycle model; a front pinhole
+//! camera rendered by exact ray casting (RGB, z-depth, camera-frame point map).
+//!
+//! Frames are at 2 Hz: four history frames at t = -1.5 .. 0 s, the next frame at +0.5 s and
+//! eight future ego poses at +0.5 .. +4 s, all in the last history frame's ego frame (x
+//! forward, y left, z up, origin at the rear axle on the ground).
+//!
+//! - `road`: path and road pieces, ground classification.
+//! - `ego`: scenario sampling and the ego's drive.
+//! - `world`: the static decor (buildings, poles, trees, parked cars), colours, per-frame scenes.
+//! - `render`: ray casting and frame rendering.
+
+mod ego;
+mod render;
+mod road;
+mod world;
+
+pub use ego::{LeadMode, Scenario, DT, MAX_STEER, WHEELBASE};
+pub use render::{Hit, HitKind, ObjectKind, Scene, SceneBox, Sphere, MAX_DISTANCE};
+pub use road::{Surface, RAISE};
+pub use world::World;
+
+use crate::error::{Error, Result};
+use crate::pipeline::DrivingCommand;
+
+/// History and next frames are at 2 Hz.
+pub const FPS_HZ: f32 = 2.0;
+pub const HISTORY_FRAMES: usize = 4;
+/// Future poses at 0.5 s intervals (4 s horizon).
+pub const FUTURE_POSES: usize = 8;
+/// Camera mount on the ego: height above the ground and forward offset from the rear axle.
+pub const CAMERA_HEIGHT: f32 = 1.5;
+pub const CAMERA_FORWARD: f32 = 1.5;
+/// Horizontal field of view of the front camera (NAVSIM's f = 1545 px at 1920 wide).
+pub const HFOV_DEG: f32 = 64.0;
+
+/// The front pinhole camera's intrinsics at some image size (OpenCV: x right, y down, z
+/// forward; pixel centres at (u + 0.5, v + 0.5)).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Camera {
+    pub height: usize,
+    pub width: usize,
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+}
+
+impl Camera {
+    pub fn front(height: usize, width: usize) -> Self {
+        let f = (width as f32 / 2.0) / (HFOV_DEG / 2.0).to_radians().tan();
+        Self {
+            height,
+            width,
+            fx: f,
+            fy: f,
+            cx: width as f32 / 2.0,
+            cy: height as f32 / 2.0,
+        }
+    }
+
+    /// K^-1 [u + 0.5, v + 0.5, 1]: the ray through a pixel centre, with z = 1.
+    pub fn ray(&self, u: usize, v: usize) -> [f32; 3] {
+        self.ray_at(u as f32 + 0.5, v as f32 + 0.5)
+    }
+
+    /// The ray (z = 1) through continuous pixel coordinates.
+    pub fn ray_at(&self, u: f32, v: f32) -> [f32; 3] {
+        [(u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0]
+    }
+}
+
+/// The camera-to-ego transform (row-major 3x4 [R | t]) of the front camera mount.
+pub fn mount_transform() -> [f32; 12] {
+    [
+        0.0,
+        0.0,
+        1.0,
+        CAMERA_FORWARD,
+        -1.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        -1.0,
+        0.0,
+        CAMERA_HEIGHT,
+    ]
+}
+
+/// Applies a row-major 3x4 [R | t] to a point.
+pub fn transform_point(m: &[f32; 12], p: [f32; 3]) -> [f32; 3] {
+    [
+        m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3],
+        m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7],
+        m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11],
+    ]
+}
+
+/// One rendered camera frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub height: usize,
+    pub width: usize,
+    /// H*W*3, row-major.
+    pub rgb: Vec<u8>,
+    /// H*W z-depth in metres, 0 = sky / invalid.
+    pub depth: Vec<f32>,
+    /// H*W*3 camera-frame points (x right, y down, z forward) = depth * ray; 0 for sky.
+    pub points: Vec<f32>,
+    /// Camera pose in the reference frame (the last history frame's ego frame: x forward, y
+    /// left, z up, origin at the rear axle on the ground): row-major 3x4 [R | t] mapping
+    /// camera-frame (OpenCV) points to reference-frame points.
+    pub cam_to_ref: [f32; 12],
+}
+
+impl Frame {
+    pub fn to_image(&self) -> image::RgbImage {
+        image::RgbImage::from_raw(self.width as u32, self.height as u32, self.rgb.clone())
+            .expect("rgb holds height * width * 3 bytes")
+    }
+}
+
+/// Ego status at a frame, in that frame's ego coordinates (x forward, y left).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EgoState {
+    /// m/s (the rear axle does not slip: [v, 0]).
+    pub velocity: [f32; 2],
+    /// m/s^2 of the rear-axle point: [dv/dt, v * yaw_rate].
+    pub acceleration: [f32; 2],
+}
+
+/// The ego data of a sequence without images (cheap: no decor, no rendering).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Motion {
+    pub seed: u64,
+    pub scenario: Scenario,
+    /// At the last history frame.
+    pub command: DrivingCommand,
+    /// One per history frame, oldest first.
+    pub ego: Vec<EgoState>,
+    /// Ego poses (x, y, heading) of the history frames in the last history ego frame (the last
+    /// one is [0, 0, 0]).
+    pub history_poses: Vec<[f32; 3]>,
+    /// Ego poses at +0.5 .. +4.0 s in the last history ego frame.
+    pub future_poses: [[f32; 3]; FUTURE_POSES],
+    /// The ego's speed at the next frame (+0.5 s), m/s.
+    pub next_speed: f32,
+}
+
+/// A full training sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sequence {
+    pub seed: u64,
+    /// At the last history frame.
+    pub command: DrivingCommand,
+    /// 4 frames, oldest first, at t = -1.5, -1.0, -0.5, 0 s.
+    pub history: Vec<Frame>,
+    /// One per history frame.
+    pub ego: Vec<EgoState>,
+    /// Ego poses (x, y, heading) of the history frames in the last history ego frame.
+    pub history_poses: Vec<[f32; 3]>,
+    /// t = +0.5 s.
+    pub next: Frame,
+    /// Ego poses at +0.5 .. +4.0 s in the last history ego frame (x fwd, y left, heading rad).
+    pub future_poses: [[f32; 3]; FUTURE_POSES],
+}
+
+/// What to render.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimOptions {
+    pub height: usize,
+    pub width: usize,
+    /// RGB anti-aliasing: the mean of supersample x supersample sub-pixel samples.
+    pub supersample: usize,
+    /// Forces an intersection scenario with this turn (left, straight or right).
+    pub command: Option<DrivingCommand>,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            height: 64,
+            width: 112,
+            supersample: 2,
+            command: None,
+        }
+    }
+}
+
+impl SimOptions {
+    pub fn validate(&self) -> Result<()> {
+        if self.height == 0 || self.width == 0 {
+            return Err(Error::invalid(format!(
+                "sim: image size {}x{} must be positive",
+                self.height, self.width
+            )));
+        }
+        if self.height > 4096 || self.width > 4096 {
+            return Err(Error::invalid(format!(
+                "sim: image size {}x{} is larger than 4096x4096",
+                self.height, self.width
+            )));
+        }
+        if !(1..=8).contains(&self.supersample) {
+            return Err(Error::invalid(format!(
+                "sim: supersample {} must be 1 to 8",
+                self.supersample
+            )));
+        }
+        check_command(self.command)
+    }
+}
+
+pub(crate) fn check_command(command: Option<DrivingCommand>) -> Result<()> {
+    if command == Some(DrivingCommand::Unknown) {
+        return Err(Error::invalid(
+            "sim: a forced command must be left, straight or right",
+        ));
+    }
+    Ok(())
+}
+
+/// The full sample of a seed: 4 history frames, the next frame, ego states and poses.
+pub fn generate(seed: u64, opts: &SimOptions) -> Result<Sequence> {
+    opts.validate()?;
+    let world = World::new(seed, opts.command)?;
+    let motion = world.motion();
+    let history = (0..HISTORY_FRAMES)
+        .map(|f| world.render(f, opts))
+        .collect::<Result<Vec<_>>>()?;
+    let next = world.render(HISTORY_FRAMES, opts)?;
+    Ok(Sequence {
+        seed,
+        command: motion.command,
+        history,
+        ego: motion.ego,
+        history_poses: motion.history_poses,
+        next,
+        future_poses: motion.future_poses,
+    })
+}
+
+/// The ego data of a seed without rendering (what [`generate`] returns, less the frames).
+pub fn generate_motion(seed: u64) -> Motion {
+    ego::drive(seed, None).motion(seed)
+}
+
+/// [`generate_motion`] with a forced intersection turn (`Unknown` is an error).
+pub fn generate_motion_with(seed: u64, command: Option<DrivingCommand>) -> Result<Motion> {
+    check_command(command)?;
+    Ok(ego::drive(seed, command).motion(seed))
+}
+
+/// Seeded uniform numbers for the generators (one named stream each).
+pub(crate) struct Rand(crate::rng::Rng);
+
+impl Rand {
+    pub fn new(seed: u64, name: &str) -> Self {
+        Self(crate::rng::Rng::for_name(seed, name))
+    }
+
+    /// Uniform in [0, 1).
+    pub fn f(&mut self) -> f64 {
+        (self.0.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    pub fn range(&mut self, a: f64, b: f64) -> f64 {
+        a + (b - a) * self.f()
+    }
+
+    pub fn chance(&mut self, p: f64) -> bool {
+        self.f() < p
+    }
+
+    pub fn below(&mut self, n: usize) -> usize {
+        ((self.f() * n as f64) as usize).min(n - 1)
+    }
+}

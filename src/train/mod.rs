@@ -1,0 +1,698 @@
+//! Training in Candle (`unidwm train`): the paper's recipe on the synthetic world.
+//!
+//! - Stage 0: the static encoder (a DC-AE-layout autoencoder) on rendered frames, then frozen,
+//!   as the paper freezes its pretrained static encoder.
+//! - Stage 1: dynamic encoder and decoders: ego L2, VGGT's confidence-weighted depth and point
+//!   losses with their gradient term, RGB L1 with an edge term, plus lambda * SIGReg on z.
+//! - Stage 2: the frame-DiT and trajectory-DiT flow-matching losses (Eq. 9) on z from the
+//!   stage-1 encoder, held fixed (a stop-gradient; see [`Trainer::world_loss`]).
+//!
+//! Checkpoints (weights and AdamW moments) are written every `checkpoint_every` steps and at the
+//! end of each stage, so an interrupted run resumes where it stopped.
+
+pub mod data;
+pub mod losses;
+pub mod params;
+pub mod sigreg;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor, D};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::models::dcae::DcAe;
+use crate::models::dynamic_encoder::DynamicEncoder;
+use crate::models::ego_decoder::EgoDecoder;
+use crate::models::frame_dit::FrameDit;
+use crate::models::geometry_decoder::GeometryDecoder;
+use crate::models::trajectory_dit::TrajectoryDit;
+use crate::models::world_model::{
+    preset_static_encoder, RgbDecoderKind, StaticEncoderArch, WorldModelConfig,
+};
+use crate::rng::Rng;
+use data::Batch;
+use params::{AdamW, AdamWConfig, Params};
+
+/// The sim seeds training draws from; evaluation uses seeds outside this range.
+pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..1_000_000;
+/// SIGReg weight (paper: 2e-4).
+pub const SIGREG_LAMBDA: f64 = 2e-4;
+/// Random 1-D projections per SIGReg evaluation.
+const SIGREG_DIRECTIONS: usize = 64;
+/// VGGT's confidence regulariser weight.
+const CONF_ALPHA: f64 = 0.2;
+/// Depth and points are regressed in units of this many metres (VGGT normalises its scenes to
+/// unit scale; the synthetic world is metric, so a fixed scale plays that role).
+const GEOMETRY_UNIT_M: f64 = 10.0;
+/// History frames whose geometry is supervised (the most recent ones).
+const GEOMETRY_FRAMES: usize = 2;
+/// Sequences of a stage-2 batch whose geometry is supervised.
+const GEOMETRY_SEQUENCES: usize = 8;
+/// Diffusion times drawn per step for the frame DiT's flow loss (a full DiT pass each) and for
+/// the trajectory DiT's (cheap, so more of them lower the variance).
+const FRAME_FLOW_TAUS: usize = 1;
+const TRAJECTORY_FLOW_TAUS: usize = 8;
+
+/// What `unidwm train` does.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub out: PathBuf,
+    pub preset: String,
+    pub seed: u64,
+    /// Sequences per batch, per stage (stage 0 trains on every frame of them).
+    pub batch_size: [usize; 3],
+    pub steps: [usize; 3],
+    pub lr: [f64; 3],
+    pub checkpoint_every: usize,
+    pub resume: bool,
+    /// Show progress bars (off for logs / tests).
+    pub progress: bool,
+}
+
+/// Where training stands, in `checkpoint/state.json`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+struct TrainState {
+    stage: usize,
+    step: usize,
+}
+
+/// Per-step loss values, for logs and tests.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StepLosses {
+    pub total: f32,
+    pub parts: Vec<(&'static str, f32)>,
+}
+
+/// Mean losses of a stage's first and last steps (tests check that training lowers them).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StageReport {
+    pub stage: usize,
+    pub steps: usize,
+    pub first_loss: f32,
+    pub last_loss: f32,
+    pub seconds: f64,
+}
+
+/// Trainable components of stages 1 and 2, by the model directory's file names.
+const WORLD_COMPONENTS: [&str; 5] = [
+    "dynamic_encoder",
+    "geometry_decoder",
+    "ego_decoder",
+    "frame_dit",
+    "trajectory_dit",
+];
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| Error::invalid(e.to_string()))?;
+    std::fs::write(path, text + "\n").map_err(|e| Error::io(path, e))
+}
+
+fn read_state(dir: &Path) -> Result<Option<TrainState>> {
+    let path = dir.join("checkpoint").join("state.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| Error::config(&path, format!("invalid training state ({e})")))
+}
+
+/// Linear warm-up over the first 5% of steps (at least 30: Adam's first updates are the
+/// largest), then cosine decay to a tenth.
+fn learning_rate(base: f64, step: usize, total: usize) -> f64 {
+    let warmup = (total / 20).max(30).min(total.max(1));
+    if step < warmup {
+        return base * (step + 1) as f64 / warmup as f64;
+    }
+    let progress = (step - warmup) as f64 / (total - warmup).max(1) as f64;
+    base * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+}
+
+/// The seeds of one step's batch: disjoint per stage, inside [`TRAIN_SEEDS`].
+fn batch_seeds(run_seed: u64, stage: usize, step: usize, batch: usize) -> Vec<u64> {
+    let span = TRAIN_SEEDS.end - TRAIN_SEEDS.start;
+    let base = run_seed.wrapping_mul(7919) + stage as u64 * (span / 3);
+    (0..batch)
+        .map(|i| TRAIN_SEEDS.start + (base + (step * batch + i) as u64) % span)
+        .collect()
+}
+
+fn dcae_config(arch: &StaticEncoderArch) -> Result<&crate::models::dcae::DcAeConfig> {
+    match arch {
+        StaticEncoderArch::DcAe(c) => Ok(c),
+        StaticEncoderArch::Dinov3(_) => Err(Error::invalid(
+            "training builds a DC-AE-layout static encoder (stage 0); this preset uses DINOv3",
+        )),
+    }
+}
+
+/// A trainer: the model configuration, the parameters and where they are written.
+pub struct Trainer {
+    opts: TrainOptions,
+    config: WorldModelConfig,
+    arch: StaticEncoderArch,
+    device: Device,
+    static_params: Params,
+    world: Vec<(&'static str, Params)>,
+    pub reports: Vec<StageReport>,
+}
+
+impl Trainer {
+    pub fn new(opts: TrainOptions, device: &Device) -> Result<Self> {
+        if opts.batch_size.contains(&0) {
+            return Err(Error::invalid("--batch-size must be at least 1"));
+        }
+        let arch = preset_static_encoder(&opts.preset)?;
+        dcae_config(&arch)?;
+        let mut config = WorldModelConfig::preset(&opts.preset, &arch, "static_encoder")?;
+        if config.rgb_decoder.kind != RgbDecoderKind::Dcae {
+            return Err(Error::invalid("training needs the DC-AE RGB decoder"));
+        }
+        config.seed = Some(opts.seed);
+        let static_params = Params::init(
+            Rng::for_name(opts.seed, "static_encoder").next_u64(),
+            device,
+            |vb| arch.build(vb).map(|_| ()),
+        )?;
+        let mut world = Vec::new();
+        for name in WORLD_COMPONENTS {
+            let seed = Rng::for_name(opts.seed, name).next_u64();
+            let cfg = &config;
+            let p = Params::init(seed, device, |vb| build_check(name, cfg, vb))?;
+            if name.ends_with("_dit") {
+                p.zero_where(|t| {
+                    t.contains("adaLN_modulation") || t.starts_with("final_layer.linear")
+                })?;
+            }
+            world.push((name, p));
+        }
+        Ok(Self {
+            opts,
+            config,
+            arch,
+            device: device.clone(),
+            static_params,
+            world,
+            reports: Vec::new(),
+        })
+    }
+
+    fn params(&self, name: &str) -> &Params {
+        &self
+            .world
+            .iter()
+            .find(|(n, _)| *n == name)
+            .expect("component")
+            .1
+    }
+
+    fn checkpoint_dir(&self) -> PathBuf {
+        self.opts.out.join("checkpoint")
+    }
+
+    /// Runs the stages not yet finished (all of them unless resuming).
+    pub fn run(&mut self) -> Result<()> {
+        std::fs::create_dir_all(&self.opts.out).map_err(|e| Error::io(&self.opts.out, e))?;
+        let mut start = TrainState { stage: 0, step: 0 };
+        if self.opts.resume {
+            if let Some(state) = read_state(&self.opts.out)? {
+                self.load_checkpoint(state)?;
+                start = state;
+                eprintln!("resuming at stage {} step {}", state.stage, state.step);
+            }
+        }
+        for stage in start.stage..3 {
+            let first = if stage == start.stage { start.step } else { 0 };
+            self.run_stage(stage, first)?;
+        }
+        self.write_model()
+    }
+
+    fn load_checkpoint(&mut self, state: TrainState) -> Result<()> {
+        let dir = self.checkpoint_dir();
+        self.static_params = Params::load(&dir.join("static_encoder.safetensors"), &self.device)?;
+        if state.stage >= 1 {
+            self.load_scaling_factor()?;
+        }
+        for (name, p) in &mut self.world {
+            // Components not trained yet keep their fresh initialisation.
+            if started(name, state) {
+                *p = Params::load(&dir.join(format!("{name}.safetensors")), &self.device)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The optimiser of `stage` over its trainable components.
+    fn optimizer(&self, stage: usize) -> Result<AdamW> {
+        let cfg = AdamWConfig {
+            lr: self.opts.lr[stage],
+            ..AdamWConfig::default()
+        };
+        if stage == 0 {
+            return AdamW::new(cfg, &[("static_encoder", &self.static_params)]);
+        }
+        let trainable: Vec<(&str, &Params)> = self
+            .world
+            .iter()
+            .filter(|(n, _)| first_stage(n) == stage)
+            .map(|(n, p)| (*n, p))
+            .collect();
+        AdamW::new(cfg, &trainable)
+    }
+
+    fn save_checkpoint(&self, state: TrainState, opt: &AdamW) -> Result<()> {
+        let dir = self.checkpoint_dir();
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        self.static_params
+            .save(&dir.join("static_encoder.safetensors"))?;
+        for (name, p) in &self.world {
+            if started(name, state) {
+                p.save(&dir.join(format!("{name}.safetensors")))?;
+            }
+        }
+        // Mid-stage only: a stage that finished needs no optimiser state to resume.
+        let opt_path = dir.join(format!("optimizer_stage{}.safetensors", state.stage));
+        if state.step > 0 {
+            opt.save(&opt_path)?;
+        } else if opt_path.exists() {
+            std::fs::remove_file(&opt_path).map_err(|e| Error::io(&opt_path, e))?;
+        }
+        if state.stage >= 1 {
+            write_json(&dir.join("static_config.json"), &self.arch.hf_config())?;
+        }
+        // Written last: a checkpoint is complete once its state says so.
+        write_json(&dir.join("state.json"), &state)
+    }
+
+    fn run_stage(&mut self, stage: usize, first_step: usize) -> Result<()> {
+        let total = self.opts.steps[stage];
+        let mut opt = self.optimizer(stage)?;
+        if first_step > 0 {
+            let path = self
+                .checkpoint_dir()
+                .join(format!("optimizer_stage{stage}.safetensors"));
+            opt.load(&path)?;
+        }
+        let bar = if self.opts.progress {
+            let bar = ProgressBar::new(total as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "stage {prefix} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
+                )
+                .map_err(|e| Error::invalid(e.to_string()))?
+                .progress_chars("=> "),
+            );
+            bar.set_prefix(stage.to_string());
+            bar.set_position(first_step as u64);
+            bar
+        } else {
+            ProgressBar::hidden()
+        };
+        let started = Instant::now();
+        let window = (total / 10).clamp(1, 50);
+        let (mut first_sum, mut last) = (Vec::new(), std::collections::VecDeque::new());
+        for step in first_step..total {
+            let lr = learning_rate(self.opts.lr[stage], step, total);
+            let seeds = batch_seeds(self.opts.seed, stage, step, self.opts.batch_size[stage]);
+            let (h, w) = (self.config.input.height, self.config.input.width);
+            let batch = data::batch(&seeds, h, w, &self.device)?;
+            let step_seed =
+                Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
+            let (value, parts) = self.optimise(&mut opt, &batch, stage, lr, step_seed)?;
+            if first_sum.len() < window {
+                first_sum.push(value);
+            }
+            last.push_back(value);
+            if last.len() > window {
+                last.pop_front();
+            }
+            let msg: Vec<String> = parts.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
+            bar.set_message(format!("loss {value:.4} ({})", msg.join(", ")));
+            bar.inc(1);
+            if !self.opts.progress && (step % 50 == 0 || step + 1 == total) {
+                eprintln!(
+                    "stage {stage} step {}/{total} loss {value:.4} ({}) {:.1}s",
+                    step + 1,
+                    msg.join(", "),
+                    started.elapsed().as_secs_f64()
+                );
+            }
+            let done = step + 1 == total;
+            if done || (step + 1) % self.opts.checkpoint_every.max(1) == 0 {
+                if done && stage == 0 {
+                    self.calibrate_scaling_factor()?;
+                }
+                let next = if done {
+                    TrainState {
+                        stage: stage + 1,
+                        step: 0,
+                    }
+                } else {
+                    TrainState {
+                        stage,
+                        step: step + 1,
+                    }
+                };
+                self.save_checkpoint(next, &opt)?;
+            }
+        }
+        bar.finish();
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+        let last: Vec<f32> = last.into_iter().collect();
+        self.reports.push(StageReport {
+            stage,
+            steps: total - first_step,
+            first_loss: mean(&first_sum),
+            last_loss: mean(&last),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+        Ok(())
+    }
+
+    /// One optimiser step of `stage` on `batch`; returns the loss and its parts.
+    fn optimise(
+        &self,
+        opt: &mut AdamW,
+        batch: &Batch,
+        stage: usize,
+        lr: f64,
+        seed: u64,
+    ) -> Result<(f32, Vec<(&'static str, f32)>)> {
+        let (loss, parts) = if stage == 0 {
+            self.autoencoder_loss(batch)?
+        } else {
+            self.world_loss(batch, stage == 2, seed)?
+        };
+        let value = loss.to_scalar::<f32>()?;
+        if !value.is_finite() {
+            return Err(Error::invalid(format!(
+                "stage {stage} step {}: the loss is not finite ({parts:?})",
+                opt.step + 1
+            )));
+        }
+        opt.step(&loss.backward()?, lr)?;
+        Ok((value, parts))
+    }
+
+    /// `steps` optimiser steps of `stage` on one fixed batch (with fixed noise, and the
+    /// training schedule's warm-up); returns the losses of each. For tests: fitting one batch
+    /// must lower its loss.
+    pub fn fit_batch(
+        &mut self,
+        batch: &Batch,
+        stage: usize,
+        steps: usize,
+        lr: f64,
+    ) -> Result<Vec<StepLosses>> {
+        let mut opt = self.optimizer(stage)?;
+        (0..steps)
+            .map(|k| {
+                let lr = learning_rate(lr, k, steps);
+                let (total, parts) = self.optimise(&mut opt, batch, stage, lr, 0)?;
+                Ok(StepLosses { total, parts })
+            })
+            .collect()
+    }
+
+    /// Stage 0: reconstruct every frame of the batch through the autoencoder.
+    fn autoencoder_loss(&self, batch: &Batch) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let (b, f, c, h, w) = batch.rgb.dims5()?;
+        let images = batch.rgb.reshape((b * f, c, h, w))?;
+        let (ae, _) = DcAe::new(dcae_config(&self.arch)?, self.static_params.var_builder())?;
+        let recon = ae.decode(&ae.encode(&images)?)?;
+        let loss = losses::image_l1_with_edges(&recon, &images)?;
+        let v = loss.to_scalar::<f32>()?;
+        Ok((loss, vec![("rgb", v)]))
+    }
+
+    /// Sets the latent scaling factor so that scaled latents have unit variance, as diffusers
+    /// does for its autoencoders (measured on a fresh batch).
+    pub fn calibrate_scaling_factor(&mut self) -> Result<()> {
+        let (h, w) = (self.config.input.height, self.config.input.width);
+        // Seeds past every step of stage 0.
+        let seeds = batch_seeds(self.opts.seed, 0, self.opts.steps[0] + 1, 8);
+        let batch = data::batch(&seeds, h, w, &self.device)?;
+        let (b, f, c, _, _) = batch.rgb.dims5()?;
+        let ae = self.frozen_autoencoder()?;
+        let latent = ae.encode(&batch.rgb.reshape((b * f, c, h, w))?)?;
+        let std = latent.flatten_all()?.var(0)?.sqrt()?.to_scalar::<f32>()?;
+        let StaticEncoderArch::DcAe(cfg) = &mut self.arch else {
+            return Err(Error::invalid("not a DC-AE"));
+        };
+        cfg.scaling_factor = (1.0 / f64::from(std.max(1e-6)) * 1e4).round() / 1e4;
+        eprintln!("latent std {std:.4}: scaling factor {}", cfg.scaling_factor);
+        Ok(())
+    }
+
+    fn load_scaling_factor(&mut self) -> Result<()> {
+        let path = self.checkpoint_dir().join("static_config.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| Error::config(&path, e.to_string()))?;
+        self.arch = StaticEncoderArch::from_json(value).map_err(|e| Error::config(&path, e))?;
+        Ok(())
+    }
+
+    fn frozen_autoencoder(&self) -> Result<DcAe> {
+        Ok(DcAe::new(
+            dcae_config(&self.arch)?,
+            self.static_params.frozen_var_builder(),
+        )?
+        .0)
+    }
+
+    /// Stages 1 and 2 (Eq. 9): reconstruction losses, SIGReg and, with `flows`, the two
+    /// flow-matching losses.
+    fn world_loss(
+        &self,
+        batch: &Batch,
+        flows: bool,
+        seed: u64,
+    ) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+        let cfg = &self.config;
+        let (b, frames, ch, h, w) = batch.rgb.dims5()?;
+        let n = frames - 1;
+        let (gh, gw) = cfg.grid();
+        let l = gh * gw;
+        let ae = self.frozen_autoencoder()?;
+        let scale = ae.scaling_factor();
+        // Frozen static tokens of the history and the next frame: [B, n + 1, l, c].
+        let latent = ae.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
+        let c = latent.dim(1)?;
+        let tokens = (latent.reshape((b * frames, c, l))?.transpose(1, 2)? * scale)?
+            .reshape((b, frames, l, c))?
+            .contiguous()?;
+        // Stage 2 trains the DiTs on a fixed z: with the flow losses' gradients reaching the
+        // encoder (Eq. 9 trained jointly), depth AbsRel went from 0.29 to 0.70 within 75 steps
+        // here, so the encoder and decoders stay as stage 1 left them (a stop-gradient).
+        let dyn_params = self.params("dynamic_encoder");
+        let dyn_vb = if flows {
+            dyn_params.frozen_var_builder()
+        } else {
+            dyn_params.var_builder()
+        };
+        let dynamic = DynamicEncoder::new(&cfg.dynamic_encoder, dyn_vb)?;
+        // The encoder is causal in time, so the history's z equals that of encoding it alone.
+        let z = dynamic.forward(&dynamic.tokens(&tokens, &batch.ego)?)?;
+        let zh = z.narrow(1, 0, n)?;
+        let mut parts: Vec<(&'static str, Tensor)> = Vec::new();
+        if flows {
+            self.flow_losses(batch, &z, seed, &mut parts)?;
+            return total_of(parts);
+        }
+        // Geometry is supervised on the most recent frames only (the decoder is shared across
+        // frames, and its full-resolution head dominates the step time).
+        let m = n.min(GEOMETRY_FRAMES);
+        // In stage 2 the batch is larger for the cheap flow losses; geometry and RGB use only
+        // its first sequences.
+        let bg = if flows { b.min(GEOMETRY_SEQUENCES) } else { b };
+        let zg = zh.narrow(0, 0, bg)?.narrow(1, n - m, m)?;
+
+        // Geometry: VGGT's losses on depth and points.
+        let geo = GeometryDecoder::new(
+            &cfg.geometry_decoder,
+            self.params("geometry_decoder").var_builder(),
+        )?;
+        let raw = geo.forward_raw(&zg, (gh, gw), (h, w))?; // [B m, H, W, 6]
+        let recent = |t: &Tensor| t.narrow(0, 0, bg)?.narrow(1, n - m, m);
+        let valid = recent(&batch.valid)?.reshape((bg * m, h, w))?;
+        let unit = GEOMETRY_UNIT_M;
+        let log_depth = raw.narrow(3, 0, 1)?;
+        let depth = log_depth.exp()?;
+        let depth_conf = losses::expp1(&raw.narrow(3, 1, 1)?.squeeze(3)?)?;
+        let gt_depth = recent(&batch.depth)?.reshape((bg * m, h, w, 1))?;
+        let depth_diff = ((depth - &gt_depth)? / unit)?;
+        let depth_loss = (losses::confidence_weighted(
+            &depth_diff.abs()?.squeeze(3)?,
+            &depth_conf,
+            &valid,
+            CONF_ALPHA,
+        )? + losses::gradient_term(&depth_diff, &depth_conf, &valid)?)?;
+        // The head predicts log-depth, so an L1 on it is the relative error that AbsRel
+        // measures; VGGT's metric-unit terms alone under-weight near surfaces.
+        let gt_log = (gt_depth.clamp(1e-3, f64::MAX)?.log()? * &valid.unsqueeze(3)?)?;
+        let log_err = (log_depth - gt_log)?.abs()?.squeeze(3)?;
+        let depth_loss = (depth_loss + losses::masked_mean(&log_err, &valid)?)?;
+        parts.push(("depth", depth_loss));
+        let points = losses::inv_log(&raw.narrow(3, 2, 3)?)?;
+        let points_conf = losses::expp1(&raw.narrow(3, 5, 1)?.squeeze(3)?)?;
+        let gt_points = recent(&batch.points)?.reshape((bg * m, h, w, 3))?;
+        let point_diff = ((points - gt_points)? / unit)?;
+        let point_err = (point_diff.sqr()?.sum(D::Minus1)? + 1e-8)?.sqrt()?;
+        let point_loss =
+            (losses::confidence_weighted(&point_err, &points_conf, &valid, CONF_ALPHA)?
+                + losses::gradient_term(&point_diff, &points_conf, &valid)?)?;
+        parts.push(("points", point_loss));
+
+        // z's patch tokens stay in the latent space the frozen DC-AE decoder reads, for every
+        // frame; in stage 1 also RGB L1 through that decoder on the last history frame
+        // (gradients reach z). Stage 2 keeps the latent term only: by then z decodes, and the
+        // full-resolution decoder pass would double the step time.
+        let mut rgb_loss = losses::mse(&z.narrow(2, 0, l)?, &tokens)?;
+        if !flows {
+            let last = zh
+                .narrow(1, n - 1, 1)?
+                .narrow(2, 0, l)?
+                .reshape((b, l, c))?;
+            let last_latent = (last.transpose(1, 2)?.reshape((b, c, gh, gw))? / scale)?;
+            let decoder = DcAe::new(dcae_config(&self.arch)?, self.static_params.var_builder())?.0;
+            let image = decoder.decode(&last_latent.contiguous()?)?;
+            let target = batch.rgb.narrow(1, n - 1, 1)?.squeeze(1)?;
+            rgb_loss = (rgb_loss + losses::image_l1_with_edges(&image, &target)?)?;
+        }
+        parts.push(("rgb", rgb_loss));
+
+        // Ego poses of the history frames, in the pose scale the trajectory DiT uses.
+        let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
+        let ego = EgoDecoder::new(&cfg.ego_decoder, self.params("ego_decoder").var_builder())?;
+        let ego_loss = losses::mse(
+            &ego.forward(&zh)?.broadcast_div(&pose_scale)?,
+            &batch.history_poses.broadcast_div(&pose_scale)?,
+        )?;
+        parts.push(("ego", ego_loss));
+
+        let t = z.dim(2)?;
+        let sig = sigreg::sigreg(&z.reshape((b * frames * t, c))?, SIGREG_DIRECTIONS, seed)?;
+        parts.push(("sigreg", (sig * SIGREG_LAMBDA)?));
+
+        total_of(parts)
+    }
+
+    /// Stage 2's rectified-flow losses (Eq. 9) on a fixed z `[B, n + 1, T, c]`.
+    fn flow_losses(
+        &self,
+        batch: &Batch,
+        z: &Tensor,
+        seed: u64,
+        parts: &mut Vec<(&'static str, Tensor)>,
+    ) -> Result<()> {
+        let cfg = &self.config;
+        let n = z.dim(1)? - 1;
+        let zh = z.narrow(1, 0, n)?;
+        let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
+        let mut rng = Rng::new(seed ^ 0x666c_6f77);
+        // Frame DiT: the next frame's z (a fixed target) from noise, given the history.
+        let frame_dit = FrameDit::new(&cfg.frame_dit, self.params("frame_dit").var_builder())?;
+        let target = z.narrow(1, n, 1)?.detach();
+        let mut frame_loss = Tensor::zeros((), candle_core::DType::F32, &self.device)?;
+        let mut traj_loss = frame_loss.clone();
+        for _ in 0..FRAME_FLOW_TAUS {
+            let tau = rng.uniform() as f32;
+            let noise = Tensor::from_vec(
+                rng.normals(target.elem_count()),
+                target.shape(),
+                &self.device,
+            )?;
+            let x = ((&target * f64::from(tau))? + (&noise * f64::from(1.0 - tau))?)?;
+            let v = frame_dit.velocity_joint(&zh, &x, tau, &batch.command)?;
+            frame_loss = (frame_loss + losses::mse(&v, &(&target - &noise)?)?)?;
+        }
+        parts.push(("frame_flow", (frame_loss / FRAME_FLOW_TAUS as f64)?));
+        // Trajectory DiT: the normalised future poses, given the current frame's z.
+        let traj_dit = TrajectoryDit::new(
+            &cfg.trajectory_dit,
+            self.params("trajectory_dit").var_builder(),
+        )?;
+        let ctx = traj_dit.context(&zh.narrow(1, n - 1, 1)?.squeeze(1)?)?;
+        let future = batch.future.broadcast_div(&pose_scale)?;
+        for _ in 0..TRAJECTORY_FLOW_TAUS {
+            let tau = rng.uniform() as f32;
+            let noise = Tensor::from_vec(
+                rng.normals(future.elem_count()),
+                future.shape(),
+                &self.device,
+            )?;
+            let x = ((&future * f64::from(tau))? + (&noise * f64::from(1.0 - tau))?)?;
+            let v = traj_dit.velocity(&x, tau, &batch.command, &ctx)?;
+            traj_loss = (traj_loss + losses::mse(&v, &(&future - &noise)?)?)?;
+        }
+        parts.push(("traj_flow", (traj_loss / TRAJECTORY_FLOW_TAUS as f64)?));
+        Ok(())
+    }
+
+    /// Writes the trained model directory: `config.json` (marked trained), the component
+    /// safetensors and the static encoder as a diffusers `AutoencoderDC` folder.
+    pub fn write_model(&self) -> Result<()> {
+        let dir = &self.opts.out;
+        let enc_dir = self.config.static_encoder_dir(dir);
+        std::fs::create_dir_all(&enc_dir).map_err(|e| Error::io(&enc_dir, e))?;
+        write_json(&enc_dir.join("config.json"), &self.arch.hf_config())?;
+        self.static_params
+            .save(&enc_dir.join(self.arch.weights_name()))?;
+        for (name, p) in &self.world {
+            p.save(&dir.join(format!("{name}.safetensors")))?;
+        }
+        let mut config = self.config.clone();
+        config.trained = true;
+        write_json(&dir.join("config.json"), &config)?;
+        // The model must load as served.
+        crate::models::world_model::WorldModel::load(dir, &self.device)?;
+        Ok(())
+    }
+}
+
+/// The first stage that trains component `name` (stage 1: encoder and decoders, 2: DiTs).
+fn first_stage(name: &str) -> usize {
+    if name.ends_with("_dit") {
+        2
+    } else {
+        1
+    }
+}
+
+/// Whether training of `name` has begun at `state` (so its checkpoint holds trained values).
+fn started(name: &str, state: TrainState) -> bool {
+    let first = first_stage(name);
+    state.stage > first || (state.stage == first && state.step > 0)
+}
+
+/// The total of the named losses, with their values.
+fn total_of(parts: Vec<(&'static str, Tensor)>) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
+    let device = parts
+        .first()
+        .map_or(Device::Cpu, |(_, t)| t.device().clone());
+    let mut total = Tensor::zeros((), candle_core::DType::F32, &device)?;
+    let mut values = Vec::with_capacity(parts.len());
+    for (name, t) in &parts {
+        total = total.broadcast_add(t)?;
+        values.push((*name, t.to_scalar::<f32>()?));
+    }
+    Ok((total, values))
+}
+
+/// Builds component `name` from `vb` (to create its parameters).
+fn build_check(name: &str, cfg: &WorldModelConfig, vb: candle_nn::VarBuilder) -> Result<()> {
+    match name {
+        "dynamic_encoder" => DynamicEncoder::new(&cfg.dynamic_encoder, vb).map(|_| ()),
+        "geometry_decoder" => GeometryDecoder::new(&cfg.geometry_decoder, vb).map(|_| ()),
+        "ego_decoder" => EgoDecoder::new(&cfg.ego_decoder, vb).map(|_| ()),
+        "frame_dit" => FrameDit::new(&cfg.frame_dit, vb).map(|_| ()),
+        "trajectory_dit" => TrajectoryDit::new(&cfg.trajectory_dit, vb).map(|_| ()),
+        other => Err(Error::invalid(format!("unknown component `{other}`"))),
+    }
+}

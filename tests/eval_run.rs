@@ -1,0 +1,75 @@
+//! `unidwm::eval::run` on the embedded default model: every key of the report exists and
+//! every value is finite.
+
+use candle_core::Device;
+
+use unidwm::embedded::load_model;
+use unidwm::eval::{self, EvalOptions, TRAIN_SEEDS};
+use unidwm::pipeline::Pipeline;
+
+#[test]
+fn eval_reports_every_metric() {
+    let pipeline = Pipeline::new(load_model(None, &Device::Cpu).unwrap());
+    let opts = EvalOptions {
+        frame_steps: Some(2),
+        trajectory_steps: Some(2),
+        ego_mlp_train_seeds: 0..200,
+        ego_mlp_steps: 50,
+        progress: true,
+        ..EvalOptions::default()
+    };
+    let start = TRAIN_SEEDS.end;
+    let report = eval::run(&pipeline, start..start + 2, &opts).unwrap();
+    let json = serde_json::to_value(&report).unwrap();
+    assert_eq!(json["seeds"], serde_json::json!([start, start + 2]));
+    assert_eq!(json["sequences"], 2);
+    for path in [
+        "planning.ade",
+        "planning.fde",
+        "planning.baselines.constant_velocity.ade",
+        "planning.baselines.constant_velocity.fde",
+        "planning.baselines.ego_mlp.ade",
+        "planning.baselines.ego_mlp.fde",
+        "depth.abs_rel",
+        "depth.delta1",
+        "points.accuracy",
+        "points.completeness",
+        "points.overall",
+        "next_frame.psnr",
+        "next_frame.copy_last_psnr",
+    ] {
+        let value = path.split('.').fold(&json, |v, k| &v[k]);
+        let x = value
+            .as_f64()
+            .unwrap_or_else(|| panic!("{path}: {value} is not a number in {json}"));
+        assert!(x.is_finite(), "{path} = {x}");
+    }
+    let delta1 = json["depth"]["delta1"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&delta1));
+}
+
+#[test]
+fn eval_refuses_training_seeds() {
+    let pipeline = Pipeline::new(load_model(None, &Device::Cpu).unwrap());
+    let e = eval::run(&pipeline, 10..12, &EvalOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("training seeds"), "{e}");
+}
+
+#[test]
+fn eval_cli_rejects_bad_seed_ranges() {
+    for (seeds, expected) in [
+        ("5", "expected A..B"),
+        ("9..3", "range is empty"),
+        ("x..3", "not a non-negative integer"),
+        ("10..20", "overlap the training seeds"),
+    ] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_unidwm"))
+            .args(["eval", "--seeds", seeds])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{seeds}: succeeded");
+        assert!(stderr.contains(expected), "{seeds}: {stderr}");
+        assert!(out.stdout.is_empty(), "{seeds}: printed to stdout");
+    }
+}

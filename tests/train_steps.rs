@@ -1,0 +1,59 @@
+//! Training: a few optimiser steps on one batch lower each stage's loss, and a short run
+//! writes a model directory that loads and resumes.
+
+use candle_core::Device;
+use unidwm::train::{data, TrainOptions, Trainer};
+
+fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
+    TrainOptions {
+        out: out.to_path_buf(),
+        preset: "sim".into(),
+        seed: 0,
+        batch_size: [1, 1, 1],
+        steps,
+        lr: [2e-3, 1e-3, 1e-3],
+        checkpoint_every: 1,
+        resume: false,
+        progress: false,
+    }
+}
+
+#[test]
+fn a_few_steps_on_one_batch_lower_every_stage_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = Trainer::new(options(dir.path(), [1, 1, 1]), &Device::Cpu).unwrap();
+    let batch = data::batch(&[11, 12], 64, 112, &Device::Cpu).unwrap();
+    for stage in 0..3 {
+        if stage == 1 {
+            // As after stage 0: latents scaled to unit variance.
+            trainer.calibrate_scaling_factor().unwrap();
+        }
+        let lr = if stage == 0 { 1e-3 } else { 3e-4 };
+        let steps = trainer.fit_batch(&batch, stage, 8, lr).unwrap();
+        let losses: Vec<f32> = steps.iter().map(|s| s.total).collect();
+        let (first, last) = (losses[0], *losses.last().unwrap());
+        assert!(
+            losses.iter().all(|l| l.is_finite()) && last < 0.9 * first,
+            "stage {stage}: losses {losses:?}"
+        );
+    }
+}
+
+#[test]
+fn a_short_run_writes_a_loadable_model_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = Trainer::new(options(dir.path(), [2, 1, 1]), &Device::Cpu).unwrap();
+    trainer.run().unwrap();
+    let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu).unwrap();
+    assert!(model.config.trained);
+    assert_eq!(
+        (model.config.input.height, model.config.input.width),
+        (64, 112)
+    );
+    // Everything is done: resuming runs no further step.
+    let mut opts = options(dir.path(), [2, 1, 1]);
+    opts.resume = true;
+    let mut again = Trainer::new(opts, &Device::Cpu).unwrap();
+    again.run().unwrap();
+    assert!(again.reports.is_empty(), "{:?}", again.reports);
+}
