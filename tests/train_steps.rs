@@ -28,7 +28,8 @@ fn a_few_steps_on_one_batch_lower_every_stage_loss() {
             // As after stage 0: latents scaled to unit variance.
             trainer.calibrate_scaling_factor().unwrap();
         }
-        let lr = if stage == 0 { 1e-3 } else { 3e-4 };
+        // Stage 1 fine-tunes exp-activated heads (touchy); the DiTs start at adaLN-Zero.
+        let lr = if stage == 1 { 3e-4 } else { 1e-3 };
         let steps = trainer.fit_batch(&batch, stage, 8, lr).unwrap();
         let losses: Vec<f32> = steps.iter().map(|s| s.total).collect();
         let (first, last) = (losses[0], *losses.last().unwrap());
