@@ -23,7 +23,9 @@ USER unidwm
 # A model directory (from `unidwm init` or training), selected with UNIDWM_MODEL; without it
 # the embedded default is served.
 VOLUME ["/models"]
-ENV UNIDWM_ADDR=0.0.0.0:8080 \
+# The embedded default is written once to this cache at start (the user has no home).
+ENV UNIDWM_CACHE_DIR=/tmp/unidwm \
+    UNIDWM_ADDR=0.0.0.0:8080 \
     UNIDWM_GRPC_ADDR=0.0.0.0:8081 \
     UNIDWM_LOG_FORMAT=json \
     UNIDWM_SHUTDOWN_GRACE_S=8
