@@ -24,7 +24,7 @@ pub struct TrainArgs {
     /// Sequences per batch in stage 1.
     #[arg(long, default_value_t = 4)]
     batch_size1: usize,
-    /// Sequences per batch in stage 2 (geometry uses 8 of them, the flow losses all).
+    /// Sequences per batch in stage 2 (the flow losses only).
     #[arg(long, default_value_t = 16)]
     batch_size2: usize,
     /// Steps of stage 0 (static autoencoder).

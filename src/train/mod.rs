@@ -49,8 +49,6 @@ const CONF_ALPHA: f64 = 0.2;
 const GEOMETRY_UNIT_M: f64 = 10.0;
 /// History frames whose geometry is supervised (the most recent ones).
 const GEOMETRY_FRAMES: usize = 2;
-/// Sequences of a stage-2 batch whose geometry is supervised.
-const GEOMETRY_SEQUENCES: usize = 8;
 /// Diffusion times drawn per step for the frame DiT's flow loss (a full DiT pass each) and for
 /// the trajectory DiT's (cheap, so more of them lower the variance).
 const FRAME_FLOW_TAUS: usize = 1;
@@ -508,10 +506,7 @@ impl Trainer {
         // Geometry is supervised on the most recent frames only (the decoder is shared across
         // frames, and its full-resolution head dominates the step time).
         let m = n.min(GEOMETRY_FRAMES);
-        // In stage 2 the batch is larger for the cheap flow losses; geometry and RGB use only
-        // its first sequences.
-        let bg = if flows { b.min(GEOMETRY_SEQUENCES) } else { b };
-        let zg = zh.narrow(0, 0, bg)?.narrow(1, n - m, m)?;
+        let zg = zh.narrow(1, n - m, m)?;
 
         // Geometry: VGGT's losses on depth and points.
         let geo = GeometryDecoder::new(
@@ -519,13 +514,13 @@ impl Trainer {
             self.params("geometry_decoder").var_builder(),
         )?;
         let raw = geo.forward_raw(&zg, (gh, gw), (h, w))?; // [B m, H, W, 6]
-        let recent = |t: &Tensor| t.narrow(0, 0, bg)?.narrow(1, n - m, m);
-        let valid = recent(&batch.valid)?.reshape((bg * m, h, w))?;
+        let recent = |t: &Tensor| t.narrow(1, n - m, m);
+        let valid = recent(&batch.valid)?.reshape((b * m, h, w))?;
         let unit = GEOMETRY_UNIT_M;
         let log_depth = raw.narrow(3, 0, 1)?;
         let depth = log_depth.exp()?;
         let depth_conf = losses::expp1(&raw.narrow(3, 1, 1)?.squeeze(3)?)?;
-        let gt_depth = recent(&batch.depth)?.reshape((bg * m, h, w, 1))?;
+        let gt_depth = recent(&batch.depth)?.reshape((b * m, h, w, 1))?;
         let depth_diff = ((depth - &gt_depth)? / unit)?;
         let depth_loss = (losses::confidence_weighted(
             &depth_diff.abs()?.squeeze(3)?,
@@ -541,7 +536,7 @@ impl Trainer {
         parts.push(("depth", depth_loss));
         let points = losses::inv_log(&raw.narrow(3, 2, 3)?)?;
         let points_conf = losses::expp1(&raw.narrow(3, 5, 1)?.squeeze(3)?)?;
-        let gt_points = recent(&batch.points)?.reshape((bg * m, h, w, 3))?;
+        let gt_points = recent(&batch.points)?.reshape((b * m, h, w, 3))?;
         let point_diff = ((points - gt_points)? / unit)?;
         let point_err = (point_diff.sqr()?.sum(D::Minus1)? + 1e-8)?.sqrt()?;
         let point_loss =
@@ -550,21 +545,17 @@ impl Trainer {
         parts.push(("points", point_loss));
 
         // z's patch tokens stay in the latent space the frozen DC-AE decoder reads, for every
-        // frame; in stage 1 also RGB L1 through that decoder on the last history frame
-        // (gradients reach z). Stage 2 keeps the latent term only: by then z decodes, and the
-        // full-resolution decoder pass would double the step time.
-        let mut rgb_loss = losses::mse(&z.narrow(2, 0, l)?, &tokens)?;
-        if !flows {
-            let last = zh
-                .narrow(1, n - 1, 1)?
-                .narrow(2, 0, l)?
-                .reshape((b, l, c))?;
-            let last_latent = (last.transpose(1, 2)?.reshape((b, c, gh, gw))? / scale)?;
-            let decoder = DcAe::new(dcae_config(&self.arch)?, self.static_params.var_builder())?.0;
-            let image = decoder.decode(&last_latent.contiguous()?)?;
-            let target = batch.rgb.narrow(1, n - 1, 1)?.squeeze(1)?;
-            rgb_loss = (rgb_loss + losses::image_l1_with_edges(&image, &target)?)?;
-        }
+        // frame; and RGB L1 through that decoder on the last history frame (gradients reach z).
+        let last = zh
+            .narrow(1, n - 1, 1)?
+            .narrow(2, 0, l)?
+            .reshape((b, l, c))?;
+        let last_latent = (last.transpose(1, 2)?.reshape((b, c, gh, gw))? / scale)?;
+        let decoder = DcAe::new(dcae_config(&self.arch)?, self.static_params.var_builder())?.0;
+        let image = decoder.decode(&last_latent.contiguous()?)?;
+        let target = batch.rgb.narrow(1, n - 1, 1)?.squeeze(1)?;
+        let rgb_loss = (losses::mse(&z.narrow(2, 0, l)?, &tokens)?
+            + losses::image_l1_with_edges(&image, &target)?)?;
         parts.push(("rgb", rgb_loss));
 
         // Ego poses of the history frames, in the pose scale the trajectory DiT uses.
