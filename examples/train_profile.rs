@@ -26,6 +26,7 @@ fn main() -> unidwm::Result<()> {
         batch_size: [2, 4, 16],
         steps: [1, 1, 1],
         lr: [1e-3; 3],
+        stage2_sequences: 16,
         checkpoint_every: 100,
         resume: false,
         progress: false,

@@ -119,6 +119,22 @@ fn silu_scalar(x: f32) -> f32 {
     x / (1.0 + fast_exp(-x))
 }
 
+/// d/dx of [`gelu_tanh_scalar`].
+#[inline(always)]
+fn gelu_tanh_derivative(x: f32) -> f32 {
+    let u = 0.797_884_6 * (x + 0.044_715 * x * x * x);
+    let tanh = 1.0 - 2.0 / (fast_exp(2.0 * u) + 1.0);
+    let du = 0.797_884_6 * (1.0 + 3.0 * 0.044_715 * x * x);
+    0.5 * (1.0 + tanh) + 0.5 * x * (1.0 - tanh * tanh) * du
+}
+
+/// d/dx of [`silu_scalar`]: s (1 + x (1 - s)) with s = sigmoid(x).
+#[inline(always)]
+fn silu_derivative(x: f32) -> f32 {
+    let s = 1.0 / (1.0 + fast_exp(-x));
+    s * (1.0 + x * (1.0 - s))
+}
+
 /// Elementwise activations with fast CPU kernels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Unary {
@@ -160,12 +176,59 @@ impl Unary {
         }
     }
 
+    /// Whether the kernel has a backward pass ([`UnaryGrad`]).
+    fn has_derivative(self) -> bool {
+        matches!(self, Unary::GeluTanh | Unary::Silu)
+    }
+
+    /// `d = g * f'(x)` elementwise.
+    fn derivative_slice(self, x: &[f32], g: &[f32], d: &mut [f32]) {
+        let items = d.iter_mut().zip(x).zip(g);
+        with_best_simd!(match self {
+            Unary::GeluTanh => items.for_each(|((d, x), g)| *d = g * gelu_tanh_derivative(*x)),
+            Unary::Silu => items.for_each(|((d, x), g)| *d = g * silu_derivative(*x)),
+            Unary::GeluErf | Unary::Relu => unreachable!("checked by has_derivative"),
+        })
+    }
+
     pub fn forward(self, x: &Tensor) -> CResult<Tensor> {
         if fast_path(&[x]) {
             x.contiguous()?.apply_op1_no_bwd(&self)
+        } else if x.device().is_cpu() && x.dtype() == DType::F32 && self.has_derivative() {
+            // Training: the fast kernel with its own backward pass (Candle's composed GELU
+            // spends most of a DiT training step in libm's tanh / pow).
+            x.contiguous()?.apply_op1(self)
         } else {
             self.reference(x)
         }
+    }
+}
+
+/// `grad * f'(x)` for an activation `f`: the backward pass of [`Unary`].
+struct UnaryGrad(Unary);
+
+impl CustomOp2 for UnaryGrad {
+    fn name(&self) -> &'static str {
+        "unidwm-unary-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        x_layout: &Layout,
+        gs: &CpuStorage,
+        g_layout: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(xs, x_layout, "activation input")?;
+        let g = f32_slice(gs, g_layout, "activation gradient")?;
+        if x.len() != g.len() {
+            candle_core::bail!("activation gradient: {} vs {} elements", g.len(), x.len());
+        }
+        let mut dst = vec![0f32; x.len()];
+        dst.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
+            .for_each(|(d, (x, g))| self.0.derivative_slice(x, g, d));
+        Ok((CpuStorage::F32(dst), x_layout.shape().clone()))
     }
 }
 
@@ -181,6 +244,16 @@ impl CustomOp1 for Unary {
             .zip(dst.par_chunks_mut(CHUNK))
             .for_each(|(s, d)| self.apply_slice(s, d));
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> CResult<Option<Tensor>> {
+        if !self.has_derivative() {
+            candle_core::bail!("{self:?} has no backward pass");
+        }
+        let grad = arg
+            .contiguous()?
+            .apply_op2_no_bwd(&grad_res.contiguous()?, &UnaryGrad(*self))?;
+        Ok(Some(grad))
     }
 }
 
@@ -1098,6 +1171,31 @@ mod tests {
             let fast = op.forward(&x).unwrap();
             let reference = op.reference(&x).unwrap();
             assert!(max_abs_diff(&fast, &reference) < 2e-6, "{op:?}");
+        }
+    }
+
+    #[test]
+    fn activation_gradients_match_candle() {
+        let x = randn(&[3, 1000], 8);
+        let weights = randn(&[3, 1000], 9);
+        for op in [Unary::GeluTanh, Unary::Silu] {
+            let grad_of = |f: &dyn Fn(&Tensor) -> CResult<Tensor>| {
+                let var = candle_core::Var::from_tensor(&x).unwrap();
+                let loss = f(var.as_tensor())
+                    .unwrap()
+                    .mul(&weights)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                loss.backward()
+                    .unwrap()
+                    .get(var.as_tensor())
+                    .unwrap()
+                    .clone()
+            };
+            let fast = grad_of(&|t| op.forward(t));
+            let reference = grad_of(&|t| op.reference(t));
+            assert!(max_abs_diff(&fast, &reference) < 1e-5, "{op:?}");
         }
     }
 

@@ -440,7 +440,9 @@ impl Pipeline {
             sampling.seed ^ 0x7261_6a65_6374_6f72,
             self.device(),
         )? * f64::from(cfg.sampling.trajectory_temperature))?;
-        let x = euler_sample(noise, steps, |x, tau| dit.velocity(x, tau, command, &ctx))?;
+        let x = euler_sample(noise, steps, |x, tau| {
+            dit.velocity(x, &[tau], command, &ctx)
+        })?;
         let scale = Tensor::new(&cfg.trajectory.pose_scale, self.device())?;
         let rows = x.broadcast_mul(&scale)?.get(0)?.to_vec2::<f32>()?;
         let poses: Vec<[f32; 3]> = rows.into_iter().map(|p| [p[0], p[1], p[2]]).collect();

@@ -37,6 +37,7 @@ fn eval_reports_every_metric() {
         "points.overall",
         "next_frame.psnr",
         "next_frame.copy_last_psnr",
+        "next_frame.reconstruction_psnr",
     ] {
         let value = path.split('.').fold(&json, |v, k| &v[k]);
         let x = value

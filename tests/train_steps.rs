@@ -12,6 +12,7 @@ fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
         batch_size: [1, 1, 1],
         steps,
         lr: [2e-3, 1e-3, 1e-3],
+        stage2_sequences: 2,
         checkpoint_every: 1,
         resume: false,
         progress: false,
@@ -47,6 +48,11 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     trainer.run().unwrap();
     let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu).unwrap();
     assert!(model.config.trained);
+    // Stage 2 rendered its sequences once, into the checkpoint directory.
+    let chunk = dir
+        .path()
+        .join("checkpoint/stage2_latents/chunk-00000.safetensors");
+    assert!(chunk.is_file(), "{} is missing", chunk.display());
     assert_eq!(
         (model.config.input.height, model.config.input.width),
         (64, 112)

@@ -144,7 +144,7 @@ fn frame_dit_cache_matches_the_joint_sequence() {
     let ctx = dit.context(&enc.latent, &enc.command).unwrap();
     let cached = dit.velocity(&x, 0.3, &enc.command, &ctx).unwrap();
     let joint = dit
-        .velocity_joint(&enc.latent, &x, 0.3, &enc.command)
+        .velocity_joint(&enc.latent, &x, &[0.3], &enc.command)
         .unwrap();
     assert!(max_abs(&cached) > 1e-3);
     assert!(
@@ -155,8 +155,67 @@ fn frame_dit_cache_matches_the_joint_sequence() {
     // The velocity depends on the history and on the command.
     let other = DrivingCommand::Left.one_hot().to_vec();
     let left = Tensor::from_vec(other, (1, 4), &Device::Cpu).unwrap();
-    let v_left = dit.velocity_joint(&enc.latent, &x, 0.3, &left).unwrap();
+    let v_left = dit.velocity_joint(&enc.latent, &x, &[0.3], &left).unwrap();
     assert!(max_abs_diff(&cached, &v_left) > 1e-4);
+}
+
+#[test]
+fn dits_take_one_diffusion_time_per_sequence() {
+    // Training draws a time per sequence; row i of a batched call must equal a call with
+    // that row and time alone.
+    let p = tiny(3);
+    let enc = p.encode(&request(3, 0)).unwrap();
+    let model = p.model();
+    let (_, n, t, c) = enc.latent.dims4().unwrap();
+    let two = |x: &Tensor| Tensor::cat(&[x, x], 0).unwrap();
+    let (history, command) = (two(&enc.latent), two(&enc.command));
+    let x = seeded_noise((2, 1, t, c), 9, &Device::Cpu).unwrap();
+    let taus = [0.2f32, 0.7];
+    let frame = model
+        .frame_dit
+        .velocity_joint(&history, &x, &taus, &command)
+        .unwrap();
+    let poses = model.config.trajectory_dit.poses;
+    let traj_x = seeded_noise((2, poses, 3), 5, &Device::Cpu).unwrap();
+    let current = history.narrow(1, n - 1, 1).unwrap().squeeze(1).unwrap();
+    let ctx = model.trajectory_dit.context(&current).unwrap();
+    let traj = model
+        .trajectory_dit
+        .velocity(&traj_x, &taus, &command, &ctx)
+        .unwrap();
+    for (i, tau) in taus.into_iter().enumerate() {
+        let row = |x: &Tensor| x.narrow(0, i, 1).unwrap();
+        let alone = model
+            .frame_dit
+            .velocity_joint(&enc.latent, &row(&x), &[tau], &enc.command)
+            .unwrap();
+        assert!(
+            max_abs_diff(&row(&frame), &alone) < 1e-5,
+            "frame DiT row {i}"
+        );
+        let ctx1 = model.trajectory_dit.context(&row(&current)).unwrap();
+        let alone = model
+            .trajectory_dit
+            .velocity(&row(&traj_x), &[tau], &enc.command, &ctx1)
+            .unwrap();
+        assert!(
+            max_abs_diff(&row(&traj), &alone) < 1e-5,
+            "trajectory DiT row {i}"
+        );
+    }
+    // A time count that is neither 1 nor the batch is refused.
+    let e = model
+        .frame_dit
+        .velocity_joint(&history, &x, &[0.1, 0.2, 0.3], &command)
+        .unwrap_err();
+    assert!(e.to_string().contains("3 diffusion times"), "{e}");
+    // And the time matters: row 1 at 0.2 instead of 0.7 moves.
+    let same = model
+        .frame_dit
+        .velocity_joint(&history, &x, &[0.2, 0.2], &command)
+        .unwrap();
+    let row1 = |x: &Tensor| x.narrow(0, 1, 1).unwrap();
+    assert!(max_abs_diff(&row1(&frame), &row1(&same)) > 1e-4);
 }
 
 #[test]

@@ -24,24 +24,30 @@ pub struct TrainArgs {
     /// Sequences per batch in stage 1.
     #[arg(long, default_value_t = 4)]
     batch_size1: usize,
-    /// Sequences per batch in stage 2 (the flow losses only).
-    #[arg(long, default_value_t = 16)]
+    /// Sequences per batch in stage 2 (the flow losses only), drawn from its rendered set.
+    #[arg(long, default_value_t = 64)]
     batch_size2: usize,
+    /// Sequences rendered once for stage 2 (the DiTs see each many times, with new noise).
+    #[arg(long, default_value_t = 4000)]
+    stage2_sequences: usize,
     /// Steps of stage 0 (static autoencoder).
     #[arg(long, default_value_t = 500)]
     stage0_steps: usize,
     /// Steps of stage 1 (dynamic encoder and decoders).
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = 1000)]
     stage1_steps: usize,
-    /// Steps of stage 2 (everything plus both DiTs).
-    #[arg(long, default_value_t = 200)]
+    /// Steps of stage 2 (the frame and trajectory DiTs).
+    #[arg(long, default_value_t = 500)]
     stage2_steps: usize,
     /// Peak learning rate of stage 0.
     #[arg(long, default_value_t = 2e-3)]
     lr0: f64,
-    /// Peak learning rate of stages 1 and 2.
-    #[arg(long, default_value_t = 5e-4)]
-    lr: f64,
+    /// Peak learning rate of stage 1.
+    #[arg(long, default_value_t = 7e-4)]
+    lr1: f64,
+    /// Peak learning rate of stage 2.
+    #[arg(long, default_value_t = 1e-3)]
+    lr2: f64,
     /// Write a checkpoint every this many steps.
     #[arg(long, default_value_t = 100)]
     checkpoint_every: usize,
@@ -60,7 +66,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         seed: args.seed,
         batch_size: [args.batch_size0, args.batch_size1, args.batch_size2],
         steps: [args.stage0_steps, args.stage1_steps, args.stage2_steps],
-        lr: [args.lr0, args.lr, args.lr],
+        lr: [args.lr0, args.lr1, args.lr2],
+        stage2_sequences: args.stage2_sequences,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,
         progress: !args.no_progress,

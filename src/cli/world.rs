@@ -440,7 +440,9 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
     put(
         "trajectory_dit_step",
         time(iters, || {
-            model.trajectory_dit.velocity(&pose, 0.5, &command, &tctx)
+            model
+                .trajectory_dit
+                .velocity(&pose, &[0.5], &command, &tctx)
         })?,
     );
     put("plan", time(iters, || pipeline.plan(&request))?);

@@ -106,6 +106,9 @@ pub struct NextFrameReport {
     pub psnr: f32,
     /// The same for a copy of the last history frame.
     pub copy_last_psnr: f32,
+    /// PSNR of the last history frame decoded from its own world state: what decoding z alone
+    /// costs, a ceiling for any predicted frame.
+    pub reconstruction_psnr: f32,
 }
 
 /// What `unidwm eval` prints (NaN values serialise as `null`).
@@ -254,6 +257,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
     let mut points = ChamferAccumulator::default();
     let mut psnr = PsnrAccumulator::default();
     let mut copy_psnr = PsnrAccumulator::default();
+    let mut recon_psnr = PsnrAccumulator::default();
     let total = seeds.end - seeds.start;
     for (i, seed) in seeds.clone().enumerate() {
         let t = Instant::now();
@@ -352,7 +356,10 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         let (h, w) = (cfg.input.height, cfg.input.width);
         let next_gt = resize_rgb(&sample.images[n], h, w);
         psnr.add(&next.data, &next_gt);
-        copy_psnr.add(&resize_rgb(&sample.images[n - 1], h, w), &next_gt);
+        let last_gt = resize_rgb(&sample.images[n - 1], h, w);
+        copy_psnr.add(&last_gt, &next_gt);
+        let recon = to_rgb(&pipeline.rgb(&last_z)?.get(0)?.get(0)?)?;
+        recon_psnr.add(&recon.data, &last_gt);
         lap("next frame");
 
         log(format!(
@@ -391,6 +398,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         next_frame: NextFrameReport {
             psnr: psnr.mean(),
             copy_last_psnr: copy_psnr.mean(),
+            reconstruction_psnr: recon_psnr.mean(),
         },
     })
 }

@@ -95,7 +95,23 @@ impl FrameDit {
 
     /// SiLU of `t_embed(tau) + nav_embed(command)`, `[B, frames, d]`, one time per frame.
     fn conditioning(&self, taus: &[f32], command: &Tensor, device: &Device) -> Result<Tensor> {
-        let t = self.t_embed.forward(taus, device)?.unsqueeze(0)?; // [1, m, d]
+        self.conditioning_per_sequence(taus, 1, command, device)
+    }
+
+    /// As [`Self::conditioning`] with `taus` holding `sequences` rows of per-frame times (one
+    /// row shared by the batch, or one per sequence).
+    fn conditioning_per_sequence(
+        &self,
+        taus: &[f32],
+        sequences: usize,
+        command: &Tensor,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let frames = taus.len() / sequences.max(1);
+        let t = self
+            .t_embed
+            .forward(taus, device)?
+            .reshape((sequences, frames, self.cfg.width))?; // [1 or B, m, d]
         let nav = self.nav_embed.forward(command)?.unsqueeze(1)?; // [B, 1, d]
         blocks::silu(&t.broadcast_add(&nav)?)
     }
@@ -178,18 +194,28 @@ impl FrameDit {
     }
 
     /// The same velocity computed without the cache, with history and noisy frame in one
-    /// sequence (the training-time form; used to check the cache).
+    /// sequence (the training-time form; used to check the cache). `taus`: one diffusion time
+    /// for the whole batch, or one per sequence (training draws them independently).
     pub fn velocity_joint(
         &self,
         history: &Tensor,
         x: &Tensor,
-        tau: f32,
+        taus: &[f32],
         command: &Tensor,
     ) -> Result<Tensor> {
-        let n = history.dim(1)?;
-        let mut taus = vec![1.0; n];
-        taus.push(tau);
-        let cond = self.conditioning(&taus, command, x.device())?;
+        let (b, n) = (history.dim(0)?, history.dim(1)?);
+        if taus.len() != 1 && taus.len() != b {
+            return Err(Error::invalid(format!(
+                "frame DiT: {} diffusion times for a batch of {b}",
+                taus.len()
+            )));
+        }
+        // Clean history frames sit at time 1; the noisy frame at its own time.
+        let per_frame: Vec<f32> = taus
+            .iter()
+            .flat_map(|&tau| std::iter::repeat_n(1.0, n).chain([tau]))
+            .collect();
+        let cond = self.conditioning_per_sequence(&per_frame, taus.len(), command, x.device())?;
         let (h, _) = self.run(&Tensor::cat(&[history, x], 1)?, &cond, None)?;
         let h = h.narrow(1, n, 1)?;
         self.final_layer

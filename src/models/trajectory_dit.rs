@@ -83,19 +83,26 @@ impl TrajectoryDit {
         })
     }
 
-    /// Velocity of the normalised trajectory `x`: `[B, poses, 3]` at diffusion time `tau`;
-    /// `command`: one-hot `[B, 4]`.
+    /// Velocity of the normalised trajectory `x`: `[B, poses, 3]` at diffusion time `taus`
+    /// (one for the batch, or one per trajectory); `command`: one-hot `[B, 4]`.
     pub fn velocity(
         &self,
         x: &Tensor,
-        tau: f32,
+        taus: &[f32],
         command: &Tensor,
         context: &TrajectoryContext,
     ) -> Result<Tensor> {
+        let b = x.dim(0)?;
+        if taus.len() != 1 && taus.len() != b {
+            return Err(Error::invalid(format!(
+                "trajectory DiT: {} diffusion times for a batch of {b}",
+                taus.len()
+            )));
+        }
         let cond_tokens = context.tokens.dim(1)?;
         let poses = self.pose_in.forward(x)?.broadcast_add(&self.pose_pos)?;
         let mut h = Tensor::cat(&[&context.tokens, &poses], 1)?;
-        let t = self.t_embed.forward(&[tau], x.device())?; // [1, d]
+        let t = self.t_embed.forward(taus, x.device())?; // [1 or B, d]
         let cond =
             blocks::silu(&self.command_embed.forward(command)?.broadcast_add(&t)?)?.unsqueeze(1)?; // [B, 1, d]
         for b in &self.blocks {

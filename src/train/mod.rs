@@ -11,6 +11,7 @@
 //! end of each stage, so an interrupted run resumes where it stopped.
 
 pub mod data;
+pub mod latents;
 pub mod losses;
 pub mod params;
 pub mod sigreg;
@@ -34,6 +35,7 @@ use crate::models::world_model::{
 };
 use crate::rng::Rng;
 use data::Batch;
+use latents::LatentSet;
 use params::{AdamW, AdamWConfig, Params};
 
 /// The sim seeds training draws from; evaluation uses seeds outside this range.
@@ -49,10 +51,10 @@ const CONF_ALPHA: f64 = 0.2;
 const GEOMETRY_UNIT_M: f64 = 10.0;
 /// History frames whose geometry is supervised (the most recent ones).
 const GEOMETRY_FRAMES: usize = 2;
-/// Diffusion times drawn per step for the frame DiT's flow loss (a full DiT pass each) and for
-/// the trajectory DiT's (cheap, so more of them lower the variance).
-const FRAME_FLOW_TAUS: usize = 1;
-const TRAJECTORY_FLOW_TAUS: usize = 8;
+/// Stage 2 draws this many times more sequences for the trajectory DiT's flow loss than for the
+/// frame DiT's: a trajectory pass costs about a quarter of a frame pass, and planning needs the
+/// data.
+const TRAJECTORY_BATCH_FACTOR: usize = 4;
 
 /// What `unidwm train` does.
 #[derive(Debug, Clone)]
@@ -64,6 +66,8 @@ pub struct TrainOptions {
     pub batch_size: [usize; 3],
     pub steps: [usize; 3],
     pub lr: [f64; 3],
+    /// Sequences rendered once for stage 2, whose batches are drawn from them.
+    pub stage2_sequences: usize,
     pub checkpoint_every: usize,
     pub resume: bool,
     /// Show progress bars (off for logs / tests).
@@ -163,6 +167,9 @@ impl Trainer {
     pub fn new(opts: TrainOptions, device: &Device) -> Result<Self> {
         if opts.batch_size.contains(&0) {
             return Err(Error::invalid("--batch-size must be at least 1"));
+        }
+        if opts.stage2_sequences == 0 {
+            return Err(Error::invalid("--stage2-sequences must be at least 1"));
         }
         let arch = preset_static_encoder(&opts.preset)?;
         dcae_config(&arch)?;
@@ -312,16 +319,38 @@ impl Trainer {
             ProgressBar::hidden()
         };
         let started = Instant::now();
+        let world = if stage == 2 && first_step < total {
+            Some(self.stage2_world(&bar)?)
+        } else {
+            None
+        };
         let window = (total / 10).clamp(1, 50);
         let (mut first_sum, mut last) = (Vec::new(), std::collections::VecDeque::new());
         for step in first_step..total {
             let lr = learning_rate(self.opts.lr[stage], step, total);
-            let seeds = batch_seeds(self.opts.seed, stage, step, self.opts.batch_size[stage]);
-            let (h, w) = (self.config.input.height, self.config.input.width);
-            let batch = data::batch(&seeds, h, w, &self.device)?;
             let step_seed =
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
-            let (value, parts) = self.optimise(&mut opt, &batch, stage, lr, step_seed)?;
+            let batch_size = self.opts.batch_size[stage];
+            let (value, parts) = match &world {
+                Some(world) => {
+                    let frames = world.draw(batch_size, step_seed)?;
+                    let trajectories = world.draw(
+                        batch_size * TRAJECTORY_BATCH_FACTOR,
+                        step_seed.rotate_left(32),
+                    )?;
+                    self.optimise_with(&mut opt, stage, lr, || {
+                        let mut parts = Vec::new();
+                        self.flow_losses(&frames, &trajectories, step_seed, &mut parts)?;
+                        total_of(parts)
+                    })?
+                }
+                None => {
+                    let seeds = batch_seeds(self.opts.seed, stage, step, batch_size);
+                    let (h, w) = (self.config.input.height, self.config.input.width);
+                    let batch = data::batch(&seeds, h, w, &self.device)?;
+                    self.optimise(&mut opt, &batch, stage, lr, step_seed)?
+                }
+            };
             if first_sum.len() < window {
                 first_sum.push(value);
             }
@@ -381,11 +410,24 @@ impl Trainer {
         lr: f64,
         seed: u64,
     ) -> Result<(f32, Vec<(&'static str, f32)>)> {
-        let (loss, parts) = if stage == 0 {
-            self.autoencoder_loss(batch)?
-        } else {
-            self.world_loss(batch, stage == 2, seed)?
-        };
+        self.optimise_with(opt, stage, lr, || {
+            if stage == 0 {
+                self.autoencoder_loss(batch)
+            } else {
+                self.world_loss(batch, stage == 2, seed)
+            }
+        })
+    }
+
+    /// One optimiser step on the loss `loss` computes.
+    fn optimise_with(
+        &self,
+        opt: &mut AdamW,
+        stage: usize,
+        lr: f64,
+        loss: impl FnOnce() -> Result<(Tensor, Vec<(&'static str, f32)>)>,
+    ) -> Result<(f32, Vec<(&'static str, f32)>)> {
+        let (loss, parts) = loss()?;
         let value = loss.to_scalar::<f32>()?;
         if !value.is_finite() {
             return Err(Error::invalid(format!(
@@ -500,7 +542,12 @@ impl Trainer {
         let zh = z.narrow(1, 0, n)?;
         let mut parts: Vec<(&'static str, Tensor)> = Vec::new();
         if flows {
-            self.flow_losses(batch, &z, seed, &mut parts)?;
+            let items = FlowItems {
+                z,
+                command: batch.command.clone(),
+                future: batch.future.clone(),
+            };
+            self.flow_losses(&items, &items, seed, &mut parts)?;
             return total_of(parts);
         }
         // Geometry is supervised on the most recent frames only (the decoder is shared across
@@ -574,55 +621,88 @@ impl Trainer {
         total_of(parts)
     }
 
-    /// Stage 2's rectified-flow losses (Eq. 9) on a fixed z `[B, n + 1, T, c]`.
+    /// Stage 2's data: the static tokens of `stage2_sequences` rendered sequences (built once,
+    /// then read from the checkpoint directory) and their world states under the stage-1 encoder.
+    fn stage2_world(&self, bar: &ProgressBar) -> Result<FlowItems> {
+        let seeds = batch_seeds(self.opts.seed, 2, 0, self.opts.stage2_sequences);
+        let dir = self.checkpoint_dir().join("stage2_latents");
+        let input = (self.config.input.height, self.config.input.width);
+        eprintln!(
+            "stage 2: {} sequences' static tokens in {}",
+            seeds.len(),
+            dir.display()
+        );
+        let render_bar = if bar.is_hidden() {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(seeds.len() as u64).with_message("rendering stage-2 sequences")
+        };
+        let ae = self.frozen_autoencoder()?;
+        let set = LatentSet::build_or_load(&dir, &seeds, input, &ae, &self.device, &render_bar)?;
+        render_bar.finish_and_clear();
+        let encoder = DynamicEncoder::new(
+            &self.config.dynamic_encoder,
+            self.params("dynamic_encoder").frozen_var_builder(),
+        )?;
+        Ok(FlowItems {
+            z: set.world_states(&encoder)?,
+            command: set.command,
+            future: set.future,
+        })
+    }
+
+    /// Stage 2's rectified-flow losses (Eq. 9) on a fixed z, the frame DiT's on `frames`, the
+    /// trajectory DiT's on `trajectories`, with a diffusion time drawn per sequence.
     fn flow_losses(
         &self,
-        batch: &Batch,
-        z: &Tensor,
+        frames: &FlowItems,
+        trajectories: &FlowItems,
         seed: u64,
         parts: &mut Vec<(&'static str, Tensor)>,
     ) -> Result<()> {
         let cfg = &self.config;
+        let z = &frames.z;
+        let b = z.dim(0)?;
         let n = z.dim(1)? - 1;
         let zh = z.narrow(1, 0, n)?;
-        let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
         let mut rng = Rng::new(seed ^ 0x666c_6f77);
+        // x_tau = tau x_1 + (1 - tau) x_0 for per-row times `taus`; the target velocity is
+        // x_1 - x_0.
+        let mut interpolate = |data: &Tensor, taus: &[f32]| -> Result<(Tensor, Tensor)> {
+            let noise =
+                Tensor::from_vec(rng.normals(data.elem_count()), data.shape(), &self.device)?;
+            let mut shape = vec![1; data.rank()];
+            shape[0] = taus.len();
+            let tau = Tensor::from_slice(taus, shape, &self.device)?;
+            let x = (data.broadcast_mul(&tau)? + noise.broadcast_mul(&(1.0 - &tau)?)?)?;
+            Ok((x, (data - noise)?))
+        };
         // Frame DiT: the next frame's z (a fixed target) from noise, given the history.
         let frame_dit = FrameDit::new(&cfg.frame_dit, self.params("frame_dit").var_builder())?;
         let target = z.narrow(1, n, 1)?.detach();
-        let mut frame_loss = Tensor::zeros((), candle_core::DType::F32, &self.device)?;
-        let mut traj_loss = frame_loss.clone();
-        for _ in 0..FRAME_FLOW_TAUS {
-            let tau = rng.uniform() as f32;
-            let noise = Tensor::from_vec(
-                rng.normals(target.elem_count()),
-                target.shape(),
-                &self.device,
-            )?;
-            let x = ((&target * f64::from(tau))? + (&noise * f64::from(1.0 - tau))?)?;
-            let v = frame_dit.velocity_joint(&zh, &x, tau, &batch.command)?;
-            frame_loss = (frame_loss + losses::mse(&v, &(&target - &noise)?)?)?;
-        }
-        parts.push(("frame_flow", (frame_loss / FRAME_FLOW_TAUS as f64)?));
+        let taus: Vec<f32> = {
+            let mut r = Rng::new(seed ^ 0x7461_7573);
+            (0..b).map(|_| r.uniform() as f32).collect()
+        };
+        let (x, velocity) = interpolate(&target, &taus)?;
+        let v = frame_dit.velocity_joint(&zh, &x, &taus, &frames.command)?;
+        parts.push(("frame_flow", losses::mse(&v, &velocity)?));
         // Trajectory DiT: the normalised future poses, given the current frame's z.
         let traj_dit = TrajectoryDit::new(
             &cfg.trajectory_dit,
             self.params("trajectory_dit").var_builder(),
         )?;
-        let ctx = traj_dit.context(&zh.narrow(1, n - 1, 1)?.squeeze(1)?)?;
-        let future = batch.future.broadcast_div(&pose_scale)?;
-        for _ in 0..TRAJECTORY_FLOW_TAUS {
-            let tau = rng.uniform() as f32;
-            let noise = Tensor::from_vec(
-                rng.normals(future.elem_count()),
-                future.shape(),
-                &self.device,
-            )?;
-            let x = ((&future * f64::from(tau))? + (&noise * f64::from(1.0 - tau))?)?;
-            let v = traj_dit.velocity(&x, tau, &batch.command, &ctx)?;
-            traj_loss = (traj_loss + losses::mse(&v, &(&future - &noise)?)?)?;
-        }
-        parts.push(("traj_flow", (traj_loss / TRAJECTORY_FLOW_TAUS as f64)?));
+        let current = trajectories.z.narrow(1, n - 1, 1)?.squeeze(1)?;
+        let ctx = traj_dit.context(&current)?;
+        let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
+        let future = trajectories.future.broadcast_div(&pose_scale)?;
+        let taus: Vec<f32> = {
+            let mut r = Rng::new(seed ^ 0x7472_616a);
+            (0..future.dim(0)?).map(|_| r.uniform() as f32).collect()
+        };
+        let (x, velocity) = interpolate(&future, &taus)?;
+        let v = traj_dit.velocity(&x, &taus, &trajectories.command, &ctx)?;
+        parts.push(("traj_flow", losses::mse(&v, &velocity)?));
         Ok(())
     }
 
@@ -644,6 +724,31 @@ impl Trainer {
         // The model must load as served.
         crate::models::world_model::WorldModel::load(dir, &self.device)?;
         Ok(())
+    }
+}
+
+/// What the flow losses read: world states `[B, n + 1, T, c]` (fixed), commands `[B, 4]` and
+/// future poses `[B, 8, 3]`; for stage 2, all of its sequences, which batches are drawn from.
+struct FlowItems {
+    z: Tensor,
+    command: Tensor,
+    future: Tensor,
+}
+
+impl FlowItems {
+    /// A batch of `size` sequences drawn uniformly (with replacement) by `seed`.
+    fn draw(&self, size: usize, seed: u64) -> Result<FlowItems> {
+        let count = self.z.dim(0)?;
+        let mut rng = Rng::new(seed ^ 0x6472_6177);
+        let picks: Vec<u32> = (0..size)
+            .map(|_| (rng.next_u64() % count as u64) as u32)
+            .collect();
+        let index = Tensor::new(picks.as_slice(), self.z.device())?;
+        Ok(FlowItems {
+            z: self.z.index_select(&index, 0)?,
+            command: self.command.index_select(&index, 0)?,
+            future: self.future.index_select(&index, 0)?,
+        })
     }
 }
 
