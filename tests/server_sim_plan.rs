@@ -65,11 +65,9 @@ async fn plan(server: &Server, dir: &Path, sequence: &Value) -> Vec<[f64; 3]> {
         .collect()
 }
 
-/// Issue 6's acceptance check. Ignored because the shipped default does not pass it yet: its
-/// trajectory DiT saw 50 stage-2 steps (docs/training.md, planning ADE far above the
-/// baselines). Run with `cargo test --test server_sim_plan -- --ignored`.
+/// Issue 6's acceptance check: on held-out sequences forced to turn, the served plan ends
+/// turned that way (more than 2 m to the side and 0.3 rad of heading after 4 s).
 #[tokio::test]
-#[ignore = "the shipped default's planner is undertrained (docs/training.md)"]
 async fn plans_on_sim_sequences_turn_as_commanded() {
     let server = Server::start(&[]).await;
     // Held-out seeds (training draws from 0..1_000_000).
