@@ -196,7 +196,7 @@ impl Unary {
             x.contiguous()?.apply_op1_no_bwd(&self)
         } else if x.device().is_cpu() && x.dtype() == DType::F32 && self.has_derivative() {
             // Training: the fast kernel with its own backward pass (Candle's composed GELU
-            // spends most of a DiT training step in libm's tanh / pow).
+            // spent 28 % of a DiT training step in libm's expm1 / pow / tanh).
             x.contiguous()?.apply_op1(self)
         } else {
             self.reference(x)

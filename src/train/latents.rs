@@ -17,7 +17,7 @@ use crate::models::dcae::DcAe;
 use crate::models::dynamic_encoder::DynamicEncoder;
 
 use super::data;
-use super::params::save_tensors;
+use super::params::{load_tensors, save_tensors};
 
 /// Sequences rendered and encoded together (one chunk file each).
 const CHUNK: usize = 64;
@@ -39,8 +39,7 @@ fn chunk_path(dir: &Path, index: usize) -> PathBuf {
 }
 
 fn load_chunk(path: &Path, device: &Device) -> Result<[Tensor; 4]> {
-    let mut map = candle_core::safetensors::load(path, device)
-        .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))?;
+    let mut map = load_tensors(path, device)?;
     let mut take = |name: &str| {
         map.remove(name)
             .ok_or_else(|| Error::config(path, format!("latent chunk is missing tensor `{name}`")))

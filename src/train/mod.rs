@@ -680,10 +680,7 @@ impl Trainer {
         // Frame DiT: the next frame's z (a fixed target) from noise, given the history.
         let frame_dit = FrameDit::new(&cfg.frame_dit, self.params("frame_dit").var_builder())?;
         let target = z.narrow(1, n, 1)?.detach();
-        let taus: Vec<f32> = {
-            let mut r = Rng::new(seed ^ 0x7461_7573);
-            (0..b).map(|_| r.uniform() as f32).collect()
-        };
+        let taus = diffusion_times(seed ^ 0x7461_7573, b);
         let (x, velocity) = interpolate(&target, &taus)?;
         let v = frame_dit.velocity_joint(&zh, &x, &taus, &frames.command)?;
         parts.push(("frame_flow", losses::mse(&v, &velocity)?));
@@ -696,10 +693,7 @@ impl Trainer {
         let ctx = traj_dit.context(&current)?;
         let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
         let future = trajectories.future.broadcast_div(&pose_scale)?;
-        let taus: Vec<f32> = {
-            let mut r = Rng::new(seed ^ 0x7472_616a);
-            (0..future.dim(0)?).map(|_| r.uniform() as f32).collect()
-        };
+        let taus = diffusion_times(seed ^ 0x7472_616a, future.dim(0)?);
         let (x, velocity) = interpolate(&future, &taus)?;
         let v = traj_dit.velocity(&x, &taus, &trajectories.command, &ctx)?;
         parts.push(("traj_flow", losses::mse(&v, &velocity)?));
@@ -725,6 +719,12 @@ impl Trainer {
         crate::models::world_model::WorldModel::load(dir, &self.device)?;
         Ok(())
     }
+}
+
+/// `count` diffusion times, uniform in (0, 1], from `seed`.
+fn diffusion_times(seed: u64, count: usize) -> Vec<f32> {
+    let mut rng = Rng::new(seed);
+    (0..count).map(|_| rng.uniform() as f32).collect()
 }
 
 /// What the flow losses read: world states `[B, n + 1, T, c]` (fixed), commands `[B, 4]` and

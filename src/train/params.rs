@@ -72,8 +72,15 @@ impl Params {
     ) -> Result<Self> {
         let rec = WeightRecorder::random(seed);
         build(rec.var_builder(device))?;
-        let vars = rec
-            .tensors()
+        Self::from_tensors(rec.tensors(), device)
+    }
+
+    /// Every tensor becomes a variable of the same name.
+    fn from_tensors(
+        tensors: impl IntoIterator<Item = (String, Tensor)>,
+        device: &Device,
+    ) -> Result<Self> {
+        let vars = tensors
             .into_iter()
             .map(|(k, t)| Ok((k, Var::from_tensor(&t)?)))
             .collect::<Result<_>>()?;
@@ -96,16 +103,7 @@ impl Params {
 
     /// The values of a safetensors file (every tensor becomes a variable).
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        let tensors = candle_core::safetensors::load(path, device)
-            .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))?;
-        let vars = tensors
-            .into_iter()
-            .map(|(k, t)| Ok((k, Var::from_tensor(&t)?)))
-            .collect::<Result<_>>()?;
-        Ok(Self {
-            vars,
-            device: device.clone(),
-        })
+        Self::from_tensors(load_tensors(path, device)?, device)
     }
 
     /// A builder whose tensors are these variables.
@@ -143,6 +141,12 @@ impl Params {
             path,
         )
     }
+}
+
+/// The tensors of a safetensors file, or an error naming it.
+pub(crate) fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, device)
+        .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
 }
 
 pub(crate) fn save_tensors(
@@ -265,8 +269,7 @@ impl AdamW {
             .first()
             .map(|s| s.1.device().clone())
             .unwrap_or(Device::Cpu);
-        let mut tensors = candle_core::safetensors::load(path, &device)
-            .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))?;
+        let mut tensors = load_tensors(path, &device)?;
         for (name, _, m, v) in &mut self.slots {
             let (Some(tm), Some(tv)) = (
                 tensors.remove(&format!("m/{name}")),
