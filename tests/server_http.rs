@@ -269,6 +269,19 @@ async fn each_error_class_has_its_status_and_field() {
         .await
         .unwrap();
     json_error(r, 400, "sed").await;
+    // Refused before the body is read: the server still reads it off the connection, so a
+    // client that is still sending gets the answer, not a broken pipe.
+    let nearly_full = reqwest::multipart::Form::new().part(
+        "frame",
+        reqwest::multipart::Part::bytes(vec![0u8; 1000 << 10]).file_name("big.png"),
+    );
+    let r = client
+        .post(server.url("/v1/plan?sed=1"))
+        .multipart(nearly_full)
+        .send()
+        .await
+        .unwrap();
+    json_error(r, 400, "sed").await;
 
     // 413 over the 1 MiB limit, both with a declared length and as JSON.
     // (Their own client: the server closes a connection whose body it refused unread.)

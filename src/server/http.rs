@@ -1,6 +1,6 @@
 //! The HTTP router: task endpoints, Open Inference Protocol REST, health, metrics and OpenAPI,
 //! behind the middleware every request passes (request id, tracing, metrics, JSON errors,
-//! panic catching, body limit).
+//! panic catching, body limit, draining what a handler left unread).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -64,7 +64,8 @@ pub fn router(state: AppState) -> Router {
                 // 503 while loading and 429 under load are expected; our 500s log themselves.
                 .on_failure(DefaultOnFailure::new().level(tracing::Level::DEBUG)))
                 .layer(middleware::from_fn(record_metrics))
-                .layer(middleware::from_fn(json_errors))
+                .layer(middleware::from_fn_with_state(limit, json_errors))
+                .layer(middleware::from_fn(drain_unread_body))
                 .layer(middleware::from_fn_with_state(limit, refuse_oversized))
                 .layer(CatchPanicLayer::custom(panic_response))
                 .layer(DefaultBodyLimit::max(limit))
@@ -155,13 +156,56 @@ async fn record_metrics(req: Request<Body>, next: Next) -> Response {
     response
 }
 
-/// How much of a refused body is read and discarded, at most, before the connection closes.
+/// How much of an unread body is read and discarded, at most, before the connection closes.
 const DRAIN_CAP_BYTES: usize = 64 << 20;
 const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
 
-/// Refuses a body whose declared length is over the limit with 413, but reads (and discards) the
-/// body first, within a bound: a server that answers and closes while the client is still
-/// sending makes the client fail with a broken pipe before it ever reads the 413.
+/// Reads (and discards) whatever of the request body the handler left unread before the response
+/// goes out, within a bound. A handler that refuses a request early (a bad query, an oversized
+/// body, not ready) never reads the body; a server that answers and closes while the client is
+/// still sending makes the client fail with a broken pipe before it ever reads the answer.
+async fn drain_unread_body(req: Request<Body>, next: Next) -> Response {
+    let (parts, body) = req.into_parts();
+    let shared = std::sync::Arc::new(tokio::sync::Mutex::new(body));
+    let data = futures_util::stream::unfold(shared.clone(), |body| async move {
+        loop {
+            let frame = body.lock().await.frame().await;
+            match frame? {
+                Ok(frame) => {
+                    if let Ok(data) = frame.into_data() {
+                        return Some((Ok(data), body));
+                    }
+                }
+                Err(e) => return Some((Err(e), body)),
+            }
+        }
+    });
+    let mut response = next
+        .run(Request::from_parts(parts, Body::from_stream(data)))
+        .await;
+    let mut body = shared.lock().await;
+    let deadline = tokio::time::Instant::now() + DRAIN_TIMEOUT;
+    let mut drained = 0usize;
+    let ended = loop {
+        if drained > DRAIN_CAP_BYTES {
+            break false;
+        }
+        match tokio::time::timeout_at(deadline, body.frame()).await {
+            Ok(Some(Ok(frame))) => drained += frame.data_ref().map_or(0, |d| d.len()),
+            Ok(None) => break true,
+            Ok(Some(Err(_))) | Err(_) => break false,
+        }
+    };
+    if !ended {
+        response
+            .headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    response
+}
+
+/// Refuses a body whose declared length is over the limit with 413 before reading any of it
+/// ([`drain_unread_body`] then reads it off the connection).
 async fn refuse_oversized(State(limit): State<usize>, req: Request<Body>, next: Next) -> Response {
     let declared = req
         .headers()
@@ -171,42 +215,18 @@ async fn refuse_oversized(State(limit): State<usize>, req: Request<Body>, next: 
     if declared.is_none_or(|n| n <= limit) {
         return next.run(req).await;
     }
-    let mut body = req.into_body();
-    let deadline = tokio::time::Instant::now() + DRAIN_TIMEOUT;
-    let mut drained = 0usize;
-    while drained <= DRAIN_CAP_BYTES {
-        match tokio::time::timeout_at(deadline, body.frame()).await {
-            Ok(Some(Ok(frame))) => drained += frame.data_ref().map_or(0, |d| d.len()),
-            _ => break,
-        }
-    }
-    let mut response = ApiError::new(
-        ErrorKind::PayloadTooLarge,
-        Some("body"),
-        "the request body is over the server's body limit (--body-limit-mb)",
-    )
-    .into_response();
-    response.headers_mut().insert(
-        header::CONNECTION,
-        header::HeaderValue::from_static("close"),
-    );
-    response
+    tasks::too_large(limit).into_response()
 }
 
 /// Errors produced outside our handlers (body limit layer) get the same JSON body as ours.
-async fn json_errors(req: Request<Body>, next: Next) -> Response {
+async fn json_errors(State(limit): State<usize>, req: Request<Body>, next: Next) -> Response {
     let response = next.run(req).await;
     let is_json = response
         .headers()
         .get(header::CONTENT_TYPE)
         .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
     if response.status() == StatusCode::PAYLOAD_TOO_LARGE && !is_json {
-        return ApiError::new(
-            ErrorKind::PayloadTooLarge,
-            Some("body"),
-            "the request body is over the server's body limit (--body-limit-mb)",
-        )
-        .into_response();
+        return tasks::too_large(limit).into_response();
     }
     response
 }

@@ -244,7 +244,10 @@ pub fn too_large(limit: usize) -> ApiError {
     ApiError::new(
         ErrorKind::PayloadTooLarge,
         Some("body"),
-        format!("the request body is over the {} MiB limit", limit >> 20),
+        format!(
+            "the request body is over the server's {} MiB limit (--body-limit-mb)",
+            limit >> 20
+        ),
     )
 }
 
