@@ -27,6 +27,8 @@ fn main() -> unidwm::Result<()> {
         steps: [1, 1, 1],
         lr: [1e-3; 3],
         stage2_sequences: 16,
+        trajectory_batch2: 16,
+        trajectory_updates2: 2,
         checkpoint_every: 100,
         resume: false,
         progress: false,

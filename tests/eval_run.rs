@@ -54,6 +54,13 @@ fn eval_refuses_training_seeds() {
     let pipeline = Pipeline::new(load_model(None, &Device::Cpu).unwrap());
     let e = eval::run(&pipeline, 10..12, &EvalOptions::default()).unwrap_err();
     assert!(e.to_string().contains("training seeds"), "{e}");
+    // The Ego-MLP trains on training seeds only, so it never sees the held-out ones.
+    let opts = EvalOptions {
+        ego_mlp_train_seeds: TRAIN_SEEDS.end - 5..TRAIN_SEEDS.end + 5,
+        ..EvalOptions::default()
+    };
+    let e = eval::run(&pipeline, 2_000_000..2_000_002, &opts).unwrap_err();
+    assert!(e.to_string().contains("Ego-MLP's training seeds"), "{e}");
 }
 
 #[test]

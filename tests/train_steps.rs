@@ -13,6 +13,8 @@ fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
         steps,
         lr: [2e-3, 1e-3, 1e-3],
         stage2_sequences: 2,
+        trajectory_batch2: 2,
+        trajectory_updates2: 2,
         checkpoint_every: 1,
         resume: false,
         progress: false,
@@ -44,7 +46,8 @@ fn a_few_steps_on_one_batch_lower_every_stage_loss() {
 #[test]
 fn a_short_run_writes_a_loadable_model_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
-    let mut trainer = Trainer::new(options(dir.path(), [2, 1, 1]), &Device::Cpu).unwrap();
+    // Two stage-2 steps: a mid-stage checkpoint holds both DiTs' optimisers.
+    let mut trainer = Trainer::new(options(dir.path(), [2, 1, 2]), &Device::Cpu).unwrap();
     trainer.run().unwrap();
     let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu).unwrap();
     assert!(model.config.trained);
@@ -57,8 +60,15 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
         (model.config.input.height, model.config.input.width),
         (64, 112)
     );
+    // Finished stages leave no optimiser state behind.
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path().join("checkpoint"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("optimizer"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
     // Everything is done: resuming runs no further step.
-    let mut opts = options(dir.path(), [2, 1, 1]);
+    let mut opts = options(dir.path(), [2, 1, 2]);
     opts.resume = true;
     let mut again = Trainer::new(opts, &Device::Cpu).unwrap();
     again.run().unwrap();

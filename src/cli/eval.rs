@@ -34,6 +34,10 @@ pub struct EvalArgs {
     /// Sampling temperature of the trajectory DiT (default: the model's).
     #[arg(long)]
     trajectory_temperature: Option<f32>,
+    /// Training seeds `A..B` of the Ego-MLP baseline, inside 0..1000000 (default 0..20000);
+    /// e.g. a model's own stage-2 sequences, to compare planners trained on the same data.
+    #[arg(long)]
+    ego_mlp_seeds: Option<String>,
     /// Training steps of the Ego-MLP baseline.
     #[arg(long, default_value_t = EGO_MLP_STEPS)]
     ego_mlp_steps: usize,
@@ -43,7 +47,12 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let seeds = eval::parse_seed_range(&args.seeds)?;
+    let seeds = eval::parse_seed_range("--seeds", &args.seeds)?;
+    let defaults = EvalOptions::default();
+    let ego_mlp_train_seeds = match &args.ego_mlp_seeds {
+        Some(s) => eval::parse_seed_range("--ego-mlp-seeds", s)?,
+        None => defaults.ego_mlp_train_seeds.clone(),
+    };
     if args.frame_steps == Some(0) || args.trajectory_steps == Some(0) {
         return Err(Error::invalid(
             "--frame-steps / --trajectory-steps must be positive",
@@ -66,8 +75,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         trajectory_steps: args.trajectory_steps,
         sampling_seed: args.seed,
         ego_mlp_steps: args.ego_mlp_steps,
+        ego_mlp_train_seeds,
         allow_train_seeds: args.allow_train_seeds,
-        ..EvalOptions::default()
+        ..defaults
     };
     let report = eval::run(&pipeline, seeds, &opts)?;
     let json = serde_json::to_string_pretty(&report)

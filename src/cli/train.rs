@@ -27,6 +27,12 @@ pub struct TrainArgs {
     /// Sequences per batch in stage 2 (the flow losses only), drawn from its rendered set.
     #[arg(long, default_value_t = 64)]
     batch_size2: usize,
+    /// Sequences per trajectory-DiT batch in stage 2.
+    #[arg(long, default_value_t = 64)]
+    trajectory_batch2: usize,
+    /// Trajectory-DiT updates per stage-2 step (the first joint with the frame DiT's).
+    #[arg(long, default_value_t = 8)]
+    trajectory_updates2: usize,
     /// Sequences rendered once for stage 2 (the DiTs see each many times, with new noise).
     #[arg(long, default_value_t = 4000)]
     stage2_sequences: usize,
@@ -68,6 +74,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         steps: [args.stage0_steps, args.stage1_steps, args.stage2_steps],
         lr: [args.lr0, args.lr1, args.lr2],
         stage2_sequences: args.stage2_sequences,
+        trajectory_batch2: args.trajectory_batch2,
+        trajectory_updates2: args.trajectory_updates2,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,
         progress: !args.no_progress,

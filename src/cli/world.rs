@@ -20,8 +20,8 @@ use unidwm::{Error, Result};
 
 #[derive(Args)]
 pub struct RequestArgs {
-    /// A model directory (from `unidwm init` or training); the embedded default model
-    /// (untrained `tiny`) when absent.
+    /// A model directory (from `unidwm init` or training); the embedded default model (the
+    /// trained `sim` preset in `weights/default`) when absent.
     #[arg(long)]
     model: Option<PathBuf>,
     /// Driving command: left, straight, right or unknown.

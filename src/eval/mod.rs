@@ -126,10 +126,10 @@ pub struct EvalReport {
 }
 
 /// Parses `A..B` (end exclusive, `A < B`).
-pub fn parse_seed_range(s: &str) -> Result<Range<u64>> {
+pub fn parse_seed_range(flag: &str, s: &str) -> Result<Range<u64>> {
     let bad = |why: &str| {
         Error::invalid(format!(
-            "--seeds `{s}`: {why} (expected A..B, e.g. 1000000..1000100)"
+            "{flag} `{s}`: {why} (expected A..B, e.g. 1000000..1000100)"
         ))
     };
     let (a, b) = s.split_once("..").ok_or_else(|| bad("no `..`"))?;
@@ -218,6 +218,17 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
             )));
         }
         eprintln!("warning: {msg}; the figures are not held-out");
+    }
+    let mlp_seeds = &opts.ego_mlp_train_seeds;
+    if mlp_seeds.is_empty()
+        || !TRAIN_SEEDS.contains(&mlp_seeds.start)
+        || mlp_seeds.end > TRAIN_SEEDS.end
+    {
+        return Err(Error::invalid(format!(
+            "eval: the Ego-MLP's training seeds {}..{} must be a non-empty range inside the \
+             training seeds {}..{}",
+            mlp_seeds.start, mlp_seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
+        )));
     }
     let log = |msg: String| {
         if opts.progress {
@@ -410,12 +421,12 @@ mod tests {
     #[test]
     fn seed_ranges_parse_or_explain() {
         assert_eq!(
-            parse_seed_range("1000000..1000010").unwrap(),
+            parse_seed_range("--seeds", "1000000..1000010").unwrap(),
             1_000_000..1_000_010
         );
-        assert_eq!(parse_seed_range(" 5 .. 7 ").unwrap(), 5..7);
+        assert_eq!(parse_seed_range("--seeds", " 5 .. 7 ").unwrap(), 5..7);
         for bad in ["5", "7..5", "5..5", "a..3", "-1..3", "1..=3", "1..", ""] {
-            let e = parse_seed_range(bad).unwrap_err().to_string();
+            let e = parse_seed_range("--seeds", bad).unwrap_err().to_string();
             assert!(e.contains("--seeds") && e.contains("A..B"), "{bad}: {e}");
         }
         assert!(overlaps(&(999_999..1_000_001), &TRAIN_SEEDS));

@@ -34,7 +34,8 @@ pub struct LatentSet {
     pub future: Tensor,
 }
 
-fn chunk_path(dir: &Path, index: usize) -> PathBuf {
+/// The file of chunk `index` (64 sequences) in a latent-cache directory.
+pub fn chunk_path(dir: &Path, index: usize) -> PathBuf {
     dir.join(format!("chunk-{index:05}.safetensors"))
 }
 

@@ -51,10 +51,6 @@ const CONF_ALPHA: f64 = 0.2;
 const GEOMETRY_UNIT_M: f64 = 10.0;
 /// History frames whose geometry is supervised (the most recent ones).
 const GEOMETRY_FRAMES: usize = 2;
-/// Stage 2 draws this many times more sequences for the trajectory DiT's flow loss than for the
-/// frame DiT's: a trajectory pass costs about a quarter of a frame pass, and planning needs the
-/// data.
-const TRAJECTORY_BATCH_FACTOR: usize = 4;
 
 /// What `unidwm train` does.
 #[derive(Debug, Clone)]
@@ -68,6 +64,12 @@ pub struct TrainOptions {
     pub lr: [f64; 3],
     /// Sequences rendered once for stage 2, whose batches are drawn from them.
     pub stage2_sequences: usize,
+    /// Sequences per trajectory-DiT batch in stage 2.
+    pub trajectory_batch2: usize,
+    /// Trajectory-DiT updates per stage-2 step: with z fixed the two flow losses share no
+    /// parameters, and the trajectory DiT (a fraction of the frame DiT's cost per sequence)
+    /// gains from more updates on smaller batches.
+    pub trajectory_updates2: usize,
     pub checkpoint_every: usize,
     pub resume: bool,
     /// Show progress bars (off for logs / tests).
@@ -165,8 +167,11 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(opts: TrainOptions, device: &Device) -> Result<Self> {
-        if opts.batch_size.contains(&0) {
+        if opts.batch_size.contains(&0) || opts.trajectory_batch2 == 0 {
             return Err(Error::invalid("--batch-size must be at least 1"));
+        }
+        if opts.trajectory_updates2 == 0 {
+            return Err(Error::invalid("--trajectory-updates2 must be at least 1"));
         }
         if opts.stage2_sequences == 0 {
             return Err(Error::invalid("--stage2-sequences must be at least 1"));
@@ -252,14 +257,19 @@ impl Trainer {
         Ok(())
     }
 
-    /// The optimiser of `stage` over its trainable components.
-    fn optimizer(&self, stage: usize) -> Result<AdamW> {
+    /// The optimisers of `stage`: one over its trainable components, except in stage 2, where
+    /// each DiT has its own (the trajectory DiT takes more updates, each with its own step count
+    /// for Adam's bias correction and its own gradient clipping).
+    fn optimizers(&self, stage: usize) -> Result<Vec<AdamW>> {
         let cfg = AdamWConfig {
             lr: self.opts.lr[stage],
             ..AdamWConfig::default()
         };
         if stage == 0 {
-            return AdamW::new(cfg, &[("static_encoder", &self.static_params)]);
+            return Ok(vec![AdamW::new(
+                cfg,
+                &[("static_encoder", &self.static_params)],
+            )?]);
         }
         let trainable: Vec<(&str, &Params)> = self
             .world
@@ -267,10 +277,27 @@ impl Trainer {
             .filter(|(n, _)| first_stage(n) == stage)
             .map(|(n, p)| (*n, p))
             .collect();
-        AdamW::new(cfg, &trainable)
+        if stage == 2 {
+            return trainable
+                .iter()
+                .map(|component| AdamW::new(cfg, std::slice::from_ref(component)))
+                .collect();
+        }
+        Ok(vec![AdamW::new(cfg, &trainable)?])
     }
 
-    fn save_checkpoint(&self, state: TrainState, opt: &AdamW) -> Result<()> {
+    /// Where optimiser `index` of `stage` keeps its state mid-stage.
+    fn optimizer_path(&self, stage: usize, index: usize) -> PathBuf {
+        let suffix = if index == 0 {
+            String::new()
+        } else {
+            format!(".{index}")
+        };
+        self.checkpoint_dir()
+            .join(format!("optimizer_stage{stage}{suffix}.safetensors"))
+    }
+
+    fn save_checkpoint(&self, state: TrainState, opts: &[AdamW]) -> Result<()> {
         let dir = self.checkpoint_dir();
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         self.static_params
@@ -280,12 +307,21 @@ impl Trainer {
                 p.save(&dir.join(format!("{name}.safetensors")))?;
             }
         }
-        // Mid-stage only: a stage that finished needs no optimiser state to resume.
-        let opt_path = dir.join(format!("optimizer_stage{}.safetensors", state.stage));
-        if state.step > 0 {
-            opt.save(&opt_path)?;
-        } else if opt_path.exists() {
-            std::fs::remove_file(&opt_path).map_err(|e| Error::io(&opt_path, e))?;
+        // Mid-stage only: a stage that finished (the state is the next stage's step 0) needs no
+        // optimiser state to resume.
+        let mid_stage = state.step > 0;
+        let stage = if mid_stage {
+            state.stage
+        } else {
+            state.stage.saturating_sub(1)
+        };
+        for (index, opt) in opts.iter().enumerate() {
+            let opt_path = self.optimizer_path(stage, index);
+            if mid_stage {
+                opt.save(&opt_path)?;
+            } else if opt_path.exists() {
+                std::fs::remove_file(&opt_path).map_err(|e| Error::io(&opt_path, e))?;
+            }
         }
         if state.stage >= 1 {
             write_json(&dir.join("static_config.json"), &self.arch.hf_config())?;
@@ -296,12 +332,11 @@ impl Trainer {
 
     fn run_stage(&mut self, stage: usize, first_step: usize) -> Result<()> {
         let total = self.opts.steps[stage];
-        let mut opt = self.optimizer(stage)?;
+        let mut opts = self.optimizers(stage)?;
         if first_step > 0 {
-            let path = self
-                .checkpoint_dir()
-                .join(format!("optimizer_stage{stage}.safetensors"));
-            opt.load(&path)?;
+            for (index, opt) in opts.iter_mut().enumerate() {
+                opt.load(&self.optimizer_path(stage, index))?;
+            }
         }
         let bar = if self.opts.progress {
             let bar = ProgressBar::new(total as u64);
@@ -332,23 +367,12 @@ impl Trainer {
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
             let batch_size = self.opts.batch_size[stage];
             let (value, parts) = match &world {
-                Some(world) => {
-                    let frames = world.draw(batch_size, step_seed)?;
-                    let trajectories = world.draw(
-                        batch_size * TRAJECTORY_BATCH_FACTOR,
-                        step_seed.rotate_left(32),
-                    )?;
-                    self.optimise_with(&mut opt, stage, lr, || {
-                        let mut parts = Vec::new();
-                        self.flow_losses(&frames, &trajectories, step_seed, &mut parts)?;
-                        total_of(parts)
-                    })?
-                }
+                Some(world) => self.stage2_step(&mut opts, world, lr, step_seed)?,
                 None => {
                     let seeds = batch_seeds(self.opts.seed, stage, step, batch_size);
                     let (h, w) = (self.config.input.height, self.config.input.width);
                     let batch = data::batch(&seeds, h, w, &self.device)?;
-                    self.optimise(&mut opt, &batch, stage, lr, step_seed)?
+                    self.optimise(&mut opts, &batch, stage, lr, step_seed)?
                 }
             };
             if first_sum.len() < window {
@@ -385,7 +409,7 @@ impl Trainer {
                         step: step + 1,
                     }
                 };
-                self.save_checkpoint(next, &opt)?;
+                self.save_checkpoint(next, &opts)?;
             }
         }
         bar.finish();
@@ -401,16 +425,52 @@ impl Trainer {
         Ok(())
     }
 
+    /// One stage-2 step: a joint update of both DiTs (Eq. 9), then the trajectory DiT's further
+    /// updates, each on its own batch. Returns the joint update's loss and parts.
+    fn stage2_step(
+        &self,
+        opts: &mut [AdamW],
+        world: &FlowItems,
+        lr: f64,
+        seed: u64,
+    ) -> Result<(f32, Vec<(&'static str, f32)>)> {
+        let frames = world.draw(self.opts.batch_size[2], seed)?;
+        let trajectory_batch = |k: usize| {
+            world.draw(
+                self.opts.trajectory_batch2,
+                seed.rotate_left(32).wrapping_add(k as u64),
+            )
+        };
+        let trajectories = trajectory_batch(0)?;
+        let joint = self.optimise_with(opts, 2, lr, || {
+            let mut parts = vec![("frame_flow", self.frame_flow_loss(&frames, seed)?)];
+            parts.push(("traj_flow", self.trajectory_flow_loss(&trajectories, seed)?));
+            total_of(parts)
+        })?;
+        let trajectory_opt = &mut opts[1..];
+        for k in 1..self.opts.trajectory_updates2 {
+            let trajectories = trajectory_batch(k)?;
+            let update_seed = seed.wrapping_add(k as u64);
+            self.optimise_with(trajectory_opt, 2, lr, || {
+                total_of(vec![(
+                    "traj_flow",
+                    self.trajectory_flow_loss(&trajectories, update_seed)?,
+                )])
+            })?;
+        }
+        Ok(joint)
+    }
+
     /// One optimiser step of `stage` on `batch`; returns the loss and its parts.
     fn optimise(
         &self,
-        opt: &mut AdamW,
+        opts: &mut [AdamW],
         batch: &Batch,
         stage: usize,
         lr: f64,
         seed: u64,
     ) -> Result<(f32, Vec<(&'static str, f32)>)> {
-        self.optimise_with(opt, stage, lr, || {
+        self.optimise_with(opts, stage, lr, || {
             if stage == 0 {
                 self.autoencoder_loss(batch)
             } else {
@@ -419,10 +479,11 @@ impl Trainer {
         })
     }
 
-    /// One optimiser step on the loss `loss` computes.
+    /// One step of each optimiser in `opts` on the loss `loss` computes (each updates the
+    /// parameters it holds).
     fn optimise_with(
         &self,
-        opt: &mut AdamW,
+        opts: &mut [AdamW],
         stage: usize,
         lr: f64,
         loss: impl FnOnce() -> Result<(Tensor, Vec<(&'static str, f32)>)>,
@@ -432,10 +493,13 @@ impl Trainer {
         if !value.is_finite() {
             return Err(Error::invalid(format!(
                 "stage {stage} step {}: the loss is not finite ({parts:?})",
-                opt.step + 1
+                opts.first().map_or(0, |o| o.step) + 1
             )));
         }
-        opt.step(&loss.backward()?, lr)?;
+        let grads = loss.backward()?;
+        for opt in opts {
+            opt.step(&grads, lr)?;
+        }
         Ok((value, parts))
     }
 
@@ -449,11 +513,11 @@ impl Trainer {
         steps: usize,
         lr: f64,
     ) -> Result<Vec<StepLosses>> {
-        let mut opt = self.optimizer(stage)?;
+        let mut opts = self.optimizers(stage)?;
         (0..steps)
             .map(|k| {
                 let lr = learning_rate(lr, k, steps);
-                let (total, parts) = self.optimise(&mut opt, batch, stage, lr, 0)?;
+                let (total, parts) = self.optimise(&mut opts, batch, stage, lr, 0)?;
                 Ok(StepLosses { total, parts })
             })
             .collect()
@@ -547,7 +611,8 @@ impl Trainer {
                 command: batch.command.clone(),
                 future: batch.future.clone(),
             };
-            self.flow_losses(&items, &items, seed, &mut parts)?;
+            parts.push(("frame_flow", self.frame_flow_loss(&items, seed)?));
+            parts.push(("traj_flow", self.trajectory_flow_loss(&items, seed)?));
             return total_of(parts);
         }
         // Geometry is supervised on the most recent frames only (the decoder is shared across
@@ -651,53 +716,38 @@ impl Trainer {
         })
     }
 
-    /// Stage 2's rectified-flow losses (Eq. 9) on a fixed z, the frame DiT's on `frames`, the
-    /// trajectory DiT's on `trajectories`, with a diffusion time drawn per sequence.
-    fn flow_losses(
-        &self,
-        frames: &FlowItems,
-        trajectories: &FlowItems,
-        seed: u64,
-        parts: &mut Vec<(&'static str, Tensor)>,
-    ) -> Result<()> {
-        let cfg = &self.config;
-        let z = &frames.z;
-        let b = z.dim(0)?;
+    /// The frame DiT's rectified-flow loss (Eq. 9) on a fixed z: the next frame's z from noise,
+    /// given the history, with a diffusion time drawn per sequence.
+    fn frame_flow_loss(&self, items: &FlowItems, seed: u64) -> Result<Tensor> {
+        let z = &items.z;
         let n = z.dim(1)? - 1;
-        let zh = z.narrow(1, 0, n)?;
-        let mut rng = Rng::new(seed ^ 0x666c_6f77);
-        // x_tau = tau x_1 + (1 - tau) x_0 for per-row times `taus`; the target velocity is
-        // x_1 - x_0.
-        let mut interpolate = |data: &Tensor, taus: &[f32]| -> Result<(Tensor, Tensor)> {
-            let noise =
-                Tensor::from_vec(rng.normals(data.elem_count()), data.shape(), &self.device)?;
-            let mut shape = vec![1; data.rank()];
-            shape[0] = taus.len();
-            let tau = Tensor::from_slice(taus, shape, &self.device)?;
-            let x = (data.broadcast_mul(&tau)? + noise.broadcast_mul(&(1.0 - &tau)?)?)?;
-            Ok((x, (data - noise)?))
-        };
-        // Frame DiT: the next frame's z (a fixed target) from noise, given the history.
-        let frame_dit = FrameDit::new(&cfg.frame_dit, self.params("frame_dit").var_builder())?;
+        let frame_dit = FrameDit::new(
+            &self.config.frame_dit,
+            self.params("frame_dit").var_builder(),
+        )?;
         let target = z.narrow(1, n, 1)?.detach();
-        let taus = diffusion_times(seed ^ 0x7461_7573, b);
-        let (x, velocity) = interpolate(&target, &taus)?;
-        let v = frame_dit.velocity_joint(&zh, &x, &taus, &frames.command)?;
-        parts.push(("frame_flow", losses::mse(&v, &velocity)?));
-        // Trajectory DiT: the normalised future poses, given the current frame's z.
+        let taus = diffusion_times(seed ^ 0x7461_7573, z.dim(0)?);
+        let (x, velocity) = interpolate(&target, &taus, seed ^ 0x666c_6f77)?;
+        let v = frame_dit.velocity_joint(&z.narrow(1, 0, n)?, &x, &taus, &items.command)?;
+        losses::mse(&v, &velocity)
+    }
+
+    /// The trajectory DiT's rectified-flow loss (Eq. 9): the normalised future poses from noise,
+    /// given the current frame's z, with a diffusion time drawn per sequence.
+    fn trajectory_flow_loss(&self, items: &FlowItems, seed: u64) -> Result<Tensor> {
+        let cfg = &self.config;
+        let n = items.z.dim(1)? - 1;
         let traj_dit = TrajectoryDit::new(
             &cfg.trajectory_dit,
             self.params("trajectory_dit").var_builder(),
         )?;
-        let current = trajectories.z.narrow(1, n - 1, 1)?.squeeze(1)?;
-        let ctx = traj_dit.context(&current)?;
+        let ctx = traj_dit.context(&items.z.narrow(1, n - 1, 1)?.squeeze(1)?)?;
         let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
-        let future = trajectories.future.broadcast_div(&pose_scale)?;
+        let future = items.future.broadcast_div(&pose_scale)?;
         let taus = diffusion_times(seed ^ 0x7472_616a, future.dim(0)?);
-        let (x, velocity) = interpolate(&future, &taus)?;
-        let v = traj_dit.velocity(&x, &taus, &trajectories.command, &ctx)?;
-        parts.push(("traj_flow", losses::mse(&v, &velocity)?));
-        Ok(())
+        let (x, velocity) = interpolate(&future, &taus, seed ^ 0x706f_7365)?;
+        let v = traj_dit.velocity(&x, &taus, &items.command, &ctx)?;
+        losses::mse(&v, &velocity)
     }
 
     /// Writes the trained model directory: `config.json` (marked trained), the component
@@ -719,6 +769,21 @@ impl Trainer {
         crate::models::world_model::WorldModel::load(dir, &self.device)?;
         Ok(())
     }
+}
+
+/// The rectified-flow pair for `data` at per-row times `taus`: `x_tau = tau x_1 + (1 - tau) x_0`
+/// with Gaussian noise `x_0` from `seed`, and the target velocity `x_1 - x_0`.
+fn interpolate(data: &Tensor, taus: &[f32], seed: u64) -> Result<(Tensor, Tensor)> {
+    let noise = Tensor::from_vec(
+        Rng::new(seed).normals(data.elem_count()),
+        data.shape(),
+        data.device(),
+    )?;
+    let mut shape = vec![1; data.rank()];
+    shape[0] = taus.len();
+    let tau = Tensor::from_slice(taus, shape, data.device())?;
+    let x = (data.broadcast_mul(&tau)? + noise.broadcast_mul(&(1.0 - &tau)?)?)?;
+    Ok((x, (data - noise)?))
 }
 
 /// `count` diffusion times, uniform in (0, 1], from `seed`.
