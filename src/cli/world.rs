@@ -27,7 +27,7 @@ pub struct RequestArgs {
     /// Driving command: left, straight, right or unknown.
     #[arg(long, default_value = "unknown")]
     command: String,
-    /// Ego status JSON: one object for every frame or an array with one per frame, each
+    /// A JSON file of ego status: one object for every frame or an array with one per frame, each
     /// `{"velocity": [vx, vy], "acceleration": [ax, ay], "command": "left"}` (all optional).
     #[arg(long)]
     ego: Option<PathBuf>,
