@@ -365,10 +365,10 @@ impl Trainer {
             let lr = learning_rate(self.opts.lr[stage], step, total);
             let step_seed =
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
-            let batch_size = self.opts.batch_size[stage];
             let (value, parts) = match &world {
                 Some(world) => self.stage2_step(&mut opts, world, lr, step_seed)?,
                 None => {
+                    let batch_size = self.opts.batch_size[stage];
                     let seeds = batch_seeds(self.opts.seed, stage, step, batch_size);
                     let (h, w) = (self.config.input.height, self.config.input.width);
                     let batch = data::batch(&seeds, h, w, &self.device)?;
@@ -447,6 +447,7 @@ impl Trainer {
             parts.push(("traj_flow", self.trajectory_flow_loss(&trajectories, seed)?));
             total_of(parts)
         })?;
+        // `optimizers(2)` follows `WORLD_COMPONENTS`: the frame DiT's, then the trajectory DiT's.
         let trajectory_opt = &mut opts[1..];
         for k in 1..self.opts.trajectory_updates2 {
             let trajectories = trajectory_batch(k)?;
