@@ -228,6 +228,8 @@ pub struct Encoded {
     pub latent: Tensor,
     /// The command one-hot `[1, 4]`.
     pub command: Tensor,
+    /// The ego status the latent was encoded with, `[1, n, 8]`.
+    pub ego_status: Tensor,
 }
 
 /// The world model behind the request API.
@@ -354,6 +356,7 @@ impl Pipeline {
         Ok(Encoded {
             latent: self.dynamic(tokens, &ego)?,
             command,
+            ego_status: ego,
         })
     }
 
@@ -419,20 +422,16 @@ impl Pipeline {
         Ok(poses.into_iter().map(|p| [p[0], p[1], p[2]]).collect())
     }
 
-    /// Trajectory DiT conditioned on the last frame of z.
-    pub fn trajectory(
-        &self,
-        z: &Tensor,
-        command: &Tensor,
-        sampling: &SamplingOptions,
-    ) -> Result<Trajectory> {
+    /// Trajectory DiT conditioned on the last frame of z (and the ego status of the history).
+    pub fn trajectory(&self, enc: &Encoded, sampling: &SamplingOptions) -> Result<Trajectory> {
+        let (z, command) = (&enc.latent, &enc.command);
         let cfg = self.config();
         let dit = &self.model.trajectory_dit;
         let steps = sampling
             .trajectory_steps
             .unwrap_or(cfg.sampling.trajectory_steps);
         let n = z.dim(1)?;
-        let ctx = dit.context(&z.get(0)?.narrow(0, n - 1, 1)?)?;
+        let ctx = dit.context(&z.get(0)?.narrow(0, n - 1, 1)?, &enc.ego_status)?;
         let poses = cfg.trajectory_dit.poses;
         // Its own noise stream, apart from the frame DiT's.
         let noise = (seeded_noise(
@@ -498,7 +497,7 @@ impl Pipeline {
     /// [`Pipeline::plan`] after [`Pipeline::encode`].
     pub fn plan_encoded(&self, request: &Request, enc: &Encoded) -> Result<PlanResponse> {
         Ok(PlanResponse {
-            trajectory: self.trajectory(&enc.latent, &enc.command, &request.sampling)?,
+            trajectory: self.trajectory(enc, &request.sampling)?,
         })
     }
 
@@ -533,7 +532,7 @@ impl Pipeline {
         if future == 0 {
             return Err(Error::invalid("predict needs at least one future frame"));
         }
-        let trajectory = self.trajectory(&enc.latent, &enc.command, &request.sampling)?;
+        let trajectory = self.trajectory(enc, &request.sampling)?;
         let next = self.rollout(&enc.latent, &enc.command, future, &request.sampling)?;
         let future_z = Tensor::cat(&next, 1)?; // [1, k, T, c]
         let geometry = self.geometry(&future_z)?;

@@ -178,7 +178,8 @@ fn dits_take_one_diffusion_time_per_sequence() {
     let poses = model.config.trajectory_dit.poses;
     let traj_x = seeded_noise((2, poses, 3), 5, &Device::Cpu).unwrap();
     let current = history.narrow(1, n - 1, 1).unwrap().squeeze(1).unwrap();
-    let ctx = model.trajectory_dit.context(&current).unwrap();
+    let ego = two(&enc.ego_status);
+    let ctx = model.trajectory_dit.context(&current, &ego).unwrap();
     let traj = model
         .trajectory_dit
         .velocity(&traj_x, &taus, &command, &ctx)
@@ -193,7 +194,10 @@ fn dits_take_one_diffusion_time_per_sequence() {
             max_abs_diff(&row(&frame), &alone) < 1e-5,
             "frame DiT row {i}"
         );
-        let ctx1 = model.trajectory_dit.context(&row(&current)).unwrap();
+        let ctx1 = model
+            .trajectory_dit
+            .context(&row(&current), &enc.ego_status)
+            .unwrap();
         let alone = model
             .trajectory_dit
             .velocity(&row(&traj_x), &[tau], &enc.command, &ctx1)
@@ -216,6 +220,80 @@ fn dits_take_one_diffusion_time_per_sequence() {
         .unwrap();
     let row1 = |x: &Tensor| x.narrow(0, 1, 1).unwrap();
     assert!(max_abs_diff(&row1(&frame), &row1(&same)) > 1e-4);
+}
+
+/// Ego status `[1, frames, 8]` with forward speed `speeds[i]` in frame `i` (command one-hot of
+/// straight), as the pipeline builds it.
+fn ego_status(speeds: &[f32]) -> Tensor {
+    let mut data = Vec::new();
+    for &v in speeds {
+        data.extend_from_slice(&[v, 0.0, 0.3, -0.1]);
+        data.extend_from_slice(&DrivingCommand::Straight.one_hot());
+    }
+    Tensor::from_vec(data, (1, speeds.len(), 8), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn trajectory_dit_reads_the_ego_status_of_the_last_frames() {
+    let p = tiny(3);
+    let enc = p.encode(&request(4, 0)).unwrap();
+    let model = p.model();
+    let dit = &model.trajectory_dit;
+    assert_eq!(dit.config().ego_history, 4);
+    let n = enc.latent.dim(1).unwrap();
+    let current = enc.latent.get(0).unwrap().narrow(0, n - 1, 1).unwrap();
+    let x = seeded_noise((1, dit.config().poses, 3), 5, &Device::Cpu).unwrap();
+    let velocity = |ego: &Tensor| {
+        let ctx = dit.context(&current, ego).unwrap();
+        dit.velocity(&x, &[0.4], &enc.command, &ctx).unwrap()
+    };
+    let base = velocity(&ego_status(&[4.0, 5.0, 6.0, 7.0]));
+    // Each of the four frames matters, the current one included.
+    for (i, speeds) in [[9.0, 5.0, 6.0, 7.0], [4.0, 5.0, 6.0, 9.0]]
+        .iter()
+        .enumerate()
+    {
+        let d = max_abs_diff(&base, &velocity(&ego_status(speeds)));
+        assert!(d > 1e-4, "change {i} moved the velocity by only {d}");
+    }
+    // Older frames than the four are not read.
+    let longer = velocity(&ego_status(&[20.0, 4.0, 5.0, 6.0, 7.0]));
+    assert!(max_abs_diff(&base, &longer) < 1e-6);
+    // A shorter history stands the oldest frame in for the missing ones.
+    let short = velocity(&ego_status(&[6.0, 7.0]));
+    let padded = velocity(&ego_status(&[6.0, 6.0, 6.0, 7.0]));
+    assert!(max_abs_diff(&short, &padded) < 1e-6);
+    // Malformed status is refused with its shape.
+    let none = Tensor::zeros((1, 0, 8), DType::F32, &Device::Cpu).unwrap();
+    let e = dit.context(&current, &none).err().expect("empty history");
+    assert!(
+        e.to_string().contains("ego status of shape [1, 0, 8]"),
+        "{e}"
+    );
+
+    // A model written before the ego conditioning (no `ego_history` in its config) loads with
+    // none, and its plan does not depend on the ego status.
+    let mut json = serde_json::to_value(&model.config).unwrap();
+    json["trajectory_dit"]
+        .as_object_mut()
+        .unwrap()
+        .remove("ego_history");
+    let old: WorldModelConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(old.trajectory_dit.ego_history, 0);
+    let arch = preset_static_encoder("tiny").unwrap();
+    let old = Pipeline::new(
+        WorldModel::random(old, &arch, None, 3, &Device::Cpu)
+            .unwrap()
+            .model,
+    );
+    let dit = &old.model().trajectory_dit;
+    let plain = |ego: &Tensor| {
+        let ctx = dit.context(&current, ego).unwrap();
+        dit.velocity(&x, &[0.4], &enc.command, &ctx).unwrap()
+    };
+    let a = plain(&ego_status(&[4.0, 5.0, 6.0, 7.0]));
+    let b = plain(&ego_status(&[9.0, 9.0, 9.0, 9.0]));
+    assert_eq!(max_abs_diff(&a, &b), 0.0);
 }
 
 #[test]

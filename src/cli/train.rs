@@ -34,7 +34,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 8)]
     trajectory_updates2: usize,
     /// Sequences rendered once for stage 2 (the DiTs see each many times, with new noise).
-    #[arg(long, default_value_t = 4000)]
+    #[arg(long, default_value_t = 8000)]
     stage2_sequences: usize,
     /// Steps of stage 0 (static autoencoder).
     #[arg(long, default_value_t = 500)]

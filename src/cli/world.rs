@@ -402,7 +402,7 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
     let ctx = model.frame_dit.context(&z, &command)?;
     let tctx = model
         .trajectory_dit
-        .context(&z.get(0)?.narrow(0, frames - 1, 1)?)?;
+        .context(&z.get(0)?.narrow(0, frames - 1, 1)?, &ego)?;
     let pose = Tensor::zeros(
         (1, cfg.trajectory_dit.poses, 3),
         candle_core::DType::F32,

@@ -308,9 +308,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         lap("encode");
 
         // Planning: the trajectory DiT as `plan` runs it.
-        let poses = pipeline
-            .trajectory(&encoded.latent, &encoded.command, &sampling)?
-            .poses;
+        let poses = pipeline.trajectory(&encoded, &sampling)?.poses;
         if poses.len() != seq.future_poses.len() {
             return Err(Error::invalid(format!(
                 "the model plans {} poses, the data has {}",

@@ -2,7 +2,11 @@
 //! poses `(x forward, y left, heading)` in the current ego frame, normalised per axis by
 //! `pose_scale`. As in Epona's trajectory DiT the pose tokens attend jointly with the latent
 //! tokens of the current frame (which, through causal temporal attention, summarise the whole
-//! history); AdaLN modulation comes from the diffusion time plus the navigation command.
+//! history); AdaLN modulation comes from the diffusion time plus the navigation command, and,
+//! with `ego_history` set, an embedding of the raw ego status (velocity, acceleration) of the
+//! last history frames. NAVSIM agents receive that status as input, and the latent's ego token
+//! is trained to reconstruct poses, not velocities: on the synthetic world a regressor read the
+//! future from the raw status better than from z's ego tokens (0.53 vs 0.65 m held-out ADE).
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
@@ -23,7 +27,18 @@ pub struct TrajectoryDitConfig {
     pub mlp_ratio: f64,
     /// Poses per trajectory (NAVSIM: 8 at 0.5 s).
     pub poses: usize,
+    /// History frames whose ego status `(vx, vy, ax, ay)` conditions the modulation; 0: none
+    /// (the condition is then the time and command alone, as in models written before it).
+    #[serde(default)]
+    pub ego_history: usize,
 }
+
+/// Per-feature scale of the ego status `(vx, vy, ax, ay)` (m/s, m/s^2) before its embedding:
+/// brings driving speeds and accelerations to about unit range.
+const EGO_STATUS_SCALE: [f32; EGO_FEATURES] = [10.0, 1.0, 1.0, 1.0];
+
+/// Ego-status features per history frame: velocity and acceleration, `(x, y)` each.
+pub const EGO_FEATURES: usize = 4;
 
 impl TrajectoryDitConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
@@ -42,13 +57,54 @@ pub struct TrajectoryDit {
     pose_pos: Tensor,
     t_embed: TimestepEmbedder,
     command_embed: Linear,
+    ego_embed: Option<EgoEmbedder>,
     blocks: Vec<DitBlock>,
     final_layer: FinalLayer,
 }
 
-/// The latent tokens a trajectory is conditioned on, projected once per request.
+/// Two-layer MLP from the scaled ego status of `ego_history` frames to the modulation width.
+struct EgoEmbedder {
+    fc1: Linear,
+    fc2: Linear,
+    frames: usize,
+}
+
+impl EgoEmbedder {
+    /// `status`: `[B, n, >= 4]` ego status of the history frames, oldest first (the first four
+    /// features are velocity and acceleration). With fewer than `frames` frames the oldest one
+    /// stands in for the missing ones, as a vehicle holding its state would.
+    fn forward(&self, status: &Tensor) -> Result<Tensor> {
+        let (b, n, f) = status.dims3()?;
+        if n == 0 || f < EGO_FEATURES {
+            return Err(Error::invalid(format!(
+                "trajectory DiT: ego status of shape [{b}, {n}, {f}], expected [B, >= 1, >= {EGO_FEATURES}]"
+            )));
+        }
+        let kept = n.min(self.frames);
+        let recent = status
+            .narrow(1, n - kept, kept)?
+            .narrow(2, 0, EGO_FEATURES)?;
+        let status = if kept < self.frames {
+            let oldest = recent.narrow(1, 0, 1)?;
+            let pad = oldest.repeat((1, self.frames - kept, 1))?;
+            Tensor::cat(&[&pad, &recent], 1)?
+        } else {
+            recent
+        };
+        let scale = Tensor::new(&EGO_STATUS_SCALE, status.device())?;
+        let x = status
+            .broadcast_div(&scale)?
+            .reshape((b, self.frames * EGO_FEATURES))?;
+        let h = blocks::silu(&self.fc1.forward(&x)?)?;
+        Ok(self.fc2.forward(&h)?)
+    }
+}
+
+/// What a trajectory is conditioned on besides time and command, computed once per request:
+/// the projected latent tokens and the ego-status embedding (when the model has one).
 pub struct TrajectoryContext {
     tokens: Tensor,
+    ego: Option<Tensor>,
 }
 
 impl TrajectoryDit {
@@ -62,6 +118,14 @@ impl TrajectoryDit {
             pose_pos: vb.get((cfg.poses, d), "pose_pos")?,
             t_embed: TimestepEmbedder::new(d, vb.pp("t_embed"))?,
             command_embed: layers::linear(COMMAND_DIM, d, true, vb.pp("command_embed"))?,
+            ego_embed: match cfg.ego_history {
+                0 => None,
+                frames => Some(EgoEmbedder {
+                    fc1: layers::linear(frames * EGO_FEATURES, d, true, vb.pp("ego_embed.fc1"))?,
+                    fc2: layers::linear(d, d, true, vb.pp("ego_embed.fc2"))?,
+                    frames,
+                }),
+            },
             blocks: (0..cfg.depth)
                 .map(|i| DitBlock::new(d, cfg.heads, cfg.mlp_ratio, vb.pp(format!("blocks.{i}"))))
                 .collect::<Result<_>>()?,
@@ -73,13 +137,19 @@ impl TrajectoryDit {
         &self.cfg
     }
 
-    /// `frame`: the current frame's latent `[B, T, c]`.
-    pub fn context(&self, frame: &Tensor) -> Result<TrajectoryContext> {
+    /// `frame`: the current frame's latent `[B, T, c]`; `ego_status`: `[B, n, >= 4]`, the ego
+    /// status of the history frames, oldest first (read only with `ego_history` set).
+    pub fn context(&self, frame: &Tensor, ego_status: &Tensor) -> Result<TrajectoryContext> {
         let (_, t, _) = frame.dims3()?;
         let pos =
             blocks::frame_token_embedding(0, 1, t, self.cfg.width, frame.device())?.squeeze(0)?;
         Ok(TrajectoryContext {
             tokens: self.cond_proj.forward(frame)?.broadcast_add(&pos)?,
+            ego: self
+                .ego_embed
+                .as_ref()
+                .map(|e| e.forward(ego_status))
+                .transpose()?,
         })
     }
 
@@ -103,8 +173,11 @@ impl TrajectoryDit {
         let poses = self.pose_in.forward(x)?.broadcast_add(&self.pose_pos)?;
         let mut h = Tensor::cat(&[&context.tokens, &poses], 1)?;
         let t = self.t_embed.forward(taus, x.device())?; // [1 or B, d]
-        let cond =
-            blocks::silu(&self.command_embed.forward(command)?.broadcast_add(&t)?)?.unsqueeze(1)?; // [B, 1, d]
+        let mut cond = self.command_embed.forward(command)?.broadcast_add(&t)?;
+        if let Some(ego) = &context.ego {
+            cond = cond.broadcast_add(ego)?;
+        }
+        let cond = blocks::silu(&cond)?.unsqueeze(1)?; // [B, 1, d]
         for b in &self.blocks {
             h = b.forward(&h, &cond, false)?;
         }

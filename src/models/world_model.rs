@@ -465,6 +465,7 @@ impl WorldModelConfig {
                 heads: td_h,
                 mlp_ratio: 4.0,
                 poses: 8,
+                ego_history: 4,
             },
             sampling: SamplingConfig {
                 frame_steps: 100,

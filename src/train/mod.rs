@@ -609,6 +609,7 @@ impl Trainer {
         if flows {
             let items = FlowItems {
                 z,
+                ego: batch.ego.narrow(1, 0, n)?,
                 command: batch.command.clone(),
                 future: batch.future.clone(),
             };
@@ -710,8 +711,10 @@ impl Trainer {
             &self.config.dynamic_encoder,
             self.params("dynamic_encoder").frozen_var_builder(),
         )?;
+        let history = set.ego.dim(1)? - 1;
         Ok(FlowItems {
             z: set.world_states(&encoder)?,
+            ego: set.ego.narrow(1, 0, history)?.contiguous()?,
             command: set.command,
             future: set.future,
         })
@@ -742,7 +745,7 @@ impl Trainer {
             &cfg.trajectory_dit,
             self.params("trajectory_dit").var_builder(),
         )?;
-        let ctx = traj_dit.context(&items.z.narrow(1, n - 1, 1)?.squeeze(1)?)?;
+        let ctx = traj_dit.context(&items.z.narrow(1, n - 1, 1)?.squeeze(1)?, &items.ego)?;
         let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
         let future = items.future.broadcast_div(&pose_scale)?;
         let taus = diffusion_times(seed ^ 0x7472_616a, future.dim(0)?);
@@ -793,10 +796,12 @@ fn diffusion_times(seed: u64, count: usize) -> Vec<f32> {
     (0..count).map(|_| rng.uniform() as f32).collect()
 }
 
-/// What the flow losses read: world states `[B, n + 1, T, c]` (fixed), commands `[B, 4]` and
-/// future poses `[B, 8, 3]`; for stage 2, all of its sequences, which batches are drawn from.
+/// What the flow losses read: world states `[B, n + 1, T, c]` (fixed), the history's ego status
+/// `[B, n, 8]`, commands `[B, 4]` and future poses `[B, 8, 3]`; for stage 2, all of its
+/// sequences, which batches are drawn from.
 struct FlowItems {
     z: Tensor,
+    ego: Tensor,
     command: Tensor,
     future: Tensor,
 }
@@ -812,6 +817,7 @@ impl FlowItems {
         let index = Tensor::new(picks.as_slice(), self.z.device())?;
         Ok(FlowItems {
             z: self.z.index_select(&index, 0)?,
+            ego: self.ego.index_select(&index, 0)?,
             command: self.command.index_select(&index, 0)?,
             future: self.future.index_select(&index, 0)?,
         })
