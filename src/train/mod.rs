@@ -607,12 +607,7 @@ impl Trainer {
         let zh = z.narrow(1, 0, n)?;
         let mut parts: Vec<(&'static str, Tensor)> = Vec::new();
         if flows {
-            let items = FlowItems {
-                z,
-                ego: batch.ego.narrow(1, 0, n)?,
-                command: batch.command.clone(),
-                future: batch.future.clone(),
-            };
+            let items = FlowItems::new(z, &batch.ego, batch.command.clone(), batch.future.clone())?;
             parts.push(("frame_flow", self.frame_flow_loss(&items, seed)?));
             parts.push(("traj_flow", self.trajectory_flow_loss(&items, seed)?));
             return total_of(parts);
@@ -711,13 +706,12 @@ impl Trainer {
             &self.config.dynamic_encoder,
             self.params("dynamic_encoder").frozen_var_builder(),
         )?;
-        let history = set.ego.dim(1)? - 1;
-        Ok(FlowItems {
-            z: set.world_states(&encoder)?,
-            ego: set.ego.narrow(1, 0, history)?.contiguous()?,
-            command: set.command,
-            future: set.future,
-        })
+        FlowItems::new(
+            set.world_states(&encoder)?,
+            &set.ego,
+            set.command,
+            set.future,
+        )
     }
 
     /// The frame DiT's rectified-flow loss (Eq. 9) on a fixed z: the next frame's z from noise,
@@ -807,6 +801,18 @@ struct FlowItems {
 }
 
 impl FlowItems {
+    /// The items of sequences with world states `z` and ego status `ego` `[B, n + 1, 8]` of
+    /// every frame, the next one included (the planner reads the history's only).
+    fn new(z: Tensor, ego: &Tensor, command: Tensor, future: Tensor) -> Result<Self> {
+        let history = ego.dim(1)? - 1;
+        Ok(FlowItems {
+            z,
+            ego: ego.narrow(1, 0, history)?.contiguous()?,
+            command,
+            future,
+        })
+    }
+
     /// A batch of `size` sequences drawn uniformly (with replacement) by `seed`.
     fn draw(&self, size: usize, seed: u64) -> Result<FlowItems> {
         let count = self.z.dim(0)?;
