@@ -8,9 +8,11 @@
 use std::time::{Duration, Instant};
 
 use clap::Parser;
+use unidwm::domain::{DrivingCommand, EgoInput};
 use unidwm::embedded::embedded_model;
 use unidwm::image_input::decode_image;
-use unidwm::pipeline::{DrivingCommand, EgoInput, Pipeline, Request, SamplingOptions};
+use unidwm::pipeline::Pipeline;
+use unidwm::request::{History, PlanRequest, Sampling};
 use unidwm::server::config::ServeArgs;
 
 #[derive(Parser)]
@@ -48,11 +50,16 @@ async fn main() {
     // Bare pipeline: decode + plan, in this process, one at a time.
     let pipeline =
         Pipeline::new(embedded_model(&candle_core::Device::Cpu).expect("embedded model"));
-    let request = Request {
-        frames: vec![decode_image(&frame, "frame").unwrap()],
-        ego: EgoInput::default(),
-        command: DrivingCommand::Unknown,
-        sampling: SamplingOptions::default(),
+    let history = History::new(
+        vec![decode_image(&frame, "frame").unwrap()],
+        EgoInput::default(),
+        DrivingCommand::Unknown,
+        &pipeline.limits(),
+    )
+    .unwrap();
+    let request = PlanRequest {
+        history,
+        sampling: Sampling::default(),
     };
     pipeline.plan(&request).unwrap();
     let mut bare: Vec<f64> = (0..8)

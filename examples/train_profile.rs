@@ -17,7 +17,7 @@ fn main() -> unidwm::Result<()> {
         })
         .collect::<unidwm::Result<_>>()?;
     let t = Instant::now();
-    let _ = data::sample(5, 64, 112)?;
+    let _ = unidwm::sim::sample(5, 64, 112)?;
     eprintln!("one sample: {:.2}s", t.elapsed().as_secs_f64());
     let opts = TrainOptions {
         out: std::env::temp_dir().join("unidwm-profile"),

@@ -4,6 +4,9 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::domain::UnknownCommand;
+use crate::request::RequestError;
+
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A file could not be read or written.
@@ -25,9 +28,17 @@ pub enum Error {
         path: PathBuf,
         problems: Vec<String>,
     },
-    /// A request or command-line argument that the model cannot accept.
+    /// A request refused by the request contract ([`crate::request`]): the client's mistake.
+    #[error(transparent)]
+    Request(#[from] RequestError),
+    /// A command-line argument or library call the caller got wrong (a flag, a preset name, an
+    /// encoder input size). Requests never reach these: they are checked by the contract first.
     #[error("{0}")]
     InvalidInput(String),
+    /// An invariant of our own broken (components that disagree, a non-finite model output):
+    /// a bug or a broken model, never the client's mistake.
+    #[error("{0}")]
+    Internal(String),
     /// A failure inside the tensor library: a bug on our side, not the user's.
     #[error("tensor computation failed: {0}")]
     Tensor(#[from] candle_core::Error),
@@ -53,4 +64,23 @@ impl Error {
     pub fn invalid(message: impl Into<String>) -> Self {
         Error::InvalidInput(message.into())
     }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        Error::Internal(message.into())
+    }
+}
+
+impl From<UnknownCommand> for Error {
+    fn from(e: UnknownCommand) -> Self {
+        Error::InvalidInput(e.to_string())
+    }
+}
+
+/// The message of a caught panic (`panic!` with a literal or a formatted string).
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
+    payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("unknown panic")
 }

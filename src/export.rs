@@ -31,6 +31,21 @@ fn crc32(data: &[u8]) -> u32 {
     !crc
 }
 
+/// f32 values as little-endian bytes, the layout of `.npy` data, OIP raw tensors and the
+/// gRPC / JSON tensor fields.
+pub fn f32_le_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// An image as PNG file bytes.
+pub fn png_bytes(image: &RgbImage) -> Result<Vec<u8>> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    image
+        .write_to(&mut out, image::ImageFormat::Png)
+        .map_err(|e| Error::internal(format!("PNG encoding failed: {e}")))?;
+    Ok(out.into_inner())
+}
+
 /// One `.npy` file (format 1.0) of little-endian f32 values.
 pub fn npy_f32(shape: &[usize], values: &[f32]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
@@ -48,9 +63,7 @@ pub fn npy_f32(shape: &[usize], values: &[f32]) -> Vec<u8> {
     out.extend_from_slice(b"\x93NUMPY\x01\x00");
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
+    out.extend_from_slice(&f32_le_bytes(values));
     out
 }
 
@@ -74,7 +87,7 @@ pub fn npz_bytes(arrays: &[NpzArray]) -> Result<Vec<u8>> {
     for a in arrays {
         let expected: usize = a.shape.iter().product();
         if expected != a.values.len() {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "npz array `{}`: shape {:?} does not hold {} values",
                 a.name,
                 a.shape,
@@ -85,7 +98,7 @@ pub fn npz_bytes(arrays: &[NpzArray]) -> Result<Vec<u8>> {
         let name = format!("{}.npy", a.name);
         let crc = crc32(&data);
         let size = u32::try_from(data.len())
-            .map_err(|_| Error::invalid(format!("npz array `{}` is over 4 GiB", a.name)))?;
+            .map_err(|_| Error::internal(format!("npz array `{}` is over 4 GiB", a.name)))?;
         let offset = body.len() as u32;
         let local = |buf: &mut Vec<u8>, central_entry: bool| {
             if central_entry {
@@ -140,7 +153,7 @@ pub fn write_ply(path: &Path, points: &[[f32; 3]], colors: &[[u8; 3]]) -> Result
 /// The bytes of the binary PLY that [`write_ply`] writes.
 pub fn ply_bytes(points: &[[f32; 3]], colors: &[[u8; 3]]) -> Result<Vec<u8>> {
     if points.len() != colors.len() {
-        return Err(Error::invalid("ply: points and colors differ in length"));
+        return Err(Error::internal("ply: points and colors differ in length"));
     }
     let kept: Vec<usize> = (0..points.len())
         .filter(|&i| points[i].iter().all(|v| v.is_finite()))
@@ -199,7 +212,7 @@ pub fn reconstruction_ply(
 ) -> Result<Vec<u8>> {
     let (n, h, w) = reconstruction_dims(rec)?;
     if frames.len() != n {
-        return Err(Error::invalid(format!(
+        return Err(Error::internal(format!(
             "ply: {} frames for a reconstruction of {n}",
             frames.len()
         )));
@@ -230,7 +243,7 @@ fn reconstruction_dims(rec: &ReconstructResponse) -> Result<(usize, usize, usize
     let first = rec
         .frames
         .first()
-        .ok_or_else(|| Error::invalid("a reconstruction without frames"))?;
+        .ok_or_else(|| Error::internal("a reconstruction without frames"))?;
     Ok((rec.frames.len(), first.height, first.width))
 }
 

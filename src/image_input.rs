@@ -5,7 +5,7 @@
 use candle_core::{Device, Tensor};
 use image::{ImageFormat, RgbImage};
 
-use crate::error::{Error, Result};
+use crate::error::{panic_message, Error, Result};
 
 /// ImageNet statistics used by the DINOv3 image processor.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -65,10 +65,10 @@ fn decode_jpeg(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
         Ok(Ok((width, height, pixels))) => RgbImage::from_raw(width as u32, height as u32, pixels)
             .ok_or_else(|| "truncated JPEG data".to_string()),
         Ok(Err(e)) => Err(e.to_string()),
-        Err(payload) => Err(payload
-            .downcast_ref::<String>()
-            .cloned()
-            .unwrap_or_else(|| "corrupt JPEG data".to_string())),
+        Err(payload) => Err(match panic_message(payload.as_ref()) {
+            "unknown panic" => "corrupt JPEG data".to_string(),
+            message => message.to_string(),
+        }),
     }
 }
 

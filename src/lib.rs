@@ -5,6 +5,7 @@
 //! preprocessing), [`checkpoint`] (strict safetensors loading) and [`ops`] (fast CPU kernels).
 
 pub mod checkpoint;
+pub mod domain;
 pub mod embedded;
 pub mod error;
 pub mod eval;
@@ -12,6 +13,7 @@ pub mod export;
 pub mod image_input;
 pub mod models;
 pub mod pipeline;
+pub mod request;
 // `#[macro_use]`: `with_best_simd!` from ops is used by the kernels in `conv`.
 #[macro_use]
 pub mod ops;

@@ -9,6 +9,7 @@ use std::process::ExitCode;
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
 
+use cli::timing::timed;
 use unidwm::image_input::read_image;
 use unidwm::static_encoder::StaticEncoder;
 use unidwm::{Error, Result};
@@ -117,29 +118,20 @@ fn bench(
         }
         None => Tensor::randn(0f32, 1.0, (batch, 3, size.height, size.width), &device)?,
     };
-    // One warm-up, then `iters` timed runs; returns the last output, the median and all times.
-    let time = |f: &dyn Fn() -> Result<Tensor>| -> Result<(Tensor, f64, Vec<f64>)> {
-        let mut out = f()?;
-        let mut times = Vec::with_capacity(iters);
-        for _ in 0..iters.max(1) {
-            let start = std::time::Instant::now();
-            out = f()?;
-            times.push(start.elapsed().as_secs_f64());
-        }
-        times.sort_by(f64::total_cmp);
-        Ok((out, times[times.len() / 2], times))
-    };
-    let (features, median, times) = time(&|| Ok(encoder.encode_pixels(&pixels)?.features))?;
+    let encoded = timed(iters, || -> Result<Tensor> {
+        Ok(encoder.encode_pixels(&pixels)?.features)
+    })?;
+    let features = encoded.output;
     let mut report = serde_json::json!({
-        "median_s": median,
-        "times_s": times,
+        "median_s": encoded.median_s,
+        "times_s": encoded.times_s,
         "input_shape": pixels.dims(),
         "threads": rayon::current_num_threads(),
     });
     if encoder.can_decode() {
-        let (_, median, times) = time(&|| encoder.decode(&features))?;
-        report["decode_median_s"] = median.into();
-        report["decode_times_s"] = times.into();
+        let decoded = timed(iters, || encoder.decode(&features))?;
+        report["decode_median_s"] = decoded.median_s.into();
+        report["decode_times_s"] = decoded.times_s.into();
         report["latent_shape"] = features.dims().into();
     }
     println!("{report}");
@@ -218,14 +210,18 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // `serve` installs its own logger (text or JSON, by its flag).
+    if !matches!(cli.command, Command::Serve(_)) {
+        tracing_subscriber::fmt()
+            .with_env_filter(
+                tracing_subscriber::EnvFilter::try_from_default_env()
+                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            )
+            .with_writer(std::io::stderr)
+            .init();
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");

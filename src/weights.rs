@@ -157,7 +157,7 @@ impl WeightRecorder {
     /// Writes the recorded tensors as one safetensors file.
     pub fn save(&self, path: &Path) -> Result<()> {
         if matches!(self.mode, Mode::ShapeOnly) {
-            return Err(Error::invalid("shape-only weights cannot be saved"));
+            return Err(Error::internal("shape-only weights cannot be saved"));
         }
         let created = self.created.lock().expect("weight recorder lock");
         let tensors: Vec<(String, Tensor)> = created

@@ -314,7 +314,10 @@ async fn each_error_class_has_its_status_and_field() {
         ..Default::default()
     };
     let e = world
-        .plan(pb::PlanRequest { input: Some(input) })
+        .plan(pb::PlanRequest {
+            input: Some(input),
+            steps: 0,
+        })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");

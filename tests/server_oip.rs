@@ -206,6 +206,7 @@ async fn grpc_world_model_inference_service_and_health() {
     let plan = world
         .plan(pb::PlanRequest {
             input: Some(input.clone()),
+            steps: 0,
         })
         .await
         .unwrap()
@@ -237,7 +238,10 @@ async fn grpc_world_model_inference_service_and_health() {
     let mut bad = input.clone();
     bad.command = "sideways".into();
     let e = world
-        .plan(pb::PlanRequest { input: Some(bad) })
+        .plan(pb::PlanRequest {
+            input: Some(bad),
+            steps: 0,
+        })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
@@ -245,14 +249,20 @@ async fn grpc_world_model_inference_service_and_health() {
     let mut bad = input.clone();
     bad.frames[1] = b"garbage".to_vec();
     let e = world
-        .plan(pb::PlanRequest { input: Some(bad) })
+        .plan(pb::PlanRequest {
+            input: Some(bad),
+            steps: 0,
+        })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     let mut bad = input.clone();
     bad.ego[0].velocity = vec![f32::NAN, 0.0];
     let e = world
-        .plan(pb::PlanRequest { input: Some(bad) })
+        .plan(pb::PlanRequest {
+            input: Some(bad),
+            steps: 0,
+        })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
@@ -264,7 +274,10 @@ async fn grpc_world_model_inference_service_and_health() {
         ..input.clone()
     };
     let e = world
-        .plan(pb::PlanRequest { input: Some(big) })
+        .plan(pb::PlanRequest {
+            input: Some(big),
+            steps: 0,
+        })
         .await
         .unwrap_err();
     assert_eq!(

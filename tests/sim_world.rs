@@ -1,7 +1,7 @@
 //! The synthetic world: rendered geometry against analytic intersections, ego motion against
 //! the bicycle model, scenario semantics and determinism.
 
-use unidwm::pipeline::DrivingCommand;
+use unidwm::domain::DrivingCommand;
 use unidwm::sim::{
     generate, generate_motion, generate_motion_with, mount_transform, transform_point, Camera,
     HitKind, LeadMode, Scenario, SceneBox, SimOptions, World, CAMERA_HEIGHT, MAX_STEER, RAISE,
@@ -402,7 +402,7 @@ fn print_render_timings() {
 
 #[test]
 fn cli_writes_a_sequence_folder_the_server_accepts() {
-    use unidwm::pipeline::EgoInput;
+    use unidwm::domain::EgoInput;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("seq");
     let run = |args: &[&str]| {
@@ -444,7 +444,7 @@ fn cli_writes_a_sequence_folder_the_server_accepts() {
     assert_eq!(json["command"], "left");
     let command: DrivingCommand = serde_json::from_value(json["command"].clone()).unwrap();
     assert_eq!(command, DrivingCommand::Left);
-    match EgoInput::from_json(&json["ego"].to_string(), "ego").unwrap() {
+    match unidwm::request::parse_ego_json(&json["ego"].to_string()).unwrap() {
         EgoInput::PerFrame(v) => assert_eq!(v.len(), 4),
         other => panic!("{other:?}"),
     }

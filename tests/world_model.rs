@@ -8,9 +8,13 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
 use image::RgbImage;
+use unidwm::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm::models::flow::{euler_sample, seeded_noise};
 use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
-use unidwm::pipeline::{DrivingCommand, EgoInput, EgoStatus, Pipeline, Request, SamplingOptions};
+use unidwm::pipeline::Pipeline;
+use unidwm::request::{
+    History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
+};
 
 fn tiny(seed: u64) -> Pipeline {
     let arch = preset_static_encoder("tiny").unwrap();
@@ -36,21 +40,41 @@ fn frames(n: usize) -> Vec<RgbImage> {
         .collect()
 }
 
-fn request(n: usize, seed: u64) -> Request {
-    Request {
-        frames: frames(n),
-        ego: EgoInput::One(EgoStatus {
-            velocity: [5.0, 0.1],
-            acceleration: [0.2, 0.0],
-            command: None,
-        }),
-        command: DrivingCommand::Straight,
-        sampling: SamplingOptions {
-            seed,
-            frame_steps: Some(3),
-            trajectory_steps: None,
-        },
+/// A history of `n` frames and the seed its tasks sample with (3 frame-DiT steps).
+struct Req {
+    history: History,
+    seed: u64,
+}
+
+impl Req {
+    fn plan(&self) -> PlanRequest {
+        PlanRequest {
+            history: self.history.clone(),
+            sampling: Sampling::new(None, self.seed).unwrap(),
+        }
     }
+
+    fn reconstruct(&self) -> ReconstructRequest {
+        ReconstructRequest {
+            history: self.history.clone(),
+        }
+    }
+
+    fn predict(&self, horizon: usize) -> PredictRequest {
+        let sampling = Sampling::new(Some(3), self.seed).unwrap();
+        PredictRequest::new(self.history.clone(), horizon, sampling).unwrap()
+    }
+}
+
+fn request(n: usize, seed: u64) -> Req {
+    let ego = EgoInput::One(EgoStatus {
+        velocity: [5.0, 0.1],
+        acceleration: [0.2, 0.0],
+        command: None,
+    });
+    let limits = ModelLimits { history_frames: 4 };
+    let history = History::new(frames(n), ego, DrivingCommand::Straight, &limits).unwrap();
+    Req { history, seed }
 }
 
 #[test]
@@ -61,9 +85,9 @@ fn component_shapes() {
     let (h, w) = (cfg.input.height, cfg.input.width);
     let c = cfg.static_encoder.channels;
     let req = request(3, 0);
-    let tokens = p.static_tokens(&req.frames).unwrap();
+    let tokens = p.static_tokens(req.history.frames()).unwrap();
     assert_eq!(tokens.dims(), &[1, 3, gh * gw, c]);
-    let enc = p.encode(&req).unwrap();
+    let enc = p.encode(&req.history).unwrap();
     assert_eq!(enc.latent.dims(), &[1, 3, gh * gw + 1, c]);
     let geo = p.geometry(&enc.latent).unwrap();
     assert_eq!(geo.len(), 3);
@@ -82,7 +106,7 @@ fn component_shapes() {
     }
     assert_eq!(p.rgb(&enc.latent).unwrap().dims(), &[1, 3, 3, h, w]);
     assert_eq!(p.ego_poses(&enc.latent).unwrap().len(), 3);
-    let plan = p.plan(&req).unwrap();
+    let plan = p.plan(&req.plan()).unwrap();
     assert_eq!(plan.trajectory.poses.len(), 8);
     assert_eq!(plan.trajectory.interval_s, 0.5);
     assert!(plan
@@ -91,7 +115,7 @@ fn component_shapes() {
         .iter()
         .flatten()
         .all(|v| v.is_finite()));
-    let pred = p.predict(&req, 2).unwrap();
+    let pred = p.predict(&req.predict(2)).unwrap();
     assert_eq!(pred.frames.len(), 2);
     assert_eq!(pred.frames[0].latent_shape, [gh * gw + 1, c]);
     assert_eq!(pred.frames[0].image.data.len(), h * w * 3);
@@ -102,8 +126,8 @@ fn component_shapes() {
 fn dynamic_encoder_is_causal_in_time() {
     let p = tiny(2);
     let req = request(4, 0);
-    let tokens = p.static_tokens(&req.frames).unwrap();
-    let (ego, _) = p.ego_tensors(&req, 4).unwrap();
+    let tokens = p.static_tokens(req.history.frames()).unwrap();
+    let (ego, _) = p.ego_tensors(&req.history).unwrap();
     let z = p.dynamic(&tokens, &ego).unwrap();
     // Change frame 2 (tokens and ego status): frames 0 and 1 must not move, 2 and 3 must.
     // (Noise, not a constant: LayerNorm would cancel a constant shift.)
@@ -137,7 +161,7 @@ fn dynamic_encoder_is_causal_in_time() {
 #[test]
 fn frame_dit_cache_matches_the_joint_sequence() {
     let p = tiny(3);
-    let enc = p.encode(&request(3, 0)).unwrap();
+    let enc = p.encode(&request(3, 0).history).unwrap();
     let dit = &p.model().frame_dit;
     let (_, _, t, c) = enc.latent.dims4().unwrap();
     let x = seeded_noise((1, 1, t, c), 9, &Device::Cpu).unwrap();
@@ -164,7 +188,7 @@ fn dits_take_one_diffusion_time_per_sequence() {
     // Training draws a time per sequence; row i of a batched call must equal a call with
     // that row and time alone.
     let p = tiny(3);
-    let enc = p.encode(&request(3, 0)).unwrap();
+    let enc = p.encode(&request(3, 0).history).unwrap();
     let model = p.model();
     let (_, n, t, c) = enc.latent.dims4().unwrap();
     let two = |x: &Tensor| Tensor::cat(&[x, x], 0).unwrap();
@@ -236,7 +260,7 @@ fn ego_status(speeds: &[f32]) -> Tensor {
 #[test]
 fn trajectory_dit_reads_the_ego_status_of_the_last_frames() {
     let p = tiny(3);
-    let enc = p.encode(&request(4, 0)).unwrap();
+    let enc = p.encode(&request(4, 0).history).unwrap();
     let model = p.model();
     let dit = &model.trajectory_dit;
     assert_eq!(dit.config().ego_history, 4);
@@ -327,17 +351,20 @@ fn outputs_are_deterministic_for_a_seed() {
     let a = tiny(4);
     let b = tiny(4);
     let req = request(2, 11);
-    assert_eq!(a.plan(&req).unwrap(), b.plan(&req).unwrap());
-    let pa = a.predict(&req, 1).unwrap();
-    assert_eq!(pa, b.predict(&req, 1).unwrap());
+    assert_eq!(a.plan(&req.plan()).unwrap(), b.plan(&req.plan()).unwrap());
+    let pa = a.predict(&req.predict(1)).unwrap();
+    assert_eq!(pa, b.predict(&req.predict(1)).unwrap());
     let other = request(2, 12);
-    assert_ne!(a.plan(&req).unwrap(), a.plan(&other).unwrap());
+    assert_ne!(a.plan(&req.plan()).unwrap(), a.plan(&other.plan()).unwrap());
     assert_ne!(
         pa.frames[0].latent,
-        a.predict(&other, 1).unwrap().frames[0].latent
+        a.predict(&other.predict(1)).unwrap().frames[0].latent
     );
     // Other weights, other outputs.
-    assert_ne!(a.plan(&req).unwrap(), tiny(5).plan(&req).unwrap());
+    assert_ne!(
+        a.plan(&req.plan()).unwrap(),
+        tiny(5).plan(&req.plan()).unwrap()
+    );
 }
 
 fn init_tiny(dir: &Path, seed: u64) {
@@ -366,10 +393,13 @@ fn init_save_load_round_trip() {
     let loaded = Pipeline::new(WorldModel::load(&dir, &Device::Cpu).unwrap());
     let req = request(2, 0);
     let fresh = tiny(6);
-    assert_eq!(loaded.plan(&req).unwrap(), fresh.plan(&req).unwrap());
     assert_eq!(
-        loaded.reconstruct(&req).unwrap(),
-        fresh.reconstruct(&req).unwrap()
+        loaded.plan(&req.plan()).unwrap(),
+        fresh.plan(&req.plan()).unwrap()
+    );
+    assert_eq!(
+        loaded.reconstruct(&req.reconstruct()).unwrap(),
+        fresh.reconstruct(&req.reconstruct()).unwrap()
     );
     // The same counts from the directory as from the preset.
     let from_dir = unidwm(&["info", "--model", dir.to_str().unwrap()]);

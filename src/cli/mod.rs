@@ -2,5 +2,6 @@
 
 pub mod eval;
 pub mod sim;
+pub mod timing;
 pub mod train;
 pub mod world;

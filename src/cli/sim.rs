@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 
+use unidwm::domain::DrivingCommand;
 use unidwm::export::npy_f32;
-use unidwm::pipeline::DrivingCommand;
 use unidwm::sim::{generate, Camera, Frame, SimOptions};
 use unidwm::{Error, Result};
 

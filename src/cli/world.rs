@@ -7,15 +7,21 @@ use candle_core::{Device, Tensor};
 use clap::{Args, Subcommand};
 use image::RgbImage;
 
+use unidwm::domain::{DrivingCommand, EgoInput};
 use unidwm::embedded::{load_model, EMBEDDED_PRESET};
 use unidwm::export::{reconstruction_npz, reconstruction_ply};
-use unidwm::image_input::read_image;
 use unidwm::models::world_model::{
     model_static_arch, parameter_counts, preset_static_encoder, StaticEncoderArch, WorldModel,
     WorldModelConfig, COMPONENTS,
 };
-use unidwm::pipeline::{DrivingCommand, EgoInput, Pipeline, Request, SamplingOptions};
+use unidwm::pipeline::Pipeline;
+use unidwm::request::{
+    validate, History, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
+    RawRequest, ReconstructRequest, Sampling, TaskInput,
+};
 use unidwm::rng::Rng;
+
+use super::timing::timed;
 use unidwm::{Error, Result};
 
 #[derive(Args)]
@@ -34,12 +40,10 @@ pub struct RequestArgs {
     /// Seed of the diffusion noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Euler steps of the frame DiT (default: the model's).
-    #[arg(long)]
-    frame_steps: Option<usize>,
-    /// Euler steps of the trajectory DiT (default: the model's).
-    #[arg(long)]
-    trajectory_steps: Option<usize>,
+    /// Euler steps of the command's DiT, as the server's `steps`: the trajectory DiT's for
+    /// `plan`, the frame DiT's for `predict` (default: the model's).
+    #[arg(long, visible_aliases = ["frame-steps", "trajectory-steps"])]
+    steps: Option<u64>,
     /// History frames (PNG or JPEG), oldest first.
     #[arg(required = true)]
     images: Vec<PathBuf>,
@@ -131,7 +135,7 @@ pub fn run(cmd: WorldCommand) -> Result<()> {
             Ok(())
         }
         WorldCommand::Plan(req) => {
-            let (pipeline, request) = prepare(&req)?;
+            let (pipeline, request) = prepare::<PlanRequest>(&req, RawOptions::default())?;
             let plan = pipeline.plan(&request)?;
             println!("{}", to_json(&plan)?);
             note_embedded(&req);
@@ -230,34 +234,38 @@ fn note_embedded(args: &RequestArgs) {
     }
 }
 
-fn prepare(args: &RequestArgs) -> Result<(Pipeline, Request)> {
-    let command: DrivingCommand = args
-        .command
-        .parse()
-        .map_err(|e: Error| Error::invalid(format!("--command: {e}")))?;
-    let ego = match &args.ego {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-            EgoInput::from_json(&text, &format!("--ego {}", path.display()))?
-        }
-        None => EgoInput::default(),
-    };
+/// The model and the request, through the same contract as the server's: the CLI refuses what
+/// the server refuses, with the same message.
+fn prepare<T: TaskInput>(args: &RequestArgs, mut options: RawOptions) -> Result<(Pipeline, T)> {
     let frames = args
         .images
         .iter()
-        .map(|p| read_image(p))
+        .map(|p| {
+            let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+            Ok(RawFrame::Encoded {
+                name: p.display().to_string(),
+                bytes,
+            })
+        })
         .collect::<Result<Vec<_>>>()?;
-    let pipeline = Pipeline::new(load_model(args.model.as_deref(), &Device::Cpu)?);
-    let request = Request {
+    let ego = match &args.ego {
+        Some(path) => RawEgo::Json(std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?),
+        None => RawEgo::Absent,
+    };
+    if T::KIND.options().contains(&"seed") {
+        options.seed = Some(RawNumber::Unsigned(args.seed));
+    }
+    if let Some(steps) = args.steps {
+        options.steps = Some(RawNumber::Unsigned(steps));
+    }
+    let raw = RawRequest {
         frames,
         ego,
-        command,
-        sampling: SamplingOptions {
-            seed: args.seed,
-            frame_steps: args.frame_steps,
-            trajectory_steps: args.trajectory_steps,
-        },
+        command: Some(args.command.clone()),
+        options,
     };
+    let pipeline = Pipeline::new(load_model(args.model.as_deref(), &Device::Cpu)?);
+    let request = validate::<T>(raw, &pipeline.limits())?;
     Ok((pipeline, request))
 }
 
@@ -272,14 +280,14 @@ fn reconstruct(args: &RequestArgs, out: &Path) -> Result<()> {
             out.display()
         )));
     }
-    let (pipeline, request) = prepare(args)?;
+    let (pipeline, request) = prepare::<ReconstructRequest>(args, RawOptions::default())?;
     let rec = pipeline.reconstruct(&request)?;
     let n = rec.frames.len();
     let (h, w) = (rec.frames[0].height, rec.frames[0].width);
     let bytes = if ext.as_deref() == Some("npz") {
         reconstruction_npz(&rec)?
     } else {
-        reconstruction_ply(&rec, &request.frames, None)?
+        reconstruction_ply(&rec, request.history.frames(), None)?
     };
     std::fs::write(out, bytes).map_err(|e| Error::io(out, e))?;
     println!(
@@ -324,15 +332,19 @@ fn depth_image(depth: &[f32], h: usize, w: usize) -> RgbImage {
 }
 
 fn predict(args: &RequestArgs, out: &Path, future: usize) -> Result<()> {
-    let (pipeline, request) = prepare(args)?;
-    let pred = pipeline.predict(&request, future)?;
+    let horizon = RawOptions {
+        horizon: Some(RawNumber::Unsigned(future as u64)),
+        ..RawOptions::default()
+    };
+    let (pipeline, request) = prepare::<PredictRequest>(args, horizon)?;
+    let pred = pipeline.predict(&request)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut files = Vec::new();
     for (k, f) in pred.frames.iter().enumerate() {
         let img = f
             .image
             .to_image()
-            .ok_or_else(|| Error::invalid("predicted image has an inconsistent size"))?;
+            .ok_or_else(|| Error::internal("predicted image has an inconsistent size"))?;
         let frame_path = out.join(format!("frame_{k}.png"));
         save_png(&img, &frame_path)?;
         let g = &f.geometry;
@@ -352,16 +364,8 @@ fn predict(args: &RequestArgs, out: &Path, future: usize) -> Result<()> {
 }
 
 /// Median seconds of `iters` runs after one warm-up.
-fn time<T>(iters: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
-    f()?;
-    let mut times = Vec::with_capacity(iters.max(1));
-    for _ in 0..iters.max(1) {
-        let start = Instant::now();
-        f()?;
-        times.push(start.elapsed().as_secs_f64());
-    }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
+fn time<T>(iters: usize, f: impl FnMut() -> Result<T>) -> Result<f64> {
+    Ok(timed(iters, f)?.median_s)
 }
 
 fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) -> Result<()> {
@@ -384,18 +388,22 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
             RgbImage::from_raw(w as u32, h as u32, data).expect("image buffer matches its size")
         })
         .collect();
-    let request = Request {
-        frames: images,
-        ego: EgoInput::default(),
-        command: DrivingCommand::Straight,
-        sampling: SamplingOptions {
-            seed: 0,
-            frame_steps,
-            trajectory_steps: None,
-        },
+    let history = History::new(
+        images,
+        EgoInput::default(),
+        DrivingCommand::Straight,
+        &pipeline.limits(),
+    )?;
+    let plan_request = PlanRequest {
+        history: history.clone(),
+        sampling: Sampling::default(),
     };
-    let tokens = pipeline.static_tokens(&request.frames)?;
-    let (ego, command) = pipeline.ego_tensors(&request, frames)?;
+    let reconstruct_request = ReconstructRequest {
+        history: history.clone(),
+    };
+    let predict_request = PredictRequest::new(history.clone(), 1, Sampling::new(frame_steps, 0)?)?;
+    let tokens = pipeline.static_tokens(history.frames())?;
+    let (ego, command) = pipeline.ego_tensors(&history)?;
     let z = pipeline.dynamic(&tokens, &ego)?;
     let last = z.narrow(1, frames - 1, 1)?;
     let model = pipeline.model();
@@ -415,7 +423,7 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
     };
     put(
         "static_encoder",
-        time(iters, || pipeline.static_tokens(&request.frames))?,
+        time(iters, || pipeline.static_tokens(history.frames()))?,
     );
     put(
         "dynamic_encoder",
@@ -445,14 +453,14 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
                 .velocity(&pose, &[0.5], &command, &tctx)
         })?,
     );
-    put("plan", time(iters, || pipeline.plan(&request))?);
+    put("plan", time(iters, || pipeline.plan(&plan_request))?);
     put(
         "reconstruct",
-        time(iters, || pipeline.reconstruct(&request))?,
+        time(iters, || pipeline.reconstruct(&reconstruct_request))?,
     );
     put(
         "predict_1_frame",
-        time(iters, || pipeline.predict(&request, 1))?,
+        time(iters, || pipeline.predict(&predict_request))?,
     );
     let counts = parameter_counts(&cfg, &arch)?;
     println!(

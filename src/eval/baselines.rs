@@ -5,8 +5,8 @@
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Linear, Module, Optimizer, ParamsAdamW};
 
+use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
-use crate::pipeline::DrivingCommand;
 use crate::rng::Rng;
 
 /// History frames of ego status the baselines read.

@@ -12,15 +12,15 @@ pub mod metrics;
 use std::ops::Range;
 use std::time::Instant;
 
-use image::RgbImage;
 use serde::Serialize;
 
+use crate::domain::{EgoInput, EgoStatus};
 use crate::error::{Error, Result};
 use crate::image_input::resize_rgb;
-use crate::pipeline::{to_rgb, EgoInput, EgoStatus, Pipeline, Request, SamplingOptions};
+use crate::pipeline::{to_rgb, Pipeline};
+use crate::request::{History, Sampling};
+pub use crate::sim::TRAIN_SEEDS;
 use crate::sim::{self, Sequence};
-use crate::train;
-pub use crate::train::TRAIN_SEEDS;
 use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
 use metrics::{
     chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator,
@@ -201,12 +201,13 @@ pub fn ego_samples(seeds: Range<u64>) -> Result<Vec<EgoSample>> {
         .collect()
 }
 
-/// Evaluates `pipeline` on the sequences of `seeds` (see the module documentation).
-pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result<EvalReport> {
+/// Refuses an empty seed range, one inside the training seeds (unless allowed, with a
+/// warning), and Ego-MLP seeds outside them.
+fn check_seeds(seeds: &Range<u64>, opts: &EvalOptions) -> Result<()> {
     if seeds.is_empty() {
         return Err(Error::invalid("eval: the seed range is empty"));
     }
-    if overlaps(&seeds, &TRAIN_SEEDS) {
+    if overlaps(seeds, &TRAIN_SEEDS) {
         let msg = format!(
             "eval: seeds {}..{} overlap the training seeds {}..{}",
             seeds.start, seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
@@ -230,14 +231,12 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
             mlp_seeds.start, mlp_seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
         )));
     }
-    let log = |msg: String| {
-        if opts.progress {
-            eprintln!("{msg}");
-        }
-    };
-    let start = Instant::now();
+    Ok(())
+}
 
-    // Ego-MLP baseline, trained on ego status only.
+/// The Ego-MLP baseline, trained on ego status only.
+fn train_ego_mlp(opts: &EvalOptions, log: &dyn Fn(String)) -> Result<EgoMlp> {
+    let start = Instant::now();
     let samples = ego_samples(opts.ego_mlp_train_seeds.clone())?;
     log(format!(
         "eval: {} Ego-MLP training samples in {:.1} s",
@@ -252,29 +251,38 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         t.elapsed().as_secs_f64(),
         ego_mlp.loss_curve.last()
     ));
+    Ok(ego_mlp)
+}
 
-    let cfg = pipeline.config();
-    let sampling = SamplingOptions {
-        seed: opts.sampling_seed,
-        frame_steps: opts.frame_steps,
-        trajectory_steps: opts.trajectory_steps,
-    };
-    let history = cfg.history_frames;
+/// The figures accumulated over sequences.
+#[derive(Default)]
+struct Scores {
+    plan: PlanningAccumulator,
+    constant_velocity: PlanningAccumulator,
+    ego_mlp: PlanningAccumulator,
+    depth: DepthAccumulator,
+    points: ChamferAccumulator,
+    psnr: PsnrAccumulator,
+    copy_psnr: PsnrAccumulator,
+    recon_psnr: PsnrAccumulator,
+}
 
-    let mut plan = PlanningAccumulator::default();
-    let mut cv = PlanningAccumulator::default();
-    let mut mlp = PlanningAccumulator::default();
-    let mut depth = DepthAccumulator::default();
-    let mut points = ChamferAccumulator::default();
-    let mut psnr = PsnrAccumulator::default();
-    let mut copy_psnr = PsnrAccumulator::default();
-    let mut recon_psnr = PsnrAccumulator::default();
-    let total = seeds.end - seeds.start;
-    for (i, seed) in seeds.clone().enumerate() {
+/// What one sequence is evaluated with.
+struct Evaluator<'a> {
+    pipeline: &'a Pipeline,
+    ego_mlp: &'a EgoMlp,
+    plan_sampling: Sampling,
+    frame_sampling: Sampling,
+}
+
+impl Evaluator<'_> {
+    /// Scores the sequence of `seed`; returns the seconds of each stage.
+    fn sequence(&self, seed: u64, scores: &mut Scores) -> Result<Vec<(&'static str, f64)>> {
+        let (pipeline, cfg) = (self.pipeline, self.pipeline.config());
         let t = Instant::now();
         // The serving path: frames rendered at twice the input size, resized by the pipeline
         // (as `unidwm sim` output is served); geometry exact at the input size.
-        let sample = train::data::sample(seed, cfg.input.height, cfg.input.width)?;
+        let sample = sim::sample(seed, cfg.input.height, cfg.input.width)?;
         let seq = &sample.sequence;
         let mut stages = vec![("sim", t.elapsed().as_secs_f64())];
         let mut lap = |name: &'static str| {
@@ -283,13 +291,12 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         };
         let n = seq.history.len();
         if n == 0 || n != seq.ego.len() {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "sequence {seed}: {n} frames and {} ego states",
                 seq.ego.len()
             )));
         }
-        let first = n.saturating_sub(history);
-        let frames: Vec<RgbImage> = sample.images[first..n].to_vec();
+        let first = n.saturating_sub(cfg.history_frames);
         let ego: Vec<EgoStatus> = seq.ego[first..]
             .iter()
             .map(|e| EgoStatus {
@@ -298,29 +305,31 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
                 command: None,
             })
             .collect();
-        let request = Request {
-            frames,
-            ego: EgoInput::PerFrame(ego),
-            command: seq.command,
-            sampling,
-        };
-        let encoded = pipeline.encode(&request)?;
+        let history = History::new(
+            sample.images[first..n].to_vec(),
+            EgoInput::PerFrame(ego),
+            seq.command,
+            &pipeline.limits(),
+        )?;
+        let encoded = pipeline.encode(&history)?;
         lap("encode");
 
         // Planning: the trajectory DiT as `plan` runs it.
-        let poses = pipeline.trajectory(&encoded, &sampling)?.poses;
+        let poses = pipeline.trajectory(&encoded, &self.plan_sampling)?.poses;
         if poses.len() != seq.future_poses.len() {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "the model plans {} poses, the data has {}",
                 poses.len(),
                 seq.future_poses.len()
             )));
         }
-        plan.add(&poses, &seq.future_poses);
+        scores.plan.add(&poses, &seq.future_poses);
         lap("plan");
         let ego_hist = ego_history(seq)?;
-        cv.add(&constant_velocity(&ego_hist), &seq.future_poses);
-        mlp.add(&ego_mlp.predict(&ego_hist, seq.command)?, &seq.future_poses);
+        let cv = constant_velocity(&ego_hist);
+        scores.constant_velocity.add(&cv, &seq.future_poses);
+        let mlp = self.ego_mlp.predict(&ego_hist, seq.command)?;
+        scores.ego_mlp.add(&mlp, &seq.future_poses);
 
         // Geometry of the last history frame, as `reconstruct` gives it: the geometry decoder
         // decodes each frame on its own (src/models/geometry_decoder.rs), so decoding the last
@@ -332,45 +341,98 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         let geometry = pipeline.geometry(&last_z)?;
         let pred = geometry
             .first()
-            .ok_or_else(|| Error::invalid("the geometry decoder returned no frames"))?;
+            .ok_or_else(|| Error::internal("the geometry decoder returned no frames"))?;
         let gt = &seq.history[n - 1];
         if (pred.height, pred.width) != (gt.height, gt.width) {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "geometry is {}x{}, the frames are {}x{}",
                 pred.height, pred.width, gt.height, gt.width
             )));
         }
-        depth.add(&pred.depth, &gt.depth, MAX_DEPTH);
+        scores.depth.add(&pred.depth, &gt.depth, MAX_DEPTH);
         let valid: Vec<bool> = gt
             .depth
             .iter()
             .map(|&d| depth_valid(d, MAX_DEPTH))
             .collect();
-        points.add(chamfer(
+        scores.points.add(chamfer(
             &points_at(&pred.points, &valid),
             &points_at(&gt.points, &valid),
         ));
+        lap("geometry");
 
         // Next frame, as `predict` with one future frame renders it (without decoding the
         // geometry and ego pose of the new frame, which are not scored).
-        lap("geometry");
-        let next_z = pipeline.rollout(&encoded.latent, &encoded.command, 1, &sampling)?;
+        let next_z =
+            pipeline.rollout(&encoded.latent, &encoded.command, 1, &self.frame_sampling)?;
         let next = to_rgb(&pipeline.rgb(&next_z[0])?.get(0)?.get(0)?)?;
         if (next.height, next.width) != (seq.next.height, seq.next.width) {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "the predicted frame is {}x{}, the next frame {}x{}",
                 next.height, next.width, seq.next.height, seq.next.width
             )));
         }
         let (h, w) = (cfg.input.height, cfg.input.width);
         let next_gt = resize_rgb(&sample.images[n], h, w);
-        psnr.add(&next.data, &next_gt);
+        scores.psnr.add(&next.data, &next_gt);
         let last_gt = resize_rgb(&sample.images[n - 1], h, w);
-        copy_psnr.add(&last_gt, &next_gt);
+        scores.copy_psnr.add(&last_gt, &next_gt);
         let recon = to_rgb(&pipeline.rgb(&last_z)?.get(0)?.get(0)?)?;
-        recon_psnr.add(&recon.data, &last_gt);
+        scores.recon_psnr.add(&recon.data, &last_gt);
         lap("next frame");
+        Ok(stages)
+    }
+}
 
+impl Scores {
+    fn report(&self, seeds: &Range<u64>) -> EvalReport {
+        let (ade, fde) = self.plan.mean();
+        EvalReport {
+            seeds: [seeds.start, seeds.end],
+            sequences: self.plan.count(),
+            planning: PlanningReport {
+                ade,
+                fde,
+                baselines: PlanningBaselines {
+                    constant_velocity: (&self.constant_velocity).into(),
+                    ego_mlp: (&self.ego_mlp).into(),
+                },
+            },
+            depth: DepthReport {
+                abs_rel: self.depth.abs_rel(),
+                delta1: self.depth.delta1(),
+            },
+            points: self.points.mean(),
+            next_frame: NextFrameReport {
+                psnr: self.psnr.mean(),
+                copy_last_psnr: self.copy_psnr.mean(),
+                reconstruction_psnr: self.recon_psnr.mean(),
+            },
+        }
+    }
+}
+
+/// Evaluates `pipeline` on the sequences of `seeds` (see the module documentation).
+pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result<EvalReport> {
+    check_seeds(&seeds, opts)?;
+    let log = |msg: String| {
+        if opts.progress {
+            eprintln!("{msg}");
+        }
+    };
+    let start = Instant::now();
+    let ego_mlp = train_ego_mlp(opts, &log)?;
+    let evaluator = Evaluator {
+        pipeline,
+        ego_mlp: &ego_mlp,
+        plan_sampling: Sampling::new(opts.trajectory_steps, opts.sampling_seed)?,
+        frame_sampling: Sampling::new(opts.frame_steps, opts.sampling_seed)?,
+    };
+    let mut scores = Scores::default();
+    let total = seeds.end - seeds.start;
+    for (i, seed) in seeds.clone().enumerate() {
+        let t = Instant::now();
+        let stages = evaluator.sequence(seed, &mut scores)?;
         log(format!(
             "eval: sequence {}/{total} (seed {seed}) in {:.2} s ({})",
             i + 1,
@@ -382,34 +444,12 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
                 .join(", ")
         ));
     }
-    let (ade, fde) = plan.mean();
     log(format!(
         "eval: {} sequences in {:.1} s",
-        plan.count(),
+        scores.plan.count(),
         start.elapsed().as_secs_f64()
     ));
-    Ok(EvalReport {
-        seeds: [seeds.start, seeds.end],
-        sequences: plan.count(),
-        planning: PlanningReport {
-            ade,
-            fde,
-            baselines: PlanningBaselines {
-                constant_velocity: (&cv).into(),
-                ego_mlp: (&mlp).into(),
-            },
-        },
-        depth: DepthReport {
-            abs_rel: depth.abs_rel(),
-            delta1: depth.delta1(),
-        },
-        points: points.mean(),
-        next_frame: NextFrameReport {
-            psnr: psnr.mean(),
-            copy_last_psnr: copy_psnr.mean(),
-            reconstruction_psnr: recon_psnr.mean(),
-        },
-    })
+    Ok(scores.report(&seeds))
 }
 
 #[cfg(test)]

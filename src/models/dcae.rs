@@ -974,6 +974,21 @@ impl DcAe {
         self.cfg.scaling_factor
     }
 
+    /// Latents `[N, c, h, w]` to the tokens a diffusion model reads: `[N, h * w, c]`, row-major
+    /// over the grid, times the scaling factor.
+    pub fn latent_to_tokens(&self, latent: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = latent.dims4()?;
+        Ok((latent.reshape((n, c, h * w))?.transpose(1, 2)? * self.scaling_factor())?)
+    }
+
+    /// The inverse of [`DcAe::latent_to_tokens`]: tokens `[N, h * w, c]` on a `(h, w)` grid to
+    /// contiguous latents `[N, c, h, w]`.
+    pub fn tokens_to_latent(&self, tokens: &Tensor, (h, w): (usize, usize)) -> Result<Tensor> {
+        let (n, _, c) = tokens.dims3()?;
+        let latent = (tokens.transpose(1, 2)?.reshape((n, c, h, w))? / self.scaling_factor())?;
+        Ok(latent.contiguous()?)
+    }
+
     pub fn check_input_size(&self, height: usize, width: usize) -> Result<()> {
         let f = self.cfg.spatial_compression();
         if height == 0 || width == 0 || !height.is_multiple_of(f) || !width.is_multiple_of(f) {
@@ -988,7 +1003,7 @@ impl DcAe {
     pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
         let (_, c, h, w) = x.dims4()?;
         if c != self.cfg.in_channels {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "input has {c} channels, the encoder expects {}",
                 self.cfg.in_channels
             )));
@@ -1003,7 +1018,7 @@ impl DcAe {
     pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
         let (_, c, _, _) = z.dims4()?;
         if c != self.cfg.latent_channels {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "latent has {c} channels, the decoder expects {}",
                 self.cfg.latent_channels
             )));

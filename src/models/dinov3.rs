@@ -131,11 +131,6 @@ impl Dinov3Config {
         Activation::from_hf_name(&self.hidden_act)?;
         Ok(())
     }
-
-    /// Tokens per image at `height` x `width`: cls + registers + patches.
-    pub fn tokens_per_image(&self, height: usize, width: usize) -> usize {
-        1 + self.num_register_tokens + (height / self.patch_size) * (width / self.patch_size)
-    }
 }
 
 /// Rotary angles for a `rows` x `cols` patch grid, as `(cos, sin)` of shape `[rows*cols, head_dim]`.
@@ -380,7 +375,7 @@ impl Dinov3 {
         let (n, c, h, w) = pixel_values.dims4()?;
         self.check_input_size(h, w)?;
         if c != self.cfg.num_channels {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "pixel values have {c} channels, the model expects {}",
                 self.cfg.num_channels
             )));

@@ -13,8 +13,7 @@ use crate::models::blocks::{self, Block, NORM_EPS};
 use crate::models::layers::{self, LayerNorm, Linear};
 use crate::ops::Unary;
 
-/// Per-frame ego status: velocity (2), acceleration (2), driving command one-hot (4).
-pub const EGO_STATUS_DIM: usize = 8;
+use crate::domain::EGO_STATUS_DIM;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -20,7 +20,7 @@ pub fn euler_sample(
     mut velocity: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<Tensor> {
     if steps == 0 {
-        return Err(Error::invalid("sampling steps must be at least 1"));
+        return Err(Error::internal("sampling steps must be at least 1"));
     }
     let dt = 1.0 / steps as f64;
     let mut x = x0;

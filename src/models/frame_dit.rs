@@ -16,8 +16,7 @@ use crate::error::{Error, Result};
 use crate::models::blocks::{self, DitBlock, FinalLayer, KvPrefix, TimestepEmbedder};
 use crate::models::layers::{self, Linear};
 
-/// Navigation command one-hot: left, straight, right, unknown.
-pub const COMMAND_DIM: usize = 4;
+use crate::domain::COMMAND_DIM;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

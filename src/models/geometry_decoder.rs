@@ -296,7 +296,7 @@ impl GeometryDecoder {
         let (b, n, t, _) = z.dims4()?;
         let (gh, gw) = grid;
         if t != gh * gw + 1 {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "geometry decoder: {t} tokens per frame do not match a {gh}x{gw} grid plus the ego token"
             )));
         }

@@ -61,7 +61,7 @@ impl PixelDecoder {
         let (b, n, t, c) = z.dims4()?;
         let (gh, gw) = grid;
         if t != gh * gw + 1 {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "pixel decoder: {t} tokens per frame do not match a {gh}x{gw} grid plus the ego token"
             )));
         }

@@ -12,9 +12,9 @@ use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use crate::domain::COMMAND_DIM;
 use crate::error::{Error, Result};
 use crate::models::blocks::{self, DitBlock, FinalLayer, TimestepEmbedder};
-use crate::models::frame_dit::COMMAND_DIM;
 use crate::models::layers::{self, Linear};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,7 +76,7 @@ impl EgoEmbedder {
     fn forward(&self, status: &Tensor) -> Result<Tensor> {
         let (b, n, f) = status.dims3()?;
         if n == 0 || f < EGO_FEATURES {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "trajectory DiT: ego status of shape [{b}, {n}, {f}], expected [B, >= 1, >= {EGO_FEATURES}]"
             )));
         }
@@ -164,7 +164,7 @@ impl TrajectoryDit {
     ) -> Result<Tensor> {
         let b = x.dim(0)?;
         if taus.len() != 1 && taus.len() != b {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "trajectory DiT: {} diffusion times for a batch of {b}",
                 taus.len()
             )));

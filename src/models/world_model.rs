@@ -579,12 +579,6 @@ impl WorldModelConfig {
         (self.input.height / s, self.input.width / s)
     }
 
-    /// Tokens per frame, `l + 1`.
-    pub fn tokens_per_frame(&self) -> usize {
-        let (h, w) = self.grid();
-        h * w + 1
-    }
-
     pub fn read(dir: &Path) -> Result<Self> {
         let path = dir.join("config.json");
         if !dir.is_dir() {
@@ -805,8 +799,9 @@ impl WorldModel {
     }
 }
 
-fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| Error::invalid(e.to_string()))?;
+/// Writes `value` as pretty JSON with a final newline (model and run files).
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| Error::internal(e.to_string()))?;
     std::fs::write(path, text + "\n").map_err(|e| Error::io(path, e))
 }
 

@@ -1,52 +1,36 @@
-//! The engine: one thread owns the pipeline. Requests wait in a bounded queue; the thread takes
-//! the first, gathers more arriving within the batch window (up to the max batch), runs the
-//! static encoder of compatible requests as one forward pass and answers each request.
+//! The engine: one worker thread owns an already-built pipeline. Validated requests wait in a
+//! bounded queue; the worker takes the first, gathers more arriving within the batch window (up
+//! to the max batch), runs the static encoder of compatible requests as one forward pass and
+//! answers each request with its task's own reply type.
+//!
+//! The engine never loads a model and never ends the process: `serve` loads the model and
+//! decides what a failure means. [`Engine::new`] returns the queue side and the [`Worker`]
+//! apart, so tests can fill the queue before any work runs.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
-use image::RgbImage;
+use candle_core::Tensor;
 use tokio::sync::oneshot;
 
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{
-    BATCHES, BATCH_SIZE, DROPPED, MODEL_INFO, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
+    BATCHES, BATCH_SIZE, DROPPED, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
 };
-use crate::embedded::{load_model, EMBEDDED_PRESET};
-use crate::pipeline::{
-    DrivingCommand, EgoInput, Pipeline, PlanResponse, PredictResponse, ReconstructResponse,
-    Request, SamplingOptions,
-};
+use crate::error::panic_message;
+use crate::pipeline::{Pipeline, PlanResponse, PredictResponse, ReconstructResponse};
+use crate::request::{History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest};
 
-/// What a request asks of the model. Requests batch together when their tasks are equal.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Task {
-    Plan,
-    Reconstruct,
-    Predict { horizon: usize },
-}
+/// The name the model is served under (OIP `/v2/models/{name}`).
+pub const MODEL_NAME: &str = "unidwm";
 
-impl Task {
-    pub fn name(self) -> &'static str {
-        match self {
-            Task::Plan => "plan",
-            Task::Reconstruct => "reconstruct",
-            Task::Predict { .. } => "predict",
-        }
-    }
-}
+/// How often an idle worker looks whether the engine is closing.
+const IDLE_POLL: Duration = Duration::from_millis(50);
 
-pub enum Output {
-    Plan(PlanResponse),
-    Reconstruct(ReconstructResponse),
-    Predict(PredictResponse),
-}
-
-/// What the served model is, known once it has loaded.
+/// What the served model is.
 #[derive(Clone, Debug)]
 pub struct ModelInfo {
     pub name: String,
@@ -61,23 +45,191 @@ pub struct ModelInfo {
     pub interval_s: f32,
 }
 
-/// The name the model is served under (OIP `/v2/models/{name}`).
-pub const MODEL_NAME: &str = "unidwm";
+impl ModelInfo {
+    /// The info of a loaded pipeline; `source` is `embedded` or the model directory.
+    pub fn of(pipeline: &Pipeline, preset: &str, source: &str) -> Self {
+        let cfg = pipeline.config();
+        Self {
+            name: MODEL_NAME.to_string(),
+            preset: preset.to_string(),
+            trained: cfg.trained,
+            source: source.to_string(),
+            height: cfg.input.height,
+            width: cfg.input.width,
+            history_frames: cfg.history_frames,
+            poses: cfg.trajectory_dit.poses,
+            interval_s: cfg.trajectory.interval_s,
+        }
+    }
 
+    /// What the request contract checks requests against.
+    pub fn limits(&self) -> ModelLimits {
+        ModelLimits {
+            history_frames: self.history_frames,
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
 pub struct EngineSettings {
-    pub model_dir: Option<std::path::PathBuf>,
     pub max_batch: usize,
     pub batch_window: Duration,
     pub queue_size: usize,
     pub timeout: Duration,
-    pub warmup_requests: usize,
+}
+
+type Reply<T> = oneshot::Sender<Result<T, ApiError>>;
+
+/// A queued request and where its answer goes.
+pub enum Work {
+    Plan(PlanRequest, Reply<PlanResponse>),
+    Reconstruct(ReconstructRequest, Reply<ReconstructResponse>),
+    Predict(PredictRequest, Reply<PredictResponse>),
+}
+
+/// A request the engine runs, with the reply it answers.
+pub trait Submit: Send + 'static {
+    type Reply: Send + 'static;
+    fn work(self, reply: Reply<Self::Reply>) -> Work;
+}
+
+impl Submit for PlanRequest {
+    type Reply = PlanResponse;
+    fn work(self, reply: Reply<PlanResponse>) -> Work {
+        Work::Plan(self, reply)
+    }
+}
+
+impl Submit for ReconstructRequest {
+    type Reply = ReconstructResponse;
+    fn work(self, reply: Reply<ReconstructResponse>) -> Work {
+        Work::Reconstruct(self, reply)
+    }
+}
+
+impl Submit for PredictRequest {
+    type Reply = PredictResponse;
+    fn work(self, reply: Reply<PredictResponse>) -> Work {
+        Work::Predict(self, reply)
+    }
+}
+
+/// Requests batch together when their keys are equal.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum BatchKey {
+    Plan,
+    Reconstruct,
+    Predict { horizon: usize },
+}
+
+impl BatchKey {
+    fn name(self) -> &'static str {
+        match self {
+            BatchKey::Plan => "plan",
+            BatchKey::Reconstruct => "reconstruct",
+            BatchKey::Predict { .. } => "predict",
+        }
+    }
+}
+
+impl Work {
+    fn key(&self) -> BatchKey {
+        match self {
+            Work::Plan(..) => BatchKey::Plan,
+            Work::Reconstruct(..) => BatchKey::Reconstruct,
+            Work::Predict(r, _) => BatchKey::Predict {
+                horizon: r.horizon(),
+            },
+        }
+    }
+
+    fn history(&self) -> &History {
+        match self {
+            Work::Plan(r, _) => &r.history,
+            Work::Reconstruct(r, _) => &r.history,
+            Work::Predict(r, _) => &r.history,
+        }
+    }
+
+    /// The client has gone (disconnected or timed out): nobody would read the answer.
+    fn abandoned(&self) -> bool {
+        match self {
+            Work::Plan(_, tx) => tx.is_closed(),
+            Work::Reconstruct(_, tx) => tx.is_closed(),
+            Work::Predict(_, tx) => tx.is_closed(),
+        }
+    }
+
+    /// Runs the rest of the request after its static tokens (computed here when `None`) and
+    /// answers it. The client may have left meanwhile; nobody to answer then.
+    fn run(self, pipeline: &Pipeline, tokens: Option<&Tensor>) {
+        let encode = |history: &History| match tokens {
+            Some(t) => pipeline.encode_tokens(history, t),
+            None => pipeline.encode(history),
+        };
+        match self {
+            Work::Plan(r, tx) => {
+                let _ = tx.send(guarded(|| {
+                    pipeline.plan_encoded(&encode(&r.history)?, &r.sampling)
+                }));
+            }
+            Work::Reconstruct(r, tx) => {
+                let _ = tx.send(guarded(|| {
+                    pipeline.reconstruct_encoded(&encode(&r.history)?)
+                }));
+            }
+            Work::Predict(r, tx) => {
+                let _ = tx.send(guarded(|| {
+                    pipeline.predict_encoded(&encode(&r.history)?, &r)
+                }));
+            }
+        }
+    }
+}
+
+/// Runs model code, turning its errors and panics into API errors. A panic answers 500 with a
+/// generic message (the detail goes to the log) and leaves the engine running.
+fn guarded<T>(f: impl FnOnce() -> crate::Result<T>) -> Result<T, ApiError> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(result) => result.map_err(ApiError::from_library),
+        Err(panic) => {
+            tracing::error!("the model panicked: {}", panic_message(panic.as_ref()));
+            Err(ApiError::internal("the model failed on this request"))
+        }
+    }
 }
 
 struct Job {
-    task: Task,
-    request: Request,
+    work: Work,
     enqueued: Instant,
-    reply: oneshot::Sender<Result<Output, ApiError>>,
+}
+
+/// Counts of what the worker did, for tests and the statistics endpoints.
+#[derive(Default)]
+struct Counters {
+    batches: AtomicU64,
+    requests: AtomicU64,
+    dropped: AtomicU64,
+    largest_batch: AtomicU64,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EngineStats {
+    /// Batches run (one per group of compatible requests).
+    pub batches: u64,
+    /// Requests run.
+    pub requests: u64,
+    /// Requests whose client had left before they ran.
+    pub dropped: u64,
+    pub largest_batch: u64,
+}
+
+/// Shared between the queue side and the worker.
+struct Shared {
+    counters: Counters,
+    closing: AtomicBool,
+    /// False once the worker has stopped, whether drained or dead.
+    running: AtomicBool,
 }
 
 /// The request side of the engine; cheap to clone.
@@ -85,22 +237,33 @@ struct Job {
 pub struct Engine {
     queue: SyncSender<Job>,
     timeout: Duration,
-    ready: Arc<AtomicBool>,
-    info: Arc<OnceLock<ModelInfo>>,
+    info: Arc<ModelInfo>,
+    shared: Arc<Shared>,
+}
+
+/// The work side: run it on a thread of its own with [`Worker::run`].
+pub struct Worker {
+    jobs: Receiver<Job>,
+    settings: EngineSettings,
+    shared: Arc<Shared>,
 }
 
 /// An accepted request, answered by awaiting [`Pending::wait`]. Dropping it drops the work
 /// if the engine has not started it.
-pub struct Pending {
-    reply: oneshot::Receiver<Result<Output, ApiError>>,
+pub struct Pending<T> {
+    reply: oneshot::Receiver<Result<T, ApiError>>,
     timeout: Duration,
 }
 
-impl Pending {
-    pub async fn wait(self) -> Result<Output, ApiError> {
+impl<T> Pending<T> {
+    pub async fn wait(self) -> Result<T, ApiError> {
         match tokio::time::timeout(self.timeout, self.reply).await {
             Ok(Ok(result)) => result,
-            Ok(Err(_)) => Err(ApiError::internal("the engine stopped before answering")),
+            Ok(Err(_)) => Err(ApiError::new(
+                ErrorKind::Unavailable,
+                None,
+                "the engine stopped before answering",
+            )),
             Err(_) => Err(ApiError::new(
                 ErrorKind::Timeout,
                 None,
@@ -114,81 +277,78 @@ impl Pending {
 }
 
 impl Engine {
-    /// Starts the engine thread, which loads the model, runs the warm-up requests, then marks
-    /// itself ready. A load failure ends the process: a server without its model cannot serve.
-    pub fn start(settings: EngineSettings) -> Engine {
+    /// The queue and the worker that drains it, not yet running.
+    pub fn new(info: ModelInfo, settings: EngineSettings) -> (Engine, Worker) {
         let (queue, jobs) = sync_channel(settings.queue_size);
-        let ready = Arc::new(AtomicBool::new(false));
-        let info = Arc::new(OnceLock::new());
+        let shared = Arc::new(Shared {
+            counters: Counters::default(),
+            closing: AtomicBool::new(false),
+            running: AtomicBool::new(true),
+        });
         let engine = Engine {
             queue,
             timeout: settings.timeout,
-            ready: ready.clone(),
-            info: info.clone(),
+            info: Arc::new(info),
+            shared: shared.clone(),
         };
-        std::thread::Builder::new()
+        let worker = Worker {
+            jobs,
+            settings,
+            shared,
+        };
+        (engine, worker)
+    }
+
+    /// The engine with its worker running on the `unidwm-engine` thread, which owns the pipeline.
+    pub fn start(
+        pipeline: Pipeline,
+        info: ModelInfo,
+        settings: EngineSettings,
+    ) -> std::io::Result<(Engine, std::thread::JoinHandle<()>)> {
+        let (engine, worker) = Engine::new(info, settings);
+        let thread = std::thread::Builder::new()
             .name("unidwm-engine".into())
-            .spawn(move || {
-                let pipeline = match load(&settings) {
-                    Ok(p) => p,
-                    Err(e) => {
-                        tracing::error!("model load failed: {e}");
-                        eprintln!("error: {e}");
-                        std::process::exit(1);
-                    }
-                };
-                let model_info = describe(&pipeline, &settings);
-                metrics::gauge!(MODEL_INFO, "name" => model_info.name.clone(),
-                    "preset" => model_info.preset.clone(),
-                    "trained" => model_info.trained.to_string(),
-                    "source" => model_info.source.clone())
-                .set(1.0);
-                if !model_info.trained {
-                    tracing::warn!(
-                        preset = %model_info.preset,
-                        "serving an untrained model (random weights): outputs are not meaningful"
-                    );
-                }
-                let _ = info.set(model_info);
-                warm_up(&pipeline, settings.warmup_requests);
-                ready.store(true, Ordering::SeqCst);
-                tracing::info!("model ready");
-                run(&pipeline, jobs, settings.max_batch, settings.batch_window);
-            })
-            .expect("spawning the engine thread");
-        engine
+            .spawn(move || worker.run(&pipeline))?;
+        Ok((engine, thread))
     }
 
-    /// True once the model is loaded and warmed up.
-    pub fn is_ready(&self) -> bool {
-        self.ready.load(Ordering::SeqCst)
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
     }
 
-    pub fn info(&self) -> Option<&ModelInfo> {
-        self.info.get()
-    }
-
-    /// The model info, or 503 while the model loads.
-    pub fn ready_info(&self) -> Result<&ModelInfo, ApiError> {
-        match self.info() {
-            Some(info) if self.is_ready() => Ok(info),
-            _ => Err(ApiError::new(
-                ErrorKind::Unavailable,
-                None,
-                "the model is still loading",
-            )),
+    pub fn stats(&self) -> EngineStats {
+        let c = &self.shared.counters;
+        EngineStats {
+            batches: c.batches.load(Ordering::SeqCst),
+            requests: c.requests.load(Ordering::SeqCst),
+            dropped: c.dropped.load(Ordering::SeqCst),
+            largest_batch: c.largest_batch.load(Ordering::SeqCst),
         }
     }
 
+    /// True while the worker runs (it stops once closed and drained, or if it died).
+    pub fn is_running(&self) -> bool {
+        self.shared.running.load(Ordering::SeqCst)
+    }
+
+    /// Refuses new requests; the worker answers those already queued, then stops.
+    pub fn close(&self) {
+        self.shared.closing.store(true, Ordering::SeqCst);
+    }
+
     /// Queues a request; a full queue answers at once.
-    pub fn enqueue(&self, task: Task, request: Request) -> Result<Pending, ApiError> {
-        self.ready_info()?;
+    pub fn enqueue<R: Submit>(&self, request: R) -> Result<Pending<R::Reply>, ApiError> {
+        if self.shared.closing.load(Ordering::SeqCst) || !self.is_running() {
+            return Err(ApiError::new(
+                ErrorKind::Unavailable,
+                None,
+                "the engine has stopped",
+            ));
+        }
         let (reply, rx) = oneshot::channel();
         let job = Job {
-            task,
-            request,
+            work: request.work(reply),
             enqueued: Instant::now(),
-            reply,
         };
         match self.queue.try_send(job) {
             Ok(()) => {
@@ -215,150 +375,100 @@ impl Engine {
     }
 
     /// Queues a request and waits for its answer.
-    pub async fn submit(&self, task: Task, request: Request) -> Result<Output, ApiError> {
-        self.enqueue(task, request)?.wait().await
+    pub async fn submit<R: Submit>(&self, request: R) -> Result<R::Reply, ApiError> {
+        self.enqueue(request)?.wait().await
     }
 }
 
-fn load(settings: &EngineSettings) -> crate::Result<Pipeline> {
-    let start = Instant::now();
-    let model = load_model(settings.model_dir.as_deref(), &Device::Cpu)?;
-    tracing::info!(seconds = start.elapsed().as_secs_f64(), "model loaded");
-    Ok(Pipeline::new(model))
-}
+/// Marks the engine stopped when the worker returns or unwinds.
+struct RunningGuard(Arc<Shared>);
 
-fn describe(pipeline: &Pipeline, settings: &EngineSettings) -> ModelInfo {
-    let cfg = pipeline.config();
-    ModelInfo {
-        name: MODEL_NAME.to_string(),
-        preset: if settings.model_dir.is_none() {
-            EMBEDDED_PRESET.to_string()
-        } else {
-            cfg.preset.clone()
-        },
-        trained: cfg.trained,
-        source: match &settings.model_dir {
-            Some(dir) => dir.display().to_string(),
-            None => "embedded".to_string(),
-        },
-        height: cfg.input.height,
-        width: cfg.input.width,
-        history_frames: cfg.history_frames,
-        poses: cfg.trajectory_dit.poses,
-        interval_s: cfg.trajectory.interval_s,
-    }
-}
-
-/// Plans on grey frames, so that first-call costs (allocations, thread pools) are paid before
-/// readiness.
-fn warm_up(pipeline: &Pipeline, requests: usize) {
-    let cfg = pipeline.config();
-    let frame = RgbImage::from_pixel(
-        cfg.input.width as u32,
-        cfg.input.height as u32,
-        image::Rgb([128, 128, 128]),
-    );
-    let request = Request {
-        frames: vec![frame; cfg.history_frames],
-        ego: EgoInput::default(),
-        command: DrivingCommand::Unknown,
-        sampling: SamplingOptions::default(),
-    };
-    for _ in 0..requests {
-        if let Err(e) = pipeline.plan(&request) {
-            tracing::warn!("warm-up request failed: {e}");
+impl Drop for RunningGuard {
+    fn drop(&mut self) {
+        self.0.running.store(false, Ordering::SeqCst);
+        if std::thread::panicking() {
+            tracing::error!("the engine worker died");
         }
     }
 }
 
-fn run(pipeline: &Pipeline, jobs: Receiver<Job>, max_batch: usize, window: Duration) {
-    while let Ok(first) = jobs.recv() {
+impl Worker {
+    /// Answers queued requests until the engine is closed and drained, or every [`Engine`]
+    /// handle is gone.
+    pub fn run(self, pipeline: &Pipeline) {
+        let _running = RunningGuard(self.shared.clone());
+        loop {
+            let first = match self.jobs.recv_timeout(IDLE_POLL) {
+                Ok(job) => job,
+                Err(RecvTimeoutError::Timeout) => {
+                    if self.shared.closing.load(Ordering::SeqCst) {
+                        return;
+                    }
+                    continue;
+                }
+                Err(RecvTimeoutError::Disconnected) => return,
+            };
+            let batch = self.gather(first);
+            metrics::gauge!(QUEUE_DEPTH).decrement(batch.len() as f64);
+            // Work whose client left (disconnect, timeout) is not run.
+            let (live, gone): (Vec<Job>, Vec<Job>) =
+                batch.into_iter().partition(|j| !j.work.abandoned());
+            if !gone.is_empty() {
+                metrics::counter!(DROPPED).increment(gone.len() as u64);
+                let c = &self.shared.counters;
+                c.dropped.fetch_add(gone.len() as u64, Ordering::SeqCst);
+            }
+            // Compatible requests run as one batch, in arrival order.
+            let mut rest = live;
+            while let Some(key) = rest.first().map(|j| j.work.key()) {
+                let (group, others): (Vec<Job>, Vec<Job>) =
+                    rest.into_iter().partition(|j| j.work.key() == key);
+                rest = others;
+                self.run_batch(pipeline, key, group);
+            }
+        }
+    }
+
+    /// The first job and what arrives within the batch window, up to the max batch.
+    fn gather(&self, first: Job) -> Vec<Job> {
         let mut batch = vec![first];
-        let deadline = Instant::now() + window;
-        while batch.len() < max_batch {
+        let deadline = Instant::now() + self.settings.batch_window;
+        while batch.len() < self.settings.max_batch {
             let left = deadline.saturating_duration_since(Instant::now());
-            match jobs.recv_timeout(left) {
+            match self.jobs.recv_timeout(left) {
                 Ok(job) => batch.push(job),
                 Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
             }
         }
-        metrics::gauge!(QUEUE_DEPTH).decrement(batch.len() as f64);
-        // Work whose client left (disconnect, timeout) is not run.
-        let (live, gone): (Vec<Job>, Vec<Job>) =
-            batch.into_iter().partition(|j| !j.reply.is_closed());
-        if !gone.is_empty() {
-            metrics::counter!(DROPPED).increment(gone.len() as u64);
-        }
-        // Compatible requests (the same task) run as one batch, in arrival order.
-        let mut rest = live;
-        while let Some(task) = rest.first().map(|j| j.task) {
-            let (group, others): (Vec<Job>, Vec<Job>) =
-                rest.into_iter().partition(|j| j.task == task);
-            rest = others;
-            run_batch(pipeline, task, group);
-        }
+        batch
     }
-}
 
-fn run_batch(pipeline: &Pipeline, task: Task, jobs: Vec<Job>) {
-    let start = Instant::now();
-    for job in &jobs {
-        metrics::histogram!(QUEUE_SECONDS).record((start - job.enqueued).as_secs_f64());
+    fn run_batch(&self, pipeline: &Pipeline, key: BatchKey, jobs: Vec<Job>) {
+        let start = Instant::now();
+        for job in &jobs {
+            metrics::histogram!(QUEUE_SECONDS).record((start - job.enqueued).as_secs_f64());
+        }
+        let task = key.name();
+        metrics::histogram!(BATCH_SIZE, "task" => task).record(jobs.len() as f64);
+        metrics::counter!(BATCHES, "task" => task).increment(1);
+        let c = &self.shared.counters;
+        c.batches.fetch_add(1, Ordering::SeqCst);
+        c.requests.fetch_add(jobs.len() as u64, Ordering::SeqCst);
+        c.largest_batch
+            .fetch_max(jobs.len() as u64, Ordering::SeqCst);
+        // The static encoder over every request's frames at once. If the joint pass fails,
+        // each request encodes alone, so one bad request fails alone.
+        let tokens = if jobs.len() > 1 {
+            let frame_sets: Vec<&[image::RgbImage]> =
+                jobs.iter().map(|j| j.work.history().frames()).collect();
+            guarded(|| pipeline.static_tokens_batch(&frame_sets)).ok()
+        } else {
+            None
+        };
+        for (i, job) in jobs.into_iter().enumerate() {
+            job.work.run(pipeline, tokens.as_ref().map(|t| &t[i]));
+        }
+        metrics::histogram!(STAGE_SECONDS, "stage" => "inference", "task" => task)
+            .record(start.elapsed().as_secs_f64());
     }
-    metrics::histogram!(BATCH_SIZE, "task" => task.name()).record(jobs.len() as f64);
-    metrics::counter!(BATCHES, "task" => task.name()).increment(1);
-    let requests: Vec<&Request> = jobs.iter().map(|j| &j.request).collect();
-    // A panic in the model answers this batch with 500 and leaves the engine running.
-    let results = catch_unwind(AssertUnwindSafe(|| infer_batch(pipeline, task, &requests)))
-        .unwrap_or_else(|panic| {
-            let what = panic
-                .downcast_ref::<String>()
-                .map(String::as_str)
-                .or_else(|| panic.downcast_ref::<&str>().copied())
-                .unwrap_or("unknown panic");
-            tracing::error!("the model panicked: {what}");
-            requests
-                .iter()
-                .map(|_| Err(ApiError::internal(format!("the model panicked: {what}"))))
-                .collect()
-        });
-    metrics::histogram!(STAGE_SECONDS, "stage" => "inference", "task" => task.name())
-        .record(start.elapsed().as_secs_f64());
-    for (job, result) in jobs.into_iter().zip(results) {
-        // The client may have left meanwhile; nobody to answer then.
-        let _ = job.reply.send(result);
-    }
-}
-
-/// One batch: the static encoder over every request's frames at once, then the rest per
-/// request. If the joint pass fails, each request runs alone so one bad request fails alone.
-fn infer_batch(
-    pipeline: &Pipeline,
-    task: Task,
-    requests: &[&Request],
-) -> Vec<Result<Output, ApiError>> {
-    let frame_sets: Vec<&[RgbImage]> = requests.iter().map(|r| r.frames.as_slice()).collect();
-    let tokens = if requests.len() > 1 {
-        pipeline.static_tokens_batch(&frame_sets).ok()
-    } else {
-        None
-    };
-    requests
-        .iter()
-        .enumerate()
-        .map(|(i, request)| {
-            let encoded = match &tokens {
-                Some(tokens) => pipeline.encode_tokens(request, &tokens[i]),
-                None => pipeline.encode(request),
-            };
-            let output = encoded.and_then(|enc| match task {
-                Task::Plan => pipeline.plan_encoded(request, &enc).map(Output::Plan),
-                Task::Reconstruct => pipeline.reconstruct_encoded(&enc).map(Output::Reconstruct),
-                Task::Predict { horizon } => pipeline
-                    .predict_encoded(request, &enc, horizon)
-                    .map(Output::Predict),
-            });
-            output.map_err(|e| ApiError::from_library(e, None))
-        })
-        .collect()
 }

@@ -6,6 +6,10 @@ use axum::Json;
 
 use crate::error::Error;
 
+/// The header (HTTP) and metadata key (gRPC) carrying a request's id.
+pub const REQUEST_ID_HEADER: &str = "x-request-id";
+use crate::request::{Refusal, RequestError};
+
 /// What went wrong, which decides the status code.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ErrorKind {
@@ -29,6 +33,17 @@ pub struct ApiError {
     pub message: String,
     /// The request field at fault, when one is.
     pub field: Option<String>,
+    pub request_id: Option<String>,
+}
+
+impl From<RequestError> for ApiError {
+    fn from(e: RequestError) -> Self {
+        let kind = match e.refusal {
+            Refusal::Malformed => ErrorKind::BadRequest,
+            Refusal::Unacceptable => ErrorKind::Unprocessable,
+        };
+        Self::new(kind, Some(&e.field), e.message)
+    }
 }
 
 impl ApiError {
@@ -37,6 +52,7 @@ impl ApiError {
             kind,
             message: message.into(),
             field: field.map(str::to_string),
+            request_id: None,
         }
     }
 
@@ -52,17 +68,20 @@ impl ApiError {
         Self::new(ErrorKind::Internal, None, message)
     }
 
-    /// A library error about a request field (`None` when it is not about one).
-    pub fn from_library(e: Error, field: Option<&str>) -> Self {
-        let kind = match &e {
-            Error::Image { .. } => ErrorKind::BadRequest,
-            Error::InvalidInput(_) => ErrorKind::Unprocessable,
-            Error::Io { .. }
-            | Error::Config { .. }
-            | Error::Checkpoint { .. }
-            | Error::Tensor(_) => ErrorKind::Internal,
-        };
-        Self::new(kind, field, e.to_string())
+    /// A library error. Only the request contract's refusals are the client's; anything else
+    /// that reaches a request (an invariant, a tensor failure, a file) is the server's fault,
+    /// since every request passed the contract before the model saw it.
+    pub fn from_library(e: Error) -> Self {
+        match e {
+            Error::Request(r) => r.into(),
+            other => Self::internal(other.to_string()),
+        }
+    }
+
+    /// The request id this error answers, for the client to quote.
+    pub fn with_request_id(mut self, id: &str) -> Self {
+        self.request_id = Some(id.to_string());
+        self
     }
 
     pub fn http_status(&self) -> StatusCode {
@@ -91,11 +110,28 @@ impl ApiError {
         }
     }
 
-    /// The JSON body: `{"error": "...", "field": "..." or null}`.
+    /// What the client is told. An internal fault's detail stays in the log: it may quote
+    /// server internals (paths, panics), and the client can do nothing with it.
+    pub fn public_message(&self) -> &str {
+        if self.kind == ErrorKind::Internal {
+            INTERNAL_MESSAGE
+        } else {
+            &self.message
+        }
+    }
+
+    /// The JSON body: `{"error": "...", "field": "..." or null}`, plus `request_id` when known.
     pub fn body(&self) -> serde_json::Value {
-        serde_json::json!({"error": self.message, "field": self.field})
+        let mut body = serde_json::json!({"error": self.public_message(), "field": self.field});
+        if let Some(id) = &self.request_id {
+            body["request_id"] = id.as_str().into();
+        }
+        body
     }
 }
+
+/// The message of every 500 / INTERNAL.
+pub const INTERNAL_MESSAGE: &str = "internal server error; the server log has the detail";
 
 impl std::fmt::Display for ApiError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -118,9 +154,22 @@ impl IntoResponse for ApiError {
 impl From<ApiError> for tonic::Status {
     fn from(e: ApiError) -> Self {
         if e.kind == ErrorKind::Internal {
-            tracing::error!("{e}");
+            tracing::error!(request_id = e.request_id.as_deref().unwrap_or(""), "{e}");
         }
-        tonic::Status::new(e.grpc_code(), e.to_string())
+        let mut message = match (&e.field, e.kind) {
+            (Some(field), kind) if kind != ErrorKind::Internal => {
+                format!("{field}: {}", e.message)
+            }
+            _ => e.public_message().to_string(),
+        };
+        let mut status_metadata = tonic::metadata::MetadataMap::new();
+        if let Some(id) = &e.request_id {
+            message.push_str(&format!(" (request id {id})"));
+            if let Ok(v) = id.parse() {
+                status_metadata.insert(REQUEST_ID_HEADER, v);
+            }
+        }
+        tonic::Status::with_metadata(e.grpc_code(), message, status_metadata)
     }
 }
 
@@ -129,20 +178,31 @@ mod tests {
     use super::*;
 
     #[test]
-    fn library_errors_map_to_client_or_server_statuses() {
-        let image = Error::Image {
-            name: "frame 0".into(),
-            message: "bad".into(),
-        };
-        let e = ApiError::from_library(image, Some("frame"));
+    fn contract_refusals_are_the_clients_and_everything_else_the_servers() {
+        let e = ApiError::from_library(RequestError::malformed("frame", "frame 0: bad").into());
         assert_eq!(e.http_status(), StatusCode::BAD_REQUEST);
         assert_eq!(e.grpc_code(), tonic::Code::InvalidArgument);
-        let e = ApiError::from_library(Error::invalid("ego: too many"), Some("ego"));
+        let e = ApiError::from_library(RequestError::unacceptable("ego", "ego: too many").into());
         assert_eq!(e.http_status(), StatusCode::UNPROCESSABLE_ENTITY);
         assert_eq!(e.body()["field"], "ego");
-        let e = ApiError::from_library(Error::config("m", "broken"), None);
-        assert_eq!(e.http_status(), StatusCode::INTERNAL_SERVER_ERROR);
-        assert!(e.body()["field"].is_null());
+        for fault in [
+            Error::config("m", "broken"),
+            Error::internal("the trajectory DiT produced non-finite poses"),
+            Error::invalid("a library argument"),
+        ] {
+            let e = ApiError::from_library(fault).with_request_id("r-1");
+            assert_eq!(e.http_status(), StatusCode::INTERNAL_SERVER_ERROR);
+            let body = e.body();
+            assert!(body["field"].is_null());
+            assert_eq!(
+                body["error"], INTERNAL_MESSAGE,
+                "the detail stays in the log"
+            );
+            assert_eq!(body["request_id"], "r-1");
+            let status = tonic::Status::from(e);
+            assert_eq!(status.code(), tonic::Code::Internal);
+            assert!(status.message().contains("r-1"), "{}", status.message());
+        }
     }
 
     #[test]

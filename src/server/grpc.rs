@@ -2,7 +2,10 @@
 //! and the standard health service, with message limits raised to the body limit.
 
 use std::collections::HashMap;
-use std::io::Cursor;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use futures_util::FutureExt;
 
 use tokio::sync::watch;
 use tonic::server::NamedService;
@@ -10,15 +13,21 @@ use tonic::{Request as GrpcRequest, Response as GrpcResponse, Status};
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
-use super::engine::{Output, Task};
-use super::error::{ApiError, ErrorKind};
-use super::input::{prepare, EncodedFrame, RawEgo, RawInput};
+use super::engine::Submit;
+use super::error::{ApiError, ErrorKind, REQUEST_ID_HEADER};
+use super::input::validated;
 use super::oip::{self, Data, InTensor, Param};
 use super::proto::inference as pb_oip;
 use super::proto::unidwm as pb;
-use super::tasks::{MAX_HORIZON, MAX_STEPS};
 use super::AppState;
-use crate::pipeline::{EgoInput, EgoStatus, FrameGeometry, SamplingOptions, Trajectory};
+use crate::domain::{EgoInput, EgoStatus, Pose};
+use crate::error::panic_message;
+use crate::export::{f32_le_bytes, png_bytes};
+use crate::pipeline::{FrameGeometry, PredictedFrame, Trajectory};
+use crate::request::{
+    PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
+    ReconstructRequest, TaskInput,
+};
 
 use pb::world_model_server::{WorldModel, WorldModelServer};
 use pb_oip::grpc_inference_service_server::{GrpcInferenceService, GrpcInferenceServiceServer};
@@ -52,7 +61,7 @@ pub async fn serve(
     let watched = state.clone();
     let mut stop = shutdown.clone();
     tokio::spawn(async move {
-        while !watched.engine.is_ready() && !*stop.borrow() {
+        while !watched.serving() && !*stop.borrow() {
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
         if !*stop.borrow() {
@@ -83,84 +92,117 @@ pub async fn serve(
 }
 
 /// New requests are refused while draining, as over HTTP.
-fn check_accepting(state: &AppState) -> Result<(), Status> {
+fn check_accepting(state: &AppState) -> Result<(), ApiError> {
     if state.is_draining() {
-        return Err(
-            ApiError::new(ErrorKind::Unavailable, None, "the server is shutting down").into(),
-        );
+        return Err(ApiError::new(
+            ErrorKind::Unavailable,
+            None,
+            "the server is shutting down",
+        ));
     }
     Ok(())
 }
 
+/// The client's `x-request-id`, or a new one: errors quote it, as over HTTP.
+fn request_id(metadata: &tonic::metadata::MetadataMap) -> String {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    metadata
+        .get(REQUEST_ID_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| !v.is_empty() && v.len() <= 128)
+        .map(str::to_string)
+        .unwrap_or_else(|| {
+            let n = NEXT.fetch_add(1, Ordering::Relaxed);
+            format!("unidwm-grpc-{}-{n}", std::process::id())
+        })
+}
+
+/// Runs a handler body with the request's id attached to its error, and its panics caught.
+async fn handled<T>(
+    metadata: &tonic::metadata::MetadataMap,
+    body: impl std::future::Future<Output = Result<T, ApiError>>,
+) -> Result<GrpcResponse<T>, Status> {
+    let id = request_id(metadata);
+    let outcome = AssertUnwindSafe(body).catch_unwind().await;
+    let result = match outcome {
+        Ok(result) => result,
+        Err(panic) => {
+            tracing::error!(request_id = %id, "a gRPC handler panicked: {}", panic_message(panic.as_ref()));
+            Err(ApiError::internal("a request handler panicked"))
+        }
+    };
+    result
+        .map(GrpcResponse::new)
+        .map_err(|e| e.with_request_id(&id).into())
+}
+
 pub struct WorldModelService(AppState);
 
-impl WorldModelService {
-    async fn run(
-        &self,
-        input: Option<pb::FrameInput>,
-        task: Task,
-        frame_steps: Option<usize>,
-    ) -> Result<Output, Status> {
-        check_accepting(&self.0)?;
-        let info = self.0.engine.ready_info()?.clone();
-        let input =
-            input.ok_or_else(|| ApiError::bad_request("input", "the request has no `input`"))?;
-        let ego = match input.ego.len() {
-            0 => RawEgo::Absent,
-            _ => {
-                let statuses = input
-                    .ego
-                    .iter()
-                    .enumerate()
-                    .map(|(i, e)| {
-                        let pair = |v: &[f32], what: &str| -> Result<[f32; 2], ApiError> {
-                            match v {
-                                [] => Ok([0.0, 0.0]),
-                                [a, b] => Ok([*a, *b]),
-                                _ => Err(ApiError::unprocessable(
-                                    "ego",
-                                    format!("ego[{i}].{what}: {} values (expected 2)", v.len()),
-                                )),
-                            }
-                        };
-                        Ok(EgoStatus {
-                            velocity: pair(&e.velocity, "velocity")?,
-                            acceleration: pair(&e.acceleration, "acceleration")?,
-                            command: None,
-                        })
-                    })
-                    .collect::<Result<Vec<_>, ApiError>>()?;
-                RawEgo::Given(if statuses.len() == 1 {
-                    EgoInput::One(statuses[0])
-                } else {
-                    EgoInput::PerFrame(statuses)
-                })
-            }
-        };
-        let raw = RawInput {
-            frames: input
-                .frames
-                .into_iter()
+/// A `FrameInput` as a raw request: frames, ego, command and seed.
+fn raw_request(input: Option<pb::FrameInput>) -> Result<RawRequest, ApiError> {
+    let input =
+        input.ok_or_else(|| ApiError::bad_request("input", "the request has no `input`"))?;
+    let ego = match input.ego.len() {
+        0 => RawEgo::Absent,
+        _ => RawEgo::Given(EgoInput::from(
+            input
+                .ego
+                .iter()
                 .enumerate()
-                .map(|(i, bytes)| EncodedFrame {
-                    name: format!("frame {i}"),
-                    bytes,
+                .map(|(i, e)| {
+                    let pair = |v: &[f32], what: &str| -> Result<[f32; 2], ApiError> {
+                        match v {
+                            [] => Ok([0.0, 0.0]),
+                            [a, b] => Ok([*a, *b]),
+                            _ => Err(ApiError::unprocessable(
+                                "ego",
+                                format!("ego[{i}].{what}: {} values (expected 2)", v.len()),
+                            )),
+                        }
+                    };
+                    Ok(EgoStatus {
+                        velocity: pair(&e.velocity, "velocity")?,
+                        acceleration: pair(&e.acceleration, "acceleration")?,
+                        command: None,
+                    })
                 })
-                .collect(),
-            ego,
-            command: Some(input.command),
-        };
-        let sampling = SamplingOptions {
-            seed: input.seed,
-            frame_steps,
-            trajectory_steps: None,
-        };
-        let request = prepare(raw, sampling, info).await?;
-        Ok(self.0.engine.submit(task, request).await?)
+                .collect::<Result<Vec<_>, ApiError>>()?,
+        )),
+    };
+    Ok(RawRequest {
+        frames: input
+            .frames
+            .into_iter()
+            .enumerate()
+            .map(|(i, bytes)| RawFrame::Encoded {
+                name: format!("frame {i}"),
+                bytes,
+            })
+            .collect(),
+        ego,
+        command: Some(input.command),
+        options: RawOptions {
+            seed: Some(RawNumber::Unsigned(input.seed)),
+            ..Default::default()
+        },
+    })
+}
+
+/// proto3 has no absent scalars: 0 means "the default".
+fn nonzero(v: u32) -> Option<RawNumber> {
+    (v != 0).then_some(RawNumber::Unsigned(u64::from(v)))
+}
+
+impl WorldModelService {
+    async fn run<T: TaskInput + Submit>(&self, raw: RawRequest) -> Result<T::Reply, ApiError> {
+        check_accepting(&self.0)?;
+        let engine = self.0.engine()?;
+        let request: T = validated(raw, engine.info().limits()).await?;
+        engine.submit(request).await
     }
 }
 
-fn pose(p: [f32; 3]) -> pb::Pose {
+fn pose(p: Pose) -> pb::Pose {
     pb::Pose {
         x: p[0],
         y: p[1],
@@ -178,7 +220,7 @@ fn trajectory(t: &Trajectory) -> pb::Trajectory {
 fn tensor(shape: &[usize], values: &[f32]) -> pb::Tensor {
     pb::Tensor {
         shape: shape.iter().map(|d| *d as i64).collect(),
-        data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        data: f32_le_bytes(values),
     }
 }
 
@@ -192,8 +234,16 @@ fn geometry(g: &FrameGeometry) -> pb::FrameGeometry {
     }
 }
 
-fn unexpected() -> Status {
-    ApiError::internal("the engine answered with another task's output").into()
+fn predicted_frame(f: &PredictedFrame) -> Result<pb::PredictedFrame, ApiError> {
+    let image = f
+        .image
+        .to_image()
+        .ok_or_else(|| ApiError::internal("a predicted image has an inconsistent size"))?;
+    Ok(pb::PredictedFrame {
+        png: png_bytes(&image).map_err(ApiError::from_library)?,
+        geometry: Some(geometry(&f.geometry)),
+        ego_pose: Some(pose(f.ego_pose)),
+    })
 }
 
 #[tonic::async_trait]
@@ -202,82 +252,121 @@ impl WorldModel for WorldModelService {
         &self,
         request: GrpcRequest<pb::PlanRequest>,
     ) -> Result<GrpcResponse<pb::PlanResponse>, Status> {
-        match self
-            .run(request.into_inner().input, Task::Plan, None)
-            .await?
-        {
-            Output::Plan(p) => Ok(GrpcResponse::new(pb::PlanResponse {
+        let (metadata, _, r) = request.into_parts();
+        handled(&metadata, async {
+            let mut raw = raw_request(r.input)?;
+            raw.options.steps = nonzero(r.steps);
+            let p = self.run::<PlanRequest>(raw).await?;
+            Ok(pb::PlanResponse {
                 trajectory: Some(trajectory(&p.trajectory)),
-            })),
-            _ => Err(unexpected()),
-        }
+            })
+        })
+        .await
     }
 
     async fn reconstruct(
         &self,
         request: GrpcRequest<pb::ReconstructRequest>,
     ) -> Result<GrpcResponse<pb::ReconstructResponse>, Status> {
-        match self
-            .run(request.into_inner().input, Task::Reconstruct, None)
-            .await?
-        {
-            Output::Reconstruct(r) => Ok(GrpcResponse::new(pb::ReconstructResponse {
-                frames: r.frames.iter().map(geometry).collect(),
-                ego_poses: r.ego_poses.iter().copied().map(pose).collect(),
-            })),
-            _ => Err(unexpected()),
-        }
+        let (metadata, _, r) = request.into_parts();
+        handled(&metadata, async {
+            let mut raw = raw_request(r.input)?;
+            // Reconstruction samples nothing: the input's seed field does not apply.
+            raw.options.seed = None;
+            let rec = self.run::<ReconstructRequest>(raw).await?;
+            Ok(pb::ReconstructResponse {
+                frames: rec.frames.iter().map(geometry).collect(),
+                ego_poses: rec.ego_poses.iter().copied().map(pose).collect(),
+            })
+        })
+        .await
     }
 
     async fn predict(
         &self,
         request: GrpcRequest<pb::PredictRequest>,
     ) -> Result<GrpcResponse<pb::PredictResponse>, Status> {
-        let r = request.into_inner();
-        let ranged = |v: u32, name: &str, max: usize| -> Result<Option<usize>, Status> {
-            match v as usize {
-                0 => Ok(None),
-                v if v > max => Err(ApiError::unprocessable(
-                    name,
-                    format!("{name}: {v} is out of range (1 to {max})"),
-                )
-                .into()),
-                v => Ok(Some(v)),
-            }
-        };
-        let horizon = ranged(r.horizon, "horizon", MAX_HORIZON)?.unwrap_or(1);
-        let steps = ranged(r.steps, "steps", MAX_STEPS)?;
-        match self.run(r.input, Task::Predict { horizon }, steps).await? {
-            Output::Predict(p) => {
-                let frames = p
+        let (metadata, _, r) = request.into_parts();
+        handled(&metadata, async {
+            let mut raw = raw_request(r.input)?;
+            raw.options.horizon = nonzero(r.horizon);
+            raw.options.steps = nonzero(r.steps);
+            let p = self.run::<PredictRequest>(raw).await?;
+            Ok(pb::PredictResponse {
+                frames: p
                     .frames
                     .iter()
-                    .map(|f| {
-                        let image = f.image.to_image().ok_or_else(|| {
-                            ApiError::internal("a predicted image has an inconsistent size")
-                        })?;
-                        let mut png = Cursor::new(Vec::new());
-                        image
-                            .write_to(&mut png, image::ImageFormat::Png)
-                            .map_err(|e| ApiError::internal(format!("PNG encoding failed: {e}")))?;
-                        Ok(pb::PredictedFrame {
-                            png: png.into_inner(),
-                            geometry: Some(geometry(&f.geometry)),
-                            ego_pose: Some(pose(f.ego_pose)),
-                        })
-                    })
-                    .collect::<Result<Vec<_>, ApiError>>()?;
-                Ok(GrpcResponse::new(pb::PredictResponse {
-                    frames,
-                    trajectory: Some(trajectory(&p.trajectory)),
-                }))
-            }
-            _ => Err(unexpected()),
-        }
+                    .map(predicted_frame)
+                    .collect::<Result<_, _>>()?,
+                trajectory: Some(trajectory(&p.trajectory)),
+            })
+        })
+        .await
     }
 }
 
 pub struct InferenceService(AppState);
+
+impl InferenceService {
+    async fn infer(
+        &self,
+        r: pb_oip::ModelInferRequest,
+    ) -> Result<pb_oip::ModelInferResponse, ApiError> {
+        check_accepting(&self.0)?;
+        oip::check_model(&r.model_name, &r.model_version)?;
+        let engine = self.0.engine()?;
+        let raw = !r.raw_input_contents.is_empty();
+        if raw && r.raw_input_contents.len() != r.inputs.len() {
+            return Err(ApiError::bad_request(
+                "raw_input_contents",
+                format!(
+                    "{} raw contents for {} inputs",
+                    r.raw_input_contents.len(),
+                    r.inputs.len()
+                ),
+            ));
+        }
+        let mut raw_contents = r.raw_input_contents.into_iter();
+        let mut inputs = Vec::with_capacity(r.inputs.len());
+        for t in r.inputs {
+            let count = oip::element_count(&t.name, &t.shape)?;
+            let data = match raw_contents.next() {
+                Some(bytes) => Data::from_raw(&t.name, &t.datatype, &bytes, count)?,
+                None => contents_data(&t.name, &t.datatype, t.contents.unwrap_or_default())?,
+            };
+            inputs.push(InTensor {
+                name: t.name,
+                datatype: t.datatype,
+                shape: t.shape,
+                data,
+            });
+        }
+        let params: HashMap<String, Param> = r
+            .parameters
+            .iter()
+            .filter_map(|(k, v)| Some((k.clone(), param(v)?)))
+            .collect();
+        let requested: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
+        let outputs = oip::infer(engine, inputs, &params, &requested).await?;
+        Ok(pb_oip::ModelInferResponse {
+            model_name: r.model_name,
+            model_version: oip::MODEL_VERSION.into(),
+            id: r.id,
+            parameters: HashMap::new(),
+            raw_output_contents: outputs.iter().map(|t| t.data.to_raw()).collect(),
+            outputs: outputs
+                .into_iter()
+                .map(|t| pb_oip::model_infer_response::InferOutputTensor {
+                    name: t.name.into(),
+                    datatype: t.datatype.into(),
+                    shape: t.shape.iter().map(|d| *d as i64).collect(),
+                    parameters: HashMap::new(),
+                    contents: None,
+                })
+                .collect(),
+        })
+    }
+}
 
 fn param(p: &pb_oip::InferParameter) -> Option<Param> {
     use pb_oip::infer_parameter::ParameterChoice;
@@ -335,7 +424,7 @@ impl GrpcInferenceService for InferenceService {
         request: GrpcRequest<pb_oip::ModelReadyRequest>,
     ) -> Result<GrpcResponse<pb_oip::ModelReadyResponse>, Status> {
         let r = request.into_inner();
-        oip::check_model(&self.0.engine, &r.name, &r.version)?;
+        oip::check_model(&r.name, &r.version)?;
         Ok(GrpcResponse::new(pb_oip::ModelReadyResponse {
             ready: self.0.serving(),
         }))
@@ -357,8 +446,8 @@ impl GrpcInferenceService for InferenceService {
         request: GrpcRequest<pb_oip::ModelMetadataRequest>,
     ) -> Result<GrpcResponse<pb_oip::ModelMetadataResponse>, Status> {
         let r = request.into_inner();
-        oip::check_model(&self.0.engine, &r.name, &r.version)?;
-        let info = self.0.engine.ready_info()?;
+        oip::check_model(&r.name, &r.version)?;
+        let info = self.0.engine()?.info();
         let spec = |v: Vec<oip::TensorSpec>| {
             v.into_iter()
                 .map(
@@ -383,63 +472,7 @@ impl GrpcInferenceService for InferenceService {
         &self,
         request: GrpcRequest<pb_oip::ModelInferRequest>,
     ) -> Result<GrpcResponse<pb_oip::ModelInferResponse>, Status> {
-        check_accepting(&self.0)?;
-        let r = request.into_inner();
-        oip::check_model(&self.0.engine, &r.model_name, &r.model_version)?;
-        let raw = !r.raw_input_contents.is_empty();
-        if raw && r.raw_input_contents.len() != r.inputs.len() {
-            return Err(ApiError::bad_request(
-                "raw_input_contents",
-                format!(
-                    "{} raw contents for {} inputs",
-                    r.raw_input_contents.len(),
-                    r.inputs.len()
-                ),
-            )
-            .into());
-        }
-        let mut raw_contents = r.raw_input_contents.into_iter();
-        let mut inputs = Vec::with_capacity(r.inputs.len());
-        for t in r.inputs {
-            let count = t
-                .shape
-                .iter()
-                .map(|d| (*d).max(0) as usize)
-                .product::<usize>();
-            let data = match raw_contents.next() {
-                Some(bytes) => Data::from_raw(&t.name, &t.datatype, &bytes, count)?,
-                None => contents_data(&t.name, &t.datatype, t.contents.unwrap_or_default())?,
-            };
-            inputs.push(InTensor {
-                name: t.name,
-                datatype: t.datatype,
-                shape: t.shape,
-                data,
-            });
-        }
-        let params: HashMap<String, Param> = r
-            .parameters
-            .iter()
-            .filter_map(|(k, v)| Some((k.clone(), param(v)?)))
-            .collect();
-        let requested: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
-        let outputs = oip::infer(&self.0.engine, inputs, &params, &requested).await?;
-        Ok(GrpcResponse::new(pb_oip::ModelInferResponse {
-            model_name: r.model_name,
-            model_version: oip::MODEL_VERSION.into(),
-            id: r.id,
-            parameters: HashMap::new(),
-            raw_output_contents: outputs.iter().map(|t| t.data.to_raw()).collect(),
-            outputs: outputs
-                .into_iter()
-                .map(|t| pb_oip::model_infer_response::InferOutputTensor {
-                    name: t.name.into(),
-                    datatype: t.datatype.into(),
-                    shape: t.shape.iter().map(|d| *d as i64).collect(),
-                    parameters: HashMap::new(),
-                    contents: None,
-                })
-                .collect(),
-        }))
+        let (metadata, _, r) = request.into_parts();
+        handled(&metadata, self.infer(r)).await
     }
 }

@@ -25,8 +25,9 @@ use tower_http::trace::{DefaultOnFailure, TraceLayer};
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
 use super::{oip_rest, openapi, tasks, AppState};
+use crate::error::panic_message;
 
-pub const REQUEST_ID: &str = "x-request-id";
+pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
 
 pub fn router(state: AppState) -> Router {
     let limit = state.body_limit;
@@ -89,8 +90,10 @@ impl MakeRequestId for CountingRequestId {
     }
 }
 
-async fn live() -> Json<serde_json::Value> {
-    Json(json!({"live": true}))
+/// 200 while the engine has not died (loading counts as live); 503 after, so an orchestrator
+/// restarts the process.
+async fn live(State(state): State<AppState>) -> Response {
+    oip_rest::probe("live", state.live())
 }
 
 async fn ready(State(state): State<AppState>) -> Response {
@@ -218,27 +221,55 @@ async fn refuse_oversized(State(limit): State<usize>, req: Request<Body>, next: 
     tasks::too_large(limit).into_response()
 }
 
-/// Errors produced outside our handlers (body limit layer) get the same JSON body as ours.
+/// Largest error body that gets the request id added (ours are far smaller).
+const ERROR_BODY_CAP: usize = 64 << 10;
+
+/// Every error answer is JSON with the request id: errors produced outside our handlers (the
+/// body limit layer) get the same body as ours, and each body names its request, so a client
+/// can quote it and an operator find its log lines.
 async fn json_errors(State(limit): State<usize>, req: Request<Body>, next: Next) -> Response {
+    let id = req.headers().get(REQUEST_ID).cloned();
     let response = next.run(req).await;
     let is_json = response
         .headers()
         .get(header::CONTENT_TYPE)
         .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
-    if response.status() == StatusCode::PAYLOAD_TOO_LARGE && !is_json {
-        return tasks::too_large(limit).into_response();
+    let response = if response.status() == StatusCode::PAYLOAD_TOO_LARGE && !is_json {
+        tasks::too_large(limit).into_response()
+    } else if response.status().is_client_error() || response.status().is_server_error() {
+        response
+    } else {
+        return response;
+    };
+    let Some(id) = id.and_then(|v| v.to_str().ok().map(str::to_string)) else {
+        return response;
+    };
+    let (mut parts, body) = response.into_parts();
+    let Ok(bytes) = axum::body::to_bytes(body, ERROR_BODY_CAP).await else {
+        return (
+            parts.status,
+            Json(json!({"error": "internal server error", "request_id": id})),
+        )
+            .into_response();
+    };
+    match serde_json::from_slice::<serde_json::Value>(&bytes) {
+        Ok(mut v) if v.is_object() => {
+            v["request_id"] = id.into();
+            let body = serde_json::to_vec(&v).unwrap_or_else(|_| bytes.to_vec());
+            parts.headers.remove(header::CONTENT_LENGTH);
+            Response::from_parts(parts, Body::from(body))
+        }
+        _ => Response::from_parts(parts, Body::from(bytes)),
     }
-    response
 }
 
+/// A handler panic answers 500 with the generic message; the panic text goes to the log.
 fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Response {
-    let what = panic
-        .downcast_ref::<String>()
-        .map(String::as_str)
-        .or_else(|| panic.downcast_ref::<&str>().copied())
-        .unwrap_or("unknown panic");
-    tracing::error!("a request handler panicked: {what}");
-    ApiError::internal(format!("internal error: {what}")).into_response()
+    tracing::error!(
+        "a request handler panicked: {}",
+        panic_message(panic.as_ref())
+    );
+    ApiError::internal("a request handler panicked").into_response()
 }
 
 #[cfg(test)]
@@ -263,6 +294,10 @@ mod tests {
             .await
             .unwrap();
         let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
-        assert!(v["error"].as_str().unwrap().contains("boom"), "{v}");
+        assert!(
+            !v.to_string().contains("boom"),
+            "the panic text stays in the log: {v}"
+        );
+        assert_eq!(v["error"], super::super::error::INTERNAL_MESSAGE);
     }
 }

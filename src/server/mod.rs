@@ -26,33 +26,82 @@ pub mod proto {
 
 use std::future::IntoFuture;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::Duration;
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
 
+use candle_core::Device;
+use image::RgbImage;
 use metrics_exporter_prometheus::PrometheusHandle;
 use tokio::sync::watch;
 
+use crate::domain::EgoInput;
+use crate::embedded::{load_model, EMBEDDED_PRESET};
 use crate::error::{Error, Result};
+use crate::pipeline::Pipeline;
+use crate::request::{History, PlanRequest, Sampling};
 use config::ServeArgs;
-use engine::{Engine, EngineSettings};
+use engine::{Engine, EngineSettings, ModelInfo};
+use error::{ApiError, ErrorKind};
+use telemetry::MODEL_INFO;
 
 /// What every handler shares.
 #[derive(Clone)]
 pub struct AppState {
-    pub engine: Engine,
+    /// Set once the model has loaded and warmed up.
+    engine: Arc<OnceLock<Engine>>,
     draining: Arc<AtomicBool>,
     pub body_limit: usize,
     metrics: PrometheusHandle,
 }
 
 impl AppState {
+    pub fn new(body_limit: usize) -> Self {
+        Self {
+            engine: Arc::new(OnceLock::new()),
+            draining: Arc::new(AtomicBool::new(false)),
+            body_limit,
+            metrics: telemetry::metrics_handle(),
+        }
+    }
+
+    /// An app state serving `engine` (tests and embedders that build the engine themselves).
+    pub fn serving_engine(engine: Engine, body_limit: usize) -> Self {
+        let state = Self::new(body_limit);
+        let _ = state.engine.set(engine);
+        state
+    }
+
     pub fn is_draining(&self) -> bool {
         self.draining.load(Ordering::SeqCst)
     }
 
-    /// Ready: the model is loaded and the server is not shutting down.
+    /// The engine, or 503 while the model loads or after the engine stopped.
+    pub fn engine(&self) -> Result<&Engine, ApiError> {
+        match self.engine.get() {
+            Some(engine) if engine.is_running() => Ok(engine),
+            Some(_) => Err(ApiError::new(
+                ErrorKind::Unavailable,
+                None,
+                "the engine has stopped",
+            )),
+            None => Err(ApiError::new(
+                ErrorKind::Unavailable,
+                None,
+                "the model is still loading",
+            )),
+        }
+    }
+
+    /// Ready: the model is loaded, the engine runs and the server is not shutting down.
     pub fn serving(&self) -> bool {
-        self.engine.is_ready() && !self.is_draining()
+        self.engine().is_ok() && !self.is_draining()
+    }
+
+    /// Live: the engine has not died (loading counts as live).
+    pub fn live(&self) -> bool {
+        self.engine
+            .get()
+            .is_none_or(|e| e.is_running() || self.is_draining())
     }
 }
 
@@ -70,7 +119,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         .enable_all()
         .thread_name("unidwm-io")
         .build()
-        .map_err(|e| Error::invalid(format!("could not start the async runtime: {e}")))?;
+        .map_err(|e| Error::internal(format!("could not start the async runtime: {e}")))?;
     runtime.block_on(run(args))
 }
 
@@ -80,28 +129,65 @@ async fn bind(addr: std::net::SocketAddr, flag: &str) -> Result<tokio::net::TcpL
         .map_err(|e| Error::invalid(format!("{flag} {addr}: cannot listen ({e})")))
 }
 
+/// Loads the model, runs the warm-up plans and describes it (on a blocking thread).
+fn load(args: &ServeArgs) -> Result<(Pipeline, ModelInfo)> {
+    let start = Instant::now();
+    let model = load_model(args.model.as_deref(), &Device::Cpu)?;
+    let pipeline = Pipeline::new(model);
+    let (preset, source) = match &args.model {
+        Some(dir) => (pipeline.config().preset.clone(), dir.display().to_string()),
+        None => (EMBEDDED_PRESET.to_string(), "embedded".to_string()),
+    };
+    let info = ModelInfo::of(&pipeline, &preset, &source);
+    tracing::info!(seconds = start.elapsed().as_secs_f64(), "model loaded");
+    metrics::gauge!(MODEL_INFO, "name" => info.name.clone(),
+        "preset" => info.preset.clone(),
+        "trained" => info.trained.to_string(),
+        "source" => info.source.clone())
+    .set(1.0);
+    if !info.trained {
+        tracing::warn!(
+            preset = %info.preset,
+            "serving an untrained model (random weights): outputs are not meaningful"
+        );
+    }
+    warm_up(&pipeline, args.warmup_requests)?;
+    Ok((pipeline, info))
+}
+
+/// Plans on grey frames, so that first-call costs (allocations, thread pools) are paid before
+/// readiness.
+fn warm_up(pipeline: &Pipeline, requests: usize) -> Result<()> {
+    let cfg = pipeline.config();
+    let frame = RgbImage::from_pixel(
+        cfg.input.width as u32,
+        cfg.input.height as u32,
+        image::Rgb([128, 128, 128]),
+    );
+    let history = History::new(
+        vec![frame; cfg.history_frames],
+        EgoInput::default(),
+        Default::default(),
+        &pipeline.limits(),
+    )?;
+    let request = PlanRequest {
+        history,
+        sampling: Sampling::default(),
+    };
+    for _ in 0..requests {
+        pipeline.plan(&request)?;
+    }
+    Ok(())
+}
+
 async fn run(args: ServeArgs) -> Result<()> {
-    let metrics = telemetry::metrics_handle();
     // Listen before loading, so that probes see 503 (not refused connections) while loading.
     let http_listener = bind(args.addr, "--addr").await?;
     let grpc_listener = bind(args.grpc_addr, "--grpc-addr").await?;
     let local =
         |l: &tokio::net::TcpListener| l.local_addr().map(|a| a.to_string()).unwrap_or_default();
     let (http_addr, grpc_addr) = (local(&http_listener), local(&grpc_listener));
-    let engine = Engine::start(EngineSettings {
-        model_dir: args.model.clone(),
-        max_batch: args.max_batch as usize,
-        batch_window: Duration::from_millis(args.batch_window_ms),
-        queue_size: args.queue_size as usize,
-        timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
-        warmup_requests: args.warmup_requests,
-    });
-    let state = AppState {
-        engine,
-        draining: Arc::new(AtomicBool::new(false)),
-        body_limit: args.body_limit_bytes(),
-        metrics,
-    };
+    let state = AppState::new(args.body_limit_bytes());
     // One machine-readable line on stdout with the bound addresses (port 0 picks free ports).
     println!(
         "{}",
@@ -111,11 +197,12 @@ async fn run(args: ServeArgs) -> Result<()> {
 
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let draining = state.draining.clone();
+    let signal_tx = shutdown_tx.clone();
     tokio::spawn(async move {
         wait_for_signal().await;
         draining.store(true, Ordering::SeqCst);
         tracing::info!("shutdown requested: refusing new requests, answering accepted ones");
-        let _ = shutdown_tx.send(true);
+        let _ = signal_tx.send(true);
     });
 
     let http = axum::serve(http_listener, http::router(state.clone()))
@@ -123,21 +210,62 @@ async fn run(args: ServeArgs) -> Result<()> {
         .into_future();
     let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
     let servers = async { tokio::try_join!(async { http.await.map_err(|e| e.to_string()) }, grpc) };
+
+    let settings = EngineSettings {
+        max_batch: args.max_batch as usize,
+        batch_window: Duration::from_millis(args.batch_window_ms),
+        queue_size: args.queue_size as usize,
+        timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
+    };
+    let engine_slot = state.engine.clone();
+    let draining = state.draining.clone();
+    // Loads the model, then runs the engine; resolves when the engine stops (an error if it
+    // stopped on its own: a server without its model or engine cannot serve).
+    let loader = args.clone();
+    let engine_lifetime = async move {
+        let (pipeline, info) = tokio::task::spawn_blocking(move || load(&loader))
+            .await
+            .map_err(|e| Error::internal(format!("model loading failed: {e}")))??;
+        let (engine, worker) = Engine::start(pipeline, info, settings)
+            .map_err(|e| Error::internal(format!("could not start the engine thread: {e}")))?;
+        let _ = engine_slot.set(engine);
+        tracing::info!("model ready");
+        let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+        if draining.load(Ordering::SeqCst) {
+            Ok(())
+        } else {
+            Err(Error::internal("the engine thread died; exiting"))
+        }
+    };
+    tokio::pin!(engine_lifetime);
     let grace = Duration::from_secs_f64(args.shutdown_grace_s.max(0.0));
     let deadline = async {
         shutdown_signalled(shutdown_rx.clone()).await;
         tokio::time::sleep(grace).await;
     };
-    tokio::select! {
+    let result = tokio::select! {
         result = servers => {
-            result.map_err(|e| Error::invalid(format!("server failed: {e}")))?;
+            result.map_err(|e| Error::internal(format!("server failed: {e}")))?;
             tracing::info!("all accepted requests answered; exiting");
+            Ok(())
+        }
+        result = &mut engine_lifetime => {
+            // The engine ended before any shutdown: stop serving and fail.
+            let _ = shutdown_tx.send(true);
+            result
         }
         _ = deadline => {
             tracing::warn!(grace_s = grace.as_secs_f64(), "shutdown grace elapsed; exiting with requests unanswered");
+            Ok(())
         }
+    };
+    if let Some(engine) = state.engine.get() {
+        engine.close();
     }
-    Ok(())
+    if let Err(e) = &result {
+        tracing::error!("{e}");
+    }
+    result
 }
 
 async fn shutdown_signalled(mut rx: watch::Receiver<bool>) {

@@ -10,11 +10,16 @@ use std::collections::HashMap;
 use image::RgbImage;
 use serde_json::{json, Value};
 
-use super::engine::{Engine, ModelInfo, Output, Task};
+use super::engine::{Engine, ModelInfo, Submit};
 use super::error::{ApiError, ErrorKind};
-use super::input::{parse_command, validate};
-use super::tasks::{MAX_HORIZON, MAX_STEPS};
-use crate::pipeline::{DrivingCommand, EgoInput, EgoStatus, Request, SamplingOptions};
+use super::input::validated;
+use crate::domain::{EgoInput, EgoStatus};
+use crate::export::f32_le_bytes;
+use crate::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
+use crate::request::{
+    quote, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
+    ReconstructRequest, TaskInput, TaskKind,
+};
 
 /// The extensions this server implements (OIP server metadata).
 pub const EXTENSIONS: &[&str] = &["binary_tensor_data"];
@@ -46,7 +51,7 @@ impl Data {
     pub fn to_raw(&self) -> Vec<u8> {
         match self {
             Data::U8(v) => v.clone(),
-            Data::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Data::F32(v) => f32_le_bytes(v),
             Data::Bytes(v) => v
                 .iter()
                 .flat_map(|b| {
@@ -170,12 +175,8 @@ pub fn metadata_json(info: &ModelInfo) -> Value {
     })
 }
 
-/// The model `name`, or 404.
-pub fn check_model<'a>(
-    engine: &'a Engine,
-    name: &str,
-    version: &str,
-) -> Result<Option<&'a ModelInfo>, ApiError> {
+/// 404 unless `name` (and `version`, when given) is the served model.
+pub fn check_model(name: &str, version: &str) -> Result<(), ApiError> {
     let known =
         name == super::engine::MODEL_NAME && (version.is_empty() || version == MODEL_VERSION);
     if !known {
@@ -183,80 +184,64 @@ pub fn check_model<'a>(
             ErrorKind::NotFound,
             Some("model"),
             format!(
-                "unknown model `{name}`{} (this server serves `{}` version {MODEL_VERSION})",
+                "unknown model `{}`{} (this server serves `{}` version {MODEL_VERSION})",
+                quote(name),
                 if version.is_empty() {
                     String::new()
                 } else {
-                    format!(" version `{version}`")
+                    format!(" version `{}`", quote(version))
                 },
                 super::engine::MODEL_NAME
             ),
         ));
     }
-    Ok(engine.info())
+    Ok(())
 }
 
-fn task_options(params: &HashMap<String, Param>) -> Result<(Task, SamplingOptions), ApiError> {
-    let int = |key: &str| -> Result<Option<i64>, ApiError> {
-        match params.get(key) {
-            None => Ok(None),
-            Some(Param::Int(v)) => Ok(Some(*v)),
-            Some(Param::Str(s)) => s.trim().parse().map(Some).map_err(|_| {
-                ApiError::bad_request(key, format!("parameter {key}: `{s}` is not an integer"))
-            }),
-            Some(Param::Bool(_)) => Err(ApiError::bad_request(
-                key,
-                format!("parameter {key}: expected an integer"),
-            )),
-        }
-    };
-    let ranged = |key: &str, max: usize| -> Result<Option<usize>, ApiError> {
-        match int(key)? {
-            Some(v) if v < 1 || v as usize > max => Err(ApiError::unprocessable(
-                key,
-                format!("parameter {key}: {v} is out of range (1 to {max})"),
-            )),
-            v => Ok(v.map(|v| v as usize)),
-        }
-    };
-    let horizon = ranged("horizon", MAX_HORIZON)?.unwrap_or(1);
-    let steps = ranged("steps", MAX_STEPS)?;
-    let seed = match int("seed")? {
-        Some(v) if v < 0 => {
-            return Err(ApiError::unprocessable(
-                "seed",
-                "parameter seed: must be non-negative",
-            ))
-        }
-        v => v.unwrap_or(0) as u64,
-    };
+/// The task (`task` parameter, default plan) and its options (`horizon`, `steps`, `seed`),
+/// as the contract reads them. Other parameters (Triton clients send some) are ignored.
+fn task_options(params: &HashMap<String, Param>) -> Result<(TaskKind, RawOptions), ApiError> {
     let task = match params.get("task") {
-        None => Task::Plan,
-        Some(Param::Str(s)) => match s.trim().to_ascii_lowercase().as_str() {
-            "plan" => Task::Plan,
-            "reconstruct" => Task::Reconstruct,
-            "predict" => Task::Predict { horizon },
-            other => {
-                return Err(ApiError::bad_request(
-                    "task",
-                    format!("parameter task: unknown task `{other}` (expected plan, reconstruct or predict)"),
-                ))
-            }
-        },
-        Some(_) => return Err(ApiError::bad_request("task", "parameter task: expected a string")),
+        None => TaskKind::Plan,
+        Some(Param::Str(s)) => TaskKind::parse("task", s)?,
+        Some(_) => return Err(ApiError::bad_request("task", "task: expected a string")),
     };
-    let sampling = SamplingOptions {
-        seed,
-        frame_steps: if matches!(task, Task::Predict { .. }) {
-            steps
-        } else {
-            None
-        },
-        trajectory_steps: if task == Task::Plan { steps } else { None },
+    let number = |key: &str| {
+        params.get(key).map(|p| match p {
+            Param::Int(v) => RawNumber::Int(*v),
+            Param::Str(s) => RawNumber::Text(s.clone()),
+            Param::Bool(b) => RawNumber::Other(format!("the boolean {b}")),
+        })
     };
-    Ok((task, sampling))
+    let options = RawOptions {
+        horizon: number("horizon"),
+        steps: number("steps"),
+        seed: number("seed"),
+    };
+    Ok((task, options))
 }
 
+/// The element count of a declared shape, refused when a dimension is negative or the product
+/// overflows (a shape is the client's claim, never a size to allocate by).
+pub fn element_count(name: &str, shape: &[i64]) -> Result<usize, ApiError> {
+    shape
+        .iter()
+        .try_fold(1usize, |acc, d| {
+            usize::try_from(*d).ok().and_then(|d| acc.checked_mul(d))
+        })
+        .ok_or_else(|| {
+            ApiError::unprocessable(
+                name,
+                format!(
+                    "{name}: shape {:?} has a negative dimension or too many elements",
+                    &shape[..shape.len().min(8)]
+                ),
+            )
+        })
+}
+
+/// The dimensions of a tensor of one of the given ranks, whose element count matches its data.
+/// Counts are checked, never trusted: a product that overflows is refused.
 fn dims(t: &InTensor, rank: &[usize]) -> Result<Vec<usize>, ApiError> {
     if !rank.contains(&t.shape.len()) || t.shape.iter().any(|d| *d < 0) {
         return Err(ApiError::unprocessable(
@@ -268,7 +253,8 @@ fn dims(t: &InTensor, rank: &[usize]) -> Result<Vec<usize>, ApiError> {
         ));
     }
     let d: Vec<usize> = t.shape.iter().map(|d| *d as usize).collect();
-    if d.iter().product::<usize>() != t.data.len() {
+    let count = d.iter().try_fold(1usize, |acc, x| acc.checked_mul(*x));
+    if count != Some(t.data.len()) {
         return Err(ApiError::bad_request(
             &t.name,
             format!(
@@ -282,248 +268,295 @@ fn dims(t: &InTensor, rank: &[usize]) -> Result<Vec<usize>, ApiError> {
     Ok(d)
 }
 
-/// The requests of a batch of OIP inputs (one per `B`).
-pub fn requests(
-    inputs: Vec<InTensor>,
-    sampling: SamplingOptions,
-    info: &ModelInfo,
-) -> Result<Vec<Request>, ApiError> {
-    let mut frames = None;
-    let mut ego = None;
-    let mut command = None;
-    for t in inputs {
-        match t.name.as_str() {
-            "FRAMES" => frames = Some(t),
-            "EGO" => ego = Some(t),
-            "COMMAND" => command = Some(t),
-            other => {
-                return Err(ApiError::bad_request(
-                    other,
-                    format!("unknown input `{other}` (expected FRAMES, EGO, COMMAND)"),
-                ))
+/// The named inputs of an inference.
+struct Inputs {
+    frames: InTensor,
+    ego: Option<InTensor>,
+    command: Option<InTensor>,
+}
+
+impl Inputs {
+    fn by_name(inputs: Vec<InTensor>) -> Result<Self, ApiError> {
+        let (mut frames, mut ego, mut command) = (None, None, None);
+        for t in inputs {
+            match t.name.as_str() {
+                "FRAMES" => frames = Some(t),
+                "EGO" => ego = Some(t),
+                "COMMAND" => command = Some(t),
+                other => {
+                    let other = quote(other);
+                    return Err(ApiError::bad_request(
+                        &other,
+                        format!("unknown input `{other}` (expected FRAMES, EGO, COMMAND)"),
+                    ));
+                }
             }
         }
+        let frames =
+            frames.ok_or_else(|| ApiError::bad_request("FRAMES", "the FRAMES input is missing"))?;
+        Ok(Self {
+            frames,
+            ego,
+            command,
+        })
     }
-    let frames =
-        frames.ok_or_else(|| ApiError::bad_request("FRAMES", "the FRAMES input is missing"))?;
+
+    /// `(vx, vy, ax, ay)` values and whether they are per frame (`[B, n, 4]`) or per item.
+    fn ego_values(&self, b: usize, n: usize) -> Result<Option<(&[f32], bool)>, ApiError> {
+        let Some(t) = &self.ego else {
+            return Ok(None);
+        };
+        let Data::F32(v) = &t.data else {
+            return Err(ApiError::bad_request(
+                "EGO",
+                format!("EGO: expected FP32, got {}", quote(&t.datatype)),
+            ));
+        };
+        let e = dims(t, &[2, 3])?;
+        let per_frame = e.len() == 3;
+        let expected: Vec<usize> = if per_frame { vec![b, n, 4] } else { vec![b, 4] };
+        if e != expected {
+            return Err(ApiError::unprocessable(
+                "EGO",
+                format!("EGO: shape {e:?}, expected {expected:?} (vx, vy, ax, ay)"),
+            ));
+        }
+        Ok(Some((v, per_frame)))
+    }
+
+    /// The command text of each of `b` items (`[B]`, or `[1]` for all).
+    fn commands(&self, b: usize) -> Result<Vec<Option<String>>, ApiError> {
+        let Some(t) = &self.command else {
+            return Ok(vec![None; b]);
+        };
+        let Data::Bytes(v) = &t.data else {
+            return Err(ApiError::bad_request(
+                "COMMAND",
+                format!("COMMAND: expected BYTES, got {}", quote(&t.datatype)),
+            ));
+        };
+        dims(t, &[1])?;
+        if v.len() != b && v.len() != 1 {
+            return Err(ApiError::unprocessable(
+                "COMMAND",
+                format!("COMMAND: {} values for a batch of {b}", v.len()),
+            ));
+        }
+        let text: Vec<Option<String>> = v
+            .iter()
+            .map(|s| Some(String::from_utf8_lossy(s).into_owned()))
+            .collect();
+        Ok(if text.len() == 1 {
+            vec![text[0].clone(); b]
+        } else {
+            text
+        })
+    }
+}
+
+/// The raw requests of a batch of OIP inputs (one per `B`), with the same options.
+fn raw_requests(inputs: Vec<InTensor>, options: &RawOptions) -> Result<Vec<RawRequest>, ApiError> {
+    let inputs = Inputs::by_name(inputs)?;
+    let frames = &inputs.frames;
     let Data::U8(pixels) = &frames.data else {
         return Err(ApiError::bad_request(
             "FRAMES",
-            format!("FRAMES: expected UINT8, got {}", frames.datatype),
+            format!("FRAMES: expected UINT8, got {}", quote(&frames.datatype)),
         ));
     };
-    let d = dims(&frames, &[5])?;
+    let d = dims(frames, &[5])?;
     let (b, n, h, w, c) = (d[0], d[1], d[2], d[3], d[4]);
-    if c != 3 || h == 0 || w == 0 {
+    if c != 3
+        || n == 0
+        || h == 0
+        || w == 0
+        || u32::try_from(h).is_err()
+        || u32::try_from(w).is_err()
+    {
         return Err(ApiError::unprocessable(
             "FRAMES",
             format!("FRAMES: shape {d:?} is not [B, n, H, W, 3]"),
         ));
     }
-    let ego_values: Option<(Vec<f32>, bool)> = match &ego {
-        None => None,
-        Some(t) => {
-            let Data::F32(v) = &t.data else {
-                return Err(ApiError::bad_request(
-                    "EGO",
-                    format!("EGO: expected FP32, got {}", t.datatype),
-                ));
-            };
-            let e = dims(t, &[2, 3])?;
-            let per_frame = e.len() == 3;
-            let expected: Vec<usize> = if per_frame { vec![b, n, 4] } else { vec![b, 4] };
-            if e != expected {
-                return Err(ApiError::unprocessable(
-                    "EGO",
-                    format!("EGO: shape {e:?}, expected {expected:?} (vx, vy, ax, ay)"),
-                ));
-            }
-            Some((v.clone(), per_frame))
-        }
-    };
-    let commands: Vec<DrivingCommand> = match &command {
-        None => vec![DrivingCommand::Unknown; b],
-        Some(t) => {
-            let Data::Bytes(v) = &t.data else {
-                return Err(ApiError::bad_request(
-                    "COMMAND",
-                    format!("COMMAND: expected BYTES, got {}", t.datatype),
-                ));
-            };
-            dims(t, &[1])?;
-            if v.len() != b && v.len() != 1 {
-                return Err(ApiError::unprocessable(
-                    "COMMAND",
-                    format!("COMMAND: {} values for a batch of {b}", v.len()),
-                ));
-            }
-            let parsed = v
-                .iter()
-                .map(|s| parse_command(Some(String::from_utf8_lossy(s).as_ref())))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(|e| ApiError::bad_request("COMMAND", e.message))?;
-            if parsed.len() == 1 {
-                vec![parsed[0]; b]
-            } else {
-                parsed
-            }
-        }
-    };
+    let ego = inputs.ego_values(b, n)?;
+    let commands = inputs.commands(b)?;
     let frame_len = h * w * 3;
-    (0..b)
-        .map(|i| {
-            let images = (0..n)
-                .map(|k| {
-                    let start = (i * n + k) * frame_len;
-                    RgbImage::from_raw(
-                        w as u32,
-                        h as u32,
-                        pixels[start..start + frame_len].to_vec(),
-                    )
-                    .expect("the slice holds one frame")
-                })
-                .collect();
-            let status = |v: &[f32]| EgoStatus {
-                velocity: [v[0], v[1]],
-                acceleration: [v[2], v[3]],
-                command: None,
-            };
-            let ego = match &ego_values {
-                None => EgoInput::default(),
-                Some((v, false)) => EgoInput::One(status(&v[i * 4..i * 4 + 4])),
-                Some((v, true)) => EgoInput::PerFrame(
-                    (0..n)
-                        .map(|k| status(&v[(i * n + k) * 4..(i * n + k) * 4 + 4]))
+    let mut frames = pixels.chunks_exact(frame_len.max(1));
+    let status = |v: &[f32]| EgoStatus::from_values([v[0], v[1], v[2], v[3]]);
+    Ok(commands
+        .into_iter()
+        .enumerate()
+        .map(|(i, command)| RawRequest {
+            frames: (0..n)
+                .filter_map(|_| frames.next())
+                .filter_map(|p| RgbImage::from_raw(w as u32, h as u32, p.to_vec()))
+                .map(RawFrame::Decoded)
+                .collect(),
+            ego: match ego {
+                None => RawEgo::Absent,
+                Some((v, false)) => RawEgo::Given(EgoInput::One(status(&v[i * 4..i * 4 + 4]))),
+                Some((v, true)) => RawEgo::Given(EgoInput::PerFrame(
+                    v[i * n * 4..(i + 1) * n * 4]
+                        .chunks_exact(4)
+                        .map(status)
                         .collect(),
-                ),
-            };
-            validate(images, ego, commands[i], sampling, info).map_err(|mut e| {
-                // Name the OIP tensor rather than the task API's field.
-                e.field = e.field.map(|f| match f.as_str() {
-                    "frames" | "frame" => "FRAMES".to_string(),
-                    "ego" => "EGO".to_string(),
-                    _ => f,
-                });
-                e
-            })
+                )),
+            },
+            command,
+            options: options.clone(),
         })
-        .collect()
+        .collect())
 }
 
-/// Runs an inference: every batch item is queued at once, so they batch in the engine.
+/// Names the OIP tensor rather than the task API's field.
+fn tensor_field(mut e: ApiError) -> ApiError {
+    e.field = e.field.map(|f| match f.as_str() {
+        "frames" | "frame" => "FRAMES".to_string(),
+        "ego" => "EGO".to_string(),
+        "command" => "COMMAND".to_string(),
+        _ => f,
+    });
+    e
+}
+
+/// Validates every item, then queues them all at once, so they batch in the engine.
+async fn run_all<T: TaskInput + Submit>(
+    engine: &Engine,
+    raws: Vec<RawRequest>,
+) -> Result<Vec<T::Reply>, ApiError> {
+    let limits = engine.info().limits();
+    let mut requests = Vec::with_capacity(raws.len());
+    for raw in raws {
+        requests.push(validated::<T>(raw, limits).await.map_err(tensor_field)?);
+    }
+    let pending = requests
+        .into_iter()
+        .map(|r| engine.enqueue(r))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut replies = Vec::with_capacity(pending.len());
+    for p in pending {
+        replies.push(p.wait().await?);
+    }
+    Ok(replies)
+}
+
+/// Runs an inference and returns the requested outputs (all when none is named).
 pub async fn infer(
     engine: &Engine,
     inputs: Vec<InTensor>,
     params: &HashMap<String, Param>,
     requested: &[String],
 ) -> Result<Vec<OutTensor>, ApiError> {
-    let info = engine.ready_info()?.clone();
-    let (task, sampling) = task_options(params)?;
+    let info = engine.info().clone();
+    let (task, options) = task_options(params)?;
     let known: Vec<&str> = output_specs(&info).iter().map(|s| s.0).collect();
     if let Some(bad) = requested.iter().find(|r| !known.contains(&r.as_str())) {
         return Err(ApiError::bad_request(
             "outputs",
-            format!("unknown output `{bad}` (outputs: {})", known.join(", ")),
+            format!(
+                "unknown output `{}` (outputs: {})",
+                quote(bad),
+                known.join(", ")
+            ),
         ));
     }
-    let info2 = info.clone();
-    let requests = tokio::task::spawn_blocking(move || requests(inputs, sampling, &info2))
+    let raws = tokio::task::spawn_blocking(move || raw_requests(inputs, &options))
         .await
         .map_err(|e| ApiError::internal(format!("input conversion failed: {e}")))??;
-    let pending = requests
-        .into_iter()
-        .map(|r| engine.enqueue(task, r))
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut outputs = Vec::with_capacity(pending.len());
-    for p in pending {
-        outputs.push(p.wait().await?);
-    }
-    let tensors = outputs_of(&outputs, &info)?;
+    let tensors = match task {
+        TaskKind::Plan => plan_outputs(&run_all::<PlanRequest>(engine, raws).await?, &info),
+        TaskKind::Reconstruct => {
+            reconstruct_outputs(&run_all::<ReconstructRequest>(engine, raws).await?, &info)
+        }
+        TaskKind::Predict => {
+            predict_outputs(&run_all::<PredictRequest>(engine, raws).await?, &info)
+        }
+    };
     Ok(tensors
         .into_iter()
         .filter(|t| requested.is_empty() || requested.iter().any(|r| r == t.name))
         .collect())
 }
 
-fn outputs_of(outputs: &[Output], info: &ModelInfo) -> Result<Vec<OutTensor>, ApiError> {
-    let b = outputs.len();
-    let f32s = |name, shape, data| OutTensor {
+fn f32_output(name: &'static str, shape: Vec<usize>, data: Vec<f32>) -> OutTensor {
+    OutTensor {
         name,
         datatype: "FP32",
         shape,
         data: Data::F32(data),
+    }
+}
+
+fn trajectories<'a>(t: impl Iterator<Item = &'a crate::pipeline::Trajectory>) -> Vec<f32> {
+    t.flat_map(|t| t.poses.iter().flatten().copied()).collect()
+}
+
+fn plan_outputs(plans: &[PlanResponse], info: &ModelInfo) -> Vec<OutTensor> {
+    let data = trajectories(plans.iter().map(|p| &p.trajectory));
+    vec![f32_output(
+        "TRAJECTORY",
+        vec![plans.len(), info.poses, 3],
+        data,
+    )]
+}
+
+fn reconstruct_outputs(recs: &[ReconstructResponse], info: &ModelInfo) -> Vec<OutTensor> {
+    let (b, n, h, w) = (
+        recs.len(),
+        recs.first().map_or(0, |r| r.frames.len()),
+        info.height,
+        info.width,
+    );
+    let cat = |f: fn(&FrameGeometry) -> &Vec<f32>| -> Vec<f32> {
+        recs.iter()
+            .flat_map(|r| r.frames.iter().flat_map(|g| f(g).iter().copied()))
+            .collect()
     };
-    let trajectory =
-        |t: &crate::pipeline::Trajectory| t.poses.iter().flatten().copied().collect::<Vec<f32>>();
-    let mut plans = Vec::new();
-    let mut recs = Vec::new();
-    let mut preds = Vec::new();
-    for o in outputs {
-        match o {
-            Output::Plan(p) => plans.push(p),
-            Output::Reconstruct(r) => recs.push(r),
-            Output::Predict(p) => preds.push(p),
-        }
-    }
-    let (h, w) = (info.height, info.width);
-    if plans.len() == b {
-        let data = plans
-            .iter()
-            .flat_map(|p| trajectory(&p.trajectory))
-            .collect();
-        return Ok(vec![f32s("TRAJECTORY", vec![b, info.poses, 3], data)]);
-    }
-    if recs.len() == b {
-        let n = recs[0].frames.len();
-        let cat = |f: fn(&crate::pipeline::FrameGeometry) -> &Vec<f32>| -> Vec<f32> {
-            recs.iter()
-                .flat_map(|r| r.frames.iter().flat_map(|g| f(g).iter().copied()))
-                .collect()
-        };
-        let poses = recs
-            .iter()
-            .flat_map(|r| r.ego_poses.iter().flatten().copied())
-            .collect();
-        return Ok(vec![
-            f32s("DEPTH", vec![b, n, h, w], cat(|g| &g.depth)),
-            f32s("DEPTH_CONF", vec![b, n, h, w], cat(|g| &g.depth_conf)),
-            f32s("POINTS", vec![b, n, h, w, 3], cat(|g| &g.points)),
-            f32s("POINTS_CONF", vec![b, n, h, w], cat(|g| &g.points_conf)),
-            f32s("EGO_POSES", vec![b, n, 3], poses),
-        ]);
-    }
-    if preds.len() == b {
-        let k = preds[0].frames.len();
-        let pixels = preds
-            .iter()
-            .flat_map(|p| p.frames.iter().flat_map(|f| f.image.data.iter().copied()))
-            .collect();
-        let depth = preds
-            .iter()
-            .flat_map(|p| {
-                p.frames
-                    .iter()
-                    .flat_map(|f| f.geometry.depth.iter().copied())
-            })
-            .collect();
-        let traj = preds
-            .iter()
-            .flat_map(|p| trajectory(&p.trajectory))
-            .collect();
-        return Ok(vec![
-            OutTensor {
-                name: "NEXT_FRAMES",
-                datatype: "UINT8",
-                shape: vec![b, k, h, w, 3],
-                data: Data::U8(pixels),
-            },
-            f32s("NEXT_DEPTH", vec![b, k, h, w], depth),
-            f32s("TRAJECTORY", vec![b, info.poses, 3], traj),
-        ]);
-    }
-    Err(ApiError::internal(
-        "the engine answered a batch with mixed tasks",
-    ))
+    let poses = recs
+        .iter()
+        .flat_map(|r| r.ego_poses.iter().flatten().copied())
+        .collect();
+    vec![
+        f32_output("DEPTH", vec![b, n, h, w], cat(|g| &g.depth)),
+        f32_output("DEPTH_CONF", vec![b, n, h, w], cat(|g| &g.depth_conf)),
+        f32_output("POINTS", vec![b, n, h, w, 3], cat(|g| &g.points)),
+        f32_output("POINTS_CONF", vec![b, n, h, w], cat(|g| &g.points_conf)),
+        f32_output("EGO_POSES", vec![b, n, 3], poses),
+    ]
+}
+
+fn predict_outputs(preds: &[PredictResponse], info: &ModelInfo) -> Vec<OutTensor> {
+    let (b, k, h, w) = (
+        preds.len(),
+        preds.first().map_or(0, |p| p.frames.len()),
+        info.height,
+        info.width,
+    );
+    let frames = || preds.iter().flat_map(|p| p.frames.iter());
+    vec![
+        OutTensor {
+            name: "NEXT_FRAMES",
+            datatype: "UINT8",
+            shape: vec![b, k, h, w, 3],
+            data: Data::U8(
+                frames()
+                    .flat_map(|f| f.image.data.iter().copied())
+                    .collect(),
+            ),
+        },
+        f32_output(
+            "NEXT_DEPTH",
+            vec![b, k, h, w],
+            frames()
+                .flat_map(|f| f.geometry.depth.iter().copied())
+                .collect(),
+        ),
+        f32_output(
+            "TRAJECTORY",
+            vec![b, info.poses, 3],
+            trajectories(preds.iter().map(|p| &p.trajectory)),
+        ),
+    ]
 }
 
 /// Parameters from REST JSON (`{"task": "plan", "horizon": 2}`).
@@ -626,24 +659,34 @@ mod tests {
     }
 
     #[test]
-    fn task_parameters_select_the_task_and_are_range_checked() {
+    fn task_parameters_select_the_task_and_carry_its_options() {
         let params = |kv: &[(&str, Param)]| -> HashMap<String, Param> {
             kv.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
         };
-        let (task, _) = task_options(&params(&[])).unwrap();
-        assert_eq!(task, Task::Plan);
-        let (task, sampling) = task_options(&params(&[
+        let (task, options) = task_options(&params(&[])).unwrap();
+        assert_eq!((task, options), (TaskKind::Plan, RawOptions::default()));
+        let (task, options) = task_options(&params(&[
             ("task", Param::Str("predict".into())),
             ("horizon", Param::Int(3)),
             ("steps", Param::Str("2".into())),
-            ("seed", Param::Int(9)),
+            ("sequence_id", Param::Int(9)),
         ]))
         .unwrap();
-        assert_eq!(task, Task::Predict { horizon: 3 });
-        assert_eq!((sampling.frame_steps, sampling.seed), (Some(2), 9));
-        let e = task_options(&params(&[("horizon", Param::Int(0))])).unwrap_err();
-        assert_eq!(e.kind, ErrorKind::Unprocessable);
+        assert_eq!(task, TaskKind::Predict);
+        assert_eq!(options.horizon, Some(RawNumber::Int(3)));
+        assert_eq!(options.steps, Some(RawNumber::Text("2".into())));
         let e = task_options(&params(&[("task", Param::Str("dream".into()))])).unwrap_err();
         assert_eq!(e.kind, ErrorKind::BadRequest);
+    }
+
+    #[test]
+    fn a_shape_whose_element_count_overflows_is_refused() {
+        let t = InTensor {
+            name: "FRAMES".into(),
+            datatype: "UINT8".into(),
+            shape: vec![1 << 62, 1 << 62, 1, 1, 3],
+            data: Data::U8(Vec::new()),
+        };
+        assert_eq!(dims(&t, &[5]).unwrap_err().kind, ErrorKind::BadRequest);
     }
 }

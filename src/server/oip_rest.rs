@@ -8,10 +8,10 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::{json, Value};
 
-use super::error::{ApiError, ErrorKind};
+use super::error::ApiError;
 use super::oip::{
-    check_model, data_from_json, data_to_json, infer, metadata_json, params_from_json, Data,
-    InTensor, Param, EXTENSIONS, MODEL_VERSION,
+    check_model, data_from_json, data_to_json, element_count, infer, metadata_json,
+    params_from_json, Data, InTensor, OutTensor, Param, EXTENSIONS, MODEL_VERSION,
 };
 use super::tasks::read_body;
 use super::AppState;
@@ -23,31 +23,35 @@ pub async fn server_metadata() -> Json<Value> {
     Json(json!({"name": "unidwm", "version": env!("CARGO_PKG_VERSION"), "extensions": EXTENSIONS}))
 }
 
-pub async fn model_metadata(State(state): State<AppState>, Path(name): Path<String>) -> Response {
-    match check_model(&state.engine, &name, "") {
-        Ok(Some(info)) => Json(metadata_json(info)).into_response(),
-        Ok(None) => ApiError::new(ErrorKind::Unavailable, None, "the model is still loading")
-            .into_response(),
-        Err(e) => e.into_response(),
-    }
+pub async fn model_metadata(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    check_model(&name, "")?;
+    Ok(Json(metadata_json(state.engine()?.info())))
 }
 
-pub async fn model_ready(State(state): State<AppState>, Path(name): Path<String>) -> Response {
-    match check_model(&state.engine, &name, "") {
-        Ok(_) => readiness(&state),
-        Err(e) => e.into_response(),
-    }
+pub async fn model_ready(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    check_model(&name, "")?;
+    Ok(readiness(&state))
 }
 
 /// 200 `{"ready": true}` when the server can serve; 503 while loading or shutting down.
 pub fn readiness(state: &AppState) -> Response {
-    let ready = state.serving();
-    let status = if ready {
+    probe("ready", state.serving())
+}
+
+/// A health probe's answer: 200 `{key: true}`, or 503 `{key: false}`.
+pub fn probe(key: &str, ok: bool) -> Response {
+    let status = if ok {
         StatusCode::OK
     } else {
         StatusCode::SERVICE_UNAVAILABLE
     };
-    (status, Json(json!({"ready": ready}))).into_response()
+    (status, Json(json!({ key: ok }))).into_response()
 }
 
 pub async fn infer_handler(
@@ -67,7 +71,8 @@ async fn infer_rest(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    check_model(&state.engine, &name, "")?;
+    check_model(&name, "")?;
+    let engine = state.engine()?;
     let bytes = read_body(body, state.body_limit).await?;
     let json_len = match headers.get(HEADER_LENGTH) {
         None => bytes.len(),
@@ -92,7 +97,17 @@ async fn infer_rest(
             format!("the inference request is not valid JSON: {e}"),
         )
     })?;
-    let mut binary = &bytes[json_len..];
+    let inputs = parse_inputs(&header, &bytes[json_len..])?;
+    let params = params_from_json(header.get("parameters"));
+    let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
+    let (requested, binary_outputs) = requested_outputs(&header)?;
+    let outputs = infer(engine, inputs, &params, &requested).await?;
+    let binary = |name: &str| all_binary || binary_outputs.iter().any(|b| b == name);
+    encode_response(&name, header.get("id"), &outputs, binary)
+}
+
+/// The `inputs` of a request, with their data from JSON or from the binary tail.
+fn parse_inputs(header: &Value, mut binary: &[u8]) -> Result<Vec<InTensor>, ApiError> {
     let inputs_json = header
         .get("inputs")
         .and_then(Value::as_array)
@@ -118,23 +133,22 @@ async fn infer_rest(
             .ok_or_else(|| {
                 ApiError::bad_request(&name, format!("{name}: `shape` must be a list of integers"))
             })?;
-        let count = shape
-            .iter()
-            .map(|d| (*d).max(0) as usize)
-            .product::<usize>();
+        let count = element_count(&name, &shape)?;
         let binary_size = input
             .get("parameters")
             .and_then(|p| p.get("binary_data_size"))
             .and_then(Value::as_u64);
         let data = match (binary_size, input.get("data")) {
             (Some(size), _) => {
-                let size = size as usize;
-                if size > binary.len() {
-                    return Err(ApiError::bad_request(
-                        &name,
-                        format!("{name}: binary_data_size {size} runs past the body"),
-                    ));
-                }
+                let size = usize::try_from(size)
+                    .ok()
+                    .filter(|s| *s <= binary.len())
+                    .ok_or_else(|| {
+                        ApiError::bad_request(
+                            &name,
+                            format!("{name}: binary_data_size {size} runs past the body"),
+                        )
+                    })?;
                 let (mine, rest) = binary.split_at(size);
                 binary = rest;
                 Data::from_raw(&name, &datatype, mine, count)?
@@ -154,31 +168,47 @@ async fn infer_rest(
             data,
         });
     }
-    let params = params_from_json(header.get("parameters"));
-    let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
+    Ok(inputs)
+}
+
+/// The names of the requested outputs, and those asked for as binary data.
+fn requested_outputs(header: &Value) -> Result<(Vec<String>, Vec<String>), ApiError> {
     let mut requested = Vec::new();
-    let mut binary_outputs = Vec::new();
-    if let Some(outputs) = header.get("outputs").and_then(Value::as_array) {
-        for o in outputs {
-            let name = o.get("name").and_then(Value::as_str).ok_or_else(|| {
-                ApiError::bad_request("outputs", "a requested output has no `name`")
-            })?;
-            requested.push(name.to_string());
-            if o.get("parameters")
-                .and_then(|p| p.get("binary_data"))
-                .and_then(Value::as_bool)
-                == Some(true)
-            {
-                binary_outputs.push(name.to_string());
-            }
+    let mut binary = Vec::new();
+    for o in header
+        .get("outputs")
+        .and_then(Value::as_array)
+        .into_iter()
+        .flatten()
+    {
+        let name = o
+            .get("name")
+            .and_then(Value::as_str)
+            .ok_or_else(|| ApiError::bad_request("outputs", "a requested output has no `name`"))?;
+        requested.push(name.to_string());
+        if o.get("parameters")
+            .and_then(|p| p.get("binary_data"))
+            .and_then(Value::as_bool)
+            == Some(true)
+        {
+            binary.push(name.to_string());
         }
     }
-    let outputs = infer(&state.engine, inputs, &params, &requested).await?;
+    Ok((requested, binary))
+}
+
+/// The response: JSON alone, or JSON then the binary tensors (the binary extension).
+fn encode_response(
+    name: &str,
+    id: Option<&Value>,
+    outputs: &[OutTensor],
+    binary: impl Fn(&str) -> bool,
+) -> Result<Response, ApiError> {
     let mut json_outputs = Vec::with_capacity(outputs.len());
     let mut tail = Vec::new();
-    for t in &outputs {
+    for t in outputs {
         let mut o = json!({"name": t.name, "datatype": t.datatype, "shape": t.shape});
-        if all_binary || binary_outputs.iter().any(|b| b == t.name) {
+        if binary(t.name) {
             let raw = t.data.to_raw();
             o["parameters"] = json!({"binary_data_size": raw.len()});
             tail.extend_from_slice(&raw);
@@ -189,7 +219,7 @@ async fn infer_rest(
     }
     let mut response_json =
         json!({"model_name": name, "model_version": MODEL_VERSION, "outputs": json_outputs});
-    if let Some(id) = header.get("id") {
+    if let Some(id) = id {
         response_json["id"] = id.clone();
     }
     let head = serde_json::to_vec(&response_json).map_err(|e| ApiError::internal(e.to_string()))?;

@@ -2,7 +2,6 @@
 //! (multipart or JSON) in, JSON / npz / ply / png out.
 
 use std::collections::HashMap;
-use std::io::Cursor;
 use std::time::Instant;
 
 use axum::body::Body;
@@ -14,42 +13,71 @@ use base64::engine::general_purpose::STANDARD as BASE64;
 use base64::Engine as _;
 use serde_json::{json, Value};
 
-use super::engine::{ModelInfo, Output, Task};
+use super::engine::ModelInfo;
 use super::error::{ApiError, ErrorKind};
-use super::input::{prepare, EncodedFrame, RawEgo, RawInput};
+use super::input::validated;
 use super::telemetry::STAGE_SECONDS;
 use super::AppState;
-use crate::export::{reconstruction_npz, reconstruction_ply};
-use crate::pipeline::{FrameGeometry, SamplingOptions};
+use crate::export::{f32_le_bytes, png_bytes, reconstruction_npz, reconstruction_ply};
+use crate::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
+use crate::request::{
+    PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
+    ReconstructRequest, TaskKind,
+};
 
-/// Most future frames one predict request may ask for.
-pub const MAX_HORIZON: usize = 16;
-/// Most Euler steps one request may ask for.
-pub const MAX_STEPS: usize = 200;
-
-pub async fn plan(State(state): State<AppState>, req: axum::extract::Request) -> Response {
-    handle(state, req, Endpoint::Plan)
-        .await
-        .unwrap_or_else(IntoResponse::into_response)
+pub async fn plan(
+    State(state): State<AppState>,
+    req: axum::extract::Request,
+) -> Result<Response, ApiError> {
+    let (_, raw) = accept(&state, req, TaskKind::Plan).await?;
+    let engine = state.engine()?;
+    let request: PlanRequest = validated(raw, engine.info().limits()).await?;
+    let plan = engine.submit(request).await?;
+    let info = engine.info().clone();
+    rendered("plan", move || Ok(plan_json(&plan, &info).into_response())).await
 }
 
-pub async fn reconstruct(State(state): State<AppState>, req: axum::extract::Request) -> Response {
-    handle(state, req, Endpoint::Reconstruct)
-        .await
-        .unwrap_or_else(IntoResponse::into_response)
+pub async fn reconstruct(
+    State(state): State<AppState>,
+    req: axum::extract::Request,
+) -> Result<Response, ApiError> {
+    let (params, raw) = accept(&state, req, TaskKind::Reconstruct).await?;
+    let engine = state.engine()?;
+    let request: ReconstructRequest = validated(raw, engine.info().limits()).await?;
+    // The PLY colours come from the input frames, which the engine consumes.
+    let frames = (params.format == Format::Ply).then(|| request.history.frames().to_vec());
+    let rec = engine.submit(request).await?;
+    let info = engine.info().clone();
+    rendered("reconstruct", move || {
+        render_reconstruction(&rec, &params, frames, &info)
+    })
+    .await
 }
 
-pub async fn predict(State(state): State<AppState>, req: axum::extract::Request) -> Response {
-    handle(state, req, Endpoint::Predict)
-        .await
-        .unwrap_or_else(IntoResponse::into_response)
+pub async fn predict(
+    State(state): State<AppState>,
+    req: axum::extract::Request,
+) -> Result<Response, ApiError> {
+    let (params, raw) = accept(&state, req, TaskKind::Predict).await?;
+    let engine = state.engine()?;
+    let request: PredictRequest = validated(raw, engine.info().limits()).await?;
+    let pred = engine.submit(request).await?;
+    let info = engine.info().clone();
+    rendered("predict", move || render_prediction(&pred, &params, &info)).await
 }
 
-#[derive(Clone, Copy)]
-enum Endpoint {
-    Plan,
-    Reconstruct,
-    Predict,
+/// Encodes a response on the blocking pool (PNG, npz and base64 are CPU work).
+async fn rendered(
+    task: &'static str,
+    render: impl FnOnce() -> Result<Response, ApiError> + Send + 'static,
+) -> Result<Response, ApiError> {
+    let start = Instant::now();
+    let response = tokio::task::spawn_blocking(render)
+        .await
+        .map_err(|e| ApiError::internal(format!("response encoding failed: {e}")))??;
+    metrics::histogram!(STAGE_SECONDS, "stage" => "encode", "task" => task)
+        .record(start.elapsed().as_secs_f64());
+    Ok(response)
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -60,60 +88,64 @@ enum Format {
     Png,
 }
 
-/// The query parameters of a task endpoint, checked against what the endpoint takes.
-struct Params {
-    format: Format,
-    min_conf: Option<f32>,
-    horizon: usize,
-    sampling: SamplingOptions,
+impl Format {
+    /// The formats an endpoint answers in, by query name.
+    fn of(task: TaskKind) -> &'static [(&'static str, Format)] {
+        match task {
+            TaskKind::Plan => &[("json", Format::Json)],
+            TaskKind::Reconstruct => &[
+                ("json", Format::Json),
+                ("npz", Format::Npz),
+                ("ply", Format::Ply),
+            ],
+            TaskKind::Predict => &[("json", Format::Json), ("png", Format::Png)],
+        }
+    }
 }
 
-fn parse_params(endpoint: Endpoint, query: &HashMap<String, String>) -> Result<Params, ApiError> {
-    let allowed: &[&str] = match endpoint {
-        Endpoint::Plan => &["seed", "steps"],
-        Endpoint::Reconstruct => &["format", "min_conf"],
-        Endpoint::Predict => &["format", "horizon", "steps", "seed"],
+/// How an endpoint renders its answer (the query's HTTP-only parameters).
+struct RenderOptions {
+    format: Format,
+    min_conf: Option<f32>,
+}
+
+/// The query (checked against what the endpoint takes) and the body of a task request.
+async fn accept(
+    state: &AppState,
+    req: axum::extract::Request,
+    task: TaskKind,
+) -> Result<(RenderOptions, RawRequest), ApiError> {
+    let query = Query::<HashMap<String, String>>::try_from_uri(req.uri())
+        .map_err(|e| ApiError::bad_request("query", format!("malformed query string: {e}")))?
+        .0;
+    let (render, options) = parse_query(task, &query)?;
+    state.engine()?;
+    let mut raw = read_input(req, state.body_limit).await?;
+    raw.options = options;
+    Ok((render, raw))
+}
+
+fn parse_query(
+    task: TaskKind,
+    query: &HashMap<String, String>,
+) -> Result<(RenderOptions, RawOptions), ApiError> {
+    let rendering: &[&str] = match task {
+        TaskKind::Plan => &[],
+        TaskKind::Reconstruct => &["format", "min_conf"],
+        TaskKind::Predict => &["format"],
     };
+    let allowed: Vec<&str> = task.options().iter().chain(rendering).copied().collect();
     if let Some(k) = query.keys().find(|k| !allowed.contains(&k.as_str())) {
         return Err(ApiError::bad_request(
-            k,
+            &crate::request::quote(k),
             format!(
-                "unknown query parameter `{k}` (this endpoint takes {})",
+                "unknown query parameter `{}` (this endpoint takes {})",
+                crate::request::quote(k),
                 allowed.join(", ")
             ),
         ));
     }
-    let number = |name: &str| -> Result<Option<u64>, ApiError> {
-        query
-            .get(name)
-            .map(|v| {
-                v.trim().parse::<u64>().map_err(|_| {
-                    ApiError::bad_request(
-                        name,
-                        format!("{name}: `{v}` is not a non-negative integer"),
-                    )
-                })
-            })
-            .transpose()
-    };
-    let in_range = |name: &str, v: Option<u64>, max: usize| -> Result<Option<usize>, ApiError> {
-        match v {
-            Some(v) if v == 0 || v as usize > max => Err(ApiError::unprocessable(
-                name,
-                format!("{name}: {v} is out of range (1 to {max})"),
-            )),
-            other => Ok(other.map(|v| v as usize)),
-        }
-    };
-    let formats: &[(&str, Format)] = match endpoint {
-        Endpoint::Plan => &[("json", Format::Json)],
-        Endpoint::Reconstruct => &[
-            ("json", Format::Json),
-            ("npz", Format::Npz),
-            ("ply", Format::Ply),
-        ],
-        Endpoint::Predict => &[("json", Format::Json), ("png", Format::Png)],
-    };
+    let formats = Format::of(task);
     let format = match query.get("format") {
         None => Format::Json,
         Some(f) => formats
@@ -124,7 +156,11 @@ fn parse_params(endpoint: Endpoint, query: &HashMap<String, String>) -> Result<P
                 let names: Vec<&str> = formats.iter().map(|(n, _)| *n).collect();
                 ApiError::bad_request(
                     "format",
-                    format!("unknown format `{f}` (expected {})", names.join(" or ")),
+                    format!(
+                        "unknown format `{}` (expected {})",
+                        crate::request::quote(f),
+                        names.join(" or ")
+                    ),
                 )
             })?,
     };
@@ -138,66 +174,24 @@ fn parse_params(endpoint: Endpoint, query: &HashMap<String, String>) -> Result<P
                 .ok_or_else(|| {
                     ApiError::bad_request(
                         "min_conf",
-                        format!("min_conf: `{v}` is not a finite number"),
+                        format!(
+                            "min_conf: `{}` is not a finite number",
+                            crate::request::quote(v)
+                        ),
                     )
                 })
         })
         .transpose()?;
-    let steps = in_range("steps", number("steps")?, MAX_STEPS)?;
-    let horizon = in_range("horizon", number("horizon")?, MAX_HORIZON)?.unwrap_or(1);
-    let sampling = SamplingOptions {
-        seed: number("seed")?.unwrap_or(0),
-        frame_steps: if matches!(endpoint, Endpoint::Predict) {
-            steps
-        } else {
-            None
-        },
-        trajectory_steps: if matches!(endpoint, Endpoint::Plan) {
-            steps
-        } else {
-            None
-        },
+    let text = |name: &str| query.get(name).map(|v| RawNumber::Text(v.clone()));
+    let options = RawOptions {
+        horizon: text("horizon"),
+        steps: text("steps"),
+        seed: text("seed"),
     };
-    Ok(Params {
-        format,
-        min_conf,
-        horizon,
-        sampling,
-    })
+    Ok((RenderOptions { format, min_conf }, options))
 }
 
-async fn handle(
-    state: AppState,
-    req: axum::extract::Request,
-    endpoint: Endpoint,
-) -> Result<Response, ApiError> {
-    let query = Query::<HashMap<String, String>>::try_from_uri(req.uri())
-        .map_err(|e| ApiError::bad_request("query", format!("malformed query string: {e}")))?
-        .0;
-    let params = parse_params(endpoint, &query)?;
-    let info = state.engine.ready_info()?.clone();
-    let raw = read_input(req, state.body_limit).await?;
-    let request = prepare(raw, params.sampling, info.clone()).await?;
-    let task = match endpoint {
-        Endpoint::Plan => Task::Plan,
-        Endpoint::Reconstruct => Task::Reconstruct,
-        Endpoint::Predict => Task::Predict {
-            horizon: params.horizon,
-        },
-    };
-    // The PLY colours come from the input frames, which the engine consumes.
-    let frames = (params.format == Format::Ply).then(|| request.frames.clone());
-    let output = state.engine.submit(task, request).await?;
-    let start = Instant::now();
-    let response = tokio::task::spawn_blocking(move || render(output, &params, frames, &info))
-        .await
-        .map_err(|e| ApiError::internal(format!("response encoding failed: {e}")))??;
-    metrics::histogram!(STAGE_SECONDS, "stage" => "encode", "task" => task.name())
-        .record(start.elapsed().as_secs_f64());
-    Ok(response)
-}
-
-async fn read_input(req: axum::extract::Request, limit: usize) -> Result<RawInput, ApiError> {
+async fn read_input(req: axum::extract::Request, limit: usize) -> Result<RawRequest, ApiError> {
     let content_type = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -251,8 +245,8 @@ pub fn too_large(limit: usize) -> ApiError {
     )
 }
 
-async fn read_multipart(mut multipart: Multipart) -> Result<RawInput, ApiError> {
-    let mut raw = RawInput::default();
+async fn read_multipart(mut multipart: Multipart) -> Result<RawRequest, ApiError> {
+    let mut raw = RawRequest::default();
     let part_error = |e: axum::extract::multipart::MultipartError| {
         if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
             ApiError::new(ErrorKind::PayloadTooLarge, Some("body"), e.body_text())
@@ -273,7 +267,7 @@ async fn read_multipart(mut multipart: Multipart) -> Result<RawInput, ApiError> 
                     None => format!("frame {index}"),
                 };
                 let bytes = field.bytes().await.map_err(part_error)?;
-                raw.frames.push(EncodedFrame {
+                raw.frames.push(RawFrame::Encoded {
                     name: label,
                     bytes: bytes.to_vec(),
                 });
@@ -287,17 +281,18 @@ async fn read_multipart(mut multipart: Multipart) -> Result<RawInput, ApiError> 
                 }
             }
             other => {
+                let other = crate::request::quote(other);
                 return Err(ApiError::bad_request(
-                    other,
+                    &other,
                     format!("unknown multipart part `{other}` (expected frame, ego, command)"),
-                ))
+                ));
             }
         }
     }
     Ok(raw)
 }
 
-fn read_json(bytes: &[u8]) -> Result<RawInput, ApiError> {
+fn read_json(bytes: &[u8]) -> Result<RawRequest, ApiError> {
     let value: Value = serde_json::from_slice(bytes)
         .map_err(|e| ApiError::bad_request("body", format!("the body is not valid JSON: {e}")))?;
     let Value::Object(map) = value else {
@@ -306,7 +301,7 @@ fn read_json(bytes: &[u8]) -> Result<RawInput, ApiError> {
             "the body must be a JSON object",
         ));
     };
-    let mut raw = RawInput::default();
+    let mut raw = RawRequest::default();
     for (key, value) in map {
         match key.as_str() {
             "frames" => {
@@ -326,12 +321,13 @@ fn read_json(bytes: &[u8]) -> Result<RawInput, ApiError> {
                     let bytes = BASE64.decode(text.trim()).map_err(|e| {
                         ApiError::bad_request("frames", format!("frames[{i}]: not base64 ({e})"))
                     })?;
-                    raw.frames.push(EncodedFrame {
+                    raw.frames.push(RawFrame::Encoded {
                         name: format!("frame {i}"),
                         bytes,
                     });
                 }
             }
+            "ego" if value.is_null() => {}
             "ego" => raw.ego = RawEgo::Json(value.to_string()),
             "command" => match value {
                 Value::String(s) => raw.command = Some(s),
@@ -344,10 +340,11 @@ fn read_json(bytes: &[u8]) -> Result<RawInput, ApiError> {
                 }
             },
             other => {
+                let other = crate::request::quote(other);
                 return Err(ApiError::bad_request(
-                    other,
+                    &other,
                     format!("unknown field `{other}` (expected frames, ego, command)"),
-                ))
+                ));
             }
         }
     }
@@ -356,12 +353,15 @@ fn read_json(bytes: &[u8]) -> Result<RawInput, ApiError> {
 
 /// `{"shape", "dtype": "float32", "data_b64"}` of little-endian values.
 pub fn tensor_json(shape: &[usize], values: &[f32]) -> Value {
-    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-    json!({"shape": shape, "dtype": "float32", "data_b64": BASE64.encode(bytes)})
+    json!({"shape": shape, "dtype": "float32", "data_b64": BASE64.encode(f32_le_bytes(values))})
 }
 
 fn model_json(info: &ModelInfo) -> Value {
     json!({"name": info.name, "preset": info.preset, "trained": info.trained})
+}
+
+fn plan_json(plan: &PlanResponse, info: &ModelInfo) -> Json<Value> {
+    Json(json!({"trajectory": plan.trajectory, "model": model_json(info)}))
 }
 
 fn geometry_json(g: &FrameGeometry) -> Value {
@@ -374,106 +374,97 @@ fn geometry_json(g: &FrameGeometry) -> Value {
     })
 }
 
-fn png_bytes(image: &image::RgbImage) -> Result<Vec<u8>, ApiError> {
-    let mut out = Cursor::new(Vec::new());
-    image
-        .write_to(&mut out, image::ImageFormat::Png)
-        .map_err(|e| ApiError::internal(format!("PNG encoding failed: {e}")))?;
-    Ok(out.into_inner())
-}
-
-fn binary(bytes: Vec<u8>, content_type: &'static str, file: &'static str) -> Response {
+fn binary(bytes: Vec<u8>, content_type: &'static str, file: Option<&'static str>) -> Response {
     let mut response = Body::from(bytes).into_response();
     let headers = response.headers_mut();
     headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    headers.insert(
-        header::CONTENT_DISPOSITION,
-        HeaderValue::from_str(&format!("attachment; filename=\"{file}\""))
-            .expect("a plain ASCII header value"),
-    );
+    if let Some(file) = file {
+        headers.insert(
+            header::CONTENT_DISPOSITION,
+            HeaderValue::from_str(&format!("attachment; filename=\"{file}\""))
+                .expect("a plain ASCII header value"),
+        );
+    }
     response
 }
 
-fn render(
-    output: Output,
-    params: &Params,
+fn render_reconstruction(
+    rec: &ReconstructResponse,
+    params: &RenderOptions,
     frames: Option<Vec<image::RgbImage>>,
     info: &ModelInfo,
 ) -> Result<Response, ApiError> {
-    let library = |e: crate::Error| ApiError::from_library(e, None);
-    Ok(match output {
-        Output::Plan(plan) => {
-            Json(json!({"trajectory": plan.trajectory, "model": model_json(info)})).into_response()
-        }
-        Output::Reconstruct(rec) => match params.format {
-            Format::Npz => binary(
-                reconstruction_npz(&rec).map_err(library)?,
-                "application/octet-stream",
-                "reconstruction.npz",
-            ),
-            Format::Ply => binary(
-                reconstruction_ply(&rec, frames.as_deref().unwrap_or(&[]), params.min_conf)
-                    .map_err(library)?,
-                "application/octet-stream",
-                "reconstruction.ply",
-            ),
-            _ => {
-                let n = rec.frames.len();
-                let (h, w) = (rec.frames[0].height, rec.frames[0].width);
-                let cat = |f: fn(&FrameGeometry) -> &Vec<f32>| -> Vec<f32> {
-                    rec.frames
-                        .iter()
-                        .flat_map(|g| f(g).iter().copied())
-                        .collect()
-                };
-                let poses: Vec<f32> = rec.ego_poses.iter().flatten().copied().collect();
-                Json(json!({
-                    "depth": tensor_json(&[n, h, w], &cat(|g| &g.depth)),
-                    "depth_conf": tensor_json(&[n, h, w], &cat(|g| &g.depth_conf)),
-                    "points": tensor_json(&[n, h, w, 3], &cat(|g| &g.points)),
-                    "points_conf": tensor_json(&[n, h, w], &cat(|g| &g.points_conf)),
-                    "ego_poses": tensor_json(&[n, 3], &poses),
-                    "model": model_json(info),
-                }))
-                .into_response()
-            }
-        },
-        Output::Predict(pred) => {
-            let images = pred
-                .frames
-                .iter()
-                .map(|f| {
-                    f.image.to_image().ok_or_else(|| {
-                        ApiError::internal("a predicted image has an inconsistent size")
-                    })
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            if params.format == Format::Png {
-                let first = images
-                    .first()
-                    .ok_or_else(|| ApiError::internal("no predicted frame"))?;
-                let mut response = Body::from(png_bytes(first)?).into_response();
-                response
-                    .headers_mut()
-                    .insert(header::CONTENT_TYPE, HeaderValue::from_static("image/png"));
-                return Ok(response);
-            }
-            let frames = pred
-                .frames
-                .iter()
-                .zip(&images)
-                .map(|(f, image)| {
-                    let mut v = geometry_json(&f.geometry);
-                    v["png_b64"] = json!(BASE64.encode(png_bytes(image)?));
-                    v["ego_pose"] = json!(f.ego_pose);
-                    v["latent"] = tensor_json(&f.latent_shape, &f.latent);
-                    Ok(v)
-                })
-                .collect::<Result<Vec<_>, ApiError>>()?;
-            Json(
-                json!({"frames": frames, "trajectory": pred.trajectory, "model": model_json(info)}),
-            )
+    Ok(match params.format {
+        Format::Npz => binary(
+            reconstruction_npz(rec).map_err(ApiError::from_library)?,
+            "application/octet-stream",
+            Some("reconstruction.npz"),
+        ),
+        Format::Ply => binary(
+            reconstruction_ply(rec, frames.as_deref().unwrap_or(&[]), params.min_conf)
+                .map_err(ApiError::from_library)?,
+            "application/octet-stream",
+            Some("reconstruction.ply"),
+        ),
+        Format::Json | Format::Png => {
+            let n = rec.frames.len();
+            let (h, w) = (rec.frames[0].height, rec.frames[0].width);
+            let cat = |f: fn(&FrameGeometry) -> &Vec<f32>| -> Vec<f32> {
+                rec.frames
+                    .iter()
+                    .flat_map(|g| f(g).iter().copied())
+                    .collect()
+            };
+            let poses: Vec<f32> = rec.ego_poses.iter().flatten().copied().collect();
+            Json(json!({
+                "depth": tensor_json(&[n, h, w], &cat(|g| &g.depth)),
+                "depth_conf": tensor_json(&[n, h, w], &cat(|g| &g.depth_conf)),
+                "points": tensor_json(&[n, h, w, 3], &cat(|g| &g.points)),
+                "points_conf": tensor_json(&[n, h, w], &cat(|g| &g.points_conf)),
+                "ego_poses": tensor_json(&[n, 3], &poses),
+                "model": model_json(info),
+            }))
             .into_response()
         }
     })
+}
+
+fn render_prediction(
+    pred: &PredictResponse,
+    params: &RenderOptions,
+    info: &ModelInfo,
+) -> Result<Response, ApiError> {
+    let pngs =
+        pred.frames
+            .iter()
+            .map(|f| {
+                let image = f.image.to_image().ok_or_else(|| {
+                    ApiError::internal("a predicted image has an inconsistent size")
+                })?;
+                png_bytes(&image).map_err(ApiError::from_library)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+    if params.format == Format::Png {
+        let first = pngs
+            .into_iter()
+            .next()
+            .ok_or_else(|| ApiError::internal("no predicted frame"))?;
+        return Ok(binary(first, "image/png", None));
+    }
+    let frames: Vec<Value> = pred
+        .frames
+        .iter()
+        .zip(&pngs)
+        .map(|(f, png)| {
+            let mut v = geometry_json(&f.geometry);
+            v["png_b64"] = json!(BASE64.encode(png));
+            v["ego_pose"] = json!(f.ego_pose);
+            v["latent"] = tensor_json(&f.latent_shape, &f.latent);
+            v
+        })
+        .collect();
+    Ok(
+        Json(json!({"frames": frames, "trajectory": pred.trajectory, "model": model_json(info)}))
+            .into_response(),
+    )
 }

@@ -6,7 +6,7 @@ use std::f64::consts::{FRAC_PI_2, PI};
 
 use super::road::{Path, Piece, Roads, JUNCTION_HALF, LANE_OFFSET};
 use super::Rand;
-use crate::pipeline::DrivingCommand;
+use crate::domain::DrivingCommand;
 
 /// Simulation sub-step (20 Hz).
 pub const DT: f64 = 0.05;

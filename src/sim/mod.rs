@@ -11,19 +11,25 @@
 //! - `ego`: scenario sampling and the ego's drive.
 //! - `world`: the static decor (buildings, poles, trees, parked cars), colours, per-frame scenes.
 //! - `render`: ray casting and frame rendering.
+//! - `sample`: a sequence as training and evaluation read it.
 
 mod ego;
 mod render;
 mod road;
+mod sample;
 mod world;
 
 pub use ego::{LeadMode, Scenario, DT, MAX_STEER, WHEELBASE};
 pub use render::{Hit, HitKind, ObjectKind, Scene, SceneBox, Sphere, MAX_DISTANCE};
 pub use road::{Surface, RAISE};
+pub use sample::{sample, Sample, MAX_DEPTH_M};
 pub use world::World;
 
+use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
-use crate::pipeline::DrivingCommand;
+
+/// The seeds training draws from; evaluation uses seeds outside this range.
+pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..1_000_000;
 
 /// History and next frames are at 2 Hz.
 pub const FPS_HZ: f32 = 2.0;

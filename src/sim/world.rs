@@ -6,8 +6,8 @@ use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DI
 use super::road::{Piece, Roads, Surface, WALK_OUT};
 use super::{check_command, Camera, Frame, Motion, Rand, SimOptions, HISTORY_FRAMES};
 use super::{CAMERA_FORWARD, CAMERA_HEIGHT};
+use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
-use crate::pipeline::DrivingCommand;
 
 const VEHICLE_HALF: [f32; 3] = [VEHICLE_HALF_LEN as f32, 0.9, 0.75];
 

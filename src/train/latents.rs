@@ -65,7 +65,6 @@ impl LatentSet {
         bar: &ProgressBar,
     ) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        let scale = autoencoder.scaling_factor();
         let mut parts: Vec<[Tensor; 4]> = Vec::new();
         for (index, chunk) in seeds.chunks(CHUNK).enumerate() {
             let path = chunk_path(dir, index);
@@ -75,11 +74,9 @@ impl LatentSet {
                 let batch = data::batch(chunk, height, width, device)?;
                 let (b, frames, ch, h, w) = batch.rgb.dims5()?;
                 let latent = autoencoder.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
-                let c = latent.dim(1)?;
-                let l = latent.dim(2)? * latent.dim(3)?;
-                let tokens = (latent.reshape((b * frames, c, l))?.transpose(1, 2)? * scale)?
-                    .reshape((b, frames, l, c))?
-                    .contiguous()?;
+                let tokens = autoencoder.latent_to_tokens(&latent)?;
+                let (_, l, c) = tokens.dims3()?;
+                let tokens = tokens.reshape((b, frames, l, c))?.contiguous()?;
                 let part = [tokens, batch.ego, batch.command, batch.future];
                 // Written under a temporary name first: a chunk file is complete once present.
                 let tmp = path.with_extension("tmp");

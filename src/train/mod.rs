@@ -31,15 +31,14 @@ use crate::models::frame_dit::FrameDit;
 use crate::models::geometry_decoder::GeometryDecoder;
 use crate::models::trajectory_dit::TrajectoryDit;
 use crate::models::world_model::{
-    preset_static_encoder, RgbDecoderKind, StaticEncoderArch, WorldModelConfig,
+    preset_static_encoder, write_json, RgbDecoderKind, StaticEncoderArch, WorldModelConfig,
 };
 use crate::rng::Rng;
 use data::Batch;
 use latents::LatentSet;
 use params::{AdamW, AdamWConfig, Params};
 
-/// The sim seeds training draws from; evaluation uses seeds outside this range.
-pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..1_000_000;
+pub use crate::sim::TRAIN_SEEDS;
 /// SIGReg weight (paper: 2e-4).
 pub const SIGREG_LAMBDA: f64 = 2e-4;
 /// Random 1-D projections per SIGReg evaluation.
@@ -108,11 +107,6 @@ const WORLD_COMPONENTS: [&str; 5] = [
     "frame_dit",
     "trajectory_dit",
 ];
-
-fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| Error::invalid(e.to_string()))?;
-    std::fs::write(path, text + "\n").map_err(|e| Error::io(path, e))
-}
 
 fn read_state(dir: &Path) -> Result<Option<TrainState>> {
     let path = dir.join("checkpoint").join("state.json");
@@ -344,7 +338,7 @@ impl Trainer {
                 ProgressStyle::with_template(
                     "stage {prefix} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
                 )
-                .map_err(|e| Error::invalid(e.to_string()))?
+                .map_err(|e| Error::internal(e.to_string()))?
                 .progress_chars("=> "),
             );
             bar.set_prefix(stage.to_string());
@@ -492,7 +486,7 @@ impl Trainer {
         let (loss, parts) = loss()?;
         let value = loss.to_scalar::<f32>()?;
         if !value.is_finite() {
-            return Err(Error::invalid(format!(
+            return Err(Error::internal(format!(
                 "stage {stage} step {}: the loss is not finite ({parts:?})",
                 opts.first().map_or(0, |o| o.step) + 1
             )));
@@ -585,11 +579,11 @@ impl Trainer {
         let (gh, gw) = cfg.grid();
         let l = gh * gw;
         let ae = self.frozen_autoencoder()?;
-        let scale = ae.scaling_factor();
         // Frozen static tokens of the history and the next frame: [B, n + 1, l, c].
         let latent = ae.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
         let c = latent.dim(1)?;
-        let tokens = (latent.reshape((b * frames, c, l))?.transpose(1, 2)? * scale)?
+        let tokens = ae
+            .latent_to_tokens(&latent)?
             .reshape((b, frames, l, c))?
             .contiguous()?;
         // Stage 2 trains the DiTs on a fixed z: with the flow losses' gradients reaching the
@@ -659,9 +653,8 @@ impl Trainer {
             .narrow(1, n - 1, 1)?
             .narrow(2, 0, l)?
             .reshape((b, l, c))?;
-        let last_latent = (last.transpose(1, 2)?.reshape((b, c, gh, gw))? / scale)?;
         let decoder = DcAe::new(dcae_config(&self.arch)?, self.static_params.var_builder())?.0;
-        let image = decoder.decode(&last_latent.contiguous()?)?;
+        let image = decoder.decode(&decoder.tokens_to_latent(&last, (gh, gw))?)?;
         let target = batch.rgb.narrow(1, n - 1, 1)?.squeeze(1)?;
         let rgb_loss = (losses::mse(&z.narrow(2, 0, l)?, &tokens)?
             + losses::image_l1_with_edges(&image, &target)?)?;

@@ -1,0 +1,636 @@
+//! The request contract: one validated request type per task, built by one function
+//! ([`validate`]) from a transport-neutral [`RawRequest`]. HTTP (multipart and JSON), the Open
+//! Inference Protocol (REST and gRPC), `unidwm.v1.WorldModel` and the CLI only map their wire
+//! format to a [`RawRequest`]; every check and every limit lives here, so the transports cannot
+//! drift apart, and the pipeline takes only what passed.
+
+use image::RgbImage;
+use rayon::prelude::*;
+
+use crate::domain::{DrivingCommand, EgoInput, EgoStatus};
+use crate::image_input::decode_image;
+
+/// Most future frames one predict request may ask for.
+pub const MAX_HORIZON: usize = 16;
+/// Most Euler steps one request may ask for.
+pub const MAX_STEPS: usize = 200;
+/// Characters of a user's input quoted back in an error message.
+const QUOTE_CHARS: usize = 100;
+
+/// Whose mistake a refused request is, which decides its status (400 or 422).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    /// The request cannot be read: an undecodable image, malformed JSON, an unknown command.
+    Malformed,
+    /// The request reads fine but the model cannot take it: frame count, sizes, ranges.
+    Unacceptable,
+}
+
+/// A request the contract refuses, naming the field at fault.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct RequestError {
+    pub refusal: Refusal,
+    pub field: String,
+    pub message: String,
+}
+
+impl RequestError {
+    pub fn malformed(field: &str, message: impl Into<String>) -> Self {
+        Self {
+            refusal: Refusal::Malformed,
+            field: field.to_string(),
+            message: message.into(),
+        }
+    }
+
+    pub fn unacceptable(field: &str, message: impl Into<String>) -> Self {
+        Self {
+            refusal: Refusal::Unacceptable,
+            field: field.to_string(),
+            message: message.into(),
+        }
+    }
+}
+
+/// At most [`QUOTE_CHARS`] characters of user input, for error messages.
+pub fn quote(text: &str) -> String {
+    let mut s: String = text.chars().take(QUOTE_CHARS).collect();
+    if s.len() < text.len() {
+        s.push_str("...");
+    }
+    s
+}
+
+/// The three tasks, before their options are checked.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TaskKind {
+    Plan,
+    Reconstruct,
+    Predict,
+}
+
+impl TaskKind {
+    pub const ALL: [TaskKind; 3] = [TaskKind::Plan, TaskKind::Reconstruct, TaskKind::Predict];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskKind::Plan => "plan",
+            TaskKind::Reconstruct => "reconstruct",
+            TaskKind::Predict => "predict",
+        }
+    }
+
+    /// The options ([`RawOptions`]) this task takes.
+    pub fn options(self) -> &'static [&'static str] {
+        match self {
+            TaskKind::Plan => &["steps", "seed"],
+            TaskKind::Reconstruct => &[],
+            TaskKind::Predict => &["horizon", "steps", "seed"],
+        }
+    }
+
+    /// By name (the OIP `task` parameter).
+    pub fn parse(field: &str, text: &str) -> Result<Self, RequestError> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name().eq_ignore_ascii_case(text.trim()))
+            .ok_or_else(|| {
+                RequestError::malformed(
+                    field,
+                    format!(
+                        "{field}: unknown task `{}` (expected plan, reconstruct or predict)",
+                        quote(text)
+                    ),
+                )
+            })
+    }
+}
+
+/// What the model takes, from its config.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ModelLimits {
+    pub history_frames: usize,
+}
+
+/// A number as a transport carried it: parsed and range-checked here.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RawNumber {
+    Int(i64),
+    Unsigned(u64),
+    /// Query strings and string parameters.
+    Text(String),
+    /// A value of another type; the text says which.
+    Other(String),
+}
+
+/// The options of a request as given; absent ones take the model's defaults.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RawOptions {
+    pub horizon: Option<RawNumber>,
+    pub steps: Option<RawNumber>,
+    pub seed: Option<RawNumber>,
+}
+
+/// One history frame as a transport carried it.
+pub enum RawFrame {
+    /// A PNG or JPEG file.
+    Encoded { name: String, bytes: Vec<u8> },
+    /// Pixels already (OIP's UINT8 tensors).
+    Decoded(RgbImage),
+}
+
+/// The `ego` of a request as given.
+#[derive(Default)]
+pub enum RawEgo {
+    #[default]
+    Absent,
+    /// JSON text (a multipart part, a JSON body field, a CLI file).
+    Json(String),
+    /// Already structured (gRPC messages, OIP tensors).
+    Given(EgoInput),
+}
+
+/// A request before any check: what every transport extracts from its wire format.
+#[derive(Default)]
+pub struct RawRequest {
+    pub frames: Vec<RawFrame>,
+    pub ego: RawEgo,
+    pub command: Option<String>,
+    pub options: RawOptions,
+}
+
+/// The checked history every task reads: 1 to `history_frames` frames of one size, oldest
+/// first, one finite ego status per frame, and the current command.
+#[derive(Clone, Debug)]
+pub struct History {
+    frames: Vec<RgbImage>,
+    ego: Vec<EgoStatus>,
+    command: DrivingCommand,
+}
+
+impl History {
+    /// The one check of a history, whatever built it (a transport, the CLI, the evaluator).
+    pub fn new(
+        frames: Vec<RgbImage>,
+        ego: EgoInput,
+        command: DrivingCommand,
+        limits: &ModelLimits,
+    ) -> Result<Self, RequestError> {
+        check_frame_count(frames.len(), limits)?;
+        let first = frames[0].dimensions();
+        if let Some((i, f)) = frames
+            .iter()
+            .enumerate()
+            .find(|(_, f)| f.dimensions() != first)
+        {
+            return Err(RequestError::unacceptable(
+                "frames",
+                format!(
+                    "frames differ in size: frame 0 is {}x{}, frame {i} is {}x{} (width x height)",
+                    first.0,
+                    first.1,
+                    f.width(),
+                    f.height()
+                ),
+            ));
+        }
+        if first.0 == 0 || first.1 == 0 {
+            return Err(RequestError::unacceptable(
+                "frames",
+                format!("frames are {}x{}: empty images", first.0, first.1),
+            ));
+        }
+        let n = frames.len();
+        let ego = match ego {
+            EgoInput::One(s) => vec![s; n],
+            EgoInput::PerFrame(v) if v.len() == n => v,
+            EgoInput::PerFrame(v) => {
+                return Err(RequestError::unacceptable(
+                    "ego",
+                    format!(
+                        "ego: {} statuses for {n} frames (give one object, or a list with one per frame)",
+                        v.len()
+                    ),
+                ))
+            }
+        };
+        if let Some(i) = ego
+            .iter()
+            .position(|s| s.values().iter().any(|v| !v.is_finite()))
+        {
+            return Err(RequestError::unacceptable(
+                "ego",
+                format!("ego: status {i} has a NaN or infinite value"),
+            ));
+        }
+        Ok(Self {
+            frames,
+            ego,
+            command,
+        })
+    }
+
+    /// Oldest first.
+    pub fn frames(&self) -> &[RgbImage] {
+        &self.frames
+    }
+
+    pub fn into_frames(self) -> Vec<RgbImage> {
+        self.frames
+    }
+
+    /// One status per frame.
+    pub fn ego(&self) -> &[EgoStatus] {
+        &self.ego
+    }
+
+    pub fn command(&self) -> DrivingCommand {
+        self.command
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+}
+
+/// The diffusion sampling of a request: Euler steps of the task's DiT (the model's default
+/// when `None`) and the noise seed (the same seed gives the same outputs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Sampling {
+    steps: Option<usize>,
+    seed: u64,
+}
+
+impl Sampling {
+    pub fn new(steps: Option<usize>, seed: u64) -> Result<Self, RequestError> {
+        if let Some(s) = steps {
+            in_range("steps", s as u64, MAX_STEPS)?;
+        }
+        Ok(Self { steps, seed })
+    }
+
+    pub fn steps(&self) -> Option<usize> {
+        self.steps
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+}
+
+/// Plan: the trajectory after the history.
+#[derive(Clone, Debug)]
+pub struct PlanRequest {
+    pub history: History,
+    /// Of the trajectory DiT.
+    pub sampling: Sampling,
+}
+
+/// Reconstruct: depth, points and ego poses of every history frame.
+#[derive(Clone, Debug)]
+pub struct ReconstructRequest {
+    pub history: History,
+}
+
+/// Predict: the next `horizon` frames (and the plan).
+#[derive(Clone, Debug)]
+pub struct PredictRequest {
+    pub history: History,
+    horizon: usize,
+    /// Of the frame DiT; the plan uses the model's default steps and the same seed.
+    pub sampling: Sampling,
+}
+
+impl PredictRequest {
+    pub fn new(history: History, horizon: usize, sampling: Sampling) -> Result<Self, RequestError> {
+        in_range("horizon", horizon as u64, MAX_HORIZON)?;
+        Ok(Self {
+            history,
+            horizon,
+            sampling,
+        })
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+}
+
+/// A task's validated request, built from its history and checked options.
+pub trait TaskInput: Sized + Send + 'static {
+    const KIND: TaskKind;
+    fn from_parts(history: History, options: &Options) -> Result<Self, RequestError>;
+    fn history(&self) -> &History;
+}
+
+impl TaskInput for PlanRequest {
+    const KIND: TaskKind = TaskKind::Plan;
+    fn from_parts(history: History, options: &Options) -> Result<Self, RequestError> {
+        Ok(Self {
+            history,
+            sampling: Sampling::new(options.steps, options.seed)?,
+        })
+    }
+    fn history(&self) -> &History {
+        &self.history
+    }
+}
+
+impl TaskInput for ReconstructRequest {
+    const KIND: TaskKind = TaskKind::Reconstruct;
+    fn from_parts(history: History, _: &Options) -> Result<Self, RequestError> {
+        Ok(Self { history })
+    }
+    fn history(&self) -> &History {
+        &self.history
+    }
+}
+
+impl TaskInput for PredictRequest {
+    const KIND: TaskKind = TaskKind::Predict;
+    fn from_parts(history: History, options: &Options) -> Result<Self, RequestError> {
+        let sampling = Sampling::new(options.steps, options.seed)?;
+        PredictRequest::new(history, options.horizon, sampling)
+    }
+    fn history(&self) -> &History {
+        &self.history
+    }
+}
+
+/// Checks and decodes a raw request for task `T`: options and command first, the frame count
+/// before any frame is decoded, then the frames (in parallel) and the history.
+pub fn validate<T: TaskInput>(raw: RawRequest, limits: &ModelLimits) -> Result<T, RequestError> {
+    let options = Options::parse(T::KIND, &raw.options)?;
+    let command = parse_command(raw.command.as_deref())?;
+    let ego = parse_ego(raw.ego)?;
+    check_frame_count(raw.frames.len(), limits)?;
+    let frames = decode_frames(raw.frames)?;
+    let history = History::new(frames, ego, command, limits)?;
+    T::from_parts(history, &options)
+}
+
+fn check_frame_count(n: usize, limits: &ModelLimits) -> Result<(), RequestError> {
+    if n == 0 || n > limits.history_frames {
+        return Err(RequestError::unacceptable(
+            "frames",
+            format!(
+                "{n} frames given; the model takes 1 to {} history frames, oldest first",
+                limits.history_frames
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn decode_frames(frames: Vec<RawFrame>) -> Result<Vec<RgbImage>, RequestError> {
+    frames
+        .into_par_iter()
+        .map(|f| match f {
+            RawFrame::Encoded { name, bytes } => decode_image(&bytes, &name)
+                .map_err(|e| RequestError::malformed("frame", e.to_string())),
+            RawFrame::Decoded(image) => Ok(image),
+        })
+        .collect()
+}
+
+/// The checked options of a task (defaults filled in).
+pub struct Options {
+    horizon: usize,
+    steps: Option<usize>,
+    seed: u64,
+}
+
+impl Options {
+    fn parse(task: TaskKind, raw: &RawOptions) -> Result<Self, RequestError> {
+        let given = [
+            ("horizon", &raw.horizon),
+            ("steps", &raw.steps),
+            ("seed", &raw.seed),
+        ];
+        if let Some((name, _)) = given
+            .iter()
+            .find(|(name, v)| v.is_some() && !task.options().contains(name))
+        {
+            return Err(RequestError::malformed(
+                name,
+                format!(
+                    "{name}: {} takes no `{name}` option (it takes: {})",
+                    task.name(),
+                    if task.options().is_empty() {
+                        "none".to_string()
+                    } else {
+                        task.options().join(", ")
+                    }
+                ),
+            ));
+        }
+        let horizon = match &raw.horizon {
+            Some(v) => in_range("horizon", number("horizon", v)?, MAX_HORIZON)?,
+            None => 1,
+        };
+        let steps = match &raw.steps {
+            Some(v) => Some(in_range("steps", number("steps", v)?, MAX_STEPS)?),
+            None => None,
+        };
+        let seed = match &raw.seed {
+            Some(v) => number("seed", v)?,
+            None => 0,
+        };
+        Ok(Self {
+            horizon,
+            steps,
+            seed,
+        })
+    }
+}
+
+/// A non-negative integer.
+fn number(name: &str, raw: &RawNumber) -> Result<u64, RequestError> {
+    let not_a_number = |what: String| {
+        RequestError::malformed(
+            name,
+            format!("{name}: {what} is not a non-negative integer"),
+        )
+    };
+    match raw {
+        RawNumber::Unsigned(v) => Ok(*v),
+        RawNumber::Int(v) => u64::try_from(*v).map_err(|_| not_a_number(v.to_string())),
+        RawNumber::Text(t) => t
+            .trim()
+            .parse::<u64>()
+            .map_err(|_| not_a_number(format!("`{}`", quote(t)))),
+        RawNumber::Other(what) => Err(not_a_number(quote(what))),
+    }
+}
+
+fn in_range(name: &str, v: u64, max: usize) -> Result<usize, RequestError> {
+    if v == 0 || v > max as u64 {
+        return Err(RequestError::unacceptable(
+            name,
+            format!("{name}: {v} is out of range (1 to {max})"),
+        ));
+    }
+    Ok(v as usize)
+}
+
+/// The `command` field; absent or empty means `unknown`.
+pub fn parse_command(text: Option<&str>) -> Result<DrivingCommand, RequestError> {
+    match text.map(str::trim) {
+        None | Some("") => Ok(DrivingCommand::Unknown),
+        Some(t) => t.parse().map_err(|_| {
+            RequestError::malformed(
+                "command",
+                format!(
+                    "unknown driving command `{}` (expected left, straight, right or unknown)",
+                    quote(t)
+                ),
+            )
+        }),
+    }
+}
+
+fn parse_ego(raw: RawEgo) -> Result<EgoInput, RequestError> {
+    match raw {
+        RawEgo::Absent => Ok(EgoInput::default()),
+        RawEgo::Json(text) if text.trim().is_empty() || text.trim() == "null" => {
+            Ok(EgoInput::default())
+        }
+        RawEgo::Json(text) => parse_ego_json(&text),
+        RawEgo::Given(ego) => Ok(ego),
+    }
+}
+
+/// The `ego` JSON: one status object for every frame, or a list with one per frame. Parsed
+/// once, as a value, so each problem names the entry at fault.
+pub fn parse_ego_json(text: &str) -> Result<EgoInput, RequestError> {
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|_| {
+        RequestError::malformed("ego", format!("ego: not valid JSON: `{}`", quote(text)))
+    })?;
+    let one = |v: serde_json::Value, at: String| {
+        serde_json::from_value::<EgoStatus>(v)
+            .map_err(|e| RequestError::unacceptable("ego", format!("ego: {at}{e}")))
+    };
+    match value {
+        serde_json::Value::Array(items) => items
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| one(v, format!("entry {i}: ")))
+            .collect::<Result<Vec<_>, _>>()
+            .map(EgoInput::PerFrame),
+        v @ serde_json::Value::Object(_) => Ok(EgoInput::One(one(v, String::new())?)),
+        _ => Err(RequestError::unacceptable(
+            "ego",
+            "ego: expected an ego status object or an array of them",
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LIMITS: ModelLimits = ModelLimits { history_frames: 4 };
+
+    fn frame(w: u32, h: u32) -> RawFrame {
+        RawFrame::Decoded(RgbImage::new(w, h))
+    }
+
+    fn raw(frames: Vec<RawFrame>) -> RawRequest {
+        RawRequest {
+            frames,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_plan_takes_steps_and_seed_and_predict_a_horizon() {
+        let mut r = raw(vec![frame(8, 4), frame(8, 4)]);
+        r.options.steps = Some(RawNumber::Text("3".into()));
+        r.options.seed = Some(RawNumber::Unsigned(7));
+        let plan: PlanRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!((plan.sampling.steps(), plan.sampling.seed()), (Some(3), 7));
+        assert_eq!(plan.history.ego().len(), 2);
+        let mut r = raw(vec![frame(8, 4)]);
+        r.options.horizon = Some(RawNumber::Int(2));
+        let p: PredictRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!(p.horizon(), 2);
+    }
+
+    #[test]
+    fn each_problem_names_its_field_and_refusal() {
+        let check = |task, r: RawRequest, field: &str, refusal| {
+            let e = match task {
+                TaskKind::Plan => validate::<PlanRequest>(r, &LIMITS).err(),
+                TaskKind::Reconstruct => validate::<ReconstructRequest>(r, &LIMITS).err(),
+                TaskKind::Predict => validate::<PredictRequest>(r, &LIMITS).err(),
+            }
+            .expect("refused");
+            assert_eq!((e.field.as_str(), e.refusal), (field, refusal), "{e}");
+        };
+        use Refusal::*;
+        check(TaskKind::Plan, raw(vec![]), "frames", Unacceptable);
+        check(
+            TaskKind::Plan,
+            raw((0..5).map(|_| frame(2, 2)).collect()),
+            "frames",
+            Unacceptable,
+        );
+        check(
+            TaskKind::Plan,
+            raw(vec![frame(2, 2), frame(3, 2)]),
+            "frames",
+            Unacceptable,
+        );
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.horizon = Some(RawNumber::Int(2));
+        check(TaskKind::Plan, r, "horizon", Malformed);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.steps = Some(RawNumber::Int(0));
+        check(TaskKind::Plan, r, "steps", Unacceptable);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.seed = Some(RawNumber::Int(-1));
+        check(TaskKind::Plan, r, "seed", Malformed);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.horizon = Some(RawNumber::Unsigned(MAX_HORIZON as u64 + 1));
+        check(TaskKind::Predict, r, "horizon", Unacceptable);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.command = Some("sideways".into());
+        check(TaskKind::Plan, r, "command", Malformed);
+        let mut r = raw(vec![frame(2, 2), frame(2, 2)]);
+        r.ego = RawEgo::Json(r#"[{"velocity":[1,0]}]"#.into());
+        check(TaskKind::Plan, r, "ego", Unacceptable);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.ego = RawEgo::Json("{not json".into());
+        check(TaskKind::Plan, r, "ego", Malformed);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.ego = RawEgo::Given(EgoInput::One(EgoStatus::from_values([
+            f32::NAN,
+            0.0,
+            0.0,
+            0.0,
+        ])));
+        check(TaskKind::Plan, r, "ego", Unacceptable);
+        let r = raw(vec![RawFrame::Encoded {
+            name: "frame 0".into(),
+            bytes: b"not an image".to_vec(),
+        }]);
+        check(TaskKind::Plan, r, "frame", Malformed);
+    }
+
+    #[test]
+    fn null_or_empty_ego_means_absent_and_long_input_is_quoted_short() {
+        let mut r = raw(vec![frame(2, 2)]);
+        r.ego = RawEgo::Json("null".into());
+        let req: ReconstructRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!(req.history.ego(), &[EgoStatus::default()]);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.command = Some("x".repeat(1 << 20));
+        let e = validate::<PlanRequest>(r, &LIMITS).unwrap_err();
+        assert!(e.message.len() < 200, "{}", e.message.len());
+    }
+}

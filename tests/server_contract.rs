@@ -1,0 +1,169 @@
+//! One request contract for every transport: the same options over HTTP and gRPC give the same
+//! answer, the CLI refuses what the server refuses with the server's message, and a fault of
+//! the server's own answers 500 / INTERNAL with the request id and without its detail.
+
+mod common;
+mod server_support;
+
+use std::collections::HashMap;
+
+use candle_core::{Device, Tensor};
+use serde_json::Value;
+use server_support::{form, image, image_path, Server};
+use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
+use unidwm::server::proto::unidwm::{self as pb};
+
+const A: &str = "astronaut_224x384.png";
+const C: &str = "coffee.png";
+
+#[tokio::test]
+async fn grpc_plan_takes_steps_and_seed_and_answers_as_http_does() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let ego = r#"{"velocity":[4,0],"acceleration":[0.5,0]}"#;
+    let http_plan = |query: &'static str| {
+        let client = client.clone();
+        let url = server.url(&format!("/v1/plan{query}"));
+        async move {
+            let r = client
+                .post(url)
+                .multipart(form(&[A, A], &[("ego", ego), ("command", "left")]))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
+            let v: Value = r.json().await.unwrap();
+            let poses: Vec<[f32; 3]> =
+                serde_json::from_value(v["trajectory"]["poses"].clone()).expect("poses");
+            poses
+        }
+    };
+    let mut world = WorldModelClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let grpc_plan = |steps: u32, seed: u64| pb::PlanRequest {
+        input: Some(pb::FrameInput {
+            frames: vec![image(A), image(A)],
+            ego: vec![pb::EgoStatus {
+                velocity: vec![4.0, 0.0],
+                acceleration: vec![0.5, 0.0],
+            }],
+            command: "left".into(),
+            seed,
+        }),
+        steps,
+    };
+    let poses = |r: pb::PlanResponse| -> Vec<[f32; 3]> {
+        r.trajectory
+            .unwrap()
+            .poses
+            .iter()
+            .map(|p| [p.x, p.y, p.heading])
+            .collect()
+    };
+    let over_http = http_plan("?steps=2&seed=7").await;
+    let over_grpc = poses(world.plan(grpc_plan(2, 7)).await.unwrap().into_inner());
+    assert_eq!(over_http, over_grpc, "the same options, the same plan");
+    // Both options matter, so the equality above is not the defaults agreeing.
+    let default_steps = poses(world.plan(grpc_plan(0, 7)).await.unwrap().into_inner());
+    let other_seed = poses(world.plan(grpc_plan(2, 8)).await.unwrap().into_inner());
+    assert_ne!(over_grpc, default_steps);
+    assert_ne!(over_grpc, other_seed);
+    assert_eq!(default_steps, http_plan("?seed=7").await);
+    // The contract's range check holds on gRPC too.
+    let e = world.plan(grpc_plan(201, 7)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+    assert!(e.message().contains("steps"), "{e}");
+}
+
+#[tokio::test]
+async fn the_cli_refuses_mixed_frame_sizes_with_the_servers_message() {
+    let server = Server::start(&[]).await;
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan"))
+        .multipart(form(&[A, C], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["field"], "frames");
+    let message = body["error"].as_str().unwrap();
+    assert!(message.starts_with("frames differ in size"), "{message}");
+    let run = common::unidwm(&[
+        "plan",
+        image_path(A).to_str().unwrap(),
+        image_path(C).to_str().unwrap(),
+    ]);
+    assert_eq!(run.code, Some(1), "{}", run.stderr);
+    assert_eq!(run.stderr.trim(), format!("error: {message}"));
+}
+
+/// A model whose trajectory DiT weights are all NaN: a fault of the server's, not the client's.
+fn broken_model(dir: &std::path::Path) {
+    let run = common::unidwm(&["init", "--preset", "tiny", "--out", dir.to_str().unwrap()]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let path = dir.join("trajectory_dit.safetensors");
+    let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let poisoned: HashMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(k, t)| {
+            let nan = Tensor::full(f32::NAN, t.dims(), &Device::Cpu).unwrap();
+            (k, nan.to_dtype(t.dtype()).unwrap())
+        })
+        .collect();
+    candle_core::safetensors::save(&poisoned, &path).unwrap();
+}
+
+#[tokio::test]
+async fn an_internal_fault_answers_500_and_internal_with_the_request_id_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("broken");
+    broken_model(&dir);
+    // No warm-up: it would meet the fault before readiness.
+    let server = Server::start(&["--model", dir.to_str().unwrap(), "--warmup-requests", "0"]).await;
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan"))
+        .header("x-request-id", "fault-42")
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 500);
+    assert_eq!(r.headers()["x-request-id"], "fault-42");
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["request_id"], "fault-42", "{body}");
+    let text = body.to_string();
+    assert!(
+        !text.contains("non-finite"),
+        "the detail stays in the log: {text}"
+    );
+    assert!(body["field"].is_null(), "{body}");
+
+    let mut world = WorldModelClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let mut request = tonic::Request::new(pb::PlanRequest {
+        input: Some(pb::FrameInput {
+            frames: vec![image(A)],
+            ..Default::default()
+        }),
+        steps: 0,
+    });
+    request
+        .metadata_mut()
+        .insert("x-request-id", "fault-43".parse().unwrap());
+    let e = world.plan(request).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal, "{e}");
+    assert!(e.message().contains("fault-43"), "{e}");
+    assert!(!e.message().contains("non-finite"), "{e}");
+    assert_eq!(e.metadata().get("x-request-id").unwrap(), "fault-43");
+    // Client mistakes stay client errors on the same server.
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan?steps=0"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+}
