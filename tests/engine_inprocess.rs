@@ -57,7 +57,7 @@ fn history(pipeline: &Pipeline, n: usize, k: u8, command: DrivingCommand) -> His
             RgbImage::from_fn(w, h, |x, y| {
                 image::Rgb([
                     (x * 7) as u8 ^ k,
-                    (y * 5) as u8 + i as u8,
+                    ((y * 5) as u8).wrapping_add(i as u8),
                     k.wrapping_mul(31),
                 ])
             })

@@ -18,7 +18,16 @@ const C: &str = "coffee.png";
 
 #[tokio::test]
 async fn grpc_plan_takes_steps_and_seed_and_answers_as_http_does() {
-    let server = Server::start(&[]).await;
+    // A model that samples at temperature 1 (the embedded default plans at 0, where the seed
+    // would not show).
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("tiny");
+    let run = common::unidwm(&["init", "--preset", "tiny", "--out", dir.to_str().unwrap()]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let config: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["sampling"]["trajectory_temperature"], 1.0);
+    let server = Server::start(&["--model", dir.to_str().unwrap()]).await;
     let client = reqwest::Client::new();
     let ego = r#"{"velocity":[4,0],"acceleration":[0.5,0]}"#;
     let http_plan = |query: &'static str| {
@@ -61,12 +70,12 @@ async fn grpc_plan_takes_steps_and_seed_and_answers_as_http_does() {
             .map(|p| [p.x, p.y, p.heading])
             .collect()
     };
-    let over_http = http_plan("?steps=2&seed=7").await;
-    let over_grpc = poses(world.plan(grpc_plan(2, 7)).await.unwrap().into_inner());
+    let over_http = http_plan("?steps=1&seed=7").await;
+    let over_grpc = poses(world.plan(grpc_plan(1, 7)).await.unwrap().into_inner());
     assert_eq!(over_http, over_grpc, "the same options, the same plan");
     // Both options matter, so the equality above is not the defaults agreeing.
     let default_steps = poses(world.plan(grpc_plan(0, 7)).await.unwrap().into_inner());
-    let other_seed = poses(world.plan(grpc_plan(2, 8)).await.unwrap().into_inner());
+    let other_seed = poses(world.plan(grpc_plan(1, 8)).await.unwrap().into_inner());
     assert_ne!(over_grpc, default_steps);
     assert_ne!(over_grpc, other_seed);
     assert_eq!(default_steps, http_plan("?seed=7").await);

@@ -480,7 +480,8 @@ fn cli_runs_every_request_end_to_end() {
     init_tiny(&dir, 8);
     let m = dir.to_str().unwrap();
     let img = common::fixtures().join("images").join("coffee.png");
-    let img2 = common::fixtures().join("images").join("rocket.jpg");
+    // Frames of one request share a size, as the server requires.
+    let img2 = common::fixtures().join("images").join("coffee.png");
     let (i1, i2) = (img.to_str().unwrap(), img2.to_str().unwrap());
     let ego = tmp.path().join("ego.json");
     std::fs::write(
@@ -584,7 +585,10 @@ fn bad_requests_fail_cleanly() {
         &["3 statuses for 2 frames"],
     );
     std::fs::write(&ego, "{not json").unwrap();
-    assert_clean_failure(&unidwm(&["plan", "--ego", e, i]), &["invalid JSON"]);
+    assert_clean_failure(
+        &unidwm(&["plan", "--ego", e, i]),
+        &["--ego", "not valid JSON"],
+    );
     assert_clean_failure(&unidwm(&["plan", i, i, i, i, i]), &["5 frames", "1 to 4"]);
     assert_clean_failure(
         &unidwm(&["info", "--preset", "huge"]),

@@ -17,7 +17,7 @@ use unidwm::models::world_model::{
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{
     validate, History, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
-    RawRequest, ReconstructRequest, Sampling, TaskInput,
+    RawRequest, ReconstructRequest, RequestError, Sampling, TaskInput,
 };
 use unidwm::rng::Rng;
 
@@ -265,8 +265,24 @@ fn prepare<T: TaskInput>(args: &RequestArgs, mut options: RawOptions) -> Result<
         options,
     };
     let pipeline = Pipeline::new(load_model(args.model.as_deref(), &Device::Cpu)?);
-    let request = validate::<T>(raw, &pipeline.limits())?;
+    let request = validate::<T>(raw, &pipeline.limits()).map_err(|e| refusal(e, args))?;
     Ok((pipeline, request))
+}
+
+/// The contract's refusal with the flag it comes from named first; frame problems keep the
+/// server's message as it is.
+fn refusal(e: RequestError, args: &RequestArgs) -> Error {
+    let flag = match e.field.as_str() {
+        "command" => "--command".to_string(),
+        "ego" => match &args.ego {
+            Some(path) => format!("--ego {}", path.display()),
+            None => "--ego".to_string(),
+        },
+        "steps" => "--steps".to_string(),
+        "horizon" => "--frames".to_string(),
+        _ => return e.into(),
+    };
+    Error::invalid(format!("{flag}: {}", e.message))
 }
 
 fn reconstruct(args: &RequestArgs, out: &Path) -> Result<()> {
