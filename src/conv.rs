@@ -17,7 +17,7 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::ops::{self, f32_slice, fast_path};
+use crate::ops::{self, f32_slice, fast_path, SendPtr};
 
 type CResult<T> = candle_core::Result<T>;
 
@@ -27,20 +27,6 @@ fn nhwc_to_nchw(x: &Tensor) -> CResult<Tensor> {
 
 fn nchw_to_nhwc(x: &Tensor) -> CResult<Tensor> {
     x.permute((0, 2, 3, 1))?.contiguous()
-}
-
-/// A raw pointer that may cross threads; each task writes a disjoint region.
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: used only to hand disjoint output regions to rayon tasks.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    /// A method call, so that closures capture the whole (Send) wrapper, not its field.
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// Dense 2D convolution with "same" padding (`k / 2`) on channel-last tensors.

@@ -8,6 +8,24 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
 
+mod sana_attention;
+pub use sana_attention::{sana_attention, sana_attention_reference};
+
+/// A raw output pointer handed to parallel tasks, each of which writes a disjoint part of one
+/// live buffer.
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: only used for tasks that write disjoint index sets of one live buffer.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// A method call, so that closures capture the whole (Send) wrapper, not its field.
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 type CResult<T> = candle_core::Result<T>;
 
 /// Whether the fast CPU kernels apply: every tensor on the CPU, f32, and not tracked for
@@ -957,13 +975,6 @@ pub fn add(a: &Tensor, b: &Tensor) -> CResult<Tensor> {
     }
 }
 
-/// A raw output pointer that parallel tasks write disjoint parts of.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-// SAFETY: only used for tasks that write disjoint index sets of one live buffer.
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
 /// Multi-head self-attention straight from a packed `[B, T, 3*D]` q|k|v projection, with
 /// rotate-half rotary embeddings on all tokens from `prefix` on, writing `[B, T, D]` with heads
 /// side by side. One fused pass per (batch, head): no head split, RoPE or transpose copies.
@@ -1016,7 +1027,7 @@ impl CustomOp3 for PackedSelfAttentionOp {
             );
         }
         let mut out = vec![0f32; b * t * d];
-        let out_ptr = SharedOut(out.as_mut_ptr());
+        let out_ptr = SendPtr(out.as_mut_ptr());
         (0..b * h).into_par_iter().for_each_init(
             || (vec![0f32; t * hd], vec![0f32; t * hd], vec![0f32; t * t]),
             |(q, k, scores), task| {
