@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{Pose, COMMAND_DIM, EGO_STATUS_DIM};
+use crate::domain::{DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM};
 use crate::error::{Error, Result};
 use crate::models::flow::{euler_sample, seeded_noise};
 use crate::models::geometry_decoder::Geometry;
@@ -169,15 +169,19 @@ impl Pipeline {
 
     /// Ego status vectors `[1, n, 8]` and the command one-hot `[1, 4]`.
     pub fn ego_tensors(&self, history: &History) -> Result<(Tensor, Tensor)> {
-        let command = history.command();
-        let data: Vec<f32> = history
-            .ego()
-            .iter()
-            .flat_map(|s| s.vector(command))
-            .collect();
+        self.status_tensors(history.ego(), history.command())
+    }
+
+    /// [`Pipeline::ego_tensors`] of per-frame statuses and the current command.
+    fn status_tensors(
+        &self,
+        ego: &[EgoStatus],
+        command: DrivingCommand,
+    ) -> Result<(Tensor, Tensor)> {
+        let data: Vec<f32> = ego.iter().flat_map(|s| s.vector(command)).collect();
         let d = self.device();
         Ok((
-            Tensor::from_vec(data, (1, history.len(), EGO_STATUS_DIM), d)?,
+            Tensor::from_vec(data, (1, ego.len(), EGO_STATUS_DIM), d)?,
             Tensor::from_vec(command.one_hot().to_vec(), (1, COMMAND_DIM), d)?,
         ))
     }
@@ -196,7 +200,25 @@ impl Pipeline {
 
     /// The dynamic encoder on static tokens already computed for the history.
     pub fn encode_tokens(&self, history: &History, tokens: &Tensor) -> Result<EncodedHistory> {
-        let (ego, command) = self.ego_tensors(history)?;
+        self.encode_window(tokens, history.ego(), history.command())
+    }
+
+    /// The dynamic encoder on a window's static tokens `[1, n, l, c]`, one ego status per frame
+    /// and the current command: what a streaming session keeps instead of its frames.
+    pub fn encode_window(
+        &self,
+        tokens: &Tensor,
+        ego: &[EgoStatus],
+        command: DrivingCommand,
+    ) -> Result<EncodedHistory> {
+        let n = tokens.dim(1)?;
+        if n == 0 || n != ego.len() {
+            return Err(Error::internal(format!(
+                "a window of {n} frames with {} ego statuses",
+                ego.len()
+            )));
+        }
+        let (ego, command) = self.status_tensors(ego, command)?;
         Ok(EncodedHistory {
             latent: self.dynamic(tokens, &ego)?,
             command,

@@ -3,7 +3,11 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
+use std::time::Duration;
+
 use clap::{Args, ValueEnum};
+
+use super::sessions::SessionSettings;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
@@ -49,13 +53,39 @@ pub struct ServeArgs {
     /// Requests run through the model before readiness turns 200 (first-call costs).
     #[arg(long, env = "UNIDWM_WARMUP_REQUESTS", default_value_t = 1)]
     pub warmup_requests: usize,
+    /// Most open streaming sessions (HTTP `/v1/sessions`, gRPC `Drive`, OIP sequences); a new
+    /// one over it gets 429 / RESOURCE_EXHAUSTED.
+    #[arg(long, env = "UNIDWM_MAX_SESSIONS", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_sessions: u64,
+    /// Idle seconds after which a session is evicted (its id then answers 404).
+    #[arg(long, env = "UNIDWM_SESSION_TTL_S", default_value_t = 30.0, value_parser = positive_seconds)]
+    pub session_ttl_s: f64,
     /// Log lines as text or JSON (on stderr).
     #[arg(long, env = "UNIDWM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
 }
 
+/// A finite, positive number of seconds (at most an hour).
+fn positive_seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number of seconds"))?;
+    if !v.is_finite() || v <= 0.0 || v > 3600.0 {
+        return Err(format!("{v} is not in (0, 3600] seconds"));
+    }
+    Ok(v)
+}
+
 impl ServeArgs {
     pub fn body_limit_bytes(&self) -> usize {
         (self.body_limit_mb as usize).saturating_mul(1 << 20)
+    }
+
+    pub fn session_settings(&self) -> SessionSettings {
+        SessionSettings {
+            max_sessions: self.max_sessions as usize,
+            ttl: Duration::from_secs_f64(self.session_ttl_s),
+        }
     }
 }

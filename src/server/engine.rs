@@ -17,6 +17,7 @@ use candle_core::Tensor;
 use tokio::sync::oneshot;
 
 use super::error::{ApiError, ErrorKind};
+use super::sessions::{PushReply, PushRequest};
 use super::telemetry::{
     BATCHES, BATCH_SIZE, DROPPED, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
 };
@@ -85,6 +86,8 @@ pub enum Work {
     Plan(PlanRequest, Reply<PlanResponse>),
     Reconstruct(ReconstructRequest, Reply<ReconstructResponse>),
     Predict(PredictRequest, Reply<PredictResponse>),
+    /// One frame of a streaming session ([`super::sessions`]).
+    Push(PushRequest, Reply<PushReply>),
 }
 
 /// A request the engine runs, with the reply it answers.
@@ -120,6 +123,7 @@ enum BatchKey {
     Plan,
     Reconstruct,
     Predict { horizon: usize },
+    Push,
 }
 
 impl BatchKey {
@@ -128,6 +132,7 @@ impl BatchKey {
             BatchKey::Plan => "plan",
             BatchKey::Reconstruct => "reconstruct",
             BatchKey::Predict { .. } => "predict",
+            BatchKey::Push => "session_frame",
         }
     }
 }
@@ -140,6 +145,7 @@ impl Work {
             Work::Predict(r, _) => BatchKey::Predict {
                 horizon: r.horizon(),
             },
+            Work::Push(..) => BatchKey::Push,
         }
     }
 
@@ -148,6 +154,7 @@ impl Work {
             Work::Plan(r, _) => &r.history,
             Work::Reconstruct(r, _) => &r.history,
             Work::Predict(r, _) => &r.history,
+            Work::Push(r, _) => &r.frame,
         }
     }
 
@@ -157,6 +164,7 @@ impl Work {
             Work::Plan(_, tx) => tx.is_closed(),
             Work::Reconstruct(_, tx) => tx.is_closed(),
             Work::Predict(_, tx) => tx.is_closed(),
+            Work::Push(_, tx) => tx.is_closed(),
         }
     }
 
@@ -182,6 +190,9 @@ impl Work {
                 let _ = tx.send(guarded(|| {
                     pipeline.predict_encoded(&encode(&r.history)?, &r)
                 }));
+            }
+            Work::Push(r, tx) => {
+                let _ = tx.send(guarded(|| r.run(pipeline, tokens)));
             }
         }
     }

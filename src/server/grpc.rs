@@ -19,6 +19,7 @@ use super::input::validated;
 use super::oip::{self, Data, InTensor, Param};
 use super::proto::inference as pb_oip;
 use super::proto::unidwm as pb;
+use super::sessions::{push, EndReason, Include};
 use super::AppState;
 use crate::domain::{EgoInput, EgoStatus, Pose};
 use crate::error::panic_message;
@@ -138,6 +139,25 @@ async fn handled<T>(
 
 pub struct WorldModelService(AppState);
 
+/// A message's ego status (`at` names it in errors); each field holds none or two values.
+fn ego_status(at: &str, e: &pb::EgoStatus) -> Result<EgoStatus, ApiError> {
+    let pair = |v: &[f32], what: &str| -> Result<[f32; 2], ApiError> {
+        match v {
+            [] => Ok([0.0, 0.0]),
+            [a, b] => Ok([*a, *b]),
+            _ => Err(ApiError::unprocessable(
+                "ego",
+                format!("{at}.{what}: {} values (expected 2)", v.len()),
+            )),
+        }
+    };
+    Ok(EgoStatus {
+        velocity: pair(&e.velocity, "velocity")?,
+        acceleration: pair(&e.acceleration, "acceleration")?,
+        command: None,
+    })
+}
+
 /// A `FrameInput` as a raw request: frames, ego, command and seed.
 fn raw_request(input: Option<pb::FrameInput>) -> Result<RawRequest, ApiError> {
     let input =
@@ -149,23 +169,7 @@ fn raw_request(input: Option<pb::FrameInput>) -> Result<RawRequest, ApiError> {
                 .ego
                 .iter()
                 .enumerate()
-                .map(|(i, e)| {
-                    let pair = |v: &[f32], what: &str| -> Result<[f32; 2], ApiError> {
-                        match v {
-                            [] => Ok([0.0, 0.0]),
-                            [a, b] => Ok([*a, *b]),
-                            _ => Err(ApiError::unprocessable(
-                                "ego",
-                                format!("ego[{i}].{what}: {} values (expected 2)", v.len()),
-                            )),
-                        }
-                    };
-                    Ok(EgoStatus {
-                        velocity: pair(&e.velocity, "velocity")?,
-                        acceleration: pair(&e.acceleration, "acceleration")?,
-                        command: None,
-                    })
-                })
+                .map(|(i, e)| ego_status(&format!("ego[{i}]"), e))
                 .collect::<Result<Vec<_>, ApiError>>()?,
         )),
     };
@@ -246,8 +250,105 @@ fn predicted_frame(f: &PredictedFrame) -> Result<pb::PredictedFrame, ApiError> {
     })
 }
 
+/// One `Drive` message as a session push.
+fn drive_request(m: pb::DriveRequest) -> Result<RawRequest, ApiError> {
+    Ok(RawRequest {
+        frames: vec![RawFrame::Encoded {
+            name: "frame".into(),
+            bytes: m.frame,
+        }],
+        ego: match &m.ego {
+            Some(e) => RawEgo::Given(EgoInput::One(ego_status("ego", e)?)),
+            None => RawEgo::Absent,
+        },
+        command: Some(m.command),
+        options: RawOptions {
+            steps: m.steps.map(|s| RawNumber::Unsigned(u64::from(s))),
+            seed: m.seed.map(RawNumber::Unsigned),
+            ..Default::default()
+        },
+    })
+}
+
+/// Answers a `Drive` stream's messages in order until the client closes it, a message is bad,
+/// or the server drains (the push in flight is answered first). The session ends with it.
+async fn drive_session(
+    state: AppState,
+    id: String,
+    mut inbound: tonic::Streaming<pb::DriveRequest>,
+    out: tokio::sync::mpsc::Sender<Result<pb::DriveResponse, Status>>,
+) {
+    let mut session: Option<String> = None;
+    loop {
+        let message = tokio::select! {
+            m = inbound.message() => m,
+            _ = wait_draining(&state) => break,
+        };
+        let m = match message {
+            Ok(Some(m)) => m,
+            Ok(None) | Err(_) => break,
+        };
+        let answer = async {
+            let engine = state.engine()?;
+            let sid = match &session {
+                Some(sid) => sid.clone(),
+                None => {
+                    let command = crate::request::parse_command(Some(&m.command))?;
+                    let created = state.sessions.create(command, None)?;
+                    session = Some(created.id.clone());
+                    created.id
+                }
+            };
+            let handle = state.sessions.get(&sid)?;
+            let pushed = push(engine, &handle, drive_request(m)?, Include::Nothing).await?;
+            Ok::<_, ApiError>(pb::DriveResponse {
+                trajectory: Some(trajectory(&pushed.plan.trajectory)),
+                frames_in_window: pushed.frames_in_window as u32,
+            })
+        }
+        .await;
+        let failed = answer.is_err();
+        let sent = out
+            .send(answer.map_err(|e| e.with_request_id(&id).into()))
+            .await;
+        if failed || sent.is_err() {
+            break;
+        }
+    }
+    if let Some(sid) = session {
+        state.sessions.remove(&sid, EndReason::Closed);
+    }
+}
+
+/// Resolves once the server starts draining.
+async fn wait_draining(state: &AppState) {
+    while !state.is_draining() {
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+}
+
+type DriveStream =
+    std::pin::Pin<Box<dyn futures_util::Stream<Item = Result<pb::DriveResponse, Status>> + Send>>;
+
 #[tonic::async_trait]
 impl WorldModel for WorldModelService {
+    type DriveStream = DriveStream;
+
+    async fn drive(
+        &self,
+        request: GrpcRequest<tonic::Streaming<pb::DriveRequest>>,
+    ) -> Result<GrpcResponse<DriveStream>, Status> {
+        check_accepting(&self.0)?;
+        let (metadata, _, inbound) = request.into_parts();
+        let id = request_id(&metadata);
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        tokio::spawn(drive_session(self.0.clone(), id, inbound, tx));
+        let stream = futures_util::stream::unfold(rx, |mut rx| async move {
+            rx.recv().await.map(|item| (item, rx))
+        });
+        Ok(GrpcResponse::new(Box::pin(stream)))
+    }
+
     async fn plan(
         &self,
         request: GrpcRequest<pb::PlanRequest>,
@@ -347,7 +448,7 @@ impl InferenceService {
             .filter_map(|(k, v)| Some((k.clone(), param(v)?)))
             .collect();
         let requested: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
-        let outputs = oip::infer(engine, inputs, &params, &requested).await?;
+        let outputs = oip::infer(engine, &self.0.sessions, inputs, &params, &requested).await?;
         Ok(pb_oip::ModelInferResponse {
             model_name: r.model_name,
             model_version: oip::MODEL_VERSION.into(),

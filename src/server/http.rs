@@ -24,7 +24,7 @@ use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
-use super::{oip_rest, openapi, tasks, AppState};
+use super::{oip_rest, openapi, session_routes, tasks, AppState};
 use crate::error::panic_message;
 
 pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
@@ -36,6 +36,12 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/reconstruct", post(tasks::reconstruct))
         .route("/v1/predict", post(tasks::predict))
         .route("/v2/models/{name}/infer", post(oip_rest::infer_handler))
+        .route("/v1/sessions", post(session_routes::create))
+        .route(
+            "/v1/sessions/{id}",
+            get(session_routes::describe).delete(session_routes::delete),
+        )
+        .route("/v1/sessions/{id}/frames", post(session_routes::push_frame))
         .route_layer(middleware::from_fn_with_state(state.clone(), refuse_when_draining))
         .route("/health/live", get(live))
         .route("/health/ready", get(ready))

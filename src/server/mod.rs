@@ -11,6 +11,8 @@ pub mod input;
 pub mod oip;
 mod oip_rest;
 mod openapi;
+mod session_routes;
+pub mod sessions;
 mod tasks;
 pub mod telemetry;
 
@@ -42,6 +44,7 @@ use crate::request::{History, PlanRequest, Sampling};
 use config::ServeArgs;
 use engine::{Engine, EngineSettings, ModelInfo};
 use error::{ApiError, ErrorKind};
+use sessions::{SessionSettings, Sessions};
 use telemetry::MODEL_INFO;
 
 /// What every handler shares.
@@ -49,26 +52,21 @@ use telemetry::MODEL_INFO;
 pub struct AppState {
     /// Set once the model has loaded and warmed up.
     engine: Arc<OnceLock<Engine>>,
+    pub sessions: Arc<Sessions>,
     draining: Arc<AtomicBool>,
     pub body_limit: usize,
     metrics: PrometheusHandle,
 }
 
 impl AppState {
-    pub fn new(body_limit: usize) -> Self {
+    pub fn new(body_limit: usize, sessions: SessionSettings) -> Self {
         Self {
             engine: Arc::new(OnceLock::new()),
+            sessions: Arc::new(Sessions::new(sessions)),
             draining: Arc::new(AtomicBool::new(false)),
             body_limit,
             metrics: telemetry::metrics_handle(),
         }
-    }
-
-    /// An app state serving `engine` (tests and embedders that build the engine themselves).
-    pub fn serving_engine(engine: Engine, body_limit: usize) -> Self {
-        let state = Self::new(body_limit);
-        let _ = state.engine.set(engine);
-        state
     }
 
     pub fn is_draining(&self) -> bool {
@@ -187,7 +185,16 @@ async fn run(args: ServeArgs) -> Result<()> {
     let local =
         |l: &tokio::net::TcpListener| l.local_addr().map(|a| a.to_string()).unwrap_or_default();
     let (http_addr, grpc_addr) = (local(&http_listener), local(&grpc_listener));
-    let state = AppState::new(args.body_limit_bytes());
+    let state = AppState::new(args.body_limit_bytes(), args.session_settings());
+    // Idle sessions are evicted within a second of their TTL, even if nobody asks for them.
+    let sweeper = state.sessions.clone();
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            tick.tick().await;
+            sweeper.sweep();
+        }
+    });
     // One machine-readable line on stdout with the bound addresses (port 0 picks free ports).
     println!(
         "{}",

@@ -13,7 +13,8 @@ use serde_json::{json, Value};
 use super::engine::{Engine, ModelInfo, Submit};
 use super::error::{ApiError, ErrorKind};
 use super::input::validated;
-use crate::domain::{EgoInput, EgoStatus};
+use super::sessions::{push, EndReason, Include, Sessions};
+use crate::domain::{DrivingCommand, EgoInput, EgoStatus};
 use crate::export::f32_le_bytes;
 use crate::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
 use crate::request::{
@@ -22,7 +23,7 @@ use crate::request::{
 };
 
 /// The extensions this server implements (OIP server metadata).
-pub const EXTENSIONS: &[&str] = &["binary_tensor_data"];
+pub const EXTENSIONS: &[&str] = &["binary_tensor_data", "sequence"];
 pub const MODEL_VERSION: &str = "1";
 pub const PLATFORM: &str = "candle_unidwm";
 
@@ -440,9 +441,90 @@ async fn run_all<T: TaskInput + Submit>(
     Ok(replies)
 }
 
+/// Triton's sequence extension: the `sequence_id` (uint64 or string; 0 or "" means none) and
+/// its start and end flags.
+struct Sequence {
+    key: String,
+    start: bool,
+    end: bool,
+}
+
+fn sequence(params: &HashMap<String, Param>) -> Result<Option<Sequence>, ApiError> {
+    let id = match params.get("sequence_id") {
+        None | Some(Param::Int(0)) => return Ok(None),
+        Some(Param::Str(s)) if s.is_empty() => return Ok(None),
+        Some(Param::Int(v)) => v.to_string(),
+        Some(Param::Str(s)) => s.clone(),
+        Some(Param::Bool(_)) => {
+            return Err(ApiError::bad_request(
+                "sequence_id",
+                "sequence_id: expected an integer or a string",
+            ))
+        }
+    };
+    let flag = |key: &str| match params.get(key) {
+        None => Ok(false),
+        Some(Param::Bool(b)) => Ok(*b),
+        Some(_) => Err(ApiError::bad_request(
+            key,
+            format!("{key}: expected a boolean"),
+        )),
+    };
+    Ok(Some(Sequence {
+        key: format!("oip:{}", quote(&id)),
+        start: flag("sequence_start")?,
+        end: flag("sequence_end")?,
+    }))
+}
+
+/// One frame of a sequence: the session push of its single FRAMES item.
+async fn infer_sequence(
+    engine: &Engine,
+    sessions: &Sessions,
+    seq: Sequence,
+    task: TaskKind,
+    raws: Vec<RawRequest>,
+) -> Result<Vec<OutTensor>, ApiError> {
+    if task != TaskKind::Plan {
+        return Err(ApiError::bad_request(
+            "task",
+            "task: a sequence plans (its task is plan)",
+        ));
+    }
+    let [raw]: [RawRequest; 1] = raws.try_into().map_err(|raws: Vec<RawRequest>| {
+        ApiError::unprocessable(
+            "FRAMES",
+            format!(
+                "FRAMES: a sequence request carries one item [1, 1, H, W, 3], not {}",
+                raws.len()
+            ),
+        )
+    })?;
+    if seq.start {
+        sessions.create_with_id(seq.key.clone(), DrivingCommand::Unknown, None)?;
+    }
+    let session = sessions.get(&seq.key).map_err(|_| {
+        ApiError::bad_request(
+            "sequence_id",
+            format!(
+                "sequence_id: no sequence `{}` was started (send sequence_start first)",
+                &seq.key[4..]
+            ),
+        )
+    })?;
+    let pushed = push(engine, &session, raw, Include::Nothing)
+        .await
+        .map_err(tensor_field)?;
+    if seq.end {
+        sessions.remove(&seq.key, EndReason::Closed);
+    }
+    Ok(plan_outputs(&[pushed.plan], engine.info()))
+}
+
 /// Runs an inference and returns the requested outputs (all when none is named).
 pub async fn infer(
     engine: &Engine,
+    sessions: &Sessions,
     inputs: Vec<InTensor>,
     params: &HashMap<String, Param>,
     requested: &[String],
@@ -463,12 +545,13 @@ pub async fn infer(
     let raws = tokio::task::spawn_blocking(move || raw_requests(inputs, &options))
         .await
         .map_err(|e| ApiError::internal(format!("input conversion failed: {e}")))??;
-    let tensors = match task {
-        TaskKind::Plan => plan_outputs(&run_all::<PlanRequest>(engine, raws).await?, &info),
-        TaskKind::Reconstruct => {
+    let tensors = match (sequence(params)?, task) {
+        (Some(seq), task) => infer_sequence(engine, sessions, seq, task, raws).await?,
+        (None, TaskKind::Plan) => plan_outputs(&run_all::<PlanRequest>(engine, raws).await?, &info),
+        (None, TaskKind::Reconstruct) => {
             reconstruct_outputs(&run_all::<ReconstructRequest>(engine, raws).await?, &info)
         }
-        TaskKind::Predict => {
+        (None, TaskKind::Predict) => {
             predict_outputs(&run_all::<PredictRequest>(engine, raws).await?, &info)
         }
     };

@@ -101,7 +101,7 @@ async fn infer_rest(
     let params = params_from_json(header.get("parameters"));
     let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
     let (requested, binary_outputs) = requested_outputs(&header)?;
-    let outputs = infer(engine, inputs, &params, &requested).await?;
+    let outputs = infer(engine, &state.sessions, inputs, &params, &requested).await?;
     let binary = |name: &str| all_binary || binary_outputs.iter().any(|b| b == name);
     encode_response(&name, header.get("id"), &outputs, binary)
 }

@@ -120,7 +120,7 @@ async fn accept(
         .0;
     let (render, options) = parse_query(task, &query)?;
     state.engine()?;
-    let mut raw = read_input(req, state.body_limit).await?;
+    let mut raw = read_input(req, state.body_limit, FramesKey::Frames).await?;
     raw.options = options;
     Ok((render, raw))
 }
@@ -191,7 +191,18 @@ fn parse_query(
     Ok((RenderOptions { format, min_conf }, options))
 }
 
-async fn read_input(req: axum::extract::Request, limit: usize) -> Result<RawRequest, ApiError> {
+/// What a JSON body names its frames: a task's `frames` list, or a session push's one `frame`.
+#[derive(Clone, Copy, PartialEq)]
+pub(super) enum FramesKey {
+    Frames,
+    Frame,
+}
+
+pub(super) async fn read_input(
+    req: axum::extract::Request,
+    limit: usize,
+    key: FramesKey,
+) -> Result<RawRequest, ApiError> {
     let content_type = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -205,7 +216,7 @@ async fn read_input(req: axum::extract::Request, limit: usize) -> Result<RawRequ
         read_multipart(multipart).await
     } else if content_type.starts_with("application/json") || content_type.is_empty() {
         let bytes = read_body(req.into_body(), limit).await?;
-        read_json(&bytes)
+        read_json(&bytes, key)
     } else {
         Err(ApiError::bad_request(
             "content-type",
@@ -292,7 +303,17 @@ async fn read_multipart(mut multipart: Multipart) -> Result<RawRequest, ApiError
     Ok(raw)
 }
 
-fn read_json(bytes: &[u8]) -> Result<RawRequest, ApiError> {
+fn base64_frame(field: &str, text: &str, index: usize) -> Result<RawFrame, ApiError> {
+    let bytes = BASE64
+        .decode(text.trim())
+        .map_err(|e| ApiError::bad_request(field, format!("{field}: not base64 ({e})")))?;
+    Ok(RawFrame::Encoded {
+        name: format!("frame {index}"),
+        bytes,
+    })
+}
+
+fn read_json(bytes: &[u8], frames_key: FramesKey) -> Result<RawRequest, ApiError> {
     let value: Value = serde_json::from_slice(bytes)
         .map_err(|e| ApiError::bad_request("body", format!("the body is not valid JSON: {e}")))?;
     let Value::Object(map) = value else {
@@ -304,7 +325,16 @@ fn read_json(bytes: &[u8]) -> Result<RawRequest, ApiError> {
     let mut raw = RawRequest::default();
     for (key, value) in map {
         match key.as_str() {
-            "frames" => {
+            "frame" if frames_key == FramesKey::Frame => {
+                let Value::String(text) = value else {
+                    return Err(ApiError::bad_request(
+                        "frame",
+                        "frame: expected a base64 PNG or JPEG string",
+                    ));
+                };
+                raw.frames.push(base64_frame("frame", &text, 0)?);
+            }
+            "frames" if frames_key == FramesKey::Frames => {
                 let Value::Array(items) = value else {
                     return Err(ApiError::bad_request(
                         "frames",
@@ -318,13 +348,13 @@ fn read_json(bytes: &[u8]) -> Result<RawRequest, ApiError> {
                             format!("frames[{i}]: expected a base64 string"),
                         ));
                     };
-                    let bytes = BASE64.decode(text.trim()).map_err(|e| {
-                        ApiError::bad_request("frames", format!("frames[{i}]: not base64 ({e})"))
-                    })?;
-                    raw.frames.push(RawFrame::Encoded {
-                        name: format!("frame {i}"),
-                        bytes,
-                    });
+                    raw.frames
+                        .push(base64_frame(&format!("frames[{i}]"), &text, i).map_err(
+                            |mut e| {
+                                e.field = Some("frames".into());
+                                e
+                            },
+                        )?);
                 }
             }
             "ego" if value.is_null() => {}
@@ -341,9 +371,13 @@ fn read_json(bytes: &[u8]) -> Result<RawRequest, ApiError> {
             },
             other => {
                 let other = crate::request::quote(other);
+                let expected = match frames_key {
+                    FramesKey::Frames => "frames",
+                    FramesKey::Frame => "frame",
+                };
                 return Err(ApiError::bad_request(
                     &other,
-                    format!("unknown field `{other}` (expected frames, ego, command)"),
+                    format!("unknown field `{other}` (expected {expected}, ego, command)"),
                 ));
             }
         }
@@ -352,11 +386,11 @@ fn read_json(bytes: &[u8]) -> Result<RawRequest, ApiError> {
 }
 
 /// `{"shape", "dtype": "float32", "data_b64"}` of little-endian values.
-pub fn tensor_json(shape: &[usize], values: &[f32]) -> Value {
+pub(super) fn tensor_json(shape: &[usize], values: &[f32]) -> Value {
     json!({"shape": shape, "dtype": "float32", "data_b64": BASE64.encode(f32_le_bytes(values))})
 }
 
-fn model_json(info: &ModelInfo) -> Value {
+pub(super) fn model_json(info: &ModelInfo) -> Value {
     json!({"name": info.name, "preset": info.preset, "trained": info.trained})
 }
 

@@ -18,6 +18,8 @@ pub const IN_FLIGHT: &str = "unidwm_in_flight_requests";
 pub const DROPPED: &str = "unidwm_dropped_requests_total";
 pub const REJECTED: &str = "unidwm_rejected_requests_total";
 pub const MODEL_INFO: &str = "unidwm_model_info";
+pub const SESSIONS_ACTIVE: &str = "unidwm_sessions_active";
+pub const SESSION_EVICTIONS: &str = "unidwm_session_evictions_total";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
@@ -43,6 +45,7 @@ pub fn metrics_handle() -> PrometheusHandle {
             // Gauges exist from the start, so that scrapes before any traffic see them.
             metrics::gauge!(QUEUE_DEPTH).set(0.0);
             metrics::gauge!(IN_FLIGHT).set(0.0);
+            metrics::gauge!(SESSIONS_ACTIVE).set(0.0);
             handle
         })
         .clone()
@@ -76,6 +79,12 @@ fn describe() {
     );
     describe_counter!(REJECTED, "Requests refused because the queue was full.");
     describe_gauge!(MODEL_INFO, "The served model (value 1), with its labels.");
+    describe_gauge!(SESSIONS_ACTIVE, "Open streaming driving sessions.");
+    describe_counter!(
+        SESSION_EVICTIONS,
+        "Sessions ended by the server, by reason: ttl (idle past their TTL), closed (deleted, \
+         stream or sequence ended), capacity (a new session refused at --max-sessions)."
+    );
 }
 
 /// Structured logs on stderr; `RUST_LOG` filters (info by default).

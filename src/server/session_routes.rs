@@ -1,0 +1,148 @@
+//! `/v1/sessions`: streaming driving sessions over HTTP (see [`super::sessions`]).
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::{Path, Query, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::{json, Value};
+
+use super::error::ApiError;
+use super::sessions::{push, ttl_from_secs, EndReason, Include};
+use super::tasks::{model_json, read_input, tensor_json, FramesKey};
+use super::telemetry::REQUEST_SECONDS;
+use super::AppState;
+use crate::request::{parse_command, quote, RawNumber};
+
+/// `POST /v1/sessions` with an optional `{"command": "...", "ttl_s": N}`: 201 with the id.
+pub async fn create(State(state): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
+    let engine = state.engine()?;
+    let options: Value = if body.iter().all(u8::is_ascii_whitespace) {
+        json!({})
+    } else {
+        serde_json::from_slice(&body).map_err(|e| {
+            ApiError::bad_request("body", format!("the body is not valid JSON: {e}"))
+        })?
+    };
+    let Value::Object(map) = options else {
+        return Err(ApiError::bad_request(
+            "body",
+            "the body must be a JSON object",
+        ));
+    };
+    let mut command = None;
+    let mut ttl = None;
+    for (key, value) in map {
+        match (key.as_str(), value) {
+            ("command", Value::String(s)) => command = Some(s),
+            ("command", Value::Null) => {}
+            ("ttl_s", Value::Number(n)) => {
+                ttl = Some(ttl_from_secs("ttl_s", n.as_f64().unwrap_or(f64::NAN))?)
+            }
+            ("ttl_s", Value::Null) => {}
+            ("command" | "ttl_s", other) => {
+                return Err(ApiError::bad_request(
+                    &key,
+                    format!("{key}: unexpected value {}", quote(&other.to_string())),
+                ))
+            }
+            (other, _) => {
+                let other = quote(other);
+                return Err(ApiError::bad_request(
+                    &other,
+                    format!("unknown field `{other}` (expected command, ttl_s)"),
+                ));
+            }
+        }
+    }
+    let command = parse_command(command.as_deref())?;
+    let created = state.sessions.create(command, ttl)?;
+    let body = json!({
+        "session_id": created.id,
+        "window": engine.info().history_frames,
+        "expires_in_s": created.ttl.as_secs_f64(),
+    });
+    Ok((StatusCode::CREATED, Json(body)).into_response())
+}
+
+/// `GET /v1/sessions/{id}`.
+pub async fn describe(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
+    let session = state.sessions.get(&id)?;
+    let s = session.lock().await;
+    Ok(Json(json!({
+        "frames_in_window": s.frames_in_window(),
+        "expires_in_s": s.expires_in().as_secs_f64(),
+        "frame_size": s.frame_size().map(|(w, h)| json!({"width": w, "height": h})),
+    })))
+}
+
+/// `DELETE /v1/sessions/{id}`: 204.
+pub async fn delete(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    if state.sessions.remove(&id, EndReason::Closed) {
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(state.sessions.get(&id).err().unwrap_or_else(|| {
+            ApiError::internal("a session reappeared while it was being deleted")
+        }))
+    }
+}
+
+/// `POST /v1/sessions/{id}/frames`: one frame (multipart `frame` part or JSON `frame`), its
+/// optional `ego` and `command`; query `steps`, `seed`, `include=depth|points`.
+pub async fn push_frame(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    Query(query): Query<HashMap<String, String>>,
+    req: axum::extract::Request,
+) -> Result<Response, ApiError> {
+    let start = Instant::now();
+    let allowed = ["steps", "seed", "include"];
+    if let Some(k) = query.keys().find(|k| !allowed.contains(&k.as_str())) {
+        let k = quote(k);
+        return Err(ApiError::bad_request(
+            &k,
+            format!(
+                "unknown query parameter `{k}` (this endpoint takes {})",
+                allowed.join(", ")
+            ),
+        ));
+    }
+    let include = Include::parse(query.get("include").map_or("", String::as_str))?;
+    let engine = state.engine()?;
+    let session = state.sessions.get(&id)?;
+    let mut raw = read_input(req, state.body_limit, FramesKey::Frame).await?;
+    raw.options.steps = query.get("steps").map(|v| RawNumber::Text(v.clone()));
+    raw.options.seed = query.get("seed").map(|v| RawNumber::Text(v.clone()));
+    let pushed = push(engine, &session, raw, include).await?;
+    let mut body = json!({
+        "trajectory": pushed.plan.trajectory,
+        "frames_in_window": pushed.frames_in_window,
+        "model": model_json(engine.info()),
+    });
+    if let Some(g) = &pushed.geometry {
+        let (h, w) = (g.height, g.width);
+        match include {
+            Include::Depth => {
+                body["depth"] = tensor_json(&[1, h, w], &g.depth);
+                body["depth_conf"] = tensor_json(&[1, h, w], &g.depth_conf);
+            }
+            Include::Points => {
+                body["points"] = tensor_json(&[1, h, w, 3], &g.points);
+                body["points_conf"] = tensor_json(&[1, h, w], &g.points_conf);
+            }
+            Include::Nothing => {}
+        }
+    }
+    metrics::histogram!(REQUEST_SECONDS, "endpoint" => "session_frame")
+        .record(start.elapsed().as_secs_f64());
+    Ok(Json(body).into_response())
+}
