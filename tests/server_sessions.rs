@@ -203,7 +203,7 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
             rx.recv().await.map(|m| (m, rx))
         });
     let mut inbound = world.drive(outbound).await.unwrap().into_inner();
-    for k in 0..6 {
+    for (k, want) in expected.iter().enumerate() {
         let e = &d.ego[k];
         let pair = |key: &str| -> Vec<f32> { serde_json::from_value(e[key].clone()).unwrap() };
         tx.send(pb::DriveRequest {
@@ -231,7 +231,7 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
             .iter()
             .map(|p| [p.x, p.y, p.heading])
             .collect();
-        assert_close(&got, &expected[k], &format!("gRPC Drive message {k}"));
+        assert_close(&got, want, &format!("gRPC Drive message {k}"));
     }
     drop(tx);
     assert!(
@@ -240,7 +240,7 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
     );
 
     // The Open Inference Protocol's sequence extension, as tritonclient sends it.
-    for k in 0..6 {
+    for (k, want) in expected.iter().enumerate() {
         let img = image::load_from_memory(&d.frames[k]).unwrap().to_rgb8();
         let (w, h) = img.dimensions();
         let e = &d.ego[k];
@@ -275,7 +275,7 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
         let v: Value = r.json().await.unwrap();
         let data: Vec<f32> = serde_json::from_value(v["outputs"][0]["data"].clone()).unwrap();
         let got: Vec<[f32; 3]> = data.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
-        assert_close(&got, &expected[k], &format!("OIP sequence request {k}"));
+        assert_close(&got, want, &format!("OIP sequence request {k}"));
     }
     // The sequence ended with its last request: its id is unknown again.
     let img = image::load_from_memory(&d.frames[0]).unwrap().to_rgb8();
