@@ -176,3 +176,50 @@ async fn an_internal_fault_answers_500_and_internal_with_the_request_id_only() {
         .unwrap();
     assert_eq!(r.status(), 422);
 }
+
+#[tokio::test]
+async fn versioned_oip_paths_null_ego_and_absurd_flags() {
+    // A non-finite or non-positive duration is refused at start, naming the flag.
+    for bad in ["inf", "NaN", "-1", "0"] {
+        let run = common::unidwm(&["serve", &format!("--request-timeout-s={bad}")]);
+        assert_eq!(run.code, Some(2), "{bad}: {}", run.stderr);
+        assert!(run.stderr.contains("--request-timeout-s"), "{}", run.stderr);
+    }
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let get = |path: &str| client.get(server.url(path)).send();
+    assert_eq!(
+        get("/v2/models/unidwm/versions/1").await.unwrap().status(),
+        200
+    );
+    assert_eq!(
+        get("/v2/models/unidwm/versions/1/ready")
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    let r = get("/v2/models/unidwm/versions/2").await.unwrap();
+    assert_eq!(r.status(), 404);
+    let pixels = vec![0u8; 8 * 8 * 3];
+    let body = serde_json::json!({"inputs": [
+        {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 8, 8, 3], "data": pixels}
+    ]});
+    let r = client
+        .post(server.url("/v2/models/unidwm/versions/1/infer"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    // `ego: null` means absent.
+    use base64::Engine as _;
+    let frame = base64::engine::general_purpose::STANDARD.encode(image(A));
+    let r = client
+        .post(server.url("/v1/plan"))
+        .json(&serde_json::json!({"frames": [frame], "ego": null}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+}

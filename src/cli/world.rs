@@ -11,8 +11,8 @@ use unidwm::domain::{DrivingCommand, EgoInput};
 use unidwm::embedded::{load_model, EMBEDDED_PRESET};
 use unidwm::export::{reconstruction_npz, reconstruction_ply};
 use unidwm::models::world_model::{
-    model_static_arch, parameter_counts, preset_static_encoder, StaticEncoderArch, WorldModel,
-    WorldModelConfig, COMPONENTS,
+    model_static_arch, parameter_counts, preset_static_encoder, Component, StaticEncoderArch,
+    WorldModel, WorldModelConfig,
 };
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{
@@ -182,9 +182,12 @@ fn info(preset: Option<&str>, model: Option<&Path>) -> Result<()> {
     };
     let counts = parameter_counts(&cfg, &arch)?;
     // Components in the documented order (a JSON map would sort them).
-    let components: Vec<String> = COMPONENTS
+    let components: Vec<String> = Component::ALL
         .iter()
-        .map(|c| format!("\"{c}\":{}", counts.get(*c).copied().unwrap_or(0)))
+        .map(|c| {
+            let name = c.name();
+            format!("\"{name}\":{}", counts.get(name).copied().unwrap_or(0))
+        })
         .collect();
     println!(
         "{{\"preset\":{},\"components\":{{{}}}}}",

@@ -16,9 +16,9 @@ mod presets;
 
 use format::check_static;
 pub use format::{
-    model_static_arch, write_json, InputSize, RgbDecoderKind, RgbDecoderSection, SamplingConfig,
-    StaticEncoderArch, StaticEncoderKind, StaticEncoderSection, TrajectorySection,
-    WorldModelConfig, COMPONENTS, FORMAT, FORMAT_VERSION,
+    model_static_arch, write_json, Component, InputSize, RgbDecoderKind, RgbDecoderSection,
+    SamplingConfig, StaticEncoderArch, StaticEncoderKind, StaticEncoderSection, TrajectorySection,
+    WorldModelConfig, FORMAT, FORMAT_VERSION,
 };
 pub use presets::{preset_static_encoder, PRESETS};
 
@@ -237,7 +237,7 @@ impl WorldModel {
     }
 }
 
-/// Parameter counts per component (see [`COMPONENTS`]), from the architectures alone (no
+/// Parameter counts per component (see [`Component`]), from the architectures alone (no
 /// weights are allocated). For DC-AE, `static_encoder` counts its encoder and `rgb_decoder`
 /// its decoder.
 pub fn parameter_counts(

@@ -42,13 +42,13 @@ pub struct ServeArgs {
     pub body_limit_mb: u64,
     /// Time from a request's arrival at the engine queue to its answer; 504 / DEADLINE_EXCEEDED
     /// after.
-    #[arg(long, env = "UNIDWM_REQUEST_TIMEOUT_S", default_value_t = 60.0)]
+    #[arg(long, env = "UNIDWM_REQUEST_TIMEOUT_S", default_value_t = 60.0, value_parser = positive_seconds)]
     pub request_timeout_s: f64,
     /// Compute threads of the model; all cores when absent.
     #[arg(long, env = "UNIDWM_THREADS")]
     pub threads: Option<usize>,
     /// On SIGTERM / Ctrl-C, how long accepted requests may take before the process exits.
-    #[arg(long, env = "UNIDWM_SHUTDOWN_GRACE_S", default_value_t = 30.0)]
+    #[arg(long, env = "UNIDWM_SHUTDOWN_GRACE_S", default_value_t = 30.0, value_parser = positive_seconds)]
     pub shutdown_grace_s: f64,
     /// Requests run through the model before readiness turns 200 (first-call costs).
     #[arg(long, env = "UNIDWM_WARMUP_REQUESTS", default_value_t = 1)]

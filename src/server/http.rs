@@ -36,6 +36,10 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/reconstruct", post(tasks::reconstruct))
         .route("/v1/predict", post(tasks::predict))
         .route("/v2/models/{name}/infer", post(oip_rest::infer_handler))
+        .route(
+            "/v2/models/{name}/versions/{version}/infer",
+            post(oip_rest::infer_handler),
+        )
         .route("/v1/sessions", post(session_routes::create))
         .route(
             "/v1/sessions/{id}",
@@ -52,6 +56,14 @@ pub fn router(state: AppState) -> Router {
         .route("/v2/health/ready", get(ready))
         .route("/v2/models/{name}", get(oip_rest::model_metadata))
         .route("/v2/models/{name}/ready", get(oip_rest::model_ready))
+        .route(
+            "/v2/models/{name}/versions/{version}",
+            get(oip_rest::model_metadata),
+        )
+        .route(
+            "/v2/models/{name}/versions/{version}/ready",
+            get(oip_rest::model_ready),
+        )
         .fallback(not_found)
         .layer(
             ServiceBuilder::new()
@@ -66,7 +78,8 @@ pub fn router(state: AppState) -> Router {
                         .get(REQUEST_ID)
                         .and_then(|v| v.to_str().ok())
                         .unwrap_or("");
-                    tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
+                    // The path only: query strings may carry secrets.
+                    tracing::info_span!("request", method = %req.method(), path = %req.uri().path(), request_id = %id)
                 })
                 // 503 while loading and 429 under load are expected; our 500s log themselves.
                 .on_failure(DefaultOnFailure::new().level(tracing::Level::DEBUG)))

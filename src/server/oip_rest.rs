@@ -23,19 +23,28 @@ pub async fn server_metadata() -> Json<Value> {
     Json(json!({"name": "unidwm", "version": env!("CARGO_PKG_VERSION"), "extensions": EXTENSIONS}))
 }
 
+/// `/v2/models/{name}[/versions/{version}]/...`: the model, and its version when the path
+/// names one.
+#[derive(serde::Deserialize)]
+pub struct ModelPath {
+    name: String,
+    #[serde(default)]
+    version: String,
+}
+
 pub async fn model_metadata(
     State(state): State<AppState>,
-    Path(name): Path<String>,
+    Path(model): Path<ModelPath>,
 ) -> Result<Json<Value>, ApiError> {
-    check_model(&name, "")?;
+    check_model(&model.name, &model.version)?;
     Ok(Json(metadata_json(state.engine()?.info())))
 }
 
 pub async fn model_ready(
     State(state): State<AppState>,
-    Path(name): Path<String>,
+    Path(model): Path<ModelPath>,
 ) -> Result<Response, ApiError> {
-    check_model(&name, "")?;
+    check_model(&model.name, &model.version)?;
     Ok(readiness(&state))
 }
 
@@ -56,22 +65,23 @@ pub fn probe(key: &str, ok: bool) -> Response {
 
 pub async fn infer_handler(
     State(state): State<AppState>,
-    Path(name): Path<String>,
+    Path(model): Path<ModelPath>,
     headers: HeaderMap,
     body: Body,
 ) -> Response {
-    infer_rest(state, name, headers, body)
+    infer_rest(state, model, headers, body)
         .await
         .unwrap_or_else(IntoResponse::into_response)
 }
 
 async fn infer_rest(
     state: AppState,
-    name: String,
+    model: ModelPath,
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    check_model(&name, "")?;
+    check_model(&model.name, &model.version)?;
+    let name = model.name;
     let engine = state.engine()?;
     let bytes = read_body(body, state.body_limit).await?;
     let json_len = match headers.get(HEADER_LENGTH) {

@@ -31,7 +31,8 @@ use crate::models::frame_dit::FrameDit;
 use crate::models::geometry_decoder::GeometryDecoder;
 use crate::models::trajectory_dit::TrajectoryDit;
 use crate::models::world_model::{
-    preset_static_encoder, write_json, RgbDecoderKind, StaticEncoderArch, WorldModelConfig,
+    preset_static_encoder, write_json, Component, RgbDecoderKind, StaticEncoderArch,
+    WorldModelConfig,
 };
 use crate::rng::Rng;
 use data::Batch;
@@ -99,15 +100,6 @@ pub struct StageReport {
     pub seconds: f64,
 }
 
-/// Trainable components of stages 1 and 2, by the model directory's file names.
-const WORLD_COMPONENTS: [&str; 5] = [
-    "dynamic_encoder",
-    "geometry_decoder",
-    "ego_decoder",
-    "frame_dit",
-    "trajectory_dit",
-];
-
 fn read_state(dir: &Path) -> Result<Option<TrainState>> {
     let path = dir.join("checkpoint").join("state.json");
     if !path.is_file() {
@@ -155,7 +147,7 @@ pub struct Trainer {
     arch: StaticEncoderArch,
     device: Device,
     static_params: Params,
-    world: Vec<(&'static str, Params)>,
+    world: Vec<(Component, Params)>,
     pub reports: Vec<StageReport>,
 }
 
@@ -183,16 +175,16 @@ impl Trainer {
             |vb| arch.build(vb).map(|_| ()),
         )?;
         let mut world = Vec::new();
-        for name in WORLD_COMPONENTS {
-            let seed = Rng::for_name(opts.seed, name).next_u64();
+        for component in Component::WORLD {
+            let seed = Rng::for_name(opts.seed, component.name()).next_u64();
             let cfg = &config;
-            let p = Params::init(seed, device, |vb| build_check(name, cfg, vb))?;
-            if name.ends_with("_dit") {
+            let p = Params::init(seed, device, |vb| build_check(component, cfg, vb))?;
+            if component.is_dit() {
                 p.zero_where(|t| {
                     t.contains("adaLN_modulation") || t.starts_with("final_layer.linear")
                 })?;
             }
-            world.push((name, p));
+            world.push((component, p));
         }
         Ok(Self {
             opts,
@@ -205,12 +197,12 @@ impl Trainer {
         })
     }
 
-    fn params(&self, name: &str) -> &Params {
+    fn params(&self, component: Component) -> &Params {
         &self
             .world
             .iter()
-            .find(|(n, _)| *n == name)
-            .expect("component")
+            .find(|(c, _)| *c == component)
+            .expect("every world component has parameters")
             .1
     }
 
@@ -242,10 +234,10 @@ impl Trainer {
         if state.stage >= 1 {
             self.load_scaling_factor()?;
         }
-        for (name, p) in &mut self.world {
+        for (c, p) in &mut self.world {
             // Components not trained yet keep their fresh initialisation.
-            if started(name, state) {
-                *p = Params::load(&dir.join(format!("{name}.safetensors")), &self.device)?;
+            if started(*c, state) {
+                *p = Params::load(&dir.join(format!("{}.safetensors", c.name())), &self.device)?;
             }
         }
         Ok(())
@@ -268,8 +260,8 @@ impl Trainer {
         let trainable: Vec<(&str, &Params)> = self
             .world
             .iter()
-            .filter(|(n, _)| first_stage(n) == stage)
-            .map(|(n, p)| (*n, p))
+            .filter(|(c, _)| first_stage(*c) == stage)
+            .map(|(c, p)| (c.name(), p))
             .collect();
         if stage == 2 {
             return trainable
@@ -296,9 +288,9 @@ impl Trainer {
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         self.static_params
             .save(&dir.join("static_encoder.safetensors"))?;
-        for (name, p) in &self.world {
-            if started(name, state) {
-                p.save(&dir.join(format!("{name}.safetensors")))?;
+        for (c, p) in &self.world {
+            if started(*c, state) {
+                p.save(&dir.join(format!("{}.safetensors", c.name())))?;
             }
         }
         // Mid-stage only: a stage that finished (the state is the next stage's step 0) needs no
@@ -441,7 +433,7 @@ impl Trainer {
             parts.push(("traj_flow", self.trajectory_flow_loss(&trajectories, seed)?));
             total_of(parts)
         })?;
-        // `optimizers(2)` follows `WORLD_COMPONENTS`: the frame DiT's, then the trajectory DiT's.
+        // `optimizers(2)` follows `Component::WORLD`: the frame DiT's, then the trajectory DiT's.
         let trajectory_opt = &mut opts[1..];
         for k in 1..self.opts.trajectory_updates2 {
             let trajectories = trajectory_batch(k)?;
@@ -589,7 +581,7 @@ impl Trainer {
         // Stage 2 trains the DiTs on a fixed z: with the flow losses' gradients reaching the
         // encoder (Eq. 9 trained jointly), depth AbsRel went from 0.29 to 0.70 within 75 steps
         // here, so the encoder and decoders stay as stage 1 left them (a stop-gradient).
-        let dyn_params = self.params("dynamic_encoder");
+        let dyn_params = self.params(Component::DynamicEncoder);
         let dyn_vb = if flows {
             dyn_params.frozen_var_builder()
         } else {
@@ -614,7 +606,7 @@ impl Trainer {
         // Geometry: VGGT's losses on depth and points.
         let geo = GeometryDecoder::new(
             &cfg.geometry_decoder,
-            self.params("geometry_decoder").var_builder(),
+            self.params(Component::GeometryDecoder).var_builder(),
         )?;
         let raw = geo.forward_raw(&zg, (gh, gw), (h, w))?; // [B m, H, W, 6]
         let recent = |t: &Tensor| t.narrow(1, n - m, m);
@@ -662,7 +654,10 @@ impl Trainer {
 
         // Ego poses of the history frames, in the pose scale the trajectory DiT uses.
         let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
-        let ego = EgoDecoder::new(&cfg.ego_decoder, self.params("ego_decoder").var_builder())?;
+        let ego = EgoDecoder::new(
+            &cfg.ego_decoder,
+            self.params(Component::EgoDecoder).var_builder(),
+        )?;
         let ego_loss = losses::mse(
             &ego.forward(&zh)?.broadcast_div(&pose_scale)?,
             &batch.history_poses.broadcast_div(&pose_scale)?,
@@ -697,7 +692,7 @@ impl Trainer {
         render_bar.finish_and_clear();
         let encoder = DynamicEncoder::new(
             &self.config.dynamic_encoder,
-            self.params("dynamic_encoder").frozen_var_builder(),
+            self.params(Component::DynamicEncoder).frozen_var_builder(),
         )?;
         FlowItems::new(
             set.world_states(&encoder)?,
@@ -714,7 +709,7 @@ impl Trainer {
         let n = z.dim(1)? - 1;
         let frame_dit = FrameDit::new(
             &self.config.frame_dit,
-            self.params("frame_dit").var_builder(),
+            self.params(Component::FrameDit).var_builder(),
         )?;
         let target = z.narrow(1, n, 1)?.detach();
         let taus = diffusion_times(seed ^ 0x7461_7573, z.dim(0)?);
@@ -730,7 +725,7 @@ impl Trainer {
         let n = items.z.dim(1)? - 1;
         let traj_dit = TrajectoryDit::new(
             &cfg.trajectory_dit,
-            self.params("trajectory_dit").var_builder(),
+            self.params(Component::TrajectoryDit).var_builder(),
         )?;
         let ctx = traj_dit.context(&items.z.narrow(1, n - 1, 1)?.squeeze(1)?, &items.ego)?;
         let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
@@ -750,8 +745,8 @@ impl Trainer {
         write_json(&enc_dir.join("config.json"), &self.arch.hf_config())?;
         self.static_params
             .save(&enc_dir.join(self.arch.weights_name()))?;
-        for (name, p) in &self.world {
-            p.save(&dir.join(format!("{name}.safetensors")))?;
+        for (c, p) in &self.world {
+            p.save(&dir.join(format!("{}.safetensors", c.name())))?;
         }
         let mut config = self.config.clone();
         config.trained = true;
@@ -824,8 +819,8 @@ impl FlowItems {
 }
 
 /// The first stage that trains component `name` (stage 1: encoder and decoders, 2: DiTs).
-fn first_stage(name: &str) -> usize {
-    if name.ends_with("_dit") {
+fn first_stage(component: Component) -> usize {
+    if component.is_dit() {
         2
     } else {
         1
@@ -833,8 +828,8 @@ fn first_stage(name: &str) -> usize {
 }
 
 /// Whether training of `name` has begun at `state` (so its checkpoint holds trained values).
-fn started(name: &str, state: TrainState) -> bool {
-    let first = first_stage(name);
+fn started(component: Component, state: TrainState) -> bool {
+    let first = first_stage(component);
     state.stage > first || (state.stage == first && state.step > 0)
 }
 
@@ -853,13 +848,20 @@ fn total_of(parts: Vec<(&'static str, Tensor)>) -> Result<(Tensor, Vec<(&'static
 }
 
 /// Builds component `name` from `vb` (to create its parameters).
-fn build_check(name: &str, cfg: &WorldModelConfig, vb: candle_nn::VarBuilder) -> Result<()> {
-    match name {
-        "dynamic_encoder" => DynamicEncoder::new(&cfg.dynamic_encoder, vb).map(|_| ()),
-        "geometry_decoder" => GeometryDecoder::new(&cfg.geometry_decoder, vb).map(|_| ()),
-        "ego_decoder" => EgoDecoder::new(&cfg.ego_decoder, vb).map(|_| ()),
-        "frame_dit" => FrameDit::new(&cfg.frame_dit, vb).map(|_| ()),
-        "trajectory_dit" => TrajectoryDit::new(&cfg.trajectory_dit, vb).map(|_| ()),
-        other => Err(Error::invalid(format!("unknown component `{other}`"))),
+fn build_check(
+    component: Component,
+    cfg: &WorldModelConfig,
+    vb: candle_nn::VarBuilder,
+) -> Result<()> {
+    match component {
+        Component::DynamicEncoder => DynamicEncoder::new(&cfg.dynamic_encoder, vb).map(|_| ()),
+        Component::GeometryDecoder => GeometryDecoder::new(&cfg.geometry_decoder, vb).map(|_| ()),
+        Component::EgoDecoder => EgoDecoder::new(&cfg.ego_decoder, vb).map(|_| ()),
+        Component::FrameDit => FrameDit::new(&cfg.frame_dit, vb).map(|_| ()),
+        Component::TrajectoryDit => TrajectoryDit::new(&cfg.trajectory_dit, vb).map(|_| ()),
+        Component::StaticEncoder | Component::RgbDecoder => Err(Error::internal(format!(
+            "{} is not trained with the world components",
+            component.name()
+        ))),
     }
 }

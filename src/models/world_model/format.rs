@@ -21,17 +21,56 @@ use crate::static_encoder::{weight_files, StaticEncoder};
 pub const FORMAT: &str = "unidwm";
 pub const FORMAT_VERSION: u32 = 1;
 
-/// The trained components, in the order `unidwm info` lists them; each is one safetensors file
-/// `{name}.safetensors` in the model directory (the DC-AE RGB decoder excepted).
-pub const COMPONENTS: &[&str] = &[
-    "static_encoder",
-    "dynamic_encoder",
-    "geometry_decoder",
-    "rgb_decoder",
-    "ego_decoder",
-    "frame_dit",
-    "trajectory_dit",
-];
+/// The components of a world model, in the order `unidwm info` lists them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Component {
+    StaticEncoder,
+    DynamicEncoder,
+    GeometryDecoder,
+    RgbDecoder,
+    EgoDecoder,
+    FrameDit,
+    TrajectoryDit,
+}
+
+impl Component {
+    pub const ALL: [Component; 7] = [
+        Component::StaticEncoder,
+        Component::DynamicEncoder,
+        Component::GeometryDecoder,
+        Component::RgbDecoder,
+        Component::EgoDecoder,
+        Component::FrameDit,
+        Component::TrajectoryDit,
+    ];
+
+    /// The components built on the static tokens that training learns in stages 1 and 2 (the
+    /// RGB decoder of the trained default is the static DC-AE's), each one safetensors file.
+    pub const WORLD: [Component; 5] = [
+        Component::DynamicEncoder,
+        Component::GeometryDecoder,
+        Component::EgoDecoder,
+        Component::FrameDit,
+        Component::TrajectoryDit,
+    ];
+
+    /// The name in `unidwm info`, the docs and the model directory (`{name}.safetensors`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Component::StaticEncoder => "static_encoder",
+            Component::DynamicEncoder => "dynamic_encoder",
+            Component::GeometryDecoder => "geometry_decoder",
+            Component::RgbDecoder => "rgb_decoder",
+            Component::EgoDecoder => "ego_decoder",
+            Component::FrameDit => "frame_dit",
+            Component::TrajectoryDit => "trajectory_dit",
+        }
+    }
+
+    pub fn is_dit(self) -> bool {
+        matches!(self, Component::FrameDit | Component::TrajectoryDit)
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

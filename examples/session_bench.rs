@@ -1,0 +1,167 @@
+//! A streaming session's push against a stateless plan of the same window, on loopback:
+//! median latency of `POST /v1/sessions/{id}/frames` (one new frame; the window's other frames
+//! are already encoded) and of `POST /v1/plan` with the window's four frames, alternated in
+//! one run, and their ratio.
+//!
+//!     cargo run --release --example session_bench -- [--model DIR] [--pushes N]
+//!
+//! Starts the server in-process (the embedded model without `--model`) on free loopback ports.
+
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use image::RgbImage;
+use unidwm::export::png_bytes;
+use unidwm::server::config::ServeArgs;
+
+#[derive(Parser)]
+struct Args {
+    /// A model directory (`unidwm init --preset unidwm-dinov3-b`); the embedded default when
+    /// absent.
+    #[arg(long)]
+    model: Option<String>,
+    /// Timed pushes (and as many stateless plans).
+    #[arg(long, default_value_t = 8)]
+    pushes: usize,
+    /// Frame size as HEIGHTxWIDTH (resized to the model's input by the server).
+    #[arg(long, default_value = "224x384")]
+    size: String,
+}
+
+#[derive(Parser)]
+struct Serve {
+    #[command(flatten)]
+    args: ServeArgs,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// A PNG frame whose content depends on `k`.
+fn frame(k: usize, h: u32, w: u32) -> Vec<u8> {
+    let image = RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([
+            ((x + 3 * k as u32) % 256) as u8,
+            ((y * 2 + k as u32) % 256) as u8,
+            ((x ^ y) % 256) as u8,
+        ])
+    });
+    png_bytes(&image).expect("PNG encoding")
+}
+
+fn frame_part(bytes: &[u8]) -> reqwest::multipart::Part {
+    reqwest::multipart::Part::bytes(bytes.to_vec()).file_name("frame.png")
+}
+
+#[tokio::main]
+async fn main() {
+    let args = Args::parse();
+    let (h, w) = args
+        .size
+        .split_once('x')
+        .map(|(h, w)| (h.parse().unwrap(), w.parse().unwrap()))
+        .expect("--size HEIGHTxWIDTH");
+    let (http, grpc) = (free_port(), free_port());
+    let mut serve = vec![
+        "serve".to_string(),
+        "--addr".into(),
+        format!("127.0.0.1:{http}"),
+        "--grpc-addr".into(),
+        format!("127.0.0.1:{grpc}"),
+        "--request-timeout-s".into(),
+        "600".into(),
+    ];
+    if let Some(m) = &args.model {
+        serve.extend(["--model".to_string(), m.clone()]);
+    }
+    let serve = Serve::parse_from(serve);
+    std::thread::spawn(move || unidwm::server::serve(serve.args).expect("server"));
+    let base = format!("http://127.0.0.1:{http}");
+    let client = reqwest::Client::new();
+    let deadline = Instant::now() + Duration::from_secs(900);
+    loop {
+        if let Ok(r) = client.get(format!("{base}/health/ready")).send().await {
+            if r.status() == 200 {
+                break;
+            }
+        }
+        assert!(Instant::now() < deadline, "the server was not ready");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let model: serde_json::Value = client
+        .get(format!("{base}/v2/models/unidwm"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let frames: Vec<Vec<u8>> = (0..args.pushes + 4).map(|k| frame(k, h, w)).collect();
+    let created: serde_json::Value = client
+        .post(format!("{base}/v1/sessions"))
+        .json(&serde_json::json!({"command": "straight", "ttl_s": 3600}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = created["session_id"].as_str().unwrap().to_string();
+    let push = |k: usize| {
+        let form = reqwest::multipart::Form::new().part("frame", frame_part(&frames[k]));
+        client
+            .post(format!("{base}/v1/sessions/{id}/frames"))
+            .multipart(form)
+            .send()
+    };
+    let plan = |k: usize| {
+        let mut form = reqwest::multipart::Form::new().text("command", "straight");
+        for f in &frames[k - 3..=k] {
+            form = form.part("frame", frame_part(f));
+        }
+        client
+            .post(format!("{base}/v1/plan"))
+            .multipart(form)
+            .send()
+    };
+    // Fill the window (and warm both paths) before timing.
+    for k in 0..4 {
+        assert_eq!(push(k).await.unwrap().status(), 200);
+    }
+    assert_eq!(plan(3).await.unwrap().status(), 200);
+    let (mut pushes, mut plans) = (Vec::new(), Vec::new());
+    for k in 4..4 + args.pushes {
+        let t = Instant::now();
+        let r = push(k).await.unwrap();
+        assert_eq!(r.status(), 200);
+        r.bytes().await.unwrap();
+        pushes.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let r = plan(k).await.unwrap();
+        assert_eq!(r.status(), 200);
+        r.bytes().await.unwrap();
+        plans.push(t.elapsed().as_secs_f64());
+    }
+    let (push_s, plan_s) = (median(pushes), median(plans));
+    println!(
+        "{}",
+        serde_json::json!({
+            "preset": model["parameters"]["preset"],
+            "source": model["parameters"]["source"],
+            "frame": [h, w],
+            "timed": args.pushes,
+            "push_median_s": (push_s * 1e4).round() / 1e4,
+            "stateless_plan_4_frames_median_s": (plan_s * 1e4).round() / 1e4,
+            "push_over_plan": (push_s / plan_s * 1000.0).round() / 1000.0,
+        })
+    );
+}
