@@ -29,16 +29,53 @@ impl PixelNorm {
     }
 }
 
-/// Decodes a PNG or JPEG image. `name` identifies the image in errors (a path or a form field).
-pub fn decode_image(bytes: &[u8], name: &str) -> Result<RgbImage> {
-    let image_error = |message: String| Error::Image {
+fn image_error(name: &str, message: String) -> Error {
+    Error::Image {
         name: name.to_string(),
         message,
-    };
-    let format = image::guess_format(bytes).map_err(|e| image_error(e.to_string()))?;
-    if !matches!(format, ImageFormat::Png | ImageFormat::Jpeg) {
-        return Err(image_error(format!("{format:?} is not supported")));
     }
+}
+
+/// PNG or JPEG, from the file's magic bytes.
+fn supported_format(bytes: &[u8], name: &str) -> Result<ImageFormat> {
+    let format = image::guess_format(bytes).map_err(|e| image_error(name, e.to_string()))?;
+    if !matches!(format, ImageFormat::Png | ImageFormat::Jpeg) {
+        return Err(image_error(name, format!("{format:?} is not supported")));
+    }
+    Ok(format)
+}
+
+/// `(width, height)` of a PNG or JPEG from its header alone, without decoding any pixels.
+pub fn image_size(bytes: &[u8], name: &str) -> Result<(u32, u32)> {
+    match supported_format(bytes, name)? {
+        ImageFormat::Jpeg => {
+            // libjpeg reports errors by unwinding; catch them here, as when decoding.
+            let size = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize)> {
+                let header = mozjpeg::Decompress::with_err(strict_jpeg_errors()).from_mem(bytes)?;
+                Ok(header.size())
+            });
+            match size {
+                Ok(Ok((w, h))) => Ok((
+                    u32::try_from(w).unwrap_or(u32::MAX),
+                    u32::try_from(h).unwrap_or(u32::MAX),
+                )),
+                Ok(Err(e)) => Err(image_error(name, e.to_string())),
+                Err(payload) => Err(image_error(
+                    name,
+                    panic_message(payload.as_ref()).to_string(),
+                )),
+            }
+        }
+        format => image::ImageReader::with_format(std::io::Cursor::new(bytes), format)
+            .into_dimensions()
+            .map_err(|e| image_error(name, e.to_string())),
+    }
+}
+
+/// Decodes a PNG or JPEG image. `name` identifies the image in errors (a path or a form field).
+pub fn decode_image(bytes: &[u8], name: &str) -> Result<RgbImage> {
+    let image_error = |message: String| image_error(name, message);
+    let format = supported_format(bytes, name)?;
     if format == ImageFormat::Jpeg {
         return decode_jpeg(bytes).map_err(image_error);
     }

@@ -121,9 +121,7 @@ impl Pipeline {
 
     /// What the request contract checks requests against.
     pub fn limits(&self) -> ModelLimits {
-        ModelLimits {
-            history_frames: self.config().history_frames,
-        }
+        ModelLimits::new(self.config().history_frames)
     }
 
     fn device(&self) -> &Device {

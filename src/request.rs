@@ -8,7 +8,7 @@ use image::RgbImage;
 use rayon::prelude::*;
 
 use crate::domain::{DrivingCommand, EgoInput, EgoStatus};
-use crate::image_input::decode_image;
+use crate::image_input::{decode_image, image_size};
 
 /// Most future frames one predict request may ask for.
 pub const MAX_HORIZON: usize = 16;
@@ -107,10 +107,25 @@ impl TaskKind {
     }
 }
 
-/// What the model takes, from its config.
+/// Pixels per frame accepted by default (`--max-image-pixels`): a 32-megapixel frame, four
+/// times a 4K camera's.
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 1 << 25;
+
+/// What the model takes (its history length, from its config) and how large a frame may be.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ModelLimits {
     pub history_frames: usize,
+    /// Width x height of one frame, checked from the image header before decoding.
+    pub max_image_pixels: u64,
+}
+
+impl ModelLimits {
+    pub fn new(history_frames: usize) -> Self {
+        Self {
+            history_frames,
+            max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
+        }
+    }
 }
 
 /// A number as a transport carried it: parsed and range-checked here.
@@ -369,7 +384,7 @@ pub fn validate<T: TaskInput>(raw: RawRequest, limits: &ModelLimits) -> Result<T
     let command = parse_command(raw.command.as_deref())?;
     let ego = parse_ego(raw.ego)?;
     check_frame_count(raw.frames.len(), limits)?;
-    let frames = decode_frames(raw.frames)?;
+    let frames = decode_frames(raw.frames, limits.max_image_pixels)?;
     let history = History::new(frames, ego, command, limits)?;
     T::from_parts(history, &options)
 }
@@ -387,13 +402,35 @@ fn check_frame_count(n: usize, limits: &ModelLimits) -> Result<(), RequestError>
     Ok(())
 }
 
-fn decode_frames(frames: Vec<RawFrame>) -> Result<Vec<RgbImage>, RequestError> {
+/// Decodes the frames in parallel; each frame's size is read from its header and checked
+/// before its pixels are decoded (a small file may declare a huge image).
+fn decode_frames(frames: Vec<RawFrame>, max_pixels: u64) -> Result<Vec<RgbImage>, RequestError> {
+    let check = |name: &str, (w, h): (u32, u32)| {
+        let pixels = u64::from(w) * u64::from(h);
+        if pixels > max_pixels {
+            return Err(RequestError::unacceptable(
+                "frame",
+                format!(
+                    "{}: {w}x{h} is {pixels} pixels, over the server's {max_pixels}-pixel limit \
+                     (--max-image-pixels)",
+                    quote(name)
+                ),
+            ));
+        }
+        Ok(())
+    };
     frames
         .into_par_iter()
         .map(|f| match f {
-            RawFrame::Encoded { name, bytes } => decode_image(&bytes, &name)
-                .map_err(|e| RequestError::malformed("frame", e.to_string())),
-            RawFrame::Decoded(image) => Ok(image),
+            RawFrame::Encoded { name, bytes } => {
+                let malformed = |e: crate::Error| RequestError::malformed("frame", e.to_string());
+                check(&name, image_size(&bytes, &name).map_err(malformed)?)?;
+                decode_image(&bytes, &name).map_err(malformed)
+            }
+            RawFrame::Decoded(image) => {
+                check("frame", image.dimensions())?;
+                Ok(image)
+            }
         })
         .collect()
 }
@@ -534,7 +571,10 @@ pub fn parse_ego_json(text: &str) -> Result<EgoInput, RequestError> {
 mod tests {
     use super::*;
 
-    const LIMITS: ModelLimits = ModelLimits { history_frames: 4 };
+    const LIMITS: ModelLimits = ModelLimits {
+        history_frames: 4,
+        max_image_pixels: 64,
+    };
 
     fn frame(w: u32, h: u32) -> RawFrame {
         RawFrame::Decoded(RgbImage::new(w, h))
@@ -620,6 +660,28 @@ mod tests {
             bytes: b"not an image".to_vec(),
         }]);
         check(TaskKind::Plan, r, "frame", Malformed);
+    }
+
+    #[test]
+    fn a_frame_over_the_pixel_limit_is_refused_before_decoding() {
+        // A PNG header that declares 60000 x 60000 pixels and holds no image data.
+        let mut png = b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR".to_vec();
+        png.extend_from_slice(&60_000u32.to_be_bytes());
+        png.extend_from_slice(&60_000u32.to_be_bytes());
+        png.extend_from_slice(&[8, 2, 0, 0, 0, 0, 0, 0, 0]);
+        let r = raw(vec![RawFrame::Encoded {
+            name: "bomb.png".into(),
+            bytes: png,
+        }]);
+        let e = validate::<PlanRequest>(r, &LIMITS).unwrap_err();
+        assert_eq!(
+            (e.field.as_str(), e.refusal),
+            ("frame", Refusal::Unacceptable)
+        );
+        assert!(e.message.contains("60000x60000"), "{}", e.message);
+        let e = validate::<PlanRequest>(raw(vec![frame(9, 8)]), &LIMITS).unwrap_err();
+        assert_eq!(e.field, "frame");
+        assert!(validate::<PlanRequest>(raw(vec![frame(8, 8)]), &LIMITS).is_ok());
     }
 
     #[test]

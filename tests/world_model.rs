@@ -72,7 +72,7 @@ fn request(n: usize, seed: u64) -> Req {
         acceleration: [0.2, 0.0],
         command: None,
     });
-    let limits = ModelLimits { history_frames: 4 };
+    let limits = ModelLimits::new(4);
     let history = History::new(frames(n), ego, DrivingCommand::Straight, &limits).unwrap();
     Req { history, seed }
 }

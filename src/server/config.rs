@@ -53,6 +53,13 @@ pub struct ServeArgs {
     /// Requests run through the model before readiness turns 200 (first-call costs).
     #[arg(long, env = "UNIDWM_WARMUP_REQUESTS", default_value_t = 1)]
     pub warmup_requests: usize,
+    /// Largest frame, in pixels (width x height), read from the image header before decoding;
+    /// a larger frame answers 422 `frame` without being decoded.
+    #[arg(long, env = "UNIDWM_MAX_IMAGE_PIXELS", default_value_t = crate::request::DEFAULT_MAX_IMAGE_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_image_pixels: u64,
+    /// Most items (`B`) in one Open Inference Protocol request; more answer 422 `FRAMES`.
+    #[arg(long, env = "UNIDWM_MAX_BATCH_ITEMS", default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_batch_items: u64,
     /// Most open streaming sessions (HTTP `/v1/sessions`, gRPC `Drive`, OIP sequences); a new
     /// one over it gets 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "UNIDWM_MAX_SESSIONS", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
@@ -60,6 +67,23 @@ pub struct ServeArgs {
     /// Idle seconds after which a session is evicted (its id then answers 404).
     #[arg(long, env = "UNIDWM_SESSION_TTL_S", default_value_t = 30.0, value_parser = positive_seconds)]
     pub session_ttl_s: f64,
+    /// API keys (repeat the flag, or separate with commas): required on inference, OIP and
+    /// metadata routes over HTTP (`Authorization: Bearer KEY` or `x-api-key: KEY`) and gRPC (the
+    /// same metadata). Health probes stay open.
+    #[arg(
+        long,
+        env = "UNIDWM_API_KEY",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub api_key: Vec<String>,
+    /// Require the API key on `/metrics` too.
+    #[arg(long, env = "UNIDWM_METRICS_AUTH")]
+    pub metrics_auth: bool,
+    /// Origins allowed to call the HTTP API from a browser (CORS); none by default, so a web
+    /// page cannot make a visitor's browser drive inference. `*` allows any.
+    #[arg(long, env = "UNIDWM_CORS_ORIGIN", value_delimiter = ',')]
+    pub cors_origin: Vec<String>,
     /// Log lines as text or JSON (on stderr).
     #[arg(long, env = "UNIDWM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

@@ -63,16 +63,18 @@ impl ModelInfo {
         }
     }
 
-    /// What the request contract checks requests against.
+    /// What the request contract checks requests against, with the default pixel limit.
     pub fn limits(&self) -> ModelLimits {
-        ModelLimits {
-            history_frames: self.history_frames,
-        }
+        ModelLimits::new(self.history_frames)
     }
 }
 
 #[derive(Clone, Debug)]
 pub struct EngineSettings {
+    /// `--max-image-pixels`.
+    pub max_image_pixels: u64,
+    /// `--max-batch-items`: most items one request (an OIP batch) may queue.
+    pub max_batch_items: usize,
     pub max_batch: usize,
     pub batch_window: Duration,
     pub queue_size: usize,
@@ -248,6 +250,8 @@ struct Shared {
 pub struct Engine {
     queue: SyncSender<Job>,
     timeout: Duration,
+    max_image_pixels: u64,
+    max_batch_items: usize,
     info: Arc<ModelInfo>,
     shared: Arc<Shared>,
 }
@@ -299,6 +303,8 @@ impl Engine {
         let engine = Engine {
             queue,
             timeout: settings.timeout,
+            max_image_pixels: settings.max_image_pixels,
+            max_batch_items: settings.max_batch_items,
             info: Arc::new(info),
             shared: shared.clone(),
         };
@@ -325,6 +331,19 @@ impl Engine {
 
     pub fn info(&self) -> &ModelInfo {
         &self.info
+    }
+
+    /// Most items one request may queue (OIP's `B`).
+    pub fn max_batch_items(&self) -> usize {
+        self.max_batch_items
+    }
+
+    /// What every request to this engine is validated against.
+    pub fn limits(&self) -> ModelLimits {
+        ModelLimits {
+            max_image_pixels: self.max_image_pixels,
+            ..self.info.limits()
+        }
     }
 
     pub fn stats(&self) -> EngineStats {

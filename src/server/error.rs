@@ -18,6 +18,8 @@ pub enum ErrorKind {
     /// The request is well-formed but the model cannot take it: frame count, sizes, ego values.
     Unprocessable,
     PayloadTooLarge,
+    /// No or a wrong API key.
+    Unauthorized,
     NotFound,
     /// The engine queue is full.
     QueueFull,
@@ -89,6 +91,7 @@ impl ApiError {
             ErrorKind::BadRequest => StatusCode::BAD_REQUEST,
             ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
             ErrorKind::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            ErrorKind::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorKind::NotFound => StatusCode::NOT_FOUND,
             ErrorKind::QueueFull => StatusCode::TOO_MANY_REQUESTS,
             ErrorKind::Timeout => StatusCode::GATEWAY_TIMEOUT,
@@ -102,6 +105,7 @@ impl ApiError {
             ErrorKind::BadRequest | ErrorKind::Unprocessable => tonic::Code::InvalidArgument,
             // What tonic itself answers for a message over its limit.
             ErrorKind::PayloadTooLarge => tonic::Code::OutOfRange,
+            ErrorKind::Unauthorized => tonic::Code::Unauthenticated,
             ErrorKind::NotFound => tonic::Code::NotFound,
             ErrorKind::QueueFull => tonic::Code::ResourceExhausted,
             ErrorKind::Timeout => tonic::Code::DeadlineExceeded,

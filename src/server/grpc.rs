@@ -13,6 +13,7 @@ use tonic::{Request as GrpcRequest, Response as GrpcResponse, Status};
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
+use super::auth::grpc_interceptor;
 use super::engine::Submit;
 use super::error::{ApiError, ErrorKind, REQUEST_ID_HEADER};
 use super::input::validated;
@@ -29,6 +30,7 @@ use crate::request::{
     PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
     ReconstructRequest, TaskInput,
 };
+use tonic::service::interceptor::InterceptedService;
 
 use pb::world_model_server::{WorldModel, WorldModelServer};
 use pb_oip::grpc_inference_service_server::{GrpcInferenceService, GrpcInferenceServiceServer};
@@ -71,12 +73,18 @@ pub async fn serve(
         let _ = stop.wait_for(|s| *s).await;
         set_health(&reporter, ServingStatus::NotServing).await;
     });
-    let world = WorldModelServer::new(WorldModelService(state.clone()))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
-    let inference = GrpcInferenceServiceServer::new(InferenceService(state.clone()))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+    let world = InterceptedService::new(
+        WorldModelServer::new(WorldModelService(state.clone()))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit),
+        grpc_interceptor(state.keys.clone()),
+    );
+    let inference = InterceptedService::new(
+        GrpcInferenceServiceServer::new(InferenceService(state.clone()))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit),
+        grpc_interceptor(state.keys.clone()),
+    );
     let mut rx = shutdown;
     tonic::transport::Server::builder()
         .add_service(health)
@@ -201,7 +209,7 @@ impl WorldModelService {
     async fn run<T: TaskInput + Submit>(&self, raw: RawRequest) -> Result<T::Reply, ApiError> {
         check_accepting(&self.0)?;
         let engine = self.0.engine()?;
-        let request: T = validated(raw, engine.info().limits()).await?;
+        let request: T = validated(raw, engine.limits()).await?;
         engine.submit(request).await
     }
 }

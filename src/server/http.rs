@@ -16,6 +16,7 @@ use http_body_util::BodyExt;
 use serde_json::json;
 use tower::ServiceBuilder;
 use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::cors::{AllowOrigin, CorsLayer};
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::request_id::{
     MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
@@ -29,9 +30,43 @@ use crate::error::panic_message;
 
 pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
 
-pub fn router(state: AppState) -> Router {
+/// CORS for the named origins (`*` for any); no layer, so no `Access-Control-*` headers, when
+/// none is named.
+fn cors(origins: &[String]) -> Result<Option<CorsLayer>, String> {
+    if origins.is_empty() {
+        return Ok(None);
+    }
+    let allow = if origins.iter().any(|o| o == "*") {
+        AllowOrigin::any()
+    } else {
+        let values = origins
+            .iter()
+            .map(|o| HeaderValue::from_str(o).map_err(|_| format!("`{o}` is not an origin")))
+            .collect::<Result<Vec<_>, _>>()?;
+        AllowOrigin::list(values)
+    };
+    Ok(Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([
+                axum::http::Method::GET,
+                axum::http::Method::POST,
+                axum::http::Method::DELETE,
+            ])
+            .allow_headers([
+                header::CONTENT_TYPE,
+                header::AUTHORIZATION,
+                header::HeaderName::from_static(super::auth::API_KEY_HEADER),
+                header::HeaderName::from_static(REQUEST_ID),
+            ])
+            .expose_headers([header::HeaderName::from_static(REQUEST_ID)]),
+    ))
+}
+
+pub fn router(state: AppState, cors_origins: &[String]) -> Result<Router, String> {
     let limit = state.body_limit;
-    Router::new()
+    let cors = cors(cors_origins)?;
+    let router = Router::new()
         .route("/v1/plan", post(tasks::plan))
         .route("/v1/reconstruct", post(tasks::reconstruct))
         .route("/v1/predict", post(tasks::predict))
@@ -85,13 +120,22 @@ pub fn router(state: AppState) -> Router {
                 .on_failure(DefaultOnFailure::new().level(tracing::Level::DEBUG)))
                 .layer(middleware::from_fn(record_metrics))
                 .layer(middleware::from_fn_with_state(limit, json_errors))
+                .layer(middleware::from_fn_with_state(
+                    state.keys.clone(),
+                    super::auth::require_key,
+                ))
                 .layer(middleware::from_fn(drain_unread_body))
                 .layer(middleware::from_fn_with_state(limit, refuse_oversized))
                 .layer(CatchPanicLayer::custom(panic_response))
                 .layer(DefaultBodyLimit::max(limit))
                 .layer(RequestBodyLimitLayer::new(limit)),
         )
-        .with_state(state)
+        .with_state(state);
+    // Outermost, so that a browser's preflight is answered before any key is asked for.
+    Ok(match cors {
+        Some(cors) => router.layer(cors),
+        None => router,
+    })
 }
 
 /// Request ids for requests that come without one: process-unique, increasing.

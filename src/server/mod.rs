@@ -2,6 +2,7 @@
 //! layers over one [`engine::Engine`] thread that owns the model; errors map to statuses in
 //! [`error`]. See `docs/server.md`.
 
+pub mod auth;
 pub mod config;
 pub mod engine;
 pub mod error;
@@ -41,6 +42,7 @@ use crate::embedded::{load_model, EMBEDDED_PRESET};
 use crate::error::{Error, Result};
 use crate::pipeline::Pipeline;
 use crate::request::{History, PlanRequest, Sampling};
+use auth::ApiKeys;
 use config::ServeArgs;
 use engine::{Engine, EngineSettings, ModelInfo};
 use error::{ApiError, ErrorKind};
@@ -53,16 +55,18 @@ pub struct AppState {
     /// Set once the model has loaded and warmed up.
     engine: Arc<OnceLock<Engine>>,
     pub sessions: Arc<Sessions>,
+    pub keys: ApiKeys,
     draining: Arc<AtomicBool>,
     pub body_limit: usize,
     metrics: PrometheusHandle,
 }
 
 impl AppState {
-    pub fn new(body_limit: usize, sessions: SessionSettings) -> Self {
+    pub fn new(body_limit: usize, sessions: SessionSettings, keys: ApiKeys) -> Self {
         Self {
             engine: Arc::new(OnceLock::new()),
             sessions: Arc::new(Sessions::new(sessions)),
+            keys,
             draining: Arc::new(AtomicBool::new(false)),
             body_limit,
             metrics: telemetry::metrics_handle(),
@@ -185,7 +189,16 @@ async fn run(args: ServeArgs) -> Result<()> {
     let local =
         |l: &tokio::net::TcpListener| l.local_addr().map(|a| a.to_string()).unwrap_or_default();
     let (http_addr, grpc_addr) = (local(&http_listener), local(&grpc_listener));
-    let state = AppState::new(args.body_limit_bytes(), args.session_settings());
+    let keys = ApiKeys::new(&args.api_key, args.metrics_auth);
+    if !keys.enabled() && !(args.addr.ip().is_loopback() && args.grpc_addr.ip().is_loopback()) {
+        tracing::warn!(
+            http = %args.addr,
+            grpc = %args.grpc_addr,
+            "listening beyond loopback without an API key: anyone who reaches these ports can \
+             run inference (set --api-key, or serve behind an authenticating proxy)"
+        );
+    }
+    let state = AppState::new(args.body_limit_bytes(), args.session_settings(), keys);
     // Idle sessions are evicted within a second of their TTL, even if nobody asks for them.
     let sweeper = state.sessions.clone();
     tokio::spawn(async move {
@@ -212,13 +225,19 @@ async fn run(args: ServeArgs) -> Result<()> {
         let _ = signal_tx.send(true);
     });
 
-    let http = axum::serve(http_listener, http::router(state.clone()))
-        .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
-        .into_future();
+    let http = axum::serve(
+        http_listener,
+        http::router(state.clone(), &args.cors_origin)
+            .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?,
+    )
+    .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
+    .into_future();
     let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
     let servers = async { tokio::try_join!(async { http.await.map_err(|e| e.to_string()) }, grpc) };
 
     let settings = EngineSettings {
+        max_image_pixels: args.max_image_pixels,
+        max_batch_items: args.max_batch_items as usize,
         max_batch: args.max_batch as usize,
         batch_window: Duration::from_millis(args.batch_window_ms),
         queue_size: args.queue_size as usize,

@@ -356,7 +356,11 @@ impl Inputs {
 }
 
 /// The raw requests of a batch of OIP inputs (one per `B`), with the same options.
-fn raw_requests(inputs: Vec<InTensor>, options: &RawOptions) -> Result<Vec<RawRequest>, ApiError> {
+fn raw_requests(
+    inputs: Vec<InTensor>,
+    options: &RawOptions,
+    max_items: usize,
+) -> Result<Vec<RawRequest>, ApiError> {
     let inputs = Inputs::by_name(inputs)?;
     let frames = &inputs.frames;
     let Data::U8(pixels) = &frames.data else {
@@ -377,6 +381,12 @@ fn raw_requests(inputs: Vec<InTensor>, options: &RawOptions) -> Result<Vec<RawRe
         return Err(ApiError::unprocessable(
             "FRAMES",
             format!("FRAMES: shape {d:?} is not [B, n, H, W, 3]"),
+        ));
+    }
+    if b > max_items {
+        return Err(ApiError::unprocessable(
+            "FRAMES",
+            format!("FRAMES: {b} items, over the server's {max_items} (--max-batch-items)"),
         ));
     }
     let ego = inputs.ego_values(b, n)?;
@@ -425,7 +435,7 @@ async fn run_all<T: TaskInput + Submit>(
     engine: &Engine,
     raws: Vec<RawRequest>,
 ) -> Result<Vec<T::Reply>, ApiError> {
-    let limits = engine.info().limits();
+    let limits = engine.limits();
     let mut requests = Vec::with_capacity(raws.len());
     for raw in raws {
         requests.push(validated::<T>(raw, limits).await.map_err(tensor_field)?);
@@ -542,7 +552,8 @@ pub async fn infer(
             ),
         ));
     }
-    let raws = tokio::task::spawn_blocking(move || raw_requests(inputs, &options))
+    let max_items = engine.max_batch_items();
+    let raws = tokio::task::spawn_blocking(move || raw_requests(inputs, &options, max_items))
         .await
         .map_err(|e| ApiError::internal(format!("input conversion failed: {e}")))??;
     let tensors = match (sequence(params)?, task) {

@@ -334,7 +334,7 @@ pub async fn push(
     if raw.command.as_deref().is_none_or(|c| c.trim().is_empty()) {
         raw.command = Some(s.command.name().to_string());
     }
-    let request: PlanRequest = validated(raw, engine.info().limits()).await?;
+    let request: PlanRequest = validated(raw, engine.limits()).await?;
     let size = request.history.frames()[0].dimensions();
     match s.frame_size {
         Some(first) if first != size => {

@@ -31,7 +31,7 @@ pub async fn plan(
 ) -> Result<Response, ApiError> {
     let (_, raw) = accept(&state, req, TaskKind::Plan).await?;
     let engine = state.engine()?;
-    let request: PlanRequest = validated(raw, engine.info().limits()).await?;
+    let request: PlanRequest = validated(raw, engine.limits()).await?;
     let plan = engine.submit(request).await?;
     let info = engine.info().clone();
     rendered("plan", move || Ok(plan_json(&plan, &info).into_response())).await
@@ -43,7 +43,7 @@ pub async fn reconstruct(
 ) -> Result<Response, ApiError> {
     let (params, raw) = accept(&state, req, TaskKind::Reconstruct).await?;
     let engine = state.engine()?;
-    let request: ReconstructRequest = validated(raw, engine.info().limits()).await?;
+    let request: ReconstructRequest = validated(raw, engine.limits()).await?;
     // The PLY colours come from the input frames, which the engine consumes.
     let frames = (params.format == Format::Ply).then(|| request.history.frames().to_vec());
     let rec = engine.submit(request).await?;
@@ -60,7 +60,7 @@ pub async fn predict(
 ) -> Result<Response, ApiError> {
     let (params, raw) = accept(&state, req, TaskKind::Predict).await?;
     let engine = state.engine()?;
-    let request: PredictRequest = validated(raw, engine.info().limits()).await?;
+    let request: PredictRequest = validated(raw, engine.limits()).await?;
     let pred = engine.submit(request).await?;
     let info = engine.info().clone();
     rendered("predict", move || render_prediction(&pred, &params, &info)).await
