@@ -47,6 +47,26 @@ fn eval_reports_every_metric() {
     }
     let delta1 = json["depth"]["delta1"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&delta1));
+    // The PDM score and its sub-scores of the model, the baselines and the reference.
+    for planner in [
+        "planning",
+        "planning.baselines.constant_velocity",
+        "planning.baselines.ego_mlp",
+        "planning.reference",
+    ] {
+        let p = planner.split('.').fold(&json, |v, k| &v[k]);
+        for key in ["pdms", "nc", "dac", "ep", "ttc", "c", "ade", "fde"] {
+            let x = p[key]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{planner}.{key}: {} in {json}", p[key]));
+            assert!(
+                x.is_finite() && (key.ends_with("de") || (0.0..=1.0).contains(&x)),
+                "{planner}.{key} = {x}"
+            );
+        }
+    }
+    // The reference is the ground-truth drive.
+    assert_eq!(json["planning"]["reference"]["ade"], 0.0);
 }
 
 #[test]

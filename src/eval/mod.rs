@@ -1,13 +1,15 @@
 //! Evaluation of a world model on the procedural driving world ([`crate::sim`]): planning
-//! (ADE / FDE over 4 s), depth (AbsRel, delta1) and point maps (Chamfer) of the last history
-//! frame, and next-frame prediction (PSNR), next to baselines (constant velocity, an Ego-MLP
-//! trained on ego status only, copying the last frame).
+//! (ADE / FDE over 4 s and NAVSIM's PDM score, [`pdm`]), depth (AbsRel, delta1) and point maps
+//! (Chamfer) of the last history frame, and next-frame prediction (PSNR), next to baselines
+//! (constant velocity, an Ego-MLP trained on ego status only, copying the last frame) and, for
+//! the PDM score, the privileged reference planner.
 //!
 //! [`run`] is the library entry point of `unidwm eval`; its [`EvalReport`] serialises to the
 //! JSON the command prints.
 
 pub mod baselines;
 pub mod metrics;
+pub mod pdm;
 
 use std::ops::Range;
 use std::time::Instant;
@@ -24,8 +26,9 @@ use crate::sim::{self, Sequence};
 use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
 use metrics::{
     chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator,
-    PlanningAccumulator, PsnrAccumulator, MAX_DEPTH,
+    PsnrAccumulator, MAX_DEPTH,
 };
+use pdm::{PdmScores, PlannerAccumulator, PlannerScores};
 
 /// Seeds of the Ego-MLP baseline's training data (inside [`TRAIN_SEEDS`]).
 pub const EGO_MLP_TRAIN_SEEDS: Range<u64> = 0..20_000;
@@ -66,23 +69,10 @@ impl Default for EvalOptions {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct AdeFde {
-    pub ade: f32,
-    pub fde: f32,
-}
-
-impl From<&PlanningAccumulator> for AdeFde {
-    fn from(acc: &PlanningAccumulator) -> Self {
-        let (ade, fde) = acc.mean();
-        Self { ade, fde }
-    }
-}
-
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PlanningBaselines {
-    pub constant_velocity: AdeFde,
-    pub ego_mlp: AdeFde,
+    pub constant_velocity: PlannerScores,
+    pub ego_mlp: PlannerScores,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -90,7 +80,13 @@ pub struct PlanningReport {
     /// Mean over sequences of the mean (ADE) / final (FDE) (x, y) error over 4 s, metres.
     pub ade: f32,
     pub fde: f32,
+    /// Means over sequences of NAVSIM's PDM score and its sub-scores ([`pdm`]).
+    #[serde(flatten)]
+    pub pdm: PdmScores,
     pub baselines: PlanningBaselines,
+    /// The privileged reference planner (the sim's own drive from the true state): the upper
+    /// bound, and the progress yardstick of every EP.
+    pub reference: PlannerScores,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -257,9 +253,10 @@ fn train_ego_mlp(opts: &EvalOptions, log: &dyn Fn(String)) -> Result<EgoMlp> {
 /// The figures accumulated over sequences.
 #[derive(Default)]
 struct Scores {
-    plan: PlanningAccumulator,
-    constant_velocity: PlanningAccumulator,
-    ego_mlp: PlanningAccumulator,
+    plan: PlannerAccumulator,
+    constant_velocity: PlannerAccumulator,
+    ego_mlp: PlannerAccumulator,
+    reference: PlannerAccumulator,
     depth: DepthAccumulator,
     points: ChamferAccumulator,
     psnr: PsnrAccumulator,
@@ -323,13 +320,18 @@ impl Evaluator<'_> {
                 seq.future_poses.len()
             )));
         }
-        scores.plan.add(&poses, &seq.future_poses);
         lap("plan");
+        let truth = sim::Truth::new(seed, None)?;
+        let refs = pdm::reference_states(&truth)?;
+        let gt = &seq.future_poses;
+        scores.plan.add(&truth, &refs, &poses, gt)?;
         let ego_hist = ego_history(seq)?;
         let cv = constant_velocity(&ego_hist);
-        scores.constant_velocity.add(&cv, &seq.future_poses);
+        scores.constant_velocity.add(&truth, &refs, &cv, gt)?;
         let mlp = self.ego_mlp.predict(&ego_hist, seq.command)?;
-        scores.ego_mlp.add(&mlp, &seq.future_poses);
+        scores.ego_mlp.add(&truth, &refs, &mlp, gt)?;
+        scores.reference.add_reference(&truth, &refs, gt)?;
+        lap("pdm");
 
         // Geometry of the last history frame, as `reconstruct` gives it: the geometry decoder
         // decodes each frame on its own (src/models/geometry_decoder.rs), so decoding the last
@@ -386,17 +388,19 @@ impl Evaluator<'_> {
 
 impl Scores {
     fn report(&self, seeds: &Range<u64>) -> EvalReport {
-        let (ade, fde) = self.plan.mean();
+        let model = self.plan.mean();
         EvalReport {
             seeds: [seeds.start, seeds.end],
             sequences: self.plan.count(),
             planning: PlanningReport {
-                ade,
-                fde,
+                ade: model.ade,
+                fde: model.fde,
+                pdm: model.pdm,
                 baselines: PlanningBaselines {
-                    constant_velocity: (&self.constant_velocity).into(),
-                    ego_mlp: (&self.ego_mlp).into(),
+                    constant_velocity: self.constant_velocity.mean(),
+                    ego_mlp: self.ego_mlp.mean(),
                 },
+                reference: self.reference.mean(),
             },
             depth: DepthReport {
                 abs_rel: self.depth.abs_rel(),

@@ -19,9 +19,12 @@ pub const MAX_STEER: f64 = 0.6;
 const A_LAT: f64 = 2.5;
 /// Comfortable deceleration towards slower parts of the route (m/s^2).
 const B_PLAN: f64 = 1.8;
-/// Ego front bumper ahead of the rear axle; half the length of other vehicles.
-const EGO_FRONT: f64 = 3.7;
+/// Ego front bumper ahead of the rear axle; half the length and width of every vehicle.
+pub const EGO_FRONT: f64 = 3.7;
 pub const VEHICLE_HALF_LEN: f64 = 2.25;
+pub const VEHICLE_HALF_WIDTH: f64 = 0.9;
+/// Ego rear bumper behind the rear axle: the ego is the same 4.5 m x 1.8 m car as the others.
+pub const EGO_REAR: f64 = 2.0 * VEHICLE_HALF_LEN - EGO_FRONT;
 /// Where the ego starts on its path (the road starts 25 m behind it).
 const START_S: f64 = 25.0;
 /// Substeps of history before the last history frame plus warm-up.
@@ -433,15 +436,31 @@ impl Drive {
 
     /// Poses (x, y, heading) of the other vehicles at sub-step `i`.
     pub fn vehicles(&self, i: usize) -> Vec<(f64, f64, f64)> {
+        self.vehicle_states(i)
+            .into_iter()
+            .map(|v| (v.x, v.y, v.h))
+            .collect()
+    }
+
+    /// The other vehicles at sub-step `i` (also past the last stored step), each with a stable
+    /// id: 0 the lead, 1 + k the k-th mover.
+    pub fn vehicle_states(&self, i: usize) -> Vec<VehicleState> {
         let path = &self.route.path;
         let t = (i as f64 - self.t0 as f64) * DT;
         let mut out = Vec::new();
-        if self.route.lead.is_some() {
-            let p = path.pose(self.lead_s[i]);
-            out.push((p.x, p.y, p.h));
+        if let Some(l) = &self.route.lead {
+            let p = path.pose(self.lead_s_at(i));
+            out.push(VehicleState {
+                id: 0,
+                x: p.x,
+                y: p.y,
+                h: p.h,
+                v: l.speed(i as f64 * DT),
+            });
         }
         let s_ego0 = self.steps[self.t0].s;
-        for m in &self.route.movers {
+        for (k, m) in self.route.movers.iter().enumerate() {
+            let id = 1 + k;
             match *m {
                 Mover::OnPath { s_rel, v } => {
                     let s = s_ego0 + s_rel - v * t;
@@ -450,11 +469,13 @@ impl Drive {
                     }
                     let p = path.pose(s);
                     let (lx, ly) = left(p.h);
-                    out.push((
-                        p.x + lx * 2.0 * LANE_OFFSET,
-                        p.y + ly * 2.0 * LANE_OFFSET,
-                        p.h + PI,
-                    ));
+                    out.push(VehicleState {
+                        id,
+                        x: p.x + lx * 2.0 * LANE_OFFSET,
+                        y: p.y + ly * 2.0 * LANE_OFFSET,
+                        h: p.h + PI,
+                        v,
+                    });
                 }
                 Mover::OnLine {
                     x,
@@ -465,12 +486,43 @@ impl Drive {
                     v,
                 } => {
                     let q = q0 + v * t;
-                    out.push((x + dx * q, y + dy * q, dy.atan2(dx)));
+                    out.push(VehicleState {
+                        id,
+                        x: x + dx * q,
+                        y: y + dy * q,
+                        h: dy.atan2(dx),
+                        v,
+                    });
                 }
             }
         }
         out
     }
+
+    /// The lead's arc length at sub-step `i`; past the drive's end it goes on with the same
+    /// integration as [`drive`] (the scorer looks up to 0.9 s beyond the 4 s horizon).
+    fn lead_s_at(&self, i: usize) -> f64 {
+        let last = self.lead_s.len() - 1;
+        let Some(l) = &self.route.lead else {
+            return 0.0;
+        };
+        let mut s = self.lead_s[i.min(last)];
+        for j in last..i {
+            let t = j as f64 * DT;
+            s += 0.5 * (l.speed(t) + l.speed(t + DT)) * DT;
+        }
+        s
+    }
+}
+
+/// Another vehicle at one sub-step: world pose and speed (m/s).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct VehicleState {
+    pub id: usize,
+    pub x: f64,
+    pub y: f64,
+    pub h: f64,
+    pub v: f64,
 }
 
 pub(crate) fn drive(seed: u64, command: Option<DrivingCommand>) -> Drive {
@@ -566,15 +618,27 @@ pub(crate) fn drive(seed: u64, command: Option<DrivingCommand>) -> Drive {
 impl Drive {
     /// Pose (x, y, heading) of sub-step `i` in the last history frame's ego frame.
     pub fn relative_pose(&self, i: usize) -> [f64; 3] {
-        let r = &self.steps[self.t0];
         let p = &self.steps[i];
-        let (dx, dy) = (p.x - r.x, p.y - r.y);
+        self.to_reference([p.x, p.y, p.yaw])
+    }
+
+    /// A world pose in the last history frame's ego frame.
+    pub fn to_reference(&self, [x, y, h]: [f64; 3]) -> [f64; 3] {
+        let r = &self.steps[self.t0];
+        let (dx, dy) = (x - r.x, y - r.y);
         let (c, s) = (r.yaw.cos(), r.yaw.sin());
         [
             c * dx + s * dy,
             -s * dx + c * dy,
-            super::road::wrap_angle(p.yaw - r.yaw),
+            super::road::wrap_angle(h - r.yaw),
         ]
+    }
+
+    /// A point of the last history frame's ego frame in the world.
+    pub fn to_world(&self, [x, y]: [f64; 2]) -> [f64; 2] {
+        let r = &self.steps[self.t0];
+        let (c, s) = (r.yaw.cos(), r.yaw.sin());
+        [r.x + c * x - s * y, r.y + s * x + c * y]
     }
 
     pub fn motion(&self, seed: u64) -> super::Motion {

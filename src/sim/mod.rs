@@ -12,17 +12,23 @@
 //! - `world`: the static decor (buildings, poles, trees, parked cars), colours, per-frame scenes.
 //! - `render`: ray casting and frame rendering.
 //! - `sample`: a sequence as training and evaluation read it.
+//! - `truth`: what a plan is scored against (surfaces, lanes, objects over time, the reference).
 
 mod ego;
 mod render;
 mod road;
 mod sample;
+mod truth;
 mod world;
 
-pub use ego::{LeadMode, Scenario, DT, MAX_STEER, WHEELBASE};
+pub use ego::{
+    LeadMode, Scenario, DT, EGO_FRONT, EGO_REAR, MAX_STEER, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH,
+    WHEELBASE,
+};
 pub use render::{Hit, HitKind, ObjectKind, Scene, SceneBox, Sphere, MAX_DISTANCE};
 pub use road::{Surface, RAISE};
 pub use sample::{sample, Sample, MAX_DEPTH_M};
+pub use truth::{Track, Truth};
 pub use world::World;
 
 use crate::domain::DrivingCommand;

@@ -37,6 +37,11 @@ impl Surface {
         matches!(self, Surface::Kerb | Surface::Sidewalk)
     }
 
+    /// Lanes and their markings: what a vehicle may drive on.
+    pub fn drivable(self) -> bool {
+        matches!(self, Surface::Road | Surface::Marking)
+    }
+
     fn priority(self) -> u8 {
         match self {
             Surface::Road | Surface::Marking => 3,
@@ -259,18 +264,18 @@ impl Piece {
         }
     }
 
-    /// The ground surface at (px, py) by this piece, None outside it (or on its grass).
-    pub fn surface(&self, px: f64, py: f64) -> Option<Surface> {
+    /// Distance along the centreline from the piece start and signed offset left of it of
+    /// (px, py), for a straight or curved piece that covers the point (None for junctions).
+    fn local(&self, px: f64, py: f64) -> Option<(f64, f64)> {
         match *self {
             Piece::Straight {
                 x, y, len, c, s, ..
             } => {
                 let (dx, dy) = (px - x, py - y);
                 let along = dx * c + dy * s;
-                if !(0.0..=len).contains(&along) {
-                    return None;
-                }
-                cross_section(along, -dx * s + dy * c)
+                (0.0..=len)
+                    .contains(&along)
+                    .then_some((along, -dx * s + dy * c))
             }
             Piece::Curve {
                 cx,
@@ -286,10 +291,20 @@ impl Piece {
                     return None;
                 }
                 let a = wrap_angle(dy.atan2(dx) - phi0) * sign;
-                if !(0.0..=sweep).contains(&a) {
-                    return None;
-                }
-                cross_section(a * r, sign * (r - rho))
+                (0.0..=sweep)
+                    .contains(&a)
+                    .then_some((a * r, sign * (r - rho)))
+            }
+            Piece::Junction { .. } => None,
+        }
+    }
+
+    /// The ground surface at (px, py) by this piece, None outside it (or on its grass).
+    pub fn surface(&self, px: f64, py: f64) -> Option<Surface> {
+        match *self {
+            Piece::Straight { .. } | Piece::Curve { .. } => {
+                let (along, d) = self.local(px, py)?;
+                cross_section(along, d)
             }
             Piece::Junction { x, y, c, s, .. } => {
                 let (dx, dy) = (px - x, py - y);
@@ -405,16 +420,64 @@ fn cross_section(along: f64, d: f64) -> Option<Surface> {
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Roads {
     pub pieces: Vec<(Piece, [f64; 4])>,
+    /// Per piece, the first piece of the run of straight and curved pieces that continue one
+    /// another (one road, so one pair of lanes).
+    roads: Vec<usize>,
 }
 
 impl Roads {
     pub fn add(&mut self, p: Piece) {
+        let i = self.pieces.len();
+        let road = match (self.pieces.last(), p) {
+            (_, Piece::Junction { .. }) | (None, _) | (Some((Piece::Junction { .. }, _)), _) => i,
+            (Some((prev, _)), _) => {
+                let (x0, y0, h0) = prev.local_to_world(prev.length(), 0.0);
+                let (x1, y1, h1) = p.local_to_world(0.0, 0.0);
+                let joined = (x0 - x1).hypot(y0 - y1) < 1e-6 && wrap_angle(h0 - h1).abs() < 1e-6;
+                if joined {
+                    self.roads[i - 1]
+                } else {
+                    i
+                }
+            }
+        };
         self.pieces.push((p, p.bounds()));
+        self.roads.push(road);
     }
 
     /// The highest-priority surface over all pieces at (x, y); grass outside every road.
     pub fn surface(&self, x: f64, y: f64) -> Surface {
         surface_of(self.pieces.iter(), x, y)
+    }
+
+    /// The lanes containing (x, y): `2 * road + side` (side 1 left of the centreline) on
+    /// straight and curved pieces; a junction's square has no lanes.
+    pub fn lanes(&self, x: f64, y: f64) -> Vec<usize> {
+        let mut lanes: Vec<usize> = self
+            .near(x, y)
+            .filter_map(|(i, p)| {
+                let (_, d) = p.local(x, y)?;
+                (d.abs() <= HALF_ROAD).then_some(2 * self.roads[i] + usize::from(d > 0.0))
+            })
+            .collect();
+        lanes.dedup();
+        lanes
+    }
+
+    /// Whether (x, y) is on the road surface of a junction.
+    pub fn in_junction(&self, x: f64, y: f64) -> bool {
+        self.near(x, y).any(|(_, p)| {
+            matches!(p, Piece::Junction { .. }) && p.surface(x, y).is_some_and(Surface::drivable)
+        })
+    }
+
+    /// The pieces (with their index) whose bounds hold (x, y).
+    fn near(&self, x: f64, y: f64) -> impl Iterator<Item = (usize, &Piece)> {
+        self.pieces
+            .iter()
+            .enumerate()
+            .filter(move |(_, (_, b))| x >= b[0] && y >= b[1] && x <= b[2] && y <= b[3])
+            .map(|(i, (p, _))| (i, p))
     }
 }
 

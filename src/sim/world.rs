@@ -1,7 +1,7 @@
 //! A whole world of one seed: the ego's drive, the static decor along the roads (buildings,
 //! poles, trees, parked cars), its colours, and the scene around each frame's camera.
 
-use super::ego::{drive, Drive, VEHICLE_HALF_LEN};
+use super::ego::{drive, Drive, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
 use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DISTANCE};
 use super::road::{Piece, Roads, Surface, WALK_OUT};
 use super::{check_command, Camera, Frame, Motion, Rand, SimOptions, HISTORY_FRAMES};
@@ -9,7 +9,7 @@ use super::{CAMERA_FORWARD, CAMERA_HEIGHT};
 use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
 
-const VEHICLE_HALF: [f32; 3] = [VEHICLE_HALF_LEN as f32, 0.9, 0.75];
+const VEHICLE_HALF: [f32; 3] = [VEHICLE_HALF_LEN as f32, VEHICLE_HALF_WIDTH as f32, 0.75];
 
 /// The world of one seed. Frames are numbered 0..=3 (history, oldest first) and 4 (next).
 pub struct World {
@@ -256,6 +256,15 @@ impl World {
 
     pub fn motion(&self) -> Motion {
         self.drive.motion(self.seed)
+    }
+
+    pub(crate) fn drive(&self) -> &Drive {
+        &self.drive
+    }
+
+    /// The static decor: buildings, poles, tree trunks and parked vehicles.
+    pub(crate) fn static_boxes(&self) -> &[SceneBox] {
+        &self.boxes
     }
 
     fn check_frame(frame: usize) -> Result<()> {
