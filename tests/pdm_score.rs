@@ -335,3 +335,51 @@ fn a_plan_across_the_sidewalk_leaves_the_drivable_area() {
     let s = score(&truth, &refs, &plan_states(&truth, &poses, 0.5)).unwrap();
     assert_eq!((s.dac, s.pdms), (0.0, 0.0), "{s:?}");
 }
+
+#[test]
+fn lanes_continue_across_road_pieces_and_junctions_have_none() {
+    let mut curves = 0;
+    let mut junctions = 0;
+    for seed in 1_000_000..1_000_100u64 {
+        let truth = Truth::new(seed, None).unwrap();
+        let path = truth.reference(0.1, 40).unwrap();
+        match generate_motion(seed).scenario {
+            // Drives that enter or leave the curve within 4 s cross from one piece to the next.
+            Scenario::Curve { distance, .. } if distance.abs() < 20.0 => {
+                curves += 1;
+                let own = truth.lanes([path[0][0], path[0][1]]);
+                assert_eq!(own.len(), 1, "seed {seed}: {own:?}");
+                for &[x, y, h] in &path {
+                    assert_eq!(truth.lanes([x, y]), own, "seed {seed} at ({x}, {y})");
+                    assert!(!truth.in_junction([x, y]));
+                    // 3.5 m to the left: the oncoming lane.
+                    let left = truth.lanes([x - 3.5 * h.sin(), y + 3.5 * h.cos()]);
+                    assert!(
+                        left.len() == 1 && left != own,
+                        "seed {seed}: {left:?} {own:?}"
+                    );
+                }
+            }
+            Scenario::Intersection { distance, .. } if (-5.0..10.0).contains(&distance) => {
+                junctions += 1;
+                let inside: Vec<bool> = path
+                    .iter()
+                    .map(|p| truth.in_junction([p[0], p[1]]))
+                    .collect();
+                assert!(inside.iter().any(|&b| b), "seed {seed}");
+                for (p, &b) in path.iter().zip(&inside) {
+                    assert_eq!(
+                        b,
+                        truth.lanes([p[0], p[1]]).is_empty(),
+                        "seed {seed} at {p:?}"
+                    );
+                }
+            }
+            _ => {}
+        }
+    }
+    assert!(
+        curves >= 3 && junctions >= 3,
+        "{curves} curves, {junctions} junctions"
+    );
+}

@@ -137,6 +137,8 @@ impl Truth {
         let drive = self.drive();
         let s0 = drive.steps[drive.t0].s;
         let [x, y] = drive.to_world(p);
-        drive.route.path.project(x, y, s0 + p[0].hypot(p[1])) - s0
+        // The path is searched near the guess; the forward distance is close to the arc length
+        // ahead and behind.
+        drive.route.path.project(x, y, s0 + p[0]) - s0
     }
 }
