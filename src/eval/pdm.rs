@@ -425,7 +425,7 @@ fn area(scene: &dyn Scene, pose: [f64; 3]) -> Area {
     touched.dedup();
     // navsim: more than one lane holds a corner, and no lane holds all four.
     let multiple_lanes =
-        touched.len() > 1 && !touched.iter().all(|l| lanes.iter().all(|c| c.contains(l)));
+        touched.len() > 1 && !touched.iter().any(|l| lanes.iter().all(|c| c.contains(l)));
     Area {
         corners,
         multiple_lanes,
@@ -694,6 +694,46 @@ mod tests {
             );
         }
         assert!(comfortable(&s));
+    }
+
+    /// Lane 0 is |y| <= 1.75; lane 1, y >= 0.5, overlaps it (as lane connectors do).
+    struct Overlapping;
+
+    impl Scene for Overlapping {
+        fn tracks(&self, _: f64) -> Vec<Track> {
+            Vec::new()
+        }
+        fn drivable(&self, p: [f64; 2]) -> bool {
+            p[1] >= -1.75
+        }
+        fn lanes(&self, p: [f64; 2]) -> Vec<usize> {
+            let mut lanes = Vec::new();
+            if p[1].abs() <= 1.75 {
+                lanes.push(0);
+            }
+            if p[1] >= 0.5 {
+                lanes.push(1);
+            }
+            lanes
+        }
+        fn in_junction(&self, _: [f64; 2]) -> bool {
+            false
+        }
+        fn progress(&self, p: [f64; 2]) -> f64 {
+            p[0]
+        }
+    }
+
+    #[test]
+    fn straddling_means_no_lane_holds_the_whole_box() {
+        // At y = 0 the box (|y| <= 0.9) lies in lane 0 and half in lane 1: one lane holds it.
+        let inside = area(&Overlapping, [0.0, 0.0, 0.0]);
+        assert!(!inside.multiple_lanes && !inside.off_road);
+        // At y = 1.2 (0.3 ..= 2.1) no lane holds all four corners.
+        assert!(area(&Overlapping, [0.0, 1.2, 0.0]).multiple_lanes);
+        // A corner outside every lane is off the road, not in another lane.
+        let off = area(&Overlapping, [0.0, -1.5, 0.0]);
+        assert!(off.off_road && !off.multiple_lanes);
     }
 
     #[test]
