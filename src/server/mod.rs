@@ -190,7 +190,8 @@ async fn run(args: ServeArgs) -> Result<()> {
         |l: &tokio::net::TcpListener| l.local_addr().map(|a| a.to_string()).unwrap_or_default();
     let (http_addr, grpc_addr) = (local(&http_listener), local(&grpc_listener));
     let keys = ApiKeys::new(&args.api_key, args.metrics_auth);
-    if !keys.enabled() && !(args.addr.ip().is_loopback() && args.grpc_addr.ip().is_loopback()) {
+    let loopback_only = args.addr.ip().is_loopback() && args.grpc_addr.ip().is_loopback();
+    if !keys.enabled() && !loopback_only {
         tracing::warn!(
             http = %args.addr,
             grpc = %args.grpc_addr,
