@@ -223,3 +223,105 @@ async fn versioned_oip_paths_null_ego_and_absurd_flags() {
         .unwrap();
     assert_eq!(r.status(), 200);
 }
+
+/// Checks `instance` against `#/components/schemas/{schema}` of the OpenAPI document.
+fn assert_matches_schema(doc: &Value, schema: &str, instance: &Value) {
+    let mut root = serde_json::json!({"$ref": format!("#/components/schemas/{schema}")});
+    root["components"] = doc["components"].clone();
+    let validator = jsonschema::validator_for(&root).unwrap_or_else(|e| panic!("{schema}: {e}"));
+    let errors: Vec<String> = validator
+        .iter_errors(instance)
+        .map(|e| e.to_string())
+        .collect();
+    assert!(errors.is_empty(), "{schema}: {errors:?}");
+}
+
+#[tokio::test]
+async fn real_requests_and_answers_match_the_generated_openapi_document() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let doc: Value = client
+        .get(server.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    // Every route of the router is in the document, with its method.
+    for (method, path) in [
+        ("post", "/v1/plan"),
+        ("post", "/v1/reconstruct"),
+        ("post", "/v1/predict"),
+        ("post", "/v1/sessions"),
+        ("get", "/v1/sessions/{id}"),
+        ("delete", "/v1/sessions/{id}"),
+        ("post", "/v1/sessions/{id}/frames"),
+        ("post", "/v2/models/{name}/infer"),
+        ("get", "/v2/models/{name}"),
+        ("get", "/health/ready"),
+        ("get", "/metrics"),
+    ] {
+        assert!(doc["paths"][path][method].is_object(), "{method} {path}");
+    }
+    let plan = client
+        .post(server.url("/v1/plan?steps=2"))
+        .multipart(form(&[A], &[("command", "left")]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(plan.status(), 200);
+    assert_matches_schema(&doc, "PlanReply", &plan.json().await.unwrap());
+    let rec = client
+        .post(server.url("/v1/reconstruct"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_matches_schema(&doc, "ReconstructReply", &rec.json().await.unwrap());
+    let pred = client
+        .post(server.url("/v1/predict?steps=1"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_matches_schema(&doc, "PredictReply", &pred.json().await.unwrap());
+    let refused = client
+        .post(server.url("/v1/plan?steps=0"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(refused.status(), 422);
+    let body: Value = refused.json().await.unwrap();
+    assert_matches_schema(&doc, "ErrorBody", &body);
+    let created = client
+        .post(server.url("/v1/sessions"))
+        .send()
+        .await
+        .unwrap();
+    let created: Value = created.json().await.unwrap();
+    assert_matches_schema(&doc, "SessionCreated", &created);
+    let id = created["session_id"].as_str().unwrap();
+    let pushed = client
+        .post(server.url(&format!("/v1/sessions/{id}/frames?include=depth")))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_matches_schema(&doc, "SessionPushReply", &pushed.json().await.unwrap());
+    let state: Value = client
+        .get(server.url(&format!("/v1/sessions/{id}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_matches_schema(&doc, "SessionState", &state);
+    // The schemas are not vacuous: a wrong body fails them.
+    let wrong = serde_json::json!({"trajectory": {"poses": "none"}, "model": {}});
+    let mut root = serde_json::json!({"$ref": "#/components/schemas/PlanReply"});
+    root["components"] = doc["components"].clone();
+    assert!(!jsonschema::validator_for(&root).unwrap().is_valid(&wrong));
+}

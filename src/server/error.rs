@@ -126,11 +126,12 @@ impl ApiError {
 
     /// The JSON body: `{"error": "...", "field": "..." or null}`, plus `request_id` when known.
     pub fn body(&self) -> serde_json::Value {
-        let mut body = serde_json::json!({"error": self.public_message(), "field": self.field});
-        if let Some(id) = &self.request_id {
-            body["request_id"] = id.as_str().into();
-        }
-        body
+        serde_json::to_value(super::wire::ErrorBody {
+            error: self.public_message().to_string(),
+            field: self.field.clone(),
+            request_id: self.request_id.clone(),
+        })
+        .unwrap_or_default()
     }
 }
 

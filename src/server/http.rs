@@ -25,7 +25,7 @@ use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
-use super::{oip_rest, openapi, session_routes, tasks, AppState};
+use super::{oip_rest, openapi, session_routes, tasks, wire, AppState};
 use crate::error::panic_message;
 
 pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
@@ -155,15 +155,23 @@ impl MakeRequestId for CountingRequestId {
 
 /// 200 while the engine has not died (loading counts as live); 503 after, so an orchestrator
 /// restarts the process.
-async fn live(State(state): State<AppState>) -> Response {
+#[utoipa::path(get, path = "/health/live", tag = "health",
+    responses((status = 200, description = "Live", body = wire::ProbeJson),
+              (status = 503, description = "The engine died", body = wire::ProbeJson)))]
+pub(super) async fn live(State(state): State<AppState>) -> Response {
     oip_rest::probe("live", state.live())
 }
 
-async fn ready(State(state): State<AppState>) -> Response {
+#[utoipa::path(get, path = "/health/ready", tag = "health",
+    responses((status = 200, description = "Ready", body = wire::ProbeJson),
+              (status = 503, description = "Loading or shutting down", body = wire::ProbeJson)))]
+pub(super) async fn ready(State(state): State<AppState>) -> Response {
     oip_rest::readiness(&state)
 }
 
-async fn metrics_text(State(state): State<AppState>) -> Response {
+#[utoipa::path(get, path = "/metrics", tag = "health",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
+pub(super) async fn metrics_text(State(state): State<AppState>) -> Response {
     let mut response = state.metrics.render().into_response();
     response.headers_mut().insert(
         header::CONTENT_TYPE,

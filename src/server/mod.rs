@@ -16,6 +16,7 @@ mod session_routes;
 pub mod sessions;
 mod tasks;
 pub mod telemetry;
+pub mod wire;
 
 /// The generated gRPC code (servers and clients).
 pub mod proto {

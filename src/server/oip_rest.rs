@@ -14,11 +14,13 @@ use super::oip::{
     params_from_json, Data, InTensor, OutTensor, Param, EXTENSIONS, MODEL_VERSION,
 };
 use super::tasks::read_body;
-use super::AppState;
+use super::{wire, AppState};
 
 /// The binary extension's header: the length of the JSON part of the body.
 pub const HEADER_LENGTH: &str = "inference-header-content-length";
 
+#[utoipa::path(get, path = "/v2", tag = "oip",
+    responses((status = 200, description = "Server metadata", body = wire::OipJson)))]
 pub async fn server_metadata() -> Json<Value> {
     Json(json!({"name": "unidwm", "version": env!("CARGO_PKG_VERSION"), "extensions": EXTENSIONS}))
 }
@@ -32,6 +34,8 @@ pub struct ModelPath {
     version: String,
 }
 
+#[utoipa::path(get, path = "/v2/models/{name}", tag = "oip", params(("name" = String, Path)),
+    responses((status = 200, description = "Model metadata: input and output tensors", body = wire::OipJson), wire::TaskErrors))]
 pub async fn model_metadata(
     State(state): State<AppState>,
     Path(model): Path<ModelPath>,
@@ -40,6 +44,8 @@ pub async fn model_metadata(
     Ok(Json(metadata_json(state.engine()?.info())))
 }
 
+#[utoipa::path(get, path = "/v2/models/{name}/ready", tag = "oip", params(("name" = String, Path)),
+    responses((status = 200, description = "Ready", body = wire::ProbeJson), wire::TaskErrors))]
 pub async fn model_ready(
     State(state): State<AppState>,
     Path(model): Path<ModelPath>,
@@ -63,6 +69,11 @@ pub fn probe(key: &str, ok: bool) -> Response {
     (status, Json(json!({ key: ok }))).into_response()
 }
 
+/// Open Inference Protocol inference: JSON tensors, or the binary tensor extension.
+#[utoipa::path(post, path = "/v2/models/{name}/infer", tag = "oip", params(("name" = String, Path)),
+    request_body(content((wire::OipJson = "application/json"), (String = "application/octet-stream"))),
+    responses((status = 200, description = "Output tensors", content(
+        (wire::OipJson = "application/json"), (String = "application/octet-stream"))), wire::TaskErrors))]
 pub async fn infer_handler(
     State(state): State<AppState>,
     Path(model): Path<ModelPath>,

@@ -12,12 +12,18 @@ use serde_json::{json, Value};
 
 use super::error::ApiError;
 use super::sessions::{push, ttl_from_secs, EndReason, Include};
-use super::tasks::{model_json, read_input, tensor_json, FramesKey};
+use super::tasks::{read_input, FramesKey};
 use super::telemetry::REQUEST_SECONDS;
+use super::wire;
 use super::AppState;
 use crate::request::{parse_command, quote, RawNumber};
 
 /// `POST /v1/sessions` with an optional `{"command": "...", "ttl_s": N}`: 201 with the id.
+#[utoipa::path(
+    post, path = "/v1/sessions", tag = "sessions",
+    request_body(content((wire::SessionOptions = "application/json")), description = "Optional"),
+    responses((status = 201, description = "The new session", body = wire::SessionCreated), wire::TaskErrors)
+)]
 pub async fn create(State(state): State<AppState>, body: Bytes) -> Result<Response, ApiError> {
     let engine = state.engine()?;
     let options: Value = if body.iter().all(u8::is_ascii_whitespace) {
@@ -60,29 +66,39 @@ pub async fn create(State(state): State<AppState>, body: Bytes) -> Result<Respon
     }
     let command = parse_command(command.as_deref())?;
     let created = state.sessions.create(command, ttl)?;
-    let body = json!({
-        "session_id": created.id,
-        "window": engine.info().history_frames,
-        "expires_in_s": created.ttl.as_secs_f64(),
-    });
+    let body = wire::SessionCreated {
+        session_id: created.id,
+        window: engine.info().history_frames,
+        expires_in_s: created.ttl.as_secs_f64(),
+    };
     Ok((StatusCode::CREATED, Json(body)).into_response())
 }
 
 /// `GET /v1/sessions/{id}`.
+#[utoipa::path(
+    get, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
+    responses((status = 200, description = "The session", body = wire::SessionState), wire::TaskErrors)
+)]
 pub async fn describe(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<wire::SessionState>, ApiError> {
     let session = state.sessions.get(&id)?;
     let s = session.lock().await;
-    Ok(Json(json!({
-        "frames_in_window": s.frames_in_window(),
-        "expires_in_s": s.expires_in().as_secs_f64(),
-        "frame_size": s.frame_size().map(|(w, h)| json!({"width": w, "height": h})),
-    })))
+    Ok(Json(wire::SessionState {
+        frames_in_window: s.frames_in_window(),
+        expires_in_s: s.expires_in().as_secs_f64(),
+        frame_size: s
+            .frame_size()
+            .map(|(width, height)| wire::FrameSize { width, height }),
+    }))
 }
 
 /// `DELETE /v1/sessions/{id}`: 204.
+#[utoipa::path(
+    delete, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
+    responses((status = 204, description = "Closed"), wire::TaskErrors)
+)]
 pub async fn delete(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -98,6 +114,15 @@ pub async fn delete(
 
 /// `POST /v1/sessions/{id}/frames`: one frame (multipart `frame` part or JSON `frame`), its
 /// optional `ego` and `command`; query `steps`, `seed`, `include=depth|points`.
+#[utoipa::path(
+    post, path = "/v1/sessions/{id}/frames", tag = "sessions",
+    params(("id" = String, Path), wire::PushQuery),
+    request_body(content(
+        (wire::TaskForm = "multipart/form-data"),
+        (wire::PushJson = "application/json"),
+    )),
+    responses((status = 200, description = "The plan of the window", body = wire::SessionPushReply), wire::TaskErrors)
+)]
 pub async fn push_frame(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -123,21 +148,33 @@ pub async fn push_frame(
     raw.options.steps = query.get("steps").map(|v| RawNumber::Text(v.clone()));
     raw.options.seed = query.get("seed").map(|v| RawNumber::Text(v.clone()));
     let pushed = push(engine, &session, raw, include).await?;
-    let mut body = json!({
-        "trajectory": pushed.plan.trajectory,
-        "frames_in_window": pushed.frames_in_window,
-        "model": model_json(engine.info()),
-    });
+    let mut body = wire::SessionPushReply {
+        trajectory: (&pushed.plan.trajectory).into(),
+        frames_in_window: pushed.frames_in_window,
+        model: engine.info().into(),
+        depth: None,
+        depth_conf: None,
+        points: None,
+        points_conf: None,
+    };
     if let Some(g) = &pushed.geometry {
         let (h, w) = (g.height, g.width);
+        let tensor = |channels: usize, v: &[f32]| {
+            let shape: &[usize] = if channels == 1 {
+                &[1, h, w]
+            } else {
+                &[1, h, w, 3]
+            };
+            Some(wire::Tensor::new(shape, v))
+        };
         match include {
             Include::Depth => {
-                body["depth"] = tensor_json(&[1, h, w], &g.depth);
-                body["depth_conf"] = tensor_json(&[1, h, w], &g.depth_conf);
+                body.depth = tensor(1, &g.depth);
+                body.depth_conf = tensor(1, &g.depth_conf);
             }
             Include::Points => {
-                body["points"] = tensor_json(&[1, h, w, 3], &g.points);
-                body["points_conf"] = tensor_json(&[1, h, w], &g.points_conf);
+                body.points = tensor(3, &g.points);
+                body.points_conf = tensor(1, &g.points_conf);
             }
             Include::Nothing => {}
         }

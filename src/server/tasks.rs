@@ -11,20 +11,29 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use base64::engine::general_purpose::STANDARD as BASE64;
 use base64::Engine as _;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::engine::ModelInfo;
 use super::error::{ApiError, ErrorKind};
 use super::input::validated;
 use super::telemetry::STAGE_SECONDS;
-use super::AppState;
-use crate::export::{f32_le_bytes, png_bytes, reconstruction_npz, reconstruction_ply};
-use crate::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
+use super::{wire, AppState};
+use crate::export::{png_bytes, reconstruction_npz, reconstruction_ply};
+use crate::pipeline::{FrameGeometry, PredictResponse, ReconstructResponse};
 use crate::request::{
     PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
     ReconstructRequest, TaskKind,
 };
 
+/// Plan: 8 poses at 0.5 s in the current ego frame.
+#[utoipa::path(
+    post, path = "/v1/plan", tag = "tasks", params(wire::PlanQuery),
+    request_body(content(
+        (wire::TaskForm = "multipart/form-data"),
+        (wire::TaskJson = "application/json"),
+    )),
+    responses((status = 200, description = "The planned trajectory", body = wire::PlanReply), wire::TaskErrors)
+)]
 pub async fn plan(
     State(state): State<AppState>,
     req: axum::extract::Request,
@@ -34,9 +43,28 @@ pub async fn plan(
     let request: PlanRequest = validated(raw, engine.limits()).await?;
     let plan = engine.submit(request).await?;
     let info = engine.info().clone();
-    rendered("plan", move || Ok(plan_json(&plan, &info).into_response())).await
+    let reply = wire::PlanReply {
+        trajectory: (&plan.trajectory).into(),
+        model: (&info).into(),
+    };
+    rendered("plan", move || Ok(Json(reply).into_response())).await
 }
 
+/// Depth, point maps, confidences and ego poses of every input frame.
+#[utoipa::path(
+    post, path = "/v1/reconstruct", tag = "tasks", params(wire::ReconstructQuery),
+    request_body(content(
+        (wire::TaskForm = "multipart/form-data"),
+        (wire::TaskJson = "application/json"),
+    )),
+    responses(
+        (status = 200, description = "JSON tensors, or an .npz / binary .ply file", content(
+            (wire::ReconstructReply = "application/json"),
+            (String = "application/octet-stream"),
+        )),
+        wire::TaskErrors
+    )
+)]
 pub async fn reconstruct(
     State(state): State<AppState>,
     req: axum::extract::Request,
@@ -54,6 +82,21 @@ pub async fn reconstruct(
     .await
 }
 
+/// The next frames with their geometry, and the trajectory.
+#[utoipa::path(
+    post, path = "/v1/predict", tag = "tasks", params(wire::PredictQuery),
+    request_body(content(
+        (wire::TaskForm = "multipart/form-data"),
+        (wire::TaskJson = "application/json"),
+    )),
+    responses(
+        (status = 200, description = "JSON, or the first predicted frame as a PNG", content(
+            (wire::PredictReply = "application/json"),
+            (String = "image/png"),
+        )),
+        wire::TaskErrors
+    )
+)]
 pub async fn predict(
     State(state): State<AppState>,
     req: axum::extract::Request,
@@ -385,29 +428,6 @@ fn read_json(bytes: &[u8], frames_key: FramesKey) -> Result<RawRequest, ApiError
     Ok(raw)
 }
 
-/// `{"shape", "dtype": "float32", "data_b64"}` of little-endian values.
-pub(super) fn tensor_json(shape: &[usize], values: &[f32]) -> Value {
-    json!({"shape": shape, "dtype": "float32", "data_b64": BASE64.encode(f32_le_bytes(values))})
-}
-
-pub(super) fn model_json(info: &ModelInfo) -> Value {
-    json!({"name": info.name, "preset": info.preset, "trained": info.trained})
-}
-
-fn plan_json(plan: &PlanResponse, info: &ModelInfo) -> Json<Value> {
-    Json(json!({"trajectory": plan.trajectory, "model": model_json(info)}))
-}
-
-fn geometry_json(g: &FrameGeometry) -> Value {
-    let (h, w) = (g.height, g.width);
-    json!({
-        "depth": tensor_json(&[h, w], &g.depth),
-        "depth_conf": tensor_json(&[h, w], &g.depth_conf),
-        "points": tensor_json(&[h, w, 3], &g.points),
-        "points_conf": tensor_json(&[h, w], &g.points_conf),
-    })
-}
-
 fn binary(bytes: Vec<u8>, content_type: &'static str, file: Option<&'static str>) -> Response {
     let mut response = Body::from(bytes).into_response();
     let headers = response.headers_mut();
@@ -450,14 +470,14 @@ fn render_reconstruction(
                     .collect()
             };
             let poses: Vec<f32> = rec.ego_poses.iter().flatten().copied().collect();
-            Json(json!({
-                "depth": tensor_json(&[n, h, w], &cat(|g| &g.depth)),
-                "depth_conf": tensor_json(&[n, h, w], &cat(|g| &g.depth_conf)),
-                "points": tensor_json(&[n, h, w, 3], &cat(|g| &g.points)),
-                "points_conf": tensor_json(&[n, h, w], &cat(|g| &g.points_conf)),
-                "ego_poses": tensor_json(&[n, 3], &poses),
-                "model": model_json(info),
-            }))
+            Json(wire::ReconstructReply {
+                depth: wire::Tensor::new(&[n, h, w], &cat(|g| &g.depth)),
+                depth_conf: wire::Tensor::new(&[n, h, w], &cat(|g| &g.depth_conf)),
+                points: wire::Tensor::new(&[n, h, w, 3], &cat(|g| &g.points)),
+                points_conf: wire::Tensor::new(&[n, h, w], &cat(|g| &g.points_conf)),
+                ego_poses: wire::Tensor::new(&[n, 3], &poses),
+                model: info.into(),
+            })
             .into_response()
         }
     })
@@ -485,20 +505,19 @@ fn render_prediction(
             .ok_or_else(|| ApiError::internal("no predicted frame"))?;
         return Ok(binary(first, "image/png", None));
     }
-    let frames: Vec<Value> = pred
+    let frames = pred
         .frames
         .iter()
         .zip(&pngs)
         .map(|(f, png)| {
-            let mut v = geometry_json(&f.geometry);
-            v["png_b64"] = json!(BASE64.encode(png));
-            v["ego_pose"] = json!(f.ego_pose);
-            v["latent"] = tensor_json(&f.latent_shape, &f.latent);
-            v
+            let latent = wire::Tensor::new(&f.latent_shape, &f.latent);
+            wire::PredictedFrame::new(&f.geometry, png, f.ego_pose, latent)
         })
         .collect();
-    Ok(
-        Json(json!({"frames": frames, "trajectory": pred.trajectory, "model": model_json(info)}))
-            .into_response(),
-    )
+    Ok(Json(wire::PredictReply {
+        frames,
+        trajectory: (&pred.trajectory).into(),
+        model: info.into(),
+    })
+    .into_response())
 }
