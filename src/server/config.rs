@@ -26,6 +26,10 @@ pub struct ServeArgs {
     /// gRPC listen address (unidwm.v1.WorldModel, inference.GRPCInferenceService, health).
     #[arg(long, env = "UNIDWM_GRPC_ADDR", default_value = "127.0.0.1:8081")]
     pub grpc_addr: SocketAddr,
+    /// Serve gRPC (h2c) on `--addr` beside HTTP/1.1, and no `--grpc-addr`: for platforms that
+    /// expose one port per container (KServe).
+    #[arg(long, env = "UNIDWM_SINGLE_PORT")]
+    pub single_port: bool,
     /// Most requests run together in one engine batch.
     #[arg(long, env = "UNIDWM_MAX_BATCH", default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_batch: u64,

@@ -10,7 +10,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
@@ -18,6 +18,7 @@ use tokio::sync::oneshot;
 
 use super::error::{ApiError, ErrorKind};
 use super::sessions::{PushReply, PushRequest};
+use super::statistics::InferenceStatistics;
 use super::telemetry::{
     BATCHES, BATCH_SIZE, DROPPED, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
 };
@@ -171,31 +172,32 @@ impl Work {
     }
 
     /// Runs the rest of the request after its static tokens (computed here when `None`) and
-    /// answers it. The client may have left meanwhile; nobody to answer then.
-    fn run(self, pipeline: &Pipeline, tokens: Option<&Tensor>) {
+    /// answers it; true when the answer is a success. The client may have left meanwhile;
+    /// nobody to answer then.
+    fn run(self, pipeline: &Pipeline, tokens: Option<&Tensor>) -> bool {
         let encode = |history: &History| match tokens {
             Some(t) => pipeline.encode_tokens(history, t),
             None => pipeline.encode(history),
         };
+        fn answer<T>(tx: Reply<T>, result: Result<T, ApiError>) -> bool {
+            let ok = result.is_ok();
+            let _ = tx.send(result);
+            ok
+        }
         match self {
-            Work::Plan(r, tx) => {
-                let _ = tx.send(guarded(|| {
-                    pipeline.plan_encoded(&encode(&r.history)?, &r.sampling)
-                }));
-            }
-            Work::Reconstruct(r, tx) => {
-                let _ = tx.send(guarded(|| {
-                    pipeline.reconstruct_encoded(&encode(&r.history)?)
-                }));
-            }
-            Work::Predict(r, tx) => {
-                let _ = tx.send(guarded(|| {
-                    pipeline.predict_encoded(&encode(&r.history)?, &r)
-                }));
-            }
-            Work::Push(r, tx) => {
-                let _ = tx.send(guarded(|| r.run(pipeline, tokens)));
-            }
+            Work::Plan(r, tx) => answer(
+                tx,
+                guarded(|| pipeline.plan_encoded(&encode(&r.history)?, &r.sampling)),
+            ),
+            Work::Reconstruct(r, tx) => answer(
+                tx,
+                guarded(|| pipeline.reconstruct_encoded(&encode(&r.history)?)),
+            ),
+            Work::Predict(r, tx) => answer(
+                tx,
+                guarded(|| pipeline.predict_encoded(&encode(&r.history)?, &r)),
+            ),
+            Work::Push(r, tx) => answer(tx, guarded(|| r.run(pipeline, tokens))),
         }
     }
 }
@@ -240,9 +242,21 @@ pub struct EngineStats {
 /// Shared between the queue side and the worker.
 struct Shared {
     counters: Counters,
+    /// What the statistics endpoints report (Triton's statistics extension).
+    statistics: Mutex<InferenceStatistics>,
     closing: AtomicBool,
     /// False once the worker has stopped, whether drained or dead.
     running: AtomicBool,
+}
+
+impl Shared {
+    /// The statistics, even if a panic elsewhere poisoned the lock (they stay consistent: each
+    /// update is a few additions).
+    fn statistics_lock(&self) -> std::sync::MutexGuard<'_, InferenceStatistics> {
+        self.statistics
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
 }
 
 /// The request side of the engine; cheap to clone.
@@ -252,6 +266,7 @@ pub struct Engine {
     timeout: Duration,
     max_image_pixels: u64,
     max_batch_items: usize,
+    settings: Arc<EngineSettings>,
     info: Arc<ModelInfo>,
     shared: Arc<Shared>,
 }
@@ -297,6 +312,7 @@ impl Engine {
         let (queue, jobs) = sync_channel(settings.queue_size);
         let shared = Arc::new(Shared {
             counters: Counters::default(),
+            statistics: Mutex::default(),
             closing: AtomicBool::new(false),
             running: AtomicBool::new(true),
         });
@@ -305,6 +321,7 @@ impl Engine {
             timeout: settings.timeout,
             max_image_pixels: settings.max_image_pixels,
             max_batch_items: settings.max_batch_items,
+            settings: Arc::new(settings.clone()),
             info: Arc::new(info),
             shared: shared.clone(),
         };
@@ -354,6 +371,15 @@ impl Engine {
             dropped: c.dropped.load(Ordering::SeqCst),
             largest_batch: c.largest_batch.load(Ordering::SeqCst),
         }
+    }
+
+    pub fn settings(&self) -> &EngineSettings {
+        &self.settings
+    }
+
+    /// Per-request statistics since the engine started.
+    pub fn statistics(&self) -> InferenceStatistics {
+        self.shared.statistics_lock().clone()
     }
 
     /// True while the worker runs (it stops once closed and drained, or if it died).
@@ -447,6 +473,10 @@ impl Worker {
                 metrics::counter!(DROPPED).increment(gone.len() as u64);
                 let c = &self.shared.counters;
                 c.dropped.fetch_add(gone.len() as u64, Ordering::SeqCst);
+                let mut stats = self.shared.statistics_lock();
+                for job in &gone {
+                    stats.record_dropped(job.enqueued.elapsed());
+                }
             }
             // Compatible requests run as one batch, in arrival order.
             let mut rest = live;
@@ -495,10 +525,19 @@ impl Worker {
         } else {
             None
         };
+        let size = jobs.len();
+        let mut outcomes = Vec::with_capacity(size);
         for (i, job) in jobs.into_iter().enumerate() {
-            job.work.run(pipeline, tokens.as_ref().map(|t| &t[i]));
+            let ok = job.work.run(pipeline, tokens.as_ref().map(|t| &t[i]));
+            outcomes.push((ok, start - job.enqueued, start.elapsed()));
         }
+        let compute = start.elapsed();
         metrics::histogram!(STAGE_SECONDS, "stage" => "inference", "task" => task)
-            .record(start.elapsed().as_secs_f64());
+            .record(compute.as_secs_f64());
+        let mut stats = self.shared.statistics_lock();
+        for (ok, queue, compute) in outcomes {
+            stats.record_request(ok, queue, compute);
+        }
+        stats.record_batch(size, compute);
     }
 }

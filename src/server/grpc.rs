@@ -21,6 +21,7 @@ use super::oip::{self, Data, InTensor, Param};
 use super::proto::inference as pb_oip;
 use super::proto::unidwm as pb;
 use super::sessions::{push, EndReason, Include};
+use super::triton;
 use super::AppState;
 use crate::domain::{EgoInput, EgoStatus, Pose};
 use crate::error::panic_message;
@@ -52,11 +53,16 @@ async fn set_health(reporter: &HealthReporter, status: ServingStatus) {
         .await;
 }
 
-pub async fn serve(
+/// The file descriptor set of this server's protos (build.rs), for reflection.
+const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/unidwm_descriptor.bin"));
+
+/// Every gRPC service: health (following readiness until `shutdown`), reflection,
+/// `unidwm.v1.WorldModel` and `inference.GRPCInferenceService`.
+pub async fn routes(
     state: AppState,
-    listener: tokio::net::TcpListener,
     shutdown: watch::Receiver<bool>,
-) -> Result<(), String> {
+) -> Result<tonic::service::Routes, String> {
     let limit = state.body_limit;
     let (reporter, health) = tonic_health::server::health_reporter();
     set_health(&reporter, ServingStatus::NotServing).await;
@@ -85,11 +91,27 @@ pub async fn serve(
             .max_encoding_message_size(limit),
         grpc_interceptor(state.keys.clone()),
     );
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| format!("gRPC reflection: {e}"))?;
+    Ok(tonic::service::Routes::new(health)
+        .add_service(reflection)
+        .add_service(world)
+        .add_service(inference))
+}
+
+/// Serves [`routes`] on a listener of its own until `shutdown`.
+pub async fn serve(
+    state: AppState,
+    listener: tokio::net::TcpListener,
+    shutdown: watch::Receiver<bool>,
+) -> Result<(), String> {
+    let routes = routes(state, shutdown.clone()).await?;
     let mut rx = shutdown;
     tonic::transport::Server::builder()
-        .add_service(health)
-        .add_service(world)
-        .add_service(inference)
+        .add_routes(routes)
         .serve_with_incoming_shutdown(
             tonic::transport::server::TcpIncoming::from(listener),
             async move {
@@ -583,5 +605,31 @@ impl GrpcInferenceService for InferenceService {
     ) -> Result<GrpcResponse<pb_oip::ModelInferResponse>, Status> {
         let (metadata, _, r) = request.into_parts();
         handled(&metadata, self.infer(r)).await
+    }
+
+    async fn model_config(
+        &self,
+        request: GrpcRequest<pb_oip::ModelConfigRequest>,
+    ) -> Result<GrpcResponse<pb_oip::ModelConfigResponse>, Status> {
+        let (metadata, _, r) = request.into_parts();
+        handled(&metadata, async {
+            oip::check_model(&r.name, &r.version)?;
+            let config = triton::model_config(self.0.engine()?, self.0.sessions.settings());
+            Ok(pb_oip::ModelConfigResponse {
+                config: Some(config),
+            })
+        })
+        .await
+    }
+
+    async fn model_statistics(
+        &self,
+        request: GrpcRequest<pb_oip::ModelStatisticsRequest>,
+    ) -> Result<GrpcResponse<pb_oip::ModelStatisticsResponse>, Status> {
+        let (metadata, _, r) = request.into_parts();
+        handled(&metadata, async {
+            triton::statistics(self.0.engine()?, &r.name, &r.version)
+        })
+        .await
     }
 }

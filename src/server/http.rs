@@ -25,7 +25,7 @@ use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
-use super::{oip_rest, openapi, session_routes, tasks, AppState};
+use super::{oip_rest, openapi, session_routes, tasks, triton, AppState};
 use crate::error::panic_message;
 
 pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
@@ -99,6 +99,7 @@ pub fn router(state: AppState, cors_origins: &[String]) -> Result<Router, String
             "/v2/models/{name}/versions/{version}/ready",
             get(oip_rest::model_ready),
         )
+        .merge(triton::routes())
         .fallback(not_found)
         .layer(
             ServiceBuilder::new()

@@ -14,8 +14,10 @@ mod oip_rest;
 mod openapi;
 mod session_routes;
 pub mod sessions;
+pub mod statistics;
 mod tasks;
 pub mod telemetry;
+mod triton;
 
 /// The generated gRPC code (servers and clients).
 pub mod proto {
@@ -185,16 +187,21 @@ fn warm_up(pipeline: &Pipeline, requests: usize) -> Result<()> {
 async fn run(args: ServeArgs) -> Result<()> {
     // Listen before loading, so that probes see 503 (not refused connections) while loading.
     let http_listener = bind(args.addr, "--addr").await?;
-    let grpc_listener = bind(args.grpc_addr, "--grpc-addr").await?;
+    let grpc_listener = match args.single_port {
+        true => None,
+        false => Some(bind(args.grpc_addr, "--grpc-addr").await?),
+    };
     let local =
         |l: &tokio::net::TcpListener| l.local_addr().map(|a| a.to_string()).unwrap_or_default();
-    let (http_addr, grpc_addr) = (local(&http_listener), local(&grpc_listener));
+    let http_addr = local(&http_listener);
+    let grpc_addr = grpc_listener.as_ref().map_or(http_addr.clone(), local);
     let keys = ApiKeys::new(&args.api_key, args.metrics_auth);
-    let loopback_only = args.addr.ip().is_loopback() && args.grpc_addr.ip().is_loopback();
+    let loopback_only =
+        args.addr.ip().is_loopback() && (args.single_port || args.grpc_addr.ip().is_loopback());
     if !keys.enabled() && !loopback_only {
         tracing::warn!(
-            http = %args.addr,
-            grpc = %args.grpc_addr,
+            http = %http_addr,
+            grpc = %grpc_addr,
             "listening beyond loopback without an API key: anyone who reaches these ports can \
              run inference (set --api-key, or serve behind an authenticating proxy)"
         );
@@ -226,15 +233,26 @@ async fn run(args: ServeArgs) -> Result<()> {
         let _ = signal_tx.send(true);
     });
 
-    let http = axum::serve(
-        http_listener,
-        http::router(state.clone(), &args.cors_origin)
-            .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?,
-    )
-    .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
-    .into_future();
-    let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
-    let servers = async { tokio::try_join!(async { http.await.map_err(|e| e.to_string()) }, grpc) };
+    let app = http::router(state.clone(), &args.cors_origin)
+        .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?;
+    let servers = async {
+        match grpc_listener {
+            Some(grpc_listener) => {
+                let http = axum::serve(http_listener, app)
+                    .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
+                    .into_future();
+                let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
+                tokio::try_join!(async { http.await.map_err(|e| e.to_string()) }, grpc).map(|_| ())
+            }
+            None => {
+                let grpc = grpc::routes(state.clone(), shutdown_rx.clone()).await?;
+                axum::serve(http_listener, single_port(app, grpc))
+                    .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
+                    .await
+                    .map_err(|e| e.to_string())
+            }
+        }
+    };
 
     let settings = EngineSettings {
         max_image_pixels: args.max_image_pixels,
@@ -293,6 +311,21 @@ async fn run(args: ServeArgs) -> Result<()> {
         tracing::error!("{e}");
     }
     result
+}
+
+/// HTTP and gRPC on one listener: gRPC requests (content type `application/grpc...`, over h2c)
+/// go to the gRPC services, the rest to the HTTP router with its middleware.
+fn single_port(http: axum::Router, grpc: tonic::service::Routes) -> axum::Router {
+    use tower::ServiceExt;
+    let grpc = grpc.into_axum_router();
+    axum::Router::new().fallback_service(tower::service_fn(move |req: axum::extract::Request| {
+        let is_grpc = req
+            .headers()
+            .get(axum::http::header::CONTENT_TYPE)
+            .is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
+        let target = if is_grpc { grpc.clone() } else { http.clone() };
+        target.oneshot(req)
+    }))
 }
 
 async fn shutdown_signalled(mut rx: watch::Receiver<bool>) {

@@ -23,7 +23,12 @@ use crate::request::{
 };
 
 /// The extensions this server implements (OIP server metadata).
-pub const EXTENSIONS: &[&str] = &["binary_tensor_data", "sequence"];
+pub const EXTENSIONS: &[&str] = &[
+    "binary_tensor_data",
+    "sequence",
+    "model_configuration",
+    "statistics",
+];
 pub const MODEL_VERSION: &str = "1";
 pub const PLATFORM: &str = "candle_unidwm";
 

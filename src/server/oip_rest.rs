@@ -27,9 +27,9 @@ pub async fn server_metadata() -> Json<Value> {
 /// names one.
 #[derive(serde::Deserialize)]
 pub struct ModelPath {
-    name: String,
+    pub name: String,
     #[serde(default)]
-    version: String,
+    pub version: String,
 }
 
 pub async fn model_metadata(

@@ -208,6 +208,10 @@ impl Sessions {
         }
     }
 
+    pub fn settings(&self) -> SessionSettings {
+        self.settings
+    }
+
     fn open(&self) -> std::sync::MutexGuard<'_, HashMap<String, SessionRef>> {
         // A panic while holding the map leaves it consistent (inserts and removes are atomic).
         self.open.lock().unwrap_or_else(|e| e.into_inner())
