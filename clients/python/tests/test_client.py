@@ -98,11 +98,25 @@ def test_client_side_refusals():
         Client("http://127.0.0.1:9").plan([object()])
 
 
-def test_api_key_is_sent_as_a_bearer_header(server):
-    with Client(server.http, api_key="s3cret") as c:
-        assert c._http.headers["authorization"] == "Bearer s3cret"
-    with Client(server.http) as c:
-        assert "authorization" not in c._http.headers
+def test_api_key_is_sent_and_a_missing_one_refused(sequence):
+    from conftest import Server
+
+    keyed = Server("--api-key", "s3cret")
+    try:
+        with Client(keyed.http, api_key="s3cret") as c:
+            assert c.plan(sequence["frames"][-1]).shape == (8, 3)
+            assert c.health()["ready"]
+        with Client(keyed.http) as c:
+            assert c.health()["ready"]  # probes stay open
+            with pytest.raises(UniDWMError) as e:
+                c.plan(sequence["frames"][-1])
+            assert e.value.status == 401
+        with Client(keyed.http, api_key="wrong") as c:
+            with pytest.raises(UniDWMError) as e:
+                c.metadata()
+            assert e.value.status == 401
+    finally:
+        keyed.stop()
 
 
 def test_session_pushes_answer_the_stateless_plan_of_the_window(client, sequence):
