@@ -29,9 +29,9 @@ pub async fn server_metadata() -> Json<Value> {
 /// names one.
 #[derive(serde::Deserialize)]
 pub struct ModelPath {
-    name: String,
+    pub name: String,
     #[serde(default)]
-    version: String,
+    pub version: String,
 }
 
 #[utoipa::path(get, path = "/v2/models/{name}", tag = "oip", params(("name" = String, Path)),
