@@ -11,7 +11,7 @@ use crate::error::{Error, Result};
 use crate::image_input::{images_to_tensor, PixelNorm};
 use crate::pipeline::{FrameGeometry, ReconstructResponse};
 
-fn crc32(data: &[u8]) -> u32 {
+pub(crate) fn crc32(data: &[u8]) -> u32 {
     let mut table = [0u32; 256];
     for (i, t) in table.iter_mut().enumerate() {
         let mut c = i as u32;

@@ -66,9 +66,14 @@ pub fn image_size(bytes: &[u8], name: &str) -> Result<(u32, u32)> {
                 )),
             }
         }
-        format => image::ImageReader::with_format(std::io::Cursor::new(bytes), format)
-            .into_dimensions()
-            .map_err(|e| image_error(name, e.to_string())),
+        format => {
+            let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+            // Only the header is read here: the size limit is ours to apply, not the decoder's.
+            reader.no_limits();
+            reader
+                .into_dimensions()
+                .map_err(|e| image_error(name, e.to_string()))
+        }
     }
 }
 

@@ -665,10 +665,19 @@ mod tests {
     #[test]
     fn a_frame_over_the_pixel_limit_is_refused_before_decoding() {
         // A PNG header that declares 60000 x 60000 pixels and holds no image data.
-        let mut png = b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR".to_vec();
-        png.extend_from_slice(&60_000u32.to_be_bytes());
-        png.extend_from_slice(&60_000u32.to_be_bytes());
-        png.extend_from_slice(&[8, 2, 0, 0, 0, 0, 0, 0, 0]);
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+        let mut png = b"\x89PNG\r\n\x1a\n\0\0\0\r".to_vec();
+        png.extend_from_slice(&ihdr);
+        png.extend_from_slice(&crate::export::crc32(&ihdr).to_be_bytes());
+        // The decoder reads up to the first image data chunk: an empty one, then the end.
+        for chunk in [b"IDAT", b"IEND"] {
+            png.extend_from_slice(&[0, 0, 0, 0]);
+            png.extend_from_slice(chunk);
+            png.extend_from_slice(&crate::export::crc32(chunk).to_be_bytes());
+        }
         let r = raw(vec![RawFrame::Encoded {
             name: "bomb.png".into(),
             bytes: png,
@@ -676,7 +685,9 @@ mod tests {
         let e = validate::<PlanRequest>(r, &LIMITS).unwrap_err();
         assert_eq!(
             (e.field.as_str(), e.refusal),
-            ("frame", Refusal::Unacceptable)
+            ("frame", Refusal::Unacceptable),
+            "{}",
+            e.message
         );
         assert!(e.message.contains("60000x60000"), "{}", e.message);
         let e = validate::<PlanRequest>(raw(vec![frame(9, 8)]), &LIMITS).unwrap_err();

@@ -50,12 +50,13 @@ impl ApiKeys {
         !self.keys.is_empty()
     }
 
-    /// Whether `path` needs a key: everything but the health probes, the API description and
-    /// (unless `--metrics-auth`) the metrics.
+    /// Whether `path` needs a key: everything but the health probes, the API description, the
+    /// page (its calls send the key) and (unless `--metrics-auth`) the metrics.
     pub fn guards(&self, path: &str) -> bool {
         let open = path.starts_with("/health/")
             || path.starts_with("/v2/health/")
             || path == "/openapi.json"
+            || path == "/ui"
             || (path == "/metrics" && !self.metrics);
         self.enabled() && !open
     }

@@ -86,6 +86,7 @@ pub fn router(state: AppState, cors_origins: &[String]) -> Result<Router, String
         .route("/health/ready", get(ready))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi::document))
+        .route("/ui", get(super::ui::page))
         .route("/v2", get(oip_rest::server_metadata))
         .route("/v2/health/live", get(live))
         .route("/v2/health/ready", get(ready))

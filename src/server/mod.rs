@@ -18,6 +18,7 @@ pub mod statistics;
 mod tasks;
 pub mod telemetry;
 mod triton;
+mod ui;
 pub mod wire;
 
 /// The generated gRPC code (servers and clients).
