@@ -179,10 +179,21 @@ async fn api_keys_guard_inference_and_metadata_but_not_probes() {
         "/health/live",
         "/v2/health/ready",
         "/metrics",
+        "/ui",
     ] {
         let r = client.get(server.url(open)).send().await.unwrap();
         assert_eq!(r.status(), 200, "{open}");
     }
+    // The page is served whole; its calls send the key the user enters.
+    let page = client
+        .get(server.url("/ui"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("<title>UniDWM</title>") && page.contains("Authorization"));
     let r = client
         .get(server.url("/v2/models/unidwm"))
         .send()
