@@ -122,11 +122,12 @@ pub fn router(state: AppState, cors_origins: &[String]) -> Result<Router, String
                 .on_failure(DefaultOnFailure::new().level(tracing::Level::DEBUG)))
                 .layer(middleware::from_fn(record_metrics))
                 .layer(middleware::from_fn_with_state(limit, json_errors))
+                .layer(middleware::from_fn(drain_unread_body))
+                // Inside the drain: a refused request's body is still read off the connection.
                 .layer(middleware::from_fn_with_state(
                     state.keys.clone(),
                     super::auth::require_key,
                 ))
-                .layer(middleware::from_fn(drain_unread_body))
                 .layer(middleware::from_fn_with_state(limit, refuse_oversized))
                 .layer(CatchPanicLayer::custom(panic_response))
                 .layer(DefaultBodyLimit::max(limit))
