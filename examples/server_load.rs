@@ -7,26 +7,14 @@
 
 use std::time::{Duration, Instant};
 
-use clap::Parser;
+#[path = "support/mod.rs"]
+mod support;
+
 use unidwm::domain::{DrivingCommand, EgoInput};
 use unidwm::embedded::embedded_model;
 use unidwm::image_input::decode_image;
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{History, PlanRequest, Sampling};
-use unidwm::server::config::ServeArgs;
-
-#[derive(Parser)]
-struct Serve {
-    #[command(flatten)]
-    args: ServeArgs,
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
-}
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
@@ -73,32 +61,12 @@ async fn main() {
     let bare_p50 = percentile(&bare, 0.5);
     drop(pipeline);
 
-    let (http, grpc) = (free_port(), free_port());
-    let serve = Serve::parse_from([
-        "serve",
-        "--addr",
-        &format!("127.0.0.1:{http}"),
-        "--grpc-addr",
-        &format!("127.0.0.1:{grpc}"),
-        "--queue-size",
-        "256",
-    ]);
-    std::thread::spawn(move || unidwm::server::serve(serve.args).expect("server"));
-    let base = format!("http://127.0.0.1:{http}");
+    let base = support::serve(
+        &["--queue-size".to_string(), "256".to_string()],
+        Duration::from_secs(120),
+    )
+    .await;
     let client = reqwest::Client::new();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        if let Ok(r) = client.get(format!("{base}/health/ready")).send().await {
-            if r.status() == 200 {
-                break;
-            }
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the server was not ready in 120 s"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
 
     println!("bare pipeline plan (1 frame): p50 {:.1} ms", bare_p50 * 1e3);
     println!("concurrency  requests  p50_ms  p99_ms  req_per_s  overhead_at_p50");

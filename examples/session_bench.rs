@@ -9,10 +9,12 @@
 
 use std::time::{Duration, Instant};
 
+#[path = "support/mod.rs"]
+mod support;
+
 use clap::Parser;
 use image::RgbImage;
 use unidwm::export::png_bytes;
-use unidwm::server::config::ServeArgs;
 
 #[derive(Parser)]
 struct Args {
@@ -26,19 +28,6 @@ struct Args {
     /// Frame size as HEIGHTxWIDTH (resized to the model's input by the server).
     #[arg(long, default_value = "224x384")]
     size: String,
-}
-
-#[derive(Parser)]
-struct Serve {
-    #[command(flatten)]
-    args: ServeArgs,
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -70,33 +59,12 @@ async fn main() {
         .split_once('x')
         .map(|(h, w)| (h.parse().unwrap(), w.parse().unwrap()))
         .expect("--size HEIGHTxWIDTH");
-    let (http, grpc) = (free_port(), free_port());
-    let mut serve = vec![
-        "serve".to_string(),
-        "--addr".into(),
-        format!("127.0.0.1:{http}"),
-        "--grpc-addr".into(),
-        format!("127.0.0.1:{grpc}"),
-        "--request-timeout-s".into(),
-        "600".into(),
-    ];
+    let mut extra = vec!["--request-timeout-s".to_string(), "600".to_string()];
     if let Some(m) = &args.model {
-        serve.extend(["--model".to_string(), m.clone()]);
+        extra.extend(["--model".to_string(), m.clone()]);
     }
-    let serve = Serve::parse_from(serve);
-    std::thread::spawn(move || unidwm::server::serve(serve.args).expect("server"));
-    let base = format!("http://127.0.0.1:{http}");
+    let base = support::serve(&extra, Duration::from_secs(900)).await;
     let client = reqwest::Client::new();
-    let deadline = Instant::now() + Duration::from_secs(900);
-    loop {
-        if let Ok(r) = client.get(format!("{base}/health/ready")).send().await {
-            if r.status() == 200 {
-                break;
-            }
-        }
-        assert!(Instant::now() < deadline, "the server was not ready");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
     let model: serde_json::Value = client
         .get(format!("{base}/v2/models/unidwm"))
         .send()
