@@ -251,3 +251,53 @@ async fn cors_is_off_unless_origins_are_named() {
     let r = preflight(&open, "https://evil.example").await.unwrap();
     assert!(r.headers().get("access-control-allow-origin").is_none());
 }
+
+#[tokio::test]
+async fn slow_bodies_get_408_and_open_connections_are_bounded() {
+    use std::time::Duration;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::net::TcpStream;
+    let server = Server::start(&["--body-timeout-s", "1", "--max-connections", "2"]).await;
+    let addr = server.http.trim_start_matches("http://").to_string();
+    // A slow client: the headers and 1 byte of a 100-byte body, then nothing.
+    let mut slow = TcpStream::connect(&addr).await.unwrap();
+    slow.write_all(
+        b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+          Content-Length: 100\r\n\r\n{",
+    )
+    .await
+    .unwrap();
+    let mut buf = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(10), slow.read(&mut buf))
+        .await
+        .expect("answered, not held")
+        .unwrap();
+    let head = String::from_utf8_lossy(&buf[..n]).to_string();
+    assert!(head.starts_with("HTTP/1.1 408"), "{head}");
+    assert!(head.contains("\"field\":\"body\""), "{head}");
+    drop(slow);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Two idle connections hold both places: a third waits until one closes.
+    let first = TcpStream::connect(&addr).await.unwrap();
+    let _second = TcpStream::connect(&addr).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let impatient = reqwest::Client::builder()
+        .timeout(Duration::from_millis(1500))
+        .build()
+        .unwrap();
+    assert!(
+        impatient
+            .get(server.url("/health/live"))
+            .send()
+            .await
+            .is_err(),
+        "a third connection is not served while two are open"
+    );
+    drop(first);
+    let r = reqwest::Client::new()
+        .get(server.url("/health/live"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+}

@@ -57,6 +57,13 @@ pub struct ServeArgs {
     /// Requests run through the model before readiness turns 200 (first-call costs).
     #[arg(long, env = "UNIDWM_WARMUP_REQUESTS", default_value_t = 1)]
     pub warmup_requests: usize,
+    /// Open HTTP connections at most; more wait until one closes.
+    #[arg(long, env = "UNIDWM_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_connections: u64,
+    /// Seconds a request body may take to arrive in full; a slower client gets 408 and is
+    /// closed.
+    #[arg(long, env = "UNIDWM_BODY_TIMEOUT_S", default_value_t = 30.0, value_parser = positive_seconds)]
+    pub body_timeout_s: f64,
     /// Largest frame, in pixels (width x height), read from the image header before decoding;
     /// a larger frame answers 422 `frame` without being decoded.
     #[arg(long, env = "UNIDWM_MAX_IMAGE_PIXELS", default_value_t = crate::request::DEFAULT_MAX_IMAGE_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]

@@ -24,6 +24,8 @@ pub enum ErrorKind {
     /// The engine queue is full.
     QueueFull,
     Timeout,
+    /// The request's body did not arrive in time.
+    RequestTimeout,
     /// Loading, or shutting down.
     Unavailable,
     Internal,
@@ -95,6 +97,7 @@ impl ApiError {
             ErrorKind::NotFound => StatusCode::NOT_FOUND,
             ErrorKind::QueueFull => StatusCode::TOO_MANY_REQUESTS,
             ErrorKind::Timeout => StatusCode::GATEWAY_TIMEOUT,
+            ErrorKind::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             ErrorKind::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
             ErrorKind::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -108,7 +111,7 @@ impl ApiError {
             ErrorKind::Unauthorized => tonic::Code::Unauthenticated,
             ErrorKind::NotFound => tonic::Code::NotFound,
             ErrorKind::QueueFull => tonic::Code::ResourceExhausted,
-            ErrorKind::Timeout => tonic::Code::DeadlineExceeded,
+            ErrorKind::Timeout | ErrorKind::RequestTimeout => tonic::Code::DeadlineExceeded,
             ErrorKind::Unavailable => tonic::Code::Unavailable,
             ErrorKind::Internal => tonic::Code::Internal,
         }

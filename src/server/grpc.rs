@@ -110,7 +110,11 @@ pub async fn serve(
 ) -> Result<(), String> {
     let routes = routes(state, shutdown.clone()).await?;
     let mut rx = shutdown;
+    // Bounds per connection: streams open at once, and requests running at once (the rest wait).
     tonic::transport::Server::builder()
+        .max_concurrent_streams(GRPC_MAX_STREAMS)
+        .concurrency_limit_per_connection(GRPC_CONCURRENCY_PER_CONNECTION)
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
         .add_routes(routes)
         .serve_with_incoming_shutdown(
             tonic::transport::server::TcpIncoming::from(listener),
@@ -121,6 +125,11 @@ pub async fn serve(
         .await
         .map_err(|e| format!("gRPC server: {e}"))
 }
+
+/// Concurrent HTTP/2 streams one gRPC connection may open (a `Drive` session is one).
+const GRPC_MAX_STREAMS: u32 = 128;
+/// Requests of one gRPC connection that run at once.
+const GRPC_CONCURRENCY_PER_CONNECTION: usize = 64;
 
 /// New requests are refused while draining, as over HTTP.
 fn check_accepting(state: &AppState) -> Result<(), ApiError> {

@@ -21,6 +21,7 @@ use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::request_id::{
     MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
 };
+use tower_http::timeout::RequestBodyDeadlineLayer;
 use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use super::error::{ApiError, ErrorKind};
@@ -131,7 +132,9 @@ pub fn router(state: AppState, cors_origins: &[String]) -> Result<Router, String
                 .layer(middleware::from_fn_with_state(limit, refuse_oversized))
                 .layer(CatchPanicLayer::custom(panic_response))
                 .layer(DefaultBodyLimit::max(limit))
-                .layer(RequestBodyLimitLayer::new(limit)),
+                .layer(RequestBodyLimitLayer::new(limit))
+                // Innermost, so handlers see bodies with a deadline (the drain has its own).
+                .layer(RequestBodyDeadlineLayer::new(state.body_timeout)),
         )
         .with_state(state);
     // Outermost, so that a browser's preflight is answered before any key is asked for.

@@ -9,6 +9,7 @@ pub mod error;
 mod grpc;
 mod http;
 pub mod input;
+mod listener;
 pub mod oip;
 mod oip_rest;
 mod openapi;
@@ -50,6 +51,7 @@ use auth::ApiKeys;
 use config::ServeArgs;
 use engine::{Engine, EngineSettings, ModelInfo};
 use error::{ApiError, ErrorKind};
+use listener::LimitedListener;
 use sessions::{SessionSettings, Sessions};
 use telemetry::MODEL_INFO;
 
@@ -62,6 +64,8 @@ pub struct AppState {
     pub keys: ApiKeys,
     draining: Arc<AtomicBool>,
     pub body_limit: usize,
+    /// Time a request body may take to arrive (`--body-timeout-s`); 408 after.
+    pub body_timeout: Duration,
     metrics: PrometheusHandle,
 }
 
@@ -73,6 +77,7 @@ impl AppState {
             keys,
             draining: Arc::new(AtomicBool::new(false)),
             body_limit,
+            body_timeout: Duration::from_secs(30),
             metrics: telemetry::metrics_handle(),
         }
     }
@@ -208,7 +213,8 @@ async fn run(args: ServeArgs) -> Result<()> {
              run inference (set --api-key, or serve behind an authenticating proxy)"
         );
     }
-    let state = AppState::new(args.body_limit_bytes(), args.session_settings(), keys);
+    let mut state = AppState::new(args.body_limit_bytes(), args.session_settings(), keys);
+    state.body_timeout = Duration::from_secs_f64(args.body_timeout_s);
     // Idle sessions are evicted within a second of their TTL, even if nobody asks for them.
     let sweeper = state.sessions.clone();
     tokio::spawn(async move {
@@ -235,12 +241,13 @@ async fn run(args: ServeArgs) -> Result<()> {
         let _ = signal_tx.send(true);
     });
 
+    let max_connections = args.max_connections as usize;
     let app = http::router(state.clone(), &args.cors_origin)
         .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?;
     let servers = async {
         match grpc_listener {
             Some(grpc_listener) => {
-                let http = axum::serve(http_listener, app)
+                let http = axum::serve(LimitedListener::new(http_listener, max_connections), app)
                     .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
                     .into_future();
                 let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
@@ -248,10 +255,13 @@ async fn run(args: ServeArgs) -> Result<()> {
             }
             None => {
                 let grpc = grpc::routes(state.clone(), shutdown_rx.clone()).await?;
-                axum::serve(http_listener, single_port(app, grpc))
-                    .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
-                    .await
-                    .map_err(|e| e.to_string())
+                axum::serve(
+                    LimitedListener::new(http_listener, max_connections),
+                    single_port(app, grpc),
+                )
+                .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
+                .await
+                .map_err(|e| e.to_string())
             }
         }
     };

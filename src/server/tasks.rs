@@ -272,20 +272,29 @@ pub(super) async fn read_input(
 pub async fn read_body(body: Body, limit: usize) -> Result<Vec<u8>, ApiError> {
     match axum::body::to_bytes(body, limit).await {
         Ok(bytes) => Ok(bytes.to_vec()),
-        Err(e) => {
-            let mut source: Option<&(dyn std::error::Error + 'static)> = Some(&e);
-            while let Some(s) = source {
-                if s.is::<http_body_util::LengthLimitError>() {
-                    return Err(too_large(limit));
-                }
-                source = s.source();
-            }
-            Err(ApiError::bad_request(
-                "body",
-                format!("could not read the body: {e}"),
-            ))
-        }
+        Err(e) => Err(body_error(&e, limit).unwrap_or_else(|| {
+            ApiError::bad_request("body", format!("could not read the body: {e}"))
+        })),
     }
+}
+
+/// A body read that failed for a limit: over the size (413) or past the deadline (408).
+fn body_error(e: &(dyn std::error::Error + 'static), limit: usize) -> Option<ApiError> {
+    let mut source = Some(e);
+    while let Some(s) = source {
+        if s.is::<http_body_util::LengthLimitError>() {
+            return Some(too_large(limit));
+        }
+        if s.is::<tower_http::timeout::TimeoutError>() {
+            return Some(ApiError::new(
+                ErrorKind::RequestTimeout,
+                Some("body"),
+                "the request body did not arrive within the server's deadline (--body-timeout-s)",
+            ));
+        }
+        source = s.source();
+    }
+    None
 }
 
 pub fn too_large(limit: usize) -> ApiError {
@@ -302,7 +311,9 @@ pub fn too_large(limit: usize) -> ApiError {
 async fn read_multipart(mut multipart: Multipart) -> Result<RawRequest, ApiError> {
     let mut raw = RawRequest::default();
     let part_error = |e: axum::extract::multipart::MultipartError| {
-        if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
+        if let Some(limit) = body_error(&e, usize::MAX) {
+            limit
+        } else if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
             ApiError::new(ErrorKind::PayloadTooLarge, Some("body"), e.body_text())
         } else {
             ApiError::bad_request(
