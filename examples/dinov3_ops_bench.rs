@@ -1,11 +1,21 @@
 //! Times the operations of one DINOv3 ViT-B/16 layer at batch 4 x 224x384 (1364 tokens), to see
-//! where the encoder's time goes. `cargo run --release --example dinov3_ops_bench`
+//! where the encoder's time goes. `cargo run --release --example dinov3_ops_bench [-- bf16]`
+//! (the argument is a `--precision` value: f32, the default, bf16 or auto; a second argument
+//! keeps only the operations whose label contains it).
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use unidwm::bf16::Precision;
+use unidwm::models::layers::Linear;
 use unidwm::ops;
 
 fn time<T>(label: &str, flops: f64, mut f: impl FnMut() -> T) {
+    // An optional second argument keeps only the operations whose label contains it.
+    if let Some(only) = std::env::args().nth(2) {
+        if !label.contains(only.as_str()) {
+            return;
+        }
+    }
     f();
     let iters = 10;
     let start = Instant::now();
@@ -25,6 +35,15 @@ fn time<T>(label: &str, flops: f64, mut f: impl FnMut() -> T) {
 }
 
 fn main() -> candle_core::Result<()> {
+    let precision = match std::env::args().nth(1).as_deref() {
+        None | Some("f32") => Precision::F32,
+        Some("bf16") => Precision::Bf16,
+        Some("auto") => Precision::Auto,
+        Some(other) => panic!("unknown precision `{other}`"),
+    };
+    let compute = precision.resolve().expect("precision");
+    unidwm::bf16::set_global(compute);
+    println!("precision: {compute}");
     let dev = Device::Cpu;
     let (b, t, d, i, h) = (4usize, 341usize, 768usize, 3072usize, 12usize);
     let rows = (b * t) as f64;
@@ -38,29 +57,35 @@ fn main() -> candle_core::Result<()> {
     let wdown = Tensor::randn(0f32, 0.02, (d, i), &dev)?;
     let ln_w = Tensor::ones(d, candle_core::DType::F32, &dev)?;
     let ln_b = Tensor::zeros(d, candle_core::DType::F32, &dev)?;
-    let qkv = ops::linear(&x, &wqkv, Some(&bqkv))?;
+    // Layers, so that bf16 weights are packed once (as the model runs them).
+    let qkv_l = Linear::from_weights(wqkv.clone(), Some(bqkv.clone()));
+    let o_l = Linear::from_weights(wo.clone(), Some(bo.clone()));
+    let up_l = Linear::from_weights(wup.clone(), Some(bup.clone()));
+    let down_l = Linear::from_weights(wdown.clone(), None);
+    use candle_core::Module;
+    let qkv = qkv_l.forward(&x)?;
     let cos = Tensor::randn(0f32, 1.0, (t - 5, d / h), &dev)?;
     let sin = Tensor::randn(0f32, 1.0, (t - 5, d / h), &dev)?;
-    let up = ops::linear(&x, &wup, Some(&bup))?;
+    let up = up_l.forward(&x)?;
     let attn_flops = (b * h) as f64 * 4.0 * (t * t) as f64 * (d / h) as f64;
     time("layer_norm", 0.0, || {
         ops::layer_norm(&x, &ln_w, &ln_b, 1e-5).unwrap()
     });
     time("qkv linear", 2.0 * rows * d as f64 * 3.0 * d as f64, || {
-        ops::linear(&x, &wqkv, Some(&bqkv)).unwrap()
+        qkv_l.forward(&x).unwrap()
     });
     time("packed attention", attn_flops, || {
         ops::packed_self_attention(&qkv, h, 5, &cos, &sin).unwrap()
     });
     time("o_proj + residual", 2.0 * rows * (d * d) as f64, || {
-        ops::linear_residual(&x, &wo, Some(&bo), &x).unwrap()
+        o_l.forward_residual(&x, &x).unwrap()
     });
     time("up linear", 2.0 * rows * (d * i) as f64, || {
-        ops::linear(&x, &wup, Some(&bup)).unwrap()
+        up_l.forward(&x).unwrap()
     });
     time("gelu", 0.0, || ops::Unary::GeluErf.forward(&up).unwrap());
     time("down + residual", 2.0 * rows * (d * i) as f64, || {
-        ops::linear_residual(&up, &wdown, None, &x).unwrap()
+        down_l.forward_residual(&up, &x).unwrap()
     });
     // Layout experiment: the same products with the weight stored [in, out].
     let x2 = x.reshape((b * t, d))?;

@@ -17,6 +17,7 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::bf16::{self, Compute, PackedB, PackedCache};
 use crate::ops::{self, f32_slice, fast_path, SendPtr};
 
 type CResult<T> = candle_core::Result<T>;
@@ -37,6 +38,8 @@ pub struct Conv2d {
     kernel: usize,
     stride: usize,
     out_channels: usize,
+    /// The GEMM weights in bf16, packed on first use under bf16 compute.
+    packed: PackedCache,
 }
 
 /// The weight, prepared once for the kernel that will run it.
@@ -93,7 +96,9 @@ impl Conv2d {
             ConvForm::Torch(weight.contiguous()?)
         } else if kh == 1 {
             ConvForm::Linear(weight.reshape((co, ci))?.contiguous()?)
-        } else if kh == 3 {
+        } else if kh == 3 && bf16::global() == Compute::F32 {
+            // Not under bf16: Winograd's transformed operands lose more to bf16 rounding than
+            // a direct convolution does (DC-AE decoder error 1.7x autocast's; docs/precision.md).
             ConvForm::Winograd(winograd_weights(weight)?)
         } else {
             ConvForm::Rows(weight.permute((2, 3, 1, 0))?.contiguous()?.reshape((
@@ -108,6 +113,7 @@ impl Conv2d {
             kernel: kh,
             stride,
             out_channels: co,
+            packed: PackedCache::default(),
         })
     }
 
@@ -132,13 +138,22 @@ impl Conv2d {
                 let y = y.broadcast_add(&self.bias.reshape((1, self.out_channels, 1, 1))?)?;
                 nchw_to_nhwc(&y)
             }
-            ConvForm::Linear(w) => ops::linear(x, w, Some(&self.bias)),
-            ConvForm::Winograd(u) => fast()?.apply_op3_no_bwd(u, &self.bias, &WinogradOp),
+            ConvForm::Linear(w) => ops::linear_cached(x, w, Some(&self.bias), Some(&self.packed)),
+            ConvForm::Winograd(u) => fast()?.apply_op3_no_bwd(
+                u,
+                &self.bias,
+                &WinogradOp {
+                    compute: bf16::global(),
+                    packed: &self.packed,
+                },
+            ),
             ConvForm::Rows(w) => fast()?.apply_op3_no_bwd(
                 w,
                 &self.bias,
                 &ConvSameOp {
                     kernel: self.kernel,
+                    compute: bf16::global(),
+                    packed: &self.packed,
                 },
             ),
         }
@@ -295,12 +310,16 @@ fn inverse(dst: &mut [f32], a: usize, x0: &[f32], x1: &[f32], x2: &[f32], x3: &[
 /// transformed (`B^T d B`), multiplied elementwise by `U` and summed over input channels (16
 /// GEMMs over a block of tiles), then transformed back (`A^T M A`). 2.25x fewer multiplies than
 /// direct convolution; channel-last data makes every transform a vector loop over channels.
-struct WinogradOp;
+struct WinogradOp<'a> {
+    compute: Compute,
+    /// The 16 `U[e]` (`[C_in, C_out]`) in bf16.
+    packed: &'a PackedCache,
+}
 
 /// Tiles per work item: large enough for efficient GEMMs, small enough for the cache.
 const WINOGRAD_TILES: usize = 256;
 
-impl CustomOp3 for WinogradOp {
+impl CustomOp3 for WinogradOp<'_> {
     fn name(&self) -> &'static str {
         "unidwm-conv3x3-winograd-nhwc"
     }
@@ -341,6 +360,20 @@ impl CustomOp3 for WinogradOp {
                 let src = &x[(img * h + y - 1) * wd * ci..(img * h + y) * wd * ci];
                 row[ci..(wd + 1) * ci].copy_from_slice(src);
             });
+        let packed = match self.compute {
+            Compute::F32 => None,
+            Compute::Bf16(kernel) => Some((
+                kernel,
+                self.packed.get_or_pack(|| {
+                    (0..16)
+                        // SAFETY: U[e] is the contiguous [ci, co] slab e of `u` (checked above).
+                        .map(|e| unsafe {
+                            PackedB::pack(ci, co, u.as_ptr().add(e * ci * co), co as isize, 1)
+                        })
+                        .collect()
+                }),
+            )),
+        };
         let tiles = th * tw;
         let blocks_per_img = tiles.div_ceil(WINOGRAD_TILES);
         let mut out = vec![0f32; n * h * wd * co];
@@ -390,6 +423,27 @@ impl CustomOp3 for WinogradOp {
                 for e in 0..16 {
                     // SAFETY: V[e] is [nt, ci], U[e] is [ci, co], M[e] is [nt, co], all
                     // contiguous row-major inside their buffers.
+                    if let Some((kernel, packed)) = packed {
+                        unsafe {
+                            bf16::gemm::matmul_packed(
+                                kernel,
+                                nt,
+                                co,
+                                m.as_mut_ptr().add(e * nt * co),
+                                1,
+                                co as isize,
+                                false,
+                                v.as_ptr().add(e * nt * ci),
+                                1,
+                                ci as isize,
+                                &packed[e],
+                                0.0,
+                                1.0,
+                                false,
+                            );
+                        }
+                        continue;
+                    }
                     unsafe {
                         gemm::gemm(
                             nt,
@@ -461,11 +515,14 @@ impl CustomOp3 for WinogradOp {
     }
 }
 
-struct ConvSameOp {
+struct ConvSameOp<'a> {
     kernel: usize,
+    compute: Compute,
+    /// The k kernel-row slabs (`[k * C_in, C_out]`) in bf16.
+    packed: &'a PackedCache,
 }
 
-impl CustomOp3 for ConvSameOp {
+impl CustomOp3 for ConvSameOp<'_> {
     fn name(&self) -> &'static str {
         "unidwm-conv2d-nhwc"
     }
@@ -507,6 +564,26 @@ impl CustomOp3 for ConvSameOp {
         // The output over the padded width ("extended" rows q = y * wp + x; columns x >= W are
         // discarded), in blocks of rows small enough to stay in L2 while the k GEMMs
         // accumulate into them; one single-threaded GEMM chain per block and thread.
+        let packed = match self.compute {
+            Compute::F32 => None,
+            Compute::Bf16(kernel) => Some((
+                kernel,
+                self.packed.get_or_pack(|| {
+                    (0..k)
+                        // SAFETY: slab dy is the contiguous [k * ci, co] block dy of `w`.
+                        .map(|dy| unsafe {
+                            PackedB::pack(
+                                k * ci,
+                                co,
+                                w.as_ptr().add(dy * k * ci * co),
+                                co as isize,
+                                1,
+                            )
+                        })
+                        .collect()
+                }),
+            )),
+        };
         let ext_rows = h * wp;
         let block = (128 * 1024 / co.max(1)).clamp(64, 1024);
         let blocks_per_img = ext_rows.div_ceil(block);
@@ -526,6 +603,27 @@ impl CustomOp3 for ConvSameOp {
                     // SAFETY: lhs rows q0..q0+m start at (q + dy * wp) * ci and span k * ci
                     // elements, all within the image's padded buffer (see `img_len`); rhs is
                     // the [k*ci, co] slab dy of `w`; dst is the local [m, co] block.
+                    if let Some((kernel, packed)) = packed {
+                        unsafe {
+                            bf16::gemm::matmul_packed(
+                                kernel,
+                                m,
+                                co,
+                                acc.as_mut_ptr(),
+                                1,
+                                co as isize,
+                                true,
+                                base.as_ptr().add((q0 + dy * wp) * ci),
+                                1,
+                                ci as isize,
+                                &packed[dy],
+                                1.0,
+                                1.0,
+                                false,
+                            );
+                        }
+                        continue;
+                    }
                     unsafe {
                         gemm::gemm(
                             m,
@@ -724,6 +822,7 @@ impl GroupedPointwise {
             &self.weight,
             &GroupedPointwiseOp {
                 groups: self.groups,
+                compute: bf16::global(),
             },
         )
     }
@@ -731,6 +830,7 @@ impl GroupedPointwise {
 
 struct GroupedPointwiseOp {
     groups: usize,
+    compute: Compute,
 }
 
 impl CustomOp2 for GroupedPointwiseOp {
@@ -761,12 +861,14 @@ impl CustomOp2 for GroupedPointwiseOp {
         let rows = x.len() / ci.max(1);
         let mut out = vec![0f32; rows * co];
         let dst = SendPtr(out.as_mut_ptr());
+        let compute = self.compute;
         (0..g).into_par_iter().for_each(|gi| {
             // SAFETY: group gi writes only columns gi*cog..(gi+1)*cog of the [rows, co]
             // output; lhs is the [rows, cig] column block of x (row stride ci); rhs is the
             // transpose of the group's [cog, cig] weight block.
             unsafe {
-                gemm::gemm(
+                bf16::matmul(
+                    compute,
                     rows,
                     cog,
                     cig,
@@ -782,9 +884,6 @@ impl CustomOp2 for GroupedPointwiseOp {
                     1,
                     0.0,
                     1.0,
-                    false,
-                    false,
-                    false,
                     gemm::Parallelism::None,
                 );
             }
@@ -1026,6 +1125,7 @@ pub struct PatchConvTranspose2d {
     /// `[C_out k^2]`: each output channel's bias repeated over its k^2 patch positions.
     bias: Option<Tensor>,
     kernel: usize,
+    packed: PackedCache,
 }
 
 impl PatchConvTranspose2d {
@@ -1044,13 +1144,14 @@ impl PatchConvTranspose2d {
             weight: weight.reshape((ci, co * kk))?.t()?.contiguous()?,
             bias: bias.map(|b| b.contiguous()).transpose()?,
             kernel: kh,
+            packed: PackedCache::default(),
         })
     }
 
     /// `x`: `[N, H, W, C_in]` -> `[N, H k, W k, C_out]`.
     pub fn forward(&self, x: &Tensor) -> CResult<Tensor> {
         pixel_shuffle(
-            &ops::linear(x, &self.weight, self.bias.as_ref())?,
+            &ops::linear_cached(x, &self.weight, self.bias.as_ref(), Some(&self.packed))?,
             self.kernel,
         )
     }

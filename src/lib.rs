@@ -17,6 +17,7 @@ pub mod request;
 // `#[macro_use]`: `with_best_simd!` from ops is used by the kernels in `conv`.
 #[macro_use]
 pub mod ops;
+pub mod bf16;
 pub mod conv;
 pub mod rng;
 pub mod server;

@@ -10,6 +10,7 @@ use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
 
 use cli::timing::timed;
+use unidwm::bf16::Precision;
 use unidwm::image_input::read_image;
 use unidwm::static_encoder::StaticEncoder;
 use unidwm::{Error, Result};
@@ -19,6 +20,10 @@ use unidwm::{Error, Result};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16) or auto (bf16 when
+    /// the CPU has it). Default: f32 for encode, train and sim, auto otherwise.
+    #[arg(long, global = true, env = "UNIDWM_PRECISION", value_enum)]
+    precision: Option<Precision>,
 }
 
 /// `HxW`, for example `224x384`.
@@ -127,6 +132,8 @@ fn bench(
         "times_s": encoded.times_s,
         "input_shape": pixels.dims(),
         "threads": rayon::current_num_threads(),
+        "precision": unidwm::bf16::global().precision_name(),
+        "kernel": unidwm::bf16::global().kernel_name(),
     });
     if encoder.can_decode() {
         let decoded = timed(iters, || encoder.decode(&features))?;
@@ -185,6 +192,18 @@ fn encode(
 }
 
 fn run(cli: Cli) -> Result<()> {
+    // encode is the parity tool and training keeps f32 master weights: both default to f32.
+    let default = match cli.command {
+        Command::Encode { .. } | Command::Train(_) | Command::Sim(_) => Precision::F32,
+        _ => Precision::Auto,
+    };
+    let compute = cli
+        .precision
+        .unwrap_or(default)
+        .resolve()
+        .map_err(Error::invalid)?;
+    unidwm::bf16::set_global(compute);
+    tracing::info!(%compute, "precision");
     match cli.command {
         Command::World(c) => cli::world::run(c),
         Command::Serve(args) => unidwm::server::serve(args),

@@ -25,6 +25,7 @@ impl SendPtr {
         self.0
     }
 }
+use crate::bf16::{self, Compute, PackedB, PackedCache};
 
 type CResult<T> = candle_core::Result<T>;
 
@@ -101,7 +102,10 @@ pub fn fast_exp(x: f32) -> f32 {
     p = p.mul_add(r, 1.666_666_5e-1);
     p = p.mul_add(r, 0.5);
     let p = (p * r).mul_add(r, r) + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // n as an integer through the float's mantissa (exact for |n| < 2^22): `n as i32`
+    // saturates, which LLVM only emits lane by lane, and it kept softmax and GELU scalar.
+    let n_int = (n + 12_582_912.0).to_bits() as i32 - 0x4b40_0000;
+    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
     p * scale
 }
 
@@ -340,6 +344,19 @@ fn lane_sum(xs: &[f32]) -> f32 {
     lanes.iter().sum()
 }
 
+/// Maximum in 16 independent lanes (a single running max does not vectorise); the same value
+/// as a sequential fold.
+#[inline(always)]
+fn lane_max(xs: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    for chunk in xs.chunks(16) {
+        for (l, v) in lanes.iter_mut().zip(chunk) {
+            *l = l.max(*v);
+        }
+    }
+    lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
 /// LayerNorm over the last dimension.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResult<Tensor> {
     if fast_path(&[x, weight, bias]) {
@@ -357,7 +374,20 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResu
 }
 
 /// `y = x W^T + b` as one GEMM that accumulates onto the bias (no separate broadcast pass).
-struct LinearOp;
+/// Under bf16 the GEMM reads the weight packed once in `cache` (or packed per call without one).
+struct LinearOp {
+    compute: Compute,
+    cache: Option<PackedCache>,
+}
+
+impl LinearOp {
+    fn new(cache: Option<&PackedCache>) -> Self {
+        Self {
+            compute: bf16::global(),
+            cache: cache.cloned(),
+        }
+    }
+}
 
 /// What a linear layer's GEMM accumulates onto.
 #[derive(Clone, Copy)]
@@ -369,6 +399,7 @@ enum Accumulate<'a> {
 }
 
 fn linear_cpu(
+    op: &LinearOp,
     x: &[f32],
     xl: &Layout,
     w: &[f32],
@@ -400,10 +431,42 @@ fn linear_cpu(
                 None => d.copy_from_slice(r),
             }),
     }
-    if rows > 0 && out_features > 0 {
+    let read_dst = !matches!(onto, Accumulate::Nothing);
+    match (rows > 0 && out_features > 0, op.compute) {
+        (false, _) => {}
+        (true, Compute::Bf16(kernel)) => {
+            let pack = || vec![PackedB::from_linear_weight(w, out_features, in_features)];
+            let per_call;
+            let packed = match &op.cache {
+                Some(cache) => &cache.get_or_pack(pack)[0],
+                None => {
+                    per_call = pack();
+                    &per_call[0]
+                }
+            };
+            // SAFETY: x is `rows x in` row-major and dst `rows x out`, matching the strides.
+            unsafe {
+                bf16::gemm::matmul_packed(
+                    kernel,
+                    rows,
+                    out_features,
+                    dst.as_mut_ptr(),
+                    1,
+                    out_features as isize,
+                    read_dst,
+                    x.as_ptr(),
+                    1,
+                    in_features as isize,
+                    packed,
+                    1.0,
+                    1.0,
+                    true,
+                );
+            }
+        }
         // SAFETY: the pointers cover `rows x in`, `out x in` and `rows x out` contiguous
         // row-major buffers, matching the strides passed.
-        unsafe {
+        (true, Compute::F32) => unsafe {
             gemm::gemm(
                 rows,
                 out_features,
@@ -411,7 +474,7 @@ fn linear_cpu(
                 dst.as_mut_ptr(),
                 1,
                 out_features as isize,
-                !matches!(onto, Accumulate::Nothing),
+                read_dst,
                 x.as_ptr(),
                 1,
                 in_features as isize,
@@ -426,7 +489,7 @@ fn linear_cpu(
                 false,
                 gemm_parallelism(),
             );
-        }
+        },
     }
     let mut out_dims = dims.to_vec();
     *out_dims
@@ -456,7 +519,7 @@ impl CustomOp2 for LinearOp {
     ) -> CResult<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, "linear input")?;
         let w = f32_slice(s2, l2, "linear weight")?;
-        linear_cpu(x, l1, w, Accumulate::Nothing, l2.dims()[0])
+        linear_cpu(self, x, l1, w, Accumulate::Nothing, l2.dims()[0])
     }
 }
 
@@ -477,20 +540,31 @@ impl CustomOp3 for LinearOp {
         let x = f32_slice(s1, l1, "linear input")?;
         let w = f32_slice(s2, l2, "linear weight")?;
         let b = f32_slice(s3, l3, "linear bias")?;
-        linear_cpu(x, l1, w, Accumulate::Bias(b), l2.dims()[0])
+        linear_cpu(self, x, l1, w, Accumulate::Bias(b), l2.dims()[0])
     }
 }
 
 /// `x W^T + b` for `x` of any rank; `weight` is `[out, in]`.
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> CResult<Tensor> {
+    linear_cached(x, weight, bias, None)
+}
+
+/// [`linear`], with the weight's bf16 packing kept in `cache` (see [`PackedCache`]).
+pub fn linear_cached(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    cache: Option<&PackedCache>,
+) -> CResult<Tensor> {
     let mut all = vec![x, weight];
     all.extend(bias);
     if fast_path(&all) {
         let x = x.contiguous()?;
         let weight = weight.contiguous()?;
+        let op = LinearOp::new(cache);
         match bias {
-            Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &LinearOp),
-            None => x.apply_op2_no_bwd(&weight, &LinearOp),
+            Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &op),
+            None => x.apply_op2_no_bwd(&weight, &op),
         }
     } else {
         let dims = x.dims().to_vec();
@@ -510,6 +584,7 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> CResult<Ten
 /// `residual + x W^T + b` in one GEMM pass (the residual stream is the GEMM's accumulator).
 struct LinearResidualOp {
     bias: Option<Vec<f32>>,
+    linear: LinearOp,
 }
 
 impl CustomOp3 for LinearResidualOp {
@@ -530,7 +605,7 @@ impl CustomOp3 for LinearResidualOp {
         let w = f32_slice(s2, l2, "linear weight")?;
         let r = f32_slice(s3, l3, "residual")?;
         let onto = Accumulate::Residual(r, self.bias.as_deref());
-        linear_cpu(x, l1, w, onto, l2.dims()[0])
+        linear_cpu(&self.linear, x, l1, w, onto, l2.dims()[0])
     }
 }
 
@@ -541,11 +616,23 @@ pub fn linear_residual(
     bias: Option<&Tensor>,
     residual: &Tensor,
 ) -> CResult<Tensor> {
+    linear_residual_cached(x, weight, bias, residual, None)
+}
+
+/// [`linear_residual`], with the weight's bf16 packing kept in `cache`.
+pub fn linear_residual_cached(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    residual: &Tensor,
+    cache: Option<&PackedCache>,
+) -> CResult<Tensor> {
     let mut all = vec![x, weight, residual];
     all.extend(bias);
     if fast_path(&all) {
         let op = LinearResidualOp {
             bias: bias.map(|b| b.to_vec1::<f32>()).transpose()?,
+            linear: LinearOp::new(cache),
         };
         let y = x.contiguous()?.apply_op3_no_bwd(
             &weight.contiguous()?,
@@ -571,6 +658,7 @@ pub fn linear_residual(
 struct AttentionOp {
     scale: f32,
     causal: bool,
+    compute: Compute,
 }
 
 impl CustomOp3 for AttentionOp {
@@ -606,7 +694,8 @@ impl CustomOp3 for AttentionOp {
                 let vb = &v[bi * s * dv..(bi + 1) * s * dv];
                 // SAFETY: buffers are contiguous row-major with the sizes used below.
                 unsafe {
-                    gemm::gemm(
+                    bf16::matmul(
+                        self.compute,
                         t,
                         s,
                         d,
@@ -622,9 +711,6 @@ impl CustomOp3 for AttentionOp {
                         1,
                         0.0,
                         scale,
-                        false,
-                        false,
-                        false,
                         gemm::Parallelism::None,
                     );
                 }
@@ -633,14 +719,15 @@ impl CustomOp3 for AttentionOp {
                     let visible = if causal { (i + 1 + s - t).min(s) } else { s };
                     let (kept, masked) = row.split_at_mut(visible);
                     masked.iter_mut().for_each(|x| *x = 0.0);
-                    let max = kept.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let max = lane_max(kept);
                     kept.iter_mut().for_each(|x| *x = fast_exp(*x - max));
                     let inv = 1.0 / lane_sum(kept);
                     kept.iter_mut().for_each(|x| *x *= inv);
                 });
                 // SAFETY: as above.
                 unsafe {
-                    gemm::gemm(
+                    bf16::matmul(
+                        self.compute,
                         t,
                         dv,
                         s,
@@ -656,9 +743,6 @@ impl CustomOp3 for AttentionOp {
                         dv as isize,
                         0.0,
                         1.0,
-                        false,
-                        false,
-                        false,
                         gemm::Parallelism::None,
                     );
                 }
@@ -676,12 +760,21 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, causal: bool) -
         candle_core::bail!("attention: q, k, v must have the same rank >= 2");
     }
     if fast_path(&[q, k, v]) {
+        // Fewer than 16 queries or keys (temporal attention over a few frames) would fill
+        // under half of a 32 x 32 bf16 block: packing costs more than f32 multiplies.
+        let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+        let compute = if t < 16 || s < 16 {
+            Compute::F32
+        } else {
+            bf16::global()
+        };
         q.contiguous()?.apply_op3_no_bwd(
             &k.contiguous()?,
             &v.contiguous()?,
             &AttentionOp {
                 scale: scale as f32,
                 causal,
+                compute,
             },
         )
     } else {
@@ -982,6 +1075,7 @@ struct PackedSelfAttentionOp {
     num_heads: usize,
     prefix: usize,
     scale: f32,
+    compute: Compute,
 }
 
 impl PackedSelfAttentionOp {
@@ -1042,7 +1136,8 @@ impl CustomOp3 for PackedSelfAttentionOp {
                 self.rope(k, hd, cos, sin);
                 // SAFETY: q, k and scores are contiguous row-major [t, hd], [t, hd], [t, t].
                 unsafe {
-                    gemm::gemm(
+                    bf16::matmul(
+                        self.compute,
                         t,
                         t,
                         hd,
@@ -1058,14 +1153,11 @@ impl CustomOp3 for PackedSelfAttentionOp {
                         1,
                         0.0,
                         self.scale,
-                        false,
-                        false,
-                        false,
                         gemm::Parallelism::None,
                     );
                 }
                 with_best_simd!(for row in scores.chunks_exact_mut(t) {
-                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let max = lane_max(row);
                     row.iter_mut().for_each(|x| *x = fast_exp(*x - max));
                     let inv = 1.0 / lane_sum(row);
                     row.iter_mut().for_each(|x| *x *= inv);
@@ -1075,7 +1167,8 @@ impl CustomOp3 for PackedSelfAttentionOp {
                 unsafe {
                     let v = qkv.as_ptr().add(base + 2 * d + hi * hd);
                     let dst = { out_ptr }.0.add(bi * t * d + hi * hd);
-                    gemm::gemm(
+                    bf16::matmul(
+                        self.compute,
                         t,
                         hd,
                         t,
@@ -1091,9 +1184,6 @@ impl CustomOp3 for PackedSelfAttentionOp {
                         d3 as isize,
                         0.0,
                         1.0,
-                        false,
-                        false,
-                        false,
                         gemm::Parallelism::None,
                     );
                 }
@@ -1141,6 +1231,7 @@ pub fn packed_self_attention(
             num_heads,
             prefix,
             scale: scale as f32,
+            compute: bf16::global(),
         };
         return qkv
             .contiguous()?

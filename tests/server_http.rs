@@ -413,6 +413,14 @@ async fn readiness_is_503_until_the_model_is_ready() {
     ] {
         assert!(text.contains(series), "{series} in\n{text}");
     }
+    let info = text
+        .lines()
+        .find(|l| l.starts_with("unidwm_model_info{"))
+        .unwrap();
+    assert!(
+        info.contains("precision=\"") && info.contains("kernel=\""),
+        "{info}"
+    );
     let r = client
         .post(server.url("/v1/plan"))
         .multipart(form(&[A], &[]))

@@ -55,6 +55,14 @@ async fn rest_metadata_health_and_json_infer() {
     assert_eq!(names("inputs"), ["FRAMES", "EGO", "COMMAND"]);
     assert!(names("outputs").contains(&"TRAJECTORY".to_string()));
     assert_eq!(meta["parameters"]["trained"], true);
+    // The GEMM precision in force: `auto` by default, bf16 where this CPU has a kernel.
+    let kernel = unidwm::bf16::features()
+        .kernels()
+        .first()
+        .map_or("f32", |k| k.name());
+    assert_eq!(meta["parameters"]["kernel"], kernel);
+    let precision = if kernel == "f32" { "f32" } else { "bf16" };
+    assert_eq!(meta["parameters"]["precision"], precision);
 
     // Two batch items at a quarter of the model's size: resized by the server.
     let small = image::imageops::resize(

@@ -3,8 +3,9 @@
 
 Builds a random-weight f32c32-in-1.0 folder in the diffusers layout (once, shared with
 `make_dcae_fixtures.py --full`), saves one random input batch, times diffusers' `encode` and
-`decode` (torch.inference_mode, f32) and `unidwm bench` on the same folder and input, and prints
-the medians and ratios. Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
+`decode` (torch.inference_mode) in f32 and under `torch.autocast("cpu", dtype=torch.bfloat16)`,
+and `unidwm bench --precision f32` and `--precision bf16` on the same folder and input, and prints
+the medians and the ratios unidwm / PyTorch per precision. Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
 grouped conv2d) when its example binary is built.
 
   cargo build --release --bin unidwm --example depthwise_bench && python tools/bench_dcae.py [--iters 3]
@@ -52,23 +53,35 @@ def main() -> None:
     input_path = os.path.join(OUT, "bench_dcae_pixels.safetensors")
     save_file({"pixel_values": pixels}, input_path)
 
-    with torch.inference_mode():
-        latent, torch_enc = timed(lambda: model.encode(pixels).latent, args.iters)
-        _, torch_dec = timed(lambda: model.decode(latent).sample, args.iters)
+    def torch_times(autocast):
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            latent, enc = timed(lambda: model.encode(pixels).latent, args.iters)
+            _, dec = timed(lambda: model.decode(latent).sample, args.iters)
+        return latent, enc, dec
+
+    latent, torch_enc, torch_dec = torch_times(False)
+    _, torch_enc16, torch_dec16 = torch_times(True)
     del model
 
-    out = subprocess.run(
-        [args.unidwm, "bench", "--encoder", model_dir, "--input", input_path, "--iters", str(args.iters)],
-        check=True, capture_output=True, text=True,
-    )
-    ours = json.loads(out.stdout)
-    enc, dec = ours["median_s"], ours["decode_median_s"]
-    print(f"DC-AE f32c32-in-1.0, encoder {tuple(pixels.shape)} -> decoder {tuple(latent.shape)}, f32, "
+    def ours(precision):
+        out = subprocess.run(
+            [args.unidwm, "bench", "--encoder", model_dir, "--input", input_path,
+             "--iters", str(args.iters), "--precision", precision],
+            check=True, capture_output=True, text=True,
+        )
+        r = json.loads(out.stdout)
+        return r["median_s"], r["decode_median_s"], r["kernel"]
+
+    enc, dec, _ = ours("f32")
+    enc16, dec16, kernel = ours("bf16")
+    print(f"DC-AE f32c32-in-1.0, encoder {tuple(pixels.shape)} -> decoder {tuple(latent.shape)}, "
           f"{torch.get_num_threads()} threads, median of {args.iters}")
-    print(f"  encoder: PyTorch {torch.__version__} eager {torch_enc:.3f} s, unidwm (Candle) {enc:.3f} s, "
-          f"ratio unidwm / PyTorch {enc / torch_enc:.2f}x")
-    print(f"  decoder: PyTorch {torch.__version__} eager {torch_dec:.3f} s, unidwm (Candle) {dec:.3f} s, "
-          f"ratio unidwm / PyTorch {dec / torch_dec:.2f}x")
+    for part, t32, o32, t16, o16 in [("encoder", torch_enc, enc, torch_enc16, enc16),
+                                     ("decoder", torch_dec, dec, torch_dec16, dec16)]:
+        print(f"  {part} f32 : PyTorch {torch.__version__} eager {t32:.3f} s, unidwm {o32:.3f} s, "
+              f"ratio {o32 / t32:.2f}x")
+        print(f"  {part} bf16: PyTorch autocast {t16:.3f} s, unidwm ({kernel}) {o16:.3f} s, "
+              f"ratio {o16 / t16:.2f}x")
 
     if os.path.exists(args.depthwise_bench):
         print(subprocess.run([args.depthwise_bench], check=True, capture_output=True, text=True).stdout, end="")

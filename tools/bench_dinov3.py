@@ -1,8 +1,13 @@
-"""Benchmark: DINOv3 ViT-B/16 on 4 x 3 x 224 x 384, Candle (unidwm) next to transformers eager.
+"""Benchmark: DINOv3 ViT-B/16 on 4 x 3 x 224 x 384, Candle (unidwm) next to transformers.
 
 Builds a random-weight ViT-B/16 folder in the Hugging Face layout (once), saves one random input
-batch, times transformers' eager forward (torch.inference_mode, f32) and `unidwm bench` on the
-same folder and input, in this one run, and prints both medians and their ratio.
+batch and times, in this one run, on the same folder and input:
+
+* f32: transformers eager (torch.inference_mode) and `unidwm bench --precision f32`;
+* bf16: transformers with SDPA under `torch.autocast("cpu", dtype=torch.bfloat16)` and
+  `unidwm bench --precision bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation);
+
+and prints the medians and the ratios unidwm / PyTorch per precision.
 
   cargo build --release && python tools/bench_dinov3.py [--iters 5]
 """
@@ -42,25 +47,37 @@ def main() -> None:
     input_path = os.path.join(OUT, "bench_pixels.safetensors")
     save_file({"pixel_values": pixels}, input_path)
 
-    times = []
-    with torch.inference_mode():
-        model(pixel_values=pixels)  # warm-up
-        for _ in range(args.iters):
-            t0 = time.perf_counter()
-            model(pixel_values=pixels)
-            times.append(time.perf_counter() - t0)
-    torch_s = statistics.median(times)
+    def torch_median(model, autocast):
+        times = []
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            model(pixel_values=pixels)  # warm-up
+            for _ in range(args.iters):
+                t0 = time.perf_counter()
+                model(pixel_values=pixels)
+                times.append(time.perf_counter() - t0)
+        return statistics.median(times)
 
-    out = subprocess.run(
-        [args.unidwm, "bench", "--encoder", model_dir, "--input", input_path, "--iters", str(args.iters)],
-        check=True, capture_output=True, text=True,
-    )
-    ours = json.loads(out.stdout)
-    candle_s = ours["median_s"]
-    print(f"DINOv3 ViT-B/16, batch {args.batch} x 3 x 224 x 384, f32, {torch.get_num_threads()} threads, median of {args.iters}")
-    print(f"  PyTorch {torch.__version__} eager : {torch_s:.3f} s")
-    print(f"  unidwm (Candle)         : {candle_s:.3f} s")
-    print(f"  ratio unidwm / PyTorch  : {candle_s / torch_s:.2f}x")
+    torch_f32 = torch_median(model, False)
+    sdpa = DINOv3ViTModel.from_pretrained(model_dir, attn_implementation="sdpa").eval()
+    torch_bf16 = torch_median(sdpa, True)
+    del model, sdpa
+
+    def ours(precision):
+        out = subprocess.run(
+            [args.unidwm, "bench", "--encoder", model_dir, "--input", input_path,
+             "--iters", str(args.iters), "--precision", precision],
+            check=True, capture_output=True, text=True,
+        )
+        return json.loads(out.stdout)
+
+    f32, bf16 = ours("f32"), ours("bf16")
+    print(f"DINOv3 ViT-B/16, batch {args.batch} x 3 x 224 x 384, {torch.get_num_threads()} threads, "
+          f"median of {args.iters}")
+    print(f"  f32 : PyTorch {torch.__version__} eager {torch_f32:.3f} s, unidwm {f32['median_s']:.3f} s, "
+          f"ratio {f32['median_s'] / torch_f32:.2f}x")
+    print(f"  bf16: PyTorch autocast + SDPA {torch_bf16:.3f} s, unidwm ({bf16['kernel']}) "
+          f"{bf16['median_s']:.3f} s, ratio {bf16['median_s'] / torch_bf16:.2f}x")
+    print(f"  unidwm bf16 / f32: {bf16['median_s'] / f32['median_s']:.2f}x")
 
 
 if __name__ == "__main__":

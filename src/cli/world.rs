@@ -189,10 +189,13 @@ fn info(preset: Option<&str>, model: Option<&Path>) -> Result<()> {
             format!("\"{name}\":{}", counts.get(name).copied().unwrap_or(0))
         })
         .collect();
+    let compute = unidwm::bf16::global();
     println!(
-        "{{\"preset\":{},\"components\":{{{}}}}}",
+        "{{\"preset\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\"}}",
         to_json(&cfg.preset)?,
-        components.join(",")
+        components.join(","),
+        compute.precision_name(),
+        compute.kernel_name()
     );
     Ok(())
 }
@@ -491,6 +494,8 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
             "frame_steps": steps,
             "trajectory_steps": cfg.sampling.trajectory_steps,
             "threads": rayon::current_num_threads(),
+            "precision": unidwm::bf16::global().precision_name(),
+            "kernel": unidwm::bf16::global().kernel_name(),
             "random_init_s": (init_s * 100.0).round() / 100.0,
             "median_s": stages,
             "parameters": counts,

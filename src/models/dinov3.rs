@@ -219,12 +219,7 @@ impl Attention {
         let prefix = t - rope.0.dim(0)?;
         let qkv = self.qkv.forward(x)?;
         let heads = ops::packed_self_attention(&qkv, self.num_heads, prefix, &rope.0, &rope.1)?;
-        Ok(ops::linear_residual(
-            &heads,
-            self.o_proj_scaled.weight(),
-            self.o_proj_scaled.bias(),
-            residual,
-        )?)
+        Ok(self.o_proj_scaled.forward_residual(&heads, residual)?)
     }
 }
 
@@ -269,12 +264,7 @@ impl Mlp {
         } else {
             self.act.forward(&h)?
         };
-        Ok(ops::linear_residual(
-            &h,
-            self.down_proj_scaled.weight(),
-            self.down_proj_scaled.bias(),
-            residual,
-        )?)
+        Ok(self.down_proj_scaled.forward_residual(&h, residual)?)
     }
 }
 

@@ -5,6 +5,7 @@
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::bf16::PackedCache;
 use crate::conv;
 use crate::error::{Error, Result};
 use crate::ops::{self, Unary};
@@ -14,11 +15,17 @@ use crate::ops::{self, Unary};
 pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    /// The weight in bf16, packed on first use under bf16 compute (see [`crate::bf16`]).
+    packed: PackedCache,
 }
 
 impl Linear {
     pub fn from_weights(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+        Self {
+            weight,
+            bias,
+            packed: PackedCache::default(),
+        }
     }
 
     /// One linear layer computing the given layers' outputs side by side (for example q, k and
@@ -38,7 +45,7 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self { weight, bias })
+        Ok(Self::from_weights(weight, bias))
     }
 
     pub fn weight(&self) -> &Tensor {
@@ -48,11 +55,22 @@ impl Linear {
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+
+    /// `residual + x W^T + b` in one GEMM pass ([`ops::linear_residual`]).
+    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
+        ops::linear_residual_cached(
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            residual,
+            Some(&self.packed),
+        )
+    }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        ops::linear(x, &self.weight, self.bias.as_ref())
+        ops::linear_cached(x, &self.weight, self.bias.as_ref(), Some(&self.packed))
     }
 }
 
@@ -64,7 +82,7 @@ pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Resu
     } else {
         None
     };
-    Ok(Linear { weight, bias })
+    Ok(Linear::from_weights(weight, bias))
 }
 
 /// LayerNorm with weight and bias over the last dimension.

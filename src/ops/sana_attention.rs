@@ -21,9 +21,11 @@ pub fn sana_attention(qkv: &Tensor, head_dim: usize, linear: bool) -> Result<Ten
     }
     let fast = qkv.device().is_cpu() && qkv.dtype() == candle_core::DType::F32 && !qkv.track_op();
     if fast {
-        Ok(qkv
-            .contiguous()?
-            .apply_op1_no_bwd(&SanaAttentionOp { head_dim, linear })?)
+        Ok(qkv.contiguous()?.apply_op1_no_bwd(&SanaAttentionOp {
+            head_dim,
+            linear,
+            compute: crate::bf16::global(),
+        })?)
     } else {
         sana_attention_reference(qkv, head_dim, linear)
     }
@@ -69,6 +71,7 @@ pub fn sana_attention_reference(qkv: &Tensor, head_dim: usize, linear: bool) -> 
 struct SanaAttentionOp {
     head_dim: usize,
     linear: bool,
+    compute: crate::bf16::Compute,
 }
 
 impl candle_core::CustomOp1 for SanaAttentionOp {
@@ -95,6 +98,7 @@ impl candle_core::CustomOp1 for SanaAttentionOp {
         let mut out = vec![0f32; b * n * cout];
         let dst = SendPtr(out.as_mut_ptr());
         let linear = self.linear;
+        let compute = self.compute;
         (0..b * heads).into_par_iter().for_each(|task| {
             let (bi, hi) = (task / heads, task % heads);
             let base = &x[bi * n * ctot..(bi + 1) * n * ctot];
@@ -121,7 +125,8 @@ impl candle_core::CustomOp1 for SanaAttentionOp {
                 let mut o = vec![0f32; n * (d + 1)];
                 // SAFETY: all buffers are local, contiguous and sized as the strides imply.
                 unsafe {
-                    gemm::gemm(
+                    crate::bf16::matmul(
+                        compute,
                         d + 1,
                         d,
                         n,
@@ -137,13 +142,11 @@ impl candle_core::CustomOp1 for SanaAttentionOp {
                         d as isize,
                         0.0,
                         1.0,
-                        false,
-                        false,
-                        false,
                         gemm::Parallelism::None,
                     );
                     // o[p][i] = sum_j q[p][j] kv[i][j]
-                    gemm::gemm(
+                    crate::bf16::matmul(
+                        compute,
                         n,
                         d + 1,
                         d,
@@ -159,9 +162,6 @@ impl candle_core::CustomOp1 for SanaAttentionOp {
                         1,
                         0.0,
                         1.0,
-                        false,
-                        false,
-                        false,
                         gemm::Parallelism::None,
                     );
                 }

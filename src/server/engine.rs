@@ -45,6 +45,9 @@ pub struct ModelInfo {
     pub history_frames: usize,
     pub poses: usize,
     pub interval_s: f32,
+    /// GEMM precision: `f32` or `bf16` (see `unidwm::bf16`), and its kernel.
+    pub precision: String,
+    pub kernel: String,
 }
 
 impl ModelInfo {
@@ -61,6 +64,8 @@ impl ModelInfo {
             history_frames: cfg.history_frames,
             poses: cfg.trajectory_dit.poses,
             interval_s: cfg.trajectory.interval_s,
+            precision: crate::bf16::global().precision_name().to_string(),
+            kernel: crate::bf16::global().kernel_name().to_string(),
         }
     }
 

@@ -149,7 +149,9 @@ fn load(args: &ServeArgs) -> Result<(Pipeline, ModelInfo)> {
     metrics::gauge!(MODEL_INFO, "name" => info.name.clone(),
         "preset" => info.preset.clone(),
         "trained" => info.trained.to_string(),
-        "source" => info.source.clone())
+        "source" => info.source.clone(),
+        "precision" => info.precision.clone(),
+        "kernel" => info.kernel.clone())
     .set(1.0);
     if !info.trained {
         tracing::warn!(

@@ -177,7 +177,8 @@ pub fn metadata_json(info: &ModelInfo) -> Value {
         "platform": PLATFORM,
         "inputs": specs(input_specs()),
         "outputs": specs(output_specs(info)),
-        "parameters": {"preset": info.preset, "trained": info.trained, "source": info.source},
+        "parameters": {"preset": info.preset, "trained": info.trained, "source": info.source,
+                       "precision": info.precision, "kernel": info.kernel},
     })
 }
 
