@@ -452,13 +452,40 @@ pub unsafe fn matmul_packed(
             for mb in ti * TASK_M..((ti + 1) * TASK_M).min(mblocks) {
                 let ap = a_lines[mb * kblocks * LINES..].as_ptr();
                 let (rows, cols) = (MR.min(m - mb * MR), NR.min(n - nb * NR));
-                if kernel == Kernel::Amx && direct && rows == MR && cols == NR {
-                    // Whole block, plain accumulate: the tiles load and store dst itself.
+                if kernel == Kernel::Amx && direct {
                     let d = out
                         .dst
                         .get()
                         .offset((mb * MR) as isize * out.rs + (nb * NR) as isize);
-                    amx::block_in_place(ap, bp, kblocks, d, out.rs * 4, read_dst);
+                    if rows == MR && cols == NR {
+                        // Whole block, plain accumulate: the tiles load and store dst itself.
+                        amx::block_in_place(ap, bp, kblocks, d, out.rs * 4, read_dst);
+                    } else {
+                        // An edge block accumulates onto a copy of its part of dst, in the
+                        // same order as a whole block does in dst: a row's result never
+                        // depends on the block it falls in (so on how many rows come with it).
+                        c.0.fill(0.0);
+                        if read_dst {
+                            for r in 0..rows {
+                                let src =
+                                    std::slice::from_raw_parts(d.offset(r as isize * out.rs), cols);
+                                c.0[r * NR..r * NR + cols].copy_from_slice(src);
+                            }
+                        }
+                        amx::block_in_place(
+                            ap,
+                            bp,
+                            kblocks,
+                            c.0.as_mut_ptr(),
+                            (NR * 4) as isize,
+                            true,
+                        );
+                        for r in 0..rows {
+                            let dst =
+                                std::slice::from_raw_parts_mut(d.offset(r as isize * out.rs), cols);
+                            dst.copy_from_slice(&c.0[r * NR..r * NR + cols]);
+                        }
+                    }
                     continue;
                 }
                 match kernel {
@@ -954,6 +981,43 @@ mod tests {
         assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
         assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
         assert_eq!(from_bf16(to_bf16(f32::MAX)), f32::INFINITY);
+    }
+
+    #[test]
+    fn a_rows_result_does_not_depend_on_the_rows_beside_it() {
+        // 29 rows alone (one edge block) against the same rows as the top of 58 (a whole block
+        // and an edge): with a bias in dst, bit for bit, so batched requests equal serial ones.
+        let (out_f, in_f) = (70, 90);
+        let x = values(58 * in_f, 3);
+        let w = values(out_f * in_f, 4);
+        let bias = values(out_f, 5);
+        let packed = PackedB::from_linear_weight(&w, out_f, in_f);
+        for kernel in features().kernels() {
+            let run = |m: usize| {
+                let mut y: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
+                unsafe {
+                    matmul_packed(
+                        kernel,
+                        m,
+                        out_f,
+                        y.as_mut_ptr(),
+                        1,
+                        out_f as isize,
+                        true,
+                        x.as_ptr(),
+                        1,
+                        in_f as isize,
+                        &packed,
+                        1.0,
+                        1.0,
+                        true,
+                    );
+                }
+                y
+            };
+            let (alone, together) = (run(29), run(58));
+            assert_eq!(alone[..], together[..29 * out_f], "{kernel:?}");
+        }
     }
 
     #[test]
