@@ -685,41 +685,9 @@ mod amx {
     /// Requires a live [`Tiles`] on this thread and `kblocks >= 1`.
     #[inline]
     pub fn block(a: *const Line, b: *const Line, kblocks: usize, c: &mut [f32; 1024]) {
-        debug_assert!(kblocks >= 1);
-        // SAFETY: a and b point at kblocks * 32 lines each (the packed panels); c is a
-        // 32 x 32 f32 block with 128-byte rows; the tiles are configured (caller).
-        unsafe {
-            std::arch::asm!(
-                "tilezero tmm0",
-                "tilezero tmm1",
-                "tilezero tmm2",
-                "tilezero tmm3",
-                "2:",
-                "tileloadd tmm4, [{a} + {s}*1]",
-                "tileloadd tmm5, [{a} + {s}*1 + 1024]",
-                "tileloadd tmm6, [{b} + {s}*1]",
-                "tileloadd tmm7, [{b} + {s}*1 + 1024]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "tdpbf16ps tmm3, tmm5, tmm7",
-                "add {a}, 2048",
-                "add {b}, 2048",
-                "dec {kb}",
-                "jnz 2b",
-                "tilestored [{c} + {cs}*1], tmm0",
-                "tilestored [{c} + {cs}*1 + 64], tmm1",
-                "tilestored [{c} + {cs}*1 + 2048], tmm2",
-                "tilestored [{c} + {cs}*1 + 2112], tmm3",
-                a = inout(reg) a => _,
-                b = inout(reg) b => _,
-                kb = inout(reg) kblocks => _,
-                s = in(reg) 64usize,
-                c = in(reg) c.as_mut_ptr(),
-                cs = in(reg) 128usize,
-                options(nostack),
-            );
-        }
+        // SAFETY: c is one 32 x 32 f32 block with 128-byte rows; the panels and the tiles are
+        // as `block_in_place` needs them (caller).
+        unsafe { block_in_place(a, b, kblocks, c.as_mut_ptr(), 128, false) }
     }
 }
 
