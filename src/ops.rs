@@ -464,38 +464,79 @@ fn linear_cpu(
                 );
             }
         }
-        // SAFETY: the pointers cover `rows x in`, `out x in` and `rows x out` contiguous
-        // row-major buffers, matching the strides passed.
-        (true, Compute::F32) => unsafe {
-            gemm::gemm(
-                rows,
-                out_features,
-                in_features,
-                dst.as_mut_ptr(),
-                1,
-                out_features as isize,
-                read_dst,
-                x.as_ptr(),
-                1,
-                in_features as isize,
-                // W is [out, in] row-major, so W^T has column stride `in` and row stride 1.
-                w.as_ptr(),
-                in_features as isize,
-                1,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm_parallelism(),
-            );
-        },
+        (true, Compute::F32) => {
+            // `gemm` takes dot-product paths for tiny problems (one row, or rows x out <=
+            // 256), which sum in another order than its main kernel. Padding the rows keeps
+            // every call on the main kernel, so a row's result does not depend on how many
+            // rows are batched with it (the server batches requests).
+            let padded_rows = rows.max(2).max(256 / out_features + 1);
+            if padded_rows > rows {
+                let mut x_padded = vec![0f32; padded_rows * in_features];
+                x_padded[..x.len()].copy_from_slice(x);
+                let mut dst_padded = vec![0f32; padded_rows * out_features];
+                dst_padded[..dst.len()].copy_from_slice(&dst);
+                f32_linear_gemm(
+                    (padded_rows, in_features, out_features),
+                    &x_padded,
+                    w,
+                    &mut dst_padded,
+                    read_dst,
+                );
+                let used = dst.len();
+                dst.copy_from_slice(&dst_padded[..used]);
+            } else {
+                f32_linear_gemm((rows, in_features, out_features), x, w, &mut dst, read_dst);
+            }
+        }
     }
     let mut out_dims = dims.to_vec();
     *out_dims
         .last_mut()
         .expect("linear input has a last dimension") = out_features;
     Ok((CpuStorage::F32(dst), Shape::from_dims(&out_dims)))
+}
+
+/// `dst (+)= x W^T` in f32 with `gemm`: `x` is `rows x in`, `w` is `[out, in]` and `dst` is
+/// `rows x out`, all contiguous row-major.
+fn f32_linear_gemm(
+    (rows, in_features, out_features): (usize, usize, usize),
+    x: &[f32],
+    w: &[f32],
+    dst: &mut [f32],
+    read_dst: bool,
+) {
+    assert!(
+        x.len() >= rows * in_features
+            && w.len() >= out_features * in_features
+            && dst.len() >= rows * out_features,
+        "linear buffers smaller than their shapes"
+    );
+    // SAFETY: the asserted sizes make the pointers cover `rows x in`, `out x in` and
+    // `rows x out` contiguous row-major buffers, matching the strides passed.
+    unsafe {
+        gemm::gemm(
+            rows,
+            out_features,
+            in_features,
+            dst.as_mut_ptr(),
+            1,
+            out_features as isize,
+            read_dst,
+            x.as_ptr(),
+            1,
+            in_features as isize,
+            // W is [out, in] row-major, so W^T has column stride `in` and row stride 1.
+            w.as_ptr(),
+            in_features as isize,
+            1,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm_parallelism(),
+        );
+    }
 }
 
 pub fn gemm_parallelism() -> gemm::Parallelism {
@@ -1321,6 +1362,42 @@ mod tests {
             .to_dtype(DType::F32)
             .unwrap();
         assert!(max_abs_diff(&fast, &reference) < 1e-4);
+    }
+
+    /// A row's result is the same bits however many rows share the call: the server batches
+    /// requests and promises the serial answers. Shapes cover gemm's one-row and tiny paths.
+    #[test]
+    fn linear_rows_do_not_depend_on_the_batch() {
+        for (rows, others, inp, out) in [
+            (1, 2, 64, 128),
+            (8, 16, 128, 3),
+            (1, 1, 4, 128),
+            (3, 60, 33, 17),
+        ] {
+            let x = randn(&[rows, inp], 11);
+            let more = Tensor::cat(&[&x, &randn(&[others, inp], 12)], 0).unwrap();
+            let w = randn(&[out, inp], 13);
+            let b = randn(&[out], 14);
+            let alone = linear(&x, &w, Some(&b)).unwrap();
+            let batched = linear(&more, &w, Some(&b))
+                .unwrap()
+                .narrow(0, 0, rows)
+                .unwrap();
+            let bits = |t: &Tensor| -> Vec<u32> {
+                t.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect()
+            };
+            assert_eq!(
+                bits(&alone),
+                bits(&batched),
+                "{rows}+{others} rows, {inp} -> {out}"
+            );
+        }
     }
 
     #[test]

@@ -10,8 +10,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::domain::{DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM};
 use crate::error::{Error, Result};
-use crate::models::flow::{euler_sample, seeded_noise};
+use crate::models::flow::{seeded_noise, Euler};
+use crate::models::frame_dit::FrameContext;
 use crate::models::geometry_decoder::Geometry;
+use crate::models::trajectory_dit::TrajectoryContext;
 use crate::models::world_model::{RgbDecoder, WorldModel, WorldModelConfig};
 use crate::request::{
     History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
@@ -201,6 +203,45 @@ impl Pipeline {
         self.encode_window(tokens, history.ego(), history.command())
     }
 
+    /// The dynamic encoder over several histories of the same length as one batched forward
+    /// pass, each with its static tokens `[1, n, l, c]`. Each result equals
+    /// [`Pipeline::encode_tokens`] of that history alone.
+    pub fn encode_tokens_batch(
+        &self,
+        items: &[(&History, &Tensor)],
+    ) -> Result<Vec<EncodedHistory>> {
+        let Some(((first, _), rest)) = items.split_first() else {
+            return Ok(Vec::new());
+        };
+        if rest.is_empty() {
+            return Ok(vec![self.encode_tokens(items[0].0, items[0].1)?]);
+        }
+        let n = first.frames().len();
+        if rest.iter().any(|(h, _)| h.frames().len() != n) {
+            return Err(Error::internal(
+                "histories of different lengths cannot batch",
+            ));
+        }
+        let statuses = items
+            .iter()
+            .map(|(h, _)| self.ego_tensors(h))
+            .collect::<Result<Vec<_>>>()?;
+        let tokens = Tensor::cat(&items.iter().map(|(_, t)| *t).collect::<Vec<_>>(), 0)?;
+        let ego = Tensor::cat(&statuses.iter().map(|(e, _)| e).collect::<Vec<_>>(), 0)?;
+        let latent = self.dynamic(&tokens, &ego)?;
+        statuses
+            .into_iter()
+            .enumerate()
+            .map(|(i, (ego_status, command))| {
+                Ok(EncodedHistory {
+                    latent: latent.narrow(0, i, 1)?,
+                    command,
+                    ego_status,
+                })
+            })
+            .collect()
+    }
+
     /// The dynamic encoder on a window's static tokens `[1, n, l, c]`, one ego status per frame
     /// and the current command: what a streaming session keeps instead of its frames.
     pub fn encode_window(
@@ -284,23 +325,73 @@ impl Pipeline {
 
     /// Trajectory DiT conditioned on the last frame of z (and the ego status of the history).
     pub fn trajectory(&self, enc: &EncodedHistory, sampling: &Sampling) -> Result<Trajectory> {
-        let (z, command) = (&enc.latent, &enc.command);
+        let mut sampler = self.start_trajectory(enc, sampling)?;
+        while !sampler.done() {
+            self.trajectory_steps(&mut [&mut sampler])?;
+        }
+        self.finish_trajectory(sampler)
+    }
+
+    /// The Euler state of a trajectory before its first step.
+    pub fn start_trajectory(
+        &self,
+        enc: &EncodedHistory,
+        sampling: &Sampling,
+    ) -> Result<TrajectorySampler> {
+        let z = &enc.latent;
         let cfg = self.config();
         let dit = &self.model.trajectory_dit;
         let steps = sampling.steps().unwrap_or(cfg.sampling.trajectory_steps);
         let n = z.dim(1)?;
-        let ctx = dit.context(&z.get(0)?.narrow(0, n - 1, 1)?, &enc.ego_status)?;
-        let poses = cfg.trajectory_dit.poses;
+        let context = dit.context(&z.get(0)?.narrow(0, n - 1, 1)?, &enc.ego_status)?;
         let noise = (seeded_noise(
-            (1, poses, 3),
+            (1, cfg.trajectory_dit.poses, 3),
             sampling.seed() ^ TRAJECTORY_NOISE_STREAM,
             self.device(),
         )? * f64::from(cfg.sampling.trajectory_temperature))?;
-        let x = euler_sample(noise, steps, |x, tau| {
-            dit.velocity(x, &[tau], command, &ctx)
-        })?;
+        Ok(TrajectorySampler {
+            euler: Euler::new(noise, steps)?,
+            context,
+            command: enc.command.clone(),
+        })
+    }
+
+    /// One Euler step of each sampler that is not done, as one batched forward pass. A
+    /// trajectory's result does not depend on what it was batched with.
+    pub fn trajectory_steps(&self, samplers: &mut [&mut TrajectorySampler]) -> Result<()> {
+        let mut active: Vec<&mut TrajectorySampler> = samplers
+            .iter_mut()
+            .filter(|s| !s.done())
+            .map(|s| &mut **s)
+            .collect();
+        if active.is_empty() {
+            return Ok(());
+        }
+        let x = Tensor::cat(&active.iter().map(|s| s.euler.x()).collect::<Vec<_>>(), 0)?;
+        let taus: Vec<f32> = active.iter().map(|s| s.euler.tau()).collect();
+        let command = Tensor::cat(&active.iter().map(|s| &s.command).collect::<Vec<_>>(), 0)?;
+        let context =
+            TrajectoryContext::cat(&active.iter().map(|s| &s.context).collect::<Vec<_>>())?;
+        let v = self
+            .model
+            .trajectory_dit
+            .velocity(&x, &taus, &command, &context)?;
+        for (i, s) in active.iter_mut().enumerate() {
+            s.euler.advance(&v.narrow(0, i, 1)?)?;
+        }
+        Ok(())
+    }
+
+    /// The trajectory a finished sampler reached, in metres and radians.
+    pub fn finish_trajectory(&self, sampler: TrajectorySampler) -> Result<Trajectory> {
+        let cfg = self.config();
         let scale = Tensor::new(&cfg.trajectory.pose_scale, self.device())?;
-        let rows = x.broadcast_mul(&scale)?.get(0)?.to_vec2::<f32>()?;
+        let rows = sampler
+            .euler
+            .x()
+            .broadcast_mul(&scale)?
+            .get(0)?
+            .to_vec2::<f32>()?;
         let poses: Vec<Pose> = rows.into_iter().map(|p| [p[0], p[1], p[2]]).collect();
         if poses.iter().flatten().any(|v| !v.is_finite()) {
             return Err(Error::internal(
@@ -322,28 +413,89 @@ impl Pipeline {
         count: usize,
         sampling: &Sampling,
     ) -> Result<Vec<Tensor>> {
+        let mut rollout = self.start_rollout(z, command, count, sampling)?;
+        while !rollout.done() {
+            self.rollout_steps(&mut [&mut rollout])?;
+        }
+        Ok(rollout.generated)
+    }
+
+    /// A rollout of `count` frames before its first step.
+    pub fn start_rollout(
+        &self,
+        z: &Tensor,
+        command: &Tensor,
+        count: usize,
+        sampling: &Sampling,
+    ) -> Result<Rollout> {
+        Ok(Rollout {
+            window: z.clone(),
+            command: command.clone(),
+            count,
+            steps: sampling
+                .steps()
+                .unwrap_or(self.config().sampling.frame_steps),
+            seed: sampling.seed(),
+            frame: None,
+            generated: Vec::with_capacity(count),
+        })
+    }
+
+    /// One Euler step of the next frame of each rollout that is not done; rollouts whose
+    /// windows have the same length share one batched forward pass. A rollout starting a frame
+    /// first computes its history's context (the keys and values the steps attend to).
+    pub fn rollout_steps(&self, rollouts: &mut [&mut Rollout]) -> Result<()> {
         let cfg = self.config();
         let dit = &self.model.frame_dit;
-        let steps = sampling.steps().unwrap_or(cfg.sampling.frame_steps);
-        let (_, _, t, c) = z.dims4()?;
-        let mut window = z.clone();
-        let mut out = Vec::with_capacity(count);
-        for k in 0..count {
-            let ctx = dit.context(&window, command)?;
-            let noise = (seeded_noise(
-                (1, 1, t, c),
-                sampling.seed().wrapping_add(k as u64),
-                self.device(),
-            )? * f64::from(cfg.sampling.frame_temperature))?;
-            let next = euler_sample(noise, steps, |x, tau| dit.velocity(x, tau, command, &ctx))?;
-            window = Tensor::cat(&[&window, &next], 1)?;
-            let n = window.dim(1)?;
-            if n > cfg.history_frames {
-                window = window.narrow(1, n - cfg.history_frames, cfg.history_frames)?;
-            }
-            out.push(next);
+        let mut active: Vec<&mut Rollout> = rollouts
+            .iter_mut()
+            .filter(|r| !r.done())
+            .map(|r| &mut **r)
+            .collect();
+        for r in active.iter_mut().filter(|r| r.frame.is_none()) {
+            let (_, _, t, c) = r.window.dims4()?;
+            let k = r.generated.len() as u64;
+            let noise = (seeded_noise((1, 1, t, c), r.seed.wrapping_add(k), self.device())?
+                * f64::from(cfg.sampling.frame_temperature))?;
+            r.frame = Some(FrameSampler {
+                context: dit.context(&r.window, &r.command)?,
+                euler: Euler::new(noise, r.steps)?,
+            });
         }
-        Ok(out)
+        let frames_of = |r: &Rollout| r.frame.as_ref().map_or(0, |f| f.context.frames());
+        let mut lengths: Vec<usize> = active.iter().map(|r| frames_of(r)).collect();
+        lengths.sort_unstable();
+        lengths.dedup();
+        for n in lengths {
+            let mut group: Vec<&mut &mut Rollout> =
+                active.iter_mut().filter(|r| frames_of(r) == n).collect();
+            let frames: Vec<&FrameSampler> = group
+                .iter()
+                .map(|r| r.frame.as_ref().expect("started above"))
+                .collect();
+            let x = Tensor::cat(&frames.iter().map(|f| f.euler.x()).collect::<Vec<_>>(), 0)?;
+            let taus: Vec<f32> = frames.iter().map(|f| f.euler.tau()).collect();
+            let context =
+                FrameContext::cat(&frames.iter().map(|f| &f.context).collect::<Vec<_>>())?;
+            let command = Tensor::cat(&group.iter().map(|r| &r.command).collect::<Vec<_>>(), 0)?;
+            let v = dit.velocity(&x, &taus, &command, &context)?;
+            for (i, r) in group.iter_mut().enumerate() {
+                let frame = r.frame.as_mut().expect("started above");
+                frame.euler.advance(&v.narrow(0, i, 1)?)?;
+                if frame.euler.done() {
+                    let next = r.frame.take().expect("started above").euler.into_x();
+                    r.window = Tensor::cat(&[&r.window, &next], 1)?;
+                    let n = r.window.dim(1)?;
+                    if n > cfg.history_frames {
+                        r.window =
+                            r.window
+                                .narrow(1, n - cfg.history_frames, cfg.history_frames)?;
+                    }
+                    r.generated.push(next);
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The planned trajectory for the request.
@@ -365,10 +517,29 @@ impl Pipeline {
 
     /// [`Pipeline::reconstruct`] after [`Pipeline::encode`].
     pub fn reconstruct_encoded(&self, enc: &EncodedHistory) -> Result<ReconstructResponse> {
-        Ok(ReconstructResponse {
-            frames: self.geometry(&enc.latent)?,
-            ego_poses: self.ego_poses(&enc.latent)?,
-        })
+        Ok(self.reconstruct_encoded_batch(&[enc])?.remove(0))
+    }
+
+    /// [`Pipeline::reconstruct_encoded`] of several histories, the geometry decoder running
+    /// once over all their frames (it decodes each frame on its own).
+    pub fn reconstruct_encoded_batch(
+        &self,
+        encoded: &[&EncodedHistory],
+    ) -> Result<Vec<ReconstructResponse>> {
+        if encoded.is_empty() {
+            return Ok(Vec::new());
+        }
+        let latents: Vec<&Tensor> = encoded.iter().map(|e| &e.latent).collect();
+        let mut frames = self.geometry(&Tensor::cat(&latents, 1)?)?.into_iter();
+        encoded
+            .iter()
+            .map(|enc| {
+                Ok(ReconstructResponse {
+                    frames: frames.by_ref().take(enc.latent.dim(1)?).collect(),
+                    ego_poses: self.ego_poses(&enc.latent)?,
+                })
+            })
+            .collect()
     }
 
     /// The next frames (latent, image, geometry, ego pose) and the trajectory.
@@ -376,37 +547,118 @@ impl Pipeline {
         self.predict_encoded(&self.encode(&request.history)?, request)
     }
 
-    /// [`Pipeline::predict`] after [`Pipeline::encode`]. The plan samples with the model's
-    /// default steps and the request's seed.
+    /// [`Pipeline::predict`] after [`Pipeline::encode`].
     pub fn predict_encoded(
         &self,
         enc: &EncodedHistory,
         request: &PredictRequest,
     ) -> Result<PredictResponse> {
-        let future = request.horizon();
-        let sampling = &request.sampling;
-        let plan_sampling = Sampling::new(None, sampling.seed())?;
-        let trajectory = self.trajectory(enc, &plan_sampling)?;
-        let next = self.rollout(&enc.latent, &enc.command, future, sampling)?;
-        let future_z = Tensor::cat(&next, 1)?; // [1, k, T, c]
-        let geometry = self.geometry(&future_z)?;
-        let images = self.rgb(&future_z)?;
+        let trajectory = self.trajectory(enc, &Self::predict_plan_sampling(request)?)?;
+        let next = self.rollout(
+            &enc.latent,
+            &enc.command,
+            request.horizon(),
+            &request.sampling,
+        )?;
+        let decoded = next
+            .iter()
+            .map(|z| self.decode_generated(z))
+            .collect::<Result<Vec<_>>>()?;
+        self.predicted(enc, trajectory, &next, decoded)
+    }
+
+    /// How a predict plans: with the model's default steps and the request's seed.
+    pub fn predict_plan_sampling(request: &PredictRequest) -> Result<Sampling> {
+        Ok(Sampling::new(None, request.sampling.seed())?)
+    }
+
+    /// The image and geometry of one generated latent `[1, 1, T, c]`.
+    pub fn decode_generated(&self, z: &Tensor) -> Result<(RgbFrame, FrameGeometry)> {
+        let image = to_rgb(&self.rgb(z)?.get(0)?.get(0)?)?;
+        let geometry = self
+            .geometry(z)?
+            .pop()
+            .ok_or_else(|| Error::internal("no geometry for a generated frame"))?;
+        Ok((image, geometry))
+    }
+
+    /// A predict's answer from its trajectory, its generated latents and their decoded images
+    /// and geometry ([`Pipeline::decode_generated`]).
+    pub fn predicted(
+        &self,
+        enc: &EncodedHistory,
+        trajectory: Trajectory,
+        next: &[Tensor],
+        decoded: Vec<(RgbFrame, FrameGeometry)>,
+    ) -> Result<PredictResponse> {
         // Ego poses of the generated frames, decoded with the history as context.
+        let future_z = Tensor::cat(next, 1)?; // [1, k, T, c]
         let all = Tensor::cat(&[&enc.latent, &future_z], 1)?;
         let poses = self.ego_poses(&all)?;
         let n = enc.latent.dim(1)?;
-        let (_, t, c) = next[0].squeeze(0)?.dims3()?;
-        let mut frames = Vec::with_capacity(future);
-        for (k, geometry) in geometry.into_iter().enumerate() {
-            frames.push(PredictedFrame {
-                latent_shape: [t, c],
-                latent: to_vec(&next[k])?,
-                image: to_rgb(&images.get(0)?.get(k)?)?,
-                geometry,
-                ego_pose: poses[n + k],
-            });
-        }
+        let (_, _, t, c) = future_z.dims4()?;
+        let frames = next
+            .iter()
+            .zip(decoded)
+            .enumerate()
+            .map(|(k, (z, (image, geometry)))| {
+                Ok(PredictedFrame {
+                    latent_shape: [t, c],
+                    latent: to_vec(z)?,
+                    image,
+                    geometry,
+                    ego_pose: poses[n + k],
+                })
+            })
+            .collect::<Result<_>>()?;
         Ok(PredictResponse { frames, trajectory })
+    }
+}
+
+/// A trajectory being sampled for one request ([`Pipeline::trajectory_steps`]).
+pub struct TrajectorySampler {
+    euler: Euler,
+    context: TrajectoryContext,
+    command: Tensor,
+}
+
+impl TrajectorySampler {
+    pub fn done(&self) -> bool {
+        self.euler.done()
+    }
+
+    /// Euler steps left.
+    pub fn steps_left(&self) -> usize {
+        self.euler.steps_left()
+    }
+}
+
+/// The frame a rollout is sampling, with its history's context.
+struct FrameSampler {
+    context: FrameContext,
+    euler: Euler,
+}
+
+/// Future latents being generated for one request ([`Pipeline::rollout_steps`]).
+pub struct Rollout {
+    /// The latest `history_frames` frames, generated ones included.
+    window: Tensor,
+    command: Tensor,
+    count: usize,
+    steps: usize,
+    seed: u64,
+    frame: Option<FrameSampler>,
+    generated: Vec<Tensor>,
+}
+
+impl Rollout {
+    pub fn done(&self) -> bool {
+        self.generated.len() == self.count
+    }
+
+    /// The generated latents, each `[1, 1, T, c]`.
+    pub fn into_generated(self) -> Vec<Tensor> {
+        self.generated
     }
 }
 

@@ -10,8 +10,8 @@ use image::RgbImage;
 use unidwm::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
 use unidwm::pipeline::Pipeline;
-use unidwm::request::{History, PlanRequest, PredictRequest, Sampling};
-use unidwm::server::engine::{Engine, EngineSettings, ModelInfo, Worker};
+use unidwm::request::{History, PlanRequest, PredictRequest, ReconstructRequest, Sampling};
+use unidwm::server::engine::{Engine, EngineSettings, ModelInfo, Submit, Worker};
 use unidwm::server::error::ErrorKind;
 
 const SEED: u64 = 21;
@@ -33,6 +33,7 @@ fn settings(queue_size: usize, batch_window_ms: u64, timeout: Duration) -> Engin
         max_batch: 8,
         batch_window: Duration::from_millis(batch_window_ms),
         queue_size,
+        max_queued_work: 1 << 20,
         timeout,
     }
 }
@@ -176,4 +177,170 @@ async fn close_answers_what_is_queued_refuses_the_rest_and_stops_the_worker() {
     thread.join().unwrap();
     assert!(!engine.is_running(), "the worker stops once drained");
     assert_eq!(engine.stats().requests, 2);
+}
+
+fn predict(pipeline: &Pipeline, n: usize, k: u8, horizon: usize, steps: usize) -> PredictRequest {
+    PredictRequest::new(
+        history(pipeline, n, k, DrivingCommand::Left),
+        horizon,
+        Sampling::new(Some(steps), u64::from(k)).unwrap(),
+    )
+    .unwrap()
+}
+
+/// Plans, predicts and reconstructs of different lengths, commands, seeds, horizons and step
+/// counts share every stage (encoders, trajectory and frame DiT steps, decoders), and each
+/// answer is bit for bit the one the request gets alone.
+#[tokio::test]
+async fn mixed_requests_share_every_stage_with_serial_results() {
+    let (engine, worker, reference) = engine(settings(32, 0, Duration::from_secs(120)));
+    let plans = [
+        plan(&reference, 1, 1, DrivingCommand::Left, 3),
+        plan(&reference, 3, 2, DrivingCommand::Right, 4),
+        plan(&reference, 3, 3, DrivingCommand::Straight, 5),
+    ];
+    let predicts = [
+        predict(&reference, 2, 4, 3, 3),
+        predict(&reference, 2, 5, 2, 5),
+        predict(&reference, 1, 6, 2, 3),
+    ];
+    let reconstructs = [
+        ReconstructRequest {
+            history: history(&reference, 2, 7, DrivingCommand::Left),
+        },
+        ReconstructRequest {
+            history: history(&reference, 1, 8, DrivingCommand::Right),
+        },
+    ];
+    let pending_plans: Vec<_> = plans
+        .iter()
+        .map(|r| engine.enqueue(r.clone()).unwrap())
+        .collect();
+    let pending_predicts: Vec<_> = predicts
+        .iter()
+        .map(|r| engine.enqueue(r.clone()).unwrap())
+        .collect();
+    let pending_reconstructs: Vec<_> = reconstructs
+        .iter()
+        .map(|r| engine.enqueue(r.clone()).unwrap())
+        .collect();
+    let thread = start(worker);
+    for (p, r) in pending_plans.into_iter().zip(&plans) {
+        assert_eq!(p.wait().await.unwrap(), reference.plan(r).unwrap());
+    }
+    for (p, r) in pending_predicts.into_iter().zip(&predicts) {
+        assert_eq!(p.wait().await.unwrap(), reference.predict(r).unwrap());
+    }
+    for (p, r) in pending_reconstructs.into_iter().zip(&reconstructs) {
+        assert_eq!(p.wait().await.unwrap(), reference.reconstruct(r).unwrap());
+    }
+    let stats = engine.stats();
+    assert_eq!((stats.batches, stats.largest_batch), (1, 8), "{stats:?}");
+    assert_eq!(engine.queued_work(), 0, "every answer gives its cost back");
+    engine.close();
+    thread.join().unwrap();
+}
+
+/// A plan queued behind long predicts is answered after a few steps, not after them.
+#[tokio::test]
+async fn a_plan_behind_long_predicts_is_answered_first() {
+    let (engine, worker, reference) = engine(settings(16, 0, Duration::from_secs(120)));
+    let order = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let mut tasks = Vec::new();
+    for k in 0..3 {
+        let pending = engine.enqueue(predict(&reference, 1, k, 3, 8)).unwrap();
+        let order = order.clone();
+        tasks.push(tokio::spawn(async move {
+            pending.wait().await.unwrap();
+            order.lock().unwrap().push("predict");
+        }));
+    }
+    let pending = engine
+        .enqueue(plan(&reference, 1, 9, DrivingCommand::Left, 1))
+        .unwrap();
+    let plan_order = order.clone();
+    tasks.push(tokio::spawn(async move {
+        pending.wait().await.unwrap();
+        plan_order.lock().unwrap().push("plan");
+    }));
+    let thread = start(worker);
+    for t in tasks {
+        t.await.unwrap();
+    }
+    assert_eq!(
+        order.lock().unwrap()[0],
+        "plan",
+        "{:?}",
+        order.lock().unwrap()
+    );
+    engine.close();
+    thread.join().unwrap();
+}
+
+/// A predict whose client leaves stops at its next step: a plan sent after it is answered
+/// while the predict (thousands of steps) would still be running, and it counts as dropped.
+#[tokio::test]
+async fn a_running_predict_whose_client_left_stops_at_the_next_step() {
+    let (engine, worker, reference) = engine(settings(16, 0, Duration::from_secs(120)));
+    let long = engine.enqueue(predict(&reference, 1, 1, 16, 200)).unwrap();
+    let thread = start(worker);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while engine.stats().requests == 0 {
+        assert!(Instant::now() < deadline, "the predict never started");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    drop(long);
+    engine
+        .submit(plan(&reference, 1, 2, DrivingCommand::Left, 0))
+        .await
+        .unwrap();
+    let stats = engine.stats();
+    assert_eq!((stats.requests, stats.dropped), (2, 1), "{stats:?}");
+    assert_eq!(engine.queued_work(), 0);
+    engine.close();
+    thread.join().unwrap();
+}
+
+/// Admission counts work, not requests: a predict too large for the budget is refused with
+/// 429 and what it costs, two small predicts fill it so a plan waits, and answers give their
+/// cost back.
+#[tokio::test]
+async fn admission_is_by_cost() {
+    let reference = tiny();
+    let info = ModelInfo::of(&reference, "tiny", "test");
+    let (a, b) = (
+        predict(&reference, 1, 2, 2, 20),
+        predict(&reference, 1, 3, 2, 20),
+    );
+    let mut s = settings(16, 0, Duration::from_secs(60));
+    s.max_queued_work = a.cost(&info) + b.cost(&info);
+    let (engine, worker) = Engine::new(info, s);
+    let big = engine
+        .enqueue(predict(&reference, 1, 1, 16, 200))
+        .err()
+        .expect("a predict of 16 x 200 steps does not fit");
+    assert_eq!(big.http_status().as_u16(), 429);
+    assert!(big.message.contains("whole budget"), "{}", big.message);
+    let a = engine.enqueue(a).unwrap();
+    let b = engine.enqueue(b).unwrap();
+    let refused = engine
+        .enqueue(plan(&reference, 1, 4, DrivingCommand::Left, 0))
+        .err()
+        .expect("the budget is full");
+    assert_eq!(refused.kind, ErrorKind::QueueFull);
+    assert!(
+        refused.message.contains("retry later"),
+        "{}",
+        refused.message
+    );
+    let thread = start(worker);
+    a.wait().await.unwrap();
+    b.wait().await.unwrap();
+    assert_eq!(engine.queued_work(), 0);
+    engine
+        .submit(plan(&reference, 1, 4, DrivingCommand::Left, 0))
+        .await
+        .unwrap();
+    engine.close();
+    thread.join().unwrap();
 }

@@ -81,31 +81,21 @@ async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
     ])
     .await;
     let client = reqwest::Client::new();
-    // A long predict occupies the engine past the timeout; the plans queued behind it time out
-    // (504) and are dropped unrun, as are those whose client gave up.
-    let slow = client
-        .post(server.url("/v1/predict?horizon=1&steps=3"))
-        .multipart(form(&[A], &[]))
-        .send();
+    // A long predict runs past the timeout (504); another's client gives up. The engine stops
+    // both at their next step: each counts as dropped.
+    let predict = |client: &reqwest::Client| {
+        client
+            .post(server.url("/v1/predict?horizon=16&steps=200"))
+            .multipart(form(&[A], &[]))
+            .send()
+    };
     let impatient = reqwest::Client::builder()
         .timeout(Duration::from_millis(100))
         .build()
         .unwrap();
-    let (slow, late, gone) = tokio::join!(
-        slow,
-        async {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            plan(&client, &server).await
-        },
-        async {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            plan(&impatient, &server).await
-        }
-    );
+    let (slow, gone) = tokio::join!(predict(&client), predict(&impatient));
     assert_eq!(slow.unwrap().status(), 504);
-    assert_eq!(late, 504);
-    assert_eq!(gone, 0, "the impatient client gave up");
-    // The engine reaches the queued plans after the predict and skips them.
+    assert!(gone.is_err(), "the impatient client gave up");
     let mut dropped = 0.0;
     for _ in 0..600 {
         dropped = metric(&server.metrics().await, "unidwm_dropped_requests_total");

@@ -166,7 +166,7 @@ fn frame_dit_cache_matches_the_joint_sequence() {
     let (_, _, t, c) = enc.latent.dims4().unwrap();
     let x = seeded_noise((1, 1, t, c), 9, &Device::Cpu).unwrap();
     let ctx = dit.context(&enc.latent, &enc.command).unwrap();
-    let cached = dit.velocity(&x, 0.3, &enc.command, &ctx).unwrap();
+    let cached = dit.velocity(&x, &[0.3], &enc.command, &ctx).unwrap();
     let joint = dit
         .velocity_joint(&enc.latent, &x, &[0.3], &enc.command)
         .unwrap();

@@ -464,7 +464,7 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
     put(
         "frame_dit_step",
         time(iters, || {
-            model.frame_dit.velocity(&last, 0.5, &command, &ctx)
+            model.frame_dit.velocity(&last, &[0.5], &command, &ctx)
         })?,
     );
     put(

@@ -19,16 +19,62 @@ pub fn euler_sample(
     steps: usize,
     mut velocity: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    if steps == 0 {
-        return Err(Error::internal("sampling steps must be at least 1"));
+    let mut euler = Euler::new(x0, steps)?;
+    while !euler.done() {
+        let v = velocity(euler.x(), euler.tau())?;
+        euler.advance(&v)?;
     }
-    let dt = 1.0 / steps as f64;
-    let mut x = x0;
-    for tau in euler_times(steps) {
-        let v = velocity(&x, tau)?;
-        x = (x + (v * dt)?)?;
+    Ok(euler.into_x())
+}
+
+/// [`euler_sample`] one step at a time, so the server can interleave and batch the steps of
+/// many requests.
+pub struct Euler {
+    x: Tensor,
+    times: Vec<f32>,
+    step: usize,
+}
+
+impl Euler {
+    pub fn new(x0: Tensor, steps: usize) -> Result<Self> {
+        if steps == 0 {
+            return Err(Error::internal("sampling steps must be at least 1"));
+        }
+        Ok(Self {
+            x: x0,
+            times: euler_times(steps),
+            step: 0,
+        })
     }
-    Ok(x)
+
+    pub fn x(&self) -> &Tensor {
+        &self.x
+    }
+
+    pub fn into_x(self) -> Tensor {
+        self.x
+    }
+
+    pub fn done(&self) -> bool {
+        self.step == self.times.len()
+    }
+
+    pub fn steps_left(&self) -> usize {
+        self.times.len() - self.step
+    }
+
+    /// The diffusion time of the next step (the last one once done).
+    pub fn tau(&self) -> f32 {
+        self.times[self.step.min(self.times.len() - 1)]
+    }
+
+    /// `x <- x + dtau * v`.
+    pub fn advance(&mut self, velocity: &Tensor) -> Result<()> {
+        let dt = 1.0 / self.times.len() as f64;
+        self.x = (&self.x + (velocity * dt)?)?;
+        self.step += 1;
+        Ok(())
+    }
 }
 
 /// Standard normal noise of `shape`, determined by `seed` alone.

@@ -58,6 +58,40 @@ impl FrameContext {
     pub fn frames(&self) -> usize {
         self.frames
     }
+
+    /// The contexts of several sequences with the same frame and token counts as one batch,
+    /// in order (the server batches sampling steps of different requests).
+    pub fn cat(contexts: &[&FrameContext]) -> Result<FrameContext> {
+        let first = contexts
+            .first()
+            .ok_or_else(|| Error::internal("no frame DiT contexts to batch"))?;
+        if contexts
+            .iter()
+            .any(|c| c.frames != first.frames || c.tokens != first.tokens)
+        {
+            return Err(Error::internal(
+                "frame DiT contexts of different shapes cannot batch",
+            ));
+        }
+        let kv = (0..first.kv.len())
+            .map(|layer| {
+                let part = |f: fn(&KvPrefix) -> &Tensor| {
+                    let parts: Vec<&Tensor> = contexts.iter().map(|c| f(&c.kv[layer])).collect();
+                    Tensor::cat(&parts, 0)
+                };
+                Ok(KvPrefix {
+                    k: part(|p| &p.k)?,
+                    v: part(|p| &p.v)?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(FrameContext {
+            kv,
+            frames: first.frames,
+            tokens: first.tokens,
+            next_pos: first.next_pos.clone(),
+        })
+    }
 }
 
 pub struct FrameDit {
@@ -179,15 +213,23 @@ impl FrameDit {
         })
     }
 
-    /// Velocity for the noisy next frame `x`: `[B, 1, T, c]` at diffusion time `tau`.
+    /// Velocity for the noisy next frame `x`: `[B, 1, T, c]` at diffusion time `taus` (one for
+    /// the batch, or one per sequence: batched requests sample at their own steps).
     pub fn velocity(
         &self,
         x: &Tensor,
-        tau: f32,
+        taus: &[f32],
         command: &Tensor,
         context: &FrameContext,
     ) -> Result<Tensor> {
-        let cond = self.conditioning(&[tau], command, x.device())?;
+        let b = x.dim(0)?;
+        if taus.len() != 1 && taus.len() != b {
+            return Err(Error::internal(format!(
+                "frame DiT: {} diffusion times for a batch of {b}",
+                taus.len()
+            )));
+        }
+        let cond = self.conditioning_per_sequence(taus, taus.len(), command, x.device())?;
         let (h, _) = self.run(x, &cond, Some(context))?;
         self.final_layer.forward(&h, &cond.unsqueeze(2)?)
     }

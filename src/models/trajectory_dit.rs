@@ -107,6 +107,23 @@ pub struct TrajectoryContext {
     ego: Option<Tensor>,
 }
 
+impl TrajectoryContext {
+    /// The contexts of several requests as one batch, in order.
+    pub fn cat(contexts: &[&TrajectoryContext]) -> Result<TrajectoryContext> {
+        let tokens: Vec<&Tensor> = contexts.iter().map(|c| &c.tokens).collect();
+        let ego: Option<Vec<&Tensor>> = contexts.iter().map(|c| c.ego.as_ref()).collect();
+        if ego.is_none() && contexts.iter().any(|c| c.ego.is_some()) {
+            return Err(Error::internal(
+                "trajectory contexts with and without ego status cannot batch",
+            ));
+        }
+        Ok(TrajectoryContext {
+            tokens: Tensor::cat(&tokens, 0)?,
+            ego: ego.map(|e| Tensor::cat(&e, 0)).transpose()?,
+        })
+    }
+}
+
 impl TrajectoryDit {
     pub fn new(cfg: &TrajectoryDitConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(Error::invalid)?;

@@ -41,6 +41,12 @@ pub struct ServeArgs {
     /// Requests waiting for the engine; one more is answered 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "UNIDWM_QUEUE_SIZE", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
     pub queue_size: u64,
+    /// Most work admitted and not yet answered, in units of about one DiT forward pass over
+    /// one frame (a frame encoded, an Euler step, a frame decoded): a plan of one frame costs
+    /// 6, a predict of 16 frames at 200 steps about 3240. A request over it answers 429 /
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long, env = "UNIDWM_MAX_QUEUED_WORK", default_value_t = 16384, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_queued_work: u64,
     /// Largest request body (HTTP) and message (gRPC), in MiB.
     #[arg(long, env = "UNIDWM_BODY_LIMIT_MB", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
     pub body_limit_mb: u64,

@@ -1,28 +1,27 @@
-//! The engine: one worker thread owns an already-built pipeline. Validated requests wait in a
-//! bounded queue; the worker takes the first, gathers more arriving within the batch window (up
-//! to the max batch), runs the static encoder of compatible requests as one forward pass and
-//! answers each request with its task's own reply type.
+//! The engine: one worker thread owns an already-built pipeline. Validated requests are
+//! admitted by their cost (about how many DiT-sized forward passes they need) against a work
+//! budget, then wait in a bounded queue. The worker runs the requests in flight one stage at a
+//! time, batching the same stage of different requests ([`super::scheduler`]), and answers each
+//! request with its task's own reply type.
 //!
 //! The engine never loads a model and never ends the process: `serve` loads the model and
 //! decides what a failure means. [`Engine::new`] returns the queue side and the [`Worker`]
 //! apart, so tests can fill the queue before any work runs.
 
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use candle_core::Tensor;
 use tokio::sync::oneshot;
 
 use super::error::{ApiError, ErrorKind};
+use super::scheduler::{InFlight, StepReport};
 use super::sessions::{PushReply, PushRequest};
 use super::statistics::InferenceStatistics;
 use super::telemetry::{
     BATCHES, BATCH_SIZE, DROPPED, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
 };
-use crate::error::panic_message;
 use crate::pipeline::{Pipeline, PlanResponse, PredictResponse, ReconstructResponse};
 use crate::request::{History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest};
 
@@ -48,6 +47,10 @@ pub struct ModelInfo {
     /// GEMM precision: `f32` or `bf16` (see `unidwm::bf16`), and its kernel.
     pub precision: String,
     pub kernel: String,
+    /// Default Euler steps of the trajectory and frame DiTs (what a request without `steps`
+    /// costs).
+    pub trajectory_steps: usize,
+    pub frame_steps: usize,
 }
 
 impl ModelInfo {
@@ -66,6 +69,8 @@ impl ModelInfo {
             interval_s: cfg.trajectory.interval_s,
             precision: crate::bf16::global().precision_name().to_string(),
             kernel: crate::bf16::global().kernel_name().to_string(),
+            trajectory_steps: cfg.sampling.trajectory_steps,
+            frame_steps: cfg.sampling.frame_steps,
         }
     }
 
@@ -84,10 +89,13 @@ pub struct EngineSettings {
     pub max_batch: usize,
     pub batch_window: Duration,
     pub queue_size: usize,
+    /// `--max-queued-work`: the most work, in [`Submit::cost`] units, admitted and not yet
+    /// answered; a request over it answers 429.
+    pub max_queued_work: u64,
     pub timeout: Duration,
 }
 
-type Reply<T> = oneshot::Sender<Result<T, ApiError>>;
+pub(super) type Reply<T> = oneshot::Sender<Result<T, ApiError>>;
 
 /// A queued request and where its answer goes.
 pub enum Work {
@@ -102,12 +110,24 @@ pub enum Work {
 pub trait Submit: Send + 'static {
     type Reply: Send + 'static;
     fn work(self, reply: Reply<Self::Reply>) -> Work;
+    /// About how many forward passes of one frame through a DiT-sized network the request
+    /// needs: a frame encoded, an Euler step, a frame decoded. What admission counts.
+    fn cost(&self, info: &ModelInfo) -> u64;
+}
+
+/// Cost of encoding `frames` frames and sampling a trajectory in `steps` Euler steps.
+pub(super) fn plan_cost(frames: usize, steps: usize) -> u64 {
+    (frames + steps) as u64
 }
 
 impl Submit for PlanRequest {
     type Reply = PlanResponse;
     fn work(self, reply: Reply<PlanResponse>) -> Work {
         Work::Plan(self, reply)
+    }
+    fn cost(&self, info: &ModelInfo) -> u64 {
+        let steps = self.sampling.steps().unwrap_or(info.trajectory_steps);
+        plan_cost(self.history.frames().len(), steps)
     }
 }
 
@@ -116,6 +136,10 @@ impl Submit for ReconstructRequest {
     fn work(self, reply: Reply<ReconstructResponse>) -> Work {
         Work::Reconstruct(self, reply)
     }
+    fn cost(&self, _: &ModelInfo) -> u64 {
+        // Encoding and decoding each frame.
+        2 * self.history.frames().len() as u64
+    }
 }
 
 impl Submit for PredictRequest {
@@ -123,41 +147,26 @@ impl Submit for PredictRequest {
     fn work(self, reply: Reply<PredictResponse>) -> Work {
         Work::Predict(self, reply)
     }
-}
-
-/// Requests batch together when their keys are equal.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum BatchKey {
-    Plan,
-    Reconstruct,
-    Predict { horizon: usize },
-    Push,
-}
-
-impl BatchKey {
-    fn name(self) -> &'static str {
-        match self {
-            BatchKey::Plan => "plan",
-            BatchKey::Reconstruct => "reconstruct",
-            BatchKey::Predict { .. } => "predict",
-            BatchKey::Push => "session_frame",
-        }
+    fn cost(&self, info: &ModelInfo) -> u64 {
+        let steps = self.sampling.steps().unwrap_or(info.frame_steps);
+        // Per generated frame: its Euler steps, its history's context and its decoders.
+        plan_cost(self.history.frames().len(), info.trajectory_steps)
+            + (self.horizon() * (steps + 2)) as u64
     }
 }
 
 impl Work {
-    fn key(&self) -> BatchKey {
+    /// The task's name in metrics.
+    pub(super) fn task(&self) -> &'static str {
         match self {
-            Work::Plan(..) => BatchKey::Plan,
-            Work::Reconstruct(..) => BatchKey::Reconstruct,
-            Work::Predict(r, _) => BatchKey::Predict {
-                horizon: r.horizon(),
-            },
-            Work::Push(..) => BatchKey::Push,
+            Work::Plan(..) => "plan",
+            Work::Reconstruct(..) => "reconstruct",
+            Work::Predict(..) => "predict",
+            Work::Push(..) => "session_frame",
         }
     }
 
-    fn history(&self) -> &History {
+    pub(super) fn history(&self) -> &History {
         match self {
             Work::Plan(r, _) => &r.history,
             Work::Reconstruct(r, _) => &r.history,
@@ -167,7 +176,7 @@ impl Work {
     }
 
     /// The client has gone (disconnected or timed out): nobody would read the answer.
-    fn abandoned(&self) -> bool {
+    pub(super) fn abandoned(&self) -> bool {
         match self {
             Work::Plan(_, tx) => tx.is_closed(),
             Work::Reconstruct(_, tx) => tx.is_closed(),
@@ -176,52 +185,45 @@ impl Work {
         }
     }
 
-    /// Runs the rest of the request after its static tokens (computed here when `None`) and
-    /// answers it; true when the answer is a success. The client may have left meanwhile;
-    /// nobody to answer then.
-    fn run(self, pipeline: &Pipeline, tokens: Option<&Tensor>) -> bool {
-        let encode = |history: &History| match tokens {
-            Some(t) => pipeline.encode_tokens(history, t),
-            None => pipeline.encode(history),
-        };
-        fn answer<T>(tx: Reply<T>, result: Result<T, ApiError>) -> bool {
-            let ok = result.is_ok();
-            let _ = tx.send(result);
-            ok
-        }
+    /// Answers the request with an error.
+    pub(super) fn fail(self, error: ApiError) {
         match self {
-            Work::Plan(r, tx) => answer(
-                tx,
-                guarded(|| pipeline.plan_encoded(&encode(&r.history)?, &r.sampling)),
-            ),
-            Work::Reconstruct(r, tx) => answer(
-                tx,
-                guarded(|| pipeline.reconstruct_encoded(&encode(&r.history)?)),
-            ),
-            Work::Predict(r, tx) => answer(
-                tx,
-                guarded(|| pipeline.predict_encoded(&encode(&r.history)?, &r)),
-            ),
-            Work::Push(r, tx) => answer(tx, guarded(|| r.run(pipeline, tokens))),
+            Work::Plan(_, tx) => drop(tx.send(Err(error))),
+            Work::Reconstruct(_, tx) => drop(tx.send(Err(error))),
+            Work::Predict(_, tx) => drop(tx.send(Err(error))),
+            Work::Push(_, tx) => drop(tx.send(Err(error))),
         }
     }
 }
 
-/// Runs model code, turning its errors and panics into API errors. A panic answers 500 with a
-/// generic message (the detail goes to the log) and leaves the engine running.
-fn guarded<T>(f: impl FnOnce() -> crate::Result<T>) -> Result<T, ApiError> {
-    match catch_unwind(AssertUnwindSafe(f)) {
-        Ok(result) => result.map_err(ApiError::from_library),
-        Err(panic) => {
-            tracing::error!("the model panicked: {}", panic_message(panic.as_ref()));
-            Err(ApiError::internal("the model failed on this request"))
-        }
+/// A request's share of the work budget, given back when the request leaves the engine
+/// (answered, dropped or never run).
+struct Admission {
+    cost: u64,
+    shared: Arc<Shared>,
+}
+
+impl Drop for Admission {
+    fn drop(&mut self) {
+        self.shared
+            .queued_work
+            .fetch_sub(self.cost, Ordering::SeqCst);
     }
 }
 
-struct Job {
-    work: Work,
-    enqueued: Instant,
+pub(super) struct Job {
+    pub(super) work: Work,
+    pub(super) enqueued: Instant,
+    admission: Admission,
+}
+
+impl Job {
+    /// The work, its cost given back first, so that whoever reads the answer sees the budget
+    /// already free.
+    pub(super) fn release(self) -> Work {
+        drop(self.admission);
+        self.work
+    }
 }
 
 /// Counts of what the worker did, for tests and the statistics endpoints.
@@ -252,6 +254,8 @@ struct Shared {
     closing: AtomicBool,
     /// False once the worker has stopped, whether drained or dead.
     running: AtomicBool,
+    /// Cost of the requests admitted and not yet answered.
+    queued_work: AtomicU64,
 }
 
 impl Shared {
@@ -320,6 +324,7 @@ impl Engine {
             statistics: Mutex::default(),
             closing: AtomicBool::new(false),
             running: AtomicBool::new(true),
+            queued_work: AtomicU64::new(0),
         });
         let engine = Engine {
             queue,
@@ -406,10 +411,12 @@ impl Engine {
                 "the engine has stopped",
             ));
         }
+        let admission = self.admit(request.cost(&self.info))?;
         let (reply, rx) = oneshot::channel();
         let job = Job {
             work: request.work(reply),
             enqueued: Instant::now(),
+            admission,
         };
         match self.queue.try_send(job) {
             Ok(()) => {
@@ -435,6 +442,43 @@ impl Engine {
         }
     }
 
+    /// Takes `cost` from the work budget, or refuses the request when it would not fit.
+    fn admit(&self, cost: u64) -> Result<Admission, ApiError> {
+        let budget = self.settings.max_queued_work;
+        let taken =
+            self.shared
+                .queued_work
+                .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |queued| {
+                    (queued + cost <= budget).then_some(queued + cost)
+                });
+        match taken {
+            Ok(_) => Ok(Admission {
+                cost,
+                shared: self.shared.clone(),
+            }),
+            Err(queued) => {
+                metrics::counter!(REJECTED).increment(1);
+                let message = if cost > budget {
+                    format!(
+                        "the request needs {cost} work units, more than the engine's whole \
+                         budget of {budget} (--max-queued-work); ask for fewer frames or steps"
+                    )
+                } else {
+                    format!(
+                        "the engine is busy ({queued} of {budget} work units queued, this \
+                         request needs {cost}); retry later"
+                    )
+                };
+                Err(ApiError::new(ErrorKind::QueueFull, None, message))
+            }
+        }
+    }
+
+    /// Work units admitted and not yet answered.
+    pub fn queued_work(&self) -> u64 {
+        self.shared.queued_work.load(Ordering::SeqCst)
+    }
+
     /// Queues a request and waits for its answer.
     pub async fn submit<R: Submit>(&self, request: R) -> Result<R::Reply, ApiError> {
         self.enqueue(request)?.wait().await
@@ -458,91 +502,95 @@ impl Worker {
     /// handle is gone.
     pub fn run(self, pipeline: &Pipeline) {
         let _running = RunningGuard(self.shared.clone());
+        let mut flight = InFlight::default();
         loop {
-            let first = match self.jobs.recv_timeout(IDLE_POLL) {
-                Ok(job) => job,
-                Err(RecvTimeoutError::Timeout) => {
-                    if self.shared.closing.load(Ordering::SeqCst) {
-                        return;
+            if flight.is_empty() {
+                // Idle: wait for a request, then for the batch window.
+                match self.jobs.recv_timeout(IDLE_POLL) {
+                    Ok(job) => {
+                        self.take(&mut flight, job);
+                        self.gather(&mut flight);
                     }
-                    continue;
-                }
-                Err(RecvTimeoutError::Disconnected) => return,
-            };
-            let batch = self.gather(first);
-            metrics::gauge!(QUEUE_DEPTH).decrement(batch.len() as f64);
-            // Work whose client left (disconnect, timeout) is not run.
-            let (live, gone): (Vec<Job>, Vec<Job>) =
-                batch.into_iter().partition(|j| !j.work.abandoned());
-            if !gone.is_empty() {
-                metrics::counter!(DROPPED).increment(gone.len() as u64);
-                let c = &self.shared.counters;
-                c.dropped.fetch_add(gone.len() as u64, Ordering::SeqCst);
-                let mut stats = self.shared.statistics_lock();
-                for job in &gone {
-                    stats.record_dropped(job.enqueued.elapsed());
+                    Err(RecvTimeoutError::Timeout) => {
+                        if self.shared.closing.load(Ordering::SeqCst) {
+                            return;
+                        }
+                        continue;
+                    }
+                    Err(RecvTimeoutError::Disconnected) => return,
                 }
             }
-            // Compatible requests run as one batch, in arrival order.
-            let mut rest = live;
-            while let Some(key) = rest.first().map(|j| j.work.key()) {
-                let (group, others): (Vec<Job>, Vec<Job>) =
-                    rest.into_iter().partition(|j| j.work.key() == key);
-                rest = others;
-                self.run_batch(pipeline, key, group);
+            // Requests that arrived while the last step ran join at this one; at most a
+            // batch waits for the encoders, the rest stay in the bounded queue.
+            while flight.waiting() < self.settings.max_batch {
+                match self.jobs.try_recv() {
+                    Ok(job) => self.take(&mut flight, job),
+                    Err(_) => break,
+                }
             }
+            self.drop_abandoned(&mut flight);
+            let start = Instant::now();
+            let report = flight.step(pipeline, self.settings.max_batch);
+            self.record(&report, start.elapsed());
         }
     }
 
-    /// The first job and what arrives within the batch window, up to the max batch.
-    fn gather(&self, first: Job) -> Vec<Job> {
-        let mut batch = vec![first];
+    fn take(&self, flight: &mut InFlight, job: Job) {
+        metrics::gauge!(QUEUE_DEPTH).decrement(1.0);
+        flight.admit(job);
+    }
+
+    /// What arrives within the batch window, up to the max batch.
+    fn gather(&self, flight: &mut InFlight) {
         let deadline = Instant::now() + self.settings.batch_window;
-        while batch.len() < self.settings.max_batch {
+        while flight.waiting() < self.settings.max_batch {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.jobs.recv_timeout(left) {
-                Ok(job) => batch.push(job),
+                Ok(job) => self.take(flight, job),
                 Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
             }
         }
-        batch
     }
 
-    fn run_batch(&self, pipeline: &Pipeline, key: BatchKey, jobs: Vec<Job>) {
-        let start = Instant::now();
-        for job in &jobs {
-            metrics::histogram!(QUEUE_SECONDS).record((start - job.enqueued).as_secs_f64());
+    /// Work whose client left (disconnect, timeout) stops here, before its next step.
+    fn drop_abandoned(&self, flight: &mut InFlight) {
+        let gone = flight.take_abandoned();
+        if gone.is_empty() {
+            return;
         }
-        let task = key.name();
-        metrics::histogram!(BATCH_SIZE, "task" => task).record(jobs.len() as f64);
-        metrics::counter!(BATCHES, "task" => task).increment(1);
+        metrics::counter!(DROPPED).increment(gone.len() as u64);
         let c = &self.shared.counters;
-        c.batches.fetch_add(1, Ordering::SeqCst);
-        c.requests.fetch_add(jobs.len() as u64, Ordering::SeqCst);
-        c.largest_batch
-            .fetch_max(jobs.len() as u64, Ordering::SeqCst);
-        // The static encoder over every request's frames at once. If the joint pass fails,
-        // each request encodes alone, so one bad request fails alone.
-        let tokens = if jobs.len() > 1 {
-            let frame_sets: Vec<&[image::RgbImage]> =
-                jobs.iter().map(|j| j.work.history().frames()).collect();
-            guarded(|| pipeline.static_tokens_batch(&frame_sets)).ok()
-        } else {
-            None
-        };
-        let size = jobs.len();
-        let mut outcomes = Vec::with_capacity(size);
-        for (i, job) in jobs.into_iter().enumerate() {
-            let ok = job.work.run(pipeline, tokens.as_ref().map(|t| &t[i]));
-            outcomes.push((ok, start - job.enqueued, start.elapsed()));
-        }
-        let compute = start.elapsed();
-        metrics::histogram!(STAGE_SECONDS, "stage" => "inference", "task" => task)
-            .record(compute.as_secs_f64());
+        c.dropped.fetch_add(gone.len() as u64, Ordering::SeqCst);
         let mut stats = self.shared.statistics_lock();
-        for (ok, queue, compute) in outcomes {
-            stats.record_request(ok, queue, compute);
+        for active in &gone {
+            stats.record_dropped(active.job.enqueued.elapsed());
         }
-        stats.record_batch(size, compute);
+    }
+
+    /// Counts a step: a new batch when it ran the encoders, and the requests it answered.
+    fn record(&self, report: &StepReport, took: Duration) {
+        let now = Instant::now();
+        let mut stats = self.shared.statistics_lock();
+        if !report.encoded.is_empty() {
+            let size = report.encoded.len();
+            let c = &self.shared.counters;
+            c.batches.fetch_add(1, Ordering::SeqCst);
+            c.requests.fetch_add(size as u64, Ordering::SeqCst);
+            c.largest_batch.fetch_max(size as u64, Ordering::SeqCst);
+            let mut tasks = report.encoded.clone();
+            tasks.sort_unstable();
+            for task in tasks.chunk_by(|a, b| a == b) {
+                metrics::histogram!(BATCH_SIZE, "task" => task[0]).record(task.len() as f64);
+                metrics::counter!(BATCHES, "task" => task[0]).increment(1);
+            }
+            stats.record_batch(size, took);
+        }
+        for f in &report.finished {
+            let (queue, compute) = (f.started - f.enqueued, now - f.started);
+            metrics::histogram!(QUEUE_SECONDS).record(queue.as_secs_f64());
+            metrics::histogram!(STAGE_SECONDS, "stage" => "inference", "task" => f.task)
+                .record(compute.as_secs_f64());
+            stats.record_request(f.ok, queue, compute);
+        }
     }
 }

@@ -13,6 +13,7 @@ mod listener;
 pub mod oip;
 mod oip_rest;
 mod openapi;
+mod scheduler;
 mod session_routes;
 pub mod sessions;
 pub mod statistics;
@@ -274,6 +275,7 @@ async fn run(args: ServeArgs) -> Result<()> {
         max_batch: args.max_batch as usize,
         batch_window: Duration::from_millis(args.batch_window_ms),
         queue_size: args.queue_size as usize,
+        max_queued_work: args.max_queued_work,
         timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
     };
     let engine_slot = state.engine.clone();

@@ -110,6 +110,12 @@ impl Submit for PushRequest {
     fn work(self, reply: tokio::sync::oneshot::Sender<Result<PushReply, ApiError>>) -> Work {
         Work::Push(self, reply)
     }
+    fn cost(&self, info: &super::engine::ModelInfo) -> u64 {
+        let steps = self.sampling.steps().unwrap_or(info.trajectory_steps);
+        // The dynamic encoder runs over the whole window; the geometry over one frame.
+        super::engine::plan_cost(self.window.len() + 1, steps)
+            + u64::from(!matches!(self.include, Include::Nothing))
+    }
 }
 
 impl PushRequest {
