@@ -1,5 +1,7 @@
 //! A bounded load benchmark of `unidwm serve` on loopback: p50 / p99 latency and throughput of
-//! `/v1/plan` at several concurrencies, against the bare pipeline time of the same request.
+//! `/v1/plan` at several concurrencies, against the bare pipeline time of the same request;
+//! then the latency of plans sent one at a time while 3 long predicts (16 frames at 200 steps)
+//! run, against the idle latency.
 //!
 //!     cargo run --release --example server_load -- [REQUESTS_PER_LEVEL] [CONCURRENCY ...]
 //!
@@ -15,6 +17,24 @@ use unidwm::embedded::embedded_model;
 use unidwm::image_input::decode_image;
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{History, PlanRequest, Sampling};
+
+/// Sends one plan of `frame` and returns its latency in seconds.
+async fn timed_plan(client: &reqwest::Client, url: &str, frame: &[u8]) -> f64 {
+    let form = reqwest::multipart::Form::new().part(
+        "frame",
+        reqwest::multipart::Part::bytes(frame.to_vec()).file_name("a.png"),
+    );
+    let t = Instant::now();
+    let r = client
+        .post(url)
+        .multipart(form)
+        .send()
+        .await
+        .expect("request");
+    assert_eq!(r.status(), 200);
+    r.bytes().await.unwrap();
+    t.elapsed().as_secs_f64()
+}
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
@@ -61,15 +81,14 @@ async fn main() {
     let bare_p50 = percentile(&bare, 0.5);
     drop(pipeline);
 
-    let base = support::serve(
-        &["--queue-size".to_string(), "256".to_string()],
-        Duration::from_secs(120),
-    )
-    .await;
+    let flags = ["--queue-size", "256", "--request-timeout-s", "600"];
+    let base = support::serve(&flags.map(String::from), Duration::from_secs(120)).await;
     let client = reqwest::Client::new();
 
     println!("bare pipeline plan (1 frame): p50 {:.1} ms", bare_p50 * 1e3);
     println!("concurrency  requests  p50_ms  p99_ms  req_per_s  overhead_at_p50");
+    let mut throughput = Vec::new();
+    let mut idle_p50 = None;
     for &c in &levels {
         let url = format!("{base}/v1/plan");
         let start = Instant::now();
@@ -80,20 +99,7 @@ async fn main() {
             async move {
                 let mut out = Vec::with_capacity(per_worker);
                 for _ in 0..per_worker {
-                    let form = reqwest::multipart::Form::new().part(
-                        "frame",
-                        reqwest::multipart::Part::bytes(frame.clone()).file_name("a.png"),
-                    );
-                    let t = Instant::now();
-                    let r = client
-                        .post(&url)
-                        .multipart(form)
-                        .send()
-                        .await
-                        .expect("request");
-                    assert_eq!(r.status(), 200);
-                    r.bytes().await.unwrap();
-                    out.push(t.elapsed().as_secs_f64());
+                    out.push(timed_plan(&client, &url, &frame).await);
                 }
                 out
             }
@@ -109,12 +115,96 @@ async fn main() {
         } else {
             "-".into()
         };
+        let rate = latencies.len() as f64 / wall;
         println!(
             "{c:>11}  {:>8}  {:>6.1}  {:>6.1}  {:>9.2}  {overhead:>15}",
             latencies.len(),
             p50 * 1e3,
             percentile(&latencies, 0.99) * 1e3,
-            latencies.len() as f64 / wall
+            rate
+        );
+        if c == 1 {
+            idle_p50 = Some(p50);
+        }
+        throughput.push((c, rate));
+    }
+    if let (Some(&(1, base_rate)), Some(&(top, top_rate))) = (throughput.first(), throughput.last())
+    {
+        println!(
+            "req/s at concurrency {top} / concurrency 1: {:.2}",
+            top_rate / base_rate
+        );
+    }
+
+    // Plans behind 3 long predicts: the engine interleaves them at every Euler step.
+    let predict_url = format!("{base}/v1/predict?horizon=16&steps=200");
+    let predicts: Vec<_> = (0..3)
+        .map(|_| {
+            let (client, url, frame) = (client.clone(), predict_url.clone(), frame.clone());
+            tokio::spawn(async move {
+                let form = reqwest::multipart::Form::new().part(
+                    "frame",
+                    reqwest::multipart::Part::bytes(frame).file_name("a.png"),
+                );
+                client.post(&url).multipart(form).send().await
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let url = format!("{base}/v1/plan");
+    let mut behind = Vec::with_capacity(per_level);
+    for _ in 0..per_level {
+        behind.push(timed_plan(&client, &url, &frame).await);
+    }
+    let predicts_running = predicts.iter().filter(|p| !p.is_finished()).count();
+    for p in predicts {
+        p.abort(); // the client leaves; the engine stops those predicts at their next step
+    }
+    behind.sort_by(f64::total_cmp);
+    let p99 = percentile(&behind, 0.99);
+    println!(
+        "plans behind 3 long predicts ({predicts_running} still running at the end): p50 {:.1} ms, p99 {:.1} ms",
+        percentile(&behind, 0.5) * 1e3,
+        p99 * 1e3
+    );
+    if let Some(idle) = idle_p50 {
+        println!("p99 behind predicts / idle p50: {:.2}", p99 / idle);
+    }
+    print_steps(
+        &client
+            .get(format!("{base}/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap(),
+    );
+}
+
+/// Mean time and requests per engine step, by step, from the server's metrics.
+fn print_steps(metrics: &str) {
+    let value = |series: &str| -> f64 {
+        metrics
+            .lines()
+            .find(|l| l.starts_with(series))
+            .and_then(|l| l.rsplit(' ').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0)
+    };
+    println!("engine step   count  mean_ms  mean_requests");
+    for step in ["encode", "trajectory", "decode", "frame"] {
+        let label = format!("{{step=\"{step}\"}}");
+        let count = value(&format!("unidwm_engine_step_seconds_count{label}"));
+        if count == 0.0 {
+            continue;
+        }
+        let seconds = value(&format!("unidwm_engine_step_seconds_sum{label}"));
+        let requests = value(&format!("unidwm_engine_step_requests_sum{label}"));
+        println!(
+            "{step:<12} {count:>6}  {:>7.2}  {:>13.2}",
+            1e3 * seconds / count,
+            requests / count
         );
     }
 }

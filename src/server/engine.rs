@@ -20,7 +20,8 @@ use super::scheduler::{InFlight, StepReport};
 use super::sessions::{PushReply, PushRequest};
 use super::statistics::InferenceStatistics;
 use super::telemetry::{
-    BATCHES, BATCH_SIZE, DROPPED, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
+    BATCHES, BATCH_SIZE, DROPPED, QUEUED_WORK, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
+    STEP_SECONDS, STEP_SIZE,
 };
 use crate::pipeline::{Pipeline, PlanResponse, PredictResponse, ReconstructResponse};
 use crate::request::{History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest};
@@ -570,6 +571,11 @@ impl Worker {
     /// Counts a step: a new batch when it ran the encoders, and the requests it answered.
     fn record(&self, report: &StepReport, took: Duration) {
         let now = Instant::now();
+        if report.size > 0 {
+            metrics::histogram!(STEP_SECONDS, "step" => report.step).record(took.as_secs_f64());
+            metrics::histogram!(STEP_SIZE, "step" => report.step).record(report.size as f64);
+        }
+        metrics::gauge!(QUEUED_WORK).set(self.shared.queued_work.load(Ordering::SeqCst) as f64);
         let mut stats = self.shared.statistics_lock();
         if !report.encoded.is_empty() {
             let size = report.encoded.len();

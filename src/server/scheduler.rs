@@ -7,7 +7,7 @@
 //! long predict yields to new work after every Euler step or decoded frame, and requests that
 //! arrive while others run join them at their next step (continuous batching).
 //!
-//! Cheap stages (encoding, trajectory steps, reconstruct decoders) go first, so a plan behind
+//! Cheap stages (trajectory steps, encoding, reconstruct decoders) go first, so a plan behind
 //! long predicts waits for about one frame-DiT step; a frame step still runs at least every
 //! [`FRAME_STEP_EVERY`] steps, so a stream of plans cannot starve a predict.
 //!
@@ -32,7 +32,7 @@ use crate::request::History;
 use super::engine::{Job, Reply, Work};
 
 /// A frame-DiT step runs at least once every this many steps while frame work waits.
-pub const FRAME_STEP_EVERY: usize = 4;
+pub const FRAME_STEP_EVERY: usize = 16;
 
 /// Runs model code, turning its errors and panics into API errors. A panic answers 500 with a
 /// generic message (the detail goes to the log) and leaves the engine running.
@@ -78,6 +78,17 @@ enum StepKind {
     Frame,
 }
 
+impl StepKind {
+    fn name(self) -> &'static str {
+        match self {
+            StepKind::Encode => "encode",
+            StepKind::Trajectory => "trajectory",
+            StepKind::Decode => "decode",
+            StepKind::Frame => "frame",
+        }
+    }
+}
+
 impl Stage {
     fn kind(&self) -> StepKind {
         match self {
@@ -116,9 +127,13 @@ impl Finished {
     }
 }
 
-/// What one step did: the requests it encoded (a new batch) and those it answered.
+/// What one step did: which step it was and for how many requests, the requests it encoded
+/// (a new batch) and those it answered.
 #[derive(Default)]
 pub struct StepReport {
+    /// `encode`, `trajectory`, `decode` or `frame`; empty when nothing ran.
+    pub step: &'static str,
+    pub size: usize,
     pub encoded: Vec<&'static str>,
     pub finished: Vec<Finished>,
 }
@@ -177,7 +192,10 @@ impl InFlight {
             .into_iter()
             .partition(|a| a.stage.kind() == kind);
         self.active = rest;
-        let mut report = StepReport::default();
+        let mut report = StepReport {
+            step: kind.name(),
+            ..StepReport::default()
+        };
         if kind == StepKind::Encode {
             if chosen.len() > max_batch {
                 // Later arrivals wait for the next encoder batch, ahead of everything else.
@@ -189,6 +207,7 @@ impl InFlight {
                 a.started = now;
             }
         }
+        report.size = chosen.len();
         let advanced = match kind {
             StepKind::Encode => {
                 report.encoded = chosen.iter().map(|a| a.job.work.task()).collect();
@@ -200,23 +219,24 @@ impl InFlight {
         };
         for outcome in advanced {
             match outcome {
-                Outcome::Continue(a) => self.active.push(a),
+                Outcome::Continue(a) => self.active.push(*a),
                 Outcome::Finished(f) => report.finished.push(f),
             }
         }
         report
     }
 
-    /// Cheap stages first, in the order a plan needs them, except that frame work waiting
-    /// for [`FRAME_STEP_EVERY`] steps goes next.
+    /// Cheap stages first, except that frame work waiting for [`FRAME_STEP_EVERY`] steps goes
+    /// next. Trajectory steps go before the encoders: requests that arrive meanwhile gather
+    /// into one encoder batch instead of paying for an encoder pass each.
     fn next_kind(&self) -> Option<StepKind> {
         let has = |k: StepKind| self.active.iter().any(|a| a.stage.kind() == k);
         if has(StepKind::Frame) && self.since_frame_step >= FRAME_STEP_EVERY {
             return Some(StepKind::Frame);
         }
         [
-            StepKind::Encode,
             StepKind::Trajectory,
+            StepKind::Encode,
             StepKind::Decode,
             StepKind::Frame,
         ]
@@ -226,7 +246,8 @@ impl InFlight {
 }
 
 enum Outcome {
-    Continue(Active),
+    /// Boxed: most outcomes of a step continue, and an `Active` is large.
+    Continue(Box<Active>),
     Finished(Finished),
 }
 
@@ -235,7 +256,7 @@ fn advance(mut active: Active, stage: Result<Stage, ApiError>) -> Outcome {
     match stage {
         Ok(stage) => {
             active.stage = stage;
-            Outcome::Continue(active)
+            Outcome::Continue(Box::new(active))
         }
         Err(e) => fail(active, e),
     }
@@ -310,7 +331,7 @@ fn encode(pipeline: &Pipeline, chosen: Vec<Active>) -> Vec<Outcome> {
         let encoded = each_or_batched(&mut group, |items| {
             let pairs: Vec<(&History, &Tensor)> = items
                 .iter()
-                .map(|(a, t)| (a.job.work.history(), &*t))
+                .map(|(a, t)| (a.job.work.history(), t))
                 .collect();
             pipeline.encode_tokens_batch(&pairs)
         });
@@ -381,7 +402,7 @@ fn after_trajectory_step(pipeline: &Pipeline, mut active: Active) -> Outcome {
         _ => false,
     };
     if !done {
-        return Outcome::Continue(active);
+        return Outcome::Continue(Box::new(active));
     }
     match std::mem::replace(&mut active.stage, Stage::Encode) {
         Stage::Plan(sampler) => {
@@ -470,7 +491,7 @@ fn frame_step(pipeline: &Pipeline, chosen: Vec<Active>) -> Vec<Outcome> {
                         latents,
                     });
                 }
-                Outcome::Continue(active)
+                Outcome::Continue(Box::new(active))
             }
         })
         .collect();
@@ -489,7 +510,7 @@ fn decode_step(pipeline: &Pipeline, mut active: Active) -> Outcome {
         Ok(frame) => d.decoded.push(frame),
     }
     if d.decoded.len() < d.latents.len() {
-        return Outcome::Continue(active);
+        return Outcome::Continue(Box::new(active));
     }
     let Stage::PredictDecode(d) = std::mem::replace(&mut active.stage, Stage::Encode) else {
         unreachable!("checked above")

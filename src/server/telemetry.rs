@@ -14,6 +14,9 @@ pub const STAGE_SECONDS: &str = "unidwm_stage_duration_seconds";
 pub const BATCH_SIZE: &str = "unidwm_batch_size";
 pub const BATCHES: &str = "unidwm_engine_batches_total";
 pub const QUEUE_DEPTH: &str = "unidwm_queue_depth";
+pub const STEP_SECONDS: &str = "unidwm_engine_step_seconds";
+pub const STEP_SIZE: &str = "unidwm_engine_step_requests";
+pub const QUEUED_WORK: &str = "unidwm_queued_work_units";
 pub const IN_FLIGHT: &str = "unidwm_in_flight_requests";
 pub const DROPPED: &str = "unidwm_dropped_requests_total";
 pub const REJECTED: &str = "unidwm_rejected_requests_total";
@@ -36,6 +39,9 @@ pub fn metrics_handle() -> PrometheusHandle {
                 .and_then(|b| {
                     b.set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
                 })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(STEP_SIZE.into()), BATCH_BUCKETS)
+                })
                 .expect("bucket lists are non-empty")
                 .build_recorder();
             let handle = recorder.handle();
@@ -46,6 +52,7 @@ pub fn metrics_handle() -> PrometheusHandle {
             metrics::gauge!(QUEUE_DEPTH).set(0.0);
             metrics::gauge!(IN_FLIGHT).set(0.0);
             metrics::gauge!(SESSIONS_ACTIVE).set(0.0);
+            metrics::gauge!(QUEUED_WORK).set(0.0);
             handle
         })
         .clone()
@@ -72,6 +79,18 @@ fn describe() {
     describe_histogram!(BATCH_SIZE, "Requests per engine batch.");
     describe_counter!(BATCHES, "Engine batches run.");
     describe_gauge!(QUEUE_DEPTH, "Requests waiting for the engine.");
+    describe_histogram!(
+        STEP_SECONDS,
+        Unit::Seconds,
+        "Time per engine step, by step: encode (static and dynamic encoders), trajectory (one \
+         trajectory-DiT Euler step), decode (reconstruct decoders), frame (one frame-DiT Euler \
+         step or decoded frame of each predict)."
+    );
+    describe_histogram!(STEP_SIZE, "Requests sharing one engine step, by step.");
+    describe_gauge!(
+        QUEUED_WORK,
+        "Work admitted and not yet answered, in --max-queued-work units."
+    );
     describe_gauge!(IN_FLIGHT, "Inference requests being handled.");
     describe_counter!(
         DROPPED,
