@@ -30,12 +30,13 @@ pub struct ServeArgs {
     /// expose one port per container (KServe).
     #[arg(long, env = "UNIDWM_SINGLE_PORT")]
     pub single_port: bool,
-    /// Most requests run together in one engine batch.
+    /// Most new requests encoded together in one engine batch (later steps batch every request
+    /// in flight).
     #[arg(long, env = "UNIDWM_MAX_BATCH", default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_batch: u64,
-    /// How long the engine waits for more compatible requests after the first of a batch. At 0
-    /// it still batches the requests that queued while the previous batch ran; on CPU a wait
-    /// costs latency and buys little throughput (docs/server.md, Load).
+    /// How long an idle engine waits for more requests after the first. At 0 it still batches
+    /// the requests that queued meanwhile, and a busy engine takes arrivals at every step; on
+    /// CPU a wait costs latency and buys little throughput (docs/server.md, Load).
     #[arg(long, env = "UNIDWM_BATCH_WINDOW_MS", default_value_t = 0)]
     pub batch_window_ms: u64,
     /// Requests waiting for the engine; one more is answered 429 / RESOURCE_EXHAUSTED.
