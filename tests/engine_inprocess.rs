@@ -4,78 +4,13 @@
 
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
-use image::RgbImage;
-
-use unidwm::domain::{DrivingCommand, EgoInput, EgoStatus};
-use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
-use unidwm::pipeline::Pipeline;
-use unidwm::request::{History, PlanRequest, PredictRequest, ReconstructRequest, Sampling};
-use unidwm::server::engine::{Engine, EngineSettings, ModelInfo, Submit, Worker};
+use unidwm::domain::DrivingCommand;
+use unidwm::request::{PredictRequest, Sampling};
+use unidwm::server::engine::{Engine, ModelInfo, Submit};
 use unidwm::server::error::ErrorKind;
 
-const SEED: u64 = 21;
-
-fn tiny() -> Pipeline {
-    let arch = preset_static_encoder("tiny").unwrap();
-    let cfg = WorldModelConfig::preset("tiny", &arch, "static_encoder").unwrap();
-    Pipeline::new(
-        WorldModel::random(cfg, &arch, None, SEED, &Device::Cpu)
-            .unwrap()
-            .model,
-    )
-}
-
-fn settings(queue_size: usize, batch_window_ms: u64, timeout: Duration) -> EngineSettings {
-    EngineSettings {
-        max_image_pixels: unidwm::request::DEFAULT_MAX_IMAGE_PIXELS,
-        max_batch_items: 16,
-        max_batch: 8,
-        batch_window: Duration::from_millis(batch_window_ms),
-        queue_size,
-        max_queued_work: 1 << 20,
-        timeout,
-    }
-}
-
-/// An engine over a tiny model and its (not yet running) worker, with a reference pipeline
-/// of the same weights for serial answers.
-fn engine(settings: EngineSettings) -> (Engine, Worker, Pipeline) {
-    let reference = tiny();
-    let info = ModelInfo::of(&reference, "tiny", "test");
-    let (engine, worker) = Engine::new(info, settings);
-    (engine, worker, reference)
-}
-
-fn start(worker: Worker) -> std::thread::JoinHandle<()> {
-    std::thread::spawn(move || worker.run(&tiny()))
-}
-
-/// `n` frames (at the tiny preset's input size) whose content depends on `k`.
-fn history(pipeline: &Pipeline, n: usize, k: u8, command: DrivingCommand) -> History {
-    let cfg = pipeline.config();
-    let (h, w) = (cfg.input.height as u32, cfg.input.width as u32);
-    let frames = (0..n)
-        .map(|i| {
-            RgbImage::from_fn(w, h, |x, y| {
-                image::Rgb([
-                    (x * 7) as u8 ^ k,
-                    ((y * 5) as u8).wrapping_add(i as u8),
-                    k.wrapping_mul(31),
-                ])
-            })
-        })
-        .collect();
-    let ego = EgoInput::One(EgoStatus::from_values([f32::from(k), 0.0, 0.1, 0.0]));
-    History::new(frames, ego, command, &pipeline.limits()).unwrap()
-}
-
-fn plan(pipeline: &Pipeline, n: usize, k: u8, command: DrivingCommand, seed: u64) -> PlanRequest {
-    PlanRequest {
-        history: history(pipeline, n, k, command),
-        sampling: Sampling::new(Some(2), seed).unwrap(),
-    }
-}
+mod engine_support;
+use engine_support::{engine, history, plan, predict, settings, start, tiny};
 
 #[tokio::test]
 async fn queued_requests_run_as_one_batch_with_serial_results() {
@@ -179,69 +114,12 @@ async fn close_answers_what_is_queued_refuses_the_rest_and_stops_the_worker() {
     assert_eq!(engine.stats().requests, 2);
 }
 
-fn predict(pipeline: &Pipeline, n: usize, k: u8, horizon: usize, steps: usize) -> PredictRequest {
-    PredictRequest::new(
-        history(pipeline, n, k, DrivingCommand::Left),
-        horizon,
-        Sampling::new(Some(steps), u64::from(k)).unwrap(),
-    )
-    .unwrap()
-}
-
-/// Plans, predicts and reconstructs of different lengths, commands, seeds, horizons and step
-/// counts share every stage (encoders, trajectory and frame DiT steps, decoders), and each
-/// answer is bit for bit the one the request gets alone.
+/// A plan queued behind long predicts is answered after a few steps, not after them.
 #[tokio::test]
 async fn mixed_requests_share_every_stage_with_serial_results() {
-    let (engine, worker, reference) = engine(settings(32, 0, Duration::from_secs(120)));
-    let plans = [
-        plan(&reference, 1, 1, DrivingCommand::Left, 3),
-        plan(&reference, 3, 2, DrivingCommand::Right, 4),
-        plan(&reference, 3, 3, DrivingCommand::Straight, 5),
-    ];
-    let predicts = [
-        predict(&reference, 2, 4, 3, 3),
-        predict(&reference, 2, 5, 2, 5),
-        predict(&reference, 1, 6, 2, 3),
-    ];
-    let reconstructs = [
-        ReconstructRequest {
-            history: history(&reference, 2, 7, DrivingCommand::Left),
-        },
-        ReconstructRequest {
-            history: history(&reference, 1, 8, DrivingCommand::Right),
-        },
-    ];
-    let pending_plans: Vec<_> = plans
-        .iter()
-        .map(|r| engine.enqueue(r.clone()).unwrap())
-        .collect();
-    let pending_predicts: Vec<_> = predicts
-        .iter()
-        .map(|r| engine.enqueue(r.clone()).unwrap())
-        .collect();
-    let pending_reconstructs: Vec<_> = reconstructs
-        .iter()
-        .map(|r| engine.enqueue(r.clone()).unwrap())
-        .collect();
-    let thread = start(worker);
-    for (p, r) in pending_plans.into_iter().zip(&plans) {
-        assert_eq!(p.wait().await.unwrap(), reference.plan(r).unwrap());
-    }
-    for (p, r) in pending_predicts.into_iter().zip(&predicts) {
-        assert_eq!(p.wait().await.unwrap(), reference.predict(r).unwrap());
-    }
-    for (p, r) in pending_reconstructs.into_iter().zip(&reconstructs) {
-        assert_eq!(p.wait().await.unwrap(), reference.reconstruct(r).unwrap());
-    }
-    let stats = engine.stats();
-    assert_eq!((stats.batches, stats.largest_batch), (1, 8), "{stats:?}");
-    assert_eq!(engine.queued_work(), 0, "every answer gives its cost back");
-    engine.close();
-    thread.join().unwrap();
+    engine_support::mixed_requests_share_every_stage_with_serial_results().await;
 }
 
-/// A plan queued behind long predicts is answered after a few steps, not after them.
 #[tokio::test]
 async fn a_plan_behind_long_predicts_is_answered_first() {
     let (engine, worker, reference) = engine(settings(16, 0, Duration::from_secs(120)));
