@@ -15,6 +15,28 @@ pub const EGO_STATUS_DIM: usize = 4 + COMMAND_DIM;
 /// `(x forward, y left, heading rad)` in an ego frame.
 pub type Pose = [f32; 3];
 
+/// `b` given in the frame of pose `a`, expressed in the frame `a` is given in (SE(2) product
+/// `a * b`); the heading wraps to (-pi, pi].
+pub fn compose_poses(a: Pose, b: Pose) -> Pose {
+    let (s, c) = a[2].sin_cos();
+    [
+        a[0] + c * b[0] - s * b[1],
+        a[1] + s * b[0] + c * b[1],
+        wrap_angle(a[2] + b[2]),
+    ]
+}
+
+/// The frame `a` is given in, as a pose in the frame of `a`: `compose_poses(invert_pose(a), a)`
+/// is the identity.
+pub fn invert_pose([x, y, h]: Pose) -> Pose {
+    let (s, c) = h.sin_cos();
+    [-c * x - s * y, s * x - c * y, wrap_angle(-h)]
+}
+
+fn wrap_angle(h: f32) -> f32 {
+    h.sin().atan2(h.cos())
+}
+
 /// NAVSIM's driving command, one-hot in this order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -145,6 +167,31 @@ mod tests {
         assert_eq!(DrivingCommand::Right.one_hot(), [0.0, 0.0, 1.0, 0.0]);
         let e = "up".parse::<DrivingCommand>().unwrap_err();
         assert!(e.to_string().contains("`up`"), "{e}");
+    }
+
+    fn close(a: Pose, b: Pose) -> bool {
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5)
+    }
+
+    #[test]
+    fn poses_compose_and_invert_as_rigid_motions() {
+        let quarter = std::f32::consts::FRAC_PI_2;
+        // 2 m ahead of a frame turned left by 90 deg at (1, 0) is (1, 2), facing +y.
+        let a = [1.0, 0.0, quarter];
+        assert!(close(
+            compose_poses(a, [2.0, 0.0, 0.0]),
+            [1.0, 2.0, quarter]
+        ));
+        assert!(close(compose_poses(invert_pose(a), a), [0.0; 3]));
+        assert!(close(compose_poses(a, invert_pose(a)), [0.0; 3]));
+        // a faces +y from (1, 0), so the origin lies 1 m to its left, turned -90 deg.
+        assert!(close(invert_pose(a), [0.0, 1.0, -quarter]));
+        // Headings wrap.
+        let b = [0.0, 0.0, 3.0];
+        assert!(close(
+            compose_poses(b, b),
+            [0.0, 0.0, 6.0 - 2.0 * std::f32::consts::PI]
+        ));
     }
 
     #[test]

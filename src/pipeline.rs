@@ -8,7 +8,9 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM};
+use crate::domain::{
+    compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
+};
 use crate::error::{Error, Result};
 use crate::models::flow::{euler_sample, seeded_noise};
 use crate::models::geometry_decoder::Geometry;
@@ -391,10 +393,7 @@ impl Pipeline {
         let future_z = Tensor::cat(&next, 1)?; // [1, k, T, c]
         let geometry = self.geometry(&future_z)?;
         let images = self.rgb(&future_z)?;
-        // Ego poses of the generated frames, decoded with the history as context.
-        let all = Tensor::cat(&[&enc.latent, &future_z], 1)?;
-        let poses = self.ego_poses(&all)?;
-        let n = enc.latent.dim(1)?;
+        let poses = self.generated_ego_poses(&enc.latent, &future_z)?;
         let (_, t, c) = next[0].squeeze(0)?.dims3()?;
         let mut frames = Vec::with_capacity(future);
         for (k, geometry) in geometry.into_iter().enumerate() {
@@ -403,10 +402,35 @@ impl Pipeline {
                 latent: to_vec(&next[k])?,
                 image: to_rgb(&images.get(0)?.get(k)?)?,
                 geometry,
-                ego_pose: poses[n + k],
+                ego_pose: poses[k],
             });
         }
         Ok(PredictResponse { frames, trajectory })
+    }
+
+    /// The ego pose of each generated frame of `future` `[1, k, T, c]` after `history`
+    /// `[1, n, T, c]`, in the current (last history) ego frame.
+    ///
+    /// The ego decoder was trained on windows of `history_frames` frames, giving every frame's
+    /// pose in the window's last ego frame. So each generated frame is decoded in such a window
+    /// ending at it (history and generated frames so far); its motion from the frame before it
+    /// is read off the window's last two poses, and these motions chain from the current frame.
+    fn generated_ego_poses(&self, history: &Tensor, future: &Tensor) -> Result<Vec<Pose>> {
+        let n = history.dim(1)?;
+        let all = Tensor::cat(&[history, future], 1)?;
+        // A window needs a previous frame; with `history_frames` 1 training saw no motion.
+        let window_frames = self.config().history_frames.max(2);
+        let mut pose = [0.0; 3];
+        let mut poses = Vec::with_capacity(future.dim(1)?);
+        for end in n + 1..=all.dim(1)? {
+            let len = end.min(window_frames);
+            let decoded = self.ego_poses(&all.narrow(1, end - len, len)?)?;
+            // Both poses are in the same decoded frame, so an offset of its origin cancels.
+            let step = compose_poses(invert_pose(decoded[len - 2]), decoded[len - 1]);
+            pose = compose_poses(pose, step);
+            poses.push(pose);
+        }
+        Ok(poses)
     }
 }
 

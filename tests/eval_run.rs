@@ -1,5 +1,5 @@
 //! `unidwm::eval::run` on the embedded default model: every key of the report exists and
-//! every value is finite.
+//! every value is finite; `--pictures` writes one picture per sequence.
 
 use candle_core::Device;
 
@@ -10,7 +10,10 @@ use unidwm::pipeline::Pipeline;
 #[test]
 fn eval_reports_every_metric() {
     let pipeline = Pipeline::new(load_model(None, &Device::Cpu).unwrap());
+    let pictures =
+        std::env::temp_dir().join(format!("unidwm-eval-pictures-{}", std::process::id()));
     let opts = EvalOptions {
+        pictures: Some(pictures.clone()),
         frame_steps: Some(2),
         trajectory_steps: Some(2),
         ego_mlp_train_seeds: 0..200,
@@ -38,6 +41,14 @@ fn eval_reports_every_metric() {
         "next_frame.psnr",
         "next_frame.copy_last_psnr",
         "next_frame.reconstruction_psnr",
+        "next_frame.ssim",
+        "next_frame.sharpness",
+        "next_frame.colorfulness",
+        "next_frame.ego_pose_error_m",
+        "reconstruction.psnr",
+        "reconstruction.ssim",
+        "reconstruction.sharpness",
+        "reconstruction.colorfulness",
     ] {
         let value = path.split('.').fold(&json, |v, k| &v[k]);
         let x = value
@@ -47,6 +58,31 @@ fn eval_reports_every_metric() {
     }
     let delta1 = json["depth"]["delta1"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&delta1));
+    for part in ["next_frame", "reconstruction"] {
+        let q = &json[part];
+        let ssim = q["ssim"].as_f64().unwrap();
+        assert!((-1.0..=1.0).contains(&ssim), "{part}.ssim = {ssim}");
+        for ratio in ["sharpness", "colorfulness"] {
+            assert!(q[ratio].as_f64().unwrap() > 0.0, "{part}.{ratio} in {json}");
+        }
+    }
+    assert!(json["next_frame"]["ego_pose_error_m"].as_f64().unwrap() >= 0.0);
+    // One picture per sequence: four panels of the input size, enlarged, with gaps.
+    let (h, w) = (
+        pipeline.config().input.height as u32,
+        pipeline.config().input.width as u32,
+    );
+    let scale = eval::pictures::SCALE;
+    for seed in start..start + 2 {
+        let path = pictures.join(format!("seed-{seed}.png"));
+        let img = image::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let gaps = 3 * eval::pictures::GAP;
+        assert_eq!(
+            (img.width(), img.height()),
+            (4 * w * scale + gaps, h * scale)
+        );
+    }
+    std::fs::remove_dir_all(&pictures).unwrap();
     // The PDM score and its sub-scores of the model, the baselines and the reference.
     for planner in [
         "planning",

@@ -16,7 +16,8 @@ pub struct EvalArgs {
     /// A model directory; the embedded default model when absent.
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Sequence seeds `A..B` (end exclusive), outside the training seeds 0..1000000.
+    /// Sequence seeds `A..B` (end exclusive), outside the training seeds 0..1000000: the
+    /// validation seeds 2000000..2001000 for every choice, the test seeds 3000000..3000200 once.
     #[arg(long)]
     seeds: String,
     /// Euler steps of the frame DiT (default: the model's).
@@ -44,6 +45,10 @@ pub struct EvalArgs {
     /// Evaluate on training seeds too (with a warning) instead of refusing.
     #[arg(long)]
     allow_train_seeds: bool,
+    /// Write DIR/seed-SEED.png per sequence: the last frame, the true next frame, the
+    /// predicted next frame and the autoencoder's reconstruction of the true one, side by side.
+    #[arg(long, value_name = "DIR")]
+    pictures: Option<PathBuf>,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -77,6 +82,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ego_mlp_steps: args.ego_mlp_steps,
         ego_mlp_train_seeds,
         allow_train_seeds: args.allow_train_seeds,
+        pictures: args.pictures,
         ..defaults
     };
     let report = eval::run(&pipeline, seeds, &opts)?;

@@ -1,6 +1,6 @@
 //! Evaluation metrics as pure functions: planning (ADE / FDE), depth (AbsRel, delta < 1.25),
 //! point maps (Chamfer accuracy / completeness, as DUSt3R and the UniDWM paper's Table 2) and
-//! image quality (PSNR), each with an accumulator over frames.
+//! image quality (PSNR, SSIM, sharpness, colourfulness), each with an accumulator over frames.
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -343,6 +343,235 @@ impl PsnrAccumulator {
     }
 }
 
+/// An 8-bit RGB image, row-major and interleaved: `data[(y * width + x) * 3 + channel]`.
+#[derive(Debug, Clone, Copy)]
+pub struct RgbView<'a> {
+    pub data: &'a [u8],
+    pub height: usize,
+    pub width: usize,
+}
+
+impl<'a> RgbView<'a> {
+    /// # Panics
+    /// If `data` is not `height * width * 3` bytes.
+    pub fn new(data: &'a [u8], height: usize, width: usize) -> Self {
+        assert_eq!(
+            data.len(),
+            height * width * 3,
+            "an RGB image of the wrong size"
+        );
+        Self {
+            data,
+            height,
+            width,
+        }
+    }
+
+    /// Channel `c` in [0, 1], row-major.
+    fn plane(&self, c: usize) -> Vec<f64> {
+        self.data
+            .iter()
+            .skip(c)
+            .step_by(3)
+            .map(|&v| f64::from(v) / 255.0)
+            .collect()
+    }
+}
+
+/// Side of SSIM's Gaussian window (Wang et al. 2004).
+pub const SSIM_WINDOW: usize = 11;
+/// Standard deviation of SSIM's Gaussian window, in pixels.
+pub const SSIM_SIGMA: f64 = 1.5;
+/// SSIM's stabilising constants `C1 = (K1 L)^2`, `C2 = (K2 L)^2`, with `L = 1`.
+const SSIM_K1: f64 = 0.01;
+const SSIM_K2: f64 = 0.03;
+
+/// The normalised 1-D Gaussian of SSIM's separable window.
+fn ssim_kernel() -> [f64; SSIM_WINDOW] {
+    let mid = (SSIM_WINDOW / 2) as f64;
+    let mut k: [f64; SSIM_WINDOW] =
+        std::array::from_fn(|i| (-((i as f64 - mid).powi(2)) / (2.0 * SSIM_SIGMA.powi(2))).exp());
+    let sum: f64 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= sum);
+    k
+}
+
+/// The Gaussian-weighted mean of `plane` (`h` x `w`) in every window that fits inside it
+/// ("valid" filtering, as Wang et al.'s reference code): `(h - 10) x (w - 10)` values.
+fn gaussian_valid(plane: &[f64], h: usize, w: usize, k: &[f64; SSIM_WINDOW]) -> Vec<f64> {
+    let (oh, ow) = (h + 1 - SSIM_WINDOW, w + 1 - SSIM_WINDOW);
+    let rows: Vec<f64> = (0..h)
+        .flat_map(|y| {
+            (0..ow).map(move |x| (0..SSIM_WINDOW).map(|i| k[i] * plane[y * w + x + i]).sum())
+        })
+        .collect();
+    (0..oh)
+        .flat_map(|y| {
+            let rows = &rows;
+            (0..ow).map(move |x| {
+                (0..SSIM_WINDOW)
+                    .map(|i| k[i] * rows[(y + i) * ow + x])
+                    .sum()
+            })
+        })
+        .collect()
+}
+
+/// SSIM (Wang et al. 2004) of two RGB images: an 11 x 11 Gaussian window (sigma 1.5) over
+/// the windows inside the image, `K1 = 0.01`, `K2 = 0.03` on values in [0, 1]; the mean SSIM
+/// of each RGB channel, averaged over the channels. 1 for identical images.
+///
+/// # Panics
+/// If the sizes differ or the images are smaller than the window.
+pub fn ssim(a: RgbView, b: RgbView) -> f32 {
+    assert_eq!(
+        (a.height, a.width),
+        (b.height, b.width),
+        "ssim: images of different sizes"
+    );
+    let (h, w) = (a.height, a.width);
+    assert!(
+        h >= SSIM_WINDOW && w >= SSIM_WINDOW,
+        "ssim: {h}x{w} is smaller than the window"
+    );
+    let k = ssim_kernel();
+    let (c1, c2) = (SSIM_K1.powi(2), SSIM_K2.powi(2));
+    let per_channel = (0..3).map(|c| {
+        let (x, y) = (a.plane(c), b.plane(c));
+        let product =
+            |p: &[f64], q: &[f64]| -> Vec<f64> { p.iter().zip(q).map(|(u, v)| u * v).collect() };
+        let filter = |p: &[f64]| gaussian_valid(p, h, w, &k);
+        let (mx, my) = (filter(&x), filter(&y));
+        let (xx, yy, xy) = (
+            filter(&product(&x, &x)),
+            filter(&product(&y, &y)),
+            filter(&product(&x, &y)),
+        );
+        let sum: f64 = (0..mx.len())
+            .map(|i| {
+                let (vx, vy) = (xx[i] - mx[i] * mx[i], yy[i] - my[i] * my[i]);
+                let cov = xy[i] - mx[i] * my[i];
+                (2.0 * mx[i] * my[i] + c1) * (2.0 * cov + c2)
+                    / ((mx[i] * mx[i] + my[i] * my[i] + c1) * (vx + vy + c2))
+            })
+            .sum();
+        sum / mx.len() as f64
+    });
+    (per_channel.sum::<f64>() / 3.0) as f32
+}
+
+/// Mean image-gradient magnitude: `sqrt(dx^2 + dy^2)` of forward differences of each RGB
+/// channel in [0, 1], over the pixels that have a right and a lower neighbour, averaged over
+/// pixels and channels. 0 for a flat image; `a / 255` for a ramp rising by `a` per pixel.
+///
+/// # Panics
+/// If the image is narrower or lower than 2 pixels.
+pub fn sharpness(img: RgbView) -> f32 {
+    let (h, w) = (img.height, img.width);
+    assert!(
+        h >= 2 && w >= 2,
+        "sharpness: a {h}x{w} image has no gradients"
+    );
+    let sum: f64 = (0..3)
+        .map(|c| {
+            let p = img.plane(c);
+            (0..h - 1)
+                .flat_map(|y| (0..w - 1).map(move |x| (y, x)))
+                .map(|(y, x)| {
+                    let here = p[y * w + x];
+                    (p[y * w + x + 1] - here).hypot(p[(y + 1) * w + x] - here)
+                })
+                .sum::<f64>()
+        })
+        .sum();
+    (sum / (3 * (h - 1) * (w - 1)) as f64) as f32
+}
+
+/// Colourfulness: the mean over pixels of the (population) standard deviation of a pixel's
+/// three channels in [0, 1]. 0 for a grey image; `sqrt(2) / 3` for pure red.
+///
+/// # Panics
+/// If the image is empty.
+pub fn colorfulness(img: RgbView) -> f32 {
+    assert!(!img.data.is_empty(), "colorfulness: an empty image");
+    let sum: f64 = img
+        .data
+        .chunks_exact(3)
+        .map(|px| {
+            let v = px.iter().map(|&c| f64::from(c) / 255.0);
+            let mean = v.clone().sum::<f64>() / 3.0;
+            (v.map(|c| (c - mean).powi(2)).sum::<f64>() / 3.0).sqrt()
+        })
+        .sum();
+    (sum / (img.data.len() / 3) as f64) as f32
+}
+
+/// A predicted image set against the true one, over frames (NaN where no frame was added).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ImageQuality {
+    /// Mean of per-frame PSNR (dB), each capped at [`PSNR_CAP`].
+    pub psnr: f32,
+    /// Mean of per-frame [`ssim`].
+    pub ssim: f32,
+    /// Mean [`sharpness`] of the predicted frames over that of the true ones.
+    pub sharpness: f32,
+    /// Mean [`colorfulness`] of the predicted frames over that of the true ones.
+    pub colorfulness: f32,
+}
+
+/// Accumulates [`ImageQuality`]. The ratios are of means over all frames, so a nearly flat
+/// true frame cannot dominate them.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ImageQualityAccumulator {
+    psnr: PsnrAccumulator,
+    ssim_sum: f64,
+    /// Sums of sharpness and colourfulness: `[predicted, true]`.
+    sharpness: [f64; 2],
+    colorfulness: [f64; 2],
+}
+
+impl ImageQualityAccumulator {
+    pub fn add(&mut self, pred: RgbView, truth: RgbView) {
+        self.psnr.add(pred.data, truth.data);
+        self.ssim_sum += f64::from(ssim(pred, truth));
+        for (i, img) in [pred, truth].into_iter().enumerate() {
+            self.sharpness[i] += f64::from(sharpness(img));
+            self.colorfulness[i] += f64::from(colorfulness(img));
+        }
+    }
+
+    pub fn mean(&self) -> ImageQuality {
+        ImageQuality {
+            psnr: self.psnr.mean(),
+            ssim: (self.ssim_sum / self.psnr.frames() as f64) as f32,
+            sharpness: (self.sharpness[0] / self.sharpness[1]) as f32,
+            colorfulness: (self.colorfulness[0] / self.colorfulness[1]) as f32,
+        }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.psnr.frames()
+    }
+}
+
+/// Mean `(x, y)` distance between predicted and true poses, metres (NaN when none was added).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PoseErrorAccumulator {
+    sum: f64,
+    poses: usize,
+}
+
+impl PoseErrorAccumulator {
+    pub fn add(&mut self, pred: [f32; 3], truth: [f32; 3]) {
+        self.sum += f64::from((pred[0] - truth[0]).hypot(pred[1] - truth[1]));
+        self.poses += 1;
+    }
+
+    pub fn mean(&self) -> f32 {
+        (self.sum / self.poses as f64) as f32
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -494,5 +723,104 @@ mod tests {
         acc.add(&gt, &gt);
         assert!(close(acc.mean(), 0.5 * (expected + PSNR_CAP), 1e-4));
         assert_eq!(acc.frames(), 2);
+    }
+    /// A `h` x `w` image whose pixel `(y, x)` is `f(y, x)`.
+    fn image(h: usize, w: usize, f: impl Fn(usize, usize) -> [u8; 3]) -> Vec<u8> {
+        (0..h)
+            .flat_map(|y| (0..w).map(move |x| (y, x)))
+            .flat_map(|(y, x)| f(y, x))
+            .collect()
+    }
+
+    fn noise_image(h: usize, w: usize, seed: u64) -> Vec<u8> {
+        Rng::new(seed)
+            .normals(h * w * 3)
+            .into_iter()
+            .map(|v| (128.0 + 40.0 * v).clamp(0.0, 255.0) as u8)
+            .collect()
+    }
+
+    #[test]
+    fn ssim_of_an_image_with_itself_is_one_and_of_flat_images_is_the_luminance_term() {
+        let (h, w) = (20, 30);
+        let a = noise_image(h, w, 7);
+        let view = |d: &[u8]| RgbView::new(d, h, w);
+        let s = ssim(view(&a), view(&a));
+        assert!(close(s, 1.0, 1e-6), "{s}");
+        // Flat images: no variance, so SSIM is (2 mu_x mu_y + C1) / (mu_x^2 + mu_y^2 + C1).
+        let (x, y) = (image(h, w, |_, _| [102; 3]), image(h, w, |_, _| [51; 3]));
+        let (mx, my) = (0.4f64, 0.2f64);
+        let expected = (2.0 * mx * my + 1e-4) / (mx * mx + my * my + 1e-4);
+        let s = ssim(view(&x), view(&y));
+        assert!(close(s, expected as f32, 1e-5), "{s} vs {expected}");
+        // Noise is not structure: an independent noise image scores near 0, the negative of
+        // an image near -1, and SSIM is symmetric.
+        let b = noise_image(h, w, 8);
+        let s = ssim(view(&a), view(&b));
+        assert!(s.abs() < 0.1, "{s}");
+        assert!(close(s, ssim(view(&b), view(&a)), 1e-6));
+        let neg: Vec<u8> = a.iter().map(|v| 255 - v).collect();
+        assert!(ssim(view(&a), view(&neg)) < -0.9);
+    }
+
+    #[test]
+    fn sharpness_of_flat_images_and_ramps() {
+        let (h, w) = (8, 12);
+        let flat = image(h, w, |_, _| [10, 200, 90]);
+        assert_eq!(sharpness(RgbView::new(&flat, h, w)), 0.0);
+        // Rising 10 levels per column: every gradient is 10 / 255.
+        let ramp = image(h, w, |_, x| [(10 * x) as u8; 3]);
+        let s = sharpness(RgbView::new(&ramp, h, w));
+        assert!(close(s, 10.0 / 255.0, 1e-6), "{s}");
+        // 3 per column and 4 per row in one channel only: |(3, 4)| = 5 there, 0 elsewhere.
+        let diagonal = image(h, w, |y, x| [(3 * x + 4 * y) as u8, 0, 0]);
+        let s = sharpness(RgbView::new(&diagonal, h, w));
+        assert!(close(s, 5.0 / 255.0 / 3.0, 1e-6), "{s}");
+    }
+
+    #[test]
+    fn colorfulness_of_grey_and_pure_colours() {
+        let (h, w) = (3, 4);
+        let grey = image(h, w, |y, x| [(20 * (x + y)) as u8; 3]);
+        assert_eq!(colorfulness(RgbView::new(&grey, h, w)), 0.0);
+        let red = image(h, w, |_, _| [255, 0, 0]);
+        let c = colorfulness(RgbView::new(&red, h, w));
+        assert!(close(c, 2f32.sqrt() / 3.0, 1e-6), "{c}");
+        // Half the pixels red, half grey: half the colourfulness.
+        let half = image(h, w, |_, x| if x < 2 { [255, 0, 0] } else { [9; 3] });
+        let c = colorfulness(RgbView::new(&half, h, w));
+        assert!(close(c, 2f32.sqrt() / 6.0, 1e-6), "{c}");
+    }
+
+    #[test]
+    fn image_quality_ratios_are_of_means_over_frames() {
+        let (h, w) = (12, 12);
+        let view = |d: &[u8]| RgbView::new(d, h, w);
+        let ramp = |a: usize| image(h, w, move |_, x| [(a * x) as u8, 0, (a * x) as u8]);
+        let (r2, r4, r6) = (ramp(2), ramp(4), ramp(6));
+        let mut acc = ImageQualityAccumulator::default();
+        acc.add(view(&r2), view(&r4));
+        acc.add(view(&r4), view(&r6));
+        let q = acc.mean();
+        assert_eq!(acc.frames(), 2);
+        // Gradients 2 + 4 over 4 + 6; the colourfulness of a [v, 0, v] pixel is linear in v.
+        assert!(close(q.sharpness, 0.6, 1e-5), "{q:?}");
+        assert!(close(q.colorfulness, 0.6, 1e-5), "{q:?}");
+        assert!(q.ssim < 1.0 && q.psnr.is_finite(), "{q:?}");
+        let mut same = ImageQualityAccumulator::default();
+        same.add(view(&r6), view(&r6));
+        let q = same.mean();
+        assert_eq!((q.psnr, q.sharpness, q.colorfulness), (PSNR_CAP, 1.0, 1.0));
+        assert!(close(q.ssim, 1.0, 1e-6));
+        assert!(ImageQualityAccumulator::default().mean().ssim.is_nan());
+    }
+
+    #[test]
+    fn pose_error_is_the_mean_planar_distance() {
+        let mut acc = PoseErrorAccumulator::default();
+        assert!(acc.mean().is_nan());
+        acc.add([3.0, 4.0, 1.0], [0.0, 0.0, 0.0]);
+        acc.add([1.0, 1.0, 0.0], [1.0, 2.0, 2.0]);
+        assert!(close(acc.mean(), 3.0, 1e-6));
     }
 }

@@ -1,8 +1,10 @@
 //! Evaluation of a world model on the procedural driving world ([`crate::sim`]): planning
 //! (ADE / FDE over 4 s and NAVSIM's PDM score, [`pdm`]), depth (AbsRel, delta1) and point maps
-//! (Chamfer) of the last history frame, and next-frame prediction (PSNR), next to baselines
-//! (constant velocity, an Ego-MLP trained on ego status only, copying the last frame) and, for
-//! the PDM score, the privileged reference planner.
+//! (Chamfer) of the last history frame, next-frame prediction (PSNR, SSIM, sharpness and
+//! colourfulness against the true frame, the decoded ego pose against the true one) and the
+//! static autoencoder's reconstruction alone, next to baselines (constant velocity, an Ego-MLP
+//! trained on ego status only, copying the last frame) and, for the PDM score, the privileged
+//! reference planner.
 //!
 //! [`run`] is the library entry point of `unidwm eval`; its [`EvalReport`] serialises to the
 //! JSON the command prints.
@@ -10,8 +12,10 @@
 pub mod baselines;
 pub mod metrics;
 pub mod pdm;
+pub mod pictures;
 
 use std::ops::Range;
+use std::path::PathBuf;
 use std::time::Instant;
 
 use serde::Serialize;
@@ -19,14 +23,14 @@ use serde::Serialize;
 use crate::domain::{EgoInput, EgoStatus};
 use crate::error::{Error, Result};
 use crate::image_input::resize_rgb;
-use crate::pipeline::{to_rgb, Pipeline};
-use crate::request::{History, Sampling};
-pub use crate::sim::TRAIN_SEEDS;
+use crate::pipeline::{to_rgb, Pipeline, RgbFrame};
+use crate::request::{History, PredictRequest, Sampling};
 use crate::sim::{self, Sequence};
+pub use crate::sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
 use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
 use metrics::{
-    chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator,
-    PsnrAccumulator, MAX_DEPTH,
+    chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator, ImageQuality,
+    ImageQualityAccumulator, PoseErrorAccumulator, PsnrAccumulator, RgbView, MAX_DEPTH,
 };
 use pdm::{PdmScores, PlannerAccumulator, PlannerScores};
 
@@ -51,6 +55,8 @@ pub struct EvalOptions {
     pub ego_mlp_steps: usize,
     /// Evaluate on seeds inside [`TRAIN_SEEDS`] (with a warning) instead of refusing.
     pub allow_train_seeds: bool,
+    /// Write one PNG per sequence here ([`pictures`]).
+    pub pictures: Option<PathBuf>,
     /// Print progress to stderr.
     pub progress: bool,
 }
@@ -64,6 +70,7 @@ impl Default for EvalOptions {
             ego_mlp_train_seeds: EGO_MLP_TRAIN_SEEDS,
             ego_mlp_steps: EGO_MLP_STEPS,
             allow_train_seeds: false,
+            pictures: None,
             progress: true,
         }
     }
@@ -96,15 +103,29 @@ pub struct DepthReport {
     pub delta1: f32,
 }
 
+/// The next frame as `predict` gives it, against the true next frame.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct NextFrameReport {
-    /// Mean of per-sequence PSNR (dB) of the predicted next frame.
-    pub psnr: f32,
-    /// The same for a copy of the last history frame.
+    /// PSNR (dB), SSIM, and the sharpness and colourfulness ratios ([`metrics`]) of the
+    /// predicted next frame.
+    #[serde(flatten)]
+    pub quality: ImageQuality,
+    /// Mean of per-sequence PSNR of a copy of the last history frame.
     pub copy_last_psnr: f32,
     /// PSNR of the last history frame decoded from its own world state: what decoding z alone
     /// costs, a ceiling for any predicted frame.
     pub reconstruction_psnr: f32,
+    /// Mean `(x, y)` distance (metres) between the decoded ego pose of the predicted frame and
+    /// the true pose 0.5 s on, both in the current ego frame.
+    pub ego_pose_error_m: f32,
+}
+
+/// The static autoencoder alone on the true next frame (encoded, then decoded; NaN for a
+/// static encoder without a decoder): the ceiling of every frame decoded through it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReconstructionReport {
+    #[serde(flatten)]
+    pub quality: ImageQuality,
 }
 
 /// What `unidwm eval` prints (NaN values serialise as `null`).
@@ -119,6 +140,7 @@ pub struct EvalReport {
     /// points of the last history frame, at pixels with valid ground truth.
     pub points: Chamfer,
     pub next_frame: NextFrameReport,
+    pub reconstruction: ReconstructionReport,
 }
 
 /// Parses `A..B` (end exclusive, `A < B`).
@@ -216,6 +238,18 @@ fn check_seeds(seeds: &Range<u64>, opts: &EvalOptions) -> Result<()> {
         }
         eprintln!("warning: {msg}; the figures are not held-out");
     }
+    if overlaps(seeds, &TEST_SEEDS) {
+        eprintln!(
+            "warning: eval: seeds {}..{} overlap the test seeds {}..{}, which are evaluated \
+             once, for the final figures; make every choice on the validation seeds {}..{}",
+            seeds.start,
+            seeds.end,
+            TEST_SEEDS.start,
+            TEST_SEEDS.end,
+            VALIDATION_SEEDS.start,
+            VALIDATION_SEEDS.end
+        );
+    }
     let mlp_seeds = &opts.ego_mlp_train_seeds;
     if mlp_seeds.is_empty()
         || !TRAIN_SEEDS.contains(&mlp_seeds.start)
@@ -259,9 +293,11 @@ struct Scores {
     reference: PlannerAccumulator,
     depth: DepthAccumulator,
     points: ChamferAccumulator,
-    psnr: PsnrAccumulator,
+    next_frame: ImageQualityAccumulator,
     copy_psnr: PsnrAccumulator,
     recon_psnr: PsnrAccumulator,
+    ego_pose: PoseErrorAccumulator,
+    autoencoder: ImageQualityAccumulator,
 }
 
 /// What one sequence is evaluated with.
@@ -270,6 +306,7 @@ struct Evaluator<'a> {
     ego_mlp: &'a EgoMlp,
     plan_sampling: Sampling,
     frame_sampling: Sampling,
+    pictures: Option<PathBuf>,
 }
 
 impl Evaluator<'_> {
@@ -363,25 +400,61 @@ impl Evaluator<'_> {
         ));
         lap("geometry");
 
-        // Next frame, as `predict` with one future frame renders it (without decoding the
-        // geometry and ego pose of the new frame, which are not scored).
-        let next_z =
-            pipeline.rollout(&encoded.latent, &encoded.command, 1, &self.frame_sampling)?;
-        let next = to_rgb(&pipeline.rgb(&next_z[0])?.get(0)?.get(0)?)?;
-        if (next.height, next.width) != (seq.next.height, seq.next.width) {
+        // Next frame, as `predict` with one future frame gives it (its plan, sampled with the
+        // model's default steps, is not scored; the one above is).
+        let request = PredictRequest::new(history, 1, self.frame_sampling)?;
+        let predicted = pipeline.predict_encoded(&encoded, &request)?;
+        let frame = predicted
+            .frames
+            .first()
+            .ok_or_else(|| Error::internal("predict returned no frames"))?;
+        let (h, w) = (cfg.input.height, cfg.input.width);
+        if (frame.image.height, frame.image.width) != (h, w) {
             return Err(Error::internal(format!(
-                "the predicted frame is {}x{}, the next frame {}x{}",
-                next.height, next.width, seq.next.height, seq.next.width
+                "the predicted frame is {}x{}, the input {h}x{w}",
+                frame.image.height, frame.image.width
             )));
         }
-        let (h, w) = (cfg.input.height, cfg.input.width);
         let next_gt = resize_rgb(&sample.images[n], h, w);
-        scores.psnr.add(&next.data, &next_gt);
+        scores.next_frame.add(
+            RgbView::new(&frame.image.data, h, w),
+            RgbView::new(&next_gt, h, w),
+        );
+        scores.ego_pose.add(frame.ego_pose, seq.future_poses[0]);
         let last_gt = resize_rgb(&sample.images[n - 1], h, w);
         scores.copy_psnr.add(&last_gt, &next_gt);
         let recon = to_rgb(&pipeline.rgb(&last_z)?.get(0)?.get(0)?)?;
         scores.recon_psnr.add(&recon.data, &last_gt);
         lap("next frame");
+
+        let encoder = &pipeline.model().static_encoder;
+        let autoencoded = if encoder.can_decode() {
+            let latent =
+                encoder.encode_images(&sample.images[n..=n], h, w, &pipeline.model().device)?;
+            let image = to_rgb(&encoder.decode(&latent.features)?.get(0)?)?;
+            scores.autoencoder.add(
+                RgbView::new(&image.data, h, w),
+                RgbView::new(&next_gt, h, w),
+            );
+            Some(image)
+        } else {
+            None
+        };
+        lap("autoencoder");
+        if let Some(dir) = &self.pictures {
+            let rgb = |data: Vec<u8>| RgbFrame {
+                height: h,
+                width: w,
+                data,
+            };
+            let panels = [
+                rgb(last_gt),
+                rgb(next_gt),
+                frame.image.clone(),
+                autoencoded.unwrap_or_else(|| rgb(vec![0; h * w * 3])),
+            ];
+            pictures::write(&dir.join(format!("seed-{seed}.png")), &panels)?;
+        }
         Ok(stages)
     }
 }
@@ -408,9 +481,13 @@ impl Scores {
             },
             points: self.points.mean(),
             next_frame: NextFrameReport {
-                psnr: self.psnr.mean(),
+                quality: self.next_frame.mean(),
                 copy_last_psnr: self.copy_psnr.mean(),
                 reconstruction_psnr: self.recon_psnr.mean(),
+                ego_pose_error_m: self.ego_pose.mean(),
+            },
+            reconstruction: ReconstructionReport {
+                quality: self.autoencoder.mean(),
             },
         }
     }
@@ -431,7 +508,11 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         ego_mlp: &ego_mlp,
         plan_sampling: Sampling::new(opts.trajectory_steps, opts.sampling_seed)?,
         frame_sampling: Sampling::new(opts.frame_steps, opts.sampling_seed)?,
+        pictures: opts.pictures.clone(),
     };
+    if let Some(dir) = &opts.pictures {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
     let mut scores = Scores::default();
     let total = seeds.end - seeds.start;
     for (i, seed) in seeds.clone().enumerate() {

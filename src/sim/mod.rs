@@ -34,8 +34,15 @@ pub use world::World;
 use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
 
-/// The seeds training draws from; evaluation uses seeds outside this range.
+/// The seeds training draws from; evaluation uses seeds outside this range. The three-way
+/// split (docs/training.md): train on these, make every choice on [`VALIDATION_SEEDS`], and
+/// evaluate on [`TEST_SEEDS`] once, at the end.
 pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..1_000_000;
+/// The seeds every choice (recipe, steps, temperatures) is measured on.
+pub const VALIDATION_SEEDS: std::ops::Range<u64> = 2_000_000..2_001_000;
+/// The seeds of the final figures, evaluated once after the last choice; none of them has been
+/// looked at before. (1_000_000..1_000_100, the earlier test range, has been looked at.)
+pub const TEST_SEEDS: std::ops::Range<u64> = 3_000_000..3_000_200;
 
 /// History and next frames are at 2 Hz.
 pub const FPS_HZ: f32 = 2.0;
