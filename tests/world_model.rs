@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
 use image::RgbImage;
-use unidwm::domain::{DrivingCommand, EgoInput, EgoStatus};
+use unidwm::domain::{compose_poses, invert_pose, DrivingCommand, EgoInput, EgoStatus};
 use unidwm::models::flow::{euler_sample, seeded_noise};
 use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
 use unidwm::pipeline::Pipeline;
@@ -120,6 +120,41 @@ fn component_shapes() {
     assert_eq!(pred.frames[0].latent_shape, [gh * gw + 1, c]);
     assert_eq!(pred.frames[0].image.data.len(), h * w * 3);
     assert_ne!(pred.frames[0].latent, pred.frames[1].latent);
+}
+
+/// Each generated frame's pose comes from a window of the 4 latest frames ending at it, as the
+/// ego decoder was trained: its motion from the previous frame, chained from the current frame.
+#[test]
+fn generated_ego_poses_are_decoded_in_training_shaped_windows() {
+    let p = tiny(1);
+    let req = request(4, 0);
+    let enc = p.encode(&req.history).unwrap();
+    let pred = p.predict(&req.predict(2)).unwrap();
+    let latent = |k: usize| {
+        let [t, c] = pred.frames[k].latent_shape;
+        Tensor::from_vec(pred.frames[k].latent.clone(), (1, 1, t, c), &Device::Cpu).unwrap()
+    };
+    let all = Tensor::cat(&[enc.latent.clone(), latent(0), latent(1)], 1).unwrap();
+    let step = |end: usize| {
+        let d = p.ego_poses(&all.narrow(1, end - 4, 4).unwrap()).unwrap();
+        compose_poses(invert_pose(d[2]), d[3])
+    };
+    let close = |a: [f32; 3], b: [f32; 3]| a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5);
+    let first = step(5);
+    assert!(
+        close(pred.frames[0].ego_pose, first),
+        "{:?}",
+        pred.frames[0].ego_pose
+    );
+    let second = compose_poses(first, step(6));
+    assert!(
+        close(pred.frames[1].ego_pose, second),
+        "{:?}",
+        pred.frames[1].ego_pose
+    );
+    // A frame's pose does not depend on the frames generated after it.
+    let one = p.predict(&req.predict(1)).unwrap();
+    assert_eq!(one.frames[0].ego_pose, pred.frames[0].ego_pose);
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! `unidwm eval --pictures DIR`: one PNG per sequence with its frames side by side at the
 //! model's input resolution, each pixel enlarged to a `SCALE` x `SCALE` block (nearest
 //! neighbour, so nothing is smoothed or invented): the last history frame, the true next frame,
-//! the predicted next frame and the static autoencoder's reconstruction of the true next frame.
+//! the predicted next frame and the static autoencoder's reconstruction of the true next frame
+//! (black for a static encoder without a decoder).
 
 use std::path::Path;
 
