@@ -498,12 +498,13 @@ pub fn colorfulness(img: RgbView) -> f32 {
         .data
         .chunks_exact(3)
         .map(|px| {
-            let v = px.iter().map(|&c| f64::from(c) / 255.0);
+            // In 8-bit levels, so a grey pixel's mean is exact and its deviation 0.
+            let v = px.iter().map(|&c| f64::from(c));
             let mean = v.clone().sum::<f64>() / 3.0;
             (v.map(|c| (c - mean).powi(2)).sum::<f64>() / 3.0).sqrt()
         })
         .sum();
-    (sum / (img.data.len() / 3) as f64) as f32
+    (sum / 255.0 / (img.data.len() / 3) as f64) as f32
 }
 
 /// A predicted image set against the true one, over frames (NaN where no frame was added).
@@ -744,23 +745,26 @@ mod tests {
     fn ssim_of_an_image_with_itself_is_one_and_of_flat_images_is_the_luminance_term() {
         let (h, w) = (20, 30);
         let a = noise_image(h, w, 7);
-        let view = |d: &[u8]| RgbView::new(d, h, w);
-        let s = ssim(view(&a), view(&a));
+        let s = ssim(RgbView::new(&a, h, w), RgbView::new(&a, h, w));
         assert!(close(s, 1.0, 1e-6), "{s}");
         // Flat images: no variance, so SSIM is (2 mu_x mu_y + C1) / (mu_x^2 + mu_y^2 + C1).
         let (x, y) = (image(h, w, |_, _| [102; 3]), image(h, w, |_, _| [51; 3]));
         let (mx, my) = (0.4f64, 0.2f64);
         let expected = (2.0 * mx * my + 1e-4) / (mx * mx + my * my + 1e-4);
-        let s = ssim(view(&x), view(&y));
+        let s = ssim(RgbView::new(&x, h, w), RgbView::new(&y, h, w));
         assert!(close(s, expected as f32, 1e-5), "{s} vs {expected}");
         // Noise is not structure: an independent noise image scores near 0, the negative of
         // an image near -1, and SSIM is symmetric.
         let b = noise_image(h, w, 8);
-        let s = ssim(view(&a), view(&b));
+        let s = ssim(RgbView::new(&a, h, w), RgbView::new(&b, h, w));
         assert!(s.abs() < 0.1, "{s}");
-        assert!(close(s, ssim(view(&b), view(&a)), 1e-6));
+        assert!(close(
+            s,
+            ssim(RgbView::new(&b, h, w), RgbView::new(&a, h, w)),
+            1e-6
+        ));
         let neg: Vec<u8> = a.iter().map(|v| 255 - v).collect();
-        assert!(ssim(view(&a), view(&neg)) < -0.9);
+        assert!(ssim(RgbView::new(&a, h, w), RgbView::new(&neg, h, w)) < -0.9);
     }
 
     #[test]
@@ -795,12 +799,11 @@ mod tests {
     #[test]
     fn image_quality_ratios_are_of_means_over_frames() {
         let (h, w) = (12, 12);
-        let view = |d: &[u8]| RgbView::new(d, h, w);
         let ramp = |a: usize| image(h, w, move |_, x| [(a * x) as u8, 0, (a * x) as u8]);
         let (r2, r4, r6) = (ramp(2), ramp(4), ramp(6));
         let mut acc = ImageQualityAccumulator::default();
-        acc.add(view(&r2), view(&r4));
-        acc.add(view(&r4), view(&r6));
+        acc.add(RgbView::new(&r2, h, w), RgbView::new(&r4, h, w));
+        acc.add(RgbView::new(&r4, h, w), RgbView::new(&r6, h, w));
         let q = acc.mean();
         assert_eq!(acc.frames(), 2);
         // Gradients 2 + 4 over 4 + 6; the colourfulness of a [v, 0, v] pixel is linear in v.
@@ -808,7 +811,7 @@ mod tests {
         assert!(close(q.colorfulness, 0.6, 1e-5), "{q:?}");
         assert!(q.ssim < 1.0 && q.psnr.is_finite(), "{q:?}");
         let mut same = ImageQualityAccumulator::default();
-        same.add(view(&r6), view(&r6));
+        same.add(RgbView::new(&r6, h, w), RgbView::new(&r6, h, w));
         let q = same.mean();
         assert_eq!((q.psnr, q.sharpness, q.colorfulness), (PSNR_CAP, 1.0, 1.0));
         assert!(close(q.ssim, 1.0, 1e-6));
