@@ -147,7 +147,7 @@ pub struct EvalReport {
 pub fn parse_seed_range(flag: &str, s: &str) -> Result<Range<u64>> {
     let bad = |why: &str| {
         Error::invalid(format!(
-            "{flag} `{s}`: {why} (expected A..B, e.g. 1000000..1000100)"
+            "{flag} `{s}`: {why} (expected A..B, e.g. 2000000..2001000)"
         ))
     };
     let (a, b) = s.split_once("..").ok_or_else(|| bad("no `..`"))?;
