@@ -2,6 +2,7 @@
 //! would allocate without bound, image bombs, batches over the limit, missing or wrong API keys,
 //! cross-origin browsers. Each is refused with its status and field, and the server stays up.
 
+mod common;
 mod server_support;
 
 use serde_json::{json, Value};
@@ -300,4 +301,266 @@ async fn slow_bodies_get_408_and_open_connections_are_bounded() {
         .await
         .unwrap();
     assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn a_slow_request_head_is_closed_within_the_header_timeout() {
+    use std::time::{Duration, Instant};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::net::TcpStream;
+    // A non-finite or non-positive timeout is refused at start, naming the flag.
+    for bad in ["inf", "NaN", "-1", "0"] {
+        let run = common::unidwm(&["serve", &format!("--header-timeout-s={bad}")]);
+        assert_eq!(run.code, Some(2), "{bad}: {}", run.stderr);
+        assert!(run.stderr.contains("--header-timeout-s"), "{}", run.stderr);
+    }
+    let server = Server::start(&["--header-timeout-s", "1"]).await;
+    let addr = server.http.trim_start_matches("http://").to_string();
+    // Reads until the server closes the connection; what it sent, and when it closed.
+    async fn until_closed(mut stream: TcpStream, start: Instant) -> (String, Duration) {
+        let mut got = Vec::new();
+        let mut buf = [0u8; 1024];
+        loop {
+            match tokio::time::timeout(Duration::from_secs(10), stream.read(&mut buf)).await {
+                Err(_) => panic!("the connection is still open after 10 s"),
+                Ok(Ok(0)) | Ok(Err(_)) => break,
+                Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            }
+        }
+        (String::from_utf8_lossy(&got).into_owned(), start.elapsed())
+    }
+    // Half a request line, then nothing.
+    let start = Instant::now();
+    let mut half = TcpStream::connect(&addr).await.unwrap();
+    half.write_all(b"POST /v1/pl").await.unwrap();
+    let half = tokio::spawn(until_closed(half, start));
+    // Headers trickling in, a byte every 100 ms: still late, though never silent for long.
+    let start = Instant::now();
+    let trickle = TcpStream::connect(&addr).await.unwrap();
+    let (mut reader, mut writer) = trickle.into_split();
+    let writing = tokio::spawn(async move {
+        for b in
+            b"GET /health/live HTTP/1.1\r\nHost: x\r\nX-Slow: aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa"
+        {
+            if writer.write_all(&[*b]).await.is_err() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    });
+    // Meanwhile others are served.
+    let r = reqwest::get(server.url("/health/live")).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let (sent, after) = half.await.unwrap();
+    assert!(!sent.contains("200 OK"), "{sent}");
+    assert!(after < Duration::from_secs(5), "closed after {after:?}");
+    let mut got = Vec::new();
+    let closed = tokio::time::timeout(Duration::from_secs(10), reader.read_to_end(&mut got)).await;
+    assert!(
+        closed.is_ok(),
+        "the trickling connection is still open after 10 s"
+    );
+    assert!(
+        start.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        start.elapsed()
+    );
+    assert!(!String::from_utf8_lossy(&got).contains("200 OK"));
+    writing.abort();
+    // A prompt client on a fresh connection is still answered.
+    let r = reqwest::get(server.url("/health/live")).await.unwrap();
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn binary_bytes_shapes_are_checked_never_allocated() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    // The binary extension: 12 pixels, then a BYTES COMMAND holding one 4-byte string whose
+    // declared shape claims 10^13 (or 2^60) of them.
+    for declared in [10_000_000_000_000i64, 1 << 60] {
+        let header = json!({"inputs": [
+            {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 2, 2, 3],
+             "parameters": {"binary_data_size": 12}},
+            {"name": "COMMAND", "datatype": "BYTES", "shape": [declared],
+             "parameters": {"binary_data_size": 8}},
+        ]})
+        .to_string();
+        let mut body = header.clone().into_bytes();
+        body.extend_from_slice(&[0; 12]);
+        body.extend_from_slice(&4u32.to_le_bytes());
+        body.extend_from_slice(b"left");
+        let r = client
+            .post(server.url("/v2/models/unidwm/infer"))
+            .header("content-type", "application/octet-stream")
+            .header("inference-header-content-length", header.len())
+            .body(body)
+            .send()
+            .await
+            .expect("answered, not aborted");
+        assert_eq!(r.status(), 400, "{declared}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["field"], "COMMAND", "{v}");
+    }
+    // The same over gRPC ModelInfer's raw contents.
+    let mut grpc = GrpcInferenceServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap();
+    let tensor =
+        |name: &str, datatype: &str, shape: Vec<i64>| oip::model_infer_request::InferInputTensor {
+            name: name.into(),
+            datatype: datatype.into(),
+            shape,
+            ..Default::default()
+        };
+    let mut command = 4u32.to_le_bytes().to_vec();
+    command.extend_from_slice(b"left");
+    let request = oip::ModelInferRequest {
+        model_name: "unidwm".into(),
+        inputs: vec![
+            tensor("FRAMES", "UINT8", vec![1, 1, 2, 2, 3]),
+            tensor("COMMAND", "BYTES", vec![10_000_000_000_000]),
+        ],
+        raw_input_contents: vec![vec![0; 12], command],
+        ..Default::default()
+    };
+    let e = grpc.model_infer(request).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+    assert!(e.message().contains("COMMAND"), "{e}");
+    // Still serving.
+    let r = client
+        .post(server.url("/v1/plan"))
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn truncated_jpegs_are_refused_and_frames_are_counted_before_decoding() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let post =
+        |form: reqwest::multipart::Form| client.post(server.url("/v1/plan")).multipart(form).send();
+    let part = |bytes: Vec<u8>, name: &str| {
+        reqwest::multipart::Part::bytes(bytes).file_name(name.to_string())
+    };
+    // Half a JPEG: libjpeg warns "premature end of data" and would fill the rest with grey.
+    let jpeg = image("rocket.jpg");
+    let half = jpeg[..jpeg.len() / 2].to_vec();
+    let r = post(reqwest::multipart::Form::new().part("frame", part(half, "half.jpg")))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["field"], "frame", "{v}");
+    // Five undecodable frames: the count (the model takes 1 to 4) is refused first, so none is
+    // decoded.
+    let mut five = reqwest::multipart::Form::new();
+    for i in 0..5 {
+        five = five.part("frame", part(b"not an image".to_vec(), &format!("{i}.png")));
+    }
+    let r = post(five).await.unwrap();
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["field"], "frames", "{v}");
+    // The whole JPEG is fine.
+    let r = post(reqwest::multipart::Form::new().part("frame", part(jpeg, "rocket.jpg")))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn json_logs_carry_no_query_strings_or_keys() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let logs = tempfile::NamedTempFile::new().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_unidwm"))
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+        ])
+        .args(["--log-format", "json", "--api-key", "k3y-s3cr3t"])
+        .env("RUST_LOG", "info,tower_http=debug")
+        .stdout(Stdio::piped())
+        .stderr(logs.reopen().unwrap())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let listening: Value = serde_json::from_str(&line).unwrap();
+    let url = format!("http://{}", listening["http"].as_str().unwrap());
+    let client = reqwest::Client::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while client
+        .get(format!("{url}/health/ready"))
+        .send()
+        .await
+        .map_or(true, |r| r.status() != 200)
+    {
+        assert!(std::time::Instant::now() < deadline, "not ready");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    let r = client
+        .post(format!("{url}/v1/plan?seed=424242&steps=2"))
+        .header("authorization", "Bearer k3y-s3cr3t")
+        .multipart(form(&[A], &[]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let r = client
+        .post(format!("{url}/v1/plan?seed=424242"))
+        .header("x-api-key", "wr0ng-k3y")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    let _ = child.kill();
+    let _ = child.wait();
+    let text = std::fs::read_to_string(logs.path()).unwrap();
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    for l in &lines {
+        let v: Value = serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}"));
+        assert!(v.is_object(), "{l}");
+    }
+    assert!(
+        lines.iter().any(|l| l.contains("/v1/plan")),
+        "requests are logged: {text}"
+    );
+    for secret in ["424242", "k3y-s3cr3t", "wr0ng-k3y"] {
+        assert!(!text.contains(secret), "{secret} in the log: {text}");
+    }
+}
+
+#[tokio::test]
+async fn shutdown_does_not_wait_for_a_body_that_never_arrives() {
+    use std::time::Duration;
+    use tokio::io::AsyncWriteExt;
+    let mut server = Server::start(&["--shutdown-grace-s", "30"]).await;
+    let addr = server.http.trim_start_matches("http://").to_string();
+    let mut half = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    half.write_all(
+        b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+          Content-Length: 100\r\n\r\n{",
+    )
+    .await
+    .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    server.terminate();
+    let status = tokio::task::spawn_blocking(move || server.wait_exit(Duration::from_secs(10)))
+        .await
+        .unwrap();
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "exited cleanly without waiting out the grace: {status:?}"
+    );
+    drop(half);
 }

@@ -60,6 +60,12 @@ pub struct ServeArgs {
     /// Open HTTP connections at most; more wait until one closes.
     #[arg(long, env = "UNIDWM_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_connections: u64,
+    /// Seconds a client may take to send a request's line and headers (HTTP/1.1), counted from
+    /// when the server starts reading them; a slower connection is closed. An idle keep-alive
+    /// connection is closed after as long, so a proxy's upstream keep-alive timeout should be
+    /// shorter.
+    #[arg(long, env = "UNIDWM_HEADER_TIMEOUT_S", default_value_t = 10.0, value_parser = positive_seconds)]
+    pub header_timeout_s: f64,
     /// Seconds a request body may take to arrive in full; a slower client gets 408 and is
     /// closed.
     #[arg(long, env = "UNIDWM_BODY_TIMEOUT_S", default_value_t = 30.0, value_parser = positive_seconds)]

@@ -450,43 +450,17 @@ pub struct InferenceService(AppState);
 impl InferenceService {
     async fn infer(
         &self,
-        r: pb_oip::ModelInferRequest,
+        mut r: pb_oip::ModelInferRequest,
     ) -> Result<pb_oip::ModelInferResponse, ApiError> {
         check_accepting(&self.0)?;
         oip::check_model(&r.model_name, &r.model_version)?;
         let engine = self.0.engine()?;
-        let raw = !r.raw_input_contents.is_empty();
-        if raw && r.raw_input_contents.len() != r.inputs.len() {
-            return Err(ApiError::bad_request(
-                "raw_input_contents",
-                format!(
-                    "{} raw contents for {} inputs",
-                    r.raw_input_contents.len(),
-                    r.inputs.len()
-                ),
-            ));
-        }
-        let mut raw_contents = r.raw_input_contents.into_iter();
-        let mut inputs = Vec::with_capacity(r.inputs.len());
-        for t in r.inputs {
-            let count = oip::element_count(&t.name, &t.shape)?;
-            let data = match raw_contents.next() {
-                Some(bytes) => Data::from_raw(&t.name, &t.datatype, &bytes, count)?,
-                None => contents_data(&t.name, &t.datatype, t.contents.unwrap_or_default())?,
-            };
-            inputs.push(InTensor {
-                name: t.name,
-                datatype: t.datatype,
-                shape: t.shape,
-                data,
-            });
-        }
-        let params: HashMap<String, Param> = r
-            .parameters
-            .iter()
-            .filter_map(|(k, v)| Some((k.clone(), param(v)?)))
-            .collect();
-        let requested: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
+        let (inputs, params, requested) = infer_inputs(
+            std::mem::take(&mut r.inputs),
+            std::mem::take(&mut r.raw_input_contents),
+            &r.parameters,
+            &r.outputs,
+        )?;
         let outputs = oip::infer(engine, &self.0.sessions, inputs, &params, &requested).await?;
         Ok(pb_oip::ModelInferResponse {
             model_name: r.model_name,
@@ -506,6 +480,49 @@ impl InferenceService {
                 .collect(),
         })
     }
+}
+
+/// The input tensors (data from `raw_input_contents` or typed `contents`), parameters and
+/// requested output names of a `ModelInfer` request. Pure, so the fuzz target calls it as the
+/// service does.
+pub(super) fn infer_inputs(
+    inputs_pb: Vec<pb_oip::model_infer_request::InferInputTensor>,
+    raw_input_contents: Vec<Vec<u8>>,
+    parameters: &HashMap<String, pb_oip::InferParameter>,
+    outputs: &[pb_oip::model_infer_request::InferRequestedOutputTensor],
+) -> Result<(Vec<InTensor>, HashMap<String, Param>, Vec<String>), ApiError> {
+    let raw = !raw_input_contents.is_empty();
+    if raw && raw_input_contents.len() != inputs_pb.len() {
+        return Err(ApiError::bad_request(
+            "raw_input_contents",
+            format!(
+                "{} raw contents for {} inputs",
+                raw_input_contents.len(),
+                inputs_pb.len()
+            ),
+        ));
+    }
+    let mut raw_contents = raw_input_contents.into_iter();
+    let mut inputs = Vec::with_capacity(inputs_pb.len());
+    for t in inputs_pb {
+        let count = oip::element_count(&t.name, &t.shape)?;
+        let data = match raw_contents.next() {
+            Some(bytes) => Data::from_raw(&t.name, &t.datatype, &bytes, count)?,
+            None => contents_data(&t.name, &t.datatype, t.contents.unwrap_or_default())?,
+        };
+        inputs.push(InTensor {
+            name: t.name,
+            datatype: t.datatype,
+            shape: t.shape,
+            data,
+        });
+    }
+    let params: HashMap<String, Param> = parameters
+        .iter()
+        .filter_map(|(k, v)| Some((k.clone(), param(v)?)))
+        .collect();
+    let requested: Vec<String> = outputs.iter().map(|o| o.name.clone()).collect();
+    Ok((inputs, params, requested))
 }
 
 fn param(p: &pb_oip::InferParameter) -> Option<Param> {

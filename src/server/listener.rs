@@ -1,16 +1,27 @@
 //! The HTTP listener with a bound on open connections (`--max-connections`): past it, new
 //! connections wait in the kernel's backlog until one closes, so a flood of idle or slow
-//! clients cannot grow the server's memory without bound.
+//! clients cannot grow the server's memory without bound. [`serve`] runs the connections with
+//! a header read timeout (`--header-timeout-s`), so a client that never finishes its request
+//! head cannot hold a place either.
 
+use std::future::Future;
 use std::io;
 use std::net::SocketAddr;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
+use std::time::Duration;
 
+use axum::body::{Body, Bytes};
+use axum::serve::Listener;
+use http_body::{Frame, SizeHint};
+use hyper::body::Incoming;
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use hyper_util::server::conn::auto::Builder;
+use hyper_util::service::TowerToHyperService;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{watch, OwnedSemaphorePermit, Semaphore};
 
 pub struct LimitedListener {
     inner: TcpListener,
@@ -82,4 +93,132 @@ impl AsyncWrite for LimitedStream {
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
         Pin::new(&mut self.stream).poll_shutdown(cx)
     }
+}
+
+/// A request body that fails with [`ShuttingDown`] if shutdown begins before it has fully
+/// arrived, so that a client that never finishes its body does not hold the shutdown until
+/// its deadline: its request is answered 503 and its connection closed.
+struct UntilShutdown {
+    inner: Incoming,
+    shutdown: Pin<Box<dyn Future<Output = ()> + Send>>,
+}
+
+/// The error of a request body cut off by shutdown.
+#[derive(Debug)]
+pub struct ShuttingDown;
+
+impl std::fmt::Display for ShuttingDown {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the server is shutting down")
+    }
+}
+
+impl std::error::Error for ShuttingDown {}
+
+impl http_body::Body for UntilShutdown {
+    type Data = Bytes;
+    type Error = Box<dyn std::error::Error + Send + Sync>;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
+        if let Poll::Ready(frame) = Pin::new(&mut self.inner).poll_frame(cx) {
+            return Poll::Ready(frame.map(|f| f.map_err(Into::into)));
+        }
+        match self.shutdown.as_mut().poll(cx) {
+            Poll::Ready(()) => Poll::Ready(Some(Err(Box::new(ShuttingDown)))),
+            Poll::Pending => Poll::Pending,
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// Serves `app` (HTTP/1.1, and h2c for the single-port mode) on `listener` until `shutdown`
+/// resolves, then stops accepting, lets each connection finish its requests and returns when
+/// all have closed. This is `axum::serve` with graceful shutdown, plus hyper's HTTP/1 header
+/// read timeout, which `axum::serve` does not set (it gives hyper no timer): a connection whose
+/// request head has not fully arrived `header_timeout` after hyper starts reading it (idle
+/// keep-alive connections included) is closed. On shutdown, a request whose body is still
+/// arriving is answered 503 at once ([`UntilShutdown`]).
+pub async fn serve(
+    mut listener: LimitedListener,
+    app: axum::Router,
+    header_timeout: Duration,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) {
+    // Connections watch `signal_rx` being dropped (shutdown) and hold `close_rx` until they end.
+    let (signal_tx, signal_rx) = watch::channel(());
+    tokio::spawn(async move {
+        shutdown.await;
+        drop(signal_rx);
+    });
+    let (close_tx, close_rx) = watch::channel(());
+    loop {
+        let (io, _) = tokio::select! {
+            conn = listener.accept() => conn,
+            _ = signal_tx.closed() => break,
+        };
+        let signal = signal_tx.clone();
+        let service = TowerToHyperService::new(tower::ServiceExt::map_request(
+            app.clone(),
+            move |req: axum::http::Request<Incoming>| {
+                // gRPC streams (single-port mode) end on shutdown in their own way.
+                let grpc = req
+                    .headers()
+                    .get(axum::http::header::CONTENT_TYPE)
+                    .is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
+                if grpc {
+                    return req.map(Body::new);
+                }
+                let signal = signal.clone();
+                req.map(|inner| {
+                    Body::new(UntilShutdown {
+                        inner,
+                        // Fused: a body may be polled again after it failed.
+                        shutdown: Box::pin(futures_util::FutureExt::fuse(async move {
+                            signal.closed().await
+                        })),
+                    })
+                })
+            },
+        ));
+        let signal_tx = signal_tx.clone();
+        let close_rx = close_rx.clone();
+        tokio::spawn(async move {
+            let mut builder = Builder::new(TokioExecutor::new());
+            builder
+                .http1()
+                .timer(TokioTimer::new())
+                .header_read_timeout(header_timeout);
+            // CONNECT protocol, as axum::serve enables it (HTTP/2 websockets).
+            builder.http2().enable_connect_protocol();
+            let conn = builder.serve_connection_with_upgrades(TokioIo::new(io), service);
+            tokio::pin!(conn);
+            // Fused: after it fires once, the loop waits for the connection alone.
+            let mut signalled = std::pin::pin!(futures_util::FutureExt::fuse(signal_tx.closed()));
+            loop {
+                tokio::select! {
+                    result = conn.as_mut() => {
+                        if let Err(e) = result {
+                            tracing::debug!("connection ended: {e}");
+                        }
+                        break;
+                    }
+                    _ = &mut signalled => conn.as_mut().graceful_shutdown(),
+                }
+            }
+            drop(close_rx);
+        });
+    }
+    drop(close_rx);
+    drop(listener);
+    close_tx.closed().await;
 }

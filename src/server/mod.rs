@@ -6,6 +6,7 @@ pub mod auth;
 pub mod config;
 pub mod engine;
 pub mod error;
+pub mod fuzzing;
 mod grpc;
 mod http;
 pub mod input;
@@ -32,7 +33,6 @@ pub mod proto {
     }
 }
 
-use std::future::IntoFuture;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
@@ -244,26 +244,31 @@ async fn run(args: ServeArgs) -> Result<()> {
     });
 
     let max_connections = args.max_connections as usize;
+    let header_timeout = Duration::from_secs_f64(args.header_timeout_s);
     let app = http::router(state.clone(), &args.cors_origin)
         .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?;
     let servers = async {
         match grpc_listener {
             Some(grpc_listener) => {
-                let http = axum::serve(LimitedListener::new(http_listener, max_connections), app)
-                    .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
-                    .into_future();
+                let http = listener::serve(
+                    LimitedListener::new(http_listener, max_connections),
+                    app,
+                    header_timeout,
+                    shutdown_signalled(shutdown_rx.clone()),
+                );
                 let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
-                tokio::try_join!(async { http.await.map_err(|e| e.to_string()) }, grpc).map(|_| ())
+                tokio::try_join!(async { Ok::<_, String>(http.await) }, grpc).map(|_| ())
             }
             None => {
                 let grpc = grpc::routes(state.clone(), shutdown_rx.clone()).await?;
-                axum::serve(
+                listener::serve(
                     LimitedListener::new(http_listener, max_connections),
                     single_port(app, grpc),
+                    header_timeout,
+                    shutdown_signalled(shutdown_rx.clone()),
                 )
-                .with_graceful_shutdown(shutdown_signalled(shutdown_rx.clone()))
-                .await
-                .map_err(|e| e.to_string())
+                .await;
+                Ok(())
             }
         }
     };

@@ -87,7 +87,9 @@ impl Data {
                     .collect(),
             )),
             "BYTES" => {
-                let mut out = Vec::with_capacity(count);
+                // `count` is the shape's claim: reserve no more than the bytes can hold (each
+                // element takes at least its 4-byte length).
+                let mut out = Vec::with_capacity(count.min(bytes.len() / 4));
                 let mut rest = bytes;
                 while rest.len() >= 4 {
                     let n = u32::from_le_bytes([rest[0], rest[1], rest[2], rest[3]]) as usize;
@@ -207,7 +209,9 @@ pub fn check_model(name: &str, version: &str) -> Result<(), ApiError> {
 
 /// The task (`task` parameter, default plan) and its options (`horizon`, `steps`, `seed`),
 /// as the contract reads them. Other parameters (Triton clients send some) are ignored.
-fn task_options(params: &HashMap<String, Param>) -> Result<(TaskKind, RawOptions), ApiError> {
+pub(super) fn task_options(
+    params: &HashMap<String, Param>,
+) -> Result<(TaskKind, RawOptions), ApiError> {
     let task = match params.get("task") {
         None => TaskKind::Plan,
         Some(Param::Str(s)) => TaskKind::parse("task", s)?,
@@ -362,7 +366,7 @@ impl Inputs {
 }
 
 /// The raw requests of a batch of OIP inputs (one per `B`), with the same options.
-fn raw_requests(
+pub(super) fn raw_requests(
     inputs: Vec<InTensor>,
     options: &RawOptions,
     max_items: usize,
@@ -426,7 +430,7 @@ fn raw_requests(
 }
 
 /// Names the OIP tensor rather than the task API's field.
-fn tensor_field(mut e: ApiError) -> ApiError {
+pub(super) fn tensor_field(mut e: ApiError) -> ApiError {
     e.field = e.field.map(|f| match f.as_str() {
         "frames" | "frame" => "FRAMES".to_string(),
         "ego" => "EGO".to_string(),
@@ -459,13 +463,13 @@ async fn run_all<T: TaskInput + Submit>(
 
 /// Triton's sequence extension: the `sequence_id` (uint64 or string; 0 or "" means none) and
 /// its start and end flags.
-struct Sequence {
+pub(super) struct Sequence {
     key: String,
     start: bool,
     end: bool,
 }
 
-fn sequence(params: &HashMap<String, Param>) -> Result<Option<Sequence>, ApiError> {
+pub(super) fn sequence(params: &HashMap<String, Param>) -> Result<Option<Sequence>, ApiError> {
     let id = match params.get("sequence_id") {
         None | Some(Param::Int(0)) => return Ok(None),
         Some(Param::Str(s)) if s.is_empty() => return Ok(None),
@@ -756,6 +760,17 @@ mod tests {
         assert_eq!(e.field.as_deref(), Some("X"));
         assert!(Data::from_raw("C", "BYTES", &[9, 0, 0, 0, 1], 1).is_err());
         assert!(Data::from_raw("X", "INT64", &[0; 8], 1).is_err());
+    }
+
+    #[test]
+    fn a_bytes_shape_reserves_by_the_bytes_received_not_the_claim() {
+        let one = Data::Bytes(vec![b"left".to_vec()]).to_raw();
+        // 10^13 or 2^60 elements claimed, one sent: refused, not reserved (an abort, or a
+        // capacity-overflow panic, before).
+        for claimed in [10_000_000_000_000, 1 << 60] {
+            let e = Data::from_raw("COMMAND", "BYTES", &one, claimed).unwrap_err();
+            assert_eq!(e.field.as_deref(), Some("COMMAND"));
+        }
     }
 
     #[test]

@@ -95,7 +95,23 @@ async fn infer_rest(
     let name = model.name;
     let engine = state.engine()?;
     let bytes = read_body(body, state.body_limit).await?;
-    let json_len = match headers.get(HEADER_LENGTH) {
+    let (header, inputs) = parse_body(headers.get(HEADER_LENGTH), &bytes)?;
+    let params = params_from_json(header.get("parameters"));
+    let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
+    let (requested, binary_outputs) = requested_outputs(&header)?;
+    let outputs = infer(engine, &state.sessions, inputs, &params, &requested).await?;
+    let binary = |name: &str| all_binary || binary_outputs.iter().any(|b| b == name);
+    encode_response(&name, header.get("id"), &outputs, binary)
+}
+
+/// A REST inference body split at its JSON header (`Inference-Header-Content-Length` bytes,
+/// the whole body when absent): the header and its input tensors, with their data from JSON or
+/// from the binary tail. Pure, so the fuzz target calls it as the handler does.
+pub(super) fn parse_body(
+    header_length: Option<&HeaderValue>,
+    bytes: &[u8],
+) -> Result<(Value, Vec<InTensor>), ApiError> {
+    let json_len = match header_length {
         None => bytes.len(),
         Some(v) => v
             .to_str()
@@ -119,12 +135,7 @@ async fn infer_rest(
         )
     })?;
     let inputs = parse_inputs(&header, &bytes[json_len..])?;
-    let params = params_from_json(header.get("parameters"));
-    let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
-    let (requested, binary_outputs) = requested_outputs(&header)?;
-    let outputs = infer(engine, &state.sessions, inputs, &params, &requested).await?;
-    let binary = |name: &str| all_binary || binary_outputs.iter().any(|b| b == name);
-    encode_response(&name, header.get("id"), &outputs, binary)
+    Ok((header, inputs))
 }
 
 /// The `inputs` of a request, with their data from JSON or from the binary tail.
@@ -193,7 +204,7 @@ fn parse_inputs(header: &Value, mut binary: &[u8]) -> Result<Vec<InTensor>, ApiE
 }
 
 /// The names of the requested outputs, and those asked for as binary data.
-fn requested_outputs(header: &Value) -> Result<(Vec<String>, Vec<String>), ApiError> {
+pub(super) fn requested_outputs(header: &Value) -> Result<(Vec<String>, Vec<String>), ApiError> {
     let mut requested = Vec::new();
     let mut binary = Vec::new();
     for o in header

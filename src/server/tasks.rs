@@ -147,7 +147,7 @@ impl Format {
 }
 
 /// How an endpoint renders its answer (the query's HTTP-only parameters).
-struct RenderOptions {
+pub(super) struct RenderOptions {
     format: Format,
     min_conf: Option<f32>,
 }
@@ -158,14 +158,22 @@ async fn accept(
     req: axum::extract::Request,
     task: TaskKind,
 ) -> Result<(RenderOptions, RawRequest), ApiError> {
-    let query = Query::<HashMap<String, String>>::try_from_uri(req.uri())
-        .map_err(|e| ApiError::bad_request("query", format!("malformed query string: {e}")))?
-        .0;
-    let (render, options) = parse_query(task, &query)?;
+    let (render, options) = query_options(task, req.uri())?;
     state.engine()?;
     let mut raw = read_input(req, state.body_limit, FramesKey::Frames).await?;
     raw.options = options;
     Ok((render, raw))
+}
+
+/// The query string of a task request, checked against what the endpoint takes.
+pub(super) fn query_options(
+    task: TaskKind,
+    uri: &axum::http::Uri,
+) -> Result<(RenderOptions, RawOptions), ApiError> {
+    let query = Query::<HashMap<String, String>>::try_from_uri(uri)
+        .map_err(|e| ApiError::bad_request("query", format!("malformed query string: {e}")))?
+        .0;
+    parse_query(task, &query)
 }
 
 fn parse_query(
@@ -278,12 +286,20 @@ pub async fn read_body(body: Body, limit: usize) -> Result<Vec<u8>, ApiError> {
     }
 }
 
-/// A body read that failed for a limit: over the size (413) or past the deadline (408).
+/// A body read that failed for a limit: over the size (413), past the deadline (408), or cut
+/// off by shutdown (503).
 fn body_error(e: &(dyn std::error::Error + 'static), limit: usize) -> Option<ApiError> {
     let mut source = Some(e);
     while let Some(s) = source {
         if s.is::<http_body_util::LengthLimitError>() {
             return Some(too_large(limit));
+        }
+        if s.is::<super::listener::ShuttingDown>() {
+            return Some(ApiError::new(
+                ErrorKind::Unavailable,
+                Some("body"),
+                "the server is shutting down; the request body had not arrived",
+            ));
         }
         if s.is::<tower_http::timeout::TimeoutError>() {
             return Some(ApiError::new(
@@ -367,7 +383,7 @@ fn base64_frame(field: &str, text: &str, index: usize) -> Result<RawFrame, ApiEr
     })
 }
 
-fn read_json(bytes: &[u8], frames_key: FramesKey) -> Result<RawRequest, ApiError> {
+pub(super) fn read_json(bytes: &[u8], frames_key: FramesKey) -> Result<RawRequest, ApiError> {
     let value: Value = serde_json::from_slice(bytes)
         .map_err(|e| ApiError::bad_request("body", format!("the body is not valid JSON: {e}")))?;
     let Value::Object(map) = value else {
