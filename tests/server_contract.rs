@@ -325,3 +325,36 @@ async fn real_requests_and_answers_match_the_generated_openapi_document() {
     root["components"] = doc["components"].clone();
     assert!(!jsonschema::validator_for(&root).unwrap().is_valid(&wrong));
 }
+
+#[tokio::test]
+async fn routes_that_name_a_model_or_session_document_their_404() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let doc: Value = client
+        .get(server.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let paths = doc["paths"].as_object().unwrap();
+    let mut checked = 0;
+    for (path, ops) in paths.iter().filter(|(p, _)| p.contains('{')) {
+        for (method, op) in ops.as_object().unwrap() {
+            assert!(
+                op["responses"].get("404").is_some(),
+                "{method} {path} answers 404 for an unknown {{..}} but does not document it"
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 6, "{checked}");
+    // As the server answers.
+    for path in ["/v2/models/nope", "/v2/models/nope/ready", "/v1/sessions/nope"] {
+        let r = client.get(server.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), 404, "{path}");
+        let body: Value = r.json().await.unwrap();
+        assert_matches_schema(&doc, "ErrorBody", &body);
+    }
+}

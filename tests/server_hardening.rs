@@ -564,3 +564,22 @@ async fn shutdown_does_not_wait_for_a_body_that_never_arrives() {
     );
     drop(half);
 }
+
+#[tokio::test]
+async fn metrics_need_the_key_with_metrics_auth() {
+    let server = Server::start(&["--api-key", "m3trics", "--metrics-auth"]).await;
+    let client = reqwest::Client::new();
+    let r = client.get(server.url("/metrics")).send().await.unwrap();
+    assert_eq!(r.status(), 401);
+    let r = client
+        .get(server.url("/metrics"))
+        .header("authorization", "Bearer m3trics")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.text().await.unwrap().contains("unidwm_"));
+    // Probes stay open.
+    let r = client.get(server.url("/health/ready")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+}

@@ -97,9 +97,11 @@ def cases():
     def add(name, weight, path, body, headers, expect):
         out.append((name, weight, "POST", path, body, headers, expect))
 
-    body, ct = multipart([("frame", "a.png", astronaut), ("frame", "r.jpg", rocket),
+    body, ct = multipart([("frame", "a.png", astronaut), ("frame", "b.png", astronaut),
                           ("ego", None, b'{"velocity": [3, 0]}'), ("command", None, b"left")])
-    add("plan multipart", 6, "/v1/plan?steps=2&seed=1", body, {"Content-Type": ct}, {200})
+    add("plan multipart png", 4, "/v1/plan?steps=2&seed=1", body, {"Content-Type": ct}, {200})
+    body, ct = multipart([("frame", "r.jpg", rocket), ("command", None, b"right")])
+    add("plan multipart jpeg", 2, "/v1/plan", body, {"Content-Type": ct}, {200})
     add("plan json", 6, "/v1/plan", json.dumps({"frames": [b64, b64], "command": "straight"}).encode(),
         json_ct, {200})
     add("oip infer", 4, "/v2/models/unidwm/infer",

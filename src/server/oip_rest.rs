@@ -35,7 +35,7 @@ pub struct ModelPath {
 }
 
 #[utoipa::path(get, path = "/v2/models/{name}", tag = "oip", params(("name" = String, Path)),
-    responses((status = 200, description = "Model metadata: input and output tensors", body = wire::OipJson), wire::TaskErrors))]
+    responses((status = 200, description = "Model metadata: input and output tensors", body = wire::OipJson), wire::TaskErrors, wire::NotFound))]
 pub async fn model_metadata(
     State(state): State<AppState>,
     Path(model): Path<ModelPath>,
@@ -45,7 +45,7 @@ pub async fn model_metadata(
 }
 
 #[utoipa::path(get, path = "/v2/models/{name}/ready", tag = "oip", params(("name" = String, Path)),
-    responses((status = 200, description = "Ready", body = wire::ProbeJson), wire::TaskErrors))]
+    responses((status = 200, description = "Ready", body = wire::ProbeJson), wire::TaskErrors, wire::NotFound))]
 pub async fn model_ready(
     State(state): State<AppState>,
     Path(model): Path<ModelPath>,
@@ -73,7 +73,8 @@ pub fn probe(key: &str, ok: bool) -> Response {
 #[utoipa::path(post, path = "/v2/models/{name}/infer", tag = "oip", params(("name" = String, Path)),
     request_body(content((wire::OipJson = "application/json"), (String = "application/octet-stream"))),
     responses((status = 200, description = "Output tensors", content(
-        (wire::OipJson = "application/json"), (String = "application/octet-stream"))), wire::TaskErrors))]
+        (wire::OipJson = "application/json"), (String = "application/octet-stream"))), wire::TaskErrors,
+        wire::NotFound))]
 pub async fn infer_handler(
     State(state): State<AppState>,
     Path(model): Path<ModelPath>,

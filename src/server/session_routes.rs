@@ -77,7 +77,7 @@ pub async fn create(State(state): State<AppState>, body: Bytes) -> Result<Respon
 /// `GET /v1/sessions/{id}`.
 #[utoipa::path(
     get, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
-    responses((status = 200, description = "The session", body = wire::SessionState), wire::TaskErrors)
+    responses((status = 200, description = "The session", body = wire::SessionState), wire::TaskErrors, wire::NotFound)
 )]
 pub async fn describe(
     State(state): State<AppState>,
@@ -97,7 +97,7 @@ pub async fn describe(
 /// `DELETE /v1/sessions/{id}`: 204.
 #[utoipa::path(
     delete, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path)),
-    responses((status = 204, description = "Closed"), wire::TaskErrors)
+    responses((status = 204, description = "Closed"), wire::TaskErrors, wire::NotFound)
 )]
 pub async fn delete(
     State(state): State<AppState>,
@@ -121,7 +121,7 @@ pub async fn delete(
         (wire::TaskForm = "multipart/form-data"),
         (wire::PushJson = "application/json"),
     )),
-    responses((status = 200, description = "The plan of the window", body = wire::SessionPushReply), wire::TaskErrors)
+    responses((status = 200, description = "The plan of the window", body = wire::SessionPushReply), wire::TaskErrors, wire::NotFound)
 )]
 pub async fn push_frame(
     State(state): State<AppState>,

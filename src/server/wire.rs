@@ -290,6 +290,15 @@ pub struct ProbeJson {
     live: Option<bool>,
 }
 
+/// The answer of a route whose path names something that does not exist.
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // documents the status `error.rs` maps to
+pub enum NotFound {
+    /// No such model (or version), or no such session (never opened, closed, or expired).
+    #[response(status = 404)]
+    NotFound(ErrorBody),
+}
+
 /// The errors every task endpoint may answer.
 #[derive(utoipa::IntoResponses)]
 #[allow(dead_code)] // documents the statuses `error.rs` maps to
