@@ -5,12 +5,14 @@
 #
 # Starts the server (the embedded model) on free loopback ports, and stops it at the end.
 #   python3 -m venv tools/.venv-proofs && tools/.venv-proofs/bin/pip install -r tools/requirements-proofs.txt
-#   tools/schemathesis_check.sh [MAX_EXAMPLES]    (default 40 per operation; about 5-10 min)
+#   tools/schemathesis_check.sh [MAX_EXAMPLES]    (default 150 per operation; a few minutes)
+# One worker: Python 3.11's ast.parse is not thread-safe, and hypothesis calls it (a
+# "SystemError: AST constructor recursion depth mismatch" with two).
 # Env: UNIDWM_BIN (default target/release/unidwm when built, else target/debug/unidwm),
 #      SCHEMATHESIS (default tools/.venv-proofs/bin/schemathesis).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-max_examples="${1:-40}"
+max_examples="${1:-150}"
 bin="${UNIDWM_BIN:-}"
 if [[ -z "$bin" ]]; then
     bin=target/debug/unidwm
@@ -37,7 +39,7 @@ echo "schemathesis: $bin on $addr, $max_examples examples per operation"
 "$st" run "http://$addr/openapi.json" \
     --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
     --max-examples "$max_examples" \
-    --workers 2 \
+    --workers 1 \
     --seed 14 \
     --request-timeout 60 \
     --suppress-health-check too_slow,filter_too_much,data_too_large,large_base_example \
