@@ -8,15 +8,16 @@
 #   tools/schemathesis_check.sh [MAX_EXAMPLES]    (default 150 per operation; a few minutes)
 # One worker: Python 3.11's ast.parse is not thread-safe, and hypothesis calls it (a
 # "SystemError: AST constructor recursion depth mismatch" with two).
-# Env: UNIDWM_BIN (default target/release/unidwm when built, else target/debug/unidwm),
+# Env: UNIDWM_BIN (default the newer of target/release/unidwm and target/debug/unidwm),
 #      SCHEMATHESIS (default tools/.venv-proofs/bin/schemathesis).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 max_examples="${1:-150}"
 bin="${UNIDWM_BIN:-}"
 if [[ -z "$bin" ]]; then
+    # The newer build: a stale release binary would test old code.
     bin=target/debug/unidwm
-    [[ -x target/release/unidwm ]] && bin=target/release/unidwm
+    [[ target/release/unidwm -nt "$bin" ]] && bin=target/release/unidwm
 fi
 st="${SCHEMATHESIS:-tools/.venv-proofs/bin/schemathesis}"
 out=tools/out/schemathesis

@@ -173,7 +173,7 @@ def main():
     p.add_argument("--workers", type=int, default=4)
     p.add_argument("--sample-s", type=float, default=5.0)
     p.add_argument("--binary", default=None,
-                   help="unidwm binary (default: target/release/unidwm if built, else debug)")
+                   help="unidwm binary (default: the newer of target/release and target/debug)")
     p.add_argument("--url", help="a running server (host:port), with --pid")
     p.add_argument("--pid", type=int)
     p.add_argument("--seed", type=int, default=1)
@@ -185,9 +185,10 @@ def main():
         host, port = args.url.replace("http://", "").rsplit(":", 1)
         port, pid = int(port), args.pid
     else:
-        binary = args.binary or next(
-            (str(b) for b in (ROOT / "target/release/unidwm", ROOT / "target/debug/unidwm")
-             if b.exists()), None)
+        # The newer build: a stale release binary would soak old code.
+        builds = [b for b in (ROOT / "target/release/unidwm", ROOT / "target/debug/unidwm")
+                  if b.exists()]
+        binary = args.binary or str(max(builds, key=lambda b: b.stat().st_mtime))
         proc, host, port = start_server(binary)
         pid = proc.pid
         print(f"soak: {binary} (pid {pid}) on {host}:{port}", flush=True)
