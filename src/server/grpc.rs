@@ -482,6 +482,9 @@ impl InferenceService {
     }
 }
 
+/// The input tensors, parameters and requested output names of an inference.
+pub(super) type InferInputs = (Vec<InTensor>, HashMap<String, Param>, Vec<String>);
+
 /// The input tensors (data from `raw_input_contents` or typed `contents`), parameters and
 /// requested output names of a `ModelInfer` request. Pure, so the fuzz target calls it as the
 /// service does.
@@ -490,7 +493,7 @@ pub(super) fn infer_inputs(
     raw_input_contents: Vec<Vec<u8>>,
     parameters: &HashMap<String, pb_oip::InferParameter>,
     outputs: &[pb_oip::model_infer_request::InferRequestedOutputTensor],
-) -> Result<(Vec<InTensor>, HashMap<String, Param>, Vec<String>), ApiError> {
+) -> Result<InferInputs, ApiError> {
     let raw = !raw_input_contents.is_empty();
     if raw && raw_input_contents.len() != inputs_pb.len() {
         return Err(ApiError::bad_request(

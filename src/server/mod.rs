@@ -257,7 +257,11 @@ async fn run(args: ServeArgs) -> Result<()> {
                     shutdown_signalled(shutdown_rx.clone()),
                 );
                 let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
-                tokio::try_join!(async { Ok::<_, String>(http.await) }, grpc).map(|_| ())
+                let http = async {
+                    http.await;
+                    Ok::<_, String>(())
+                };
+                tokio::try_join!(http, grpc).map(|_| ())
             }
             None => {
                 let grpc = grpc::routes(state.clone(), shutdown_rx.clone()).await?;
