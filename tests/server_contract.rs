@@ -351,7 +351,11 @@ async fn routes_that_name_a_model_or_session_document_their_404() {
     }
     assert!(checked >= 6, "{checked}");
     // As the server answers.
-    for path in ["/v2/models/nope", "/v2/models/nope/ready", "/v1/sessions/nope"] {
+    for path in [
+        "/v2/models/nope",
+        "/v2/models/nope/ready",
+        "/v1/sessions/nope",
+    ] {
         let r = client.get(server.url(path)).send().await.unwrap();
         assert_eq!(r.status(), 404, "{path}");
         let body: Value = r.json().await.unwrap();

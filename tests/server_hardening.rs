@@ -580,6 +580,10 @@ async fn metrics_need_the_key_with_metrics_auth() {
     assert_eq!(r.status(), 200);
     assert!(r.text().await.unwrap().contains("unidwm_"));
     // Probes stay open.
-    let r = client.get(server.url("/health/ready")).send().await.unwrap();
+    let r = client
+        .get(server.url("/health/ready"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
 }
