@@ -222,3 +222,24 @@ async fn admission_is_by_cost() {
     engine.close();
     thread.join().unwrap();
 }
+
+/// If the engine thread dies, the engine says so (readiness and liveness read it) and refuses
+/// work with 503 instead of queueing it for nobody.
+#[tokio::test]
+async fn a_dead_worker_stops_the_engine() {
+    let (engine, worker, reference) = engine(settings(8, 0, Duration::from_secs(60)));
+    assert!(engine.is_running());
+    let died = std::thread::spawn(move || {
+        let _owned = worker;
+        panic!("the engine thread dies");
+    })
+    .join();
+    assert!(died.is_err());
+    assert!(!engine.is_running());
+    let refused = engine
+        .enqueue(plan(&reference, 1, 1, DrivingCommand::Left, 0))
+        .err()
+        .expect("a dead engine takes nothing");
+    assert_eq!(refused.kind, ErrorKind::Unavailable);
+    assert_eq!(refused.http_status().as_u16(), 503);
+}

@@ -286,6 +286,9 @@ pub struct Worker {
     jobs: Receiver<Job>,
     settings: EngineSettings,
     shared: Arc<Shared>,
+    /// Marks the engine stopped when the worker goes, however it goes: drained, unwound by a
+    /// panic, or dropped with its thread before it ran.
+    _running: RunningGuard,
 }
 
 /// An accepted request, answered by awaiting [`Pending::wait`]. Dropping it drops the work
@@ -339,6 +342,7 @@ impl Engine {
         let worker = Worker {
             jobs,
             settings,
+            _running: RunningGuard(shared.clone()),
             shared,
         };
         (engine, worker)
@@ -502,7 +506,6 @@ impl Worker {
     /// Answers queued requests until the engine is closed and drained, or every [`Engine`]
     /// handle is gone.
     pub fn run(self, pipeline: &Pipeline) {
-        let _running = RunningGuard(self.shared.clone());
         let mut flight = InFlight::default();
         loop {
             if flight.is_empty() {
