@@ -587,3 +587,44 @@ async fn metrics_need_the_key_with_metrics_auth() {
         .unwrap();
     assert_eq!(r.status(), 200);
 }
+
+/// JSON tensors cost about 20 times their text while parsed, so the JSON part of an OIP REST
+/// body is bounded (`--max-json-mb`): a frame as 1.6 MB of JSON numbers is refused with 413
+/// before it is parsed, and the same frame in the binary tensor extension is served.
+#[tokio::test]
+async fn json_bodies_are_bounded_and_binary_tensors_are_not() {
+    let server = Server::start(&["--max-json-mb", "1"]).await;
+    let client = reqwest::Client::new();
+    let (h, w) = (448usize, 600usize);
+    let pixels = vec![7u8; h * w * 3];
+    let (status, v) = infer(
+        &client,
+        &server,
+        frames(json!([1, 1, h, w, 3]), json!(pixels)),
+    )
+    .await;
+    assert_eq!((status, v["field"].as_str()), (413, Some("body")), "{v}");
+    assert!(
+        v["error"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("--max-json-mb"),
+        "{v}"
+    );
+    let header = json!({"inputs": [
+        {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3],
+         "parameters": {"binary_data_size": pixels.len()}},
+    ]})
+    .to_string();
+    let mut body = header.clone().into_bytes();
+    body.extend_from_slice(&pixels);
+    let r = client
+        .post(server.url("/v2/models/unidwm/infer"))
+        .header("content-type", "application/octet-stream")
+        .header("inference-header-content-length", header.len())
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+}

@@ -9,6 +9,9 @@ use clap::{Args, ValueEnum};
 
 use super::sessions::SessionSettings;
 
+/// `--max-json-mb`'s default.
+pub const DEFAULT_MAX_JSON_MB: u64 = 16;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     Text,
@@ -48,6 +51,11 @@ pub struct ServeArgs {
     /// RESOURCE_EXHAUSTED.
     #[arg(long, env = "UNIDWM_MAX_QUEUED_WORK", default_value_t = 16384, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_queued_work: u64,
+    /// Largest JSON part of an Open Inference Protocol REST request (the whole body, less any
+    /// binary tensor data), in MiB. Tensors written as JSON numbers cost many times their text
+    /// while parsed, so larger ones go in the binary tensor extension; over it 413 `body`.
+    #[arg(long, env = "UNIDWM_MAX_JSON_MB", default_value_t = DEFAULT_MAX_JSON_MB, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_json_mb: u64,
     /// Largest request body (HTTP) and message (gRPC), in MiB.
     #[arg(long, env = "UNIDWM_BODY_LIMIT_MB", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
     pub body_limit_mb: u64,
@@ -128,6 +136,10 @@ fn positive_seconds(s: &str) -> Result<f64, String> {
 impl ServeArgs {
     pub fn body_limit_bytes(&self) -> usize {
         (self.body_limit_mb as usize).saturating_mul(1 << 20)
+    }
+
+    pub fn json_limit_bytes(&self) -> usize {
+        (self.max_json_mb as usize).saturating_mul(1 << 20)
     }
 
     pub fn session_settings(&self) -> SessionSettings {

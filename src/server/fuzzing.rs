@@ -33,6 +33,9 @@ pub const MAX_BATCH_ITEMS: usize = 16;
 /// Body limit for the task bodies (`--body-limit-mb`, at its default).
 const BODY_LIMIT: usize = 64 << 20;
 
+/// JSON limit of OIP REST bodies (`--max-json-mb`, at its default).
+const JSON_LIMIT: usize = (super::config::DEFAULT_MAX_JSON_MB as usize) << 20;
+
 /// The first byte, and the rest (`(0, [])` for empty input).
 fn split_first(data: &[u8]) -> (u8, &[u8]) {
     match data.split_first() {
@@ -82,7 +85,7 @@ pub fn oip_rest(data: &[u8]) {
     };
     let header = header.and_then(|h| HeaderValue::from_str(&h).ok());
     let _ = (|| -> Result<(), ApiError> {
-        let (header, inputs) = oip_rest::parse_body(header.as_ref(), body)?;
+        let (header, inputs) = oip_rest::parse_body(header.as_ref(), body, JSON_LIMIT)?;
         oip_rest::requested_outputs(&header)?;
         let params = oip::params_from_json(header.get("parameters"));
         oip_items(inputs, &params)

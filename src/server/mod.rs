@@ -65,6 +65,8 @@ pub struct AppState {
     pub keys: ApiKeys,
     draining: Arc<AtomicBool>,
     pub body_limit: usize,
+    /// Largest JSON part of an OIP REST request (`--max-json-mb`).
+    pub json_limit: usize,
     /// Time a request body may take to arrive (`--body-timeout-s`); 408 after.
     pub body_timeout: Duration,
     metrics: PrometheusHandle,
@@ -78,6 +80,7 @@ impl AppState {
             keys,
             draining: Arc::new(AtomicBool::new(false)),
             body_limit,
+            json_limit: (config::DEFAULT_MAX_JSON_MB as usize) << 20,
             body_timeout: Duration::from_secs(30),
             metrics: telemetry::metrics_handle(),
         }
@@ -218,6 +221,7 @@ async fn run(args: ServeArgs) -> Result<()> {
     }
     let mut state = AppState::new(args.body_limit_bytes(), args.session_settings(), keys);
     state.body_timeout = Duration::from_secs_f64(args.body_timeout_s);
+    state.json_limit = args.json_limit_bytes();
     // Idle sessions are evicted within a second of their TTL, even if nobody asks for them.
     let sweeper = state.sessions.clone();
     tokio::spawn(async move {

@@ -8,7 +8,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::{json, Value};
 
-use super::error::ApiError;
+use super::error::{ApiError, ErrorKind};
 use super::oip::{
     check_model, data_from_json, data_to_json, element_count, infer, metadata_json,
     params_from_json, Data, InTensor, OutTensor, Param, EXTENSIONS, MODEL_VERSION,
@@ -96,7 +96,7 @@ async fn infer_rest(
     let name = model.name;
     let engine = state.engine()?;
     let bytes = read_body(body, state.body_limit).await?;
-    let (header, inputs) = parse_body(headers.get(HEADER_LENGTH), &bytes)?;
+    let (header, inputs) = parse_body(headers.get(HEADER_LENGTH), &bytes, state.json_limit)?;
     let params = params_from_json(header.get("parameters"));
     let all_binary = matches!(params.get("binary_data_output"), Some(Param::Bool(true)));
     let (requested, binary_outputs) = requested_outputs(&header)?;
@@ -111,6 +111,7 @@ async fn infer_rest(
 pub(super) fn parse_body(
     header_length: Option<&HeaderValue>,
     bytes: &[u8],
+    json_limit: usize,
 ) -> Result<(Value, Vec<InTensor>), ApiError> {
     let json_len = match header_length {
         None => bytes.len(),
@@ -129,6 +130,18 @@ pub(super) fn parse_body(
                 )
             })?,
     };
+    // A parsed JSON number costs about 20 times its text; a bound on the text bounds that.
+    if json_len > json_limit {
+        return Err(ApiError::new(
+            ErrorKind::PayloadTooLarge,
+            Some("body"),
+            format!(
+                "the JSON part of the request is {json_len} bytes, over the {json_limit}-byte \
+                 limit (--max-json-mb); send large tensors in the binary tensor extension \
+                 ({HEADER_LENGTH})"
+            ),
+        ));
+    }
     let header: Value = serde_json::from_slice(&bytes[..json_len]).map_err(|e| {
         ApiError::bad_request(
             "body",
