@@ -662,3 +662,23 @@ impl GrpcInferenceService for InferenceService {
         .await
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A panicking handler answers INTERNAL with a generic message and the request id; the
+    /// panic's text stays in the log and the server keeps serving.
+    #[tokio::test]
+    async fn a_handler_panic_answers_internal_with_the_request_id_only() {
+        let mut metadata = tonic::metadata::MetadataMap::new();
+        metadata.insert(REQUEST_ID_HEADER, "req-7".parse().unwrap());
+        let status = handled::<()>(&metadata, async { panic!("secret detail") })
+            .await
+            .unwrap_err();
+        assert_eq!(status.code(), tonic::Code::Internal);
+        assert!(status.message().contains("req-7"), "{}", status.message());
+        assert!(!status.message().contains("secret"), "{}", status.message());
+        assert_eq!(status.metadata().get(REQUEST_ID_HEADER).unwrap(), "req-7");
+    }
+}
