@@ -18,12 +18,17 @@ use unidwm::image_input::decode_image;
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{History, PlanRequest, Sampling};
 
+/// A multipart body of one PNG frame.
+fn frame_form(frame: Vec<u8>) -> reqwest::multipart::Form {
+    reqwest::multipart::Form::new().part(
+        "frame",
+        reqwest::multipart::Part::bytes(frame).file_name("a.png"),
+    )
+}
+
 /// Sends one plan of `frame` and returns its latency in seconds.
 async fn timed_plan(client: &reqwest::Client, url: &str, frame: &[u8]) -> f64 {
-    let form = reqwest::multipart::Form::new().part(
-        "frame",
-        reqwest::multipart::Part::bytes(frame.to_vec()).file_name("a.png"),
-    );
+    let form = frame_form(frame.to_vec());
     let t = Instant::now();
     let r = client
         .post(url)
@@ -141,13 +146,7 @@ async fn main() {
     let predicts: Vec<_> = (0..3)
         .map(|_| {
             let (client, url, frame) = (client.clone(), predict_url.clone(), frame.clone());
-            tokio::spawn(async move {
-                let form = reqwest::multipart::Form::new().part(
-                    "frame",
-                    reqwest::multipart::Part::bytes(frame).file_name("a.png"),
-                );
-                client.post(&url).multipart(form).send().await
-            })
+            tokio::spawn(async move { client.post(&url).multipart(frame_form(frame)).send().await })
         })
         .collect();
     tokio::time::sleep(Duration::from_millis(500)).await;
