@@ -25,7 +25,7 @@ fn main() -> unidwm::Result<()> {
         let frames = s.images.len(); // history + next
         let n = frames - 1;
         let ego = Tensor::from_vec(s.ego.clone(), (1, frames, 8), &Device::Cpu)?;
-        let z = p.dynamic(&p.static_tokens(&s.images)?, &ego)?;
+        let z = p.dynamic(&p.static_tokens(&p.model_frames(&s.images))?, &ego)?;
         let truth: Vec<Pose> = s
             .history_poses
             .chunks_exact(3)

@@ -63,8 +63,8 @@ async fn main() {
     // Bare pipeline: decode + plan, in this process, one at a time.
     let pipeline =
         Pipeline::new(embedded_model(&candle_core::Device::Cpu).expect("embedded model"));
-    let history = History::new(
-        vec![decode_image(&frame, "frame").unwrap()],
+    let history = History::from_images(
+        &[decode_image(&frame, "frame").unwrap()],
         EgoInput::default(),
         DrivingCommand::Unknown,
         &pipeline.limits(),

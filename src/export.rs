@@ -8,7 +8,7 @@ use candle_core::Device;
 use image::RgbImage;
 
 use crate::error::{Error, Result};
-use crate::image_input::{images_to_tensor, PixelNorm};
+use crate::image_input::{frames_to_tensor, ModelFrame, PixelNorm};
 use crate::pipeline::{FrameGeometry, ReconstructResponse};
 
 pub(crate) fn crc32(data: &[u8]) -> u32 {
@@ -207,7 +207,7 @@ pub fn reconstruction_npz(rec: &ReconstructResponse) -> Result<Vec<u8>> {
 /// model's input size); points whose confidence is below `min_conf` are left out.
 pub fn reconstruction_ply(
     rec: &ReconstructResponse,
-    frames: &[RgbImage],
+    frames: &[ModelFrame],
     min_conf: Option<f32>,
 ) -> Result<Vec<u8>> {
     let (n, h, w) = reconstruction_dims(rec)?;
@@ -217,7 +217,14 @@ pub fn reconstruction_ply(
             frames.len()
         )));
     }
-    let colors = images_to_tensor(frames, h, w, PixelNorm::SignedUnit, &Device::Cpu)?;
+    if let Some(f) = frames.iter().find(|f| f.size() != (h, w)) {
+        return Err(Error::internal(format!(
+            "ply: frames of {:?} for a reconstruction of {h}x{w}",
+            f.size()
+        )));
+    }
+    let frames: Vec<&ModelFrame> = frames.iter().collect();
+    let colors = frames_to_tensor(&frames, PixelNorm::SignedUnit, &Device::Cpu)?;
     let colors: Vec<f32> = ((colors.permute((0, 2, 3, 1))?.clamp(-1f32, 1f32)? + 1.0)? * 127.5)?
         .flatten_all()?
         .to_vec1()?;

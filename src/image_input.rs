@@ -86,7 +86,7 @@ pub fn decode_image(bytes: &[u8], name: &str) -> Result<RgbImage> {
     }
     let decoded = image::load_from_memory_with_format(bytes, format)
         .map_err(|e| image_error(e.to_string()))?;
-    Ok(decoded.to_rgb8())
+    Ok(decoded.into_rgb8())
 }
 
 /// Decodes a JPEG with libjpeg-turbo's decoder (islow IDCT, fancy upsampling: its defaults),
@@ -208,24 +208,27 @@ fn resample_taps(input: usize, output: usize) -> ResampleTaps {
     ResampleTaps { starts, weights }
 }
 
-/// Resamples one axis of a planar f32 image: `lines` independent lines of `len_in` samples at
-/// element stride `step`, lines `line_stride` apart, into `len_out` samples.
-fn resample_axis(
-    src: &[f32],
+/// Resamples one axis of a planar image: `lines` independent lines, `line_in(l)` reading
+/// line `l`'s samples by position along the axis; output line `l` starts at `out_start(l)` of
+/// `out_len` samples, its samples `out_step` apart.
+fn resample_axis<L: Fn(usize) -> f32>(
+    line_in: impl Fn(usize) -> L,
     taps: &ResampleTaps,
     lines: usize,
-    index_in: impl Fn(usize, usize) -> usize,
-    index_out: impl Fn(usize, usize) -> usize,
+    out_start: impl Fn(usize) -> usize,
+    out_step: usize,
     out_len: usize,
 ) -> Vec<f32> {
     let mut dst = vec![0f32; out_len];
     for line in 0..lines {
+        let sample = line_in(line);
+        let start_out = out_start(line);
         for (o, (start, weights)) in taps.starts.iter().zip(&taps.weights).enumerate() {
             let mut acc = 0f32;
             for (k, w) in weights.iter().enumerate() {
-                acc += src[index_in(line, start + k)] * w;
+                acc += sample(start + k) * w;
             }
-            dst[index_out(line, o)] = acc;
+            dst[start_out + o * out_step] = acc;
         }
     }
     dst
@@ -239,55 +242,150 @@ pub fn resize_planar(
     (h0, w0): (usize, usize),
     (height, width): (usize, usize),
 ) -> Vec<f32> {
-    let mut data = src.to_vec();
-    if width != w0 {
-        let taps = resample_taps(w0, width);
-        data = resample_axis(
-            &data,
-            &taps,
-            channels * h0,
-            |row, x| row * w0 + x,
-            |row, x| row * width + x,
-            channels * h0 * width,
-        );
-    }
-    if height != h0 {
-        let taps = resample_taps(h0, height);
-        // A line is one (channel, column) pair.
-        data = resample_axis(
-            &data,
-            &taps,
-            channels * width,
-            |line, y| (line / width) * h0 * width + y * width + line % width,
-            |line, y| (line / width) * height * width + y * width + line % width,
-            channels * height * width,
-        );
-    }
-    data
+    let row = |r: usize| move |x: usize| src[r * w0 + x];
+    resize_planar_rows(row, channels, (h0, w0), (height, width))
 }
 
-/// Scales uint8 RGB to planar f32 in [0, 1] (`x * (1/255)`, as the reference rescale does).
-fn to_planar_unit(image: &RgbImage) -> Vec<f32> {
-    let plane = (image.width() * image.height()) as usize;
-    let mut out = vec![0f32; 3 * plane];
-    let factor = 1.0f32 / 255.0;
-    for (i, px) in image.as_raw().chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            out[c * plane + i] = f32::from(px[c]) * factor;
+/// [`resize_planar`] reading row `r` (channel `r / h0`, row `r % h0`) of the source through
+/// `row(r)`, so a source of another layout or type is converted as it is read instead of as a
+/// full-size f32 copy.
+fn resize_planar_rows<R: Fn(usize) -> f32>(
+    row: impl Fn(usize) -> R,
+    channels: usize,
+    (h0, w0): (usize, usize),
+    (height, width): (usize, usize),
+) -> Vec<f32> {
+    let data = if width != w0 {
+        let taps = resample_taps(w0, width);
+        resample_axis(
+            row,
+            &taps,
+            channels * h0,
+            |r| r * width,
+            1,
+            channels * h0 * width,
+        )
+    } else {
+        (0..channels * h0)
+            .flat_map(|r| (0..w0).map(row(r)))
+            .collect()
+    };
+    if height == h0 {
+        return data;
+    }
+    let taps = resample_taps(h0, height);
+    // A line is one (channel, column) pair.
+    let column = |line: usize| {
+        let base = (line / width) * h0 * width + line % width;
+        let data = &data;
+        move |y: usize| data[base + y * width]
+    };
+    resample_axis(
+        column,
+        &taps,
+        channels * width,
+        |line| (line / width) * height * width + line % width,
+        width,
+        channels * height * width,
+    )
+}
+
+/// A camera frame as the static encoder reads it: resized to the model's input size (the
+/// reference's rescale to [0, 1] and antialiased bilinear resize), planar RGB, with the size it
+/// arrived at. Requests keep frames in this form, so a request holds model-size pixels
+/// whatever size its camera sends.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelFrame {
+    /// `[3, height, width]`, in [0, 1] up to the resize's overshoot.
+    pixels: Vec<f32>,
+    height: usize,
+    width: usize,
+    source_size: (u32, u32),
+}
+
+impl ModelFrame {
+    /// Rescales and resizes an RGB image to `height` x `width`, reading its u8 samples in place
+    /// (`x * (1/255)` as the reference rescale, then the resize): the same values as resizing a
+    /// full-size f32 copy, without making one.
+    pub fn from_rgb(image: &RgbImage, height: usize, width: usize) -> Self {
+        let (w0, h0) = (image.width() as usize, image.height() as usize);
+        let raw = image.as_raw();
+        let factor = 1.0f32 / 255.0;
+        // Planar row `r` is channel `r / h0` of image row `r % h0`, interleaved in `raw`.
+        let row = |r: usize| {
+            let base = (r % h0) * w0 * 3 + r / h0;
+            move |x: usize| f32::from(raw[base + 3 * x]) * factor
+        };
+        Self {
+            pixels: resize_planar_rows(row, 3, (h0, w0), (height, width)),
+            height,
+            width,
+            source_size: image.dimensions(),
         }
     }
-    out
+
+    /// `(width, height)` of the frame as it arrived.
+    pub fn source_size(&self) -> (u32, u32) {
+        self.source_size
+    }
+
+    /// `(height, width)` of [`ModelFrame::pixels`].
+    pub fn size(&self) -> (usize, usize) {
+        (self.height, self.width)
+    }
+
+    /// Planar `[3, height, width]` values.
+    pub fn pixels(&self) -> &[f32] {
+        &self.pixels
+    }
+
+    /// Back to interleaved u8 RGB at the model's size.
+    pub fn to_rgb8(&self) -> Vec<u8> {
+        let plane = self.height * self.width;
+        (0..plane)
+            .flat_map(|i| (0..3).map(move |c| (i, c)))
+            .map(|(i, c)| {
+                (self.pixels[c * plane + i] * 255.0)
+                    .round()
+                    .clamp(0.0, 255.0) as u8
+            })
+            .collect()
+    }
 }
 
 /// An RGB image resized as [`images_to_tensor`] resizes it, back in interleaved u8.
 pub fn resize_rgb(image: &RgbImage, height: usize, width: usize) -> Vec<u8> {
-    let size = (image.height() as usize, image.width() as usize);
-    let planar = resize_planar(&to_planar_unit(image), 3, size, (height, width));
+    ModelFrame::from_rgb(image, height, width).to_rgb8()
+}
+
+/// Normalises frames of one size and stacks them as f32 `[N, 3, H, W]`.
+pub fn frames_to_tensor(
+    frames: &[&ModelFrame],
+    norm: PixelNorm,
+    device: &Device,
+) -> Result<Tensor> {
+    let (height, width) = frames.first().map_or((0, 0), |f| f.size());
+    if let Some(f) = frames.iter().find(|f| f.size() != (height, width)) {
+        return Err(Error::internal(format!(
+            "frames of {}x{} and {height}x{width} in one batch",
+            f.height, f.width
+        )));
+    }
     let plane = height * width;
-    (0..plane)
-        .flat_map(|i| (0..3).map(move |c| (i, c)))
-        .map(|(i, c)| (planar[c * plane + i] * 255.0).round().clamp(0.0, 255.0) as u8)
-        .collect()
+    let mut data = Vec::with_capacity(frames.len() * 3 * plane);
+    for frame in frames {
+        for (c, channel) in frame.pixels.chunks_exact(plane.max(1)).enumerate() {
+            data.extend(channel.iter().map(|&x| match norm {
+                PixelNorm::MeanStd { mean, std } => (x - mean[c]) / std[c],
+                PixelNorm::SignedUnit => x * 2.0 - 1.0,
+            }));
+        }
+    }
+    Ok(Tensor::from_vec(
+        data,
+        (frames.len(), 3, height, width),
+        device,
+    )?)
 }
 
 /// Rescales each image to [0, 1], resizes it to `height` x `width` (antialiased bilinear,
@@ -300,25 +398,62 @@ pub fn images_to_tensor(
     norm: PixelNorm,
     device: &Device,
 ) -> Result<Tensor> {
-    let plane = height * width;
-    let mut data = Vec::with_capacity(images.len() * 3 * plane);
-    for image in images {
-        let unit = to_planar_unit(image);
-        let size = (image.height() as usize, image.width() as usize);
-        let mut resized = resize_planar(&unit, 3, size, (height, width));
-        for (c, channel) in resized.chunks_exact_mut(plane).enumerate() {
-            match norm {
-                PixelNorm::MeanStd { mean, std } => channel
-                    .iter_mut()
-                    .for_each(|x| *x = (*x - mean[c]) / std[c]),
-                PixelNorm::SignedUnit => channel.iter_mut().for_each(|x| *x = *x * 2.0 - 1.0),
+    let frames: Vec<ModelFrame> = images
+        .iter()
+        .map(|image| ModelFrame::from_rgb(image, height, width))
+        .collect();
+    frames_to_tensor(&frames.iter().collect::<Vec<_>>(), norm, device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The reference order of work: the whole image to planar f32 in [0, 1], then the resize.
+    fn resized_from_a_full_copy(image: &RgbImage, height: usize, width: usize) -> Vec<f32> {
+        let plane = (image.width() * image.height()) as usize;
+        let mut unit = vec![0f32; 3 * plane];
+        for (i, px) in image.as_raw().chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                unit[c * plane + i] = f32::from(px[c]) * (1.0 / 255.0);
             }
         }
-        data.extend_from_slice(&resized);
+        let size = (image.height() as usize, image.width() as usize);
+        resize_planar(&unit, 3, size, (height, width))
     }
-    Ok(Tensor::from_vec(
-        data,
-        (images.len(), 3, height, width),
-        device,
-    )?)
+
+    #[test]
+    fn a_model_frame_equals_resizing_a_full_f32_copy_bit_for_bit() {
+        let image = RgbImage::from_fn(37, 23, |x, y| {
+            image::Rgb([(x * 7 + y) as u8, (y * 11) as u8, (x * y) as u8 ^ 0x5a])
+        });
+        // Down, up, one axis only, and the same size (no resize at all).
+        for (h, w) in [(8, 14), (40, 61), (23, 9), (5, 37), (23, 37), (1, 1)] {
+            let frame = ModelFrame::from_rgb(&image, h, w);
+            let want = resized_from_a_full_copy(&image, h, w);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(frame.pixels()), bits(&want), "{h}x{w}");
+            assert_eq!((frame.size(), frame.source_size()), ((h, w), (37, 23)));
+        }
+    }
+
+    #[test]
+    fn frames_of_different_sizes_are_not_stacked() {
+        let image = RgbImage::new(4, 4);
+        let (a, b) = (
+            ModelFrame::from_rgb(&image, 2, 2),
+            ModelFrame::from_rgb(&image, 2, 3),
+        );
+        assert!(frames_to_tensor(&[&a, &b], PixelNorm::SignedUnit, &Device::Cpu).is_err());
+        let t = frames_to_tensor(&[&a, &a], PixelNorm::SignedUnit, &Device::Cpu).unwrap();
+        assert_eq!(t.dims(), &[2, 3, 2, 2]);
+        // Black is -1 in DC-AE's scaling.
+        assert!(t
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .all(|&x| x == -1.0));
+    }
 }

@@ -12,6 +12,7 @@ use crate::domain::{
     compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
 };
 use crate::error::{Error, Result};
+use crate::image_input::ModelFrame;
 use crate::models::flow::{seeded_noise, Euler};
 use crate::models::frame_dit::FrameContext;
 use crate::models::geometry_decoder::Geometry;
@@ -125,7 +126,10 @@ impl Pipeline {
 
     /// What the request contract checks requests against.
     pub fn limits(&self) -> ModelLimits {
-        ModelLimits::new(self.config().history_frames)
+        ModelLimits::new(
+            self.config().history_frames,
+            (self.config().input.height, self.config().input.width),
+        )
     }
 
     fn device(&self) -> &Device {
@@ -133,18 +137,26 @@ impl Pipeline {
     }
 
     /// Static encoder: images to static tokens `[1, n, l, c]`.
-    pub fn static_tokens(&self, frames: &[RgbImage]) -> Result<Tensor> {
+    pub fn static_tokens(&self, frames: &[ModelFrame]) -> Result<Tensor> {
         Ok(self.static_tokens_batch(&[frames])?.remove(0))
+    }
+
+    /// Images resized to the model's input size, as requests hold their frames.
+    pub fn model_frames(&self, images: &[RgbImage]) -> Vec<ModelFrame> {
+        let cfg = self.config();
+        let (h, w) = (cfg.input.height, cfg.input.width);
+        images
+            .iter()
+            .map(|image| ModelFrame::from_rgb(image, h, w))
+            .collect()
     }
 
     /// Static encoder over the frames of several requests in one forward pass (the server's
     /// dynamic batching): tokens `[1, n_i, l, c]` for each request.
-    pub fn static_tokens_batch(&self, frame_sets: &[&[RgbImage]]) -> Result<Vec<Tensor>> {
-        let cfg = self.config();
-        let (h, w) = (cfg.input.height, cfg.input.width);
-        let all: Vec<RgbImage> = frame_sets.iter().flat_map(|f| f.iter().cloned()).collect();
+    pub fn static_tokens_batch(&self, frame_sets: &[&[ModelFrame]]) -> Result<Vec<Tensor>> {
+        let all: Vec<&ModelFrame> = frame_sets.iter().flat_map(|f| f.iter()).collect();
         let enc = &self.model.static_encoder;
-        let features = enc.encode_images(&all, h, w, self.device())?.features;
+        let features = enc.encode_frames(&all, self.device())?.features;
         let mut start = 0;
         let mut out = Vec::with_capacity(frame_sets.len());
         for frames in frame_sets {

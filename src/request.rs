@@ -5,10 +5,9 @@
 //! drift apart, and the pipeline takes only what passed.
 
 use image::RgbImage;
-use rayon::prelude::*;
 
 use crate::domain::{DrivingCommand, EgoInput, EgoStatus};
-use crate::image_input::{decode_image, image_size};
+use crate::image_input::{decode_image, image_size, ModelFrame};
 
 /// Most future frames one predict request may ask for.
 pub const MAX_HORIZON: usize = 16;
@@ -111,18 +110,22 @@ impl TaskKind {
 /// times a 4K camera's.
 pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 1 << 25;
 
-/// What the model takes (its history length, from its config) and how large a frame may be.
+/// What the model takes (its history length and input size, from its config) and how large a
+/// frame may be.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ModelLimits {
     pub history_frames: usize,
+    /// `(height, width)` the static encoder reads: frames are resized to it as they are decoded.
+    pub input_size: (usize, usize),
     /// Width x height of one frame, checked from the image header before decoding.
     pub max_image_pixels: u64,
 }
 
 impl ModelLimits {
-    pub fn new(history_frames: usize) -> Self {
+    pub fn new(history_frames: usize, input_size: (usize, usize)) -> Self {
         Self {
             history_frames,
+            input_size,
             max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
         }
     }
@@ -175,45 +178,67 @@ pub struct RawRequest {
     pub options: RawOptions,
 }
 
-/// The checked history every task reads: 1 to `history_frames` frames of one size, oldest
-/// first, one finite ego status per frame, and the current command.
+/// The checked history every task reads: 1 to `history_frames` frames that arrived at one
+/// size, oldest first, resized to the model's input size; one finite ego status per frame, and
+/// the current command.
 #[derive(Clone, Debug)]
 pub struct History {
-    frames: Vec<RgbImage>,
+    frames: Vec<ModelFrame>,
     ego: Vec<EgoStatus>,
     command: DrivingCommand,
 }
 
 impl History {
+    /// A history of decoded images (the CLI, the evaluator, tests): each is checked, then
+    /// resized to the model's input size as [`validate`] does it.
+    pub fn from_images(
+        images: &[RgbImage],
+        ego: EgoInput,
+        command: DrivingCommand,
+        limits: &ModelLimits,
+    ) -> Result<Self, RequestError> {
+        check_frame_count(images.len(), limits)?;
+        let frames = images
+            .iter()
+            .map(|image| {
+                check_frame_size("frame", image.dimensions(), limits.max_image_pixels)?;
+                Ok(model_frame(image, limits))
+            })
+            .collect::<Result<_, RequestError>>()?;
+        Self::new(frames, ego, command, limits)
+    }
+
     /// The one check of a history, whatever built it (a transport, the CLI, the evaluator).
     pub fn new(
-        frames: Vec<RgbImage>,
+        frames: Vec<ModelFrame>,
         ego: EgoInput,
         command: DrivingCommand,
         limits: &ModelLimits,
     ) -> Result<Self, RequestError> {
         check_frame_count(frames.len(), limits)?;
-        let first = frames[0].dimensions();
+        let first = frames[0].source_size();
         if let Some((i, f)) = frames
             .iter()
             .enumerate()
-            .find(|(_, f)| f.dimensions() != first)
+            .find(|(_, f)| f.source_size() != first)
         {
+            let (w, h) = f.source_size();
             return Err(RequestError::unacceptable(
                 "frames",
                 format!(
-                    "frames differ in size: frame 0 is {}x{}, frame {i} is {}x{} (width x height)",
-                    first.0,
-                    first.1,
-                    f.width(),
-                    f.height()
+                    "frames differ in size: frame 0 is {}x{}, frame {i} is {w}x{h} (width x height)",
+                    first.0, first.1,
                 ),
             ));
         }
-        if first.0 == 0 || first.1 == 0 {
+        if let Some(f) = frames.iter().find(|f| f.size() != limits.input_size) {
+            let (h, w) = f.size();
             return Err(RequestError::unacceptable(
                 "frames",
-                format!("frames are {}x{}: empty images", first.0, first.1),
+                format!(
+                    "a frame resized to {w}x{h}, where the model reads {}x{} (width x height)",
+                    limits.input_size.1, limits.input_size.0
+                ),
             ));
         }
         let n = frames.len();
@@ -246,13 +271,14 @@ impl History {
         })
     }
 
-    /// Oldest first.
-    pub fn frames(&self) -> &[RgbImage] {
+    /// Oldest first, at the model's input size.
+    pub fn frames(&self) -> &[ModelFrame] {
         &self.frames
     }
 
-    pub fn into_frames(self) -> Vec<RgbImage> {
-        self.frames
+    /// `(width, height)` the frames arrived at.
+    pub fn source_size(&self) -> (u32, u32) {
+        self.frames[0].source_size()
     }
 
     /// One status per frame.
@@ -378,13 +404,14 @@ impl TaskInput for PredictRequest {
 }
 
 /// Checks and decodes a raw request for task `T`: options and command first, the frame count
-/// before any frame is decoded, then the frames (in parallel) and the history.
+/// before any frame is decoded, then the frames (one at a time, each resized to the model's
+/// input size as it is decoded) and the history.
 pub fn validate<T: TaskInput>(raw: RawRequest, limits: &ModelLimits) -> Result<T, RequestError> {
     let options = Options::parse(T::KIND, &raw.options)?;
     let command = parse_command(raw.command.as_deref())?;
     let ego = parse_ego(raw.ego)?;
     check_frame_count(raw.frames.len(), limits)?;
-    let frames = decode_frames(raw.frames, limits.max_image_pixels)?;
+    let frames = decode_frames(raw.frames, limits)?;
     let history = History::new(frames, ego, command, limits)?;
     T::from_parts(history, &options)
 }
@@ -402,34 +429,54 @@ fn check_frame_count(n: usize, limits: &ModelLimits) -> Result<(), RequestError>
     Ok(())
 }
 
-/// Decodes the frames in parallel; each frame's size is read from its header and checked
-/// before its pixels are decoded (a small file may declare a huge image).
-fn decode_frames(frames: Vec<RawFrame>, max_pixels: u64) -> Result<Vec<RgbImage>, RequestError> {
-    let check = |name: &str, (w, h): (u32, u32)| {
-        let pixels = u64::from(w) * u64::from(h);
-        if pixels > max_pixels {
-            return Err(RequestError::unacceptable(
-                "frame",
-                format!(
-                    "{}: {w}x{h} is {pixels} pixels, over the server's {max_pixels}-pixel limit \
-                     (--max-image-pixels)",
-                    quote(name)
-                ),
-            ));
-        }
-        Ok(())
-    };
+/// Refuses a frame of no pixels, or of more than `max_pixels` (read from its header, before a
+/// small file that declares a huge image is decoded).
+fn check_frame_size(name: &str, (w, h): (u32, u32), max_pixels: u64) -> Result<(), RequestError> {
+    let pixels = u64::from(w) * u64::from(h);
+    if pixels == 0 {
+        return Err(RequestError::unacceptable(
+            "frames",
+            format!("{}: {w}x{h} is an empty image", quote(name)),
+        ));
+    }
+    if pixels > max_pixels {
+        return Err(RequestError::unacceptable(
+            "frame",
+            format!(
+                "{}: {w}x{h} is {pixels} pixels, over the server's {max_pixels}-pixel limit \
+                 (--max-image-pixels)",
+                quote(name)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn model_frame(image: &RgbImage, limits: &ModelLimits) -> ModelFrame {
+    let (height, width) = limits.input_size;
+    ModelFrame::from_rgb(image, height, width)
+}
+
+/// Decodes and resizes the frames one at a time, each full-size image dropped as soon as it is
+/// resized: a request then holds model-size frames, and at most one frame at its full size.
+fn decode_frames(
+    frames: Vec<RawFrame>,
+    limits: &ModelLimits,
+) -> Result<Vec<ModelFrame>, RequestError> {
     frames
-        .into_par_iter()
+        .into_iter()
         .map(|f| match f {
             RawFrame::Encoded { name, bytes } => {
                 let malformed = |e: crate::Error| RequestError::malformed("frame", e.to_string());
-                check(&name, image_size(&bytes, &name).map_err(malformed)?)?;
-                decode_image(&bytes, &name).map_err(malformed)
+                let size = image_size(&bytes, &name).map_err(malformed)?;
+                check_frame_size(&name, size, limits.max_image_pixels)?;
+                let image = decode_image(&bytes, &name).map_err(malformed)?;
+                drop(bytes);
+                Ok(model_frame(&image, limits))
             }
             RawFrame::Decoded(image) => {
-                check("frame", image.dimensions())?;
-                Ok(image)
+                check_frame_size("frame", image.dimensions(), limits.max_image_pixels)?;
+                Ok(model_frame(&image, limits))
             }
         })
         .collect()
@@ -573,6 +620,7 @@ mod tests {
 
     const LIMITS: ModelLimits = ModelLimits {
         history_frames: 4,
+        input_size: (4, 8),
         max_image_pixels: 64,
     };
 

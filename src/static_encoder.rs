@@ -8,7 +8,7 @@ use image::RgbImage;
 
 use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
-use crate::image_input::{images_to_tensor, PixelNorm};
+use crate::image_input::{frames_to_tensor, images_to_tensor, ModelFrame, PixelNorm};
 use crate::models::dcae::{DcAe, DcAeConfig};
 use crate::models::dinov3::{Dinov3, Dinov3Config};
 
@@ -175,6 +175,16 @@ impl StaticEncoder {
     ) -> Result<Encoded> {
         self.check_input_size(height, width)?;
         let pixels = images_to_tensor(images, height, width, self.pixel_norm(), device)?;
+        self.encode_pixels(&pixels)
+    }
+
+    /// Normalises and encodes frames already at the model's input size.
+    pub fn encode_frames(&self, frames: &[&ModelFrame], device: &Device) -> Result<Encoded> {
+        if let Some(f) = frames.first() {
+            let (height, width) = f.size();
+            self.check_input_size(height, width)?;
+        }
+        let pixels = frames_to_tensor(frames, self.pixel_norm(), device)?;
         self.encode_pixels(&pixels)
     }
 }

@@ -304,6 +304,113 @@ async fn slow_bodies_get_408_and_open_connections_are_bounded() {
 }
 
 #[tokio::test]
+async fn grpc_connections_share_the_connection_limit_and_their_streams_are_bounded() {
+    use std::time::Duration;
+    for bad in ["0", "-1", "x"] {
+        for flag in ["--grpc-max-streams", "--grpc-concurrency"] {
+            let run = common::unidwm(&["serve", &format!("{flag}={bad}")]);
+            assert_eq!(run.code, Some(2), "{flag}={bad}: {}", run.stderr);
+            assert!(run.stderr.contains(flag), "{}", run.stderr);
+        }
+    }
+    let server = Server::start(&["--max-connections", "2", "--grpc-max-streams", "1"]).await;
+    let channel = tonic::transport::Channel::from_shared(server.grpc.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    // An open `Drive` session holds the connection's only stream: another call on the same
+    // connection waits until it ends.
+    let mut world = WorldModelClient::new(channel.clone());
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::DriveRequest>(1);
+    let outbound =
+        futures_util::stream::unfold(rx, |mut rx: tokio::sync::mpsc::Receiver<_>| async move {
+            rx.recv().await.map(|m| (m, rx))
+        });
+    let session = world.drive(outbound).await.unwrap().into_inner();
+    let mut probe = GrpcInferenceServiceClient::new(channel.clone());
+    let live = || oip::ServerLiveRequest {};
+    let held = tokio::time::timeout(Duration::from_millis(1500), probe.server_live(live())).await;
+    assert!(
+        held.is_err(),
+        "a second stream was served beside the open session"
+    );
+    drop((tx, session));
+    let answered = tokio::time::timeout(Duration::from_secs(10), probe.server_live(live()))
+        .await
+        .expect("served once the session ended")
+        .unwrap();
+    assert!(answered.into_inner().live);
+
+    // The gRPC connection holds one of the two places, an idle HTTP connection the other: a
+    // third connection waits until the gRPC one closes.
+    let addr = server.http.trim_start_matches("http://").to_string();
+    let _idle = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let impatient = reqwest::Client::builder()
+        .timeout(Duration::from_millis(1500))
+        .build()
+        .unwrap();
+    let third = impatient.get(server.url("/health/live")).send().await;
+    assert!(
+        third.is_err(),
+        "a third connection was served beside two open ones"
+    );
+    drop((world, probe, channel));
+    drop(_idle);
+    let r = reqwest::Client::builder()
+        .timeout(Duration::from_secs(10))
+        .build()
+        .unwrap()
+        .get(server.url("/health/live"))
+        .send()
+        .await
+        .expect("served once the gRPC connection closed");
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn a_grpc_message_that_never_arrives_is_answered_within_the_timeouts() {
+    use std::time::{Duration, Instant};
+    let server = Server::start(&["--body-timeout-s", "1", "--request-timeout-s", "1"]).await;
+    // A unary call whose request message never comes: headers, then an open, silent body.
+    let (_tx, rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, std::io::Error>>(1);
+    let silent =
+        futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|m| (m, rx)) });
+    let client = reqwest::Client::builder()
+        .http2_prior_knowledge()
+        .build()
+        .unwrap();
+    let started = Instant::now();
+    let call = client
+        .post(format!(
+            "{}/inference.GRPCInferenceService/ServerLive",
+            server.grpc
+        ))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(reqwest::Body::wrap_stream(silent))
+        .send();
+    let r = tokio::time::timeout(Duration::from_secs(15), call)
+        .await
+        .expect("answered, not held")
+        .unwrap();
+    let status = r
+        .headers()
+        .get("grpc-status")
+        .map(|v| v.to_str().unwrap().to_string());
+    assert!(
+        status.as_deref().is_some_and(|s| s != "0"),
+        "a gRPC error, not {status:?}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(10),
+        "{:?}",
+        started.elapsed()
+    );
+}
+
+#[tokio::test]
 async fn a_slow_request_head_is_closed_within_the_header_timeout() {
     use std::time::{Duration, Instant};
     use tokio::io::{AsyncReadExt, AsyncWriteExt};

@@ -16,9 +16,14 @@ use unidwm::request::{
     History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
 };
 
+fn tiny_config() -> WorldModelConfig {
+    let arch = preset_static_encoder("tiny").unwrap();
+    WorldModelConfig::preset("tiny", &arch, "static_encoder").unwrap()
+}
+
 fn tiny(seed: u64) -> Pipeline {
     let arch = preset_static_encoder("tiny").unwrap();
-    let cfg = WorldModelConfig::preset("tiny", &arch, "static_encoder").unwrap();
+    let cfg = tiny_config();
     Pipeline::new(
         WorldModel::random(cfg, &arch, None, seed, &Device::Cpu)
             .unwrap()
@@ -72,8 +77,9 @@ fn request(n: usize, seed: u64) -> Req {
         acceleration: [0.2, 0.0],
         command: None,
     });
-    let limits = ModelLimits::new(4);
-    let history = History::new(frames(n), ego, DrivingCommand::Straight, &limits).unwrap();
+    let cfg = tiny_config();
+    let limits = ModelLimits::new(cfg.history_frames, (cfg.input.height, cfg.input.width));
+    let history = History::from_images(&frames(n), ego, DrivingCommand::Straight, &limits).unwrap();
     Req { history, seed }
 }
 

@@ -410,8 +410,8 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
             RgbImage::from_raw(w as u32, h as u32, data).expect("image buffer matches its size")
         })
         .collect();
-    let history = History::new(
-        images,
+    let history = History::from_images(
+        &images,
         EgoInput::default(),
         DrivingCommand::Straight,
         &pipeline.limits(),

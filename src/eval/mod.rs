@@ -339,8 +339,8 @@ impl Evaluator<'_> {
                 command: None,
             })
             .collect();
-        let history = History::new(
-            sample.images[first..n].to_vec(),
+        let history = History::from_images(
+            &sample.images[first..n],
             EgoInput::PerFrame(ego),
             seq.command,
             &pipeline.limits(),

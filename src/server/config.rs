@@ -72,9 +72,16 @@ pub struct ServeArgs {
     /// Requests run through the model before readiness turns 200 (first-call costs).
     #[arg(long, env = "UNIDWM_WARMUP_REQUESTS", default_value_t = 1)]
     pub warmup_requests: usize,
-    /// Open HTTP connections at most; more wait until one closes.
+    /// Open connections at most, HTTP and gRPC together; more wait until one closes.
     #[arg(long, env = "UNIDWM_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_connections: u64,
+    /// HTTP/2 streams one connection may have open at once (each gRPC call or `Drive` session
+    /// is one); a client's further calls wait until one ends.
+    #[arg(long, env = "UNIDWM_GRPC_MAX_STREAMS", default_value_t = 128, value_parser = clap::value_parser!(u32).range(1..))]
+    pub grpc_max_streams: u32,
+    /// gRPC requests of one connection being handled at once; the rest wait.
+    #[arg(long, env = "UNIDWM_GRPC_CONCURRENCY", default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub grpc_concurrency: u64,
     /// Seconds a client may take to send a request's line and headers (HTTP/1.1), counted from
     /// when the server starts reading them; a slower connection is closed. An idle keep-alive
     /// connection is closed after as long, so a proxy's upstream keep-alive timeout should be

@@ -77,7 +77,7 @@ impl ModelInfo {
 
     /// What the request contract checks requests against, with the default pixel limit.
     pub fn limits(&self) -> ModelLimits {
-        ModelLimits::new(self.history_frames)
+        ModelLimits::new(self.history_frames, (self.height, self.width))
     }
 }
 

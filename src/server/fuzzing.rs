@@ -24,6 +24,7 @@ use crate::request::{
 /// a 1-megapixel frame limit, so that a frame the fuzzer makes decodes quickly.
 pub const LIMITS: ModelLimits = ModelLimits {
     history_frames: 4,
+    input_size: (16, 28),
     max_image_pixels: 1 << 20,
 };
 
@@ -71,6 +72,11 @@ fn oip_items(inputs: Vec<InTensor>, params: &HashMap<String, Param>) -> Result<(
 /// header is sent (bit 0) and, with the next two bytes (little-endian), its value, or (bit 1)
 /// the next byte as its raw text; the rest is the body.
 pub fn oip_rest(data: &[u8]) {
+    let _ = oip_rest_request(data);
+}
+
+/// [`oip_rest`], answering whether the request passed every check before the engine.
+pub fn oip_rest_request(data: &[u8]) -> Result<(), ApiError> {
     let (flags, rest) = split_first(data);
     let (header, body) = match flags & 3 {
         1 if rest.len() >= 2 => (
@@ -84,12 +90,10 @@ pub fn oip_rest(data: &[u8]) {
         _ => (None, rest),
     };
     let header = header.and_then(|h| HeaderValue::from_str(&h).ok());
-    let _ = (|| -> Result<(), ApiError> {
-        let (header, inputs) = oip_rest::parse_body(header.as_ref(), body, JSON_LIMIT)?;
-        oip_rest::requested_outputs(&header)?;
-        let params = oip::params_from_json(header.get("parameters"));
-        oip_items(inputs, &params)
-    })();
+    let (header, inputs) = oip_rest::parse_body(header.as_ref(), body, JSON_LIMIT)?;
+    oip_rest::requested_outputs(&header)?;
+    let params = oip::params_from_json(header.get("parameters"));
+    oip_items(inputs, &params)
 }
 
 /// `inference.GRPCInferenceService/ModelInfer`: the bytes as the protobuf message.
@@ -190,6 +194,6 @@ pub fn image(data: &[u8]) {
         ..Default::default()
     };
     if let Ok(plan) = validate::<PlanRequest>(raw, &LIMITS) {
-        let _ = crate::image_input::resize_rgb(&plan.history.frames()[0], 16, 28);
+        let _ = plan.history.frames()[0].to_rgb8();
     }
 }

@@ -17,6 +17,7 @@ use super::auth::grpc_interceptor;
 use super::engine::Submit;
 use super::error::{ApiError, ErrorKind, REQUEST_ID_HEADER};
 use super::input::validated;
+use super::listener::{ConnectionLimits, LimitedListener};
 use super::oip::{self, Data, InTensor, Param};
 use super::proto::inference as pb_oip;
 use super::proto::unidwm as pb;
@@ -102,34 +103,28 @@ pub async fn routes(
         .add_service(inference))
 }
 
-/// Serves [`routes`] on a listener of its own until `shutdown`.
+/// Serves [`routes`] on a listener of its own until `shutdown`, with the per-connection bounds
+/// of `limits` (streams open at once, requests running at once).
 pub async fn serve(
     state: AppState,
-    listener: tokio::net::TcpListener,
+    listener: LimitedListener,
+    limits: ConnectionLimits,
     shutdown: watch::Receiver<bool>,
 ) -> Result<(), String> {
     let routes = routes(state, shutdown.clone()).await?;
     let mut rx = shutdown;
-    // Bounds per connection: streams open at once, and requests running at once (the rest wait).
     tonic::transport::Server::builder()
-        .max_concurrent_streams(GRPC_MAX_STREAMS)
-        .concurrency_limit_per_connection(GRPC_CONCURRENCY_PER_CONNECTION)
+        .max_concurrent_streams(limits.max_streams)
+        .concurrency_limit_per_connection(limits.concurrency)
+        .timeout(limits.grpc_call_timeout)
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
         .add_routes(routes)
-        .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(listener),
-            async move {
-                let _ = rx.wait_for(|s| *s).await;
-            },
-        )
+        .serve_with_incoming_shutdown(listener.into_incoming(), async move {
+            let _ = rx.wait_for(|s| *s).await;
+        })
         .await
         .map_err(|e| format!("gRPC server: {e}"))
 }
-
-/// Concurrent HTTP/2 streams one gRPC connection may open (a `Drive` session is one).
-const GRPC_MAX_STREAMS: u32 = 128;
-/// Requests of one gRPC connection that run at once.
-const GRPC_CONCURRENCY_PER_CONNECTION: usize = 64;
 
 /// New requests are refused while draining, as over HTTP.
 fn check_accepting(state: &AppState) -> Result<(), ApiError> {

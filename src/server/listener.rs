@@ -1,8 +1,9 @@
-//! The HTTP listener with a bound on open connections (`--max-connections`): past it, new
-//! connections wait in the kernel's backlog until one closes, so a flood of idle or slow
-//! clients cannot grow the server's memory without bound. [`serve`] runs the connections with
-//! a header read timeout (`--header-timeout-s`), so a client that never finishes its request
-//! head cannot hold a place either.
+//! Listeners with a bound on open connections (`--max-connections`, shared by the HTTP and gRPC
+//! ports): past it, new connections wait in the kernel's backlog until one closes, so a flood of
+//! idle or slow clients cannot grow the server's memory without bound. [`serve`] runs the HTTP
+//! connections with a header read timeout (`--header-timeout-s`), so a client that never
+//! finishes its request head cannot hold a place either, and with the HTTP/2 bounds of
+//! [`ConnectionLimits`], which also hold for gRPC on its own port.
 
 use std::future::Future;
 use std::io;
@@ -29,12 +30,35 @@ pub struct LimitedListener {
 }
 
 impl LimitedListener {
-    pub fn new(inner: TcpListener, max_connections: usize) -> Self {
-        Self {
-            inner,
-            permits: Arc::new(Semaphore::new(max_connections)),
-        }
+    /// A listener whose connections each hold one of `permits` while open; listeners given
+    /// the same permits share the bound.
+    pub fn new(inner: TcpListener, permits: Arc<Semaphore>) -> Self {
+        Self { inner, permits }
     }
+
+    /// The accepted connections as a stream, for tonic's server.
+    pub fn into_incoming(self) -> impl futures_util::Stream<Item = io::Result<LimitedStream>> {
+        futures_util::stream::unfold(self, |mut listener| async move {
+            let (io, _) = axum::serve::Listener::accept(&mut listener).await;
+            Some((Ok(io), listener))
+        })
+    }
+}
+
+/// What one connection may ask of the server at once.
+#[derive(Clone, Copy, Debug)]
+pub struct ConnectionLimits {
+    /// HTTP/1.1: time to send a request head (`--header-timeout-s`).
+    pub header_timeout: Duration,
+    /// HTTP/2: streams open at once (`--grpc-max-streams`), announced in the connection's
+    /// settings, so a client queues further calls itself.
+    pub max_streams: u32,
+    /// Requests being handled at once (`--grpc-concurrency`); the rest wait.
+    pub concurrency: usize,
+    /// gRPC port: a call's handling until its response starts, its request message's arrival
+    /// included (`--body-timeout-s` + `--request-timeout-s`, so the engine's own deadline
+    /// answers first); a client's `grpc-timeout` shortens it.
+    pub grpc_call_timeout: Duration,
 }
 
 /// A connection holding its place until it closes.
@@ -64,6 +88,14 @@ impl axum::serve::Listener for LimitedListener {
 
     fn local_addr(&self) -> io::Result<Self::Addr> {
         self.inner.local_addr()
+    }
+}
+
+impl tonic::transport::server::Connected for LimitedStream {
+    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+
+    fn connect_info(&self) -> Self::ConnectInfo {
+        self.stream.connect_info()
     }
 }
 
@@ -145,13 +177,13 @@ impl http_body::Body for UntilShutdown {
 /// resolves, then stops accepting, lets each connection finish its requests and returns when
 /// all have closed. This is `axum::serve` with graceful shutdown, plus hyper's HTTP/1 header
 /// read timeout, which `axum::serve` does not set (it gives hyper no timer): a connection whose
-/// request head has not fully arrived `header_timeout` after hyper starts reading it (idle
-/// keep-alive connections included) is closed. On shutdown, a request whose body is still
+/// request head has not fully arrived `limits.header_timeout` after hyper starts reading it
+/// (idle keep-alive connections included) is closed. On shutdown, a request whose body is still
 /// arriving is answered 503 at once ([`UntilShutdown`]).
 pub async fn serve(
     mut listener: LimitedListener,
     app: axum::Router,
-    header_timeout: Duration,
+    limits: ConnectionLimits,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) {
     // Connections watch `signal_rx` being dropped (shutdown) and hold `close_rx` until they end.
@@ -167,7 +199,7 @@ pub async fn serve(
             _ = signal_tx.closed() => break,
         };
         let signal = signal_tx.clone();
-        let service = TowerToHyperService::new(tower::ServiceExt::map_request(
+        let service = tower::ServiceExt::map_request(
             app.clone(),
             move |req: axum::http::Request<Incoming>| {
                 // gRPC streams (single-port mode) end on shutdown in their own way.
@@ -189,6 +221,11 @@ pub async fn serve(
                     })
                 })
             },
+        );
+        // Per connection, as tonic applies it on the gRPC port.
+        let service = TowerToHyperService::new(tower::limit::ConcurrencyLimit::new(
+            service,
+            limits.concurrency,
         ));
         let signal_tx = signal_tx.clone();
         let close_rx = close_rx.clone();
@@ -197,9 +234,12 @@ pub async fn serve(
             builder
                 .http1()
                 .timer(TokioTimer::new())
-                .header_read_timeout(header_timeout);
+                .header_read_timeout(limits.header_timeout);
             // CONNECT protocol, as axum::serve enables it (HTTP/2 websockets).
-            builder.http2().enable_connect_protocol();
+            builder
+                .http2()
+                .enable_connect_protocol()
+                .max_concurrent_streams(limits.max_streams);
             let conn = builder.serve_connection_with_upgrades(TokioIo::new(io), service);
             tokio::pin!(conn);
             // Fused: after it fires once, the loop waits for the connection alone.

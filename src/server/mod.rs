@@ -12,6 +12,7 @@ mod http;
 pub mod input;
 mod listener;
 pub mod oip;
+mod oip_json;
 mod oip_rest;
 mod openapi;
 mod scheduler;
@@ -181,8 +182,8 @@ fn warm_up(pipeline: &Pipeline, requests: usize) -> Result<()> {
         cfg.input.height as u32,
         image::Rgb([128, 128, 128]),
     );
-    let history = History::new(
-        vec![frame; cfg.history_frames],
+    let history = History::from_images(
+        &vec![frame; cfg.history_frames],
         EgoInput::default(),
         Default::default(),
         &pipeline.limits(),
@@ -248,20 +249,31 @@ async fn run(args: ServeArgs) -> Result<()> {
         let _ = signal_tx.send(true);
     });
 
-    let max_connections = args.max_connections as usize;
-    let header_timeout = Duration::from_secs_f64(args.header_timeout_s);
+    // One bound on open connections over both ports.
+    let connection_slots = Arc::new(tokio::sync::Semaphore::new(args.max_connections as usize));
+    let limits = listener::ConnectionLimits {
+        header_timeout: Duration::from_secs_f64(args.header_timeout_s),
+        max_streams: args.grpc_max_streams,
+        concurrency: args.grpc_concurrency as usize,
+        grpc_call_timeout: Duration::from_secs_f64(args.body_timeout_s + args.request_timeout_s),
+    };
     let app = http::router(state.clone(), &args.cors_origin)
         .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?;
     let servers = async {
         match grpc_listener {
             Some(grpc_listener) => {
                 let http = listener::serve(
-                    LimitedListener::new(http_listener, max_connections),
+                    LimitedListener::new(http_listener, connection_slots.clone()),
                     app,
-                    header_timeout,
+                    limits,
                     shutdown_signalled(shutdown_rx.clone()),
                 );
-                let grpc = grpc::serve(state.clone(), grpc_listener, shutdown_rx.clone());
+                let grpc = grpc::serve(
+                    state.clone(),
+                    LimitedListener::new(grpc_listener, connection_slots),
+                    limits,
+                    shutdown_rx.clone(),
+                );
                 let http = async {
                     http.await;
                     Ok::<_, String>(())
@@ -271,9 +283,9 @@ async fn run(args: ServeArgs) -> Result<()> {
             None => {
                 let grpc = grpc::routes(state.clone(), shutdown_rx.clone()).await?;
                 listener::serve(
-                    LimitedListener::new(http_listener, max_connections),
+                    LimitedListener::new(http_listener, connection_slots),
                     single_port(app, grpc),
-                    header_timeout,
+                    limits,
                     shutdown_signalled(shutdown_rx.clone()),
                 )
                 .await;

@@ -683,57 +683,6 @@ pub fn params_from_json(value: Option<&Value>) -> HashMap<String, Param> {
     out
 }
 
-/// Flattens nested JSON arrays into `datatype` values.
-pub fn data_from_json(name: &str, datatype: &str, value: &Value) -> Result<Data, ApiError> {
-    fn flatten<'a>(v: &'a Value, out: &mut Vec<&'a Value>) {
-        match v {
-            Value::Array(items) => items.iter().for_each(|i| flatten(i, out)),
-            other => out.push(other),
-        }
-    }
-    let mut items = Vec::new();
-    flatten(value, &mut items);
-    let bad = |i: usize| {
-        ApiError::bad_request(
-            name,
-            format!("{name}: element {i} is not a {datatype} value"),
-        )
-    };
-    match datatype {
-        "UINT8" => items
-            .iter()
-            .enumerate()
-            .map(|(i, v)| {
-                v.as_u64()
-                    .filter(|x| *x <= 255)
-                    .map(|x| x as u8)
-                    .ok_or_else(|| bad(i))
-            })
-            .collect::<Result<_, _>>()
-            .map(Data::U8),
-        "FP32" => items
-            .iter()
-            .enumerate()
-            .map(|(i, v)| v.as_f64().map(|x| x as f32).ok_or_else(|| bad(i)))
-            .collect::<Result<_, _>>()
-            .map(Data::F32),
-        "BYTES" => items
-            .iter()
-            .enumerate()
-            .map(|(i, v)| {
-                v.as_str()
-                    .map(|s| s.as_bytes().to_vec())
-                    .ok_or_else(|| bad(i))
-            })
-            .collect::<Result<_, _>>()
-            .map(Data::Bytes),
-        other => Err(ApiError::bad_request(
-            name,
-            format!("{name}: unsupported datatype {other}"),
-        )),
-    }
-}
-
 /// JSON data of an output tensor.
 pub fn data_to_json(data: &Data) -> Value {
     match data {

@@ -10,9 +10,10 @@ use serde_json::{json, Value};
 
 use super::error::{ApiError, ErrorKind};
 use super::oip::{
-    check_model, data_from_json, data_to_json, element_count, infer, metadata_json,
-    params_from_json, Data, InTensor, OutTensor, Param, EXTENSIONS, MODEL_VERSION,
+    check_model, data_to_json, element_count, infer, metadata_json, params_from_json, Data,
+    InTensor, OutTensor, Param, EXTENSIONS, MODEL_VERSION,
 };
+use super::oip_json::{InferBody, InputJson, Inputs};
 use super::tasks::read_body;
 use super::{wire, AppState};
 
@@ -130,7 +131,8 @@ pub(super) fn parse_body(
                 )
             })?,
     };
-    // A parsed JSON number costs about 20 times its text; a bound on the text bounds that.
+    // Tensor data is read into compact lists (`oip_json`); the rest of the body is parsed as a
+    // JSON tree, some 20 times its text, which this bound on the text bounds.
     if json_len > json_limit {
         return Err(ApiError::new(
             ErrorKind::PayloadTooLarge,
@@ -142,26 +144,27 @@ pub(super) fn parse_body(
             ),
         ));
     }
-    let header: Value = serde_json::from_slice(&bytes[..json_len]).map_err(|e| {
+    let body: InferBody = serde_json::from_slice(&bytes[..json_len]).map_err(|e| {
         ApiError::bad_request(
             "body",
             format!("the inference request is not valid JSON: {e}"),
         )
     })?;
-    let inputs = parse_inputs(&header, &bytes[json_len..])?;
-    Ok((header, inputs))
+    let inputs = parse_inputs(body.inputs, &bytes[json_len..])?;
+    Ok((body.header, inputs))
 }
 
 /// The `inputs` of a request, with their data from JSON or from the binary tail.
-fn parse_inputs(header: &Value, mut binary: &[u8]) -> Result<Vec<InTensor>, ApiError> {
-    let inputs_json = header
-        .get("inputs")
-        .and_then(Value::as_array)
-        .ok_or_else(|| {
-            ApiError::bad_request("inputs", "the inference request has no `inputs` list")
-        })?;
+fn parse_inputs(inputs_json: Inputs, mut binary: &[u8]) -> Result<Vec<InTensor>, ApiError> {
+    let Inputs::List(inputs_json) = inputs_json else {
+        return Err(ApiError::bad_request(
+            "inputs",
+            "the inference request has no `inputs` list",
+        ));
+    };
     let mut inputs = Vec::with_capacity(inputs_json.len());
-    for input in inputs_json {
+    for InputJson { fields, data } in inputs_json {
+        let input = fields.map(Value::Object).unwrap_or(Value::Null);
         let name = input
             .get("name")
             .and_then(Value::as_str)
@@ -184,7 +187,7 @@ fn parse_inputs(header: &Value, mut binary: &[u8]) -> Result<Vec<InTensor>, ApiE
             .get("parameters")
             .and_then(|p| p.get("binary_data_size"))
             .and_then(Value::as_u64);
-        let data = match (binary_size, input.get("data")) {
+        let data = match (binary_size, data) {
             (Some(size), _) => {
                 let size = usize::try_from(size)
                     .ok()
@@ -199,7 +202,7 @@ fn parse_inputs(header: &Value, mut binary: &[u8]) -> Result<Vec<InTensor>, ApiE
                 binary = rest;
                 Data::from_raw(&name, &datatype, mine, count)?
             }
-            (None, Some(data)) => data_from_json(&name, &datatype, data)?,
+            (None, Some(data)) => data.into_data(&name, &datatype)?,
             (None, None) => {
                 return Err(ApiError::bad_request(
                     &name,

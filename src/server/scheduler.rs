@@ -290,7 +290,7 @@ fn each_or_batched<T, R>(
 /// The static encoder over every request's frames at once, then the dynamic encoder over
 /// each group of histories of the same length.
 fn encode(pipeline: &Pipeline, chosen: Vec<Active>) -> Vec<Outcome> {
-    let frame_sets: Vec<&[image::RgbImage]> = chosen
+    let frame_sets: Vec<&[crate::image_input::ModelFrame]> = chosen
         .iter()
         .map(|a| a.job.work.history().frames())
         .collect();

@@ -345,7 +345,7 @@ pub async fn push(
         raw.command = Some(s.command.name().to_string());
     }
     let request: PlanRequest = validated(raw, engine.limits()).await?;
-    let size = request.history.frames()[0].dimensions();
+    let size = request.history.source_size();
     match s.frame_size {
         Some(first) if first != size => {
             return Err(ApiError::unprocessable(

@@ -472,7 +472,7 @@ fn binary(bytes: Vec<u8>, content_type: &'static str, file: Option<&'static str>
 fn render_reconstruction(
     rec: &ReconstructResponse,
     params: &RenderOptions,
-    frames: Option<Vec<image::RgbImage>>,
+    frames: Option<Vec<crate::image_input::ModelFrame>>,
     info: &ModelInfo,
 ) -> Result<Response, ApiError> {
     Ok(match params.format {

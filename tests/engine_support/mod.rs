@@ -55,7 +55,7 @@ pub fn start(worker: Worker) -> std::thread::JoinHandle<()> {
 pub fn history(pipeline: &Pipeline, n: usize, k: u8, command: DrivingCommand) -> History {
     let cfg = pipeline.config();
     let (h, w) = (cfg.input.height as u32, cfg.input.width as u32);
-    let frames = (0..n)
+    let frames: Vec<RgbImage> = (0..n)
         .map(|i| {
             RgbImage::from_fn(w, h, |x, y| {
                 image::Rgb([
@@ -67,7 +67,7 @@ pub fn history(pipeline: &Pipeline, n: usize, k: u8, command: DrivingCommand) ->
         })
         .collect();
     let ego = EgoInput::One(EgoStatus::from_values([f32::from(k), 0.0, 0.1, 0.0]));
-    History::new(frames, ego, command, &pipeline.limits()).unwrap()
+    History::from_images(&frames, ego, command, &pipeline.limits()).unwrap()
 }
 
 pub fn plan(
