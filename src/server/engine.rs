@@ -536,6 +536,9 @@ impl Worker {
             let start = Instant::now();
             let report = flight.step(pipeline, self.settings.max_batch);
             self.record(&report, start.elapsed());
+            for finished in report.finished {
+                finished.answer();
+            }
         }
     }
 

@@ -108,22 +108,31 @@ pub struct Active {
     stage: Stage,
 }
 
-/// A request answered by a step: whether it succeeded, and when it was started.
+/// A request answered by a step: whether it succeeded, when it was started, and its answer,
+/// which the engine sends once it has counted the step, so a client that reads the metrics or
+/// statistics after its answer finds its request counted.
 pub struct Finished {
     pub ok: bool,
     pub enqueued: Instant,
     pub started: Instant,
     pub task: &'static str,
+    answer: Box<dyn FnOnce()>,
 }
 
 impl Finished {
-    fn of(job: &Job, started: Instant, ok: bool) -> Self {
+    fn of(job: &Job, started: Instant, ok: bool, answer: Box<dyn FnOnce()>) -> Self {
         Self {
             ok,
             enqueued: job.enqueued,
             started,
             task: job.work.task(),
+            answer,
         }
+    }
+
+    /// Sends the answer to the waiting client.
+    pub fn answer(self) {
+        (self.answer)()
     }
 }
 
@@ -265,9 +274,12 @@ fn advance(mut active: Active, stage: Result<Stage, ApiError>) -> Outcome {
 /// Answers a request with an error.
 fn fail(active: Active, error: ApiError) -> Outcome {
     let Active { job, started, .. } = active;
-    let outcome = Finished::of(&job, started, false);
-    job.release().fail(error);
-    Outcome::Finished(outcome)
+    let head = Finished::of(&job, started, false, Box::new(|| ()));
+    let work = job.release();
+    Outcome::Finished(Finished {
+        answer: Box::new(move || work.fail(error)),
+        ..head
+    })
 }
 
 /// Runs `batched` over all items; if it fails, over each item alone, so one bad request fails
@@ -524,19 +536,22 @@ fn decode_step(pipeline: &Pipeline, mut active: Active) -> Outcome {
 }
 
 /// Answers a request with `result` through the reply `pick` finds in its work.
-fn finish<T>(
+fn finish<T: 'static>(
     active: Active,
     pick: impl FnOnce(Work) -> Option<(Result<T, ApiError>, Reply<T>)>,
 ) -> Outcome {
     let Active { job, started, .. } = active;
-    let mut outcome = Finished::of(&job, started, false);
+    let head = Finished::of(&job, started, false, Box::new(|| ()));
     match pick(job.release()) {
-        Some((result, tx)) => {
-            outcome.ok = result.is_ok();
-            let _ = tx.send(result);
-        }
+        Some((result, tx)) => Outcome::Finished(Finished {
+            ok: result.is_ok(),
+            answer: Box::new(move || drop(tx.send(result))),
+            ..head
+        }),
         // Unreachable by construction; the dropped reply answers 503.
-        None => tracing::error!("a {} request reached another task's stage", outcome.task),
+        None => {
+            tracing::error!("a {} request reached another task's stage", head.task);
+            Outcome::Finished(head)
+        }
     }
-    Outcome::Finished(outcome)
 }
