@@ -2,6 +2,7 @@
 //! writes a model directory that loads and resumes.
 
 use candle_core::Device;
+use unidwm::models::world_model::StaticEncoderArch;
 use unidwm::train::{data, TrainOptions, Trainer};
 
 fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
@@ -73,4 +74,69 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     let mut again = Trainer::new(opts, &Device::Cpu).unwrap();
     again.run().unwrap();
     assert!(again.reports.is_empty(), "{:?}", again.reports);
+}
+
+#[test]
+fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_model() {
+    let dir = tempfile::tempdir().unwrap();
+    // The sim autoencoder one stage shorter (f8), with 16 latent channels.
+    let f8 = |latent: usize| {
+        let mut cfg = unidwm::models::world_model::preset_static_encoder("sim")
+            .unwrap()
+            .hf_config();
+        for key in ["encoder", "decoder"] {
+            for field in ["block_out_channels", "layers_per_block", "qkv_multiscales"] {
+                let list = cfg[format!("{key}_{field}")].as_array_mut().unwrap();
+                list.pop();
+            }
+        }
+        for field in [
+            "decoder_act_fns",
+            "decoder_block_types",
+            "decoder_norm_types",
+        ] {
+            cfg[field].as_array_mut().unwrap().pop();
+        }
+        cfg["encoder_block_types"].as_array_mut().unwrap().pop();
+        cfg["latent_channels"] = latent.into();
+        StaticEncoderArch::from_json(cfg).unwrap()
+    };
+    let steps = [2, 1, 1];
+    let mut trainer =
+        Trainer::with_static_encoder(options(dir.path(), steps), Some(f8(16)), &Device::Cpu)
+            .unwrap();
+    trainer.run_until(0).unwrap();
+    assert_eq!(trainer.reports.len(), 1);
+    // Only the autoencoder is written, with its calibrated scaling factor.
+    let enc_dir = dir.path().join("static_encoder");
+    let arch = StaticEncoderArch::read(&enc_dir).unwrap();
+    assert_eq!((arch.stride(), arch.channels()), (8, 16));
+    let StaticEncoderArch::DcAe(cfg) = &arch else {
+        panic!("not a DC-AE")
+    };
+    assert_ne!(cfg.scaling_factor, 1.0);
+    unidwm::static_encoder::StaticEncoder::load(&enc_dir, &Device::Cpu).unwrap();
+    assert!(!dir.path().join("config.json").exists());
+    // Resuming with another autoencoder is refused: the checkpoint is not its.
+    let mut opts = options(dir.path(), steps);
+    opts.resume = true;
+    let mut other = Trainer::with_static_encoder(opts.clone(), Some(f8(32)), &Device::Cpu).unwrap();
+    let e = other.run().unwrap_err();
+    assert!(e.to_string().contains("--static-encoder-config"), "{e}");
+    // With the same one it goes on with stages 1 and 2, on an 8x14 grid.
+    let mut again = Trainer::with_static_encoder(opts, Some(f8(16)), &Device::Cpu).unwrap();
+    again.run().unwrap();
+    let stages: Vec<usize> = again.reports.iter().map(|r| r.stage).collect();
+    assert_eq!(stages, [1, 2]);
+    let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu).unwrap();
+    assert_eq!(model.config.grid(), (8, 14));
+    assert_eq!(model.config.static_encoder.channels, 16);
+}
+
+#[test]
+fn run_until_refuses_a_stage_past_the_last() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = Trainer::new(options(dir.path(), [1, 1, 1]), &Device::Cpu).unwrap();
+    let e = trainer.run_until(3).unwrap_err();
+    assert!(e.to_string().contains("not 3"), "{e}");
 }

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use candle_core::Device;
 use clap::Args;
 
+use unidwm::models::world_model::StaticEncoderArch;
 use unidwm::train::{TrainOptions, Trainer};
 use unidwm::Result;
 
@@ -57,6 +58,15 @@ pub struct TrainArgs {
     /// Write a checkpoint every this many steps.
     #[arg(long, default_value_t = 100)]
     checkpoint_every: usize,
+    /// A diffusers `AutoencoderDC` config.json to train as the static encoder instead of the
+    /// preset's (e.g. more latent channels, or one stage fewer for f8); the other components
+    /// are sized for its stride and channels. Pass it again with --resume.
+    #[arg(long, value_name = "FILE")]
+    static_encoder_config: Option<PathBuf>,
+    /// Stop after this stage (0, 1 or 2). Before stage 2 only `OUT/static_encoder` is
+    /// written; --resume later goes on with the next stage.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(0..=2))]
+    last_stage: u8,
     /// Continue from the checkpoint in `--out`.
     #[arg(long)]
     resume: bool,
@@ -80,8 +90,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
         resume: args.resume,
         progress: !args.no_progress,
     };
-    let mut trainer = Trainer::new(opts, &Device::Cpu)?;
-    trainer.run()?;
+    let static_encoder = match &args.static_encoder_config {
+        Some(path) => Some(StaticEncoderArch::read_config(path)?),
+        None => None,
+    };
+    let mut trainer = Trainer::with_static_encoder(opts, static_encoder, &Device::Cpu)?;
+    trainer.run_until(usize::from(args.last_stage))?;
     let report = serde_json::json!({ "model": args.out, "stages": trainer.reports });
     println!("{report}");
     Ok(())

@@ -153,6 +153,17 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(opts: TrainOptions, device: &Device) -> Result<Self> {
+        Self::with_static_encoder(opts, None, device)
+    }
+
+    /// A trainer whose static encoder is `static_encoder` (a DC-AE layout) instead of the
+    /// preset's; the world components are sized for its stride and latent channels. A run
+    /// resumed from a checkpoint must use the same one.
+    pub fn with_static_encoder(
+        opts: TrainOptions,
+        static_encoder: Option<StaticEncoderArch>,
+        device: &Device,
+    ) -> Result<Self> {
         if opts.batch_size.contains(&0) || opts.trajectory_batch2 == 0 {
             return Err(Error::invalid("--batch-size must be at least 1"));
         }
@@ -162,7 +173,10 @@ impl Trainer {
         if opts.stage2_sequences == 0 {
             return Err(Error::invalid("--stage2-sequences must be at least 1"));
         }
-        let arch = preset_static_encoder(&opts.preset)?;
+        let arch = match static_encoder {
+            Some(arch) => arch,
+            None => preset_static_encoder(&opts.preset)?,
+        };
         dcae_config(&arch)?;
         let mut config = WorldModelConfig::preset(&opts.preset, &arch, "static_encoder")?;
         if config.rgb_decoder.kind != RgbDecoderKind::Dcae {
@@ -212,6 +226,18 @@ impl Trainer {
 
     /// Runs the stages not yet finished (all of them unless resuming).
     pub fn run(&mut self) -> Result<()> {
+        self.run_until(2)
+    }
+
+    /// Runs the stages not yet finished up to `last_stage`. After all three it writes the
+    /// model directory; after stage 0 or 1 only the trained static encoder folder (in the
+    /// model directory's place for it), and a later run with `resume` goes on from there.
+    pub fn run_until(&mut self, last_stage: usize) -> Result<()> {
+        if last_stage > 2 {
+            return Err(Error::invalid(format!(
+                "there are stages 0, 1 and 2, not {last_stage}"
+            )));
+        }
         std::fs::create_dir_all(&self.opts.out).map_err(|e| Error::io(&self.opts.out, e))?;
         let mut start = TrainState { stage: 0, step: 0 };
         if self.opts.resume {
@@ -221,18 +247,24 @@ impl Trainer {
                 eprintln!("resuming at stage {} step {}", state.stage, state.step);
             }
         }
-        for stage in start.stage..3 {
+        for stage in start.stage..=last_stage {
             let first = if stage == start.stage { start.step } else { 0 };
             self.run_stage(stage, first)?;
         }
-        self.write_model()
+        if last_stage == 2 {
+            self.write_model()
+        } else {
+            self.write_static_encoder()
+        }
     }
 
     fn load_checkpoint(&mut self, state: TrainState) -> Result<()> {
         let dir = self.checkpoint_dir();
         self.static_params = Params::load(&dir.join("static_encoder.safetensors"), &self.device)?;
-        if state.stage >= 1 {
-            self.load_scaling_factor()?;
+        // Written with every checkpoint (before stage 1 with the scaling factor still 1);
+        // earlier runs wrote it from stage 1 on.
+        if state.stage >= 1 || dir.join("static_config.json").is_file() {
+            self.load_static_config()?;
         }
         for (c, p) in &mut self.world {
             // Components not trained yet keep their fresh initialisation.
@@ -309,9 +341,7 @@ impl Trainer {
                 std::fs::remove_file(&opt_path).map_err(|e| Error::io(&opt_path, e))?;
             }
         }
-        if state.stage >= 1 {
-            write_json(&dir.join("static_config.json"), &self.arch.hf_config())?;
-        }
+        write_json(&dir.join("static_config.json"), &self.arch.hf_config())?;
         // Written last: a checkpoint is complete once its state says so.
         write_json(&dir.join("state.json"), &state)
     }
@@ -540,12 +570,27 @@ impl Trainer {
         Ok(())
     }
 
-    fn load_scaling_factor(&mut self) -> Result<()> {
+    /// Adopts the calibrated static encoder config of the checkpoint, which must be the
+    /// architecture this trainer was built with (the world components are sized for it).
+    fn load_static_config(&mut self) -> Result<()> {
         let path = self.checkpoint_dir().join("static_config.json");
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let value: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| Error::config(&path, e.to_string()))?;
-        self.arch = StaticEncoderArch::from_json(value).map_err(|e| Error::config(&path, e))?;
+        let saved = StaticEncoderArch::from_json(value).map_err(|e| Error::config(&path, e))?;
+        let layout = |arch: &StaticEncoderArch| {
+            let mut v = arch.hf_config();
+            v["scaling_factor"] = serde_json::Value::Null;
+            v
+        };
+        if layout(&saved) != layout(&self.arch) {
+            return Err(Error::config(
+                &path,
+                "the checkpoint's static encoder differs from this run's (resume with the same \
+                 --static-encoder-config)",
+            ));
+        }
+        self.arch = saved;
         Ok(())
     }
 
@@ -736,15 +781,21 @@ impl Trainer {
         losses::mse(&v, &velocity)
     }
 
+    /// Writes the static encoder as a diffusers `AutoencoderDC` folder where the model
+    /// directory keeps it (`OUT/static_encoder`).
+    fn write_static_encoder(&self) -> Result<()> {
+        let enc_dir = self.config.static_encoder_dir(&self.opts.out);
+        std::fs::create_dir_all(&enc_dir).map_err(|e| Error::io(&enc_dir, e))?;
+        write_json(&enc_dir.join("config.json"), &self.arch.hf_config())?;
+        self.static_params
+            .save(&enc_dir.join(self.arch.weights_name()))
+    }
+
     /// Writes the trained model directory: `config.json` (marked trained), the component
     /// safetensors and the static encoder as a diffusers `AutoencoderDC` folder.
     pub fn write_model(&self) -> Result<()> {
         let dir = &self.opts.out;
-        let enc_dir = self.config.static_encoder_dir(dir);
-        std::fs::create_dir_all(&enc_dir).map_err(|e| Error::io(&enc_dir, e))?;
-        write_json(&enc_dir.join("config.json"), &self.arch.hf_config())?;
-        self.static_params
-            .save(&enc_dir.join(self.arch.weights_name()))?;
+        self.write_static_encoder()?;
         for (c, p) in &self.world {
             p.save(&dir.join(format!("{}.safetensors", c.name())))?;
         }

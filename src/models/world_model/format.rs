@@ -177,11 +177,15 @@ pub enum StaticEncoderArch {
 impl StaticEncoderArch {
     /// Reads a Hugging Face folder's `config.json`.
     pub fn read(dir: &Path) -> Result<Self> {
-        let path = dir.join("config.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        Self::read_config(&dir.join("config.json"))
+    }
+
+    /// Reads a `config.json` file (of any name).
+    pub fn read_config(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let value: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::config(&path, format!("invalid JSON ({e})")))?;
-        Self::from_json(value).map_err(|e| Error::config(&path, e))
+            .map_err(|e| Error::config(path, format!("invalid JSON ({e})")))?;
+        Self::from_json(value).map_err(|e| Error::config(path, e))
     }
 
     pub fn from_json(value: serde_json::Value) -> std::result::Result<Self, String> {
