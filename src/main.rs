@@ -60,6 +60,9 @@ enum Command {
     Sim(cli::sim::SimArgs),
     /// Evaluate a model and the planning baselines on held-out synthetic sequences; prints JSON.
     Eval(cli::eval::EvalArgs),
+    /// Evaluate a static autoencoder alone (its reconstruction of held-out sim frames, as
+    /// `eval` scores `reconstruction`); prints JSON.
+    EvalAutoencoder(cli::eval::EvalAutoencoderArgs),
     /// Serve the model over HTTP (task API, Open Inference Protocol) and gRPC.
     Serve(unidwm::server::config::ServeArgs),
     /// Encode images with a static encoder from a Hugging Face folder.
@@ -208,6 +211,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::World(c) => cli::world::run(c),
         Command::Serve(args) => unidwm::server::serve(args),
         Command::Eval(args) => cli::eval::run(args),
+        Command::EvalAutoencoder(args) => cli::eval::run_autoencoder(args),
         Command::Sim(args) => cli::sim::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Encode {

@@ -137,3 +137,57 @@ fn eval_cli_rejects_bad_seed_ranges() {
         assert!(out.stdout.is_empty(), "{seeds}: printed to stdout");
     }
 }
+
+#[test]
+fn eval_autoencoder_scores_reconstruction_as_eval_does() {
+    let pipeline = Pipeline::new(load_model(None, &Device::Cpu).unwrap());
+    let opts = EvalOptions {
+        frame_steps: Some(1),
+        trajectory_steps: Some(1),
+        ego_mlp_train_seeds: 0..50,
+        ego_mlp_steps: 5,
+        progress: false,
+        ..EvalOptions::default()
+    };
+    let seeds = TRAIN_SEEDS.end..TRAIN_SEEDS.end + 2;
+    let full = eval::run(&pipeline, seeds.clone(), &opts).unwrap();
+    let cfg = pipeline.config();
+    let size = (cfg.input.height, cfg.input.width);
+    let encoder = &pipeline.model().static_encoder;
+    let alone = eval::run_autoencoder(encoder, size, seeds.clone(), false).unwrap();
+    assert_eq!(alone.reconstruction, full.reconstruction);
+    assert_eq!(
+        (alone.seeds, alone.sequences),
+        ([seeds.start, seeds.end], 2)
+    );
+    let e = eval::run_autoencoder(encoder, size, 10..12, false).unwrap_err();
+    assert!(e.to_string().contains("training seeds"), "{e}");
+}
+
+#[test]
+fn eval_autoencoder_cli_prints_the_latent_grid() {
+    let encoder = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/weights/default/static_encoder"
+    );
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_unidwm"))
+        .args(["eval-autoencoder", "--encoder", encoder, "--seeds"])
+        .arg(format!("{}..{}", TRAIN_SEEDS.end, TRAIN_SEEDS.end + 1))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["sequences"], 1);
+    assert!(
+        json["reconstruction"]["psnr"].as_f64().unwrap() > 10.0,
+        "{json}"
+    );
+    assert_eq!(
+        json["latent"],
+        serde_json::json!({"channels": 32, "grid": [4, 7], "tokens_per_frame": 28})
+    );
+}

@@ -6,9 +6,12 @@ use std::path::PathBuf;
 use candle_core::Device;
 use clap::Args;
 
+use crate::{parse_size, Size};
 use unidwm::embedded::load_model;
 use unidwm::eval::{self, EvalOptions, EGO_MLP_STEPS};
+use unidwm::models::world_model::StaticEncoderArch;
 use unidwm::pipeline::Pipeline;
+use unidwm::static_encoder::StaticEncoder;
 use unidwm::{Error, Result};
 
 #[derive(Args)]
@@ -89,5 +92,44 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let json = serde_json::to_string_pretty(&report)
         .map_err(|e| Error::invalid(format!("eval: cannot serialise the report ({e})")))?;
     println!("{json}");
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EvalAutoencoderArgs {
+    /// A static encoder folder with a decoder (diffusers `AutoencoderDC`), e.g. the
+    /// `static_encoder` folder `unidwm train --last-stage 0` writes.
+    #[arg(long)]
+    encoder: PathBuf,
+    /// Sequence seeds `A..B` (end exclusive), as for `eval`: validation seeds for choices.
+    #[arg(long)]
+    seeds: String,
+    /// Input size as HEIGHTxWIDTH (the `sim` preset's).
+    #[arg(long, default_value = "64x112", value_parser = parse_size)]
+    size: Size,
+    /// Evaluate on training seeds too (with a warning) instead of refusing.
+    #[arg(long)]
+    allow_train_seeds: bool,
+}
+
+/// `unidwm eval-autoencoder`: the `reconstruction` figures of `eval` for a static autoencoder
+/// alone, with its latent grid.
+pub fn run_autoencoder(args: EvalAutoencoderArgs) -> Result<()> {
+    let seeds = eval::parse_seed_range("--seeds", &args.seeds)?;
+    let arch = StaticEncoderArch::read(&args.encoder)?;
+    let encoder = StaticEncoder::load(&args.encoder, &Device::Cpu)?;
+    let size = (args.size.height, args.size.width);
+    let report = eval::run_autoencoder(&encoder, size, seeds, args.allow_train_seeds)?;
+    let stride = arch.stride();
+    let mut json = serde_json::to_value(&report)
+        .map_err(|e| Error::invalid(format!("eval-autoencoder: cannot serialise ({e})")))?;
+    json["latent"] = serde_json::json!({
+        "channels": arch.channels(),
+        "grid": [size.0 / stride, size.1 / stride],
+        "tokens_per_frame": (size.0 / stride) * (size.1 / stride),
+    });
+    let text = serde_json::to_string_pretty(&json)
+        .map_err(|e| Error::invalid(format!("eval-autoencoder: cannot serialise ({e})")))?;
+    println!("{text}");
     Ok(())
 }

@@ -18,6 +18,8 @@ use std::ops::Range;
 use std::path::PathBuf;
 use std::time::Instant;
 
+use candle_core::Device;
+use image::RgbImage;
 use serde::Serialize;
 
 use crate::domain::{EgoInput, EgoStatus};
@@ -27,6 +29,7 @@ use crate::pipeline::{to_rgb, Pipeline, RgbFrame};
 use crate::request::{History, PredictRequest, Sampling};
 use crate::sim::{self, Sequence};
 pub use crate::sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
+use crate::static_encoder::StaticEncoder;
 use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
 use metrics::{
     chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator, ImageQuality,
@@ -222,6 +225,24 @@ pub fn ego_samples(seeds: Range<u64>) -> Result<Vec<EgoSample>> {
 /// Refuses an empty seed range, one inside the training seeds (unless allowed, with a
 /// warning), and Ego-MLP seeds outside them.
 fn check_seeds(seeds: &Range<u64>, opts: &EvalOptions) -> Result<()> {
+    check_held_out(seeds, opts.allow_train_seeds)?;
+    let mlp_seeds = &opts.ego_mlp_train_seeds;
+    if mlp_seeds.is_empty()
+        || !TRAIN_SEEDS.contains(&mlp_seeds.start)
+        || mlp_seeds.end > TRAIN_SEEDS.end
+    {
+        return Err(Error::invalid(format!(
+            "eval: the Ego-MLP's training seeds {}..{} must be a non-empty range inside the \
+             training seeds {}..{}",
+            mlp_seeds.start, mlp_seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses an empty seed range and one inside the training seeds (unless allowed, with a
+/// warning); warns on the test seeds.
+fn check_held_out(seeds: &Range<u64>, allow_train_seeds: bool) -> Result<()> {
     if seeds.is_empty() {
         return Err(Error::invalid("eval: the seed range is empty"));
     }
@@ -230,7 +251,7 @@ fn check_seeds(seeds: &Range<u64>, opts: &EvalOptions) -> Result<()> {
             "eval: seeds {}..{} overlap the training seeds {}..{}",
             seeds.start, seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
         );
-        if !opts.allow_train_seeds {
+        if !allow_train_seeds {
             return Err(Error::invalid(format!(
                 "{msg}; evaluate on seeds from {} on",
                 TRAIN_SEEDS.end
@@ -249,17 +270,6 @@ fn check_seeds(seeds: &Range<u64>, opts: &EvalOptions) -> Result<()> {
             VALIDATION_SEEDS.start,
             VALIDATION_SEEDS.end
         );
-    }
-    let mlp_seeds = &opts.ego_mlp_train_seeds;
-    if mlp_seeds.is_empty()
-        || !TRAIN_SEEDS.contains(&mlp_seeds.start)
-        || mlp_seeds.end > TRAIN_SEEDS.end
-    {
-        return Err(Error::invalid(format!(
-            "eval: the Ego-MLP's training seeds {}..{} must be a non-empty range inside the \
-             training seeds {}..{}",
-            mlp_seeds.start, mlp_seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
-        )));
     }
     Ok(())
 }
@@ -427,19 +437,15 @@ impl Evaluator<'_> {
         scores.recon_psnr.add(&recon.data, &last_gt);
         lap("next frame");
 
-        let encoder = &pipeline.model().static_encoder;
-        let autoencoded = if encoder.can_decode() {
-            let latent =
-                encoder.encode_images(&sample.images[n..=n], h, w, &pipeline.model().device)?;
-            let image = to_rgb(&encoder.decode(&latent.features)?.get(0)?)?;
-            scores.autoencoder.add(
-                RgbView::new(&image.data, h, w),
-                RgbView::new(&next_gt, h, w),
-            );
-            Some(image)
-        } else {
-            None
-        };
+        let model = pipeline.model();
+        let autoencoded = autoencode(
+            &model.static_encoder,
+            &sample.images[n],
+            &next_gt,
+            (h, w),
+            &model.device,
+            &mut scores.autoencoder,
+        )?;
         lap("autoencoder");
         if let Some(dir) = &self.pictures {
             let rgb = |data: Vec<u8>| RgbFrame {
@@ -491,6 +497,83 @@ impl Scores {
             },
         }
     }
+}
+
+/// The static autoencoder's reconstruction of `image` at `height x width` (resized as the
+/// server resizes), scored against `truth` (the same frame at that size) into `scores`; `None`
+/// for a static encoder without a decoder.
+fn autoencode(
+    encoder: &StaticEncoder,
+    image: &RgbImage,
+    truth: &[u8],
+    (height, width): (usize, usize),
+    device: &Device,
+    scores: &mut ImageQualityAccumulator,
+) -> Result<Option<RgbFrame>> {
+    if !encoder.can_decode() {
+        return Ok(None);
+    }
+    let latent = encoder.encode_images(std::slice::from_ref(image), height, width, device)?;
+    let decoded = to_rgb(&encoder.decode(&latent.features)?.get(0)?)?;
+    scores.add(
+        RgbView::new(&decoded.data, height, width),
+        RgbView::new(truth, height, width),
+    );
+    Ok(Some(decoded))
+}
+
+/// What `unidwm eval-autoencoder` prints: the static autoencoder alone, scored as [`run`]
+/// scores `reconstruction`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AutoencoderReport {
+    /// `[A, B]`: the seeds `A..B` (end exclusive).
+    pub seeds: [u64; 2],
+    pub sequences: usize,
+    pub reconstruction: ReconstructionReport,
+}
+
+/// The static autoencoder alone on the next frame of each sequence of `seeds` at `size`: the
+/// `reconstruction` figures of [`run`] without a world model, for choosing a stage-0
+/// autoencoder before stages 1 and 2 exist.
+pub fn run_autoencoder(
+    encoder: &StaticEncoder,
+    size: (usize, usize),
+    seeds: Range<u64>,
+    allow_train_seeds: bool,
+) -> Result<AutoencoderReport> {
+    check_held_out(&seeds, allow_train_seeds)?;
+    if !encoder.can_decode() {
+        return Err(Error::invalid(
+            "eval-autoencoder: the static encoder has no decoder (DC-AE only)",
+        ));
+    }
+    encoder.check_input_size(size.0, size.1)?;
+    use rayon::prelude::*;
+    let mut scores = ImageQualityAccumulator::default();
+    let all: Vec<u64> = seeds.clone().collect();
+    // Rendering dominates and is single-threaded per sequence: render a chunk in parallel.
+    for chunk in all.chunks(16) {
+        let frames: Vec<RgbImage> = chunk
+            .par_iter()
+            .map(|&seed| {
+                let mut images = sim::sample(seed, size.0, size.1)?.images;
+                images
+                    .pop()
+                    .ok_or_else(|| Error::internal(format!("sequence {seed} has no frames")))
+            })
+            .collect::<Result<_>>()?;
+        for next in &frames {
+            let truth = resize_rgb(next, size.0, size.1);
+            autoencode(encoder, next, &truth, size, &Device::Cpu, &mut scores)?;
+        }
+    }
+    Ok(AutoencoderReport {
+        seeds: [seeds.start, seeds.end],
+        sequences: (seeds.end - seeds.start) as usize,
+        reconstruction: ReconstructionReport {
+            quality: scores.mean(),
+        },
+    })
 }
 
 /// Evaluates `pipeline` on the sequences of `seeds` (see the module documentation).
