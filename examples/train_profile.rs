@@ -34,16 +34,16 @@ fn main() -> unidwm::Result<()> {
         progress: false,
     };
     let mut trainer = Trainer::new(opts, &dev)?;
-    let steps: usize = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
-    for (stage, batch) in batches.iter().enumerate().skip(
+    // `train_profile [STEPS [FIRST_STAGE [LAST_STAGE]]]`
+    let arg = |i: usize, default: usize| {
         std::env::args()
-            .nth(2)
+            .nth(i)
             .and_then(|s| s.parse().ok())
-            .unwrap_or(0),
-    ) {
+            .unwrap_or(default)
+    };
+    let steps = arg(1, 2);
+    let (first, last) = (arg(2, 0), arg(3, 2));
+    for (stage, batch) in batches.iter().enumerate().take(last + 1).skip(first) {
         if stage == 1 {
             trainer.calibrate_scaling_factor()?;
         }

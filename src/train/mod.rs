@@ -151,6 +151,21 @@ pub struct Trainer {
     pub reports: Vec<StageReport>,
 }
 
+/// Training allocates and frees the same few-megabyte activations and gradients at every
+/// step. glibc's defaults return them to the kernel (mmap above the threshold, heap trimming)
+/// and fault them back in zeroed at the next step: a fifth of a stage-0 step went to page
+/// faults. Keep freed memory in the process instead (the peak is the same; only its release
+/// waits for exit).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; both values are within glibc's range
+    // (the mmap threshold's maximum is 32 MiB on 64-bit).
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 impl Trainer {
     pub fn new(opts: TrainOptions, device: &Device) -> Result<Self> {
         Self::with_static_encoder(opts, None, device)
@@ -164,6 +179,7 @@ impl Trainer {
         static_encoder: Option<StaticEncoderArch>,
         device: &Device,
     ) -> Result<Self> {
+        keep_freed_memory();
         if opts.batch_size.contains(&0) || opts.trajectory_batch2 == 0 {
             return Err(Error::invalid("--batch-size must be at least 1"));
         }
