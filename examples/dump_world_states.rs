@@ -39,7 +39,8 @@ fn main() -> Result<()> {
     let seeds: Vec<u64> = (0..sequences as u64).collect();
     let input = (model.config.input.height, model.config.input.width);
     let bar = indicatif::ProgressBar::hidden();
-    let set = LatentSet::build_or_load(latents, &seeds, input, autoencoder, &device, &bar)?;
+    let patch = model.config.static_encoder.token_patch;
+    let set = LatentSet::build_or_load(latents, &seeds, input, autoencoder, patch, &device, &bar)?;
     let z = set.world_states(&model.dynamic_encoder)?;
     eprintln!("z {:?} of {} sequences", z.dims(), set.len());
     let tensors: std::collections::HashMap<String, Tensor> = [

@@ -22,6 +22,7 @@ fn main() -> unidwm::Result<()> {
     let opts = TrainOptions {
         out: std::env::temp_dir().join("unidwm-profile"),
         preset: "sim".into(),
+        static_token_patch: 1,
         seed: 0,
         batch_size: [2, 4, 16],
         steps: [1, 1, 1],

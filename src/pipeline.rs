@@ -176,7 +176,9 @@ impl Pipeline {
                 let (_, t, _) = features.dims3()?;
                 features.narrow(1, t - l, l)?
             }
-            StaticEncoder::DcAe(m) => m.latent_to_tokens(features)?,
+            StaticEncoder::DcAe(m) => {
+                m.latent_to_tokens(features, self.config().static_encoder.token_patch)?
+            }
         };
         Ok(tokens.unsqueeze(0)?.contiguous()?)
     }
@@ -319,7 +321,9 @@ impl Pipeline {
                 let (b, n, t, c) = z.dims4()?;
                 // The ego token (last) has no pixels.
                 let tokens = z.narrow(2, 0, t - 1)?.reshape((b * n, t - 1, c))?;
-                let img = m.decode(&m.tokens_to_latent(&tokens, cfg.grid())?)?;
+                let latent =
+                    m.tokens_to_latent(&tokens, cfg.grid(), cfg.static_encoder.token_patch)?;
+                let img = m.decode(&latent)?;
                 let (_, ch, h, w) = img.dims4()?;
                 Ok(img.reshape((b, n, ch, h, w))?)
             }

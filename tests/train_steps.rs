@@ -9,6 +9,7 @@ fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
     TrainOptions {
         out: out.to_path_buf(),
         preset: "sim".into(),
+        static_token_patch: 1,
         seed: 0,
         batch_size: [1, 1, 1],
         steps,
@@ -76,31 +77,32 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     assert!(again.reports.is_empty(), "{:?}", again.reports);
 }
 
+/// The sim autoencoder one stage shorter (f8), with `latent` channels.
+fn f8(latent: usize) -> StaticEncoderArch {
+    let mut cfg = unidwm::models::world_model::preset_static_encoder("sim")
+        .unwrap()
+        .hf_config();
+    for key in ["encoder", "decoder"] {
+        for field in ["block_out_channels", "layers_per_block", "qkv_multiscales"] {
+            let list = cfg[format!("{key}_{field}")].as_array_mut().unwrap();
+            list.pop();
+        }
+    }
+    for field in [
+        "decoder_act_fns",
+        "decoder_block_types",
+        "decoder_norm_types",
+    ] {
+        cfg[field].as_array_mut().unwrap().pop();
+    }
+    cfg["encoder_block_types"].as_array_mut().unwrap().pop();
+    cfg["latent_channels"] = latent.into();
+    StaticEncoderArch::from_json(cfg).unwrap()
+}
+
 #[test]
 fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_model() {
     let dir = tempfile::tempdir().unwrap();
-    // The sim autoencoder one stage shorter (f8), with 16 latent channels.
-    let f8 = |latent: usize| {
-        let mut cfg = unidwm::models::world_model::preset_static_encoder("sim")
-            .unwrap()
-            .hf_config();
-        for key in ["encoder", "decoder"] {
-            for field in ["block_out_channels", "layers_per_block", "qkv_multiscales"] {
-                let list = cfg[format!("{key}_{field}")].as_array_mut().unwrap();
-                list.pop();
-            }
-        }
-        for field in [
-            "decoder_act_fns",
-            "decoder_block_types",
-            "decoder_norm_types",
-        ] {
-            cfg[field].as_array_mut().unwrap().pop();
-        }
-        cfg["encoder_block_types"].as_array_mut().unwrap().pop();
-        cfg["latent_channels"] = latent.into();
-        StaticEncoderArch::from_json(cfg).unwrap()
-    };
     let steps = [2, 1, 1];
     let mut trainer =
         Trainer::with_static_encoder(options(dir.path(), steps), Some(f8(16)), &Device::Cpu)
@@ -139,4 +141,50 @@ fn run_until_refuses_a_stage_past_the_last() {
     let mut trainer = Trainer::new(options(dir.path(), [1, 1, 1]), &Device::Cpu).unwrap();
     let e = trainer.run_until(3).unwrap_err();
     assert!(e.to_string().contains("not 3"), "{e}");
+}
+
+#[test]
+fn an_f8_autoencoder_read_in_2x2_tokens_has_the_f16_grid_and_predicts_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = options(dir.path(), [1, 1, 1]);
+    opts.static_token_patch = 2;
+    let mut trainer =
+        Trainer::with_static_encoder(opts.clone(), Some(f8(16)), &Device::Cpu).unwrap();
+    trainer.run_until(1).unwrap();
+    // A resume that would read the latent in other tokens is refused, naming the flag.
+    opts.resume = true;
+    let mut other = opts.clone();
+    other.static_token_patch = 1;
+    let e = Trainer::with_static_encoder(other, Some(f8(16)), &Device::Cpu)
+        .unwrap()
+        .run()
+        .unwrap_err();
+    assert!(e.to_string().contains("--static-token-patch"), "{e}");
+    Trainer::with_static_encoder(opts, Some(f8(16)), &Device::Cpu)
+        .unwrap()
+        .run()
+        .unwrap();
+    let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu).unwrap();
+    // 8x14 latent cells of 16 channels: 4x7 tokens of 64.
+    assert_eq!(model.config.grid(), (4, 7));
+    assert_eq!(model.config.static_encoder.channels, 64);
+    assert_eq!(model.config.static_encoder.token_patch, 2);
+    let pipeline = unidwm::pipeline::Pipeline::new(model);
+    let frames: Vec<image::RgbImage> = unidwm::sim::sample(5, 64, 112)
+        .unwrap()
+        .images
+        .into_iter()
+        .take(4)
+        .collect();
+    let history = unidwm::request::History::from_images(
+        &frames,
+        unidwm::domain::EgoInput::default(),
+        unidwm::domain::DrivingCommand::Straight,
+        &pipeline.limits(),
+    )
+    .unwrap();
+    let sampling = unidwm::request::Sampling::new(Some(2), 0).unwrap();
+    let request = unidwm::request::PredictRequest::new(history, 1, sampling).unwrap();
+    let predicted = pipeline.predict(&request).unwrap();
+    assert_eq!(predicted.frames.len(), 1);
 }

@@ -59,19 +59,34 @@ impl DcAe {
         self.cfg.scaling_factor
     }
 
-    /// Latents `[N, c, h, w]` to the tokens a diffusion model reads: `[N, h * w, c]`, row-major
-    /// over the grid, times the scaling factor.
-    pub fn latent_to_tokens(&self, latent: &Tensor) -> Result<Tensor> {
+    /// Latents `[N, c, h, w]` to the tokens a diffusion model reads: `[N, (h / p) (w / p),
+    /// c p^2]` for tokens of `p` x `p` latent cells (channels in pixel-unshuffle order: `c`,
+    /// then the cell's row and column), row-major over the grid, times the scaling factor.
+    pub fn latent_to_tokens(&self, latent: &Tensor, patch: usize) -> Result<Tensor> {
         let (n, c, h, w) = latent.dims4()?;
-        Ok((latent.reshape((n, c, h * w))?.transpose(1, 2)? * self.scaling_factor())?)
+        let (gh, gw) = grid_of(h, w, patch)?;
+        let tokens = latent
+            .reshape((n, c, gh, patch, gw, patch))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .reshape((n, gh * gw, c * patch * patch))?;
+        Ok((tokens * self.scaling_factor())?)
     }
 
-    /// The inverse of [`DcAe::latent_to_tokens`]: tokens `[N, h * w, c]` on a `(h, w)` grid to
-    /// contiguous latents `[N, c, h, w]`.
-    pub fn tokens_to_latent(&self, tokens: &Tensor, (h, w): (usize, usize)) -> Result<Tensor> {
-        let (n, _, c) = tokens.dims3()?;
-        let latent = (tokens.transpose(1, 2)?.reshape((n, c, h, w))? / self.scaling_factor())?;
-        Ok(latent.contiguous()?)
+    /// The inverse of [`DcAe::latent_to_tokens`]: tokens `[N, gh * gw, c p^2]` on a `(gh, gw)`
+    /// grid to contiguous latents `[N, c, gh p, gw p]`.
+    pub fn tokens_to_latent(
+        &self,
+        tokens: &Tensor,
+        (gh, gw): (usize, usize),
+        patch: usize,
+    ) -> Result<Tensor> {
+        let (n, _, cp) = tokens.dims3()?;
+        let c = cp / (patch * patch);
+        let latent = tokens
+            .reshape((n, gh, gw, c, patch, patch))?
+            .permute((0, 3, 1, 4, 2, 5))?
+            .reshape((n, c, gh * patch, gw * patch))?;
+        Ok((latent / self.scaling_factor())?.contiguous()?)
     }
 
     pub fn check_input_size(&self, height: usize, width: usize) -> Result<()> {
@@ -111,5 +126,93 @@ impl DcAe {
         let z = z.permute((0, 2, 3, 1))?.contiguous()?;
         let x = self.decoder.forward(&z)?;
         Ok(x.permute((0, 3, 1, 2))?.contiguous()?)
+    }
+}
+
+/// The token grid of an `h x w` latent in `patch x patch` tokens.
+fn grid_of(h: usize, w: usize, patch: usize) -> Result<(usize, usize)> {
+    if patch == 0 || !h.is_multiple_of(patch) || !w.is_multiple_of(patch) {
+        return Err(Error::invalid(format!(
+            "a {h}x{w} latent does not divide into tokens of {patch}x{patch} cells"
+        )));
+    }
+    Ok((h / patch, w / patch))
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::VarBuilder;
+
+    use super::DcAe;
+    use crate::models::world_model::{preset_static_encoder, StaticEncoderArch};
+
+    fn sim_autoencoder() -> DcAe {
+        let StaticEncoderArch::DcAe(cfg) = preset_static_encoder("sim").unwrap() else {
+            panic!("the sim preset's encoder is a DC-AE")
+        };
+        DcAe::new(&cfg, VarBuilder::zeros(DType::F32, &Device::Cpu))
+            .unwrap()
+            .0
+    }
+
+    #[test]
+    fn tokens_of_2x2_cells_are_pixel_unshuffled_and_invert_exactly() {
+        let ae = sim_autoencoder();
+        let s = ae.scaling_factor() as f32;
+        let (n, c, h, w) = (2, 3, 4, 6);
+        let latent = Tensor::arange(0f32, (n * c * h * w) as f32, &Device::Cpu)
+            .unwrap()
+            .reshape((n, c, h, w))
+            .unwrap();
+        let tokens = ae.latent_to_tokens(&latent, 2).unwrap();
+        assert_eq!(tokens.dims(), &[n, 2 * 3, c * 4]);
+        let t = tokens.to_vec3::<f32>().unwrap();
+        let at =
+            |b: usize, ch: usize, y: usize, xx: usize| (((b * c + ch) * h + y) * w + xx) as f32;
+        for (b, tokens_b) in t.iter().enumerate() {
+            for (token, values) in tokens_b.iter().enumerate() {
+                let (ty, tx) = (token / 3, token % 3);
+                for (k, v) in values.iter().enumerate() {
+                    // Channel k = ch * 4 + dy * 2 + dx, as torch's pixel_unshuffle orders them.
+                    let (ch, dy, dx) = (k / 4, (k / 2) % 2, k % 2);
+                    assert_eq!(
+                        *v,
+                        at(b, ch, 2 * ty + dy, 2 * tx + dx) * s,
+                        "{b} {token} {k}"
+                    );
+                }
+            }
+        }
+        let back = ae.tokens_to_latent(&tokens, (2, 3), 2).unwrap();
+        let diff = (back - &latent)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        // x * s / s is exact to an ulp or so of the largest value.
+        assert!(diff <= 1e-4, "{diff}");
+        // One cell per token is the plain transpose of the grid.
+        let plain = ae.latent_to_tokens(&latent, 1).unwrap();
+        let expected = (latent
+            .reshape((n, c, h * w))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            * ae.scaling_factor())
+        .unwrap();
+        assert_eq!(
+            plain.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            expected.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        );
+        assert!(
+            ae.latent_to_tokens(&latent, 4).is_err(),
+            "6 is not a multiple of 4"
+        );
     }
 }

@@ -55,12 +55,14 @@ fn load_chunk(path: &Path, device: &Device) -> Result<[Tensor; 4]> {
 
 impl LatentSet {
     /// The static tokens of `seeds` (rendered at the model's `height` x `width` input, through
-    /// the serving path as in stage 1), reusing the chunks already in `dir`.
+    /// the serving path as in stage 1, in tokens of `token_patch` x `token_patch` latent cells),
+    /// reusing the chunks already in `dir`.
     pub fn build_or_load(
         dir: &Path,
         seeds: &[u64],
         (height, width): (usize, usize),
         autoencoder: &DcAe,
+        token_patch: usize,
         device: &Device,
         bar: &ProgressBar,
     ) -> Result<Self> {
@@ -74,7 +76,7 @@ impl LatentSet {
                 let batch = data::batch(chunk, height, width, device)?;
                 let (b, frames, ch, h, w) = batch.rgb.dims5()?;
                 let latent = autoencoder.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
-                let tokens = autoencoder.latent_to_tokens(&latent)?;
+                let tokens = autoencoder.latent_to_tokens(&latent, token_patch)?;
                 let (_, l, c) = tokens.dims3()?;
                 let tokens = tokens.reshape((b, frames, l, c))?.contiguous()?;
                 let part = [tokens, batch.ego, batch.command, batch.future];

@@ -57,6 +57,8 @@ const GEOMETRY_FRAMES: usize = 2;
 pub struct TrainOptions {
     pub out: PathBuf,
     pub preset: String,
+    /// Tokens of this many x this many latent cells of the static autoencoder (1: one cell).
+    pub static_token_patch: usize,
     pub seed: u64,
     /// Sequences per batch, per stage (stage 0 trains on every frame of them).
     pub batch_size: [usize; 3],
@@ -194,7 +196,12 @@ impl Trainer {
             None => preset_static_encoder(&opts.preset)?,
         };
         dcae_config(&arch)?;
-        let mut config = WorldModelConfig::preset(&opts.preset, &arch, "static_encoder")?;
+        let mut config = WorldModelConfig::preset_with_token_patch(
+            &opts.preset,
+            &arch,
+            opts.static_token_patch,
+            "static_encoder",
+        )?;
         if config.rgb_decoder.kind != RgbDecoderKind::Dcae {
             return Err(Error::invalid("training needs the DC-AE RGB decoder"));
         }
@@ -285,7 +292,18 @@ impl Trainer {
         for (c, p) in &mut self.world {
             // Components not trained yet keep their fresh initialisation.
             if started(*c, state) {
-                *p = Params::load(&dir.join(format!("{}.safetensors", c.name())), &self.device)?;
+                let path = dir.join(format!("{}.safetensors", c.name()));
+                let loaded = Params::load(&path, &self.device)?;
+                same_shapes(&loaded, p).map_err(|e| {
+                    Error::config(
+                        &path,
+                        format!(
+                            "{e}: the checkpoint was trained with other options (resume with \
+                             the same preset, --static-encoder-config and --static-token-patch)"
+                        ),
+                    )
+                })?;
+                *p = loaded;
             }
         }
         Ok(())
@@ -634,9 +652,10 @@ impl Trainer {
         let ae = self.frozen_autoencoder()?;
         // Frozen static tokens of the history and the next frame: [B, n + 1, l, c].
         let latent = ae.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
-        let c = latent.dim(1)?;
+        let patch = cfg.static_encoder.token_patch;
+        let c = cfg.static_encoder.channels;
         let tokens = ae
-            .latent_to_tokens(&latent)?
+            .latent_to_tokens(&latent, patch)?
             .reshape((b, frames, l, c))?
             .contiguous()?;
         // Stage 2 trains the DiTs on a fixed z: with the flow losses' gradients reaching the
@@ -707,7 +726,7 @@ impl Trainer {
             .narrow(2, 0, l)?
             .reshape((b, l, c))?;
         let decoder = DcAe::new(dcae_config(&self.arch)?, self.static_params.var_builder())?.0;
-        let image = decoder.decode(&decoder.tokens_to_latent(&last, (gh, gw))?)?;
+        let image = decoder.decode(&decoder.tokens_to_latent(&last, (gh, gw), patch)?)?;
         let target = batch.rgb.narrow(1, n - 1, 1)?.squeeze(1)?;
         let rgb_loss = (losses::mse(&z.narrow(2, 0, l)?, &tokens)?
             + losses::image_l1_with_edges(&image, &target)?)?;
@@ -749,7 +768,15 @@ impl Trainer {
             ProgressBar::new(seeds.len() as u64).with_message("rendering stage-2 sequences")
         };
         let ae = self.frozen_autoencoder()?;
-        let set = LatentSet::build_or_load(&dir, &seeds, input, &ae, &self.device, &render_bar)?;
+        let set = LatentSet::build_or_load(
+            &dir,
+            &seeds,
+            input,
+            &ae,
+            self.config.static_encoder.token_patch,
+            &self.device,
+            &render_bar,
+        )?;
         render_bar.finish_and_clear();
         let encoder = DynamicEncoder::new(
             &self.config.dynamic_encoder,
@@ -912,6 +939,31 @@ fn total_of(parts: Vec<(&'static str, Tensor)>) -> Result<(Tensor, Vec<(&'static
         values.push((*name, t.to_scalar::<f32>()?));
     }
     Ok((total, values))
+}
+
+/// Whether `loaded` has exactly the tensors of `built`, shape for shape.
+fn same_shapes(loaded: &Params, built: &Params) -> std::result::Result<(), String> {
+    let shapes = |p: &Params| -> std::collections::BTreeMap<String, Vec<usize>> {
+        p.vars()
+            .map(|(name, v)| (name.clone(), v.as_tensor().dims().to_vec()))
+            .collect()
+    };
+    let (loaded, built) = (shapes(loaded), shapes(built));
+    for (name, dims) in &built {
+        match loaded.get(name) {
+            None => return Err(format!("`{name}` is missing")),
+            Some(d) if d != dims => {
+                return Err(format!(
+                    "`{name}` has shape {d:?}, this run builds {dims:?}"
+                ))
+            }
+            Some(_) => {}
+        }
+    }
+    match loaded.keys().find(|k| !built.contains_key(*k)) {
+        Some(extra) => Err(format!("`{extra}` is not part of this run's model")),
+        None => Ok(()),
+    }
 }
 
 /// Builds component `name` from `vb` (to create its parameters).

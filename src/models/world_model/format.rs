@@ -85,10 +85,22 @@ pub struct StaticEncoderSection {
     pub kind: StaticEncoderKind,
     /// A Hugging Face folder: relative to the model directory, or absolute.
     pub path: String,
-    /// Pixels per latent token side (DINOv3 patch 16, DC-AE f32: 32).
+    /// Pixels per latent token side (DINOv3 patch 16, DC-AE f32: 32), `token_patch` included.
     pub stride: usize,
-    /// Channels `c` of the static tokens.
+    /// Channels `c` of the static tokens (a DC-AE's latent channels x `token_patch`^2).
     pub channels: usize,
+    /// DC-AE only: each token is a `token_patch` x `token_patch` square of latent cells, its
+    /// channels in pixel-unshuffle order, so a fine latent grid still gives few tokens.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub token_patch: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -318,6 +330,13 @@ impl WorldModelConfig {
                 self.input.height, self.input.width, s.stride
             ));
         }
+        if s.token_patch == 0 || (s.kind == StaticEncoderKind::Dinov3 && s.token_patch != 1) {
+            return Err(format!(
+                "`static_encoder.token_patch` is {}; it must be 1 for DINOv3 and at least 1 \
+                 for a DC-AE",
+                s.token_patch
+            ));
+        }
         if self.history_frames == 0 {
             return Err("`history_frames` must be at least 1".into());
         }
@@ -428,15 +447,22 @@ pub(super) fn check_static(
     at: &Path,
 ) -> Result<()> {
     let s = &config.static_encoder;
-    if arch.kind() != s.kind || arch.stride() != s.stride || arch.channels() != s.channels {
+    let p = s.token_patch;
+    if arch.kind() != s.kind
+        || arch.stride() * p != s.stride
+        || arch.channels() * p * p != s.channels
+    {
         return Err(Error::config(
             at,
             format!(
-                "static encoder is {:?} with stride {} and {} channels, but the model config \
-                 expects {:?} with stride {} and {} channels",
+                "static encoder is {:?} with stride {} and {} channels (tokens of {p} x {p} \
+                 latent cells: stride {}, {} channels), but the model config expects {:?} with \
+                 stride {} and {} channels",
                 arch.kind(),
                 arch.stride(),
                 arch.channels(),
+                arch.stride() * p,
+                arch.channels() * p * p,
                 s.kind,
                 s.stride,
                 s.channels

@@ -108,10 +108,21 @@ fn unknown_preset(name: &str) -> Error {
 impl WorldModelConfig {
     /// A preset's configuration for the given static encoder (stride, channels) and its folder.
     pub fn preset(name: &str, encoder: &StaticEncoderArch, encoder_path: &str) -> Result<Self> {
+        Self::preset_with_token_patch(name, encoder, 1, encoder_path)
+    }
+
+    /// [`WorldModelConfig::preset`] with tokens of `token_patch` x `token_patch` latent cells
+    /// (DC-AE encoders only).
+    pub fn preset_with_token_patch(
+        name: &str,
+        encoder: &StaticEncoderArch,
+        token_patch: usize,
+        encoder_path: &str,
+    ) -> Result<Self> {
         if !PRESETS.contains(&name) {
             return Err(unknown_preset(name));
         }
-        let c = encoder.channels();
+        let c = encoder.channels() * token_patch * token_patch;
         let paper = !matches!(name, "tiny" | "sim");
         let sim = name == "sim";
         // Paper sizes (Sec. 4.1): dynamic encoder 12 layers / 170M, frame DiT 12 layers / 459M,
@@ -155,7 +166,7 @@ impl WorldModelConfig {
                 pixel_vit: None,
             },
         };
-        Ok(Self {
+        let config = Self {
             format: FORMAT.into(),
             version: FORMAT_VERSION,
             preset: name.into(),
@@ -177,8 +188,9 @@ impl WorldModelConfig {
             static_encoder: StaticEncoderSection {
                 kind: encoder.kind(),
                 path: encoder_path.into(),
-                stride: encoder.stride(),
+                stride: encoder.stride() * token_patch,
                 channels: c,
+                token_patch,
             },
             dynamic_encoder: DynamicEncoderConfig {
                 static_dim: c,
@@ -230,6 +242,8 @@ impl WorldModelConfig {
                 interval_s: 0.5,
                 pose_scale: [20.0, 5.0, 0.5],
             },
-        })
+        };
+        config.validate().map_err(Error::invalid)?;
+        Ok(config)
     }
 }
