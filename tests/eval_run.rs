@@ -1,6 +1,8 @@
 //! `unidwm::eval::run` on the embedded default model: every key of the report exists and
 //! every value is finite; `--pictures` writes one picture per sequence.
 
+mod common;
+
 use candle_core::Device;
 
 use unidwm::embedded::load_model;
@@ -170,17 +172,10 @@ fn eval_autoencoder_cli_prints_the_latent_grid() {
         env!("CARGO_MANIFEST_DIR"),
         "/weights/default/static_encoder"
     );
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_unidwm"))
-        .args(["eval-autoencoder", "--encoder", encoder, "--seeds"])
-        .arg(format!("{}..{}", TRAIN_SEEDS.end, TRAIN_SEEDS.end + 1))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let seeds = format!("{}..{}", TRAIN_SEEDS.end, TRAIN_SEEDS.end + 1);
+    let run = common::unidwm(&["eval-autoencoder", "--encoder", encoder, "--seeds", &seeds]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let json: serde_json::Value = serde_json::from_str(&run.stdout).unwrap();
     assert_eq!(json["sequences"], 1);
     assert!(
         json["reconstruction"]["psnr"].as_f64().unwrap() > 10.0,

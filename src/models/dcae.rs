@@ -185,16 +185,7 @@ mod tests {
             }
         }
         let back = ae.tokens_to_latent(&tokens, (2, 3), 2).unwrap();
-        let diff = (back - &latent)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::test_util::max_abs_diff(&back, &latent);
         // x * s / s is exact to an ulp or so of the largest value.
         assert!(diff <= 1e-4, "{diff}");
         // One cell per token is the plain transpose of the grid.
