@@ -8,7 +8,9 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
 
+mod expand;
 mod sana_attention;
+pub use expand::expand;
 pub use sana_attention::{sana_attention, sana_attention_reference};
 
 /// A raw output pointer handed to parallel tasks, each of which writes a disjoint part of one
@@ -366,10 +368,9 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResu
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        centred
-            .broadcast_div(&(var + eps)?.sqrt()?)?
-            .broadcast_mul(weight)?
-            .broadcast_add(bias)
+        let normed = centred.broadcast_div(&(var + eps)?.sqrt()?)?;
+        let shape = normed.shape().clone();
+        (normed * expand(weight, &shape)?)? + expand(bias, &shape)?
     }
 }
 
@@ -613,7 +614,7 @@ pub fn linear_cached(
         let rows = x.elem_count() / in_features.max(1);
         let y = x.reshape((rows, in_features))?.matmul(&weight.t()?)?;
         let y = match bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => (&y + expand(b, y.shape())?)?,
             None => y,
         };
         let mut out_dims = dims;
@@ -992,7 +993,7 @@ pub fn rms_norm(
             .broadcast_div(&(var + eps)?.sqrt()?)?
             .broadcast_mul(weight)?;
         let y = match bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => (&y + expand(b, y.shape())?)?,
             None => y,
         };
         add_residual(y, residual)

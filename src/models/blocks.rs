@@ -11,7 +11,7 @@ use candle_nn::VarBuilder;
 
 use crate::error::{Error, Result};
 use crate::models::layers::{self, LayerNorm, Linear};
-use crate::ops::Unary;
+use crate::ops::{self, Unary};
 
 /// LayerNorm epsilon of every block (DiT and VGGT use 1e-6).
 pub const NORM_EPS: f64 = 1e-6;
@@ -139,7 +139,13 @@ pub fn mlp_hidden(dim: usize, ratio: f64) -> usize {
 
 /// `x * (1 + scale) + shift`, with `shift`, `scale` broadcast over the token axis.
 fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-    Ok(x.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(shift)?)
+    let scaled = (x * ops::expand(&(scale + 1.0)?, x.shape())?)?;
+    Ok((scaled + ops::expand(shift, x.shape())?)?)
+}
+
+/// `x + h * gate`, with `gate` broadcast over the token axis (AdaLN-Zero's gated residual).
+fn gated_residual(x: &Tensor, h: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    Ok((x + (h * ops::expand(gate, h.shape())?)?)?)
 }
 
 /// DiT block with AdaLN-Zero modulation: shift, scale and gate for the attention and the MLP
@@ -178,10 +184,10 @@ impl DitBlock {
         let (shift2, scale2, gate2) = (part(3)?, part(4)?, part(5)?);
         let h = modulate(&self.norm.forward(x)?, &shift1, &scale1)?;
         let (h, kv) = self.attn.forward_with_prefix(&h, causal, prefix)?;
-        let x = (x + h.broadcast_mul(&gate1)?)?;
+        let x = gated_residual(x, &h, &gate1)?;
         let h = modulate(&self.norm.forward(&x)?, &shift2, &scale2)?;
         let h = self.mlp.forward(&h)?;
-        Ok(((&x + h.broadcast_mul(&gate2)?)?, kv))
+        Ok((gated_residual(&x, &h, &gate2)?, kv))
     }
 
     pub fn forward(&self, x: &Tensor, cond: &Tensor, causal: bool) -> Result<Tensor> {
