@@ -51,6 +51,10 @@ const CONF_ALPHA: f64 = 0.2;
 const GEOMETRY_UNIT_M: f64 = 10.0;
 /// History frames whose geometry is supervised (the most recent ones).
 const GEOMETRY_FRAMES: usize = 2;
+/// Units of the stage-1 ego-pose loss (x, y in metres, yaw in 0.1 rad). It had used the
+/// trajectory DiT's pose scale (x / 20 m, y / 5 m, yaw / 0.5 rad), under which a 0.6 m error
+/// in x costs 0.0003: the shipped decoder ended at that loss, 0.64 m off on validation.
+const EGO_LOSS_UNIT: [f32; 3] = [1.0, 1.0, 0.1];
 
 /// What `unidwm train` does.
 #[derive(Debug, Clone)]
@@ -732,15 +736,15 @@ impl Trainer {
             + losses::image_l1_with_edges(&image, &target)?)?;
         parts.push(("rgb", rgb_loss));
 
-        // Ego poses of the history frames, in the pose scale the trajectory DiT uses.
-        let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
+        // Ego poses of the history frames, in EGO_LOSS_UNIT.
+        let unit = Tensor::new(&EGO_LOSS_UNIT, &self.device)?;
         let ego = EgoDecoder::new(
             &cfg.ego_decoder,
             self.params(Component::EgoDecoder).var_builder(),
         )?;
         let ego_loss = losses::mse(
-            &ego.forward(&zh)?.broadcast_div(&pose_scale)?,
-            &batch.history_poses.broadcast_div(&pose_scale)?,
+            &ego.forward(&zh)?.broadcast_div(&unit)?,
+            &batch.history_poses.broadcast_div(&unit)?,
         )?;
         parts.push(("ego", ego_loss));
 
