@@ -4,7 +4,7 @@
 //! its history window) and of the true next frame (encoded with its ego status, decoded in the
 //! window predict uses, `src/pipeline.rs` `generated_ego_poses`).
 //!
-//! `cargo run --release --example ego_pose_probe`
+//! `cargo run --release --example ego_pose_probe [MODEL_DIR]` (default: the embedded model)
 use candle_core::{Device, Tensor};
 use unidwm::domain::{compose_poses, invert_pose, Pose};
 use unidwm::embedded::load_model;
@@ -13,7 +13,8 @@ use unidwm::pipeline::Pipeline;
 use unidwm::sim::VALIDATION_SEEDS;
 
 fn main() -> unidwm::Result<()> {
-    let p = Pipeline::new(load_model(None, &Device::Cpu)?);
+    let model_dir = std::env::args().nth(1).map(std::path::PathBuf::from);
+    let p = Pipeline::new(load_model(model_dir.as_deref(), &Device::Cpu)?);
     let (h, w) = (p.config().input.height, p.config().input.width);
     let mut history = PoseErrorAccumulator::default();
     let mut last_step = PoseErrorAccumulator::default();
