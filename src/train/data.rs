@@ -5,7 +5,7 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rayon::prelude::*;
 
-use crate::domain::EGO_STATUS_DIM;
+use crate::domain::{compose_poses, invert_pose, Pose, EGO_STATUS_DIM};
 use crate::error::{Error, Result};
 use crate::image_input::{images_to_tensor, PixelNorm};
 use crate::sim::{sample, Sample};
@@ -24,8 +24,11 @@ pub struct Batch {
     pub ego: Tensor,
     /// `[B, 4]`.
     pub command: Tensor,
-    /// `[B, n, 3]`.
+    /// `[B, n, 3]`: the history frames' ego poses in the last history frame's ego frame.
     pub history_poses: Tensor,
+    /// `[B, n, 3]`: the ego poses of history frames 1..n and the next frame, in the next
+    /// frame's ego frame: the window `predict` decodes a generated frame's pose in.
+    pub next_window_poses: Tensor,
     /// `[B, 8, 3]`.
     pub future: Tensor,
 }
@@ -58,6 +61,7 @@ fn stack(samples: &[Sample], height: usize, width: usize, device: &Device) -> Re
         .map(|d| f32::from(u8::from(*d > 0.0)))
         .collect();
     let commands: Vec<f32> = samples.iter().flat_map(|s| s.command.one_hot()).collect();
+    let next_window: Vec<f32> = samples.iter().flat_map(next_window_poses).collect();
     Ok(Batch {
         rgb,
         depth: Tensor::from_vec(depth_host, (b, n, height, width), device)?,
@@ -66,6 +70,53 @@ fn stack(samples: &[Sample], height: usize, width: usize, device: &Device) -> Re
         ego: Tensor::from_vec(cat(&|s| &s.ego), (b, frames, EGO_STATUS_DIM), device)?,
         command: Tensor::from_vec(commands, (b, 4), device)?,
         history_poses: Tensor::from_vec(cat(&|s| &s.history_poses), (b, n, 3), device)?,
+        next_window_poses: Tensor::from_vec(next_window, (b, n, 3), device)?,
         future: Tensor::from_vec(cat(&|s| &s.future), (b, 8, 3), device)?,
     })
+}
+
+/// The poses of history frames 1..n and the next frame (the first future pose) in the next
+/// frame's ego frame, flattened: `inverse(next) o pose` for each.
+fn next_window_poses(s: &Sample) -> Vec<f32> {
+    let pose = |p: &[f32]| -> Pose { [p[0], p[1], p[2]] };
+    let to_next = invert_pose(pose(&s.future[..3]));
+    s.history_poses
+        .chunks_exact(3)
+        .skip(1)
+        .map(pose)
+        .chain([pose(&s.future[..3])])
+        .flat_map(|p| compose_poses(to_next, p))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_next_window_is_the_history_shifted_by_one_frame_in_the_next_frames_ego_frame() {
+        let s = sample(1_000_007, 32, 56).unwrap();
+        let shifted: Vec<Pose> = next_window_poses(&s)
+            .chunks_exact(3)
+            .map(|p| [p[0], p[1], p[2]])
+            .collect();
+        let history: Vec<&[f32]> = s.history_poses.chunks_exact(3).collect();
+        assert_eq!(shifted.len(), history.len());
+        // The window's last frame is its own origin.
+        assert!(shifted.last().unwrap().iter().all(|v| v.abs() < 1e-5));
+        // Mapped back into the current frame, frame k of the window is history frame k + 1.
+        let next = [s.future[0], s.future[1], s.future[2]];
+        for (k, p) in shifted[..shifted.len() - 1].iter().enumerate() {
+            let back = compose_poses(next, *p);
+            for (a, b) in back.iter().zip(history[k + 1]) {
+                assert!(
+                    (a - b).abs() < 1e-4,
+                    "frame {k}: {back:?} vs {:?}",
+                    history[k + 1]
+                );
+            }
+        }
+        // The car moves: the current frame sits behind the next one.
+        assert!(shifted[shifted.len() - 2][0] < -0.5, "{shifted:?}");
+    }
 }

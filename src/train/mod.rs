@@ -736,16 +736,25 @@ impl Trainer {
             + losses::image_l1_with_edges(&image, &target)?)?;
         parts.push(("rgb", rgb_loss));
 
-        // Ego poses of the history frames, in EGO_LOSS_UNIT.
+        // Ego poses in EGO_LOSS_UNIT, of the history window and of the window shifted by one
+        // frame (history frames 1..n and the next frame, origin at the next frame): `predict`
+        // decodes a generated frame's pose in the shifted window, whose world states carry the
+        // encoder's frame positions 1..n. Trained on the history window alone, the decoder
+        // was 0.27 m off on history poses and 0.90 m on the true next frame's.
         let unit = Tensor::new(&EGO_LOSS_UNIT, &self.device)?;
         let ego = EgoDecoder::new(
             &cfg.ego_decoder,
             self.params(Component::EgoDecoder).var_builder(),
         )?;
-        let ego_loss = losses::mse(
-            &ego.forward(&zh)?.broadcast_div(&unit)?,
-            &batch.history_poses.broadcast_div(&unit)?,
-        )?;
+        let pose_loss = |z: &Tensor, truth: &Tensor| -> Result<Tensor> {
+            losses::mse(
+                &ego.forward(z)?.broadcast_div(&unit)?,
+                &truth.broadcast_div(&unit)?,
+            )
+        };
+        let ego_loss = ((pose_loss(&zh, &batch.history_poses)?
+            + pose_loss(&z.narrow(1, 1, n)?, &batch.next_window_poses)?)?
+            * 0.5)?;
         parts.push(("ego", ego_loss));
 
         let t = z.dim(2)?;
