@@ -22,7 +22,7 @@ fn main() -> unidwm::Result<()> {
     let opts = TrainOptions {
         out: std::env::temp_dir().join("unidwm-profile"),
         preset: "sim".into(),
-        static_token_patch: 1,
+        static_token_patch: None,
         seed: 0,
         batch_size: [2, 4, 16],
         steps: [1, 1, 1],

@@ -9,7 +9,7 @@ fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
     TrainOptions {
         out: out.to_path_buf(),
         preset: "sim".into(),
-        static_token_patch: 1,
+        static_token_patch: None,
         seed: 0,
         batch_size: [1, 1, 1],
         steps,
@@ -62,6 +62,9 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
         (model.config.input.height, model.config.input.width),
         (64, 112)
     );
+    // The preset's f8 autoencoder, read in 2x2 tokens: the 4x7 grid.
+    assert_eq!(model.config.static_encoder.token_patch, 2);
+    assert_eq!(model.config.grid(), (4, 7));
     // Finished stages leave no optimiser state behind.
     let leftovers: Vec<_> = std::fs::read_dir(dir.path().join("checkpoint"))
         .unwrap()
@@ -77,25 +80,11 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     assert!(again.reports.is_empty(), "{:?}", again.reports);
 }
 
-/// The sim autoencoder one stage shorter (f8), with `latent` channels.
+/// The sim preset's autoencoder (f8) with `latent` channels.
 fn f8(latent: usize) -> StaticEncoderArch {
     let mut cfg = unidwm::models::world_model::preset_static_encoder("sim")
         .unwrap()
         .hf_config();
-    for key in ["encoder", "decoder"] {
-        for field in ["block_out_channels", "layers_per_block", "qkv_multiscales"] {
-            let list = cfg[format!("{key}_{field}")].as_array_mut().unwrap();
-            list.pop();
-        }
-    }
-    for field in [
-        "decoder_act_fns",
-        "decoder_block_types",
-        "decoder_norm_types",
-    ] {
-        cfg[field].as_array_mut().unwrap().pop();
-    }
-    cfg["encoder_block_types"].as_array_mut().unwrap().pop();
     cfg["latent_channels"] = latent.into();
     StaticEncoderArch::from_json(cfg).unwrap()
 }
@@ -104,6 +93,11 @@ fn f8(latent: usize) -> StaticEncoderArch {
 fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_model() {
     let dir = tempfile::tempdir().unwrap();
     let steps = [2, 1, 1];
+    // One latent cell per token (the preset would read 2x2).
+    let options = |dir: &std::path::Path, steps| TrainOptions {
+        static_token_patch: Some(1),
+        ..options(dir, steps)
+    };
     let mut trainer =
         Trainer::with_static_encoder(options(dir.path(), steps), Some(f8(16)), &Device::Cpu)
             .unwrap();
@@ -147,14 +141,14 @@ fn run_until_refuses_a_stage_past_the_last() {
 fn an_f8_autoencoder_read_in_2x2_tokens_has_the_f16_grid_and_predicts_frames() {
     let dir = tempfile::tempdir().unwrap();
     let mut opts = options(dir.path(), [1, 1, 1]);
-    opts.static_token_patch = 2;
+    opts.static_token_patch = Some(2);
     let mut trainer =
         Trainer::with_static_encoder(opts.clone(), Some(f8(16)), &Device::Cpu).unwrap();
     trainer.run_until(1).unwrap();
     // A resume that would read the latent in other tokens is refused, naming the flag.
     opts.resume = true;
     let mut other = opts.clone();
-    other.static_token_patch = 1;
+    other.static_token_patch = Some(1);
     let e = Trainer::with_static_encoder(other, Some(f8(16)), &Device::Cpu)
         .unwrap()
         .run()

@@ -38,7 +38,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 8000)]
     stage2_sequences: usize,
     /// Steps of stage 0 (static autoencoder).
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 1000)]
     stage0_steps: usize,
     /// Steps of stage 1 (dynamic encoder and decoders).
     #[arg(long, default_value_t = 1000)]
@@ -64,10 +64,11 @@ pub struct TrainArgs {
     #[arg(long, value_name = "FILE")]
     static_encoder_config: Option<PathBuf>,
     /// Each static token is an N x N square of the autoencoder's latent cells (channels x N^2
-    /// per token), so a finer autoencoder grid (f8) gives as few tokens as f16 does. Pass it
-    /// again with --resume.
-    #[arg(long, default_value_t = 1, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=8))]
-    static_token_patch: u64,
+    /// per token), so a finer autoencoder grid (f8) gives as few tokens as f16 does. Default:
+    /// the preset's (`sim`: tokens at stride 16, so 2 for its f8 autoencoder). Pass it again
+    /// with --resume.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=8))]
+    static_token_patch: Option<u64>,
     /// Stop after this stage (0, 1 or 2). Before stage 2 only `OUT/static_encoder` is
     /// written; --resume later goes on with the next stage.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(0..=2))]
@@ -84,7 +85,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let opts = TrainOptions {
         out: args.out.clone(),
         preset: args.preset,
-        static_token_patch: args.static_token_patch as usize,
+        static_token_patch: args.static_token_patch.map(|n| n as usize),
         seed: args.seed,
         batch_size: [args.batch_size0, args.batch_size1, args.batch_size2],
         steps: [args.stage0_steps, args.stage1_steps, args.stage2_steps],

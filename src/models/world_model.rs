@@ -20,7 +20,7 @@ pub use format::{
     SamplingConfig, StaticEncoderArch, StaticEncoderKind, StaticEncoderSection, TrajectorySection,
     WorldModelConfig, FORMAT, FORMAT_VERSION,
 };
-pub use presets::{preset_static_encoder, PRESETS};
+pub use presets::{preset_static_encoder, preset_token_patch, PRESETS};
 
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -31,8 +31,8 @@ use crate::models::frame_dit::FrameDit;
 use crate::models::geometry_decoder::GeometryDecoder;
 use crate::models::trajectory_dit::TrajectoryDit;
 use crate::models::world_model::{
-    preset_static_encoder, write_json, Component, RgbDecoderKind, StaticEncoderArch,
-    WorldModelConfig,
+    preset_static_encoder, preset_token_patch, write_json, Component, RgbDecoderKind,
+    StaticEncoderArch, WorldModelConfig,
 };
 use crate::rng::Rng;
 use data::Batch;
@@ -61,8 +61,9 @@ const EGO_LOSS_UNIT: [f32; 3] = [1.0, 1.0, 0.1];
 pub struct TrainOptions {
     pub out: PathBuf,
     pub preset: String,
-    /// Tokens of this many x this many latent cells of the static autoencoder (1: one cell).
-    pub static_token_patch: usize,
+    /// Tokens of this many x this many latent cells of the static autoencoder; `None`: the
+    /// preset's for the autoencoder (`preset_token_patch`).
+    pub static_token_patch: Option<usize>,
     pub seed: u64,
     /// Sequences per batch, per stage (stage 0 trains on every frame of them).
     pub batch_size: [usize; 3],
@@ -200,10 +201,13 @@ impl Trainer {
             None => preset_static_encoder(&opts.preset)?,
         };
         dcae_config(&arch)?;
+        let patch = opts
+            .static_token_patch
+            .unwrap_or_else(|| preset_token_patch(&opts.preset, &arch));
         let mut config = WorldModelConfig::preset_with_token_patch(
             &opts.preset,
             &arch,
-            opts.static_token_patch,
+            patch,
             "static_encoder",
         )?;
         if config.rgb_decoder.kind != RgbDecoderKind::Dcae {

@@ -46,21 +46,24 @@ fn dcae_f32c32_hf_config() -> serde_json::Value {
     })
 }
 
-/// The trained default's static encoder: a DC-AE layout (ResBlocks, f16, 32 latent channels)
-/// small enough to train from scratch on this project's synthetic world.
+/// The trained default's static encoder: a DC-AE layout (ResBlocks, f8, 32 latent channels)
+/// small enough to train from scratch on this project's synthetic world. The world
+/// components read it in 2x2 tokens ([`preset_token_patch`]). The stage-0 study
+/// (docs/training.md) chose f8 over the earlier f16 (`docs/ae-study/f16c32.json`): a 4x7 grid
+/// cannot hold lane marks, poles or building edges.
 fn sim_dcae_hf_config() -> serde_json::Value {
-    let stages = 5;
+    let stages = 4;
     serde_json::json!({
         "_class_name": "AutoencoderDC",
         "attention_head_dim": 32,
         "decoder_act_fns": vec!["silu"; stages],
-        "decoder_block_out_channels": [16, 32, 64, 128, 128],
+        "decoder_block_out_channels": [16, 32, 64, 128],
         "decoder_block_types": vec!["ResBlock"; stages],
         "decoder_layers_per_block": vec![1; stages],
         "decoder_norm_types": vec!["rms_norm"; stages],
         "decoder_qkv_multiscales": vec![Vec::<usize>::new(); stages],
         "downsample_block_type": "pixel_unshuffle",
-        "encoder_block_out_channels": [16, 32, 64, 128, 128],
+        "encoder_block_out_channels": [16, 32, 64, 128],
         "encoder_block_types": vec!["ResBlock"; stages],
         "encoder_layers_per_block": vec![1; stages],
         "encoder_qkv_multiscales": vec![Vec::<usize>::new(); stages],
@@ -72,6 +75,19 @@ fn sim_dcae_hf_config() -> serde_json::Value {
         "decoder_in_shortcut": true,
         "decoder_conv_act_fn": "relu"
     })
+}
+
+/// The world components of `sim` are sized for static tokens at stride 16 (a 4x7 grid at
+/// 64x112): a DC-AE of a finer stride is read in squares of `16 / stride` latent cells. Every
+/// other preset, and a stride that does not divide 16, reads one cell per token.
+pub fn preset_token_patch(preset: &str, encoder: &StaticEncoderArch) -> usize {
+    let stride = encoder.stride();
+    let dcae = encoder.kind() == StaticEncoderKind::Dcae;
+    if preset == "sim" && dcae && stride > 0 && stride <= 16 && 16 % stride == 0 {
+        16 / stride
+    } else {
+        1
+    }
 }
 
 fn tiny_dinov3() -> Dinov3Config {
@@ -106,9 +122,11 @@ fn unknown_preset(name: &str) -> Error {
 }
 
 impl WorldModelConfig {
-    /// A preset's configuration for the given static encoder (stride, channels) and its folder.
+    /// A preset's configuration for the given static encoder (stride, channels) and its
+    /// folder, with the preset's token patch ([`preset_token_patch`]).
     pub fn preset(name: &str, encoder: &StaticEncoderArch, encoder_path: &str) -> Result<Self> {
-        Self::preset_with_token_patch(name, encoder, 1, encoder_path)
+        let patch = preset_token_patch(name, encoder);
+        Self::preset_with_token_patch(name, encoder, patch, encoder_path)
     }
 
     /// [`WorldModelConfig::preset`] with tokens of `token_patch` x `token_patch` latent cells
