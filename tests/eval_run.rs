@@ -178,11 +178,12 @@ fn eval_autoencoder_cli_prints_the_latent_grid() {
     let json: serde_json::Value = serde_json::from_str(&run.stdout).unwrap();
     assert_eq!(json["sequences"], 1);
     assert!(
-        json["reconstruction"]["psnr"].as_f64().unwrap() > 10.0,
+        // The shipped f8 autoencoder: 28.4 dB on this sequence (the f16 one it replaced: 18.9).
+        json["reconstruction"]["psnr"].as_f64().unwrap() > 24.0,
         "{json}"
     );
     assert_eq!(
         json["latent"],
-        serde_json::json!({"channels": 32, "grid": [4, 7], "tokens_per_frame": 28})
+        serde_json::json!({"channels": 32, "grid": [8, 14], "tokens_per_frame": 112})
     );
 }
