@@ -646,3 +646,27 @@ fn bad_requests_fail_cleanly() {
         &["model directory not found"],
     );
 }
+
+/// `unidwm train --out DIR` writes the shipped default's configuration: the `sim` preset for
+/// the preset's autoencoder is `weights/default/config.json` field for field (architecture,
+/// 2x2 token patch, sampling), bar the training seed.
+#[test]
+fn the_sim_preset_is_the_shipped_default() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/default");
+    let text = std::fs::read_to_string(dir.join("config.json")).unwrap();
+    let shipped: WorldModelConfig = serde_json::from_str(&text).unwrap();
+    let arch = preset_static_encoder("sim").unwrap();
+    let mut preset = WorldModelConfig::preset("sim", &arch, "static_encoder").unwrap();
+    (preset.trained, preset.seed) = (shipped.trained, shipped.seed);
+    assert_eq!(preset, shipped);
+    // The shipped autoencoder is the preset's, its scaling factor calibrated by stage 0.
+    let mut folder: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("static_encoder/config.json")).unwrap(),
+    )
+    .unwrap();
+    let mut expected = arch.hf_config();
+    for cfg in [&mut folder, &mut expected] {
+        cfg.as_object_mut().unwrap().remove("scaling_factor");
+    }
+    assert_eq!(folder, expected);
+}

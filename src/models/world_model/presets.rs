@@ -250,11 +250,23 @@ impl WorldModelConfig {
                 poses: 8,
                 ego_history: 4,
             },
-            sampling: SamplingConfig {
-                frame_steps: 100,
-                trajectory_steps: 5,
-                frame_temperature: 1.0,
-                trajectory_temperature: 1.0,
+            sampling: if sim {
+                // Chosen on the validation seeds for the trained default (docs/training.md):
+                // 10 steps are as good as 100, noise at 0.4 beats both 0 and 1 on the next
+                // frame, and deterministic plans beat sampled ones.
+                SamplingConfig {
+                    frame_steps: 10,
+                    trajectory_steps: 5,
+                    frame_temperature: 0.4,
+                    trajectory_temperature: 0.0,
+                }
+            } else {
+                SamplingConfig {
+                    frame_steps: 100,
+                    trajectory_steps: 5,
+                    frame_temperature: 1.0,
+                    trajectory_temperature: 1.0,
+                }
             },
             trajectory: TrajectorySection {
                 interval_s: 0.5,
