@@ -10,7 +10,9 @@ use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
 use image::RgbImage;
 use unidwm::domain::{compose_poses, invert_pose, DrivingCommand, EgoInput, EgoStatus};
 use unidwm::models::flow::{euler_sample, seeded_noise};
-use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
+use unidwm::models::world_model::{
+    model_static_arch, preset_static_encoder, WorldModel, WorldModelConfig,
+};
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{
     History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
@@ -653,18 +655,13 @@ fn bad_requests_fail_cleanly() {
 #[test]
 fn the_sim_preset_is_the_shipped_default() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/default");
-    let text = std::fs::read_to_string(dir.join("config.json")).unwrap();
-    let shipped: WorldModelConfig = serde_json::from_str(&text).unwrap();
+    let (shipped, shipped_arch) = model_static_arch(&dir).unwrap();
     let arch = preset_static_encoder("sim").unwrap();
     let mut preset = WorldModelConfig::preset("sim", &arch, "static_encoder").unwrap();
     (preset.trained, preset.seed) = (shipped.trained, shipped.seed);
     assert_eq!(preset, shipped);
     // The shipped autoencoder is the preset's, its scaling factor calibrated by stage 0.
-    let mut folder: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("static_encoder/config.json")).unwrap(),
-    )
-    .unwrap();
-    let mut expected = arch.hf_config();
+    let [mut folder, mut expected] = [shipped_arch.hf_config(), arch.hf_config()];
     for cfg in [&mut folder, &mut expected] {
         cfg.as_object_mut().unwrap().remove("scaling_factor");
     }

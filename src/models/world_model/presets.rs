@@ -83,7 +83,7 @@ fn sim_dcae_hf_config() -> serde_json::Value {
 pub fn preset_token_patch(preset: &str, encoder: &StaticEncoderArch) -> usize {
     let stride = encoder.stride();
     let dcae = encoder.kind() == StaticEncoderKind::Dcae;
-    if preset == "sim" && dcae && stride > 0 && stride <= 16 && 16 % stride == 0 {
+    if preset == "sim" && dcae && stride > 0 && 16 % stride == 0 {
         16 / stride
     } else {
         1
