@@ -20,7 +20,7 @@ pub struct EvalArgs {
     #[arg(long)]
     model: Option<PathBuf>,
     /// Sequence seeds `A..B` (end exclusive), outside the training seeds 0..1000000: the
-    /// validation seeds 2000000..2001000 for every choice, the test seeds 3000000..3000200 once.
+    /// validation seeds 2000000..2001000 for every choice, the test seeds 4000000..4000200 once.
     #[arg(long)]
     seeds: String,
     /// Euler steps of the frame DiT (default: the model's).

@@ -44,7 +44,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1000)]
     stage1_steps: usize,
     /// Steps of stage 2 (the frame and trajectory DiTs).
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 1200)]
     stage2_steps: usize,
     /// Peak learning rate of stage 0.
     #[arg(long, default_value_t = 2e-3)]

@@ -253,10 +253,10 @@ impl WorldModelConfig {
             sampling: if sim {
                 // Chosen on the validation seeds for the trained default (docs/training.md):
                 // 10 steps are as good as 100, noise at 0.4 beats both 0 and 1 on the next
-                // frame, and deterministic plans beat sampled ones.
+                // frame, and deterministic plans beat sampled ones, more so at 10 steps than 5.
                 SamplingConfig {
                     frame_steps: 10,
-                    trajectory_steps: 5,
+                    trajectory_steps: 10,
                     frame_temperature: 0.4,
                     trajectory_temperature: 0.0,
                 }
