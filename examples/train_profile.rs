@@ -30,6 +30,7 @@ fn main() -> unidwm::Result<()> {
         stage2_sequences: 16,
         trajectory_batch2: 16,
         trajectory_updates2: 2,
+        ema_decays: Vec::new(),
         checkpoint_every: 100,
         resume: false,
         progress: false,

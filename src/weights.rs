@@ -174,6 +174,9 @@ impl WeightRecorder {
     }
 }
 
+/// The dtype `unidwm pack` stores a shipped model's tensors in.
+pub const SHIPPED_DTYPE: DType = DType::F16;
+
 /// Copies the model directory `src` to `dst` with every safetensors tensor stored as `dtype`
 /// (for shipping: f16 halves the size; models load any float dtype as f32). Other files are
 /// copied as they are.

@@ -17,6 +17,8 @@ fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
         stage2_sequences: 2,
         trajectory_batch2: 2,
         trajectory_updates2: 2,
+        // Below the early-update cap (1 + t) / (10 + t), so each decay is the one used.
+        ema_decays: vec![0.05, 0.0],
         checkpoint_every: 1,
         resume: false,
         progress: false,
@@ -72,6 +74,22 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
         .filter(|n| n.starts_with("optimizer"))
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+    // The model's DiTs are the first moving average, which differs from the raw weights kept in
+    // the checkpoint; an average of decay 0 is the raw weights.
+    let read = |path: std::path::PathBuf| {
+        let t = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        t["final_layer.linear.weight"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let ck = dir.path().join("checkpoint");
+    let served = read(dir.path().join("frame_dit.safetensors"));
+    let raw = read(ck.join("frame_dit.safetensors"));
+    assert_eq!(served, read(ck.join("ema-0.05/frame_dit.safetensors")));
+    assert_ne!(served, raw);
+    assert_eq!(raw, read(ck.join("ema-0/frame_dit.safetensors")));
     // Everything is done: resuming runs no further step.
     let mut opts = options(dir.path(), [2, 1, 2]);
     opts.resume = true;

@@ -19,9 +19,7 @@ pub struct EvalArgs {
     /// A model directory; the embedded default model when absent.
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Sequence seeds `A..B` (end exclusive), outside the training seeds 0..1000000: the
-    /// validation seeds 2000000..2001000 for every choice, the test seeds 4000000..4000200 once.
-    #[arg(long)]
+    #[arg(long, help = seeds_help())]
     seeds: String,
     /// Euler steps of the frame DiT (default: the model's).
     #[arg(long)]
@@ -52,6 +50,21 @@ pub struct EvalArgs {
     /// predicted next frame and the autoencoder's reconstruction of the true one, side by side.
     #[arg(long, value_name = "DIR")]
     pictures: Option<PathBuf>,
+}
+
+/// The `--seeds` help, spelled from the seed ranges themselves.
+fn seeds_help() -> String {
+    use unidwm::sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
+    format!(
+        "Sequence seeds `A..B` (end exclusive), outside the training seeds {}..{}: the \
+         validation seeds {}..{} for every choice, the test seeds {}..{} once",
+        TRAIN_SEEDS.start,
+        TRAIN_SEEDS.end,
+        VALIDATION_SEEDS.start,
+        VALIDATION_SEEDS.end,
+        TEST_SEEDS.start,
+        TEST_SEEDS.end
+    )
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {

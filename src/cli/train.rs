@@ -44,7 +44,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1000)]
     stage1_steps: usize,
     /// Steps of stage 2 (the frame and trajectory DiTs).
-    #[arg(long, default_value_t = 1200)]
+    #[arg(long, default_value_t = 2000)]
     stage2_steps: usize,
     /// Peak learning rate of stage 0.
     #[arg(long, default_value_t = 2e-3)]
@@ -55,6 +55,11 @@ pub struct TrainArgs {
     /// Peak learning rate of stage 2.
     #[arg(long, default_value_t = 1e-3)]
     lr2: f64,
+    /// Moving averages of the DiTs' weights kept through stage 2 (decays, comma-separated; one
+    /// update per step). The model gets the first one's; all are kept in `OUT/checkpoint/ema-D/`
+    /// beside the raw weights. `--ema-decay 0`: the raw weights (an average of decay 0 is them).
+    #[arg(long, value_delimiter = ',', default_value = "0.99")]
+    ema_decay: Vec<f64>,
     /// Write a checkpoint every this many steps.
     #[arg(long, default_value_t = 100)]
     checkpoint_every: usize,
@@ -93,6 +98,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         stage2_sequences: args.stage2_sequences,
         trajectory_batch2: args.trajectory_batch2,
         trajectory_updates2: args.trajectory_updates2,
+        ema_decays: args.ema_decay,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,
         progress: !args.no_progress,

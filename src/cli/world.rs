@@ -128,7 +128,7 @@ pub fn run(cmd: WorldCommand) -> Result<()> {
             seed,
         } => init(&preset, &out, static_encoder.as_deref(), seed),
         WorldCommand::Pack { model, out } => {
-            unidwm::weights::pack_model_dir(&model, &out, candle_core::DType::F16)?;
+            unidwm::weights::pack_model_dir(&model, &out, unidwm::weights::SHIPPED_DTYPE)?;
             // The packed model must load as it will be served.
             unidwm::models::world_model::WorldModel::load(&out, &candle_core::Device::Cpu)?;
             eprintln!("packed {} into {} (f16)", model.display(), out.display());

@@ -77,6 +77,10 @@ pub struct TrainOptions {
     /// parameters, and the trajectory DiT (a fraction of the frame DiT's cost per sequence)
     /// gains from more updates on smaller batches.
     pub trajectory_updates2: usize,
+    /// Decays of the moving averages of the DiTs' weights kept through stage 2 (one update per
+    /// step). The model is written with the first one's averages (the raw weights when there
+    /// is none); every one is kept in the checkpoint, beside the raw weights, for comparison.
+    pub ema_decays: Vec<f64>,
     pub checkpoint_every: usize,
     pub resume: bool,
     /// Show progress bars (off for logs / tests).
@@ -155,6 +159,9 @@ pub struct Trainer {
     device: Device,
     static_params: Params,
     world: Vec<(Component, Params)>,
+    /// Per entry of `opts.ema_decays`: the moving averages of the DiTs' weights, once stage 2
+    /// has started (see [`Trainer::update_averages`]).
+    averages: Vec<Vec<(Component, Params)>>,
     pub reports: Vec<StageReport>,
 }
 
@@ -195,6 +202,11 @@ impl Trainer {
         }
         if opts.stage2_sequences == 0 {
             return Err(Error::invalid("--stage2-sequences must be at least 1"));
+        }
+        if let Some(d) = opts.ema_decays.iter().find(|d| !(0.0..1.0).contains(*d)) {
+            return Err(Error::invalid(format!(
+                "--ema-decay {d}: each decay must be in [0, 1)"
+            )));
         }
         let arch = match static_encoder {
             Some(arch) => arch,
@@ -238,6 +250,7 @@ impl Trainer {
             device: device.clone(),
             static_params,
             world,
+            averages: Vec::new(),
             reports: Vec::new(),
         })
     }
@@ -314,6 +327,59 @@ impl Trainer {
                 *p = loaded;
             }
         }
+        if state.stage == 2 && state.step > 0 {
+            self.averages = self
+                .opts
+                .ema_decays
+                .iter()
+                .map(|&decay| {
+                    self.dits()
+                        .map(|(c, _)| {
+                            let path = self.average_path(decay, c);
+                            Ok((c, Params::load(&path, &self.device)?))
+                        })
+                        .collect::<Result<Vec<_>>>()
+                })
+                .collect::<Result<_>>()?;
+        }
+        Ok(())
+    }
+
+    fn dits(&self) -> impl Iterator<Item = (Component, &Params)> {
+        self.world
+            .iter()
+            .filter(|(c, _)| c.is_dit())
+            .map(|(c, p)| (*c, p))
+    }
+
+    /// Where the checkpoint keeps component `c`'s moving average of decay `decay`.
+    fn average_path(&self, decay: f64, c: Component) -> PathBuf {
+        self.checkpoint_dir()
+            .join(format!("ema-{decay}"))
+            .join(format!("{}.safetensors", c.name()))
+    }
+
+    /// One update of every moving average after stage-2 step `step` (the first step starts
+    /// them from the weights as they are).
+    fn update_averages(&mut self, step: usize) -> Result<()> {
+        if self.averages.len() != self.opts.ema_decays.len() {
+            self.averages = self
+                .opts
+                .ema_decays
+                .iter()
+                .map(|_| {
+                    self.dits()
+                        .map(|(c, p)| Ok((c, p.deep_copy()?)))
+                        .collect::<Result<Vec<_>>>()
+                })
+                .collect::<Result<_>>()?;
+        }
+        for (decay, averages) in self.opts.ema_decays.iter().zip(&self.averages) {
+            let d = params::ema_decay_at(*decay, step);
+            for (c, avg) in averages {
+                avg.average_towards(self.params(*c), d)?;
+            }
+        }
         Ok(())
     }
 
@@ -383,6 +449,14 @@ impl Trainer {
                 std::fs::remove_file(&opt_path).map_err(|e| Error::io(&opt_path, e))?;
             }
         }
+        for (decay, averages) in self.opts.ema_decays.iter().zip(&self.averages) {
+            for (c, avg) in averages {
+                let path = self.average_path(*decay, *c);
+                let parent = path.parent().expect("a checkpoint file has a directory");
+                std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+                avg.save(&path)?;
+            }
+        }
         write_json(&dir.join("static_config.json"), &self.arch.hf_config())?;
         // Written last: a checkpoint is complete once its state says so.
         write_json(&dir.join("state.json"), &state)
@@ -424,7 +498,11 @@ impl Trainer {
             let step_seed =
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
             let (value, parts) = match &world {
-                Some(world) => self.stage2_step(&mut opts, world, lr, step_seed)?,
+                Some(world) => {
+                    let out = self.stage2_step(&mut opts, world, lr, step_seed)?;
+                    self.update_averages(step)?;
+                    out
+                }
                 None => {
                     let batch_size = self.opts.batch_size[stage];
                     let seeds = batch_seeds(self.opts.seed, stage, step, batch_size);
@@ -769,7 +847,8 @@ impl Trainer {
     }
 
     /// Stage 2's data: the static tokens of `stage2_sequences` rendered sequences (built once,
-    /// then read from the checkpoint directory) and their world states under the stage-1 encoder.
+    /// then read from the checkpoint directory) and their world states under the stage-1 encoder,
+    /// both as the packed model computes them.
     fn stage2_world(&self, bar: &ProgressBar) -> Result<FlowItems> {
         let seeds = batch_seeds(self.opts.seed, 2, 0, self.opts.stage2_sequences);
         let dir = self.checkpoint_dir().join("stage2_latents");
@@ -784,7 +863,14 @@ impl Trainer {
         } else {
             ProgressBar::new(seeds.len() as u64).with_message("rendering stage-2 sequences")
         };
-        let ae = self.frozen_autoencoder()?;
+        // The DiTs learn the z that the packed model computes: the frozen autoencoder and
+        // encoder with their weights rounded as `unidwm pack` stores them.
+        let shipped = crate::weights::SHIPPED_DTYPE;
+        let ae = DcAe::new(
+            dcae_config(&self.arch)?,
+            self.static_params.frozen_var_builder_rounded(shipped)?,
+        )?
+        .0;
         let set = LatentSet::build_or_load(
             &dir,
             &seeds,
@@ -797,7 +883,8 @@ impl Trainer {
         render_bar.finish_and_clear();
         let encoder = DynamicEncoder::new(
             &self.config.dynamic_encoder,
-            self.params(Component::DynamicEncoder).frozen_var_builder(),
+            self.params(Component::DynamicEncoder)
+                .frozen_var_builder_rounded(shipped)?,
         )?;
         FlowItems::new(
             set.world_states(&encoder)?,
@@ -856,7 +943,11 @@ impl Trainer {
     pub fn write_model(&self) -> Result<()> {
         let dir = &self.opts.out;
         self.write_static_encoder()?;
+        let averaged = self.averages.first();
         for (c, p) in &self.world {
+            let p = averaged
+                .and_then(|a| a.iter().find(|(ac, _)| ac == c))
+                .map_or(p, |(_, avg)| avg);
             p.save(&dir.join(format!("{}.safetensors", c.name())))?;
         }
         let mut config = self.config.clone();

@@ -125,8 +125,48 @@ impl Params {
         VarBuilder::from_tensors(tensors, DType::F32, &self.device)
     }
 
+    /// [`Params::frozen_var_builder`] over the values rounded through `dtype` (the component
+    /// as a model packed in `dtype` serves it).
+    pub fn frozen_var_builder_rounded(&self, dtype: DType) -> Result<VarBuilder<'static>> {
+        let tensors = self
+            .vars
+            .iter()
+            .map(|(k, v)| {
+                Ok((
+                    k.clone(),
+                    v.as_tensor().to_dtype(dtype)?.to_dtype(DType::F32)?,
+                ))
+            })
+            .collect::<Result<HashMap<String, Tensor>>>()?;
+        Ok(VarBuilder::from_tensors(tensors, DType::F32, &self.device))
+    }
+
     pub fn vars(&self) -> impl Iterator<Item = (&String, &Var)> {
         self.vars.iter()
+    }
+
+    /// Independent variables holding the current values (a clone shares the variables).
+    pub fn deep_copy(&self) -> Result<Self> {
+        let tensors = self
+            .vars
+            .iter()
+            .map(|(k, v)| Ok((k.clone(), v.as_tensor().copy()?)))
+            .collect::<Result<Vec<_>>>()?;
+        Self::from_tensors(tensors, &self.device)
+    }
+
+    /// One step of an exponential moving average towards `current`:
+    /// `self <- decay * self + (1 - decay) * current`, tensor by tensor.
+    pub fn average_towards(&self, current: &Params, decay: f64) -> Result<()> {
+        for (name, avg) in &self.vars {
+            let Some(now) = current.vars.get(name) else {
+                return Err(Error::internal(format!(
+                    "the moving average has `{name}`, the component has not"
+                )));
+            };
+            avg.set(&((avg.as_tensor() * decay)? + (now.as_tensor() * (1.0 - decay))?)?)?;
+        }
+        Ok(())
     }
 
     pub fn parameter_count(&self) -> usize {
@@ -156,6 +196,13 @@ pub(crate) fn save_tensors(
     let map: HashMap<String, Tensor> = tensors.collect();
     candle_core::safetensors::save(&map, path)
         .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
+}
+
+/// The decay of a weight average at its `updates`-th update: `decay`, or less while few
+/// updates are in it (`(1 + t) / (10 + t)`), so the untrained first weights fade out quickly.
+pub fn ema_decay_at(decay: f64, updates: usize) -> f64 {
+    let t = updates as f64;
+    decay.min((1.0 + t) / (10.0 + t))
 }
 
 /// AdamW hyper-parameters.
@@ -288,5 +335,49 @@ impl AdamW {
             .ok_or_else(|| Error::config(path, "optimiser state has no `step`"))?;
         self.step = step.to_vec1::<u32>()?[0] as usize;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn one(values: &[f32]) -> Params {
+        let t = Tensor::new(values, &Device::Cpu).unwrap();
+        Params::from_tensors([("w".to_string(), t)], &Device::Cpu).unwrap()
+    }
+
+    fn values(p: &Params) -> Vec<f32> {
+        p.vars["w"].as_tensor().to_vec1().unwrap()
+    }
+
+    #[test]
+    fn a_moving_average_is_its_own_copy_and_moves_by_one_minus_the_decay() {
+        let weights = one(&[0.0, 4.0]);
+        let average = weights.deep_copy().unwrap();
+        weights.vars["w"]
+            .set(&Tensor::new(&[2.0f32, 0.0], &Device::Cpu).unwrap())
+            .unwrap();
+        // The copy kept the old values ...
+        assert_eq!(values(&average), [0.0, 4.0]);
+        // ... and a step of decay 0.75 moves it a quarter of the way to the weights.
+        average.average_towards(&weights, 0.75).unwrap();
+        assert_eq!(values(&average), [0.5, 3.0]);
+    }
+
+    #[test]
+    fn the_decay_is_lower_while_few_updates_are_in_the_average() {
+        assert_eq!(ema_decay_at(0.999, 0), 0.1);
+        assert_eq!(ema_decay_at(0.999, 10), 11.0 / 20.0);
+        assert_eq!(ema_decay_at(0.999, 1_000_000), 0.999);
+    }
+
+    #[test]
+    fn rounded_weights_are_those_a_packed_model_holds() {
+        let p = one(&[1.0 + 1e-4, 3.0]);
+        let vb = p.frozen_var_builder_rounded(DType::F16).unwrap();
+        let got: Vec<f32> = vb.get(2, "w").unwrap().to_vec1().unwrap();
+        // 1 + 1e-4 is not an f16 (its neighbours are 1 and 1 + 2^-10); 3 is.
+        assert_eq!(got, [1.0, 3.0]);
     }
 }
