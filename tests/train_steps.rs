@@ -17,6 +17,9 @@ fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
         stage2_sequences: 2,
         trajectory_batch2: 2,
         trajectory_updates2: 2,
+        frame_draws2: 1,
+        geometry_refine_steps: 0,
+        geometry_refine_lr: 1e-4,
         // Below the early-update cap (1 + t) / (10 + t), so each decay is the one used.
         ema_decays: vec![0.05, 0.0],
         checkpoint_every: 1,
@@ -96,6 +99,13 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     let mut again = Trainer::new(opts, &Device::Cpu).unwrap();
     again.run().unwrap();
     assert!(again.reports.is_empty(), "{:?}", again.reports);
+    // Resumed mid-stage-2 with a decay the run did not keep: refused, saying which flag.
+    std::fs::write(ck.join("state.json"), r#"{"stage":2,"step":1}"#).unwrap();
+    let mut opts = options(dir.path(), [2, 1, 2]);
+    opts.resume = true;
+    opts.ema_decays = vec![0.5];
+    let e = Trainer::new(opts, &Device::Cpu).unwrap().run().unwrap_err();
+    assert!(e.to_string().contains("--ema-decay"), "{e}");
 }
 
 /// The sim preset's autoencoder (f8) with `latent` channels.
@@ -199,4 +209,59 @@ fn an_f8_autoencoder_read_in_2x2_tokens_has_the_f16_grid_and_predicts_frames() {
     let request = unidwm::request::PredictRequest::new(history, 1, sampling).unwrap();
     let predicted = pipeline.predict(&request).unwrap();
     assert_eq!(predicted.frames.len(), 1);
+}
+
+/// The tensors of a checkpoint file, flattened.
+fn tensors_of(path: &std::path::Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    candle_core::safetensors::load(path, &Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(name, t)| (name, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect()
+}
+
+#[test]
+fn the_geometry_refinement_trains_the_geometry_decoder_alone_and_resumes_from_a_finished_stage_one()
+{
+    let steps = [1, 1, 1];
+    let run = |refine: usize, dir: &std::path::Path| {
+        let opts = TrainOptions {
+            geometry_refine_steps: refine,
+            ..options(dir, steps)
+        };
+        Trainer::new(opts, &Device::Cpu)
+            .unwrap()
+            .run_until(1)
+            .unwrap();
+    };
+    let (plain, refined) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    run(0, plain.path());
+    run(2, refined.path());
+    let file = |dir: &tempfile::TempDir, name: &str| {
+        tensors_of(&dir.path().join(format!("checkpoint/{name}.safetensors")))
+    };
+    // z's encoder and the ego decoder are as stage 1's joint steps left them.
+    for name in ["dynamic_encoder", "ego_decoder"] {
+        assert_eq!(file(&plain, name), file(&refined, name), "{name}");
+    }
+    assert_ne!(
+        file(&plain, "geometry_decoder"),
+        file(&refined, "geometry_decoder")
+    );
+    // A finished stage 1 (the state is stage 2's step 0) resumed at the refinement's first
+    // step, with no optimiser state, refines exactly as the run straight through did.
+    let state = plain.path().join("checkpoint/state.json");
+    std::fs::write(&state, r#"{"stage":1,"step":1}"#).unwrap();
+    let opts = TrainOptions {
+        geometry_refine_steps: 2,
+        resume: true,
+        ..options(plain.path(), steps)
+    };
+    let mut resumed = Trainer::new(opts, &Device::Cpu).unwrap();
+    resumed.run_until(1).unwrap();
+    assert_eq!(resumed.reports.len(), 1);
+    assert_eq!(resumed.reports[0].steps, 2);
+    for name in ["dynamic_encoder", "ego_decoder", "geometry_decoder"] {
+        assert_eq!(file(&plain, name), file(&refined, name), "{name}");
+    }
 }

@@ -34,6 +34,10 @@ pub struct TrainArgs {
     /// Trajectory-DiT updates per stage-2 step (the first joint with the frame DiT's).
     #[arg(long, default_value_t = 8)]
     trajectory_updates2: usize,
+    /// Noisy next frames drawn per sequence of a stage-2 frame-DiT batch, each with its own
+    /// noise and diffusion time; they share one pass of the history through the DiT.
+    #[arg(long, default_value_t = 1)]
+    frame_draws2: usize,
     /// Sequences rendered once for stage 2 (the DiTs see each many times, with new noise).
     #[arg(long, default_value_t = 8000)]
     stage2_sequences: usize,
@@ -43,6 +47,13 @@ pub struct TrainArgs {
     /// Steps of stage 1 (dynamic encoder and decoders).
     #[arg(long, default_value_t = 1000)]
     stage1_steps: usize,
+    /// Steps at the end of stage 1 (after --stage1-steps) that train the geometry decoder alone
+    /// on the frozen encoder's z, with their own optimiser and schedule.
+    #[arg(long, default_value_t = 600)]
+    geometry_refine_steps: usize,
+    /// Peak learning rate of the geometry refinement.
+    #[arg(long, default_value_t = 1e-4)]
+    geometry_refine_lr: f64,
     /// Steps of stage 2 (the frame and trajectory DiTs).
     #[arg(long, default_value_t = 2000)]
     stage2_steps: usize,
@@ -94,10 +105,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
         seed: args.seed,
         batch_size: [args.batch_size0, args.batch_size1, args.batch_size2],
         steps: [args.stage0_steps, args.stage1_steps, args.stage2_steps],
+        geometry_refine_steps: args.geometry_refine_steps,
+        geometry_refine_lr: args.geometry_refine_lr,
         lr: [args.lr0, args.lr1, args.lr2],
         stage2_sequences: args.stage2_sequences,
         trajectory_batch2: args.trajectory_batch2,
         trajectory_updates2: args.trajectory_updates2,
+        frame_draws2: args.frame_draws2,
         ema_decays: args.ema_decay,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,

@@ -27,7 +27,7 @@ use crate::error::{Error, Result};
 use crate::models::dcae::DcAe;
 use crate::models::dynamic_encoder::DynamicEncoder;
 use crate::models::ego_decoder::EgoDecoder;
-use crate::models::frame_dit::FrameDit;
+use crate::models::frame_dit::{FrameContext, FrameDit};
 use crate::models::geometry_decoder::GeometryDecoder;
 use crate::models::trajectory_dit::TrajectoryDit;
 use crate::models::world_model::{
@@ -68,6 +68,12 @@ pub struct TrainOptions {
     /// Sequences per batch, per stage (stage 0 trains on every frame of them).
     pub batch_size: [usize; 3],
     pub steps: [usize; 3],
+    /// Steps at the end of stage 1 that train the geometry decoder alone on the frozen
+    /// encoder's z (with their own optimiser and schedule), after `steps[1]` joint ones.
+    pub geometry_refine_steps: usize,
+    /// Peak learning rate of the geometry refinement (a fine-tune: at stage 1's peak rate its
+    /// fresh optimiser's first updates undo what stage 1 learnt).
+    pub geometry_refine_lr: f64,
     pub lr: [f64; 3],
     /// Sequences rendered once for stage 2, whose batches are drawn from them.
     pub stage2_sequences: usize,
@@ -77,6 +83,11 @@ pub struct TrainOptions {
     /// parameters, and the trajectory DiT (a fraction of the frame DiT's cost per sequence)
     /// gains from more updates on smaller batches.
     pub trajectory_updates2: usize,
+    /// Noisy next frames drawn per sequence of a stage-2 frame-DiT batch, each with its own
+    /// noise and diffusion time. They share one pass of the history through the DiT (its
+    /// frames sit at time 1 and attention is causal), so k draws cost about (n + k) / (n + 1)
+    /// of one while giving k flow samples.
+    pub frame_draws2: usize,
     /// Decays of the moving averages of the DiTs' weights kept through stage 2 (one update per
     /// step). The model is written with the first one's averages (the raw weights when there
     /// is none); every one is kept in the checkpoint, beside the raw weights, for comparison.
@@ -196,6 +207,9 @@ impl Trainer {
         keep_freed_memory();
         if opts.batch_size.contains(&0) || opts.trajectory_batch2 == 0 {
             return Err(Error::invalid("--batch-size must be at least 1"));
+        }
+        if opts.frame_draws2 == 0 {
+            return Err(Error::invalid("--frame-draws2 must be at least 1"));
         }
         if opts.trajectory_updates2 == 0 {
             return Err(Error::invalid("--trajectory-updates2 must be at least 1"));
@@ -336,6 +350,15 @@ impl Trainer {
                     self.dits()
                         .map(|(c, _)| {
                             let path = self.average_path(decay, c);
+                            if !path.is_file() {
+                                return Err(Error::config(
+                                    &path,
+                                    format!(
+                                        "the checkpoint keeps no average of decay {decay} \
+                                         (resume with the --ema-decay the run started with)"
+                                    ),
+                                ));
+                            }
                             Ok((c, Params::load(&path, &self.device)?))
                         })
                         .collect::<Result<Vec<_>>>()
@@ -412,6 +435,22 @@ impl Trainer {
         Ok(vec![AdamW::new(cfg, &trainable)?])
     }
 
+    /// The optimisers of `objective`: the refinement's holds the geometry decoder alone.
+    fn optimizers_for(&self, objective: Objective) -> Result<Vec<AdamW>> {
+        if objective != Objective::GeometryRefinement {
+            return self.optimizers(objective.stage());
+        }
+        let cfg = AdamWConfig {
+            lr: self.opts.geometry_refine_lr,
+            ..AdamWConfig::default()
+        };
+        let component = Component::GeometryDecoder;
+        Ok(vec![AdamW::new(
+            cfg,
+            &[(component.name(), self.params(component))],
+        )?])
+    }
+
     /// Where optimiser `index` of `stage` keeps its state mid-stage.
     fn optimizer_path(&self, stage: usize, index: usize) -> PathBuf {
         let suffix = if index == 0 {
@@ -463,9 +502,26 @@ impl Trainer {
     }
 
     fn run_stage(&mut self, stage: usize, first_step: usize) -> Result<()> {
-        let total = self.opts.steps[stage];
-        let mut opts = self.optimizers(stage)?;
-        if first_step > 0 {
+        // Stage 1 ends with its geometry refinement, counted in the stage's steps.
+        let refine_from = self.opts.steps[stage];
+        let total = refine_from
+            + if stage == 1 {
+                self.opts.geometry_refine_steps
+            } else {
+                0
+            };
+        let objective_at = |step: usize| {
+            if stage == 1 && step >= refine_from {
+                Objective::GeometryRefinement
+            } else {
+                Objective::of_stage(stage)
+            }
+        };
+        let mut opts = self.optimizers_for(objective_at(first_step))?;
+        // The refinement starts its own optimiser; a checkpoint taken just before it holds
+        // the joint one's state.
+        let starts_refinement = stage == 1 && first_step == refine_from;
+        if first_step > 0 && !starts_refinement {
             for (index, opt) in opts.iter_mut().enumerate() {
                 opt.load(&self.optimizer_path(stage, index))?;
             }
@@ -494,7 +550,23 @@ impl Trainer {
         let window = (total / 10).clamp(1, 50);
         let (mut first_sum, mut last) = (Vec::new(), std::collections::VecDeque::new());
         for step in first_step..total {
-            let lr = learning_rate(self.opts.lr[stage], step, total);
+            let objective = objective_at(step);
+            if objective == Objective::GeometryRefinement && step == refine_from {
+                if step > first_step {
+                    opts = self.optimizers_for(objective)?;
+                }
+                eprintln!("stage 1: refining the geometry decoder on the frozen z");
+            }
+            // The refinement has its own warm-up and decay.
+            let lr = if objective == Objective::GeometryRefinement {
+                learning_rate(
+                    self.opts.geometry_refine_lr,
+                    step - refine_from,
+                    total - refine_from,
+                )
+            } else {
+                learning_rate(self.opts.lr[stage], step, refine_from)
+            };
             let step_seed =
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
             let (value, parts) = match &world {
@@ -508,7 +580,7 @@ impl Trainer {
                     let seeds = batch_seeds(self.opts.seed, stage, step, batch_size);
                     let (h, w) = (self.config.input.height, self.config.input.width);
                     let batch = data::batch(&seeds, h, w, &self.device)?;
-                    self.optimise(&mut opts, &batch, stage, lr, step_seed)?
+                    self.optimise(&mut opts, &batch, objective, lr, step_seed)?
                 }
             };
             if first_sum.len() < window {
@@ -598,21 +670,18 @@ impl Trainer {
         Ok(joint)
     }
 
-    /// One optimiser step of `stage` on `batch`; returns the loss and its parts.
+    /// One optimiser step of `objective` on `batch`; returns the loss and its parts.
     fn optimise(
         &self,
         opts: &mut [AdamW],
         batch: &Batch,
-        stage: usize,
+        objective: Objective,
         lr: f64,
         seed: u64,
     ) -> Result<(f32, Vec<(&'static str, f32)>)> {
-        self.optimise_with(opts, stage, lr, || {
-            if stage == 0 {
-                self.autoencoder_loss(batch)
-            } else {
-                self.world_loss(batch, stage == 2, seed)
-            }
+        self.optimise_with(opts, objective.stage(), lr, || match objective {
+            Objective::Autoencoder => self.autoencoder_loss(batch),
+            _ => self.world_loss(batch, objective, seed),
         })
     }
 
@@ -654,7 +723,8 @@ impl Trainer {
         (0..steps)
             .map(|k| {
                 let lr = learning_rate(lr, k, steps);
-                let (total, parts) = self.optimise(&mut opts, batch, stage, lr, 0)?;
+                let (total, parts) =
+                    self.optimise(&mut opts, batch, Objective::of_stage(stage), lr, 0)?;
                 Ok(StepLosses { total, parts })
             })
             .collect()
@@ -679,7 +749,7 @@ impl Trainer {
         let seeds = batch_seeds(self.opts.seed, 0, self.opts.steps[0] + 1, 8);
         let batch = data::batch(&seeds, h, w, &self.device)?;
         let (b, f, c, _, _) = batch.rgb.dims5()?;
-        let ae = self.frozen_autoencoder()?;
+        let ae = self.frozen_autoencoder(false)?;
         let latent = ae.encode(&batch.rgb.reshape((b * f, c, h, w))?)?;
         let std = latent.flatten_all()?.var(0)?.sqrt()?.to_scalar::<f32>()?;
         let StaticEncoderArch::DcAe(cfg) = &mut self.arch else {
@@ -714,20 +784,23 @@ impl Trainer {
         Ok(())
     }
 
-    fn frozen_autoencoder(&self) -> Result<DcAe> {
-        Ok(DcAe::new(
-            dcae_config(&self.arch)?,
-            self.static_params.frozen_var_builder(),
-        )?
-        .0)
+    /// The frozen autoencoder; `as_shipped`: its weights rounded as `unidwm pack` stores them.
+    fn frozen_autoencoder(&self, as_shipped: bool) -> Result<DcAe> {
+        let vb = if as_shipped {
+            self.static_params
+                .frozen_var_builder_rounded(crate::weights::SHIPPED_DTYPE)?
+        } else {
+            self.static_params.frozen_var_builder()?
+        };
+        Ok(DcAe::new(dcae_config(&self.arch)?, vb)?.0)
     }
 
-    /// Stages 1 and 2 (Eq. 9): reconstruction losses, SIGReg and, with `flows`, the two
-    /// flow-matching losses.
+    /// Stages 1 and 2 (Eq. 9), by `objective`: stage 1's losses (geometry, RGB, ego, SIGReg),
+    /// its geometry-only refinement, or stage 2's two flow-matching losses.
     fn world_loss(
         &self,
         batch: &Batch,
-        flows: bool,
+        objective: Objective,
         seed: u64,
     ) -> Result<(Tensor, Vec<(&'static str, f32)>)> {
         let cfg = &self.config;
@@ -735,7 +808,11 @@ impl Trainer {
         let n = frames - 1;
         let (gh, gw) = cfg.grid();
         let l = gh * gw;
-        let ae = self.frozen_autoencoder()?;
+        // The refinement trains the geometry decoder on the z the packed model computes: the
+        // frozen autoencoder and encoder rounded as `unidwm pack` stores them (as stage 2).
+        let shipped = crate::weights::SHIPPED_DTYPE;
+        let refining = objective == Objective::GeometryRefinement;
+        let ae = self.frozen_autoencoder(refining)?;
         // Frozen static tokens of the history and the next frame: [B, n + 1, l, c].
         let latent = ae.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
         let patch = cfg.static_encoder.token_patch;
@@ -748,62 +825,30 @@ impl Trainer {
         // encoder (Eq. 9 trained jointly), depth AbsRel went from 0.29 to 0.70 within 75 steps
         // here, so the encoder and decoders stay as stage 1 left them (a stop-gradient).
         let dyn_params = self.params(Component::DynamicEncoder);
-        let dyn_vb = if flows {
-            dyn_params.frozen_var_builder()
-        } else {
-            dyn_params.var_builder()
+        let dyn_vb = match objective {
+            Objective::World => dyn_params.var_builder(),
+            Objective::GeometryRefinement => dyn_params.frozen_var_builder_rounded(shipped)?,
+            Objective::Flows => dyn_params.frozen_var_builder()?,
+            Objective::Autoencoder => {
+                return Err(Error::internal("stage 0 trains no world component"))
+            }
         };
         let dynamic = DynamicEncoder::new(&cfg.dynamic_encoder, dyn_vb)?;
         // The encoder is causal in time, so the history's z equals that of encoding it alone.
         let z = dynamic.forward(&dynamic.tokens(&tokens, &batch.ego)?)?;
         let zh = z.narrow(1, 0, n)?;
-        let mut parts: Vec<(&'static str, Tensor)> = Vec::new();
-        if flows {
+        if objective == Objective::Flows {
             let items = FlowItems::new(z, &batch.ego, batch.command.clone(), batch.future.clone())?;
-            parts.push(("frame_flow", self.frame_flow_loss(&items, seed)?));
-            parts.push(("traj_flow", self.trajectory_flow_loss(&items, seed)?));
+            let parts = vec![
+                ("frame_flow", self.frame_flow_loss(&items, seed)?),
+                ("traj_flow", self.trajectory_flow_loss(&items, seed)?),
+            ];
             return total_of(parts);
         }
-        // Geometry is supervised on the most recent frames only (the decoder is shared across
-        // frames, and its full-resolution head dominates the step time).
-        let m = n.min(GEOMETRY_FRAMES);
-        let zg = zh.narrow(1, n - m, m)?;
-
-        // Geometry: VGGT's losses on depth and points.
-        let geo = GeometryDecoder::new(
-            &cfg.geometry_decoder,
-            self.params(Component::GeometryDecoder).var_builder(),
-        )?;
-        let raw = geo.forward_raw(&zg, (gh, gw), (h, w))?; // [B m, H, W, 6]
-        let recent = |t: &Tensor| t.narrow(1, n - m, m);
-        let valid = recent(&batch.valid)?.reshape((b * m, h, w))?;
-        let unit = GEOMETRY_UNIT_M;
-        let log_depth = raw.narrow(3, 0, 1)?;
-        let depth = log_depth.exp()?;
-        let depth_conf = losses::expp1(&raw.narrow(3, 1, 1)?.squeeze(3)?)?;
-        let gt_depth = recent(&batch.depth)?.reshape((b * m, h, w, 1))?;
-        let depth_diff = ((depth - &gt_depth)? / unit)?;
-        let depth_loss = (losses::confidence_weighted(
-            &depth_diff.abs()?.squeeze(3)?,
-            &depth_conf,
-            &valid,
-            CONF_ALPHA,
-        )? + losses::gradient_term(&depth_diff, &depth_conf, &valid)?)?;
-        // The head predicts log-depth, so an L1 on it is the relative error that AbsRel
-        // measures; VGGT's metric-unit terms alone under-weight near surfaces.
-        let gt_log = (gt_depth.clamp(1e-3, f64::MAX)?.log()? * &valid.unsqueeze(3)?)?;
-        let log_err = (log_depth - gt_log)?.abs()?.squeeze(3)?;
-        let depth_loss = (depth_loss + losses::masked_mean(&log_err, &valid)?)?;
-        parts.push(("depth", depth_loss));
-        let points = losses::inv_log(&raw.narrow(3, 2, 3)?)?;
-        let points_conf = losses::expp1(&raw.narrow(3, 5, 1)?.squeeze(3)?)?;
-        let gt_points = recent(&batch.points)?.reshape((b * m, h, w, 3))?;
-        let point_diff = ((points - gt_points)? / unit)?;
-        let point_err = (point_diff.sqr()?.sum(D::Minus1)? + 1e-8)?.sqrt()?;
-        let point_loss =
-            (losses::confidence_weighted(&point_err, &points_conf, &valid, CONF_ALPHA)?
-                + losses::gradient_term(&point_diff, &points_conf, &valid)?)?;
-        parts.push(("points", point_loss));
+        let mut parts = self.geometry_loss(&zh, batch)?;
+        if refining {
+            return total_of(parts);
+        }
 
         // z's patch tokens stay in the latent space the frozen DC-AE decoder reads, for every
         // frame; and RGB L1 through that decoder on the last history frame (gradients reach z).
@@ -846,6 +891,55 @@ impl Trainer {
         total_of(parts)
     }
 
+    /// VGGT's depth and point losses on the world states `zh` `[B, n, T, c]` of the history.
+    fn geometry_loss(&self, zh: &Tensor, batch: &Batch) -> Result<Vec<(&'static str, Tensor)>> {
+        let (b, _, _, h, w) = batch.rgb.dims5()?;
+        let n = zh.dim(1)?;
+        let (gh, gw) = self.config.grid();
+        let mut parts = Vec::new();
+        // Geometry is supervised on the most recent frames only (the decoder is shared across
+        // frames, and its full-resolution head dominates the step time).
+        let m = n.min(GEOMETRY_FRAMES);
+        let zg = zh.narrow(1, n - m, m)?;
+
+        // Geometry: VGGT's losses on depth and points.
+        let geo = GeometryDecoder::new(
+            &self.config.geometry_decoder,
+            self.params(Component::GeometryDecoder).var_builder(),
+        )?;
+        let raw = geo.forward_raw(&zg, (gh, gw), (h, w))?; // [B m, H, W, 6]
+        let recent = |t: &Tensor| t.narrow(1, n - m, m);
+        let valid = recent(&batch.valid)?.reshape((b * m, h, w))?;
+        let unit = GEOMETRY_UNIT_M;
+        let log_depth = raw.narrow(3, 0, 1)?;
+        let depth = log_depth.exp()?;
+        let depth_conf = losses::expp1(&raw.narrow(3, 1, 1)?.squeeze(3)?)?;
+        let gt_depth = recent(&batch.depth)?.reshape((b * m, h, w, 1))?;
+        let depth_diff = ((depth - &gt_depth)? / unit)?;
+        let depth_loss = (losses::confidence_weighted(
+            &depth_diff.abs()?.squeeze(3)?,
+            &depth_conf,
+            &valid,
+            CONF_ALPHA,
+        )? + losses::gradient_term(&depth_diff, &depth_conf, &valid)?)?;
+        // The head predicts log-depth, so an L1 on it is the relative error that AbsRel
+        // measures; VGGT's metric-unit terms alone under-weight near surfaces.
+        let gt_log = (gt_depth.clamp(1e-3, f64::MAX)?.log()? * &valid.unsqueeze(3)?)?;
+        let log_err = (log_depth - gt_log)?.abs()?.squeeze(3)?;
+        let depth_loss = (depth_loss + losses::masked_mean(&log_err, &valid)?)?;
+        parts.push(("depth", depth_loss));
+        let points = losses::inv_log(&raw.narrow(3, 2, 3)?)?;
+        let points_conf = losses::expp1(&raw.narrow(3, 5, 1)?.squeeze(3)?)?;
+        let gt_points = recent(&batch.points)?.reshape((b * m, h, w, 3))?;
+        let point_diff = ((points - gt_points)? / unit)?;
+        let point_err = (point_diff.sqr()?.sum(D::Minus1)? + 1e-8)?.sqrt()?;
+        let point_loss =
+            (losses::confidence_weighted(&point_err, &points_conf, &valid, CONF_ALPHA)?
+                + losses::gradient_term(&point_diff, &points_conf, &valid)?)?;
+        parts.push(("points", point_loss));
+        Ok(parts)
+    }
+
     /// Stage 2's data: the static tokens of `stage2_sequences` rendered sequences (built once,
     /// then read from the checkpoint directory) and their world states under the stage-1 encoder,
     /// both as the packed model computes them.
@@ -866,11 +960,7 @@ impl Trainer {
         // The DiTs learn the z that the packed model computes: the frozen autoencoder and
         // encoder with their weights rounded as `unidwm pack` stores them.
         let shipped = crate::weights::SHIPPED_DTYPE;
-        let ae = DcAe::new(
-            dcae_config(&self.arch)?,
-            self.static_params.frozen_var_builder_rounded(shipped)?,
-        )?
-        .0;
+        let ae = self.frozen_autoencoder(true)?;
         let set = LatentSet::build_or_load(
             &dir,
             &seeds,
@@ -895,18 +985,25 @@ impl Trainer {
     }
 
     /// The frame DiT's rectified-flow loss (Eq. 9) on a fixed z: the next frame's z from noise,
-    /// given the history, with a diffusion time drawn per sequence.
+    /// given the history, with `frame_draws2` noisy frames per sequence, each at its own
+    /// diffusion time. The history runs once, through the sampler's own cached path
+    /// ([`FrameDit::context`], [`FrameDit::velocity`]), and every draw attends to it.
     fn frame_flow_loss(&self, items: &FlowItems, seed: u64) -> Result<Tensor> {
         let z = &items.z;
         let n = z.dim(1)? - 1;
+        let draws = self.opts.frame_draws2;
         let frame_dit = FrameDit::new(
             &self.config.frame_dit,
             self.params(Component::FrameDit).var_builder(),
         )?;
-        let target = z.narrow(1, n, 1)?.detach();
-        let taus = diffusion_times(seed ^ 0x7461_7573, z.dim(0)?);
+        let context = frame_dit.context(&z.narrow(1, 0, n)?, &items.command)?;
+        // Rows draw-major: row d * B + b is draw d of sequence b.
+        let context = FrameContext::cat(&vec![&context; draws])?;
+        let target = z.narrow(1, n, 1)?.detach().repeat((draws, 1, 1, 1))?;
+        let command = items.command.repeat((draws, 1))?;
+        let taus = diffusion_times(seed ^ 0x7461_7573, target.dim(0)?);
         let (x, velocity) = interpolate(&target, &taus, seed ^ 0x666c_6f77)?;
-        let v = frame_dit.velocity_joint(&z.narrow(1, 0, n)?, &x, &taus, &items.command)?;
+        let v = frame_dit.velocity(&x, &taus, &command, &context)?;
         losses::mse(&v, &velocity)
     }
 
@@ -1020,6 +1117,39 @@ impl FlowItems {
     }
 }
 
+/// What a training step optimises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Objective {
+    /// Stage 0: the static autoencoder's reconstruction.
+    Autoencoder,
+    /// Stage 1: the dynamic encoder and decoders.
+    World,
+    /// Stage 1's last `geometry_refine_steps`: the geometry decoder alone, on the z of the
+    /// frozen encoder (z does not change, so stage 2 is the same with or without it).
+    GeometryRefinement,
+    /// Stage 2: the DiTs' flow losses on the frozen z.
+    Flows,
+}
+
+impl Objective {
+    /// The objective of `stage`'s steps (stage 1's refinement aside).
+    fn of_stage(stage: usize) -> Self {
+        match stage {
+            0 => Objective::Autoencoder,
+            1 => Objective::World,
+            _ => Objective::Flows,
+        }
+    }
+
+    fn stage(self) -> usize {
+        match self {
+            Objective::Autoencoder => 0,
+            Objective::World | Objective::GeometryRefinement => 1,
+            Objective::Flows => 2,
+        }
+    }
+}
+
 /// The first stage that trains component `name` (stage 1: encoder and decoders, 2: DiTs).
 fn first_stage(component: Component) -> usize {
     if component.is_dit() {
@@ -1090,5 +1220,98 @@ fn build_check(
             "{} is not trained with the world components",
             component.name()
         ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn trainer(draws: usize, out: &Path) -> Trainer {
+        let opts = TrainOptions {
+            out: out.to_path_buf(),
+            preset: "sim".into(),
+            static_token_patch: None,
+            seed: 0,
+            batch_size: [1, 1, 2],
+            steps: [1, 1, 1],
+            lr: [1e-3; 3],
+            stage2_sequences: 2,
+            trajectory_batch2: 2,
+            trajectory_updates2: 1,
+            frame_draws2: draws,
+            geometry_refine_steps: 0,
+            geometry_refine_lr: 1e-4,
+            ema_decays: vec![],
+            checkpoint_every: 1,
+            resume: false,
+            progress: false,
+        };
+        Trainer::new(opts, &Device::Cpu).unwrap()
+    }
+
+    /// The frame loss with several draws per sequence equals the training-time joint form on
+    /// the batch repeated draw-major, with the same times and noise: each draw attends to its
+    /// own sequence's history.
+    #[test]
+    fn frame_draws_share_the_history_of_their_own_sequence() {
+        let dir = tempfile::tempdir().unwrap();
+        let trainer = trainer(3, dir.path());
+        let dit = trainer.params(Component::FrameDit);
+        // Away from adaLN-Zero, so the velocity depends on the history.
+        for (i, (_, var)) in dit.vars().enumerate() {
+            let noise =
+                crate::models::flow::seeded_noise(var.shape(), i as u64, &Device::Cpu).unwrap();
+            var.set(&(var.as_tensor() + (noise * 0.2).unwrap()).unwrap())
+                .unwrap();
+        }
+        let (b, frames, tokens, c) = (2, 5, 29, trainer.config.frame_dit.latent_dim);
+        let z = crate::models::flow::seeded_noise((b, frames, tokens, c), 7, &Device::Cpu).unwrap();
+        let command = Tensor::new(&[[1f32, 0., 0., 0.], [0., 0., 1., 0.]], &Device::Cpu).unwrap();
+        let ego = Tensor::zeros((b, frames, 8), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let future = Tensor::zeros((b, 8, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let items = FlowItems::new(z.clone(), &ego, command.clone(), future).unwrap();
+        let seed = 99;
+        let loss = trainer.frame_flow_loss(&items, seed).unwrap();
+
+        let model = FrameDit::new(&trainer.config.frame_dit, dit.var_builder()).unwrap();
+        let history = z
+            .narrow(1, 0, frames - 1)
+            .unwrap()
+            .repeat((3, 1, 1, 1))
+            .unwrap();
+        let target = z
+            .narrow(1, frames - 1, 1)
+            .unwrap()
+            .repeat((3, 1, 1, 1))
+            .unwrap();
+        let taus = diffusion_times(seed ^ 0x7461_7573, 3 * b);
+        let (x, velocity) = interpolate(&target, &taus, seed ^ 0x666c_6f77).unwrap();
+        let v = model
+            .velocity_joint(&history, &x, &taus, &command.repeat((3, 1)).unwrap())
+            .unwrap();
+        let expected = losses::mse(&v, &velocity).unwrap();
+        let (got, want) = (
+            loss.to_scalar::<f32>().unwrap(),
+            expected.to_scalar::<f32>().unwrap(),
+        );
+        assert!((got - want).abs() <= 1e-5 * want, "{got} vs {want}");
+        // Swapping the two histories (next frames kept) changes it: the velocity reads the
+        // history, so the check above would catch a draw paired with the wrong sequence.
+        let swap = Tensor::new(&[1u32, 0], &Device::Cpu).unwrap();
+        let swapped = Tensor::cat(
+            &[
+                &z.narrow(1, 0, frames - 1)
+                    .unwrap()
+                    .index_select(&swap, 0)
+                    .unwrap(),
+                &z.narrow(1, frames - 1, 1).unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
+        let other = FlowItems::new(swapped, &ego, command, items.future.clone()).unwrap();
+        let changed = trainer.frame_flow_loss(&other, seed).unwrap();
+        assert!((changed.to_scalar::<f32>().unwrap() - got).abs() > 1e-4 * got);
     }
 }

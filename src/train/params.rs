@@ -116,27 +116,25 @@ impl Params {
 
     /// A builder over detached copies: the component is frozen (no gradients flow into it, and
     /// it runs on the fast inference kernels).
-    pub fn frozen_var_builder(&self) -> VarBuilder<'static> {
-        let tensors: HashMap<String, Tensor> = self
-            .vars
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect();
-        VarBuilder::from_tensors(tensors, DType::F32, &self.device)
+    pub fn frozen_var_builder(&self) -> Result<VarBuilder<'static>> {
+        self.frozen_through(|t| Ok(t.detach()))
     }
 
     /// [`Params::frozen_var_builder`] over the values rounded through `dtype` (the component
     /// as a model packed in `dtype` serves it).
     pub fn frozen_var_builder_rounded(&self, dtype: DType) -> Result<VarBuilder<'static>> {
+        self.frozen_through(|t| Ok(t.to_dtype(dtype)?.to_dtype(DType::F32)?))
+    }
+
+    /// A builder over `value` of every tensor (values that are not variables: frozen).
+    fn frozen_through(
+        &self,
+        value: impl Fn(&Tensor) -> Result<Tensor>,
+    ) -> Result<VarBuilder<'static>> {
         let tensors = self
             .vars
             .iter()
-            .map(|(k, v)| {
-                Ok((
-                    k.clone(),
-                    v.as_tensor().to_dtype(dtype)?.to_dtype(DType::F32)?,
-                ))
-            })
+            .map(|(k, v)| Ok((k.clone(), value(v.as_tensor())?)))
             .collect::<Result<HashMap<String, Tensor>>>()?;
         Ok(VarBuilder::from_tensors(tensors, DType::F32, &self.device))
     }
