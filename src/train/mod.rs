@@ -1301,9 +1301,9 @@ mod tests {
         let swap = Tensor::new(&[1u32, 0], &Device::Cpu).unwrap();
         let swapped = Tensor::cat(
             &[
-                &z.narrow(1, 0, frames - 1)
+                &z.index_select(&swap, 0)
                     .unwrap()
-                    .index_select(&swap, 0)
+                    .narrow(1, 0, frames - 1)
                     .unwrap(),
                 &z.narrow(1, frames - 1, 1).unwrap(),
             ],
