@@ -3,7 +3,8 @@
 //! - Stage 0: the static encoder (a DC-AE-layout autoencoder) on rendered frames, then frozen,
 //!   as the paper freezes its pretrained static encoder.
 //! - Stage 1: dynamic encoder and decoders: ego L2, VGGT's confidence-weighted depth and point
-//!   losses with their gradient term, RGB L1 with an edge term, plus lambda * SIGReg on z.
+//!   losses with their gradient term, RGB L1 with an edge term, plus lambda * SIGReg on z; then
+//!   the geometry decoder alone on the frozen encoder's z (`geometry_refine_steps`).
 //! - Stage 2: the frame-DiT and trajectory-DiT flow-matching losses (Eq. 9) on z from the
 //!   stage-1 encoder, held fixed (a stop-gradient; see [`Trainer::world_loss`]).
 //!
