@@ -158,6 +158,24 @@ fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_
 }
 
 #[test]
+fn a_learning_rate_that_is_not_positive_is_refused_naming_its_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    for (lr, refine_lr, flag) in [
+        ([1e-3, -1e-3, 1e-3], 1e-4, "--lr1"),
+        ([1e-3; 3], f64::NAN, "--geometry-refine-lr"),
+        ([1e-3; 3], 0.0, "--geometry-refine-lr"),
+    ] {
+        let opts = TrainOptions {
+            lr,
+            geometry_refine_lr: refine_lr,
+            ..options(dir.path(), [1, 1, 1])
+        };
+        let e = Trainer::new(opts, &Device::Cpu).err().expect("refused");
+        assert!(e.to_string().starts_with(flag), "{e}");
+    }
+}
+
+#[test]
 fn run_until_refuses_a_stage_past_the_last() {
     let dir = tempfile::tempdir().unwrap();
     let mut trainer = Trainer::new(options(dir.path(), [1, 1, 1]), &Device::Cpu).unwrap();

@@ -218,6 +218,17 @@ impl Trainer {
         if opts.stage2_sequences == 0 {
             return Err(Error::invalid("--stage2-sequences must be at least 1"));
         }
+        let rates = [
+            ("--lr0", opts.lr[0]),
+            ("--lr1", opts.lr[1]),
+            ("--lr2", opts.lr[2]),
+            ("--geometry-refine-lr", opts.geometry_refine_lr),
+        ];
+        if let Some((flag, lr)) = rates.iter().find(|(_, lr)| !(lr.is_finite() && *lr > 0.0)) {
+            return Err(Error::invalid(format!(
+                "{flag} {lr}: a learning rate must be positive and finite"
+            )));
+        }
         if let Some(d) = opts.ema_decays.iter().find(|d| !(0.0..1.0).contains(*d)) {
             return Err(Error::invalid(format!(
                 "--ema-decay {d}: each decay must be in [0, 1)"
