@@ -20,23 +20,12 @@ fn main() -> unidwm::Result<()> {
     let _ = unidwm::sim::sample(5, 64, 112)?;
     eprintln!("one sample: {:.2}s", t.elapsed().as_secs_f64());
     let opts = TrainOptions {
-        out: std::env::temp_dir().join("unidwm-profile"),
-        preset: "sim".into(),
-        static_token_patch: None,
-        seed: 0,
         batch_size: [2, 4, 16],
-        steps: [1, 1, 1],
-        lr: [1e-3; 3],
         stage2_sequences: 16,
         trajectory_batch2: 16,
         trajectory_updates2: 2,
-        frame_draws2: 1,
-        geometry_refine_steps: 0,
-        geometry_refine_lr: 1e-4,
-        ema_decays: Vec::new(),
         checkpoint_every: 100,
-        resume: false,
-        progress: false,
+        ..TrainOptions::small(&std::env::temp_dir().join("unidwm-profile"))
     };
     let mut trainer = Trainer::new(opts, &dev)?;
     // `train_profile [STEPS [FIRST_STAGE [LAST_STAGE]]]`

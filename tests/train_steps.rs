@@ -7,24 +7,12 @@ use unidwm::train::{data, TrainOptions, Trainer};
 
 fn options(out: &std::path::Path, steps: [usize; 3]) -> TrainOptions {
     TrainOptions {
-        out: out.to_path_buf(),
-        preset: "sim".into(),
-        static_token_patch: None,
-        seed: 0,
-        batch_size: [1, 1, 1],
         steps,
         lr: [2e-3, 1e-3, 1e-3],
-        stage2_sequences: 2,
-        trajectory_batch2: 2,
         trajectory_updates2: 2,
-        frame_draws2: 1,
-        geometry_refine_steps: 0,
-        geometry_refine_lr: 1e-4,
         // Below the early-update cap (1 + t) / (10 + t), so each decay is the one used.
         ema_decays: vec![0.05, 0.0],
-        checkpoint_every: 1,
-        resume: false,
-        progress: false,
+        ..TrainOptions::small(out)
     }
 }
 
@@ -160,14 +148,16 @@ fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_
 #[test]
 fn a_learning_rate_that_is_not_positive_is_refused_naming_its_flag() {
     let dir = tempfile::tempdir().unwrap();
-    for (lr, refine_lr, flag) in [
-        ([1e-3, -1e-3, 1e-3], 1e-4, "--lr1"),
-        ([1e-3; 3], f64::NAN, "--geometry-refine-lr"),
-        ([1e-3; 3], 0.0, "--geometry-refine-lr"),
+    for (lr, refine_lr, frame_lr, flag) in [
+        ([1e-3, -1e-3, 1e-3], 1e-4, 2e-4, "--lr1"),
+        ([1e-3; 3], f64::NAN, 2e-4, "--geometry-refine-lr"),
+        ([1e-3; 3], 0.0, 2e-4, "--geometry-refine-lr"),
+        ([1e-3; 3], 1e-4, -2e-4, "--frame-refine-lr"),
     ] {
         let opts = TrainOptions {
             lr,
             geometry_refine_lr: refine_lr,
+            frame_refine_lr: frame_lr,
             ..options(dir.path(), [1, 1, 1])
         };
         let e = Trainer::new(opts, &Device::Cpu).err().expect("refused");
@@ -281,5 +271,76 @@ fn the_geometry_refinement_trains_the_geometry_decoder_alone_and_resumes_from_a_
     assert_eq!(resumed.reports[0].steps, 2);
     for name in ["dynamic_encoder", "ego_decoder", "geometry_decoder"] {
         assert_eq!(file(&plain, name), file(&refined, name), "{name}");
+    }
+}
+
+#[test]
+fn the_frame_refinement_trains_the_frame_dit_alone_from_its_average_and_resumes() {
+    let steps = [1, 1, 2];
+    let run = |refine: usize, lr: f64, dir: &std::path::Path| {
+        let opts = TrainOptions {
+            frame_refine_steps: refine,
+            frame_refine_lr: lr,
+            // Large enough that the raw weights leave their average within two steps.
+            lr: [2e-3, 1e-3, 3e-2],
+            ..options(dir, steps)
+        };
+        Trainer::new(opts, &Device::Cpu).unwrap().run().unwrap();
+    };
+    let dirs: Vec<_> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
+    run(0, 2e-4, dirs[0].path());
+    run(2, 2e-4, dirs[1].path());
+    // A rate too small to move anything: the refined weights are where it started.
+    run(2, 1e-12, dirs[2].path());
+    let file = |dir: &tempfile::TempDir, name: &str| tensors_of(&dir.path().join(name));
+    let (plain, refined, still) = (&dirs[0], &dirs[1], &dirs[2]);
+    // The trajectory DiT, its average and the shipped copy are as the joint steps left them.
+    for name in [
+        "checkpoint/trajectory_dit.safetensors",
+        "checkpoint/ema-0.05/trajectory_dit.safetensors",
+        "trajectory_dit.safetensors",
+    ] {
+        assert_eq!(file(plain, name), file(refined, name), "{name}");
+    }
+    for name in ["checkpoint/frame_dit.safetensors", "frame_dit.safetensors"] {
+        assert_ne!(file(plain, name), file(refined, name), "{name}");
+    }
+    // It starts from the joint steps' first average (decay 0.05), not their raw weights.
+    let gap = |a: &std::collections::BTreeMap<String, Vec<f32>>,
+               b: &std::collections::BTreeMap<String, Vec<f32>>| {
+        a.iter()
+            .flat_map(|(name, x)| x.iter().zip(&b[name]).map(|(p, q)| (p - q).abs()))
+            .fold(0f32, f32::max)
+    };
+    let average = file(plain, "checkpoint/ema-0.05/frame_dit.safetensors");
+    let raw = file(plain, "checkpoint/frame_dit.safetensors");
+    let started = file(still, "checkpoint/frame_dit.safetensors");
+    assert!(gap(&raw, &average) > 1e-4, "{}", gap(&raw, &average));
+    assert!(
+        gap(&started, &average) < 1e-6,
+        "{}",
+        gap(&started, &average)
+    );
+    // A finished joint stage 2 resumed at the refinement's first step, with no optimiser
+    // state, refines exactly as the run straight through did.
+    let state = plain.path().join("checkpoint/state.json");
+    std::fs::write(&state, r#"{"stage":2,"step":2}"#).unwrap();
+    let opts = TrainOptions {
+        frame_refine_steps: 2,
+        lr: [2e-3, 1e-3, 3e-2],
+        resume: true,
+        ..options(plain.path(), steps)
+    };
+    let mut resumed = Trainer::new(opts, &Device::Cpu).unwrap();
+    resumed.run().unwrap();
+    assert_eq!(resumed.reports.len(), 1);
+    assert_eq!(resumed.reports[0].steps, 2);
+    for name in [
+        "checkpoint/frame_dit.safetensors",
+        "checkpoint/ema-0.05/frame_dit.safetensors",
+        "frame_dit.safetensors",
+        "trajectory_dit.safetensors",
+    ] {
+        assert_eq!(file(plain, name), file(refined, name), "{name}");
     }
 }

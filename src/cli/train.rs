@@ -57,6 +57,13 @@ pub struct TrainArgs {
     /// Steps of stage 2 (the frame and trajectory DiTs).
     #[arg(long, default_value_t = 2000)]
     stage2_steps: usize,
+    /// Steps at the end of stage 2 (after --stage2-steps) that train the frame DiT alone, from
+    /// its moving average, with their own optimiser and schedule.
+    #[arg(long, default_value_t = 800)]
+    frame_refine_steps: usize,
+    /// Peak learning rate of the frame refinement.
+    #[arg(long, default_value_t = 2e-4)]
+    frame_refine_lr: f64,
     /// Peak learning rate of stage 0.
     #[arg(long, default_value_t = 2e-3)]
     lr0: f64,
@@ -107,6 +114,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         steps: [args.stage0_steps, args.stage1_steps, args.stage2_steps],
         geometry_refine_steps: args.geometry_refine_steps,
         geometry_refine_lr: args.geometry_refine_lr,
+        frame_refine_steps: args.frame_refine_steps,
+        frame_refine_lr: args.frame_refine_lr,
         lr: [args.lr0, args.lr1, args.lr2],
         stage2_sequences: args.stage2_sequences,
         trajectory_batch2: args.trajectory_batch2,

@@ -53,6 +53,22 @@ fn load_chunk(path: &Path, device: &Device) -> Result<[Tensor; 4]> {
     ])
 }
 
+/// Frames the autoencoder encodes at once: its activations, not the chunk's size, set the
+/// peak memory (a whole render held under 400 MiB).
+const ENCODE_FRAMES: usize = 32;
+
+/// `autoencoder.encode` of `rgb` `[N, 3, H, W]`, `ENCODE_FRAMES` frames at a time.
+fn encode_in_parts(autoencoder: &DcAe, rgb: &Tensor) -> Result<Tensor> {
+    let frames = rgb.dim(0)?;
+    let parts = (0..frames)
+        .step_by(ENCODE_FRAMES)
+        .map(|start| {
+            autoencoder.encode(&rgb.narrow(0, start, ENCODE_FRAMES.min(frames - start))?)
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    Ok(Tensor::cat(&parts, 0)?)
+}
+
 impl LatentSet {
     /// The static tokens of `seeds` (rendered at the model's `height` x `width` input, through
     /// the serving path as in stage 1, in tokens of `token_patch` x `token_patch` latent cells),
@@ -75,7 +91,8 @@ impl LatentSet {
             } else {
                 let batch = data::batch(chunk, height, width, device)?;
                 let (b, frames, ch, h, w) = batch.rgb.dims5()?;
-                let latent = autoencoder.encode(&batch.rgb.reshape((b * frames, ch, h, w))?)?;
+                let rgb = batch.rgb.reshape((b * frames, ch, h, w))?;
+                let latent = encode_in_parts(autoencoder, &rgb)?;
                 let tokens = autoencoder.latent_to_tokens(&latent, token_patch)?;
                 let (_, l, c) = tokens.dims3()?;
                 let tokens = tokens.reshape((b, frames, l, c))?.contiguous()?;

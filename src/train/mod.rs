@@ -6,7 +6,8 @@
 //!   losses with their gradient term, RGB L1 with an edge term, plus lambda * SIGReg on z; then
 //!   the geometry decoder alone on the frozen encoder's z (`geometry_refine_steps`).
 //! - Stage 2: the frame-DiT and trajectory-DiT flow-matching losses (Eq. 9) on z from the
-//!   stage-1 encoder, held fixed (a stop-gradient; see [`Trainer::world_loss`]).
+//!   stage-1 encoder, held fixed (a stop-gradient; see [`Trainer::world_loss`]); then the
+//!   frame DiT alone, from its moving average (`frame_refine_steps`).
 //!
 //! Checkpoints (weights and AdamW moments) are written every `checkpoint_every` steps and at the
 //! end of each stage, so an interrupted run resumes where it stopped.
@@ -75,6 +76,12 @@ pub struct TrainOptions {
     /// Peak learning rate of the geometry refinement (a fine-tune: at stage 1's peak rate its
     /// fresh optimiser's first updates undo what stage 1 learnt).
     pub geometry_refine_lr: f64,
+    /// Steps at the end of stage 2 that train the frame DiT alone (the trajectory DiT is done),
+    /// after `steps[2]` joint ones: it restarts from its moving average, the weights the model
+    /// ships, with its own optimiser and schedule.
+    pub frame_refine_steps: usize,
+    /// Peak learning rate of the frame refinement (a fine-tune of the averaged weights).
+    pub frame_refine_lr: f64,
     pub lr: [f64; 3],
     /// Sequences rendered once for stage 2, whose batches are drawn from them.
     pub stage2_sequences: usize,
@@ -97,6 +104,34 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Show progress bars (off for logs / tests).
     pub progress: bool,
+}
+
+impl TrainOptions {
+    /// A run of one step per stage on one-sequence batches, without refinements or moving
+    /// averages, writing to `out`: the base that tests and profiles change what they need in.
+    pub fn small(out: &Path) -> Self {
+        TrainOptions {
+            out: out.to_path_buf(),
+            preset: "sim".into(),
+            static_token_patch: None,
+            seed: 0,
+            batch_size: [1, 1, 1],
+            steps: [1, 1, 1],
+            geometry_refine_steps: 0,
+            geometry_refine_lr: 1e-4,
+            frame_refine_steps: 0,
+            frame_refine_lr: 2e-4,
+            lr: [1e-3; 3],
+            stage2_sequences: 2,
+            trajectory_batch2: 2,
+            trajectory_updates2: 1,
+            frame_draws2: 1,
+            ema_decays: Vec::new(),
+            checkpoint_every: 1,
+            resume: false,
+            progress: false,
+        }
+    }
 }
 
 /// Where training stands, in `checkpoint/state.json`.
@@ -223,6 +258,7 @@ impl Trainer {
             ("--lr1", opts.lr[1]),
             ("--lr2", opts.lr[2]),
             ("--geometry-refine-lr", opts.geometry_refine_lr),
+            ("--frame-refine-lr", opts.frame_refine_lr),
         ];
         if let Some((flag, lr)) = rates.iter().find(|(_, lr)| !(lr.is_finite() && *lr > 0.0)) {
             return Err(Error::invalid(format!(
@@ -394,9 +430,9 @@ impl Trainer {
             .join(format!("{}.safetensors", c.name()))
     }
 
-    /// One update of every moving average after stage-2 step `step` (the first step starts
-    /// them from the weights as they are).
-    fn update_averages(&mut self, step: usize) -> Result<()> {
+    /// One update of the moving averages of the DiTs that `objective` trains, after stage-2
+    /// step `step` (the first step starts them from the weights as they are).
+    fn update_averages(&mut self, step: usize, objective: Objective) -> Result<()> {
         if self.averages.len() != self.opts.ema_decays.len() {
             self.averages = self
                 .opts
@@ -411,7 +447,7 @@ impl Trainer {
         }
         for (decay, averages) in self.opts.ema_decays.iter().zip(&self.averages) {
             let d = params::ema_decay_at(*decay, step);
-            for (c, avg) in averages {
+            for (c, avg) in averages.iter().filter(|(c, _)| objective.trains(*c)) {
                 avg.average_towards(self.params(*c), d)?;
             }
         }
@@ -447,20 +483,51 @@ impl Trainer {
         Ok(vec![AdamW::new(cfg, &trainable)?])
     }
 
-    /// The optimisers of `objective`: the refinement's holds the geometry decoder alone.
+    /// The optimisers of `objective`: a refinement's holds its one component alone.
     fn optimizers_for(&self, objective: Objective) -> Result<Vec<AdamW>> {
-        if objective != Objective::GeometryRefinement {
+        let Some(component) = objective.refined_component() else {
             return self.optimizers(objective.stage());
-        }
+        };
         let cfg = AdamWConfig {
-            lr: self.opts.geometry_refine_lr,
+            lr: self.refine_lr(objective),
             ..AdamWConfig::default()
         };
-        let component = Component::GeometryDecoder;
         Ok(vec![AdamW::new(
             cfg,
             &[(component.name(), self.params(component))],
         )?])
+    }
+
+    /// The steps of refinement `objective` (after its stage's joint ones).
+    fn refine_steps(&self, objective: Objective) -> usize {
+        match objective {
+            Objective::GeometryRefinement => self.opts.geometry_refine_steps,
+            Objective::FrameRefinement => self.opts.frame_refine_steps,
+            _ => 0,
+        }
+    }
+
+    /// The peak learning rate of refinement `objective`.
+    fn refine_lr(&self, objective: Objective) -> f64 {
+        match objective {
+            Objective::FrameRefinement => self.opts.frame_refine_lr,
+            _ => self.opts.geometry_refine_lr,
+        }
+    }
+
+    /// The frame refinement fine-tunes the weights the model would ship: the frame DiT's first
+    /// moving average (nothing to do when no average is kept).
+    fn restart_frame_dit_from_average(&self) -> Result<()> {
+        let Some(averages) = self.averages.first() else {
+            return Ok(());
+        };
+        let component = Component::FrameDit;
+        let average = averages
+            .iter()
+            .find(|(c, _)| *c == component)
+            .map(|(_, avg)| avg)
+            .ok_or_else(|| Error::internal("stage 2 keeps no average of the frame DiT"))?;
+        self.params(component).assign(average)
     }
 
     /// Where optimiser `index` of `stage` keeps its state mid-stage.
@@ -514,25 +581,18 @@ impl Trainer {
     }
 
     fn run_stage(&mut self, stage: usize, first_step: usize) -> Result<()> {
-        // Stage 1 ends with its geometry refinement, counted in the stage's steps.
+        // Stages 1 and 2 end with their refinements, counted in the stage's steps.
         let refine_from = self.opts.steps[stage];
-        let total = refine_from
-            + if stage == 1 {
-                self.opts.geometry_refine_steps
-            } else {
-                0
-            };
-        let objective_at = |step: usize| {
-            if stage == 1 && step >= refine_from {
-                Objective::GeometryRefinement
-            } else {
-                Objective::of_stage(stage)
-            }
+        let refinement = Objective::refinement_of(stage);
+        let total = refine_from + refinement.map_or(0, |r| self.refine_steps(r));
+        let objective_at = |step: usize| match refinement {
+            Some(r) if step >= refine_from => r,
+            _ => Objective::of_stage(stage),
         };
         let mut opts = self.optimizers_for(objective_at(first_step))?;
         // The refinement starts its own optimiser; a checkpoint taken just before it holds
         // the joint one's state.
-        let starts_refinement = stage == 1 && first_step == refine_from;
+        let starts_refinement = refinement.is_some() && first_step == refine_from;
         if first_step > 0 && !starts_refinement {
             for (index, opt) in opts.iter_mut().enumerate() {
                 opt.load(&self.optimizer_path(stage, index))?;
@@ -563,16 +623,19 @@ impl Trainer {
         let (mut first_sum, mut last) = (Vec::new(), std::collections::VecDeque::new());
         for step in first_step..total {
             let objective = objective_at(step);
-            if objective == Objective::GeometryRefinement && step == refine_from {
+            if Some(objective) == refinement && step == refine_from {
+                if objective == Objective::FrameRefinement {
+                    self.restart_frame_dit_from_average()?;
+                }
                 if step > first_step {
                     opts = self.optimizers_for(objective)?;
                 }
-                eprintln!("stage 1: refining the geometry decoder on the frozen z");
+                eprintln!("stage {stage}: {}", objective.describe());
             }
             // The refinement has its own warm-up and decay.
-            let lr = if objective == Objective::GeometryRefinement {
+            let lr = if Some(objective) == refinement {
                 learning_rate(
-                    self.opts.geometry_refine_lr,
+                    self.refine_lr(objective),
                     step - refine_from,
                     total - refine_from,
                 )
@@ -583,8 +646,12 @@ impl Trainer {
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
             let (value, parts) = match &world {
                 Some(world) => {
-                    let out = self.stage2_step(&mut opts, world, lr, step_seed)?;
-                    self.update_averages(step)?;
+                    let out = if objective == Objective::FrameRefinement {
+                        self.frame_refinement_step(&mut opts, world, lr, step_seed)?
+                    } else {
+                        self.stage2_step(&mut opts, world, lr, step_seed)?
+                    };
+                    self.update_averages(step, objective)?;
                     out
                 }
                 None => {
@@ -680,6 +747,21 @@ impl Trainer {
             })?;
         }
         Ok(joint)
+    }
+
+    /// One step of the frame refinement: the frame DiT's flow loss alone, on a batch as large
+    /// as stage 2's.
+    fn frame_refinement_step(
+        &self,
+        opts: &mut [AdamW],
+        world: &FlowItems,
+        lr: f64,
+        seed: u64,
+    ) -> Result<(f32, Vec<(&'static str, f32)>)> {
+        let frames = world.draw(self.opts.batch_size[2], seed)?;
+        self.optimise_with(opts, 2, lr, || {
+            total_of(vec![("frame_flow", self.frame_flow_loss(&frames, seed)?)])
+        })
     }
 
     /// One optimiser step of `objective` on `batch`; returns the loss and its parts.
@@ -843,6 +925,11 @@ impl Trainer {
             Objective::Flows => dyn_params.frozen_var_builder()?,
             Objective::Autoencoder => {
                 return Err(Error::internal("stage 0 trains no world component"))
+            }
+            Objective::FrameRefinement => {
+                return Err(Error::internal(
+                    "the frame refinement trains on stage 2's rendered set",
+                ))
             }
         };
         let dynamic = DynamicEncoder::new(&cfg.dynamic_encoder, dyn_vb)?;
@@ -1141,6 +1228,8 @@ enum Objective {
     GeometryRefinement,
     /// Stage 2: the DiTs' flow losses on the frozen z.
     Flows,
+    /// Stage 2's last `frame_refine_steps`: the frame DiT alone, from its moving average.
+    FrameRefinement,
 }
 
 impl Objective {
@@ -1157,7 +1246,43 @@ impl Objective {
         match self {
             Objective::Autoencoder => 0,
             Objective::World | Objective::GeometryRefinement => 1,
-            Objective::Flows => 2,
+            Objective::Flows | Objective::FrameRefinement => 2,
+        }
+    }
+
+    /// The refinement that ends `stage`, if it has one.
+    fn refinement_of(stage: usize) -> Option<Self> {
+        match stage {
+            1 => Some(Objective::GeometryRefinement),
+            2 => Some(Objective::FrameRefinement),
+            _ => None,
+        }
+    }
+
+    /// The one component a refinement trains.
+    fn refined_component(self) -> Option<Component> {
+        match self {
+            Objective::GeometryRefinement => Some(Component::GeometryDecoder),
+            Objective::FrameRefinement => Some(Component::FrameDit),
+            _ => None,
+        }
+    }
+
+    /// Whether this objective's steps train `component` (for the DiTs' moving averages).
+    fn trains(self, component: Component) -> bool {
+        match self.refined_component() {
+            Some(refined) => refined == component,
+            None => first_stage(component) == self.stage(),
+        }
+    }
+
+    fn describe(self) -> &'static str {
+        match self {
+            Objective::GeometryRefinement => "refining the geometry decoder on the frozen z",
+            Objective::FrameRefinement => "refining the frame DiT from its moving average",
+            Objective::Autoencoder => "the static autoencoder",
+            Objective::World => "the dynamic encoder and decoders",
+            Objective::Flows => "the DiTs' flow losses",
         }
     }
 }
@@ -1241,23 +1366,9 @@ mod tests {
 
     fn trainer(draws: usize, out: &Path) -> Trainer {
         let opts = TrainOptions {
-            out: out.to_path_buf(),
-            preset: "sim".into(),
-            static_token_patch: None,
-            seed: 0,
             batch_size: [1, 1, 2],
-            steps: [1, 1, 1],
-            lr: [1e-3; 3],
-            stage2_sequences: 2,
-            trajectory_batch2: 2,
-            trajectory_updates2: 1,
             frame_draws2: draws,
-            geometry_refine_steps: 0,
-            geometry_refine_lr: 1e-4,
-            ema_decays: vec![],
-            checkpoint_every: 1,
-            resume: false,
-            progress: false,
+            ..TrainOptions::small(out)
         };
         Trainer::new(opts, &Device::Cpu).unwrap()
     }

@@ -117,7 +117,7 @@ impl Params {
     /// A builder over detached copies: the component is frozen (no gradients flow into it, and
     /// it runs on the fast inference kernels).
     pub fn frozen_var_builder(&self) -> Result<VarBuilder<'static>> {
-        self.frozen_through(|t| Ok(t.detach()))
+        self.frozen_through(|t| Ok(t.clone()))
     }
 
     /// [`Params::frozen_var_builder`] over the values rounded through `dtype` (the component
@@ -134,7 +134,10 @@ impl Params {
         let tensors = self
             .vars
             .iter()
-            .map(|(k, v)| Ok((k.clone(), value(v.as_tensor())?)))
+            // Detached whatever `value` does: a value computed from a variable would carry its
+            // graph, so every output of the component would keep its activations for a
+            // backward pass (a stage-2 render of 64 sequences held 12 GiB, and grew).
+            .map(|(k, v)| Ok((k.clone(), value(v.as_tensor())?.detach())))
             .collect::<Result<HashMap<String, Tensor>>>()?;
         Ok(VarBuilder::from_tensors(tensors, DType::F32, &self.device))
     }
@@ -165,6 +168,11 @@ impl Params {
             avg.set(&((avg.as_tensor() * decay)? + (now.as_tensor() * (1.0 - decay))?)?)?;
         }
         Ok(())
+    }
+
+    /// Sets every variable to `from`'s value (an average of decay 0 is exactly its target).
+    pub fn assign(&self, from: &Params) -> Result<()> {
+        self.average_towards(from, 0.0)
     }
 
     pub fn parameter_count(&self) -> usize {
@@ -377,5 +385,18 @@ mod tests {
         let got: Vec<f32> = vb.get(2, "w").unwrap().to_vec1().unwrap();
         // 1 + 1e-4 is not an f16 (its neighbours are 1 and 1 + 2^-10); 3 is.
         assert_eq!(got, [1.0, 3.0]);
+    }
+
+    #[test]
+    fn frozen_weights_carry_no_graph_to_their_variables() {
+        let p = one(&[1.0, 3.0]);
+        for vb in [
+            p.frozen_var_builder().unwrap(),
+            p.frozen_var_builder_rounded(DType::F16).unwrap(),
+        ] {
+            assert!(!vb.get(2, "w").unwrap().track_op());
+        }
+        // A variable itself does (the check above can fail).
+        assert!(p.vars["w"].as_tensor().track_op());
     }
 }
