@@ -71,9 +71,11 @@ async fn a_full_queue_answers_429_at_once() {
 
 #[tokio::test]
 async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
+    // Long enough for the engine to take the second request before its own timeout on a
+    // loaded machine; the first, of 3200 DiT steps, runs far past it.
     let server = Server::start(&[
         "--request-timeout-s",
-        "0.3",
+        "5",
         "--max-batch",
         "1",
         "--batch-window-ms",
@@ -81,21 +83,30 @@ async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
     ])
     .await;
     let client = reqwest::Client::new();
-    // A long predict runs past the timeout (504); another's client gives up. The engine stops
-    // both at their next step: each counts as dropped.
-    let predict = |client: &reqwest::Client| {
+    // A long predict runs past the timeout (504); another's client gives up once the engine
+    // has its request (giving up on a clock instead raced the admission on a loaded machine:
+    // the request could be abandoned before the engine had it, and was never work to drop).
+    // The engine stops both at their next step: each counts as dropped.
+    let predict = || {
         client
             .post(server.url("/v1/predict?horizon=16&steps=200"))
             .multipart(form(&[A], &[]))
             .send()
     };
-    let impatient = reqwest::Client::builder()
-        .timeout(Duration::from_millis(100))
-        .build()
-        .unwrap();
-    let (slow, gone) = tokio::join!(predict(&client), predict(&impatient));
-    assert_eq!(slow.unwrap().status(), 504);
-    assert!(gone.is_err(), "the impatient client gave up");
+    assert_eq!(predict().await.unwrap().status(), 504);
+    let impatient = tokio::spawn(predict());
+    // The engine counts a batch when it encodes a new request: the second one is its second.
+    let batches = "unidwm_engine_batches_total{task=\"predict\"}";
+    let mut admitted = false;
+    for _ in 0..3000 {
+        if metric(&server.metrics().await, batches) >= 2.0 {
+            admitted = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(admitted, "the engine never took the second predict");
+    impatient.abort();
     let mut dropped = 0.0;
     for _ in 0..600 {
         dropped = metric(&server.metrics().await, "unidwm_dropped_requests_total");
