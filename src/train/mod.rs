@@ -646,11 +646,7 @@ impl Trainer {
                 Rng::for_name(self.opts.seed, &format!("step{stage}/{step}")).next_u64();
             let (value, parts) = match &world {
                 Some(world) => {
-                    let out = if objective == Objective::FrameRefinement {
-                        self.frame_refinement_step(&mut opts, world, lr, step_seed)?
-                    } else {
-                        self.stage2_step(&mut opts, world, lr, step_seed)?
-                    };
+                    let out = self.stage2_step(&mut opts, world, objective, lr, step_seed)?;
                     self.update_averages(step, objective)?;
                     out
                 }
@@ -712,28 +708,40 @@ impl Trainer {
         Ok(())
     }
 
-    /// One stage-2 step: a joint update of both DiTs (Eq. 9), then the trajectory DiT's further
-    /// updates, each on its own batch. Returns the joint update's loss and parts.
+    /// One stage-2 step of `objective`. Of the joint steps: an update of both DiTs (Eq. 9),
+    /// then the trajectory DiT's further updates, each on its own batch; of the frame
+    /// refinement: an update of the frame DiT alone. Returns the first update's loss and parts.
     fn stage2_step(
         &self,
         opts: &mut [AdamW],
         world: &FlowItems,
+        objective: Objective,
         lr: f64,
         seed: u64,
     ) -> Result<(f32, Vec<(&'static str, f32)>)> {
         let frames = world.draw(self.opts.batch_size[2], seed)?;
+        let with_trajectory = objective.trains(Component::TrajectoryDit);
         let trajectory_batch = |k: usize| {
             world.draw(
                 self.opts.trajectory_batch2,
                 seed.rotate_left(32).wrapping_add(k as u64),
             )
         };
-        let trajectories = trajectory_batch(0)?;
-        let joint = self.optimise_with(opts, 2, lr, || {
+        let trajectories = if with_trajectory {
+            Some(trajectory_batch(0)?)
+        } else {
+            None
+        };
+        let first = self.optimise_with(opts, 2, lr, || {
             let mut parts = vec![("frame_flow", self.frame_flow_loss(&frames, seed)?)];
-            parts.push(("traj_flow", self.trajectory_flow_loss(&trajectories, seed)?));
+            if let Some(trajectories) = &trajectories {
+                parts.push(("traj_flow", self.trajectory_flow_loss(trajectories, seed)?));
+            }
             total_of(parts)
         })?;
+        if !with_trajectory {
+            return Ok(first);
+        }
         // `optimizers(2)` follows `Component::WORLD`: the frame DiT's, then the trajectory DiT's.
         let trajectory_opt = &mut opts[1..];
         for k in 1..self.opts.trajectory_updates2 {
@@ -746,22 +754,7 @@ impl Trainer {
                 )])
             })?;
         }
-        Ok(joint)
-    }
-
-    /// One step of the frame refinement: the frame DiT's flow loss alone, on a batch as large
-    /// as stage 2's.
-    fn frame_refinement_step(
-        &self,
-        opts: &mut [AdamW],
-        world: &FlowItems,
-        lr: f64,
-        seed: u64,
-    ) -> Result<(f32, Vec<(&'static str, f32)>)> {
-        let frames = world.draw(self.opts.batch_size[2], seed)?;
-        self.optimise_with(opts, 2, lr, || {
-            total_of(vec![("frame_flow", self.frame_flow_loss(&frames, seed)?)])
-        })
+        Ok(first)
     }
 
     /// One optimiser step of `objective` on `batch`; returns the loss and its parts.
