@@ -269,6 +269,7 @@ fn the_geometry_refinement_trains_the_geometry_decoder_alone_and_resumes_from_a_
     resumed.run_until(1).unwrap();
     assert_eq!(resumed.reports.len(), 1);
     assert_eq!(resumed.reports[0].steps, 2);
+    assert_eq!(resumed.reports[0].objective, "geometry_refinement");
     for name in ["dynamic_encoder", "ego_decoder", "geometry_decoder"] {
         assert_eq!(file(&plain, name), file(&refined, name), "{name}");
     }
@@ -285,11 +286,19 @@ fn the_frame_refinement_trains_the_frame_dit_alone_from_its_average_and_resumes(
             lr: [2e-3, 1e-3, 3e-2],
             ..options(dir, steps)
         };
-        Trainer::new(opts, &Device::Cpu).unwrap().run().unwrap();
+        let mut trainer = Trainer::new(opts, &Device::Cpu).unwrap();
+        trainer.run().unwrap();
+        trainer.reports
     };
     let dirs: Vec<_> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
     run(0, 2e-4, dirs[0].path());
-    run(2, 2e-4, dirs[1].path());
+    // Stage 2's joint steps and its refinement are reported apart, each with its own steps.
+    let parts: Vec<_> = run(2, 2e-4, dirs[1].path())
+        .into_iter()
+        .filter(|r| r.stage == 2)
+        .map(|r| (r.objective, r.steps))
+        .collect();
+    assert_eq!(parts, [("flows", 2), ("frame_refinement", 2)]);
     // A rate too small to move anything: the refined weights are where it started.
     run(2, 1e-12, dirs[2].path());
     let file = |dir: &tempfile::TempDir, name: &str| tensors_of(&dir.path().join(name));
@@ -335,6 +344,7 @@ fn the_frame_refinement_trains_the_frame_dit_alone_from_its_average_and_resumes(
     resumed.run().unwrap();
     assert_eq!(resumed.reports.len(), 1);
     assert_eq!(resumed.reports[0].steps, 2);
+    assert_eq!(resumed.reports[0].objective, "frame_refinement");
     for name in [
         "checkpoint/frame_dit.safetensors",
         "checkpoint/ema-0.05/frame_dit.safetensors",

@@ -59,7 +59,7 @@ pub struct TrainArgs {
     stage2_steps: usize,
     /// Steps at the end of stage 2 (after --stage2-steps) that train the frame DiT alone, from
     /// its moving average, with their own optimiser and schedule.
-    #[arg(long, default_value_t = 800)]
+    #[arg(long, default_value_t = 1200)]
     frame_refine_steps: usize,
     /// Peak learning rate of the frame refinement.
     #[arg(long, default_value_t = 2e-4)]

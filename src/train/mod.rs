@@ -148,14 +148,65 @@ pub struct StepLosses {
     pub parts: Vec<(&'static str, f32)>,
 }
 
-/// Mean losses of a stage's first and last steps (tests check that training lowers them).
+/// Mean losses of the first and last steps of one part of a stage: its joint steps or its
+/// refinement, reported apart because their losses measure different things.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StageReport {
     pub stage: usize,
+    /// `Objective::name` of the part's steps.
+    pub objective: &'static str,
     pub steps: usize,
     pub first_loss: f32,
     pub last_loss: f32,
     pub seconds: f64,
+}
+
+/// The losses of one part of a stage as its steps run, for its [`StageReport`].
+struct LossWindows {
+    objective: Objective,
+    window: usize,
+    steps: usize,
+    first: Vec<f32>,
+    last: std::collections::VecDeque<f32>,
+    started: Instant,
+}
+
+impl LossWindows {
+    /// `started`: when the part's time begins (a stage's first part counts its data's set-up).
+    fn new(objective: Objective, steps: usize, started: Instant) -> Self {
+        Self {
+            objective,
+            window: (steps / 10).clamp(1, 50),
+            steps: 0,
+            first: Vec::new(),
+            last: std::collections::VecDeque::new(),
+            started,
+        }
+    }
+
+    fn push(&mut self, loss: f32) {
+        self.steps += 1;
+        if self.first.len() < self.window {
+            self.first.push(loss);
+        }
+        self.last.push_back(loss);
+        if self.last.len() > self.window {
+            self.last.pop_front();
+        }
+    }
+
+    fn report(self, stage: usize) -> StageReport {
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+        let last: Vec<f32> = self.last.into_iter().collect();
+        StageReport {
+            stage,
+            objective: self.objective.name(),
+            steps: self.steps,
+            first_loss: mean(&self.first),
+            last_loss: mean(&last),
+            seconds: self.started.elapsed().as_secs_f64(),
+        }
+    }
 }
 
 fn read_state(dir: &Path) -> Result<Option<TrainState>> {
@@ -619,10 +670,30 @@ impl Trainer {
         } else {
             None
         };
-        let window = (total / 10).clamp(1, 50);
-        let (mut first_sum, mut last) = (Vec::new(), std::collections::VecDeque::new());
+        let part_steps = |objective: Objective| {
+            if Some(objective) == refinement {
+                total - refine_from
+            } else {
+                refine_from
+            }
+        };
+        let mut losses: Option<LossWindows> = None;
         for step in first_step..total {
             let objective = objective_at(step);
+            if losses.as_ref().map(|l| l.objective) != Some(objective) {
+                let part_started = match losses.take() {
+                    Some(done) => {
+                        self.reports.push(done.report(stage));
+                        Instant::now()
+                    }
+                    None => started,
+                };
+                losses = Some(LossWindows::new(
+                    objective,
+                    part_steps(objective),
+                    part_started,
+                ));
+            }
             if Some(objective) == refinement && step == refine_from {
                 if objective == Objective::FrameRefinement {
                     self.restart_frame_dit_from_average()?;
@@ -658,12 +729,8 @@ impl Trainer {
                     self.optimise(&mut opts, &batch, objective, lr, step_seed)?
                 }
             };
-            if first_sum.len() < window {
-                first_sum.push(value);
-            }
-            last.push_back(value);
-            if last.len() > window {
-                last.pop_front();
+            if let Some(losses) = losses.as_mut() {
+                losses.push(value);
             }
             let msg: Vec<String> = parts.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
             bar.set_message(format!("loss {value:.4} ({})", msg.join(", ")));
@@ -696,15 +763,9 @@ impl Trainer {
             }
         }
         bar.finish();
-        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
-        let last: Vec<f32> = last.into_iter().collect();
-        self.reports.push(StageReport {
-            stage,
-            steps: total - first_step,
-            first_loss: mean(&first_sum),
-            last_loss: mean(&last),
-            seconds: started.elapsed().as_secs_f64(),
-        });
+        if let Some(done) = losses {
+            self.reports.push(done.report(stage));
+        }
         Ok(())
     }
 
@@ -1266,6 +1327,17 @@ impl Objective {
         match self.refined_component() {
             Some(refined) => refined == component,
             None => first_stage(component) == self.stage(),
+        }
+    }
+
+    /// The name reports give this objective's steps.
+    fn name(self) -> &'static str {
+        match self {
+            Objective::Autoencoder => "autoencoder",
+            Objective::World => "world",
+            Objective::GeometryRefinement => "geometry_refinement",
+            Objective::Flows => "flows",
+            Objective::FrameRefinement => "frame_refinement",
         }
     }
 
