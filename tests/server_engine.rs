@@ -86,7 +86,7 @@ async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
     // A long predict runs past the timeout (504); another's client gives up once the engine
     // has its request (giving up on a clock instead raced the admission on a loaded machine:
     // the request could be abandoned before the engine had it, and was never work to drop).
-    // The engine stops both at their next step: each counts as dropped.
+    // The engine stops both at their next step: each counts as dropped, for its own reason.
     let predict = || {
         client
             .post(server.url("/v1/predict?horizon=16&steps=200"))
@@ -107,15 +107,18 @@ async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
     }
     assert!(admitted, "the engine never took the second predict");
     impatient.abort();
-    let mut dropped = 0.0;
+    let dropped = "unidwm_dropped_requests_total";
+    let mut text = String::new();
     for _ in 0..600 {
-        dropped = metric(&server.metrics().await, "unidwm_dropped_requests_total");
-        if dropped >= 2.0 {
+        text = server.metrics().await;
+        if metric_sum(&text, dropped) >= 2.0 {
             break;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    assert_eq!(dropped, 2.0);
+    assert_eq!(metric_sum(&text, dropped), 2.0, "{text}");
+    let by_reason = |reason: &str| metric(&text, &format!("{dropped}{{reason=\"{reason}\"}}"));
+    assert_eq!((by_reason("timeout"), by_reason("client_left")), (1.0, 1.0));
 }
 
 #[tokio::test]

@@ -227,6 +227,18 @@ impl Job {
     }
 }
 
+/// Why the engine dropped a request that had waited `waited` since it was queued: its
+/// handler's clock starts after the job is stamped, so a request past the timeout was answered
+/// 504; one dropped earlier lost its client (a disconnect, or a client deadline shorter than
+/// ours).
+fn drop_reason(waited: Duration, timeout: Duration) -> &'static str {
+    if waited >= timeout {
+        "timeout"
+    } else {
+        "client_left"
+    }
+}
+
 /// Counts of what the worker did, for tests and the statistics endpoints.
 #[derive(Default)]
 struct Counters {
@@ -565,12 +577,14 @@ impl Worker {
         if gone.is_empty() {
             return;
         }
-        metrics::counter!(DROPPED).increment(gone.len() as u64);
         let c = &self.shared.counters;
         c.dropped.fetch_add(gone.len() as u64, Ordering::SeqCst);
         let mut stats = self.shared.statistics_lock();
         for active in &gone {
-            stats.record_dropped(active.job.enqueued.elapsed());
+            let waited = active.job.enqueued.elapsed();
+            let reason = drop_reason(waited, self.settings.timeout);
+            metrics::counter!(DROPPED, "reason" => reason).increment(1);
+            stats.record_dropped(waited);
         }
     }
 

@@ -94,7 +94,8 @@ fn describe() {
     describe_gauge!(IN_FLIGHT, "Inference requests being handled.");
     describe_counter!(
         DROPPED,
-        "Queued requests dropped because their client left or timed out."
+        "Queued requests dropped, by reason: timeout (answered 504) or client_left (the client \
+         disconnected or gave up first)."
     );
     describe_counter!(REJECTED, "Requests refused because the queue was full.");
     describe_gauge!(MODEL_INFO, "The served model (value 1), with its labels.");
