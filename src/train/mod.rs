@@ -677,22 +677,14 @@ impl Trainer {
                 refine_from
             }
         };
-        let mut losses: Option<LossWindows> = None;
+        let first_objective = objective_at(first_step);
+        let mut losses = LossWindows::new(first_objective, part_steps(first_objective), started);
         for step in first_step..total {
             let objective = objective_at(step);
-            if losses.as_ref().map(|l| l.objective) != Some(objective) {
-                let part_started = match losses.take() {
-                    Some(done) => {
-                        self.reports.push(done.report(stage));
-                        Instant::now()
-                    }
-                    None => started,
-                };
-                losses = Some(LossWindows::new(
-                    objective,
-                    part_steps(objective),
-                    part_started,
-                ));
+            if objective != losses.objective {
+                let next = LossWindows::new(objective, part_steps(objective), Instant::now());
+                self.reports
+                    .push(std::mem::replace(&mut losses, next).report(stage));
             }
             if Some(objective) == refinement && step == refine_from {
                 if objective == Objective::FrameRefinement {
@@ -729,9 +721,7 @@ impl Trainer {
                     self.optimise(&mut opts, &batch, objective, lr, step_seed)?
                 }
             };
-            if let Some(losses) = losses.as_mut() {
-                losses.push(value);
-            }
+            losses.push(value);
             let msg: Vec<String> = parts.iter().map(|(k, v)| format!("{k} {v:.4}")).collect();
             bar.set_message(format!("loss {value:.4} ({})", msg.join(", ")));
             bar.inc(1);
@@ -763,8 +753,9 @@ impl Trainer {
             }
         }
         bar.finish();
-        if let Some(done) = losses {
-            self.reports.push(done.report(stage));
+        // A stage resumed at its end ran no step and has nothing to report.
+        if losses.steps > 0 {
+            self.reports.push(losses.report(stage));
         }
         Ok(())
     }
