@@ -15,6 +15,9 @@ pub const EGO_STATUS_DIM: usize = 4 + COMMAND_DIM;
 /// `(x forward, y left, heading rad)` in an ego frame.
 pub type Pose = [f32; 3];
 
+/// The pose of the current ego frame in itself.
+pub const ORIGIN: Pose = [0.0; 3];
+
 /// `b` given in the frame of pose `a`, expressed in the frame `a` is given in (SE(2) product
 /// `a * b`); the heading wraps to (-pi, pi].
 pub fn compose_poses(a: Pose, b: Pose) -> Pose {

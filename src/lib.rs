@@ -4,6 +4,7 @@
 //! (frozen image encoders from Hugging Face folders), [`image_input`] (frame decoding and
 //! preprocessing), [`checkpoint`] (strict safetensors loading) and [`ops`] (fast CPU kernels).
 
+pub mod camera;
 pub mod checkpoint;
 pub mod domain;
 pub mod embedded;

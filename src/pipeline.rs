@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::domain::{
     compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
+    ORIGIN,
 };
 use crate::error::{Error, Result};
 use crate::image_input::ModelFrame;
@@ -44,7 +45,7 @@ pub struct FrameGeometry {
     /// `[H * W]`, metres.
     pub depth: Vec<f32>,
     pub depth_conf: Vec<f32>,
-    /// `[H * W * 3]`, camera frame.
+    /// `[H * W * 3]`, in the current (last history) frame's camera frame (OpenCV axes).
     pub points: Vec<f32>,
     pub points_conf: Vec<f32>,
 }
@@ -281,30 +282,52 @@ impl Pipeline {
         })
     }
 
-    /// Geometry decoder on z `[1, n, T, c]`.
-    pub fn geometry(&self, z: &Tensor) -> Result<Vec<FrameGeometry>> {
+    /// Geometry decoder on z `[1, n, T, c]`: one [`FrameGeometry`] per frame. `poses[i]` is
+    /// frame i's ego pose in the current ego frame (see [`Pipeline::place_points`]).
+    pub fn geometry(&self, z: &Tensor, poses: &[Pose]) -> Result<Vec<FrameGeometry>> {
         let cfg = self.config();
         let (h, w) = (cfg.input.height, cfg.input.width);
+        let n = z.dim(1)?;
+        if poses.len() != n {
+            return Err(Error::internal(format!(
+                "geometry of {n} frames with {} poses",
+                poses.len()
+            )));
+        }
         let Geometry {
             depth,
             depth_conf,
             points,
             points_conf,
         } = self.model.geometry_decoder.forward(z, cfg.grid(), (h, w))?;
-        let n = z.dim(1)?;
         (0..n)
             .map(|i| {
                 let frame = |t: &Tensor| to_vec(&t.get(0)?.get(i)?);
-                Ok(FrameGeometry {
+                let mut geometry = FrameGeometry {
                     height: h,
                     width: w,
                     depth: frame(&depth)?,
                     depth_conf: frame(&depth_conf)?,
                     points: frame(&points)?,
                     points_conf: frame(&points_conf)?,
-                })
+                };
+                self.place_points(&mut geometry, poses[i]);
+                Ok(geometry)
             })
             .collect()
+    }
+
+    /// With a `camera` section in the model's config, sets a frame's points to its depth
+    /// unprojected through that camera at ego pose `pose` (in the current ego frame), and their
+    /// confidence to the depth's. VGGT's README recommends the same ("usually leads to more
+    /// accurate 3D points than point map branch"; its viewer defaults to it), and here it is:
+    /// see `docs/architecture.md` (point maps). Without a camera the point head's output stands.
+    pub fn place_points(&self, geometry: &mut FrameGeometry, pose: Pose) {
+        if let Some(camera) = &self.config().camera {
+            geometry.points =
+                camera.unproject(&geometry.depth, geometry.height, geometry.width, pose);
+            geometry.points_conf.clone_from(&geometry.depth_conf);
+        }
     }
 
     /// RGB decoder on z: images `[1, n, 3, H, W]` in [-1, 1] (unclipped).
@@ -548,13 +571,29 @@ impl Pipeline {
             return Ok(Vec::new());
         }
         let latents: Vec<&Tensor> = encoded.iter().map(|e| &e.latent).collect();
-        let mut frames = self.geometry(&Tensor::cat(&latents, 1)?)?.into_iter();
+        let ego_poses = encoded
+            .iter()
+            .map(|e| self.ego_poses(&e.latent))
+            .collect::<Result<Vec<_>>>()?;
+        // Points go into the current frame: each decoded pose relative to the decoded pose of
+        // the last frame, which is the origin by definition.
+        let placements: Vec<Pose> = ego_poses
+            .iter()
+            .flat_map(|poses| {
+                let current = invert_pose(poses.last().copied().unwrap_or(ORIGIN));
+                poses.iter().map(move |&p| compose_poses(current, p))
+            })
+            .collect();
+        let mut frames = self
+            .geometry(&Tensor::cat(&latents, 1)?, &placements)?
+            .into_iter();
         encoded
             .iter()
-            .map(|enc| {
+            .zip(ego_poses)
+            .map(|(enc, ego_poses)| {
                 Ok(ReconstructResponse {
                     frames: frames.by_ref().take(enc.latent.dim(1)?).collect(),
-                    ego_poses: self.ego_poses(&enc.latent)?,
+                    ego_poses,
                 })
             })
             .collect()
@@ -590,11 +629,12 @@ impl Pipeline {
         Ok(Sampling::new(None, request.sampling.seed())?)
     }
 
-    /// The image and geometry of one generated latent `[1, 1, T, c]`.
+    /// The image and geometry of one generated latent `[1, 1, T, c]`, its points in its own
+    /// camera frame until [`Pipeline::predicted`] places them.
     pub fn decode_generated(&self, z: &Tensor) -> Result<(RgbFrame, FrameGeometry)> {
         let image = to_rgb(&self.rgb(z)?.get(0)?.get(0)?)?;
         let geometry = self
-            .geometry(z)?
+            .geometry(z, &[ORIGIN])?
             .pop()
             .ok_or_else(|| Error::internal("no geometry for a generated frame"))?;
         Ok((image, geometry))
@@ -616,7 +656,8 @@ impl Pipeline {
             .iter()
             .zip(decoded)
             .enumerate()
-            .map(|(k, (z, (image, geometry)))| {
+            .map(|(k, (z, (image, mut geometry)))| {
+                self.place_points(&mut geometry, poses[k]);
                 Ok(PredictedFrame {
                     latent_shape: [t, c],
                     latent: to_vec(z)?,

@@ -4,8 +4,8 @@
 use unidwm::domain::DrivingCommand;
 use unidwm::sim::{
     generate, generate_motion, generate_motion_with, mount_transform, transform_point, Camera,
-    HitKind, LeadMode, Scenario, SceneBox, SimOptions, World, CAMERA_HEIGHT, MAX_STEER, RAISE,
-    WHEELBASE,
+    HitKind, LeadMode, Scenario, SceneBox, SimOptions, World, CAMERA_HEIGHT, FRONT_CAMERA,
+    HISTORY_FRAMES, MAX_STEER, RAISE, WHEELBASE,
 };
 
 const H: usize = 32;
@@ -145,6 +145,34 @@ fn point_map_is_depth_times_ray() {
         }
     }
     assert!(sky > 100, "the sky is visible ({sky} pixels)");
+}
+
+/// The pipeline's point maps (depth unprojected through the model's camera, placed by the
+/// frame's ego pose) follow the same convention as the training targets: the true depth and
+/// poses of a sample reproduce its points in the last frame's camera frame.
+#[test]
+fn unprojected_true_depth_at_true_poses_is_the_training_point_map() {
+    let s = unidwm::sim::sample(3, H, W).unwrap();
+    let n = HISTORY_FRAMES;
+    let mut moved = 0.0f32;
+    for i in 0..n {
+        let depth = &s.depth[i * H * W..][..H * W];
+        let pose = [
+            s.history_poses[3 * i],
+            s.history_poses[3 * i + 1],
+            s.history_poses[3 * i + 2],
+        ];
+        let points = FRONT_CAMERA.unproject(depth, H, W, pose);
+        let truth = &s.points[3 * i * H * W..][..3 * H * W];
+        for (j, (p, t)) in points.iter().zip(truth).enumerate() {
+            assert!(
+                (p - t).abs() <= 1e-3 * (1.0 + t.abs()),
+                "frame {i}, value {j}: {p} against {t}"
+            );
+        }
+        moved = moved.max(pose[0].abs());
+    }
+    assert!(moved > 1.0, "the history frames were taken at other poses");
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
 use image::RgbImage;
-use unidwm::domain::{compose_poses, invert_pose, DrivingCommand, EgoInput, EgoStatus};
+use unidwm::domain::{compose_poses, invert_pose, DrivingCommand, EgoInput, EgoStatus, ORIGIN};
 use unidwm::models::flow::{euler_sample, seeded_noise};
 use unidwm::models::world_model::{
     model_static_arch, preset_static_encoder, WorldModel, WorldModelConfig,
@@ -97,7 +97,7 @@ fn component_shapes() {
     assert_eq!(tokens.dims(), &[1, 3, gh * gw, c]);
     let enc = p.encode(&req.history).unwrap();
     assert_eq!(enc.latent.dims(), &[1, 3, gh * gw + 1, c]);
-    let geo = p.geometry(&enc.latent).unwrap();
+    let geo = p.geometry(&enc.latent, &[ORIGIN; 3]).unwrap();
     assert_eq!(geo.len(), 3);
     for g in &geo {
         assert_eq!((g.height, g.width), (h, w));
@@ -163,6 +163,65 @@ fn generated_ego_poses_are_decoded_in_training_shaped_windows() {
     // A frame's pose does not depend on the frames generated after it.
     let one = p.predict(&req.predict(1)).unwrap();
     assert_eq!(one.frames[0].ego_pose, pred.frames[0].ego_pose);
+}
+
+/// With a camera, every point map is the frame's depth unprojected through it and placed in the
+/// current camera frame: history frames by their decoded poses relative to the last one's,
+/// generated frames by their ego poses. Without one, the point head's maps stand.
+#[test]
+fn point_maps_are_depth_unprojected_and_placed_in_the_current_frame() {
+    let p = tiny(1);
+    let camera = p
+        .config()
+        .camera
+        .expect("the tiny preset has the sim's camera");
+    let (h, w) = (p.config().input.height, p.config().input.width);
+    let req = request(4, 0);
+    let close = |a: &[f32], b: &[f32]| {
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + y.abs()))
+    };
+    let rec = p.reconstruct(&req.reconstruct()).unwrap();
+    let current = invert_pose(rec.ego_poses[3]);
+    for (i, frame) in rec.frames.iter().enumerate() {
+        let placed = compose_poses(current, rec.ego_poses[i]);
+        let expected = camera.unproject(&frame.depth, h, w, placed);
+        assert!(close(&frame.points, &expected), "history frame {i}");
+        assert_eq!(frame.points_conf, frame.depth_conf, "history frame {i}");
+    }
+    // The last frame is the origin: its points are its depth along the rays.
+    let last = &rec.frames[3];
+    let cam = camera.intrinsics(h, w);
+    let (u, v) = (w / 3, h / 2);
+    let (d, ray) = (last.depth[v * w + u], cam.ray(u, v));
+    let at = &last.points[3 * (v * w + u)..][..3];
+    assert!(close(at, &[d * ray[0], d * ray[1], d * ray[2]]), "{at:?}");
+
+    let pred = p.predict(&req.predict(2)).unwrap();
+    for (k, frame) in pred.frames.iter().enumerate() {
+        let g = &frame.geometry;
+        let expected = camera.unproject(&g.depth, h, w, frame.ego_pose);
+        assert!(close(&g.points, &expected), "generated frame {k}");
+    }
+
+    // The same weights without a camera: the point head's maps, not the unprojection.
+    let arch = preset_static_encoder("tiny").unwrap();
+    let mut cfg = tiny_config();
+    cfg.camera = None;
+    let headless = Pipeline::new(
+        WorldModel::random(cfg, &arch, None, 1, &Device::Cpu)
+            .unwrap()
+            .model,
+    );
+    let rec_head = headless.reconstruct(&req.reconstruct()).unwrap();
+    assert_eq!(
+        rec_head.frames[3].depth, last.depth,
+        "same weights, same depth"
+    );
+    assert!(!close(&rec_head.frames[3].points, &last.points));
+    assert_ne!(rec_head.frames[3].points_conf, last.points_conf);
 }
 
 #[test]

@@ -451,7 +451,11 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
         "dynamic_encoder",
         time(iters, || pipeline.dynamic(&tokens, &ego))?,
     );
-    put("geometry_decoder", time(iters, || pipeline.geometry(&z))?);
+    let origins = vec![unidwm::domain::ORIGIN; frames];
+    put(
+        "geometry_decoder",
+        time(iters, || pipeline.geometry(&z, &origins))?,
+    );
     put(
         "rgb_decoder_per_frame",
         time(iters, || pipeline.rgb(&last))?,

@@ -22,7 +22,7 @@ use candle_core::Device;
 use image::RgbImage;
 use serde::Serialize;
 
-use crate::domain::{EgoInput, EgoStatus};
+use crate::domain::{EgoInput, EgoStatus, ORIGIN};
 use crate::error::{Error, Result};
 use crate::image_input::resize_rgb;
 use crate::pipeline::{to_rgb, Pipeline, RgbFrame};
@@ -382,12 +382,12 @@ impl Evaluator<'_> {
 
         // Geometry of the last history frame, as `reconstruct` gives it: the geometry decoder
         // decodes each frame on its own (src/models/geometry_decoder.rs), so decoding the last
-        // frame alone gives the same output at a quarter of the cost. The model predicts points
-        // of every frame in the last frame's camera frame, so for the last frame they compare
-        // with its own camera-frame points.
+        // frame alone gives the same output at a quarter of the cost. The points of every frame
+        // are in the last frame's camera frame (the last frame at the ego origin), so for the
+        // last frame they compare with its own camera-frame points.
         let frames_in = encoded.latent.dim(1)?;
         let last_z = encoded.latent.narrow(1, frames_in - 1, 1)?;
-        let geometry = pipeline.geometry(&last_z)?;
+        let geometry = pipeline.geometry(&last_z, &[ORIGIN])?;
         let pred = geometry
             .first()
             .ok_or_else(|| Error::internal("the geometry decoder returned no frames"))?;

@@ -23,7 +23,7 @@ use super::engine::{Engine, Submit, Work};
 use super::error::{ApiError, ErrorKind};
 use super::input::validated;
 use super::telemetry::{SESSIONS_ACTIVE, SESSION_EVICTIONS};
-use crate::domain::{DrivingCommand, EgoStatus};
+use crate::domain::{DrivingCommand, EgoStatus, ORIGIN};
 use crate::pipeline::{FrameGeometry, PlanResponse};
 use crate::request::{History, PlanRequest, RawRequest, Sampling};
 
@@ -143,7 +143,7 @@ impl PushRequest {
             Include::Depth | Include::Points => {
                 let n = enc.latent.dim(1)?;
                 pipeline
-                    .geometry(&enc.latent.narrow(1, n - 1, 1)?)?
+                    .geometry(&enc.latent.narrow(1, n - 1, 1)?, &[ORIGIN])?
                     .into_iter()
                     .next()
             }

@@ -31,6 +31,8 @@ pub use sample::{sample, Sample, MAX_DEPTH_M};
 pub use truth::{Track, Truth};
 pub use world::World;
 
+use crate::camera::CameraConfig;
+pub use crate::camera::{transform_point, Camera};
 use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
 
@@ -57,67 +59,23 @@ pub const CAMERA_FORWARD: f32 = 1.5;
 /// Horizontal field of view of the front camera (NAVSIM's f = 1545 px at 1920 wide).
 pub const HFOV_DEG: f32 = 64.0;
 
-/// The front pinhole camera's intrinsics at some image size (OpenCV: x right, y down, z
-/// forward; pixel centres at (u + 0.5, v + 0.5)).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Camera {
-    pub height: usize,
-    pub width: usize,
-    pub fx: f32,
-    pub fy: f32,
-    pub cx: f32,
-    pub cy: f32,
-}
+/// The sim's front camera (NAVSIM's f = 1545 px at 1920 wide), as a model's `camera` section.
+pub const FRONT_CAMERA: CameraConfig = CameraConfig {
+    hfov_deg: HFOV_DEG,
+    height_m: CAMERA_HEIGHT,
+    forward_m: CAMERA_FORWARD,
+};
 
 impl Camera {
+    /// The front camera's intrinsics at some image size.
     pub fn front(height: usize, width: usize) -> Self {
-        let f = (width as f32 / 2.0) / (HFOV_DEG / 2.0).to_radians().tan();
-        Self {
-            height,
-            width,
-            fx: f,
-            fy: f,
-            cx: width as f32 / 2.0,
-            cy: height as f32 / 2.0,
-        }
-    }
-
-    /// K^-1 [u + 0.5, v + 0.5, 1]: the ray through a pixel centre, with z = 1.
-    pub fn ray(&self, u: usize, v: usize) -> [f32; 3] {
-        self.ray_at(u as f32 + 0.5, v as f32 + 0.5)
-    }
-
-    /// The ray (z = 1) through continuous pixel coordinates.
-    pub fn ray_at(&self, u: f32, v: f32) -> [f32; 3] {
-        [(u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0]
+        FRONT_CAMERA.intrinsics(height, width)
     }
 }
 
 /// The camera-to-ego transform (row-major 3x4 [R | t]) of the front camera mount.
 pub fn mount_transform() -> [f32; 12] {
-    [
-        0.0,
-        0.0,
-        1.0,
-        CAMERA_FORWARD,
-        -1.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        -1.0,
-        0.0,
-        CAMERA_HEIGHT,
-    ]
-}
-
-/// Applies a row-major 3x4 [R | t] to a point.
-pub fn transform_point(m: &[f32; 12], p: [f32; 3]) -> [f32; 3] {
-    [
-        m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3],
-        m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7],
-        m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11],
-    ]
+    FRONT_CAMERA.mount_transform()
 }
 
 /// One rendered camera frame.

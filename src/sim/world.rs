@@ -4,8 +4,8 @@
 use super::ego::{drive, Drive, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
 use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DISTANCE};
 use super::road::{Piece, Roads, Surface, WALK_OUT};
+use super::FRONT_CAMERA;
 use super::{check_command, Camera, Frame, Motion, Rand, SimOptions, HISTORY_FRAMES};
-use super::{CAMERA_FORWARD, CAMERA_HEIGHT};
 use crate::domain::DrivingCommand;
 use crate::error::{Error, Result};
 
@@ -211,22 +211,7 @@ fn decor(seed: u64, roads: &Roads) -> (Vec<SceneBox>, Vec<Sphere>) {
 
 /// The camera-to-frame transform of an ego at (x, y, yaw) in that frame.
 fn camera_pose(x: f64, y: f64, yaw: f64) -> [f32; 12] {
-    let (c, s) = (yaw.cos(), yaw.sin());
-    let (fwd, hgt) = (CAMERA_FORWARD as f64, CAMERA_HEIGHT as f64);
-    [
-        s as f32,
-        0.0,
-        c as f32,
-        (x + fwd * c) as f32,
-        -c as f32,
-        0.0,
-        s as f32,
-        (y + fwd * s) as f32,
-        0.0,
-        -1.0,
-        0.0,
-        hgt as f32,
-    ]
+    FRONT_CAMERA.camera_to_frame(x, y, yaw)
 }
 
 impl World {

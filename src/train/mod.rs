@@ -441,28 +441,19 @@ impl Trainer {
             }
         }
         if state.stage == 2 && state.step > 0 {
-            self.averages = self
-                .opts
-                .ema_decays
-                .iter()
-                .map(|&decay| {
-                    self.dits()
-                        .map(|(c, _)| {
-                            let path = self.average_path(decay, c);
-                            if !path.is_file() {
-                                return Err(Error::config(
-                                    &path,
-                                    format!(
-                                        "the checkpoint keeps no average of decay {decay} \
-                                         (resume with the --ema-decay the run started with)"
-                                    ),
-                                ));
-                            }
-                            Ok((c, Params::load(&path, &self.device)?))
-                        })
-                        .collect::<Result<Vec<_>>>()
-                })
-                .collect::<Result<_>>()?;
+            self.averages = self.build_averages(|decay, c, _| {
+                let path = self.average_path(decay, c);
+                if !path.is_file() {
+                    return Err(Error::config(
+                        &path,
+                        format!(
+                            "the checkpoint keeps no average of decay {decay} (resume with the \
+                             --ema-decay the run started with)"
+                        ),
+                    ));
+                }
+                Params::load(&path, &self.device)
+            })?;
         }
         Ok(())
     }
@@ -472,6 +463,23 @@ impl Trainer {
             .iter()
             .filter(|(c, _)| c.is_dit())
             .map(|(c, p)| (*c, p))
+    }
+
+    /// One moving average per decay of `opts.ema_decays` and DiT, each made by `average`
+    /// from the decay, the DiT and its weights: loaded on resume, copied when stage 2 starts.
+    fn build_averages(
+        &self,
+        average: impl Fn(f64, Component, &Params) -> Result<Params>,
+    ) -> Result<Vec<Vec<(Component, Params)>>> {
+        self.opts
+            .ema_decays
+            .iter()
+            .map(|&decay| {
+                self.dits()
+                    .map(|(c, p)| Ok((c, average(decay, c, p)?)))
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect()
     }
 
     /// Where the checkpoint keeps component `c`'s moving average of decay `decay`.
@@ -485,16 +493,7 @@ impl Trainer {
     /// step `step` (the first step starts them from the weights as they are).
     fn update_averages(&mut self, step: usize, objective: Objective) -> Result<()> {
         if self.averages.len() != self.opts.ema_decays.len() {
-            self.averages = self
-                .opts
-                .ema_decays
-                .iter()
-                .map(|_| {
-                    self.dits()
-                        .map(|(c, p)| Ok((c, p.deep_copy()?)))
-                        .collect::<Result<Vec<_>>>()
-                })
-                .collect::<Result<_>>()?;
+            self.averages = self.build_averages(|_, _, weights| weights.deep_copy())?;
         }
         for (decay, averages) in self.opts.ema_decays.iter().zip(&self.averages) {
             let d = params::ema_decay_at(*decay, step);

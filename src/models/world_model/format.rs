@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use crate::camera::CameraConfig;
 use crate::error::{Error, Result};
 use crate::models::dcae::{DcAe, DcAeConfig};
 use crate::models::dinov3::{Dinov3, Dinov3Config};
@@ -177,6 +178,11 @@ pub struct WorldModelConfig {
     pub trajectory_dit: TrajectoryDitConfig,
     pub sampling: SamplingConfig,
     pub trajectory: TrajectorySection,
+    /// The camera the frames come from. With it, the point maps are the depth head's depth
+    /// unprojected through it and placed by the decoded ego poses; without it (a camera the
+    /// model does not know), the point head's output.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraConfig>,
 }
 
 /// The static encoder's architecture, as its Hugging Face `config.json` describes it.
@@ -391,6 +397,9 @@ impl WorldModelConfig {
         }
         self.dynamic_encoder.validate()?;
         self.geometry_decoder.validate()?;
+        if let Some(camera) = &self.camera {
+            camera.validate()?;
+        }
         self.ego_decoder.validate()?;
         self.frame_dit.validate()?;
         self.trajectory_dit.validate()?;

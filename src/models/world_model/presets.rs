@@ -272,6 +272,8 @@ impl WorldModelConfig {
                 interval_s: 0.5,
                 pose_scale: [20.0, 5.0, 0.5],
             },
+            // The small presets see the sim's camera; real cameras are the user's to describe.
+            camera: (!paper).then_some(crate::sim::FRONT_CAMERA),
         };
         config.validate().map_err(Error::invalid)?;
         Ok(config)
