@@ -62,7 +62,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1200)]
     frame_refine_steps: usize,
     /// Peak learning rate of the frame refinement.
-    #[arg(long, default_value_t = 2e-4)]
+    #[arg(long, default_value_t = 4e-4)]
     frame_refine_lr: f64,
     /// Peak learning rate of stage 0.
     #[arg(long, default_value_t = 2e-3)]

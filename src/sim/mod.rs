@@ -44,9 +44,10 @@ pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..1_000_000;
 pub const VALIDATION_SEEDS: std::ops::Range<u64> = 2_000_000..2_001_000;
 /// The seeds of the final figures, evaluated once after the last choice; none of them had been
 /// looked at when it was defined. (The earlier test ranges, 1_000_000..1_000_100,
-/// 3_000_000..3_000_200, 4_000_000..4_000_200, 5_000_000..5_000_200, 6_000_000..6_000_200 and
-/// 7_000_000..7_000_200, have been looked at, each for one shipped default.)
-pub const TEST_SEEDS: std::ops::Range<u64> = 8_000_000..8_000_200;
+/// 3_000_000..3_000_200, 4_000_000..4_000_200, 5_000_000..5_000_200, 6_000_000..6_000_200,
+/// 7_000_000..7_000_200 and 8_000_000..8_000_200, have been looked at, each for one shipped
+/// default.)
+pub const TEST_SEEDS: std::ops::Range<u64> = 9_000_000..9_000_200;
 
 /// History and next frames are at 2 Hz.
 pub const FPS_HZ: f32 = 2.0;
