@@ -6,11 +6,10 @@
 //!
 //! `cargo run --release --example points_probe [MODEL_DIR]` (default: the embedded model)
 use candle_core::Device;
-use unidwm::domain::{EgoInput, EgoStatus};
 use unidwm::embedded::load_model;
 use unidwm::eval::metrics::{chamfer, depth_valid, points_at, ChamferAccumulator};
+use unidwm::eval::served_history;
 use unidwm::pipeline::Pipeline;
-use unidwm::request::History;
 use unidwm::sim::{MAX_DEPTH_M, VALIDATION_SEEDS};
 
 fn main() -> unidwm::Result<()> {
@@ -32,20 +31,7 @@ fn main() -> unidwm::Result<()> {
     let mut head_points = vec![ChamferAccumulator::default(); n];
     for seed in VALIDATION_SEEDS.start..VALIDATION_SEEDS.start + 200 {
         let s = unidwm::sim::sample(seed, h, w)?;
-        let ego = s.sequence.ego[..n]
-            .iter()
-            .map(|e| EgoStatus {
-                velocity: e.velocity,
-                acceleration: e.acceleration,
-                command: None,
-            })
-            .collect();
-        let history = History::from_images(
-            &s.images[..n],
-            EgoInput::PerFrame(ego),
-            s.command,
-            &with_camera.limits(),
-        )?;
+        let history = served_history(&s, &with_camera)?;
         let enc = with_camera.encode(&history)?;
         let served = with_camera.reconstruct_encoded(&enc)?;
         let head = point_head.reconstruct_encoded(&enc)?;

@@ -310,6 +310,36 @@ struct Scores {
     autoencoder: ImageQualityAccumulator,
 }
 
+/// A sample's last `history_frames` frames with their ego status and command, as a client
+/// would send them (the frames at twice the input size, resized by the pipeline).
+pub fn served_history(sample: &sim::Sample, pipeline: &Pipeline) -> Result<History> {
+    let seq = &sample.sequence;
+    let n = seq.history.len();
+    if n == 0 || n != seq.ego.len() || sample.images.len() < n {
+        return Err(Error::internal(format!(
+            "sequence {}: {n} frames, {} ego states and {} images",
+            seq.seed,
+            seq.ego.len(),
+            sample.images.len()
+        )));
+    }
+    let first = n.saturating_sub(pipeline.config().history_frames);
+    let ego: Vec<EgoStatus> = seq.ego[first..]
+        .iter()
+        .map(|e| EgoStatus {
+            velocity: e.velocity,
+            acceleration: e.acceleration,
+            command: None,
+        })
+        .collect();
+    Ok(History::from_images(
+        &sample.images[first..n],
+        EgoInput::PerFrame(ego),
+        seq.command,
+        &pipeline.limits(),
+    )?)
+}
+
 /// What one sequence is evaluated with.
 struct Evaluator<'a> {
     pipeline: &'a Pipeline,
@@ -334,27 +364,7 @@ impl Evaluator<'_> {
             stages.push((name, t.elapsed().as_secs_f64() - total));
         };
         let n = seq.history.len();
-        if n == 0 || n != seq.ego.len() {
-            return Err(Error::internal(format!(
-                "sequence {seed}: {n} frames and {} ego states",
-                seq.ego.len()
-            )));
-        }
-        let first = n.saturating_sub(cfg.history_frames);
-        let ego: Vec<EgoStatus> = seq.ego[first..]
-            .iter()
-            .map(|e| EgoStatus {
-                velocity: e.velocity,
-                acceleration: e.acceleration,
-                command: None,
-            })
-            .collect();
-        let history = History::from_images(
-            &sample.images[first..n],
-            EgoInput::PerFrame(ego),
-            seq.command,
-            &pipeline.limits(),
-        )?;
+        let history = served_history(&sample, pipeline)?;
         let encoded = pipeline.encode(&history)?;
         lap("encode");
 

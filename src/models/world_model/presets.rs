@@ -252,9 +252,9 @@ impl WorldModelConfig {
             },
             sampling: if sim {
                 // Chosen on the validation seeds for the trained default (docs/training.md):
-                // 2 frame steps beat 10 on the next frame's PSNR on every validation slice (and
-                // cost a fifth), noise at 0.4 beats both 0 and 1 on the next frame, and
-                // deterministic plans beat sampled ones, more so at 10 steps than 5.
+                // 2 frame steps beat 10 on the next frame's PSNR on every validation slice (in
+                // a fifth of the DiT evaluations), noise at 0.4 beats both 0 and 1 on the next
+                // frame, and deterministic plans beat sampled ones, more so at 10 steps than 5.
                 SamplingConfig {
                     frame_steps: 2,
                     trajectory_steps: 10,
