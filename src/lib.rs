@@ -12,6 +12,7 @@ pub mod error;
 pub mod eval;
 pub mod export;
 pub mod image_input;
+pub mod memory;
 pub mod models;
 pub mod pipeline;
 pub mod request;

@@ -233,6 +233,7 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    unidwm::memory::keep_freed_memory();
     let cli = Cli::parse();
     // `serve` installs its own logger (text or JSON, by its flag).
     if !matches!(cli.command, Command::Serve(_)) {

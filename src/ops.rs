@@ -84,6 +84,9 @@ macro_rules! with_best_simd {
     }};
 }
 
+// After `with_best_simd`, which its kernels use.
+pub mod fused;
+
 /// Elements per parallel work item for elementwise kernels.
 const CHUNK: usize = 16 * 1024;
 
@@ -364,6 +367,8 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResu
     if fast_path(&[x, weight, bias]) {
         x.contiguous()?
             .apply_op3_no_bwd(weight, bias, &LayerNormOp { eps: eps as f32 })
+    } else if fused::applies(&[x, weight, bias]) {
+        fused::norm_affine(x, bias, weight, eps, false)
     } else {
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
@@ -563,6 +568,40 @@ impl CustomOp2 for LinearOp {
         let w = f32_slice(s2, l2, "linear weight")?;
         linear_cpu(self, x, l1, w, Accumulate::Nothing, l2.dims()[0])
     }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = linear_backward(x, w, grad, false)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// Gradients of `y = x W^T (+ b)` from `dy`: `dx = dy W`, `dW = dy^T x` and, with `bias`,
+/// `db` the column sums of `dy`.
+fn linear_backward(
+    x: &Tensor,
+    w: &Tensor,
+    grad: &Tensor,
+    bias: bool,
+) -> CResult<(Tensor, Tensor, Option<Tensor>)> {
+    let (out_features, in_features) = w.dims2()?;
+    let rows = x.elem_count() / in_features.max(1);
+    // Detached: the gradients are plain tensors, not part of the graph.
+    let dy = grad.detach().contiguous()?.reshape((rows, out_features))?;
+    let x2 = x.detach().reshape((rows, in_features))?;
+    let dx = dy.matmul(&w.detach())?.reshape(x.shape())?;
+    let dw = dy.t()?.matmul(&x2)?;
+    let db = if bias {
+        Some(expand::column_sums(&dy)?)
+    } else {
+        None
+    };
+    Ok((dx, dw, db))
 }
 
 impl CustomOp3 for LinearOp {
@@ -583,6 +622,18 @@ impl CustomOp3 for LinearOp {
         let w = f32_slice(s2, l2, "linear weight")?;
         let b = f32_slice(s3, l3, "linear bias")?;
         linear_cpu(self, x, l1, w, Accumulate::Bias(b), l2.dims()[0])
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = linear_backward(x, w, grad, true)?;
+        Ok((Some(dx), Some(dw), db))
     }
 }
 
@@ -607,6 +658,16 @@ pub fn linear_cached(
         match bias {
             Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &op),
             None => x.apply_op2_no_bwd(&weight, &op),
+        }
+    } else if fused::applies(&all) && x.rank() >= 1 {
+        // Training on the CPU: the same kernel, with a backward pass (one node, no bias
+        // broadcast or reshapes in the graph).
+        let x = x.contiguous()?;
+        let weight = weight.contiguous()?;
+        let op = LinearOp::new(cache);
+        match bias {
+            Some(b) => x.apply_op3(&weight, &b.contiguous()?, op),
+            None => x.apply_op2(&weight, op),
         }
     } else {
         let dims = x.dims().to_vec();
@@ -1418,6 +1479,46 @@ mod tests {
         assert!(max_abs_diff(&fast, &reference) < 1e-4);
     }
 
+    /// The training path's own backward pass (`dx = dy W`, `dW = dy^T x`, `db` the column
+    /// sums) against Candle's gradients of the composed matmul and broadcast bias.
+    #[test]
+    fn linear_gradients_match_the_composed_linear() {
+        use candle_core::Var;
+        let x = Var::from_tensor(&randn(&[2, 5, 33], 8)).unwrap();
+        let w = Var::from_tensor(&randn(&[17, 33], 9)).unwrap();
+        let b = Var::from_tensor(&randn(&[17], 10)).unwrap();
+        let weights = randn(&[2, 5, 17], 11);
+        let loss = |y: &Tensor| (y * &weights).unwrap().sqr().unwrap().sum_all().unwrap();
+        for bias in [Some(b.as_tensor()), None] {
+            let ours = linear(&x, &w, bias).unwrap();
+            let composed = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+            let composed = match bias {
+                Some(b) => composed.broadcast_add(b).unwrap(),
+                None => composed,
+            };
+            assert!(max_abs_diff(&ours, &composed) < 1e-4);
+            let (g1, g2) = (
+                loss(&ours).backward().unwrap(),
+                loss(&composed).backward().unwrap(),
+            );
+            let mut vars = vec![&x, &w];
+            if bias.is_some() {
+                vars.push(&b);
+            }
+            for v in vars {
+                let (a, r) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+                let scale = r
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(max_abs_diff(a, r) <= 1e-5 * scale, "{:?}", v.dims());
+            }
+            assert_eq!(g1.get(&b).is_some(), bias.is_some());
+        }
+    }
     #[test]
     fn linear_residual_matches_composition() {
         let x = randn(&[2, 5, 33], 11);

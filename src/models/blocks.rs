@@ -85,6 +85,14 @@ impl Attention {
     }
 
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        if ops::fused::applies(&[x, self.qkv.weight()]) {
+            // Training on the CPU: heads split, attended and merged in one node.
+            let hd = x.dim(D::Minus1)? / self.heads;
+            let qkv = self.qkv.forward(x)?;
+            let out =
+                ops::fused::qkv_attention(&qkv, self.heads, 1.0 / (hd as f64).sqrt(), causal)?;
+            return Ok(self.proj.forward(&out)?);
+        }
         Ok(self.forward_with_prefix(x, causal, None)?.0)
     }
 }
@@ -137,14 +145,12 @@ pub fn mlp_hidden(dim: usize, ratio: f64) -> usize {
     (dim as f64 * ratio).round() as usize
 }
 
-/// `x * (1 + scale) + shift`, with `shift`, `scale` broadcast over the token axis.
-fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-    let scaled = (x * ops::expand(&(scale + 1.0)?, x.shape())?)?;
-    Ok((scaled + ops::expand(shift, x.shape())?)?)
-}
-
-/// `x + h * gate`, with `gate` broadcast over the token axis (AdaLN-Zero's gated residual).
+/// `x + h * gate`, with `gate` broadcast over the token axis (AdaLN-Zero's gated residual);
+/// one fused node in training on the CPU.
 fn gated_residual(x: &Tensor, h: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    if ops::fused::applies(&[x, h, gate]) {
+        return Ok(ops::fused::gated_residual(x, h, gate)?);
+    }
     Ok((x + (h * ops::expand(gate, h.shape())?)?)?)
 }
 
@@ -170,7 +176,8 @@ impl DitBlock {
     }
 
     /// `x`: `[..., S, D]` attending along `S`; `cond`: SiLU of the conditioning vector,
-    /// broadcastable to `x` with a 1 on the `S` axis.
+    /// broadcastable to `x` with a 1 on the `S` axis. Returns this call's own keys and values
+    /// (to extend a cache).
     pub fn forward_with_prefix(
         &self,
         x: &Tensor,
@@ -178,20 +185,37 @@ impl DitBlock {
         causal: bool,
         prefix: Option<&KvPrefix>,
     ) -> Result<(Tensor, KvPrefix)> {
+        let mut kv = None;
+        let y = self.run(x, cond, |h| {
+            let (out, own) = self.attn.forward_with_prefix(h, causal, prefix)?;
+            kv = Some(own);
+            Ok(out)
+        })?;
+        Ok((y, kv.expect("the attention ran")))
+    }
+
+    /// As [`Self::forward_with_prefix`] without a prefix, keeping no keys and values (which
+    /// lets training take the fused attention).
+    pub fn forward(&self, x: &Tensor, cond: &Tensor, causal: bool) -> Result<Tensor> {
+        self.run(x, cond, |h| self.attn.forward(h, causal))
+    }
+
+    fn run(
+        &self,
+        x: &Tensor,
+        cond: &Tensor,
+        mut attend: impl FnMut(&Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
         let m = self.modulation.forward(cond)?;
         let part = |i: usize| m.narrow(D::Minus1, i * self.dim, self.dim);
         let (shift1, scale1, gate1) = (part(0)?, part(1)?, part(2)?);
         let (shift2, scale2, gate2) = (part(3)?, part(4)?, part(5)?);
-        let h = modulate(&self.norm.forward(x)?, &shift1, &scale1)?;
-        let (h, kv) = self.attn.forward_with_prefix(&h, causal, prefix)?;
+        let h = self.norm.forward_modulated(x, &shift1, &scale1)?;
+        let h = attend(&h)?;
         let x = gated_residual(x, &h, &gate1)?;
-        let h = modulate(&self.norm.forward(&x)?, &shift2, &scale2)?;
+        let h = self.norm.forward_modulated(&x, &shift2, &scale2)?;
         let h = self.mlp.forward(&h)?;
-        Ok((gated_residual(&x, &h, &gate2)?, kv))
-    }
-
-    pub fn forward(&self, x: &Tensor, cond: &Tensor, causal: bool) -> Result<Tensor> {
-        Ok(self.forward_with_prefix(x, cond, causal, None)?.0)
+        gated_residual(&x, &h, &gate2)
     }
 }
 
@@ -217,7 +241,7 @@ impl FinalLayer {
         let m = self.modulation.forward(cond)?;
         let shift = m.narrow(D::Minus1, 0, self.dim)?;
         let scale = m.narrow(D::Minus1, self.dim, self.dim)?;
-        let h = modulate(&self.norm.forward(x)?, &shift, &scale)?;
+        let h = self.norm.forward_modulated(x, &shift, &scale)?;
         Ok(self.linear.forward(&h)?)
     }
 }

@@ -150,13 +150,14 @@ impl FrameDit {
     }
 
     /// Runs frames `offset..offset + m` (`x`: `[B, m, T, c]`, `cond`: `[B, m, d]`) after the
-    /// frames in `prefix`; returns hidden states `[B, m, T, d]` and each temporal layer's own
-    /// keys and values.
+    /// frames in `prefix`; returns hidden states `[B, m, T, d]` and, with `keep_kv`, each
+    /// temporal layer's own keys and values.
     fn run(
         &self,
         x: &Tensor,
         cond: &Tensor,
         prefix: Option<&FrameContext>,
+        keep_kv: bool,
     ) -> Result<(Tensor, Vec<KvPrefix>)> {
         let (_, m, t, c) = x.dims4()?;
         if c != self.cfg.latent_dim {
@@ -187,13 +188,20 @@ impl FrameDit {
         for (i, layer) in self.layers.iter().enumerate() {
             h = layer.spatial.forward(&h, &spatial_cond, false)?;
             let ht = blocks::to_temporal(&h)?;
-            let (ht, kv) = layer.temporal.forward_with_prefix(
-                &ht,
-                &temporal_cond,
-                true,
-                prefix.map(|p| &p.kv[i]),
-            )?;
-            own.push(kv);
+            let ht = if keep_kv || prefix.is_some() {
+                let (ht, kv) = layer.temporal.forward_with_prefix(
+                    &ht,
+                    &temporal_cond,
+                    true,
+                    prefix.map(|p| &p.kv[i]),
+                )?;
+                if keep_kv {
+                    own.push(kv);
+                }
+                ht
+            } else {
+                layer.temporal.forward(&ht, &temporal_cond, true)?
+            };
             h = blocks::from_temporal(&ht)?;
         }
         Ok((h, own))
@@ -204,7 +212,7 @@ impl FrameDit {
     pub fn context(&self, history: &Tensor, command: &Tensor) -> Result<FrameContext> {
         let (_, n, t, _) = history.dims4()?;
         let cond = self.conditioning(&vec![1.0; n], command, history.device())?;
-        let (_, kv) = self.run(history, &cond, None)?;
+        let (_, kv) = self.run(history, &cond, None, true)?;
         Ok(FrameContext {
             kv,
             frames: n,
@@ -230,7 +238,7 @@ impl FrameDit {
             )));
         }
         let cond = self.conditioning_per_sequence(taus, taus.len(), command, x.device())?;
-        let (h, _) = self.run(x, &cond, Some(context))?;
+        let (h, _) = self.run(x, &cond, Some(context), false)?;
         self.final_layer.forward(&h, &cond.unsqueeze(2)?)
     }
 
@@ -257,7 +265,7 @@ impl FrameDit {
             .flat_map(|&tau| std::iter::repeat_n(1.0, n).chain([tau]))
             .collect();
         let cond = self.conditioning_per_sequence(&per_frame, taus.len(), command, x.device())?;
-        let (h, _) = self.run(&Tensor::cat(&[history, x], 1)?, &cond, None)?;
+        let (h, _) = self.run(&Tensor::cat(&[history, x], 1)?, &cond, None, false)?;
         let h = h.narrow(1, n, 1)?;
         self.final_layer
             .forward(&h, &cond.narrow(1, n, 1)?.unsqueeze(2)?)

@@ -91,6 +91,8 @@ pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,
     eps: f64,
+    /// Whether `weight` and `bias` are learned (not the unit weight and zero bias).
+    affine: bool,
 }
 
 impl LayerNorm {
@@ -99,6 +101,7 @@ impl LayerNorm {
             weight: vb.get(dim, "weight")?,
             bias: vb.get(dim, "bias")?,
             eps,
+            affine: true,
         })
     }
 
@@ -109,11 +112,24 @@ impl LayerNorm {
             weight: Tensor::ones(dim, candle_core::DType::F32, device)?,
             bias: Tensor::zeros(dim, candle_core::DType::F32, device)?,
             eps,
+            affine: false,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         Ok(ops::layer_norm(x, &self.weight, &self.bias, self.eps)?)
+    }
+
+    /// AdaLN: `norm(x) * (1 + scale) + shift`, with `shift` and `scale` broadcast over the
+    /// token axis. In training on the CPU a parameter-free norm and its modulation are one
+    /// fused node ([`ops::fused::norm_affine`]).
+    pub fn forward_modulated(&self, x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
+        if !self.affine && ops::fused::applies(&[x, shift, scale]) {
+            return Ok(ops::fused::norm_affine(x, shift, scale, self.eps, true)?);
+        }
+        let h = self.forward(x)?;
+        let scaled = (&h * ops::expand(&(scale + 1.0)?, h.shape())?)?;
+        Ok((scaled + ops::expand(shift, h.shape())?)?)
     }
 }
 

@@ -32,16 +32,16 @@ pub fn expand(x: &Tensor, shape: &Shape) -> CResult<Tensor> {
 
 /// A broadcast seen as `[outer, mid, inner]` (target) from `[outer, 1, inner]` (source).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-struct Blocks {
-    outer: usize,
-    mid: usize,
-    inner: usize,
+pub(super) struct Blocks {
+    pub(super) outer: usize,
+    pub(super) mid: usize,
+    pub(super) inner: usize,
 }
 
 impl Blocks {
     /// The decomposition of broadcasting `from` to `to` (`from` left-padded with 1s), or `None`
     /// when nothing is broadcast or the broadcast dims are not consecutive.
-    fn of(from: &[usize], to: &[usize]) -> Option<Blocks> {
+    pub(super) fn of(from: &[usize], to: &[usize]) -> Option<Blocks> {
         if from.len() > to.len() {
             return None;
         }
@@ -105,53 +105,72 @@ impl CustomOp1 for SumMid {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
-        let Blocks { outer, mid, inner } = self.0;
+        let Blocks { outer, inner, .. } = self.0;
         let src = f32_slice(storage, layout, "expand gradient")?;
-        if src.len() != outer * mid * inner {
-            candle_core::bail!(
-                "expand gradient: {} elements, expected {}",
-                src.len(),
-                outer * mid * inner
-            );
-        }
-        let add_rows = |acc: &mut [f32], rows: &[f32]| {
-            for row in rows.chunks_exact(inner) {
-                acc.iter_mut().zip(row).for_each(|(a, r)| *a += r);
-            }
-        };
-        let dst = if outer >= rayon::current_num_threads() || mid < 64 {
-            let mut dst = vec![0f32; outer * inner];
-            dst.par_chunks_mut(inner.max(1))
-                .zip(src.par_chunks(mid * inner).take(outer))
-                .for_each(|(d, rows)| add_rows(d, rows));
-            dst
-        } else {
-            // Few outer blocks (a bias over all rows): split the rows, then add the partials.
-            let rows_per_task = mid.div_ceil(4 * rayon::current_num_threads()).max(16);
-            (0..outer)
-                .flat_map(|o| {
-                    let block = &src[o * mid * inner..(o + 1) * mid * inner];
-                    block
-                        .par_chunks(rows_per_task * inner)
-                        .fold(
-                            || vec![0f32; inner],
-                            |mut acc, rows| {
-                                add_rows(&mut acc, rows);
-                                acc
-                            },
-                        )
-                        .reduce(
-                            || vec![0f32; inner],
-                            |mut a, b| {
-                                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                                a
-                            },
-                        )
-                })
-                .collect()
-        };
+        let dst = sum_mid(src, self.0)?;
         Ok((CpuStorage::F32(dst), Shape::from((outer, inner))))
     }
+}
+
+/// The column sums of a matrix `[rows, cols]` (a bias gradient), `[cols]`.
+pub(super) fn column_sums(m: &Tensor) -> CResult<Tensor> {
+    let (rows, cols) = m.dims2()?;
+    let blocks = Blocks {
+        outer: 1,
+        mid: rows,
+        inner: cols,
+    };
+    m.contiguous()?
+        .apply_op1_no_bwd(&SumMid(blocks))?
+        .reshape(cols)
+}
+
+/// `src` as `[outer, mid, inner]`, summed over `mid` to `[outer, inner]`.
+pub(super) fn sum_mid(src: &[f32], blocks: Blocks) -> CResult<Vec<f32>> {
+    let Blocks { outer, mid, inner } = blocks;
+    if src.len() != outer * mid * inner {
+        candle_core::bail!(
+            "expand gradient: {} elements, expected {}",
+            src.len(),
+            outer * mid * inner
+        );
+    }
+    let add_rows = |acc: &mut [f32], rows: &[f32]| {
+        for row in rows.chunks_exact(inner) {
+            acc.iter_mut().zip(row).for_each(|(a, r)| *a += r);
+        }
+    };
+    Ok(if outer >= rayon::current_num_threads() || mid < 64 {
+        let mut dst = vec![0f32; outer * inner];
+        dst.par_chunks_mut(inner.max(1))
+            .zip(src.par_chunks(mid * inner).take(outer))
+            .for_each(|(d, rows)| add_rows(d, rows));
+        dst
+    } else {
+        // Few outer blocks (a bias over all rows): split the rows, then add the partials.
+        let rows_per_task = mid.div_ceil(4 * rayon::current_num_threads()).max(16);
+        (0..outer)
+            .flat_map(|o| {
+                let block = &src[o * mid * inner..(o + 1) * mid * inner];
+                block
+                    .par_chunks(rows_per_task * inner)
+                    .fold(
+                        || vec![0f32; inner],
+                        |mut acc, rows| {
+                            add_rows(&mut acc, rows);
+                            acc
+                        },
+                    )
+                    .reduce(
+                        || vec![0f32; inner],
+                        |mut a, b| {
+                            a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                            a
+                        },
+                    )
+            })
+            .collect()
+    })
 }
 
 #[cfg(test)]

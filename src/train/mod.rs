@@ -1129,8 +1129,9 @@ impl Trainer {
 
     /// The frame DiT's rectified-flow loss (Eq. 9) on a fixed z: the next frame's z from noise,
     /// given the history, with `frame_draws2` noisy frames per sequence, each at its own
-    /// diffusion time. The history runs once, through the sampler's own cached path
-    /// ([`FrameDit::context`], [`FrameDit::velocity`]), and every draw attends to it.
+    /// diffusion time. With several draws the history runs once, through the sampler's own
+    /// cached path ([`FrameDit::context`], [`FrameDit::velocity`]), and every draw attends to
+    /// it; with one, the joint form computes the same loss.
     fn frame_flow_loss(&self, items: &FlowItems, seed: u64) -> Result<Tensor> {
         let z = &items.z;
         let n = z.dim(1)? - 1;
@@ -1139,14 +1140,22 @@ impl Trainer {
             &self.config.frame_dit,
             self.params(Component::FrameDit).var_builder(),
         )?;
-        let context = frame_dit.context(&z.narrow(1, 0, n)?, &items.command)?;
-        // Rows draw-major: row d * B + b is draw d of sequence b.
-        let context = FrameContext::cat(&vec![&context; draws])?;
+        let history = z.narrow(1, 0, n)?;
         let target = z.narrow(1, n, 1)?.detach().repeat((draws, 1, 1, 1))?;
         let command = items.command.repeat((draws, 1))?;
         let taus = diffusion_times(seed ^ 0x7461_7573, target.dim(0)?);
         let (x, velocity) = interpolate(&target, &taus, seed ^ 0x666c_6f77)?;
-        let v = frame_dit.velocity(&x, &taus, &command, &context)?;
+        let v = if draws == 1 {
+            // One draw: the history and the noisy frame in one pass costs what the cached
+            // path costs, and takes the fused attention (the cache's prefix attention has no
+            // fused form).
+            frame_dit.velocity_joint(&history, &x, &taus, &command)?
+        } else {
+            let context = frame_dit.context(&history, &items.command)?;
+            // Rows draw-major: row d * B + b is draw d of sequence b.
+            let context = FrameContext::cat(&vec![&context; draws])?;
+            frame_dit.velocity(&x, &taus, &command, &context)?
+        };
         losses::mse(&v, &velocity)
     }
 
