@@ -3,7 +3,7 @@
 //! weights, and prints one JSON line per model with the medians. `tools/bench_dit_train.py`
 //! runs it beside the same work in PyTorch.
 //!
-//!   cargo run --release --example dit_train_bench -- [REPS]
+//!   cargo run --release --example dit_train_bench -- [REPS [frame_dit|trajectory_dit]]
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -43,6 +43,8 @@ fn main() -> unidwm::Result<()> {
         .nth(1)
         .and_then(|s| s.parse().ok())
         .unwrap_or(5);
+    let only = std::env::args().nth(2);
+    let runs = |model: &str| only.as_deref().is_none_or(|o| o == model);
     let encoder = preset_static_encoder("sim")?;
     let cfg = WorldModelConfig::preset("sim", &encoder, "static_encoder")?;
     let c = cfg.frame_dit.latent_dim;
@@ -56,21 +58,26 @@ fn main() -> unidwm::Result<()> {
         .map(|i| (i as f32 + 0.5) / BATCH as f32)
         .collect();
 
-    let frame_vars = VarMap::new();
-    let frame_dit = FrameDit::new(
-        &cfg.frame_dit,
-        VarBuilder::from_varmap(&frame_vars, DType::F32, &dev),
-    )?;
-    let (history, x, target) = (
-        randn(&[BATCH, n, TOKENS, c])?,
-        randn(&[BATCH, 1, TOKENS, c])?,
-        randn(&[BATCH, 1, TOKENS, c])?,
-    );
-    let (fwd, bwd) = time(reps, || {
-        let v = frame_dit.velocity_joint(&history, &x, &taus, &command)?;
-        Ok((v - &target)?.sqr()?.mean_all()?)
-    })?;
-    println!(r#"{{"model":"frame_dit","forward_s":{fwd:.4},"backward_s":{bwd:.4}}}"#);
+    if runs("frame_dit") {
+        let frame_vars = VarMap::new();
+        let frame_dit = FrameDit::new(
+            &cfg.frame_dit,
+            VarBuilder::from_varmap(&frame_vars, DType::F32, &dev),
+        )?;
+        let (history, x, target) = (
+            randn(&[BATCH, n, TOKENS, c])?,
+            randn(&[BATCH, 1, TOKENS, c])?,
+            randn(&[BATCH, 1, TOKENS, c])?,
+        );
+        let (fwd, bwd) = time(reps, || {
+            let v = frame_dit.velocity_joint(&history, &x, &taus, &command)?;
+            Ok((v - &target)?.sqr()?.mean_all()?)
+        })?;
+        println!(r#"{{"model":"frame_dit","forward_s":{fwd:.4},"backward_s":{bwd:.4}}}"#);
+    }
+    if !runs("trajectory_dit") {
+        return Ok(());
+    }
 
     let traj_vars = VarMap::new();
     let traj_dit = TrajectoryDit::new(
