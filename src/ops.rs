@@ -316,16 +316,7 @@ impl CustomOp3 for LayerNormOp {
             .for_each(|(xs, ds)| {
                 with_best_simd!(
                     for (row, out) in xs.chunks_exact(dim).zip(ds.chunks_exact_mut(dim)) {
-                        let mean = lane_sum(row) / dim as f32;
-                        let mut var_lanes = [0f32; 16];
-                        for chunk in row.chunks(16) {
-                            for (l, v) in var_lanes.iter_mut().zip(chunk) {
-                                let c = v - mean;
-                                *l = c.mul_add(c, *l);
-                            }
-                        }
-                        let var = var_lanes.iter().sum::<f32>() / dim as f32;
-                        let inv_std = 1.0 / (var + eps).sqrt();
+                        let (mean, inv_std) = row_stats(row, eps);
                         for (((o, v), w), b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
                             *o = ((v - mean) * inv_std).mul_add(*w, *b);
                         }
@@ -334,6 +325,22 @@ impl CustomOp3 for LayerNormOp {
             });
         Ok((CpuStorage::F32(dst), l1.shape().clone()))
     }
+}
+
+/// Mean and `1 / sqrt(var + eps)` of one row, the variance two-pass (centred).
+#[inline(always)]
+fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = lane_sum(row) / n;
+    let mut var_lanes = [0f32; 16];
+    for chunk in row.chunks(16) {
+        for (l, v) in var_lanes.iter_mut().zip(chunk) {
+            let c = v - mean;
+            *l = c.mul_add(c, *l);
+        }
+    }
+    let var = var_lanes.iter().sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
 }
 
 /// Sum in 16 independent lanes (vectorises, and is closer to PyTorch's pairwise-style sums
@@ -1507,14 +1514,7 @@ mod tests {
             }
             for v in vars {
                 let (a, r) = (g1.get(v).unwrap(), g2.get(v).unwrap());
-                let scale = r
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                assert!(max_abs_diff(a, r) <= 1e-5 * scale, "{:?}", v.dims());
+                crate::test_util::assert_close(a, r, 1e-5, &format!("{:?}", v.dims()));
             }
             assert_eq!(g1.get(&b).is_some(), bias.is_some());
         }

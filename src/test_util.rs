@@ -17,6 +17,23 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
+/// Asserts `ours` is within `rel` of `theirs`, relative to the largest magnitude in `theirs`
+/// (at least 1): the tolerance of a gradient computed in another summation order.
+pub fn assert_close(ours: &Tensor, theirs: &Tensor, rel: f32, what: &str) {
+    let scale = theirs
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let diff = max_abs_diff(ours, theirs);
+    assert!(
+        diff <= rel * scale.max(1.0),
+        "{what}: {diff} (scale {scale})"
+    );
+}
+
 /// Deterministic values uniform in `[-half_width, half_width)` from a 64-bit LCG, independent
 /// of Candle's (unseedable on CPU) generator.
 pub fn uniform(shape: &[usize], seed: u64, half_width: f32) -> Tensor {

@@ -221,18 +221,7 @@ mod tests {
             let g_theirs = loss(&theirs).backward().unwrap();
             let (a, b) = (g_ours.get(&x).unwrap(), g_theirs.get(&x).unwrap());
             assert_eq!(a.dims(), from);
-            let scale = b
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(
-                max_abs_diff(a, b) <= 1e-5 * scale.max(1.0),
-                "{from:?} -> {to:?}: {}",
-                max_abs_diff(a, b)
-            );
+            crate::test_util::assert_close(a, b, 1e-5, &format!("{from:?} -> {to:?}"));
         }
     }
 

@@ -20,7 +20,8 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Shape, Storage, Tens
 use rayon::prelude::*;
 
 use super::expand::{sum_mid, Blocks};
-use super::{f32_slice, fast_exp, lane_max, lane_sum, CResult, SendPtr};
+use super::{f32_slice, fast_exp, lane_max, lane_sum, row_stats, CResult, SendPtr};
+use crate::bf16::{self, Compute};
 
 /// Rows per parallel task of the row-wise kernels.
 const ROWS_PER_TASK: usize = 64;
@@ -82,20 +83,39 @@ fn vector_offset(b: Blocks, row: usize, dim: usize) -> usize {
     (e / (b.mid * b.inner)) * b.inner + e % b.inner
 }
 
-/// Mean and `1 / sqrt(var + eps)` of one row, the variance two-pass as in the inference kernel.
-#[inline(always)]
-fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
-    let n = row.len() as f32;
-    let mean = lane_sum(row) / n;
-    let mut var_lanes = [0f32; 16];
-    for chunk in row.chunks(16) {
-        for (l, v) in var_lanes.iter_mut().zip(chunk) {
-            let c = v - mean;
-            *l = c.mul_add(c, *l);
-        }
-    }
-    let var = var_lanes.iter().sum::<f32>() / n;
-    (mean, 1.0 / (var + eps).sqrt())
+/// The backward kernels' row loop: for every row of `dim` elements of `a` and `b` (same
+/// length), `f(row, vector_offset, out_a, out_b, a, b)` fills that row of two outputs, in
+/// parallel tasks of [`ROWS_PER_TASK`] rows.
+fn map_rows2(
+    dim: usize,
+    blocks: Blocks,
+    (a, b): (&[f32], &[f32]),
+    f: impl Fn(usize, &mut [f32], &mut [f32], &[f32], &[f32]) + Sync,
+) -> (Vec<f32>, Vec<f32>) {
+    let chunk = ROWS_PER_TASK * dim;
+    let (mut out_a, mut out_b) = (vec![0f32; a.len()], vec![0f32; a.len()]);
+    out_a
+        .par_chunks_mut(chunk)
+        .zip(out_b.par_chunks_mut(chunk))
+        .zip(a.par_chunks(chunk).zip(b.par_chunks(chunk)))
+        .enumerate()
+        .for_each(|(task, ((oa, ob), (a, b)))| {
+            with_best_simd!(for (i, ((oa, ob), (a, b))) in oa
+                .chunks_exact_mut(dim)
+                .zip(ob.chunks_exact_mut(dim))
+                .zip(a.chunks_exact(dim).zip(b.chunks_exact(dim)))
+                .enumerate()
+            {
+                f(
+                    vector_offset(blocks, task * ROWS_PER_TASK + i, dim),
+                    oa,
+                    ob,
+                    a,
+                    b,
+                );
+            })
+        });
+    (out_a, out_b)
 }
 
 /// `LayerNorm(x) * s + shift` with `s = 1 + scale` (AdaLN) or `s = scale` (a LayerNorm's own
@@ -168,41 +188,30 @@ impl CustomOp3 for NormAffine {
         let (dx, xhat_dy) = with_f32(x, "norm input", |x| {
             with_f32(scale, "norm scale", |scale| {
                 with_f32(grad, "norm gradient", |dy| {
-                    let mut dx = vec![0f32; x.len()];
-                    let mut xhat_dy = vec![0f32; x.len()];
-                    dx.par_chunks_mut(ROWS_PER_TASK * dim)
-                        .zip(xhat_dy.par_chunks_mut(ROWS_PER_TASK * dim))
-                        .zip(x.par_chunks(ROWS_PER_TASK * dim))
-                        .zip(dy.par_chunks(ROWS_PER_TASK * dim))
-                        .enumerate()
-                        .for_each(|(task, (((dx, xd), x), dy))| {
-                            with_best_simd!(for (i, ((dx, xd), (row, dy))) in dx
-                                .chunks_exact_mut(dim)
-                                .zip(xd.chunks_exact_mut(dim))
-                                .zip(x.chunks_exact(dim).zip(dy.chunks_exact(dim)))
-                                .enumerate()
-                            {
-                                let at = vector_offset(self.blocks, task * ROWS_PER_TASK + i, dim);
-                                let sc = &scale[at..at + dim];
-                                let (mean, inv_std) = row_stats(row, self.eps);
-                                // dx = inv_std (g - mean(g) - xhat mean(g xhat)), g = dy s.
-                                let (mut g_sum, mut gx_sum) = (0f32, 0f32);
-                                for (((xd, v), d), s) in xd.iter_mut().zip(row).zip(dy).zip(sc) {
-                                    let xhat = (v - mean) * inv_std;
-                                    let g = d * self.factor(*s);
-                                    g_sum += g;
-                                    gx_sum += g * xhat;
-                                    *xd = xhat * d;
-                                }
-                                let (g_mean, gx_mean) = (g_sum / dim as f32, gx_sum / dim as f32);
-                                for (((o, v), d), s) in dx.iter_mut().zip(row).zip(dy).zip(sc) {
-                                    let xhat = (v - mean) * inv_std;
-                                    let g = d * self.factor(*s);
-                                    *o = inv_std * (g - g_mean - xhat * gx_mean);
-                                }
-                            })
-                        });
-                    Ok((dx, xhat_dy))
+                    Ok(map_rows2(
+                        dim,
+                        self.blocks,
+                        (x, dy),
+                        |at, dx, xd, row, dy| {
+                            let sc = &scale[at..at + dim];
+                            let (mean, inv_std) = row_stats(row, self.eps);
+                            // dx = inv_std (g - mean(g) - xhat mean(g xhat)), g = dy s.
+                            let (mut g_sum, mut gx_sum) = (0f32, 0f32);
+                            for (((xd, v), d), s) in xd.iter_mut().zip(row).zip(dy).zip(sc) {
+                                let xhat = (v - mean) * inv_std;
+                                let g = d * self.factor(*s);
+                                g_sum += g;
+                                gx_sum += g * xhat;
+                                *xd = xhat * d;
+                            }
+                            let (g_mean, gx_mean) = (g_sum / dim as f32, gx_sum / dim as f32);
+                            for (((o, v), d), s) in dx.iter_mut().zip(row).zip(dy).zip(sc) {
+                                let xhat = (v - mean) * inv_std;
+                                let g = d * self.factor(*s);
+                                *o = inv_std * (g - g_mean - xhat * gx_mean);
+                            }
+                        },
+                    ))
                 })
             })
         })?;
@@ -304,31 +313,15 @@ impl CustomOp3 for GatedResidual {
         let (dh, h_dy) = with_f32(h, "gated branch", |h| {
             with_f32(gate, "gate", |gate| {
                 with_f32(grad, "gated residual gradient", |dy| {
-                    let mut dh = vec![0f32; h.len()];
-                    let mut h_dy = vec![0f32; h.len()];
-                    dh.par_chunks_mut(ROWS_PER_TASK * dim)
-                        .zip(h_dy.par_chunks_mut(ROWS_PER_TASK * dim))
-                        .zip(h.par_chunks(ROWS_PER_TASK * dim))
-                        .zip(dy.par_chunks(ROWS_PER_TASK * dim))
-                        .enumerate()
-                        .for_each(|(task, (((dh, hd), h), dy))| {
-                            with_best_simd!(for (i, ((dh, hd), (h, dy))) in dh
-                                .chunks_exact_mut(dim)
-                                .zip(hd.chunks_exact_mut(dim))
-                                .zip(h.chunks_exact(dim).zip(dy.chunks_exact(dim)))
-                                .enumerate()
-                            {
-                                let at = vector_offset(self.blocks, task * ROWS_PER_TASK + i, dim);
-                                let g = &gate[at..at + dim];
-                                for ((((dh, hd), h), d), g) in
-                                    dh.iter_mut().zip(hd.iter_mut()).zip(h).zip(dy).zip(g)
-                                {
-                                    *dh = d * g;
-                                    *hd = d * h;
-                                }
-                            })
-                        });
-                    Ok((dh, h_dy))
+                    Ok(map_rows2(dim, self.blocks, (h, dy), |at, dh, hd, h, dy| {
+                        let g = &gate[at..at + dim];
+                        for ((((dh, hd), h), d), g) in
+                            dh.iter_mut().zip(hd.iter_mut()).zip(h).zip(dy).zip(g)
+                        {
+                            *dh = d * g;
+                            *hd = d * h;
+                        }
+                    }))
                 })
             })
         })?;
@@ -383,7 +376,7 @@ impl QkvShape {
     }
 }
 
-/// `dst (+)= beta * lhs rhs` for small strided matrices, on one thread (the callers run one
+/// `dst = beta * lhs rhs` for small strided matrices, on one thread (the callers run one
 /// head per task). Strides are (column, row).
 #[allow(clippy::too_many_arguments)]
 unsafe fn small_gemm(
@@ -396,7 +389,8 @@ unsafe fn small_gemm(
     (rhs_cs, rhs_rs): (isize, isize),
     beta: f32,
 ) {
-    gemm::gemm(
+    bf16::matmul(
+        Compute::F32,
         m,
         n,
         k,
@@ -412,9 +406,6 @@ unsafe fn small_gemm(
         rhs_rs,
         0.0,
         beta,
-        false,
-        false,
-        false,
         gemm::Parallelism::None,
     );
 }
@@ -599,7 +590,6 @@ pub fn qkv_attention(qkv: &Tensor, heads: usize, scale: f64, causal: bool) -> CR
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::max_abs_diff;
     use candle_core::{Device, Var, D};
 
     fn var(dims: &[usize], seed: u64) -> Var {
@@ -624,18 +614,7 @@ mod tests {
     }
 
     fn assert_close(ours: &Tensor, theirs: &Tensor, what: &str) {
-        let scale = theirs
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let diff = max_abs_diff(ours, theirs);
-        assert!(
-            diff <= 2e-5 * scale.max(1.0),
-            "{what}: {diff} (scale {scale})"
-        );
+        crate::test_util::assert_close(ours, theirs, 2e-5, what);
     }
 
     fn reference_norm(x: &Tensor, shift: &Tensor, scale: &Tensor, one_plus: bool) -> Tensor {
