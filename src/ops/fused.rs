@@ -84,8 +84,9 @@ fn vector_offset(b: Blocks, row: usize, dim: usize) -> usize {
 }
 
 /// The backward kernels' row loop: for every row of `dim` elements of `a` and `b` (same
-/// length), `f(row, vector_offset, out_a, out_b, a, b)` fills that row of two outputs, in
-/// parallel tasks of [`ROWS_PER_TASK`] rows.
+/// length), `f(vector_offset, out_a, out_b, a, b)` fills that row of two outputs, in parallel
+/// tasks of [`ROWS_PER_TASK`] rows. `f` picks its own SIMD level: a closure called from a
+/// `with_best_simd` body is not compiled with its features.
 fn map_rows2(
     dim: usize,
     blocks: Blocks,
@@ -100,7 +101,7 @@ fn map_rows2(
         .zip(a.par_chunks(chunk).zip(b.par_chunks(chunk)))
         .enumerate()
         .for_each(|(task, ((oa, ob), (a, b)))| {
-            with_best_simd!(for (i, ((oa, ob), (a, b))) in oa
+            for (i, ((oa, ob), (a, b))) in oa
                 .chunks_exact_mut(dim)
                 .zip(ob.chunks_exact_mut(dim))
                 .zip(a.chunks_exact(dim).zip(b.chunks_exact(dim)))
@@ -113,7 +114,7 @@ fn map_rows2(
                     a,
                     b,
                 );
-            })
+            }
         });
     (out_a, out_b)
 }
@@ -193,23 +194,25 @@ impl CustomOp3 for NormAffine {
                         self.blocks,
                         (x, dy),
                         |at, dx, xd, row, dy| {
-                            let sc = &scale[at..at + dim];
-                            let (mean, inv_std) = row_stats(row, self.eps);
-                            // dx = inv_std (g - mean(g) - xhat mean(g xhat)), g = dy s.
-                            let (mut g_sum, mut gx_sum) = (0f32, 0f32);
-                            for (((xd, v), d), s) in xd.iter_mut().zip(row).zip(dy).zip(sc) {
-                                let xhat = (v - mean) * inv_std;
-                                let g = d * self.factor(*s);
-                                g_sum += g;
-                                gx_sum += g * xhat;
-                                *xd = xhat * d;
-                            }
-                            let (g_mean, gx_mean) = (g_sum / dim as f32, gx_sum / dim as f32);
-                            for (((o, v), d), s) in dx.iter_mut().zip(row).zip(dy).zip(sc) {
-                                let xhat = (v - mean) * inv_std;
-                                let g = d * self.factor(*s);
-                                *o = inv_std * (g - g_mean - xhat * gx_mean);
-                            }
+                            with_best_simd!({
+                                let sc = &scale[at..at + dim];
+                                let (mean, inv_std) = row_stats(row, self.eps);
+                                // dx = inv_std (g - mean(g) - xhat mean(g xhat)), g = dy s.
+                                let (mut g_sum, mut gx_sum) = (0f32, 0f32);
+                                for (((xd, v), d), s) in xd.iter_mut().zip(row).zip(dy).zip(sc) {
+                                    let xhat = (v - mean) * inv_std;
+                                    let g = d * self.factor(*s);
+                                    g_sum += g;
+                                    gx_sum += g * xhat;
+                                    *xd = xhat * d;
+                                }
+                                let (g_mean, gx_mean) = (g_sum / dim as f32, gx_sum / dim as f32);
+                                for (((o, v), d), s) in dx.iter_mut().zip(row).zip(dy).zip(sc) {
+                                    let xhat = (v - mean) * inv_std;
+                                    let g = d * self.factor(*s);
+                                    *o = inv_std * (g - g_mean - xhat * gx_mean);
+                                }
+                            })
                         },
                     ))
                 })
@@ -314,13 +317,15 @@ impl CustomOp3 for GatedResidual {
             with_f32(gate, "gate", |gate| {
                 with_f32(grad, "gated residual gradient", |dy| {
                     Ok(map_rows2(dim, self.blocks, (h, dy), |at, dh, hd, h, dy| {
-                        let g = &gate[at..at + dim];
-                        for ((((dh, hd), h), d), g) in
-                            dh.iter_mut().zip(hd.iter_mut()).zip(h).zip(dy).zip(g)
-                        {
-                            *dh = d * g;
-                            *hd = d * h;
-                        }
+                        with_best_simd!({
+                            let g = &gate[at..at + dim];
+                            for ((((dh, hd), h), d), g) in
+                                dh.iter_mut().zip(hd.iter_mut()).zip(h).zip(dy).zip(g)
+                            {
+                                *dh = d * g;
+                                *hd = d * h;
+                            }
+                        })
                     }))
                 })
             })
