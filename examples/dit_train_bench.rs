@@ -1,16 +1,17 @@
-//! Times one training step's forward and backward pass of the frame DiT and of the trajectory
-//! DiT at stage 2's shapes (the `sim` preset, batches of 64, 29 tokens per frame), on random
-//! weights, and prints one JSON line per model with the medians. `tools/bench_dit_train.py`
+//! Times one training step of the frame DiT and of the trajectory DiT at stage 2's shapes (the
+//! `sim` preset, batches of 64, 29 tokens per frame), on random weights: the forward pass, the
+//! backward pass and the optimiser's update (AdamW as stage 2 runs it), and prints one JSON line
+//! per model with the medians. `tools/bench_dit_train.py`
 //! runs it beside the same work in PyTorch.
 //!
 //!   cargo run --release --example dit_train_bench -- [REPS [frame_dit|trajectory_dit]]
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Tensor};
 use unidwm::models::frame_dit::FrameDit;
 use unidwm::models::trajectory_dit::TrajectoryDit;
 use unidwm::models::world_model::{preset_static_encoder, WorldModelConfig};
+use unidwm::train::params::{AdamW, AdamWConfig, Params};
 
 const BATCH: usize = 64;
 const TOKENS: usize = 29;
@@ -20,20 +21,32 @@ fn median(mut xs: Vec<f64>) -> f64 {
     xs[xs.len() / 2]
 }
 
-/// Forward and backward seconds of `loss` over `reps` runs after one warm-up.
-fn time(reps: usize, loss: impl Fn() -> unidwm::Result<Tensor>) -> unidwm::Result<(f64, f64)> {
-    let (mut forward, mut backward) = (Vec::new(), Vec::new());
+/// Prints the median forward, backward and update seconds of `loss` over `reps` steps after
+/// one warm-up, each step updating `params` with AdamW.
+fn time(
+    model: &str,
+    reps: usize,
+    params: &Params,
+    loss: impl Fn() -> unidwm::Result<Tensor>,
+) -> unidwm::Result<()> {
+    let mut opt = AdamW::new(AdamWConfig::default(), &[(model, params)])?;
+    let (mut forward, mut backward, mut update) = (Vec::new(), Vec::new(), Vec::new());
     for rep in 0..=reps {
         let t0 = Instant::now();
         let l = loss()?;
         let t1 = Instant::now();
-        l.backward()?;
+        let grads = l.backward()?;
+        let t2 = Instant::now();
+        opt.step(&grads, 1e-4)?;
         if rep > 0 {
             forward.push((t1 - t0).as_secs_f64());
-            backward.push(t1.elapsed().as_secs_f64());
+            backward.push((t2 - t1).as_secs_f64());
+            update.push(t2.elapsed().as_secs_f64());
         }
     }
-    Ok((median(forward), median(backward)))
+    let (f, b, u) = (median(forward), median(backward), median(update));
+    println!(r#"{{"model":"{model}","forward_s":{f:.4},"backward_s":{b:.4},"update_s":{u:.4}}}"#);
+    Ok(())
 }
 
 fn main() -> unidwm::Result<()> {
@@ -59,31 +72,24 @@ fn main() -> unidwm::Result<()> {
         .collect();
 
     if runs("frame_dit") {
-        let frame_vars = VarMap::new();
-        let frame_dit = FrameDit::new(
-            &cfg.frame_dit,
-            VarBuilder::from_varmap(&frame_vars, DType::F32, &dev),
-        )?;
+        let params = Params::init(0, &dev, |vb| FrameDit::new(&cfg.frame_dit, vb))?;
+        let frame_dit = FrameDit::new(&cfg.frame_dit, params.var_builder())?;
         let (history, x, target) = (
             randn(&[BATCH, n, TOKENS, c])?,
             randn(&[BATCH, 1, TOKENS, c])?,
             randn(&[BATCH, 1, TOKENS, c])?,
         );
-        let (fwd, bwd) = time(reps, || {
+        time("frame_dit", reps, &params, || {
             let v = frame_dit.velocity_joint(&history, &x, &taus, &command)?;
             Ok((v - &target)?.sqr()?.mean_all()?)
         })?;
-        println!(r#"{{"model":"frame_dit","forward_s":{fwd:.4},"backward_s":{bwd:.4}}}"#);
     }
     if !runs("trajectory_dit") {
         return Ok(());
     }
 
-    let traj_vars = VarMap::new();
-    let traj_dit = TrajectoryDit::new(
-        &cfg.trajectory_dit,
-        VarBuilder::from_varmap(&traj_vars, DType::F32, &dev),
-    )?;
+    let params = Params::init(0, &dev, |vb| TrajectoryDit::new(&cfg.trajectory_dit, vb))?;
+    let traj_dit = TrajectoryDit::new(&cfg.trajectory_dit, params.var_builder())?;
     let poses = cfg.trajectory_dit.poses;
     let (frame, ego, x, target) = (
         randn(&[BATCH, TOKENS, c])?,
@@ -91,11 +97,9 @@ fn main() -> unidwm::Result<()> {
         randn(&[BATCH, poses, 3])?,
         randn(&[BATCH, poses, 3])?,
     );
-    let (fwd, bwd) = time(reps, || {
+    time("trajectory_dit", reps, &params, || {
         let ctx = traj_dit.context(&frame, &ego)?;
         let v = traj_dit.velocity(&x, &taus, &command, &ctx)?;
         Ok((v - &target)?.sqr()?.mean_all()?)
-    })?;
-    println!(r#"{{"model":"trajectory_dit","forward_s":{fwd:.4},"backward_s":{bwd:.4}}}"#);
-    Ok(())
+    })
 }

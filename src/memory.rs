@@ -8,12 +8,13 @@
 //! them.
 
 /// Serves blocks of up to 32 MiB (glibc's ceiling for this setting) from the heap and keeps
-/// up to 1 GiB of freed memory at its top instead of returning it to the kernel. Call once,
-/// before any threads start.
+/// up to 1 GiB of freed memory at its top instead of returning it to the kernel. Calling it
+/// again changes nothing; `unidwm` calls it first thing, and the trainer again for library
+/// users.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator parameters; it is called before other threads
-    // allocate.
+    // SAFETY: mallopt only changes allocator parameters (under glibc's arena lock); both values
+    // are within its range (the mmap threshold's maximum is 32 MiB on 64-bit).
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);

@@ -285,8 +285,6 @@ impl Pipeline {
     /// Geometry decoder on z `[1, n, T, c]`: one [`FrameGeometry`] per frame. `poses[i]` is
     /// frame i's ego pose in the current ego frame (see [`Pipeline::place_points`]).
     pub fn geometry(&self, z: &Tensor, poses: &[Pose]) -> Result<Vec<FrameGeometry>> {
-        let cfg = self.config();
-        let (h, w) = (cfg.input.height, cfg.input.width);
         let n = z.dim(1)?;
         if poses.len() != n {
             return Err(Error::internal(format!(
@@ -294,25 +292,35 @@ impl Pipeline {
                 poses.len()
             )));
         }
+        let mut frames = self.unplaced_geometry(z)?;
+        for (geometry, &pose) in frames.iter_mut().zip(poses) {
+            self.place_points(geometry, pose);
+        }
+        Ok(frames)
+    }
+
+    /// The geometry decoder's output per frame of z `[1, n, T, c]`, its points those of the
+    /// point head until [`Pipeline::place_points`] places them.
+    fn unplaced_geometry(&self, z: &Tensor) -> Result<Vec<FrameGeometry>> {
+        let cfg = self.config();
+        let (h, w) = (cfg.input.height, cfg.input.width);
         let Geometry {
             depth,
             depth_conf,
             points,
             points_conf,
         } = self.model.geometry_decoder.forward(z, cfg.grid(), (h, w))?;
-        (0..n)
+        (0..z.dim(1)?)
             .map(|i| {
                 let frame = |t: &Tensor| to_vec(&t.get(0)?.get(i)?);
-                let mut geometry = FrameGeometry {
+                Ok(FrameGeometry {
                     height: h,
                     width: w,
                     depth: frame(&depth)?,
                     depth_conf: frame(&depth_conf)?,
                     points: frame(&points)?,
                     points_conf: frame(&points_conf)?,
-                };
-                self.place_points(&mut geometry, poses[i]);
-                Ok(geometry)
+                })
             })
             .collect()
     }
@@ -629,12 +637,12 @@ impl Pipeline {
         Ok(Sampling::new(None, request.sampling.seed())?)
     }
 
-    /// The image and geometry of one generated latent `[1, 1, T, c]`, its points in its own
-    /// camera frame until [`Pipeline::predicted`] places them.
+    /// The image and geometry of one generated latent `[1, 1, T, c]`, its points unplaced
+    /// until [`Pipeline::predicted`] knows the frame's pose.
     pub fn decode_generated(&self, z: &Tensor) -> Result<(RgbFrame, FrameGeometry)> {
         let image = to_rgb(&self.rgb(z)?.get(0)?.get(0)?)?;
         let geometry = self
-            .geometry(z, &[ORIGIN])?
+            .unplaced_geometry(z)?
             .pop()
             .ok_or_else(|| Error::internal("no geometry for a generated frame"))?;
         Ok((image, geometry))

@@ -87,6 +87,37 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     let mut again = Trainer::new(opts, &Device::Cpu).unwrap();
     again.run().unwrap();
     assert!(again.reports.is_empty(), "{:?}", again.reports);
+    // The checkpoint keeps each part's time, and a resumed run adds the time it records for a
+    // part to its own (stage 2 from its start here: mid-stage, a finished run keeps no
+    // optimiser state to resume from).
+    let state_path = ck.join("state.json");
+    let seconds_of = |path: &std::path::Path| {
+        let text = std::fs::read_to_string(path).unwrap();
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()["seconds"].clone()
+    };
+    let finished = seconds_of(&state_path);
+    for part in ["0/autoencoder", "1/world", "2/flows"] {
+        assert!(finished[part].as_f64().unwrap() > 0.0, "{part}: {finished}");
+    }
+    let mut earlier = finished.clone();
+    earlier["2/flows"] = 1000.0.into();
+    let state = serde_json::json!({"stage": 2, "step": 0, "seconds": earlier});
+    std::fs::write(&state_path, state.to_string()).unwrap();
+    let mut opts = options(dir.path(), [2, 1, 2]);
+    opts.resume = true;
+    let mut resumed = Trainer::new(opts, &Device::Cpu).unwrap();
+    resumed.run().unwrap();
+    let part = &resumed.reports[0];
+    assert_eq!((part.stage, part.objective, part.steps), (2, "flows", 2));
+    assert_eq!(part.total_seconds, 1000.0 + part.seconds, "{part:?}");
+    let after = seconds_of(&state_path);
+    // Recorded at the last checkpoint, just before the report.
+    let recorded = after["2/flows"].as_f64().unwrap();
+    assert!(
+        recorded > 1000.0 && recorded <= part.total_seconds,
+        "{recorded} {part:?}"
+    );
+    assert_eq!(after["0/autoencoder"], finished["0/autoencoder"]);
     // Resumed mid-stage-2 with a decay the run did not keep: refused, saying which flag.
     std::fs::write(ck.join("state.json"), r#"{"stage":2,"step":1}"#).unwrap();
     let mut opts = options(dir.path(), [2, 1, 2]);

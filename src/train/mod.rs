@@ -18,6 +18,7 @@ pub mod losses;
 pub mod params;
 pub mod sigreg;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -141,6 +142,23 @@ struct TrainState {
     step: usize,
 }
 
+/// `checkpoint/state.json`: where training stands, and how long each part of a stage has run
+/// up to there over every invocation of the run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StateFile {
+    #[serde(flatten)]
+    at: TrainState,
+    /// Seconds per part (`"stage/objective"`, see [`part_key`]); checkpoints written before it
+    /// was kept have none.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    seconds: BTreeMap<String, f64>,
+}
+
+/// The key of a part of a stage in [`StateFile::seconds`].
+fn part_key(stage: usize, objective: Objective) -> String {
+    format!("{stage}/{}", objective.name())
+}
+
 /// Per-step loss values, for logs and tests.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StepLosses {
@@ -158,7 +176,12 @@ pub struct StageReport {
     pub steps: usize,
     pub first_loss: f32,
     pub last_loss: f32,
+    /// This invocation's time on the part.
     pub seconds: f64,
+    /// The part's time over every invocation of the run: `seconds` plus what earlier ones had
+    /// run of it up to the checkpoint this one resumed from (work after an interrupted run's
+    /// last checkpoint is redone, and counted once).
+    pub total_seconds: f64,
 }
 
 /// The losses of one part of a stage as its steps run, for its [`StageReport`].
@@ -169,11 +192,13 @@ struct LossWindows {
     first: Vec<f32>,
     last: std::collections::VecDeque<f32>,
     started: Instant,
+    /// Seconds earlier invocations ran of the part.
+    earlier_seconds: f64,
 }
 
 impl LossWindows {
     /// `started`: when the part's time begins (a stage's first part counts its data's set-up).
-    fn new(objective: Objective, steps: usize, started: Instant) -> Self {
+    fn new(objective: Objective, steps: usize, started: Instant, earlier_seconds: f64) -> Self {
         Self {
             objective,
             window: (steps / 10).clamp(1, 50),
@@ -181,7 +206,12 @@ impl LossWindows {
             first: Vec::new(),
             last: std::collections::VecDeque::new(),
             started,
+            earlier_seconds,
         }
+    }
+
+    fn total_seconds(&self) -> f64 {
+        self.earlier_seconds + self.started.elapsed().as_secs_f64()
     }
 
     fn push(&mut self, loss: f32) {
@@ -197,6 +227,7 @@ impl LossWindows {
 
     fn report(self, stage: usize) -> StageReport {
         let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+        let seconds = self.started.elapsed().as_secs_f64();
         let last: Vec<f32> = self.last.into_iter().collect();
         StageReport {
             stage,
@@ -204,12 +235,13 @@ impl LossWindows {
             steps: self.steps,
             first_loss: mean(&self.first),
             last_loss: mean(&last),
-            seconds: self.started.elapsed().as_secs_f64(),
+            seconds,
+            total_seconds: self.earlier_seconds + seconds,
         }
     }
 }
 
-fn read_state(dir: &Path) -> Result<Option<TrainState>> {
+fn read_state(dir: &Path) -> Result<Option<StateFile>> {
     let path = dir.join("checkpoint").join("state.json");
     if !path.is_file() {
         return Ok(None);
@@ -261,21 +293,8 @@ pub struct Trainer {
     /// has started (see [`Trainer::update_averages`]).
     averages: Vec<Vec<(Component, Params)>>,
     pub reports: Vec<StageReport>,
-}
-
-/// Training allocates and frees the same few-megabyte activations and gradients at every
-/// step. glibc's defaults return them to the kernel (mmap above the threshold, heap trimming)
-/// and fault them back in zeroed at the next step: a fifth of a stage-0 step went to page
-/// faults. Keep freed memory in the process instead (the peak is the same; only its release
-/// waits for exit).
-fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator parameters; both values are within glibc's range
-    // (the mmap threshold's maximum is 32 MiB on 64-bit).
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-    }
+    /// [`StateFile::seconds`] up to the last checkpoint (loaded on resume).
+    part_seconds: BTreeMap<String, f64>,
 }
 
 impl Trainer {
@@ -291,7 +310,9 @@ impl Trainer {
         static_encoder: Option<StaticEncoderArch>,
         device: &Device,
     ) -> Result<Self> {
-        keep_freed_memory();
+        // Training allocates and frees the same few-MiB tensors at every step (also when the
+        // trainer runs outside `unidwm`, as in tests).
+        crate::memory::keep_freed_memory();
         if opts.batch_size.contains(&0) || opts.trajectory_batch2 == 0 {
             return Err(Error::invalid("--batch-size must be at least 1"));
         }
@@ -365,6 +386,7 @@ impl Trainer {
             world,
             averages: Vec::new(),
             reports: Vec::new(),
+            part_seconds: BTreeMap::new(),
         })
     }
 
@@ -398,8 +420,9 @@ impl Trainer {
         std::fs::create_dir_all(&self.opts.out).map_err(|e| Error::io(&self.opts.out, e))?;
         let mut start = TrainState { stage: 0, step: 0 };
         if self.opts.resume {
-            if let Some(state) = read_state(&self.opts.out)? {
+            if let Some(StateFile { at: state, seconds }) = read_state(&self.opts.out)? {
                 self.load_checkpoint(state)?;
+                self.part_seconds = seconds;
                 start = state;
                 eprintln!("resuming at stage {} step {}", state.stage, state.step);
             }
@@ -627,7 +650,11 @@ impl Trainer {
         }
         write_json(&dir.join("static_config.json"), &self.arch.hf_config())?;
         // Written last: a checkpoint is complete once its state says so.
-        write_json(&dir.join("state.json"), &state)
+        let file = StateFile {
+            at: state,
+            seconds: self.part_seconds.clone(),
+        };
+        write_json(&dir.join("state.json"), &file)
     }
 
     fn run_stage(&mut self, stage: usize, first_step: usize) -> Result<()> {
@@ -677,11 +704,29 @@ impl Trainer {
             }
         };
         let first_objective = objective_at(first_step);
-        let mut losses = LossWindows::new(first_objective, part_steps(first_objective), started);
+        // What earlier invocations ran of each part (the map changes as this one checkpoints).
+        let earlier_seconds = self.part_seconds.clone();
+        let earlier = |objective: Objective| {
+            earlier_seconds
+                .get(&part_key(stage, objective))
+                .copied()
+                .unwrap_or(0.0)
+        };
+        let mut losses = LossWindows::new(
+            first_objective,
+            part_steps(first_objective),
+            started,
+            earlier(first_objective),
+        );
         for step in first_step..total {
             let objective = objective_at(step);
             if objective != losses.objective {
-                let next = LossWindows::new(objective, part_steps(objective), Instant::now());
+                let next = LossWindows::new(
+                    objective,
+                    part_steps(objective),
+                    Instant::now(),
+                    earlier(objective),
+                );
                 self.reports
                     .push(std::mem::replace(&mut losses, next).report(stage));
             }
@@ -748,6 +793,8 @@ impl Trainer {
                         step: step + 1,
                     }
                 };
+                self.part_seconds
+                    .insert(part_key(stage, objective), losses.total_seconds());
                 self.save_checkpoint(next, &opts)?;
             }
         }
