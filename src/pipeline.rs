@@ -508,7 +508,7 @@ impl Pipeline {
                 * f64::from(cfg.sampling.frame_temperature))?;
             r.frame = Some(FrameSampler {
                 context: dit.context(&r.window, &r.command)?,
-                euler: Euler::new(noise, r.steps)?,
+                euler: Euler::shifted(noise, r.steps, cfg.sampling.frame_time_shift)?,
             });
         }
         let frames_of = |r: &Rollout| r.frame.as_ref().map_or(0, |f| f.context.frames());

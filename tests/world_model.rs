@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
 use image::RgbImage;
 use unidwm::domain::{compose_poses, invert_pose, DrivingCommand, EgoInput, EgoStatus, ORIGIN};
-use unidwm::models::flow::{euler_sample, seeded_noise};
+use unidwm::models::flow::{euler_sample, euler_times, seeded_noise, Euler};
 use unidwm::models::world_model::{
     model_static_arch, preset_static_encoder, WorldModel, WorldModelConfig,
 };
@@ -446,6 +446,81 @@ fn euler_sampler_is_exact_on_analytic_fields() {
     let got = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(got.iter().all(|v| (v - expected).abs() < 1e-6), "{got:?}");
     assert!(euler_sample(x0, 0, |x, _| Ok(x.clone())).is_err());
+}
+
+/// Runs a shifted Euler sampler over `velocity` to the end.
+fn shifted_sample(
+    x0: &Tensor,
+    steps: usize,
+    shift: f32,
+    velocity: impl Fn(&Tensor, f32) -> Tensor,
+) -> Tensor {
+    let mut euler = Euler::shifted(x0.clone(), steps, shift).unwrap();
+    while !euler.done() {
+        let v = velocity(euler.x(), euler.tau());
+        euler.advance(&v).unwrap();
+    }
+    euler.into_x()
+}
+
+#[test]
+fn shifted_euler_steps_follow_the_warped_time_grid() {
+    // Shift 1 is the equal grid; 0.5 moves two steps' midpoint from 1/2 to 2/3.
+    assert_eq!(euler_times(4, 1.0), vec![0.0, 0.25, 0.5, 0.75, 1.0]);
+    let warped = euler_times(2, 0.5);
+    assert_eq!(warped.len(), 3);
+    assert!(
+        (warped[1] - 2.0 / 3.0).abs() < 1e-12 && warped[2] == 1.0,
+        "{warped:?}"
+    );
+    assert!(euler_times(3, 4.0).windows(2).all(|w| w[0] < w[1]));
+
+    let dev = Device::Cpu;
+    let x0 = Tensor::new(&[[1.0f32, -2.0, 0.5]], &dev).unwrap();
+    let target = Tensor::new(&[[3.0f32, 4.0, -1.0]], &dev).unwrap();
+    // Towards a single point the path is straight, so any grid lands on it.
+    for (steps, shift) in [(1, 0.5), (2, 0.5), (5, 3.0)] {
+        let x = shifted_sample(&x0, steps, shift, |x, tau| {
+            ((&target - x).unwrap() / (1.0 - tau as f64)).unwrap()
+        });
+        assert!(
+            max_abs_diff(&x, &target) < 1e-5,
+            "{steps} steps, shift {shift}"
+        );
+    }
+    // v = tau on the grid 0, 2/3, 1 sums 0 x 2/3 + 2/3 x 1/3 = 2/9: the step lengths are the
+    // warped ones, not 1 / steps.
+    let x = shifted_sample(&x0.zeros_like().unwrap(), 2, 0.5, |x, tau| {
+        (x.ones_like().unwrap() * tau as f64).unwrap()
+    });
+    let got = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(got.iter().all(|v| (v - 2.0 / 9.0).abs() < 1e-6), "{got:?}");
+    for shift in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+        assert!(
+            Euler::shifted(x0.clone(), 2, shift).is_err(),
+            "shift {shift}"
+        );
+    }
+}
+
+#[test]
+fn a_config_without_a_frame_time_shift_takes_equal_steps_and_a_bad_one_is_refused() {
+    let mut json = serde_json::to_value(tiny_config()).unwrap();
+    json["sampling"]
+        .as_object_mut()
+        .unwrap()
+        .remove("frame_time_shift");
+    let parse = |json: &serde_json::Value| -> WorldModelConfig {
+        serde_json::from_value(json.clone()).unwrap()
+    };
+    let cfg = parse(&json);
+    assert_eq!(cfg.sampling.frame_time_shift, 1.0);
+    cfg.validate().unwrap();
+    for bad in [0.0, -0.5] {
+        json["sampling"]["frame_time_shift"] = bad.into();
+        let err = parse(&json).validate().unwrap_err();
+        assert!(err.contains("sampling.frame_time_shift"), "{bad}: {err}");
+    }
 }
 
 #[test]

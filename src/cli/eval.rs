@@ -36,6 +36,9 @@ pub struct EvalArgs {
     /// Sampling temperature of the trajectory DiT (default: the model's).
     #[arg(long)]
     trajectory_temperature: Option<f32>,
+    /// Time shift of the frame DiT's Euler steps (default: the model's; 1 is equal steps).
+    #[arg(long)]
+    frame_time_shift: Option<f32>,
     /// Training seeds `A..B` of the Ego-MLP baseline, inside 0..1000000 (default 0..20000);
     /// e.g. a model's own stage-2 sequences, to compare planners trained on the same data.
     #[arg(long)]
@@ -85,9 +88,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     sampling.trajectory_temperature = args
         .trajectory_temperature
         .unwrap_or(sampling.trajectory_temperature);
+    sampling.frame_time_shift = args.frame_time_shift.unwrap_or(sampling.frame_time_shift);
     model.config.validate().map_err(|e| {
         Error::invalid(format!(
-            "--frame-temperature / --trajectory-temperature: {e}"
+            "--frame-temperature / --trajectory-temperature / --frame-time-shift: {e}"
         ))
     })?;
     let pipeline = Pipeline::new(model);

@@ -141,6 +141,10 @@ pub struct SamplingConfig {
     pub frame_temperature: f32,
     #[serde(default = "unit")]
     pub trajectory_temperature: f32,
+    /// The frame sampler's time shift ([`crate::models::flow::euler_times`]): 1 takes equal
+    /// Euler steps, below 1 moves the later evaluations towards the data.
+    #[serde(default = "unit")]
+    pub frame_time_shift: f32,
 }
 
 fn unit() -> f32 {
@@ -355,6 +359,12 @@ impl WorldModelConfig {
         ];
         if temperatures.iter().any(|t| !(t.is_finite() && *t >= 0.0)) {
             return Err("`sampling` temperatures must be finite and non-negative".into());
+        }
+        let shift = self.sampling.frame_time_shift;
+        if !(shift.is_finite() && shift > 0.0) {
+            return Err(format!(
+                "`sampling.frame_time_shift` is {shift}; it must be finite and positive"
+            ));
         }
         let c = s.channels;
         let dims = [

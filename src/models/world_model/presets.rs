@@ -253,13 +253,16 @@ impl WorldModelConfig {
             sampling: if sim {
                 // Chosen on the validation seeds for the trained default (docs/training.md):
                 // 2 frame steps beat 10 on the next frame's PSNR on every validation slice (in
-                // a fifth of the DiT evaluations), noise at 0.4 beats both 0 and 1 on the next
-                // frame, and deterministic plans beat sampled ones, more so at 10 steps than 5.
+                // a fifth of the DiT evaluations), scaled-down noise beats both 0 and 1 on the
+                // next frame, the second step at tau 2/3 (shift 0.5) instead of 1/2 sharpens
+                // the frame at no cost in PSNR, and deterministic plans beat sampled ones,
+                // more so at 10 steps than 5.
                 SamplingConfig {
                     frame_steps: 2,
                     trajectory_steps: 10,
-                    frame_temperature: 0.4,
+                    frame_temperature: 0.2,
                     trajectory_temperature: 0.0,
+                    frame_time_shift: 0.5,
                 }
             } else {
                 SamplingConfig {
@@ -267,6 +270,7 @@ impl WorldModelConfig {
                     trajectory_steps: 5,
                     frame_temperature: 1.0,
                     trajectory_temperature: 1.0,
+                    frame_time_shift: 1.0,
                 }
             },
             trajectory: TrajectorySection {
