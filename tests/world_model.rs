@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use common::{assert_clean_failure, max_abs, max_abs_diff, unidwm};
 use image::RgbImage;
 use unidwm::domain::{compose_poses, invert_pose, DrivingCommand, EgoInput, EgoStatus, ORIGIN};
-use unidwm::models::flow::{euler_sample, euler_times, seeded_noise, Euler};
+use unidwm::models::flow::{euler_sample, euler_times, seeded_noise};
 use unidwm::models::world_model::{
     model_static_arch, preset_static_encoder, WorldModel, WorldModelConfig,
 };
@@ -430,7 +430,7 @@ fn euler_sampler_is_exact_on_analytic_fields() {
     // The rectified-flow velocity towards a single data point is constant along the straight
     // path, so Euler lands on the point for any number of steps.
     for steps in [1, 5, 100] {
-        let x = euler_sample(x0.clone(), steps, |x, tau| {
+        let x = euler_sample(x0.clone(), steps, 1.0, |x, tau| {
             Ok(((&target - x)? / (1.0 - tau as f64))?)
         })
         .unwrap();
@@ -438,29 +438,14 @@ fn euler_sampler_is_exact_on_analytic_fields() {
     }
     // v = tau: Euler sums tau_k / N over tau_k = k / N, that is (N - 1) / (2N).
     let steps = 4;
-    let x = euler_sample(x0.zeros_like().unwrap(), steps, |x, tau| {
+    let x = euler_sample(x0.zeros_like().unwrap(), steps, 1.0, |x, tau| {
         Ok((x.ones_like()? * tau as f64)?)
     })
     .unwrap();
     let expected = (steps as f32 - 1.0) / (2.0 * steps as f32);
     let got = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(got.iter().all(|v| (v - expected).abs() < 1e-6), "{got:?}");
-    assert!(euler_sample(x0, 0, |x, _| Ok(x.clone())).is_err());
-}
-
-/// Runs a shifted Euler sampler over `velocity` to the end.
-fn shifted_sample(
-    x0: &Tensor,
-    steps: usize,
-    shift: f32,
-    velocity: impl Fn(&Tensor, f32) -> Tensor,
-) -> Tensor {
-    let mut euler = Euler::shifted(x0.clone(), steps, shift).unwrap();
-    while !euler.done() {
-        let v = velocity(euler.x(), euler.tau());
-        euler.advance(&v).unwrap();
-    }
-    euler.into_x()
+    assert!(euler_sample(x0, 0, 1.0, |x, _| Ok(x.clone())).is_err());
 }
 
 #[test]
@@ -480,9 +465,10 @@ fn shifted_euler_steps_follow_the_warped_time_grid() {
     let target = Tensor::new(&[[3.0f32, 4.0, -1.0]], &dev).unwrap();
     // Towards a single point the path is straight, so any grid lands on it.
     for (steps, shift) in [(1, 0.5), (2, 0.5), (5, 3.0)] {
-        let x = shifted_sample(&x0, steps, shift, |x, tau| {
-            ((&target - x).unwrap() / (1.0 - tau as f64)).unwrap()
-        });
+        let x = euler_sample(x0.clone(), steps, shift, |x, tau| {
+            Ok(((&target - x)? / (1.0 - tau as f64))?)
+        })
+        .unwrap();
         assert!(
             max_abs_diff(&x, &target) < 1e-5,
             "{steps} steps, shift {shift}"
@@ -490,16 +476,15 @@ fn shifted_euler_steps_follow_the_warped_time_grid() {
     }
     // v = tau on the grid 0, 2/3, 1 sums 0 x 2/3 + 2/3 x 1/3 = 2/9: the step lengths are the
     // warped ones, not 1 / steps.
-    let x = shifted_sample(&x0.zeros_like().unwrap(), 2, 0.5, |x, tau| {
-        (x.ones_like().unwrap() * tau as f64).unwrap()
-    });
+    let x = euler_sample(x0.zeros_like().unwrap(), 2, 0.5, |x, tau| {
+        Ok((x.ones_like()? * tau as f64)?)
+    })
+    .unwrap();
     let got = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(got.iter().all(|v| (v - 2.0 / 9.0).abs() < 1e-6), "{got:?}");
     for shift in [0.0, -1.0, f32::NAN, f32::INFINITY] {
-        assert!(
-            Euler::shifted(x0.clone(), 2, shift).is_err(),
-            "shift {shift}"
-        );
+        let refused = euler_sample(x0.clone(), 2, shift, |x, _| Ok(x.clone()));
+        assert!(refused.is_err(), "shift {shift}");
     }
 }
 

@@ -22,13 +22,15 @@ pub fn euler_times(steps: usize, shift: f32) -> Vec<f64> {
         .collect()
 }
 
-/// Integrates `velocity(x, tau)` from `tau = 0` to `1` in `steps` equal Euler steps from `x0`.
+/// Integrates `velocity(x, tau)` from `tau = 0` to `1` in `steps` Euler steps from `x0`, on
+/// the time grid [`euler_times`] warps by `shift` (1: equal steps).
 pub fn euler_sample(
     x0: Tensor,
     steps: usize,
+    shift: f32,
     mut velocity: impl FnMut(&Tensor, f32) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    let mut euler = Euler::new(x0, steps)?;
+    let mut euler = Euler::shifted(x0, steps, shift)?;
     while !euler.done() {
         let v = velocity(euler.x(), euler.tau())?;
         euler.advance(&v)?;
