@@ -197,6 +197,19 @@ fn a_learning_rate_that_is_not_positive_is_refused_naming_its_flag() {
 }
 
 #[test]
+fn a_frame_sampler_share_outside_zero_to_one_is_refused_naming_its_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    for share in [-0.1, 1.5, f64::NAN] {
+        let opts = TrainOptions {
+            frame_sampler_times: share,
+            ..options(dir.path(), [1, 1, 1])
+        };
+        let e = Trainer::new(opts, &Device::Cpu).err().expect("refused");
+        assert!(e.to_string().starts_with("--frame-sampler-times"), "{e}");
+    }
+}
+
+#[test]
 fn run_until_refuses_a_stage_past_the_last() {
     let dir = tempfile::tempdir().unwrap();
     let mut trainer = Trainer::new(options(dir.path(), [1, 1, 1]), &Device::Cpu).unwrap();

@@ -38,6 +38,11 @@ pub struct TrainArgs {
     /// noise and diffusion time; they share one pass of the history through the DiT.
     #[arg(long, default_value_t = 1)]
     frame_draws2: usize,
+    /// Share (0 to 1) of the frame DiT's diffusion times drawn at the times its sampler
+    /// evaluates it (`sampling.frame_steps` on the `sampling.frame_time_shift` grid); the
+    /// rest are uniform.
+    #[arg(long, default_value_t = 0.0)]
+    frame_sampler_times: f64,
     /// Sequences rendered once for stage 2 (the DiTs see each many times, with new noise).
     #[arg(long, default_value_t = 8000)]
     stage2_sequences: usize,
@@ -121,6 +126,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         trajectory_batch2: args.trajectory_batch2,
         trajectory_updates2: args.trajectory_updates2,
         frame_draws2: args.frame_draws2,
+        frame_sampler_times: args.frame_sampler_times,
         ema_decays: args.ema_decay,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,

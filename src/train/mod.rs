@@ -97,6 +97,10 @@ pub struct TrainOptions {
     /// frames sit at time 1 and attention is causal), so k draws cost about (n + k) / (n + 1)
     /// of one while giving k flow samples.
     pub frame_draws2: usize,
+    /// Share of the frame DiT's diffusion times drawn at the times its sampler evaluates it
+    /// (`sampling.frame_steps` on the `sampling.frame_time_shift` grid), the rest uniform:
+    /// with two steps the served forecast reads the velocity at only two times.
+    pub frame_sampler_times: f64,
     /// Decays of the moving averages of the DiTs' weights kept through stage 2 (one update per
     /// step). The model is written with the first one's averages (the raw weights when there
     /// is none); every one is kept in the checkpoint, beside the raw weights, for comparison.
@@ -127,6 +131,7 @@ impl TrainOptions {
             trajectory_batch2: 2,
             trajectory_updates2: 1,
             frame_draws2: 1,
+            frame_sampler_times: 0.0,
             ema_decays: Vec::new(),
             checkpoint_every: 1,
             resume: false,
@@ -318,6 +323,12 @@ impl Trainer {
         }
         if opts.frame_draws2 == 0 {
             return Err(Error::invalid("--frame-draws2 must be at least 1"));
+        }
+        if !(0.0..=1.0).contains(&opts.frame_sampler_times) {
+            return Err(Error::invalid(format!(
+                "--frame-sampler-times must be a share in [0, 1], got {}",
+                opts.frame_sampler_times
+            )));
         }
         if opts.trajectory_updates2 == 0 {
             return Err(Error::invalid("--trajectory-updates2 must be at least 1"));
@@ -1190,7 +1201,7 @@ impl Trainer {
         let history = z.narrow(1, 0, n)?;
         let target = z.narrow(1, n, 1)?.detach().repeat((draws, 1, 1, 1))?;
         let command = items.command.repeat((draws, 1))?;
-        let taus = diffusion_times(seed ^ 0x7461_7573, target.dim(0)?);
+        let taus = self.frame_diffusion_times(seed ^ 0x7461_7573, target.dim(0)?);
         let (x, velocity) = interpolate(&target, &taus, seed ^ 0x666c_6f77)?;
         let v = if draws == 1 {
             // One draw: the history and the noisy frame in one pass costs what the cached
@@ -1204,6 +1215,32 @@ impl Trainer {
             frame_dit.velocity(&x, &taus, &command, &context)?
         };
         losses::mse(&v, &velocity)
+    }
+
+    /// The frame DiT's diffusion times: `frame_sampler_times` of them at the sampler's own
+    /// evaluation times, the rest uniform (all uniform, as before the option, at share 0).
+    fn frame_diffusion_times(&self, seed: u64, count: usize) -> Vec<f32> {
+        let share = self.opts.frame_sampler_times;
+        if share == 0.0 {
+            return diffusion_times(seed, count);
+        }
+        let sampling = &self.config.sampling;
+        let grid =
+            crate::models::flow::euler_times(sampling.frame_steps, sampling.frame_time_shift);
+        let evaluated = &grid[..grid.len() - 1];
+        let mut rng = Rng::new(seed);
+        (0..count)
+            .map(|_| {
+                let pick = rng.uniform();
+                let tau = rng.uniform();
+                if pick < share {
+                    let k = ((tau * evaluated.len() as f64) as usize).min(evaluated.len() - 1);
+                    evaluated[k] as f32
+                } else {
+                    tau as f32
+                }
+            })
+            .collect()
     }
 
     /// The trajectory DiT's rectified-flow loss (Eq. 9): the normalised future poses from noise,
@@ -1482,6 +1519,34 @@ mod tests {
             ..TrainOptions::small(out)
         };
         Trainer::new(opts, &Device::Cpu).unwrap()
+    }
+
+    /// At share 0 the frame DiT's times are the uniform draw of before; at share 1 every one
+    /// is a time the two-step sampler on the shifted grid evaluates (0 and 2/3); in between,
+    /// about that share of them.
+    #[test]
+    fn frame_times_put_their_share_at_the_samplers_times() {
+        let dir = tempfile::tempdir().unwrap();
+        let with_share = |share: f64| {
+            let opts = TrainOptions {
+                frame_sampler_times: share,
+                ..TrainOptions::small(dir.path())
+            };
+            let mut trainer = Trainer::new(opts, &Device::Cpu).unwrap();
+            trainer.config.sampling.frame_steps = 2;
+            trainer.config.sampling.frame_time_shift = 0.5;
+            trainer.frame_diffusion_times(5, 4000)
+        };
+        assert_eq!(with_share(0.0), diffusion_times(5, 4000));
+        let at_grid = |t: f32| t == 0.0 || (t - 2.0 / 3.0).abs() < 1e-6;
+        let all = with_share(1.0);
+        assert!(all.iter().all(|&t| at_grid(t)), "{:?}", &all[..8]);
+        let zeros = all.iter().filter(|&&t| t == 0.0).count();
+        assert!((1800..2200).contains(&zeros), "{zeros} of 4000 at 0");
+        let half = with_share(0.5);
+        let grid = half.iter().filter(|&&t| at_grid(t)).count();
+        assert!((1800..2200).contains(&grid), "{grid} of 4000 on the grid");
+        assert!(half.iter().all(|&t| (0.0..=1.0).contains(&t)));
     }
 
     /// The frame loss with several draws per sequence equals the training-time joint form on
