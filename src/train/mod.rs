@@ -1233,7 +1233,8 @@ impl Trainer {
             .map(|_| {
                 let pick = rng.uniform();
                 let tau = rng.uniform();
-                if pick < share {
+                // `pick` is in (0, 1], so this holds with probability `share` (always at 1).
+                if pick <= share {
                     let k = ((tau * evaluated.len() as f64) as usize).min(evaluated.len() - 1);
                     evaluated[k] as f32
                 } else {
