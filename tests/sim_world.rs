@@ -335,6 +335,29 @@ fn same_seed_same_bytes() {
 }
 
 #[test]
+fn the_rgb_only_render_is_the_full_renders_image() {
+    // Training renders its pictures without depth (`sample`); they must be the pictures that
+    // `unidwm sim` serves, supersampled included, for every frame and any command.
+    for (seed, command) in [(11, None), (12, Some(DrivingCommand::Left))] {
+        let o = SimOptions {
+            height: 24,
+            width: 40,
+            supersample: 2,
+            command,
+        };
+        let full = generate(seed, &o).unwrap();
+        let world = World::new(seed, command).unwrap();
+        for (f, frame) in full.history.iter().chain([&full.next]).enumerate() {
+            assert_eq!(
+                world.render_rgb(f, &o).unwrap(),
+                frame.to_image(),
+                "seed {seed} frame {f}"
+            );
+        }
+    }
+}
+
+#[test]
 fn last_frame_camera_is_the_mount_and_road_points_lie_on_the_ground() {
     let world = World::new(4, None).unwrap();
     let f = world.render(3, &opts(None)).unwrap();

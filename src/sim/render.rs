@@ -409,12 +409,38 @@ fn screen_bounds(
     }
 }
 
-/// Renders RGB (s x s supersampled), z-depth and the point map of a camera at `cam_to_world`.
+/// The bounds in `objects` that overlap `span` (u0, v0, u1, v1), in order.
+fn overlapping(objects: &[(usize, [f32; 4])], span: [f32; 4], out: &mut Vec<(usize, [f32; 4])>) {
+    out.clear();
+    out.extend(
+        objects
+            .iter()
+            .filter(|(_, b)| {
+                b[0] <= span[2] && b[2] >= span[0] && b[1] <= span[3] && b[3] >= span[1]
+            })
+            .copied(),
+    );
+}
+
+/// The indices of the bounds in `objects` that contain the point (u, v), in order.
+fn covering(objects: &[(usize, [f32; 4])], u: f32, v: f32, out: &mut Vec<usize>) {
+    out.clear();
+    out.extend(
+        objects
+            .iter()
+            .filter(|(_, b)| b[0] <= u && u <= b[2] && b[1] <= v && v <= b[3])
+            .map(|(i, _)| *i),
+    );
+}
+
+/// Renders RGB (s x s supersampled) of a camera at `cam_to_world` and, with `geometry`, its
+/// z-depth and point map (empty without: at s > 1 they cost a trace per pixel of their own).
 pub(crate) fn render(
     scene: &Scene,
     cam: &Camera,
     cam_to_world: &[f32; 12],
     ss: usize,
+    geometry: bool,
 ) -> (Vec<u8>, Vec<f32>, Vec<f32>) {
     let m = cam_to_world;
     let r = [[m[0], m[1], m[2]], [m[4], m[5], m[6]], [m[8], m[9], m[10]]];
@@ -467,40 +493,26 @@ pub(crate) fn render(
         .into_par_iter()
         .map(|v| {
             let (v0, v1) = (v as f32, v as f32 + 1.0);
-            let row_boxes: Vec<(usize, [f32; 4])> = box_bounds
-                .iter()
-                .filter(|(_, b)| b[1] <= v1 && b[3] >= v0)
-                .copied()
-                .collect();
-            let row_spheres: Vec<(usize, [f32; 4])> = sphere_bounds
-                .iter()
-                .filter(|(_, b)| b[1] <= v1 && b[3] >= v0)
-                .copied()
-                .collect();
-            let mut bx = Vec::with_capacity(row_boxes.len());
-            let mut sx = Vec::with_capacity(row_spheres.len());
-            let mut trace = |uf: f32, vf: f32| {
-                bx.clear();
-                sx.clear();
-                bx.extend(
-                    row_boxes
-                        .iter()
-                        .filter(|(_, b)| b[0] <= uf && uf <= b[2] && b[1] <= vf && vf <= b[3])
-                        .map(|(i, _)| *i),
-                );
-                sx.extend(
-                    row_spheres
-                        .iter()
-                        .filter(|(_, b)| b[0] <= uf && uf <= b[2] && b[1] <= vf && vf <= b[3])
-                        .map(|(i, _)| *i),
-                );
-                let d = to_world(cam.ray_at(uf, vf));
-                (scene.trace_among(o, d, &bx, &sx), d)
-            };
+            let row = [f32::NEG_INFINITY, v0, f32::INFINITY, v1];
+            let (mut row_boxes, mut row_spheres) = (Vec::new(), Vec::new());
+            overlapping(&box_bounds, row, &mut row_boxes);
+            overlapping(&sphere_bounds, row, &mut row_spheres);
+            let (mut pixel_boxes, mut pixel_spheres) = (Vec::new(), Vec::new());
+            let (mut bx, mut sx) = (Vec::new(), Vec::new());
             let mut rgb = Vec::with_capacity(w * 3);
-            let mut depth = Vec::with_capacity(w);
-            let mut points = Vec::with_capacity(w * 3);
+            let (mut depth, mut points) = (Vec::new(), Vec::new());
             for u in 0..w {
+                // A pixel's samples lie in [u, u + 1]: narrowing the row's lists to that span
+                // first leaves each sample the same objects, in the same order, to test.
+                let span = [u as f32, v0, u as f32 + 1.0, v1];
+                overlapping(&row_boxes, span, &mut pixel_boxes);
+                overlapping(&row_spheres, span, &mut pixel_spheres);
+                let mut trace = |uf: f32, vf: f32| {
+                    covering(&pixel_boxes, uf, vf, &mut bx);
+                    covering(&pixel_spheres, uf, vf, &mut sx);
+                    let d = to_world(cam.ray_at(uf, vf));
+                    (scene.trace_among(o, d, &bx, &sx), d)
+                };
                 let mut acc = [0f32; 3];
                 let mut centre = None;
                 for j in 0..ss {
@@ -520,6 +532,9 @@ pub(crate) fn render(
                 }
                 let k = inv_ss * inv_ss * 255.0;
                 rgb.extend(acc.map(|c| (c * k + 0.5).clamp(0.0, 255.0) as u8));
+                if !geometry {
+                    continue;
+                }
                 let ray = cam.ray(u, v);
                 let hit = centre.unwrap_or_else(|| trace(u as f32 + 0.5, v as f32 + 0.5).0);
                 let z = hit.map_or(0.0, |h| h.t);

@@ -8,7 +8,7 @@
 
 use image::RgbImage;
 
-use super::{generate, Sequence, SimOptions, FPS_HZ};
+use super::{generate, Sequence, SimOptions, World, FPS_HZ, HISTORY_FRAMES};
 use crate::domain::{DrivingCommand, EGO_STATUS_DIM};
 use crate::error::Result;
 
@@ -69,18 +69,18 @@ pub fn sample(seed: u64, height: usize, width: usize) -> Result<Sample> {
             ..SimOptions::default()
         },
     )?;
-    let pictures = generate(
-        seed,
-        &SimOptions {
-            height: 2 * height,
-            width: 2 * width,
-            supersample: 2,
-            ..SimOptions::default()
-        },
-    )?;
+    // The pictures, at twice the input size (as `unidwm sim` output is served), need no depth.
+    let world = World::new(seed, None)?;
+    let picture_opts = SimOptions {
+        height: 2 * height,
+        width: 2 * width,
+        supersample: 2,
+        ..SimOptions::default()
+    };
+    let images = (0..=HISTORY_FRAMES)
+        .map(|f| world.render_rgb(f, &picture_opts))
+        .collect::<Result<Vec<_>>>()?;
     let n = geometry.history.len();
-    let mut images: Vec<RgbImage> = pictures.history.iter().map(|f| f.to_image()).collect();
-    images.push(pictures.next.to_image());
     let (r_last, t_last) = pose(&geometry.history[n - 1].cam_to_ref);
     let mut depth = Vec::with_capacity(n * height * width);
     let mut points = Vec::with_capacity(3 * n * height * width);

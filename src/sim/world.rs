@@ -1,6 +1,8 @@
 //! A whole world of one seed: the ego's drive, the static decor along the roads (buildings,
 //! poles, trees, parked cars), its colours, and the scene around each frame's camera.
 
+use image::RgbImage;
+
 use super::ego::{drive, Drive, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
 use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DISTANCE};
 use super::road::{Piece, Roads, Surface, WALK_OUT};
@@ -342,8 +344,13 @@ impl World {
         opts.validate()?;
         let scene = self.scene(frame)?;
         let cam = Camera::front(opts.height, opts.width);
-        let (rgb, depth, points) =
-            render(&scene, &cam, &self.cam_to_world(frame)?, opts.supersample);
+        let (rgb, depth, points) = render(
+            &scene,
+            &cam,
+            &self.cam_to_world(frame)?,
+            opts.supersample,
+            true,
+        );
         Ok(Frame {
             height: opts.height,
             width: opts.width,
@@ -352,5 +359,21 @@ impl World {
             points,
             cam_to_ref: self.cam_to_ref(frame)?,
         })
+    }
+
+    /// The RGB image of a frame alone: [`World::render`]'s, without the depth and points.
+    pub fn render_rgb(&self, frame: usize, opts: &SimOptions) -> Result<RgbImage> {
+        opts.validate()?;
+        let scene = self.scene(frame)?;
+        let cam = Camera::front(opts.height, opts.width);
+        let (rgb, _, _) = render(
+            &scene,
+            &cam,
+            &self.cam_to_world(frame)?,
+            opts.supersample,
+            false,
+        );
+        RgbImage::from_raw(opts.width as u32, opts.height as u32, rgb)
+            .ok_or_else(|| Error::internal("the renderer returned an image of the wrong size"))
     }
 }
