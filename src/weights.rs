@@ -179,8 +179,28 @@ pub const SHIPPED_DTYPE: DType = DType::F16;
 
 /// Copies the model directory `src` to `dst` with every safetensors tensor stored as `dtype`
 /// (for shipping: f16 halves the size; models load any float dtype as f32). Other files are
-/// copied as they are.
+/// copied as they are; a `checkpoint` folder is left out. `dst` may not lie inside `src` (the
+/// copy would copy itself, deeper each time).
 pub fn pack_model_dir(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
+    let src_abs = std::fs::canonicalize(src).map_err(|e| Error::io(src, e))?;
+    let existed = dst.exists();
+    std::fs::create_dir_all(dst).map_err(|e| Error::io(dst, e))?;
+    let dst_abs = std::fs::canonicalize(dst).map_err(|e| Error::io(dst, e))?;
+    if dst_abs.starts_with(&src_abs) {
+        if !existed {
+            // Only the empty folder this call made; `remove_dir` leaves anything else.
+            let _ = std::fs::remove_dir(dst);
+        }
+        return Err(Error::invalid(format!(
+            "pack: --out {} lies inside the model directory {}; choose a folder outside it",
+            dst.display(),
+            src.display()
+        )));
+    }
+    pack_tree(src, dst, dtype)
+}
+
+fn pack_tree(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
     std::fs::create_dir_all(dst).map_err(|e| Error::io(dst, e))?;
     let entries = std::fs::read_dir(src).map_err(|e| Error::io(src, e))?;
     for entry in entries {
@@ -189,7 +209,7 @@ pub fn pack_model_dir(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
         let out = dst.join(entry.file_name());
         if path.is_dir() {
             if entry.file_name() != "checkpoint" {
-                pack_model_dir(&path, &out, dtype)?;
+                pack_tree(&path, &out, dtype)?;
             }
         } else if path.extension().is_some_and(|e| e == "safetensors") {
             let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
@@ -205,4 +225,51 @@ pub fn pack_model_dir(src: &Path, dst: &Path, dtype: DType) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model_dir(root: &Path) -> std::path::PathBuf {
+        let model = root.join("model");
+        std::fs::create_dir_all(model.join("checkpoint")).unwrap();
+        let t = Tensor::new(&[1.5f32, -2.25], &Device::Cpu).unwrap();
+        candle_core::safetensors::save(
+            &std::collections::HashMap::from([("w".to_string(), t)]),
+            model.join("frame_dit.safetensors"),
+        )
+        .unwrap();
+        std::fs::write(model.join("config.json"), "{}").unwrap();
+        std::fs::write(model.join("checkpoint/state.json"), "{}").unwrap();
+        model
+    }
+
+    #[test]
+    fn pack_converts_tensors_copies_the_rest_and_leaves_the_checkpoint() {
+        let root = tempfile::tempdir().unwrap();
+        let model = model_dir(root.path());
+        let out = root.path().join("packed");
+        pack_model_dir(&model, &out, DType::F16).unwrap();
+        let packed =
+            candle_core::safetensors::load(out.join("frame_dit.safetensors"), &Device::Cpu)
+                .unwrap();
+        assert_eq!(packed["w"].dtype(), DType::F16);
+        assert_eq!(std::fs::read(out.join("config.json")).unwrap(), b"{}");
+        assert!(!out.join("checkpoint").exists());
+    }
+
+    #[test]
+    fn pack_refuses_an_output_inside_the_model_directory() {
+        let root = tempfile::tempdir().unwrap();
+        let model = model_dir(root.path());
+        for out in [model.join("packed"), model.clone()] {
+            let err = pack_model_dir(&model, &out, DType::F16)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("lies inside the model directory"), "{err}");
+        }
+        // The refused call leaves no folder behind.
+        assert!(!model.join("packed").exists());
+    }
 }
