@@ -341,16 +341,7 @@ impl World {
 
     /// Renders a frame (0..=3 history, 4 next).
     pub fn render(&self, frame: usize, opts: &SimOptions) -> Result<Frame> {
-        opts.validate()?;
-        let scene = self.scene(frame)?;
-        let cam = Camera::front(opts.height, opts.width);
-        let (rgb, depth, points) = render(
-            &scene,
-            &cam,
-            &self.cam_to_world(frame)?,
-            opts.supersample,
-            true,
-        );
+        let (rgb, depth, points) = self.render_layers(frame, opts, true)?;
         Ok(Frame {
             height: opts.height,
             width: opts.width,
@@ -363,17 +354,26 @@ impl World {
 
     /// The RGB image of a frame alone: [`World::render`]'s, without the depth and points.
     pub fn render_rgb(&self, frame: usize, opts: &SimOptions) -> Result<RgbImage> {
+        let (rgb, _, _) = self.render_layers(frame, opts, false)?;
+        RgbImage::from_raw(opts.width as u32, opts.height as u32, rgb)
+            .ok_or_else(|| Error::internal("the renderer returned an image of the wrong size"))
+    }
+
+    fn render_layers(
+        &self,
+        frame: usize,
+        opts: &SimOptions,
+        geometry: bool,
+    ) -> Result<(Vec<u8>, Vec<f32>, Vec<f32>)> {
         opts.validate()?;
         let scene = self.scene(frame)?;
         let cam = Camera::front(opts.height, opts.width);
-        let (rgb, _, _) = render(
+        Ok(render(
             &scene,
             &cam,
             &self.cam_to_world(frame)?,
             opts.supersample,
-            false,
-        );
-        RgbImage::from_raw(opts.width as u32, opts.height as u32, rgb)
-            .ok_or_else(|| Error::internal("the renderer returned an image of the wrong size"))
+            geometry,
+        ))
     }
 }
