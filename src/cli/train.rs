@@ -26,17 +26,17 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 4)]
     batch_size1: usize,
     /// Sequences per batch in stage 2 (the flow losses only), drawn from its rendered set.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 32)]
     batch_size2: usize,
     /// Sequences per trajectory-DiT batch in stage 2.
     #[arg(long, default_value_t = 64)]
     trajectory_batch2: usize,
     /// Trajectory-DiT updates per stage-2 step (the first joint with the frame DiT's).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 4)]
     trajectory_updates2: usize,
     /// Noisy next frames drawn per sequence of a stage-2 frame-DiT batch, each with its own
     /// noise and diffusion time; they share one pass of the history through the DiT.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 2)]
     frame_draws2: usize,
     /// Share (0 to 1) of the frame DiT's diffusion times drawn at the times its sampler
     /// evaluates it (`sampling.frame_steps` on the `sampling.frame_time_shift` grid); the
@@ -44,7 +44,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.0)]
     frame_sampler_times: f64,
     /// Sequences rendered once for stage 2 (the DiTs see each many times, with new noise).
-    #[arg(long, default_value_t = 8000)]
+    #[arg(long, default_value_t = 16000)]
     stage2_sequences: usize,
     /// Steps of stage 0 (static autoencoder).
     #[arg(long, default_value_t = 1000)]
@@ -64,7 +64,7 @@ pub struct TrainArgs {
     stage2_steps: usize,
     /// Steps at the end of stage 2 (after --stage2-steps) that train the frame DiT alone, from
     /// its moving average, with their own optimiser and schedule.
-    #[arg(long, default_value_t = 1200)]
+    #[arg(long, default_value_t = 1600)]
     frame_refine_steps: usize,
     /// Peak learning rate of the frame refinement.
     #[arg(long, default_value_t = 4e-4)]

@@ -45,9 +45,9 @@ pub const VALIDATION_SEEDS: std::ops::Range<u64> = 2_000_000..2_001_000;
 /// The seeds of the final figures, evaluated once after the last choice; none of them had been
 /// looked at when it was defined. (The earlier test ranges, 1_000_000..1_000_100,
 /// 3_000_000..3_000_200, 4_000_000..4_000_200, 5_000_000..5_000_200, 6_000_000..6_000_200,
-/// 7_000_000..7_000_200 and 8_000_000..8_000_200, have been looked at, each for one shipped
-/// default.)
-pub const TEST_SEEDS: std::ops::Range<u64> = 9_000_000..9_000_200;
+/// 7_000_000..7_000_200, 8_000_000..8_000_200, 9_000_000..9_000_200, 9_100_000..9_100_200 and
+/// 9_200_000..9_200_200, have been looked at, each for one shipped default.)
+pub const TEST_SEEDS: std::ops::Range<u64> = 9_300_000..9_301_000;
 
 /// History and next frames are at 2 Hz.
 pub const FPS_HZ: f32 = 2.0;
