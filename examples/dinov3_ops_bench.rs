@@ -42,7 +42,6 @@ fn main() -> candle_core::Result<()> {
         Some(other) => panic!("unknown precision `{other}`"),
     };
     let compute = precision.resolve().expect("precision");
-    unidwm::bf16::set_global(compute);
     println!("precision: {compute}");
     let dev = Device::Cpu;
     let (b, t, d, i, h) = (4usize, 341usize, 768usize, 3072usize, 12usize);
@@ -58,10 +57,10 @@ fn main() -> candle_core::Result<()> {
     let ln_w = Tensor::ones(d, candle_core::DType::F32, &dev)?;
     let ln_b = Tensor::zeros(d, candle_core::DType::F32, &dev)?;
     // Layers, so that bf16 weights are packed once (as the model runs them).
-    let qkv_l = Linear::from_weights(wqkv.clone(), Some(bqkv.clone()));
-    let o_l = Linear::from_weights(wo.clone(), Some(bo.clone()));
-    let up_l = Linear::from_weights(wup.clone(), Some(bup.clone()));
-    let down_l = Linear::from_weights(wdown.clone(), None);
+    let qkv_l = Linear::from_weights(wqkv.clone(), Some(bqkv.clone()), compute);
+    let o_l = Linear::from_weights(wo.clone(), Some(bo.clone()), compute);
+    let up_l = Linear::from_weights(wup.clone(), Some(bup.clone()), compute);
+    let down_l = Linear::from_weights(wdown.clone(), None, compute);
     use candle_core::Module;
     let qkv = qkv_l.forward(&x)?;
     let cos = Tensor::randn(0f32, 1.0, (t - 5, d / h), &dev)?;
@@ -75,7 +74,7 @@ fn main() -> candle_core::Result<()> {
         qkv_l.forward(&x).unwrap()
     });
     time("packed attention", attn_flops, || {
-        ops::packed_self_attention(&qkv, h, 5, &cos, &sin).unwrap()
+        ops::packed_self_attention(&qkv, h, 5, &cos, &sin, compute).unwrap()
     });
     time("o_proj + residual", 2.0 * rows * (d * d) as f64, || {
         o_l.forward_residual(&x, &x).unwrap()

@@ -62,7 +62,7 @@ async fn main() {
 
     // Bare pipeline: decode + plan, in this process, one at a time.
     let pipeline =
-        Pipeline::new(embedded_model(&candle_core::Device::Cpu).expect("embedded model"));
+        Pipeline::new(embedded_model(&candle_core::Device::Cpu, unidwm::bf16::Compute::F32).expect("embedded model"));
     let history = History::from_images(
         &[decode_image(&frame, "frame").unwrap()],
         EgoInput::default(),

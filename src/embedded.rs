@@ -10,8 +10,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 
-use crate::error::{Error, Result};
-use crate::models::world_model::WorldModel;
+use unidwm_core::error::{Error, Result};
+use unidwm_kernels::bf16::Compute;
+use unidwm_models::world_model::WorldModel;
 
 /// The embedded model's architecture preset.
 pub const EMBEDDED_PRESET: &str = "sim";
@@ -112,16 +113,16 @@ pub fn embedded_model_dir() -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// The embedded default model.
-pub fn embedded_model(device: &Device) -> Result<WorldModel> {
-    WorldModel::load(&embedded_model_dir()?, device)
+/// The embedded default model, its layers to run at `compute`.
+pub fn embedded_model(device: &Device, compute: Compute) -> Result<WorldModel> {
+    WorldModel::load(&embedded_model_dir()?, device, compute)
 }
 
-/// The model in `dir`, or the embedded default when `dir` is `None`.
-pub fn load_model(dir: Option<&Path>, device: &Device) -> Result<WorldModel> {
+/// The model in `dir`, or the embedded default when `dir` is `None`, to run at `compute`.
+pub fn load_model(dir: Option<&Path>, device: &Device, compute: Compute) -> Result<WorldModel> {
     match dir {
-        Some(dir) => WorldModel::load(dir, device),
-        None => embedded_model(device),
+        Some(dir) => WorldModel::load(dir, device, compute),
+        None => embedded_model(device, compute),
     }
 }
 

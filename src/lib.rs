@@ -1,34 +1,25 @@
 //! UniDWM: a driving world model served on Candle.
 //!
-//! Layers: [`models`] (network definitions loaded from checkpoints), [`static_encoder`]
-//! (frozen image encoders from Hugging Face folders), [`image_input`] (frame decoding and
-//! preprocessing), [`checkpoint`] (strict safetensors loading) and [`ops`] (fast CPU kernels).
+//! This package is the top of the workspace: the server ([`server`]: HTTP, gRPC, the Open
+//! Inference Protocol, the UI) and the embedded default model ([`embedded`]); the command line
+//! is its binary. The layers below are crates of their own (see `docs/architecture.md`):
+//! `unidwm-core` (the shared vocabulary), `unidwm-kernels` (CPU kernels), `unidwm-models` (the
+//! networks), `unidwm-runtime` (the request contract, pipeline, scheduler and sessions), and
+//! beside them `unidwm-sim`, `unidwm-train` and `unidwm-eval`.
+//!
+//! The re-exports below keep one path per layer for the integration tests, examples and fuzz
+//! targets (`unidwm::models::dinov3`, `unidwm::request`, ...); code inside the workspace names
+//! the crates themselves.
 
-pub mod camera;
-pub mod checkpoint;
-pub mod domain;
 pub mod embedded;
-pub mod error;
-pub mod eval;
-pub mod export;
-pub mod image_input;
-pub mod memory;
-pub mod models;
-pub mod pipeline;
-pub mod request;
-// `#[macro_use]`: `with_best_simd!` from ops is used by the kernels in `conv`.
-#[macro_use]
-pub mod ops;
-pub mod bf16;
-pub mod conv;
-pub mod rng;
 pub mod server;
-pub mod sim;
-pub mod static_encoder;
-pub mod train;
-pub mod weights;
 
-#[cfg(test)]
-mod test_util;
-
-pub use error::{Error, Result};
+pub use unidwm_core::{camera, domain, error, memory, rng};
+pub use unidwm_core::{Error, Result};
+pub use unidwm_eval as eval;
+pub use unidwm_kernels::{bf16, conv, ops};
+pub use unidwm_models as models;
+pub use unidwm_models::{checkpoint, image_input, static_encoder, weights};
+pub use unidwm_runtime::{export, pipeline, request};
+pub use unidwm_sim as sim;
+pub use unidwm_train as train;

@@ -10,9 +10,9 @@ use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
 
 use cli::timing::timed;
-use unidwm::bf16::Precision;
-use unidwm::image_input::read_image;
-use unidwm::static_encoder::StaticEncoder;
+use unidwm_kernels::bf16::{Compute, Precision};
+use unidwm_models::image_input::read_image;
+use unidwm_models::static_encoder::StaticEncoder;
 use unidwm::{Error, Result};
 
 #[derive(Parser)]
@@ -22,8 +22,12 @@ struct Cli {
     command: Command,
     /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16) or auto (bf16 when
     /// the CPU has it). Default: f32 for encode, train and sim, auto otherwise.
-    #[arg(long, global = true, env = "UNIDWM_PRECISION", value_enum)]
+    #[arg(long, global = true, env = "UNIDWM_PRECISION", value_parser = parse_precision)]
     precision: Option<Precision>,
+}
+
+fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
+    s.parse()
 }
 
 /// `HxW`, for example `224x384`.
@@ -113,9 +117,10 @@ fn bench(
     batch: usize,
     size: Size,
     iters: usize,
+    compute: Compute,
 ) -> Result<()> {
     let device = Device::Cpu;
-    let encoder = StaticEncoder::load(encoder_dir, &device)?;
+    let encoder = StaticEncoder::load(encoder_dir, &device, compute)?;
     let pixels = match input {
         Some(path) => {
             let mut tensors = candle_core::safetensors::load(path, &device)
@@ -135,8 +140,8 @@ fn bench(
         "times_s": encoded.times_s,
         "input_shape": pixels.dims(),
         "threads": rayon::current_num_threads(),
-        "precision": unidwm::bf16::global().precision_name(),
-        "kernel": unidwm::bf16::global().kernel_name(),
+        "precision": compute.precision_name(),
+        "kernel": compute.kernel_name(),
     });
     if encoder.can_decode() {
         let decoded = timed(iters, || encoder.decode(&features))?;
@@ -155,9 +160,10 @@ fn encode(
     images: &[PathBuf],
     batch_size: usize,
     decode: bool,
+    compute: Compute,
 ) -> Result<()> {
     let device = Device::Cpu;
-    let encoder = StaticEncoder::load(encoder_dir, &device)?;
+    let encoder = StaticEncoder::load(encoder_dir, &device, compute)?;
     if decode && !encoder.can_decode() {
         return Err(Error::invalid(format!(
             "--decode: {} is not a DC-AE (AutoencoderDC) folder; only DC-AE has a decoder",
@@ -205,13 +211,12 @@ fn run(cli: Cli) -> Result<()> {
         .unwrap_or(default)
         .resolve()
         .map_err(Error::invalid)?;
-    unidwm::bf16::set_global(compute);
     tracing::info!(%compute, "precision");
     match cli.command {
-        Command::World(c) => cli::world::run(c),
-        Command::Serve(args) => unidwm::server::serve(args),
-        Command::Eval(args) => cli::eval::run(args),
-        Command::EvalAutoencoder(args) => cli::eval::run_autoencoder(args),
+        Command::World(c) => cli::world::run(c, compute),
+        Command::Serve(args) => unidwm::server::serve(args, compute),
+        Command::Eval(args) => cli::eval::run(args, compute),
+        Command::EvalAutoencoder(args) => cli::eval::run_autoencoder(args, compute),
         Command::Sim(args) => cli::sim::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Encode {
@@ -221,19 +226,19 @@ fn run(cli: Cli) -> Result<()> {
             images,
             batch_size,
             decode,
-        } => encode(&encoder, size, &out, &images, batch_size, decode),
+        } => encode(&encoder, size, &out, &images, batch_size, decode, compute),
         Command::Bench {
             encoder,
             input,
             batch,
             size,
             iters,
-        } => bench(&encoder, input.as_deref(), batch, size, iters),
+        } => bench(&encoder, input.as_deref(), batch, size, iters, compute),
     }
 }
 
 fn main() -> ExitCode {
-    unidwm::memory::keep_freed_memory();
+    unidwm_core::memory::keep_freed_memory();
     let cli = Cli::parse();
     // `serve` installs its own logger (text or JSON, by its flag).
     if !matches!(cli.command, Command::Serve(_)) {

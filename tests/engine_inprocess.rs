@@ -4,10 +4,11 @@
 
 use std::time::{Duration, Instant};
 
+use unidwm::bf16::{Compute, Precision};
 use unidwm::domain::DrivingCommand;
 use unidwm::request::{PredictRequest, Sampling};
 use unidwm::server::engine::{Engine, ModelInfo, Submit};
-use unidwm::server::error::ErrorKind;
+use unidwm::server::error::{ApiError, ErrorKind};
 
 mod engine_support;
 use engine_support::{engine, history, plan, predict, settings, start, tiny};
@@ -61,12 +62,12 @@ async fn a_full_queue_answers_429_and_a_late_answer_504() {
         .err()
         .expect("the queue holds one request");
     assert_eq!(refused.kind, ErrorKind::QueueFull);
-    assert_eq!(refused.http_status().as_u16(), 429);
+    assert_eq!(ApiError::from(refused.clone()).http_status().as_u16(), 429);
     // Nobody runs the queue: the accepted request times out.
     let start = Instant::now();
     let late = first.wait().await.unwrap_err();
     assert_eq!(late.kind, ErrorKind::Timeout);
-    assert_eq!(late.http_status().as_u16(), 504);
+    assert_eq!(ApiError::from(late.clone()).http_status().as_u16(), 504);
     assert!(start.elapsed() >= Duration::from_millis(50));
 }
 
@@ -114,12 +115,25 @@ async fn close_answers_what_is_queued_refuses_the_rest_and_stops_the_worker() {
     assert_eq!(engine.stats().requests, 2);
 }
 
-/// A plan queued behind long predicts is answered after a few steps, not after them.
 #[tokio::test]
 async fn mixed_requests_share_every_stage_with_serial_results() {
-    engine_support::mixed_requests_share_every_stage_with_serial_results().await;
+    engine_support::mixed_requests_share_every_stage_with_serial_results(Compute::F32).await;
 }
 
+/// The same under bf16 GEMMs (the default where the CPU has AMX or AVX512-BF16): batched
+/// answers are still bit for bit the serial ones. The precision is the model's own, so this
+/// runs beside the f32 tests in one process.
+#[tokio::test]
+async fn mixed_requests_share_every_stage_with_serial_results_under_bf16() {
+    match Precision::Bf16.resolve() {
+        Ok(compute) => {
+            engine_support::mixed_requests_share_every_stage_with_serial_results(compute).await
+        }
+        Err(why) => eprintln!("skipped: this CPU has no bf16 GEMM ({why})"),
+    }
+}
+
+/// A plan queued behind long predicts is answered after a few steps, not after them.
 #[tokio::test]
 async fn a_plan_behind_long_predicts_is_answered_first() {
     let (engine, worker, reference) = engine(settings(16, 0, Duration::from_secs(120)));
@@ -197,7 +211,7 @@ async fn admission_is_by_cost() {
         .enqueue(predict(&reference, 1, 1, 16, 200))
         .err()
         .expect("a predict of 16 x 200 steps does not fit");
-    assert_eq!(big.http_status().as_u16(), 429);
+    assert_eq!(ApiError::from(big.clone()).http_status().as_u16(), 429);
     assert!(big.message.contains("whole budget"), "{}", big.message);
     let a = engine.enqueue(a).unwrap();
     let b = engine.enqueue(b).unwrap();
@@ -241,5 +255,5 @@ async fn a_dead_worker_stops_the_engine() {
         .err()
         .expect("a dead engine takes nothing");
     assert_eq!(refused.kind, ErrorKind::Unavailable);
-    assert_eq!(refused.http_status().as_u16(), 503);
+    assert_eq!(ApiError::from(refused.clone()).http_status().as_u16(), 503);
 }

@@ -53,7 +53,7 @@ fn close(a: f32, b: f32, rel: f32) -> bool {
 
 #[test]
 fn ground_and_box_depths_match_analytic_hits() {
-    let cam = Camera::front(H, W);
+    let cam = unidwm::sim::front_camera(H, W);
     let (mut ground, mut raised, mut boxes) = (0, 0, 0);
     for seed in [0u64, 2, 3] {
         let world = World::new(seed, None).unwrap();
@@ -110,7 +110,7 @@ fn road_straight_ahead_is_at_ray_plane_depth() {
         })
         .expect("a far-lead scenario");
     let seq = generate(seed, &opts(None)).unwrap();
-    let cam = Camera::front(H, W);
+    let cam = unidwm::sim::front_camera(H, W);
     let f = &seq.history[3];
     for v in (H / 2 + 8)..H {
         let expected = CAMERA_HEIGHT * cam.fy / (v as f32 + 0.5 - cam.cy);
@@ -124,7 +124,7 @@ fn road_straight_ahead_is_at_ray_plane_depth() {
 #[test]
 fn point_map_is_depth_times_ray() {
     let seq = generate(1, &opts(None)).unwrap();
-    let cam = Camera::front(H, W);
+    let cam = unidwm::sim::front_camera(H, W);
     let mut sky = 0;
     for f in seq.history.iter().chain([&seq.next]) {
         assert_eq!(
@@ -364,7 +364,7 @@ fn last_frame_camera_is_the_mount_and_road_points_lie_on_the_ground() {
     assert_eq!(f.cam_to_ref, mount_transform());
     let scene = world.scene(3).unwrap();
     let m = world.cam_to_world(3).unwrap();
-    let cam = Camera::front(H, W);
+    let cam = unidwm::sim::front_camera(H, W);
     let mut n = 0;
     for v in 0..H {
         for u in 0..W {

@@ -1,5 +1,5 @@
 //! `unidwm eval`: the world model and the baselines on held-out sequences of the procedural
-//! driving world; prints one JSON object (see `unidwm::eval::EvalReport`).
+//! driving world; prints one JSON object (see `unidwm_eval::EvalReport`).
 
 use std::path::PathBuf;
 
@@ -8,10 +8,11 @@ use clap::Args;
 
 use crate::{parse_size, Size};
 use unidwm::embedded::load_model;
-use unidwm::eval::{self, EvalOptions, EGO_MLP_STEPS};
-use unidwm::models::world_model::StaticEncoderArch;
-use unidwm::pipeline::Pipeline;
-use unidwm::static_encoder::StaticEncoder;
+use unidwm_eval::{self as eval, EvalOptions, EGO_MLP_STEPS};
+use unidwm_kernels::bf16::Compute;
+use unidwm_models::world_model::StaticEncoderArch;
+use unidwm_runtime::pipeline::Pipeline;
+use unidwm_models::static_encoder::StaticEncoder;
 use unidwm::{Error, Result};
 
 #[derive(Args)]
@@ -57,7 +58,7 @@ pub struct EvalArgs {
 
 /// The `--seeds` help, spelled from the seed ranges themselves.
 fn seeds_help() -> String {
-    use unidwm::sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
+    use unidwm_sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
     format!(
         "Sequence seeds `A..B` (end exclusive), outside the training seeds {}..{}: the \
          validation seeds {}..{} for every choice, the test seeds {}..{} once",
@@ -70,7 +71,7 @@ fn seeds_help() -> String {
     )
 }
 
-pub fn run(args: EvalArgs) -> Result<()> {
+pub fn run(args: EvalArgs, compute: Compute) -> Result<()> {
     let seeds = eval::parse_seed_range("--seeds", &args.seeds)?;
     let defaults = EvalOptions::default();
     let ego_mlp_train_seeds = match &args.ego_mlp_seeds {
@@ -82,7 +83,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             "--frame-steps / --trajectory-steps must be positive",
         ));
     }
-    let mut model = load_model(args.model.as_deref(), &Device::Cpu)?;
+    let mut model = load_model(args.model.as_deref(), &Device::Cpu, compute)?;
     let sampling = &mut model.config.sampling;
     sampling.frame_temperature = args.frame_temperature.unwrap_or(sampling.frame_temperature);
     sampling.trajectory_temperature = args
@@ -131,10 +132,10 @@ pub struct EvalAutoencoderArgs {
 
 /// `unidwm eval-autoencoder`: the `reconstruction` figures of `eval` for a static autoencoder
 /// alone, with its latent grid.
-pub fn run_autoencoder(args: EvalAutoencoderArgs) -> Result<()> {
+pub fn run_autoencoder(args: EvalAutoencoderArgs, compute: Compute) -> Result<()> {
     let seeds = eval::parse_seed_range("--seeds", &args.seeds)?;
     let arch = StaticEncoderArch::read(&args.encoder)?;
-    let encoder = StaticEncoder::load(&args.encoder, &Device::Cpu)?;
+    let encoder = StaticEncoder::load(&args.encoder, &Device::Cpu, compute)?;
     let size = (args.size.height, args.size.width);
     let report = eval::run_autoencoder(&encoder, size, seeds, args.allow_train_seeds)?;
     let stride = arch.stride();

@@ -4,9 +4,9 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 
-use unidwm::domain::DrivingCommand;
-use unidwm::export::npy_f32;
-use unidwm::sim::{generate, Camera, Frame, SimOptions};
+use unidwm_core::domain::DrivingCommand;
+use unidwm_runtime::export::npy_f32;
+use unidwm_sim::{generate, Frame, SimOptions};
 use unidwm::{Error, Result};
 
 #[derive(Args)]
@@ -87,7 +87,7 @@ pub fn run(args: SimArgs) -> Result<()> {
         names.push(png);
     }
     write_frame(dir, "next.png", "next_depth.npy", &seq.next)?;
-    let cam = Camera::front(height, width);
+    let cam = unidwm_sim::front_camera(height, width);
     let ego: Vec<serde_json::Value> = seq
         .ego
         .iter()

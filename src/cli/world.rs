@@ -7,19 +7,21 @@ use candle_core::{Device, Tensor};
 use clap::{Args, Subcommand};
 use image::RgbImage;
 
-use unidwm::domain::{DrivingCommand, EgoInput};
+use unidwm_core::camera::CameraConfig;
+use unidwm_core::domain::{DrivingCommand, EgoInput};
 use unidwm::embedded::{load_model, EMBEDDED_PRESET};
-use unidwm::export::{reconstruction_npz, reconstruction_ply};
-use unidwm::models::world_model::{
+use unidwm_runtime::export::{reconstruction_npz, reconstruction_ply};
+use unidwm_models::world_model::{
     model_static_arch, parameter_counts, preset_static_encoder, Component, StaticEncoderArch,
     WorldModel, WorldModelConfig,
 };
-use unidwm::pipeline::Pipeline;
-use unidwm::request::{
+use unidwm_runtime::pipeline::Pipeline;
+use unidwm_runtime::request::{
     validate, History, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
     RawRequest, ReconstructRequest, RequestError, Sampling, TaskInput,
 };
-use unidwm::rng::Rng;
+use unidwm_core::rng::Rng;
+use unidwm_kernels::bf16::Compute;
 
 use super::timing::timed;
 use unidwm::{Error, Result};
@@ -118,31 +120,32 @@ pub enum WorldCommand {
     },
 }
 
-pub fn run(cmd: WorldCommand) -> Result<()> {
+/// Runs one `unidwm world` command, its models built to run at `compute`.
+pub fn run(cmd: WorldCommand, compute: Compute) -> Result<()> {
     match cmd {
-        WorldCommand::Info { preset, model } => info(preset.as_deref(), model.as_deref()),
+        WorldCommand::Info { preset, model } => info(preset.as_deref(), model.as_deref(), compute),
         WorldCommand::Init {
             preset,
             out,
             static_encoder,
             seed,
-        } => init(&preset, &out, static_encoder.as_deref(), seed),
+        } => init(&preset, &out, static_encoder.as_deref(), seed, compute),
         WorldCommand::Pack { model, out } => {
-            unidwm::weights::pack_model_dir(&model, &out, unidwm::weights::SHIPPED_DTYPE)?;
+            unidwm_models::weights::pack_model_dir(&model, &out, unidwm_models::weights::SHIPPED_DTYPE)?;
             // The packed model must load as it will be served.
-            unidwm::models::world_model::WorldModel::load(&out, &candle_core::Device::Cpu)?;
+            WorldModel::load(&out, &Device::Cpu, compute)?;
             eprintln!("packed {} into {} (f16)", model.display(), out.display());
             Ok(())
         }
         WorldCommand::Plan(req) => {
-            let (pipeline, request) = prepare::<PlanRequest>(&req, RawOptions::default())?;
+            let (pipeline, request) = prepare::<PlanRequest>(&req, RawOptions::default(), compute)?;
             let plan = pipeline.plan(&request)?;
             println!("{}", to_json(&plan)?);
             note_embedded(&req);
             Ok(())
         }
         WorldCommand::Reconstruct { request, out } => {
-            reconstruct(&request, &out)?;
+            reconstruct(&request, &out, compute)?;
             note_embedded(&request);
             Ok(())
         }
@@ -151,7 +154,7 @@ pub fn run(cmd: WorldCommand) -> Result<()> {
             out,
             frames,
         } => {
-            predict(&request, &out, frames)?;
+            predict(&request, &out, frames, compute)?;
             note_embedded(&request);
             Ok(())
         }
@@ -160,7 +163,7 @@ pub fn run(cmd: WorldCommand) -> Result<()> {
             frames,
             iters,
             frame_steps,
-        } => bench(&preset, frames, iters, frame_steps),
+        } => bench(&preset, frames, iters, frame_steps, compute),
     }
 }
 
@@ -168,13 +171,19 @@ fn to_json<T: serde::Serialize>(v: &T) -> Result<String> {
     serde_json::to_string(v).map_err(|e| Error::invalid(format!("JSON output: {e}")))
 }
 
+/// The camera a preset's model sees: the synthetic world's for the small presets, which train
+/// on it; none for the paper's, whose users describe their cameras per request.
+fn preset_camera(preset: &str) -> Option<CameraConfig> {
+    matches!(preset, "tiny" | "sim").then_some(unidwm_sim::FRONT_CAMERA)
+}
+
 fn preset_config(preset: &str) -> Result<(WorldModelConfig, StaticEncoderArch)> {
     let arch = preset_static_encoder(preset)?;
-    let cfg = WorldModelConfig::preset(preset, &arch, "static_encoder")?;
+    let cfg = WorldModelConfig::preset(preset, &arch, "static_encoder", preset_camera(preset))?;
     Ok((cfg, arch))
 }
 
-fn info(preset: Option<&str>, model: Option<&Path>) -> Result<()> {
+fn info(preset: Option<&str>, model: Option<&Path>, compute: Compute) -> Result<()> {
     let (cfg, arch) = match (preset, model) {
         (_, Some(dir)) => model_static_arch(dir)?,
         (Some(p), None) => preset_config(p)?,
@@ -189,7 +198,6 @@ fn info(preset: Option<&str>, model: Option<&Path>) -> Result<()> {
             format!("\"{name}\":{}", counts.get(name).copied().unwrap_or(0))
         })
         .collect();
-    let compute = unidwm::bf16::global();
     println!(
         "{{\"preset\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\"}}",
         to_json(&cfg.preset)?,
@@ -200,7 +208,13 @@ fn info(preset: Option<&str>, model: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn init(preset: &str, out: &Path, static_dir: Option<&Path>, seed: u64) -> Result<()> {
+fn init(
+    preset: &str,
+    out: &Path,
+    static_dir: Option<&Path>,
+    seed: u64,
+    compute: Compute,
+) -> Result<()> {
     let device = Device::Cpu;
     let arch = match static_dir {
         Some(dir) => StaticEncoderArch::read(dir)?,
@@ -213,7 +227,7 @@ fn init(preset: &str, out: &Path, static_dir: Option<&Path>, seed: u64) -> Resul
             .into_owned(),
         None => "static_encoder".to_string(),
     };
-    let mut cfg = WorldModelConfig::preset(preset, &arch, &enc_path)?;
+    let mut cfg = WorldModelConfig::preset(preset, &arch, &enc_path, preset_camera(preset))?;
     cfg.seed = Some(seed);
     if out.join("config.json").exists() {
         return Err(Error::config(
@@ -221,7 +235,7 @@ fn init(preset: &str, out: &Path, static_dir: Option<&Path>, seed: u64) -> Resul
             "already holds a model (config.json exists)",
         ));
     }
-    let created = WorldModel::random(cfg, &arch, static_dir, seed, &device)?;
+    let created = WorldModel::random(cfg, &arch, static_dir, seed, &device, compute)?;
     WorldModel::save_created(&created, &arch, out)?;
     println!(
         "{}",
@@ -242,7 +256,11 @@ fn note_embedded(args: &RequestArgs) {
 
 /// The model and the request, through the same contract as the server's: the CLI refuses what
 /// the server refuses, with the same message.
-fn prepare<T: TaskInput>(args: &RequestArgs, mut options: RawOptions) -> Result<(Pipeline, T)> {
+fn prepare<T: TaskInput>(
+    args: &RequestArgs,
+    mut options: RawOptions,
+    compute: Compute,
+) -> Result<(Pipeline, T)> {
     let frames = args
         .images
         .iter()
@@ -270,7 +288,7 @@ fn prepare<T: TaskInput>(args: &RequestArgs, mut options: RawOptions) -> Result<
         command: Some(args.command.clone()),
         options,
     };
-    let pipeline = Pipeline::new(load_model(args.model.as_deref(), &Device::Cpu)?);
+    let pipeline = Pipeline::new(load_model(args.model.as_deref(), &Device::Cpu, compute)?);
     let request = validate::<T>(raw, &pipeline.limits()).map_err(|e| refusal(e, args))?;
     Ok((pipeline, request))
 }
@@ -291,7 +309,7 @@ fn refusal(e: RequestError, args: &RequestArgs) -> Error {
     Error::invalid(format!("{flag}: {}", e.message))
 }
 
-fn reconstruct(args: &RequestArgs, out: &Path) -> Result<()> {
+fn reconstruct(args: &RequestArgs, out: &Path, compute: Compute) -> Result<()> {
     let ext = out
         .extension()
         .and_then(|e| e.to_str())
@@ -302,7 +320,7 @@ fn reconstruct(args: &RequestArgs, out: &Path) -> Result<()> {
             out.display()
         )));
     }
-    let (pipeline, request) = prepare::<ReconstructRequest>(args, RawOptions::default())?;
+    let (pipeline, request) = prepare::<ReconstructRequest>(args, RawOptions::default(), compute)?;
     let rec = pipeline.reconstruct(&request)?;
     let n = rec.frames.len();
     let (h, w) = (rec.frames[0].height, rec.frames[0].width);
@@ -353,12 +371,12 @@ fn depth_image(depth: &[f32], h: usize, w: usize) -> RgbImage {
     RgbImage::from_raw(w as u32, h as u32, data).expect("depth image buffer matches its size")
 }
 
-fn predict(args: &RequestArgs, out: &Path, future: usize) -> Result<()> {
+fn predict(args: &RequestArgs, out: &Path, future: usize, compute: Compute) -> Result<()> {
     let horizon = RawOptions {
         horizon: Some(RawNumber::Unsigned(future as u64)),
         ..RawOptions::default()
     };
-    let (pipeline, request) = prepare::<PredictRequest>(args, horizon)?;
+    let (pipeline, request) = prepare::<PredictRequest>(args, horizon, compute)?;
     let pred = pipeline.predict(&request)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut files = Vec::new();
@@ -390,12 +408,18 @@ fn time<T>(iters: usize, f: impl FnMut() -> Result<T>) -> Result<f64> {
     Ok(timed(iters, f)?.median_s)
 }
 
-fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) -> Result<()> {
+fn bench(
+    preset: &str,
+    frames: usize,
+    iters: usize,
+    frame_steps: Option<usize>,
+    compute: Compute,
+) -> Result<()> {
     let device = Device::Cpu;
     let (mut cfg, arch) = preset_config(preset)?;
     cfg.seed = Some(0);
     let start = Instant::now();
-    let model = WorldModel::random(cfg, &arch, None, 0, &device)?.model;
+    let model = WorldModel::random(cfg, &arch, None, 0, &device, compute)?.model;
     let init_s = start.elapsed().as_secs_f64();
     let pipeline = Pipeline::new(model);
     let cfg = pipeline.config().clone();
@@ -451,7 +475,7 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
         "dynamic_encoder",
         time(iters, || pipeline.dynamic(&tokens, &ego))?,
     );
-    let origins = vec![unidwm::domain::ORIGIN; frames];
+    let origins = vec![unidwm_core::domain::ORIGIN; frames];
     put(
         "geometry_decoder",
         time(iters, || pipeline.geometry(&z, &origins))?,
@@ -498,8 +522,8 @@ fn bench(preset: &str, frames: usize, iters: usize, frame_steps: Option<usize>) 
             "frame_steps": steps,
             "trajectory_steps": cfg.sampling.trajectory_steps,
             "threads": rayon::current_num_threads(),
-            "precision": unidwm::bf16::global().precision_name(),
-            "kernel": unidwm::bf16::global().kernel_name(),
+            "precision": compute.precision_name(),
+            "kernel": compute.kernel_name(),
             "random_init_s": (init_s * 100.0).round() / 100.0,
             "median_s": stages,
             "parameters": counts,

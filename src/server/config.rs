@@ -94,7 +94,7 @@ pub struct ServeArgs {
     pub body_timeout_s: f64,
     /// Largest frame, in pixels (width x height), read from the image header before decoding;
     /// a larger frame answers 422 `frame` without being decoded.
-    #[arg(long, env = "UNIDWM_MAX_IMAGE_PIXELS", default_value_t = crate::request::DEFAULT_MAX_IMAGE_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, env = "UNIDWM_MAX_IMAGE_PIXELS", default_value_t = unidwm_runtime::request::DEFAULT_MAX_IMAGE_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_image_pixels: u64,
     /// Most items (`B`) in one Open Inference Protocol request; more answer 422 `FRAMES`.
     #[arg(long, env = "UNIDWM_MAX_BATCH_ITEMS", default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..))]

@@ -4,33 +4,15 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
-use crate::error::Error;
+use unidwm_core::error::Error;
+use unidwm_core::refusal::RequestError;
+pub use unidwm_runtime::error::{ErrorKind, RuntimeError, INTERNAL_MESSAGE};
 
 /// The header (HTTP) and metadata key (gRPC) carrying a request's id.
 pub const REQUEST_ID_HEADER: &str = "x-request-id";
-use crate::request::{Refusal, RequestError};
 
-/// What went wrong, which decides the status code.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ErrorKind {
-    /// The request cannot be read: undecodable image, malformed JSON, unknown command or format.
-    BadRequest,
-    /// The request is well-formed but the model cannot take it: frame count, sizes, ego values.
-    Unprocessable,
-    PayloadTooLarge,
-    /// No or a wrong API key.
-    Unauthorized,
-    NotFound,
-    /// The engine queue is full.
-    QueueFull,
-    Timeout,
-    /// The request's body did not arrive in time.
-    RequestTimeout,
-    /// Loading, or shutting down.
-    Unavailable,
-    Internal,
-}
-
+/// A failed request as a transport answers it: the runtime's error ([`RuntimeError`]) and the
+/// request id it answers.
 #[derive(Clone, Debug)]
 pub struct ApiError {
     pub kind: ErrorKind,
@@ -40,46 +22,43 @@ pub struct ApiError {
     pub request_id: Option<String>,
 }
 
+impl From<RuntimeError> for ApiError {
+    fn from(e: RuntimeError) -> Self {
+        Self {
+            kind: e.kind,
+            message: e.message,
+            field: e.field,
+            request_id: None,
+        }
+    }
+}
+
 impl From<RequestError> for ApiError {
     fn from(e: RequestError) -> Self {
-        let kind = match e.refusal {
-            Refusal::Malformed => ErrorKind::BadRequest,
-            Refusal::Unacceptable => ErrorKind::Unprocessable,
-        };
-        Self::new(kind, Some(&e.field), e.message)
+        RuntimeError::from(e).into()
     }
 }
 
 impl ApiError {
     pub fn new(kind: ErrorKind, field: Option<&str>, message: impl Into<String>) -> Self {
-        Self {
-            kind,
-            message: message.into(),
-            field: field.map(str::to_string),
-            request_id: None,
-        }
+        RuntimeError::new(kind, field, message).into()
     }
 
     pub fn bad_request(field: &str, message: impl Into<String>) -> Self {
-        Self::new(ErrorKind::BadRequest, Some(field), message)
+        RuntimeError::bad_request(field, message).into()
     }
 
     pub fn unprocessable(field: &str, message: impl Into<String>) -> Self {
-        Self::new(ErrorKind::Unprocessable, Some(field), message)
+        RuntimeError::unprocessable(field, message).into()
     }
 
     pub fn internal(message: impl Into<String>) -> Self {
-        Self::new(ErrorKind::Internal, None, message)
+        RuntimeError::internal(message).into()
     }
 
-    /// A library error. Only the request contract's refusals are the client's; anything else
-    /// that reaches a request (an invariant, a tensor failure, a file) is the server's fault,
-    /// since every request passed the contract before the model saw it.
+    /// A library error: see [`RuntimeError::from_library`].
     pub fn from_library(e: Error) -> Self {
-        match e {
-            Error::Request(r) => r.into(),
-            other => Self::internal(other.to_string()),
-        }
+        RuntimeError::from_library(e).into()
     }
 
     /// The request id this error answers, for the client to quote.
@@ -117,14 +96,9 @@ impl ApiError {
         }
     }
 
-    /// What the client is told. An internal fault's detail stays in the log: it may quote
-    /// server internals (paths, panics), and the client can do nothing with it.
+    /// What the client is told ([`ErrorKind::public_message`]).
     pub fn public_message(&self) -> &str {
-        if self.kind == ErrorKind::Internal {
-            INTERNAL_MESSAGE
-        } else {
-            &self.message
-        }
+        self.kind.public_message(&self.message)
     }
 
     /// The JSON body: `{"error": "...", "field": "..." or null}`, plus `request_id` when known.
@@ -137,9 +111,6 @@ impl ApiError {
         .unwrap_or_default()
     }
 }
-
-/// The message of every 500 / INTERNAL.
-pub const INTERNAL_MESSAGE: &str = "internal server error; the server log has the detail";
 
 impl std::fmt::Display for ApiError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

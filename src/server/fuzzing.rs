@@ -15,7 +15,7 @@ use super::oip::{self, InTensor, Param};
 use super::proto::inference as pb_oip;
 use super::tasks::{self, FramesKey};
 use super::{grpc, oip_rest};
-use crate::request::{
+use unidwm_runtime::request::{
     parse_ego_json, validate, ModelLimits, PlanRequest, PredictRequest, RawEgo, RawFrame,
     RawRequest, ReconstructRequest, TaskKind,
 };

@@ -24,11 +24,11 @@ use super::proto::unidwm as pb;
 use super::sessions::{push, EndReason, Include};
 use super::triton;
 use super::AppState;
-use crate::domain::{EgoInput, EgoStatus, Pose};
-use crate::error::panic_message;
-use crate::export::{f32_le_bytes, png_bytes};
-use crate::pipeline::{FrameGeometry, PredictedFrame, Trajectory};
-use crate::request::{
+use unidwm_core::domain::{EgoInput, EgoStatus, Pose};
+use unidwm_core::error::panic_message;
+use unidwm_runtime::export::{f32_le_bytes, png_bytes};
+use unidwm_runtime::pipeline::{FrameGeometry, PredictedFrame, Trajectory};
+use unidwm_runtime::request::{
     PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
     ReconstructRequest, TaskInput,
 };
@@ -236,7 +236,7 @@ impl WorldModelService {
         check_accepting(&self.0)?;
         let engine = self.0.engine()?;
         let request: T = validated(raw, engine.limits()).await?;
-        engine.submit(request).await
+        Ok(engine.submit(request).await?)
     }
 }
 
@@ -327,7 +327,7 @@ async fn drive_session(
             let sid = match &session {
                 Some(sid) => sid.clone(),
                 None => {
-                    let command = crate::request::parse_command(Some(&m.command))?;
+                    let command = unidwm_runtime::request::parse_command(Some(&m.command))?;
                     let created = state.sessions.create(command, None)?;
                     session = Some(created.id.clone());
                     created.id

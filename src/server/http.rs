@@ -26,8 +26,8 @@ use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
-use super::{oip_rest, openapi, session_routes, tasks, triton, wire, AppState};
-use crate::error::panic_message;
+use super::{health, oip_rest, openapi, session_routes, tasks, triton, AppState};
+use unidwm_core::error::panic_message;
 
 pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
 
@@ -83,14 +83,14 @@ pub fn router(state: AppState, cors_origins: &[String]) -> Result<Router, String
         )
         .route("/v1/sessions/{id}/frames", post(session_routes::push_frame))
         .route_layer(middleware::from_fn_with_state(state.clone(), refuse_when_draining))
-        .route("/health/live", get(live))
-        .route("/health/ready", get(ready))
-        .route("/metrics", get(metrics_text))
+        .route("/health/live", get(health::live))
+        .route("/health/ready", get(health::ready))
+        .route("/metrics", get(health::metrics_text))
         .route("/openapi.json", get(openapi::document))
         .route("/ui", get(super::ui::page))
         .route("/v2", get(oip_rest::server_metadata))
-        .route("/v2/health/live", get(live))
-        .route("/v2/health/ready", get(ready))
+        .route("/v2/health/live", get(health::live))
+        .route("/v2/health/ready", get(health::ready))
         .route("/v2/models/{name}", get(oip_rest::model_metadata))
         .route("/v2/models/{name}/ready", get(oip_rest::model_ready))
         .route(
@@ -157,33 +157,6 @@ impl MakeRequestId for CountingRequestId {
             .ok()
             .map(RequestId::new)
     }
-}
-
-/// 200 while the engine has not died (loading counts as live); 503 after, so an orchestrator
-/// restarts the process.
-#[utoipa::path(get, path = "/health/live", tag = "health",
-    responses((status = 200, description = "Live", body = wire::ProbeJson),
-              (status = 503, description = "The engine died", body = wire::ProbeJson)))]
-pub(super) async fn live(State(state): State<AppState>) -> Response {
-    oip_rest::probe("live", state.live())
-}
-
-#[utoipa::path(get, path = "/health/ready", tag = "health",
-    responses((status = 200, description = "Ready", body = wire::ProbeJson),
-              (status = 503, description = "Loading or shutting down", body = wire::ProbeJson)))]
-pub(super) async fn ready(State(state): State<AppState>) -> Response {
-    oip_rest::readiness(&state)
-}
-
-#[utoipa::path(get, path = "/metrics", tag = "health",
-    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
-pub(super) async fn metrics_text(State(state): State<AppState>) -> Response {
-    let mut response = state.metrics.render().into_response();
-    response.headers_mut().insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("text/plain; version=0.0.4"),
-    );
-    response
 }
 
 async fn not_found(req: Request<Body>) -> ApiError {

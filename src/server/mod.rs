@@ -4,26 +4,25 @@
 
 pub mod auth;
 pub mod config;
-pub mod engine;
 pub mod error;
 pub mod fuzzing;
 mod grpc;
+mod health;
 mod http;
-pub mod input;
 mod listener;
 pub mod oip;
 mod oip_json;
 mod oip_rest;
 mod openapi;
-mod scheduler;
 mod session_routes;
-pub mod sessions;
-pub mod statistics;
 mod tasks;
 pub mod telemetry;
 mod triton;
 mod ui;
 pub mod wire;
+
+// The engine and sessions live in the runtime crate; these paths keep the server's API.
+pub use unidwm_runtime::{engine, input, sessions, statistics};
 
 /// The generated gRPC code (servers and clients).
 pub mod proto {
@@ -44,11 +43,12 @@ use image::RgbImage;
 use metrics_exporter_prometheus::PrometheusHandle;
 use tokio::sync::watch;
 
-use crate::domain::EgoInput;
+use unidwm_core::domain::EgoInput;
 use crate::embedded::{load_model, EMBEDDED_PRESET};
-use crate::error::{Error, Result};
-use crate::pipeline::Pipeline;
-use crate::request::{History, PlanRequest, Sampling};
+use unidwm_kernels::bf16::Compute;
+use unidwm_core::error::{Error, Result};
+use unidwm_runtime::pipeline::Pipeline;
+use unidwm_runtime::request::{History, PlanRequest, Sampling};
 use auth::ApiKeys;
 use config::ServeArgs;
 use engine::{Engine, EngineSettings, ModelInfo};
@@ -122,7 +122,8 @@ impl AppState {
 }
 
 /// Runs the server until SIGTERM or Ctrl-C, then drains.
-pub fn serve(args: ServeArgs) -> Result<()> {
+/// Serves the model of `args`, its layers built to run at `compute`, until a shutdown signal.
+pub fn serve(args: ServeArgs, compute: Compute) -> Result<()> {
     telemetry::init_logging(args.log_format);
     if let Some(n) = args.threads.filter(|n| *n > 0) {
         // Candle's CPU kernels size their pools from this variable and rayon's global pool.
@@ -136,7 +137,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
         .thread_name("unidwm-io")
         .build()
         .map_err(|e| Error::internal(format!("could not start the async runtime: {e}")))?;
-    runtime.block_on(run(args))
+    runtime.block_on(run(args, compute))
 }
 
 async fn bind(addr: std::net::SocketAddr, flag: &str) -> Result<tokio::net::TcpListener> {
@@ -146,9 +147,9 @@ async fn bind(addr: std::net::SocketAddr, flag: &str) -> Result<tokio::net::TcpL
 }
 
 /// Loads the model, runs the warm-up plans and describes it (on a blocking thread).
-fn load(args: &ServeArgs) -> Result<(Pipeline, ModelInfo)> {
+fn load(args: &ServeArgs, compute: Compute) -> Result<(Pipeline, ModelInfo)> {
     let start = Instant::now();
-    let model = load_model(args.model.as_deref(), &Device::Cpu)?;
+    let model = load_model(args.model.as_deref(), &Device::Cpu, compute)?;
     let pipeline = Pipeline::new(model);
     let (preset, source) = match &args.model {
         Some(dir) => (pipeline.config().preset.clone(), dir.display().to_string()),
@@ -198,7 +199,7 @@ fn warm_up(pipeline: &Pipeline, requests: usize) -> Result<()> {
     Ok(())
 }
 
-async fn run(args: ServeArgs) -> Result<()> {
+async fn run(args: ServeArgs, compute: Compute) -> Result<()> {
     // Listen before loading, so that probes see 503 (not refused connections) while loading.
     let http_listener = bind(args.addr, "--addr").await?;
     let grpc_listener = match args.single_port {
@@ -309,7 +310,7 @@ async fn run(args: ServeArgs) -> Result<()> {
     // stopped on its own: a server without its model or engine cannot serve).
     let loader = args.clone();
     let engine_lifetime = async move {
-        let (pipeline, info) = tokio::task::spawn_blocking(move || load(&loader))
+        let (pipeline, info) = tokio::task::spawn_blocking(move || load(&loader, compute))
             .await
             .map_err(|e| Error::internal(format!("model loading failed: {e}")))??;
         let (engine, worker) = Engine::start(pipeline, info, settings)

@@ -14,10 +14,10 @@ use super::engine::{Engine, ModelInfo, Submit};
 use super::error::{ApiError, ErrorKind};
 use super::input::validated;
 use super::sessions::{push, EndReason, Include, Sessions};
-use crate::domain::{DrivingCommand, EgoInput, EgoStatus};
-use crate::export::f32_le_bytes;
-use crate::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
-use crate::request::{
+use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
+use unidwm_runtime::export::f32_le_bytes;
+use unidwm_runtime::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
+use unidwm_runtime::request::{
     quote, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
     ReconstructRequest, TaskInput, TaskKind,
 };
@@ -430,7 +430,8 @@ pub(super) fn raw_requests(
 }
 
 /// Names the OIP tensor rather than the task API's field.
-pub(super) fn tensor_field(mut e: ApiError) -> ApiError {
+pub(super) fn tensor_field(e: impl Into<ApiError>) -> ApiError {
+    let mut e = e.into();
     e.field = e.field.map(|f| match f.as_str() {
         "frames" | "frame" => "FRAMES".to_string(),
         "ego" => "EGO".to_string(),
@@ -591,7 +592,7 @@ fn f32_output(name: &'static str, shape: Vec<usize>, data: Vec<f32>) -> OutTenso
     }
 }
 
-fn trajectories<'a>(t: impl Iterator<Item = &'a crate::pipeline::Trajectory>) -> Vec<f32> {
+fn trajectories<'a>(t: impl Iterator<Item = &'a unidwm_runtime::pipeline::Trajectory>) -> Vec<f32> {
     t.flat_map(|t| t.poses.iter().flatten().copied()).collect()
 }
 

@@ -4,7 +4,7 @@
 use axum::Json;
 use utoipa::OpenApi;
 
-use super::{http, oip_rest, session_routes, tasks, wire};
+use super::{health, oip_rest, session_routes, tasks, wire};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -24,9 +24,9 @@ use super::{http, oip_rest, session_routes, tasks, wire};
         oip_rest::model_metadata,
         oip_rest::model_ready,
         oip_rest::infer_handler,
-        http::live,
-        http::ready,
-        http::metrics_text,
+        health::live,
+        health::ready,
+        health::metrics_text,
     ),
     components(schemas(wire::ErrorBody))
 )]

@@ -16,7 +16,7 @@ use super::tasks::{read_input, FramesKey};
 use super::telemetry::REQUEST_SECONDS;
 use super::wire;
 use super::AppState;
-use crate::request::{parse_command, quote, RawNumber};
+use unidwm_runtime::request::{parse_command, quote, RawNumber};
 
 /// `POST /v1/sessions` with an optional `{"command": "...", "ttl_s": N}`: 201 with the id.
 #[utoipa::path(
@@ -106,9 +106,10 @@ pub async fn delete(
     if state.sessions.remove(&id, EndReason::Closed) {
         Ok(StatusCode::NO_CONTENT)
     } else {
-        Err(state.sessions.get(&id).err().unwrap_or_else(|| {
-            ApiError::internal("a session reappeared while it was being deleted")
-        }))
+        Err(state.sessions.get(&id).err().map_or_else(
+            || ApiError::internal("a session reappeared while it was being deleted"),
+            ApiError::from,
+        ))
     }
 }
 

@@ -18,9 +18,9 @@ use super::error::{ApiError, ErrorKind};
 use super::input::validated;
 use super::telemetry::STAGE_SECONDS;
 use super::{wire, AppState};
-use crate::export::{png_bytes, reconstruction_npz, reconstruction_ply};
-use crate::pipeline::{FrameGeometry, PredictResponse, ReconstructResponse};
-use crate::request::{
+use unidwm_runtime::export::{png_bytes, reconstruction_npz, reconstruction_ply};
+use unidwm_runtime::pipeline::{FrameGeometry, PredictResponse, ReconstructResponse};
+use unidwm_runtime::request::{
     PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
     ReconstructRequest, TaskKind,
 };
@@ -188,10 +188,10 @@ fn parse_query(
     let allowed: Vec<&str> = task.options().iter().chain(rendering).copied().collect();
     if let Some(k) = query.keys().find(|k| !allowed.contains(&k.as_str())) {
         return Err(ApiError::bad_request(
-            &crate::request::quote(k),
+            &unidwm_runtime::request::quote(k),
             format!(
                 "unknown query parameter `{}` (this endpoint takes {})",
-                crate::request::quote(k),
+                unidwm_runtime::request::quote(k),
                 allowed.join(", ")
             ),
         ));
@@ -209,7 +209,7 @@ fn parse_query(
                     "format",
                     format!(
                         "unknown format `{}` (expected {})",
-                        crate::request::quote(f),
+                        unidwm_runtime::request::quote(f),
                         names.join(" or ")
                     ),
                 )
@@ -227,7 +227,7 @@ fn parse_query(
                         "min_conf",
                         format!(
                             "min_conf: `{}` is not a finite number",
-                            crate::request::quote(v)
+                            unidwm_runtime::request::quote(v)
                         ),
                     )
                 })
@@ -362,7 +362,7 @@ async fn read_multipart(mut multipart: Multipart) -> Result<RawRequest, ApiError
                 }
             }
             other => {
-                let other = crate::request::quote(other);
+                let other = unidwm_runtime::request::quote(other);
                 return Err(ApiError::bad_request(
                     &other,
                     format!("unknown multipart part `{other}` (expected frame, ego, command)"),
@@ -440,7 +440,7 @@ pub(super) fn read_json(bytes: &[u8], frames_key: FramesKey) -> Result<RawReques
                 }
             },
             other => {
-                let other = crate::request::quote(other);
+                let other = unidwm_runtime::request::quote(other);
                 let expected = match frames_key {
                     FramesKey::Frames => "frames",
                     FramesKey::Frame => "frame",
@@ -472,7 +472,7 @@ fn binary(bytes: Vec<u8>, content_type: &'static str, file: Option<&'static str>
 fn render_reconstruction(
     rec: &ReconstructResponse,
     params: &RenderOptions,
-    frames: Option<Vec<crate::image_input::ModelFrame>>,
+    frames: Option<Vec<unidwm_models::image_input::ModelFrame>>,
     info: &ModelInfo,
 ) -> Result<Response, ApiError> {
     Ok(match params.format {

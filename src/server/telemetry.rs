@@ -1,28 +1,17 @@
-//! Logs and Prometheus metrics: the series' names live here so that every recorder and the docs
-//! agree.
+//! Logs and Prometheus metrics: the series' names live here (the runtime's in
+//! `unidwm_runtime::metrics`, re-exported) so that every recorder and the docs agree.
 
 use std::sync::OnceLock;
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
 use super::config::LogFormat;
+pub use unidwm_runtime::metrics::*;
 
 pub const REQUESTS: &str = "unidwm_requests_total";
 pub const REQUEST_SECONDS: &str = "unidwm_request_duration_seconds";
-pub const QUEUE_SECONDS: &str = "unidwm_queue_wait_seconds";
-pub const STAGE_SECONDS: &str = "unidwm_stage_duration_seconds";
-pub const BATCH_SIZE: &str = "unidwm_batch_size";
-pub const BATCHES: &str = "unidwm_engine_batches_total";
-pub const QUEUE_DEPTH: &str = "unidwm_queue_depth";
-pub const STEP_SECONDS: &str = "unidwm_engine_step_seconds";
-pub const STEP_SIZE: &str = "unidwm_engine_step_requests";
-pub const QUEUED_WORK: &str = "unidwm_queued_work_units";
 pub const IN_FLIGHT: &str = "unidwm_in_flight_requests";
-pub const DROPPED: &str = "unidwm_dropped_requests_total";
-pub const REJECTED: &str = "unidwm_rejected_requests_total";
 pub const MODEL_INFO: &str = "unidwm_model_info";
-pub const SESSIONS_ACTIVE: &str = "unidwm_sessions_active";
-pub const SESSION_EVICTIONS: &str = "unidwm_session_evictions_total";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,

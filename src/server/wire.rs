@@ -7,9 +7,9 @@ use serde::Serialize;
 use utoipa::{IntoParams, ToSchema};
 
 use super::engine::ModelInfo;
-use crate::domain::Pose;
-use crate::export::f32_le_bytes;
-use crate::pipeline::{FrameGeometry, Trajectory};
+use unidwm_core::domain::Pose;
+use unidwm_runtime::export::f32_le_bytes;
+use unidwm_runtime::pipeline::{FrameGeometry, Trajectory};
 
 /// A float32 tensor: row-major little-endian values, base64.
 #[derive(Serialize, ToSchema)]

@@ -8,6 +8,7 @@ use std::time::Duration;
 use candle_core::Device;
 use image::RgbImage;
 
+use unidwm::bf16::Compute;
 use unidwm::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
 use unidwm::pipeline::Pipeline;
@@ -17,10 +18,16 @@ use unidwm::server::engine::{Engine, EngineSettings, ModelInfo, Worker};
 const SEED: u64 = 21;
 
 pub fn tiny() -> Pipeline {
+    tiny_at(Compute::F32)
+}
+
+/// The tiny model with its layers built to run at `compute`.
+pub fn tiny_at(compute: Compute) -> Pipeline {
     let arch = preset_static_encoder("tiny").unwrap();
-    let cfg = WorldModelConfig::preset("tiny", &arch, "static_encoder").unwrap();
+    let camera = Some(unidwm::sim::FRONT_CAMERA);
+    let cfg = WorldModelConfig::preset("tiny", &arch, "static_encoder", camera).unwrap();
     Pipeline::new(
-        WorldModel::random(cfg, &arch, None, SEED, &Device::Cpu)
+        WorldModel::random(cfg, &arch, None, SEED, &Device::Cpu, compute)
             .unwrap()
             .model,
     )
@@ -41,14 +48,24 @@ pub fn settings(queue_size: usize, batch_window_ms: u64, timeout: Duration) -> E
 /// An engine over a tiny model and its (not yet running) worker, with a reference pipeline
 /// of the same weights for serial answers.
 pub fn engine(settings: EngineSettings) -> (Engine, Worker, Pipeline) {
-    let reference = tiny();
+    engine_at(settings, Compute::F32)
+}
+
+/// [`engine`] over the tiny model at `compute`.
+pub fn engine_at(settings: EngineSettings, compute: Compute) -> (Engine, Worker, Pipeline) {
+    let reference = tiny_at(compute);
     let info = ModelInfo::of(&reference, "tiny", "test");
     let (engine, worker) = Engine::new(info, settings);
     (engine, worker, reference)
 }
 
 pub fn start(worker: Worker) -> std::thread::JoinHandle<()> {
-    std::thread::spawn(move || worker.run(&tiny()))
+    start_at(worker, Compute::F32)
+}
+
+/// Runs the worker over the tiny model at `compute`.
+pub fn start_at(worker: Worker, compute: Compute) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || worker.run(&tiny_at(compute)))
 }
 
 /// `n` frames (at the tiny preset's input size) whose content depends on `k`.
@@ -100,9 +117,10 @@ pub fn predict(
 
 /// Plans, predicts and reconstructs of different lengths, commands, seeds, horizons and step
 /// counts share every stage (encoders, trajectory and frame DiT steps, decoders), and each
-/// answer is bit for bit the one the request gets alone.
-pub async fn mixed_requests_share_every_stage_with_serial_results() {
-    let (engine, worker, reference) = engine(settings(32, 0, Duration::from_secs(120)));
+/// answer is bit for bit the one the request gets alone, with the model's layers at `compute`.
+pub async fn mixed_requests_share_every_stage_with_serial_results(compute: Compute) {
+    let (engine, worker, reference) =
+        engine_at(settings(32, 0, Duration::from_secs(120)), compute);
     let plans = [
         plan(&reference, 1, 1, DrivingCommand::Left, 3),
         plan(&reference, 3, 2, DrivingCommand::Right, 4),
@@ -133,7 +151,7 @@ pub async fn mixed_requests_share_every_stage_with_serial_results() {
         .iter()
         .map(|r| engine.enqueue(r.clone()).unwrap())
         .collect();
-    let thread = start(worker);
+    let thread = start_at(worker, compute);
     for (p, r) in pending_plans.into_iter().zip(&plans) {
         assert_eq!(p.wait().await.unwrap(), reference.plan(r).unwrap());
     }

@@ -1,0 +1,354 @@
+//! Scaled-dot-product attention (plain and causal) and DINOv3's packed self-attention with
+//! rotary embeddings on the patch tokens.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, D};
+use rayon::prelude::*;
+
+use crate::ops::with_best_simd;
+
+use super::{f32_slice, fast_exp, fast_path, lane_max, lane_sum, CResult, SendPtr};
+use crate::bf16::{self, Compute};
+
+/// Scaled dot-product attention over `[..., T, d]` queries and `[..., S, d]` keys / values,
+/// one task per leading index, each running its own small GEMMs (no cross-thread split of
+/// tiny matrices).
+struct AttentionOp {
+    scale: f32,
+    causal: bool,
+    compute: Compute,
+}
+
+impl CustomOp3 for AttentionOp {
+    fn name(&self) -> &'static str {
+        "unidwm-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let q = f32_slice(s1, l1, "attention queries")?;
+        let k = f32_slice(s2, l2, "attention keys")?;
+        let v = f32_slice(s3, l3, "attention values")?;
+        let qd = l1.dims();
+        let r = qd.len();
+        let (t, d) = (qd[r - 2], qd[r - 1]);
+        let s = l2.dims()[r - 2];
+        let dv = l3.dims()[r - 1];
+        let batch = q.len() / (t * d).max(1);
+        let mut out = vec![0f32; batch * t * dv];
+        let (scale, causal) = (self.scale, self.causal);
+        out.par_chunks_mut(t * dv).enumerate().for_each_init(
+            || vec![0f32; t * s],
+            |scores, (bi, o)| {
+                let qb = &q[bi * t * d..(bi + 1) * t * d];
+                let kb = &k[bi * s * d..(bi + 1) * s * d];
+                let vb = &v[bi * s * dv..(bi + 1) * s * dv];
+                // SAFETY: buffers are contiguous row-major with the sizes used below.
+                unsafe {
+                    bf16::matmul(
+                        self.compute,
+                        t,
+                        s,
+                        d,
+                        scores.as_mut_ptr(),
+                        1,
+                        s as isize,
+                        false,
+                        qb.as_ptr(),
+                        1,
+                        d as isize,
+                        kb.as_ptr(),
+                        d as isize,
+                        1,
+                        0.0,
+                        scale,
+                        gemm::Parallelism::None,
+                    );
+                }
+                with_best_simd!(for (i, row) in scores.chunks_exact_mut(s).enumerate() {
+                    // Query i sees keys up to i + (s - t) when causal.
+                    let visible = if causal { (i + 1 + s - t).min(s) } else { s };
+                    let (kept, masked) = row.split_at_mut(visible);
+                    masked.iter_mut().for_each(|x| *x = 0.0);
+                    let max = lane_max(kept);
+                    kept.iter_mut().for_each(|x| *x = fast_exp(*x - max));
+                    let inv = 1.0 / lane_sum(kept);
+                    kept.iter_mut().for_each(|x| *x *= inv);
+                });
+                // SAFETY: as above.
+                unsafe {
+                    bf16::matmul(
+                        self.compute,
+                        t,
+                        dv,
+                        s,
+                        o.as_mut_ptr(),
+                        1,
+                        dv as isize,
+                        false,
+                        scores.as_ptr(),
+                        1,
+                        s as isize,
+                        vb.as_ptr(),
+                        1,
+                        dv as isize,
+                        0.0,
+                        1.0,
+                        gemm::Parallelism::None,
+                    );
+                }
+            },
+        );
+        let mut out_dims = qd.to_vec();
+        out_dims[r - 1] = dv;
+        Ok((CpuStorage::F32(out), Shape::from_dims(&out_dims)))
+    }
+}
+
+/// softmax(q k^T * scale [+ causal mask]) v. `causal` lets query i see keys `..= i + S - T`.
+/// `compute` picks the GEMMs' precision (f32 below 16 queries or keys whatever it says).
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: f64,
+    causal: bool,
+    compute: Compute,
+) -> CResult<Tensor> {
+    if q.rank() < 2 || q.rank() != k.rank() || q.rank() != v.rank() {
+        candle_core::bail!("attention: q, k, v must have the same rank >= 2");
+    }
+    if fast_path(&[q, k, v]) {
+        // Fewer than 16 queries or keys (temporal attention over a few frames) would fill
+        // under half of a 32 x 32 bf16 block: packing costs more than f32 multiplies.
+        let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+        let compute = if t < 16 || s < 16 {
+            Compute::F32
+        } else {
+            compute
+        };
+        q.contiguous()?.apply_op3_no_bwd(
+            &k.contiguous()?,
+            &v.contiguous()?,
+            &AttentionOp {
+                scale: scale as f32,
+                causal,
+                compute,
+            },
+        )
+    } else {
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let scores = if causal {
+            let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+            let mask: Vec<f32> = (0..t)
+                .flat_map(|i| {
+                    (0..s).map(move |j| {
+                        if j <= i + s - t {
+                            0.0
+                        } else {
+                            f32::NEG_INFINITY
+                        }
+                    })
+                })
+                .collect();
+            let mask = Tensor::from_vec(mask, (t, s), q.device())?.to_dtype(scores.dtype())?;
+            scores.broadcast_add(&mask)?
+        } else {
+            scores
+        };
+        // Candle's fused softmax has no backward pass; the composed one is used for training.
+        let probs = if scores.track_op() {
+            candle_nn::ops::softmax(&scores, D::Minus1)?
+        } else {
+            candle_nn::ops::softmax_last_dim(&scores)?
+        };
+        probs.matmul(v)
+    }
+}
+
+/// Multi-head self-attention straight from a packed `[B, T, 3*D]` q|k|v projection, with
+/// rotate-half rotary embeddings on all tokens from `prefix` on, writing `[B, T, D]` with heads
+/// side by side. One fused pass per (batch, head): no head split, RoPE or transpose copies.
+struct PackedSelfAttentionOp {
+    num_heads: usize,
+    prefix: usize,
+    scale: f32,
+    compute: Compute,
+}
+
+impl PackedSelfAttentionOp {
+    /// Rotates rows `prefix..` of `rows` (`[T, hd]`) in place: `x * cos + rotate_half(x) * sin`.
+    fn rope(&self, rows: &mut [f32], hd: usize, cos: &[f32], sin: &[f32]) {
+        let half = hd / 2;
+        for (p, row) in rows.chunks_exact_mut(hd).skip(self.prefix).enumerate() {
+            let (c, s) = (&cos[p * hd..(p + 1) * hd], &sin[p * hd..(p + 1) * hd]);
+            for j in 0..half {
+                let (x1, x2) = (row[j], row[j + half]);
+                row[j] = x1 * c[j] - x2 * s[j];
+                row[j + half] = x2 * c[j + half] + x1 * s[j + half];
+            }
+        }
+    }
+}
+
+impl CustomOp3 for PackedSelfAttentionOp {
+    fn name(&self) -> &'static str {
+        "unidwm-packed-self-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let qkv = f32_slice(s1, l1, "packed qkv")?;
+        let cos = f32_slice(s2, l2, "rope cos")?;
+        let sin = f32_slice(s3, l3, "rope sin")?;
+        let (b, t, d3) = l1.shape().dims3()?;
+        let d = d3 / 3;
+        let h = self.num_heads;
+        let hd = d / h;
+        if l2.dims() != [t - self.prefix, hd] || l3.dims() != l2.dims() {
+            candle_core::bail!(
+                "packed attention: rope tables must be [{}, {hd}]",
+                t - self.prefix
+            );
+        }
+        let mut out = vec![0f32; b * t * d];
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        (0..b * h).into_par_iter().for_each_init(
+            || (vec![0f32; t * hd], vec![0f32; t * hd], vec![0f32; t * t]),
+            |(q, k, scores), task| {
+                let (bi, hi) = (task / h, task % h);
+                let base = bi * t * d3;
+                for r in 0..t {
+                    let row = base + r * d3 + hi * hd;
+                    q[r * hd..(r + 1) * hd].copy_from_slice(&qkv[row..row + hd]);
+                    k[r * hd..(r + 1) * hd].copy_from_slice(&qkv[row + d..row + d + hd]);
+                }
+                self.rope(q, hd, cos, sin);
+                self.rope(k, hd, cos, sin);
+                // SAFETY: q, k and scores are contiguous row-major [t, hd], [t, hd], [t, t].
+                unsafe {
+                    bf16::matmul(
+                        self.compute,
+                        t,
+                        t,
+                        hd,
+                        scores.as_mut_ptr(),
+                        1,
+                        t as isize,
+                        false,
+                        q.as_ptr(),
+                        1,
+                        hd as isize,
+                        k.as_ptr(),
+                        hd as isize,
+                        1,
+                        0.0,
+                        self.scale,
+                        gemm::Parallelism::None,
+                    );
+                }
+                with_best_simd!(for row in scores.chunks_exact_mut(t) {
+                    let max = lane_max(row);
+                    row.iter_mut().for_each(|x| *x = fast_exp(*x - max));
+                    let inv = 1.0 / lane_sum(row);
+                    row.iter_mut().for_each(|x| *x *= inv);
+                });
+                // SAFETY: v is read in place with row stride 3D; this task alone writes the
+                // [t, hd] block of `out` at rows of batch bi, columns of head hi.
+                unsafe {
+                    let v = qkv.as_ptr().add(base + 2 * d + hi * hd);
+                    let dst = { out_ptr }.0.add(bi * t * d + hi * hd);
+                    bf16::matmul(
+                        self.compute,
+                        t,
+                        hd,
+                        t,
+                        dst,
+                        1,
+                        d as isize,
+                        false,
+                        scores.as_ptr(),
+                        1,
+                        t as isize,
+                        v,
+                        1,
+                        d3 as isize,
+                        0.0,
+                        1.0,
+                        gemm::Parallelism::None,
+                    );
+                }
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[b, t, d])))
+    }
+}
+
+/// Applies rotate-half rotary embeddings to the last `P` tokens of `x` (`[B, H, T, d]`), leaving
+/// the first `prefix` tokens untouched. `cos`, `sin`: `[P, d]` with both halves equal.
+pub fn rope_suffix(x: &Tensor, prefix: usize, cos: &Tensor, sin: &Tensor) -> CResult<Tensor> {
+    let (_, _, t, d) = x.dims4()?;
+    let half = d / 2;
+    let suffix = x.narrow(2, prefix, t - prefix)?.contiguous()?;
+    let (cos, sin) = (cos.narrow(1, 0, half)?, sin.narrow(1, 0, half)?);
+    // Candle's fused kernel has no backward pass; the composed form is used for training.
+    let rotated = if suffix.track_op() {
+        candle_nn::rotary_emb::rope_slow(&suffix, &cos, &sin)?
+    } else {
+        candle_nn::rotary_emb::rope(&suffix, &cos.contiguous()?, &sin.contiguous()?)?
+    };
+    if prefix == 0 {
+        return Ok(rotated);
+    }
+    Tensor::cat(&[&x.narrow(2, 0, prefix)?, &rotated], 2)
+}
+
+/// Self-attention from a packed q|k|v projection `[B, T, 3*D]`: RoPE (`cos`, `sin`:
+/// `[T - prefix, D/H]`, both halves equal) on tokens `prefix..`, softmax(q k^T / sqrt(hd)) v,
+/// heads concatenated: `[B, T, D]`.
+pub fn packed_self_attention(
+    qkv: &Tensor,
+    num_heads: usize,
+    prefix: usize,
+    cos: &Tensor,
+    sin: &Tensor,
+    compute: Compute,
+) -> CResult<Tensor> {
+    let (b, t, d3) = qkv.dims3()?;
+    let d = d3 / 3;
+    let hd = d / num_heads;
+    let scale = 1.0 / (hd as f64).sqrt();
+    if fast_path(&[qkv, cos, sin]) {
+        let op = PackedSelfAttentionOp {
+            num_heads,
+            prefix,
+            scale: scale as f32,
+            compute,
+        };
+        return qkv
+            .contiguous()?
+            .apply_op3_no_bwd(&cos.contiguous()?, &sin.contiguous()?, &op);
+    }
+    let heads = qkv
+        .reshape((b, t, 3, num_heads, hd))?
+        .permute((2, 0, 3, 1, 4))?;
+    let q = rope_suffix(&heads.get(0)?.contiguous()?, prefix, cos, sin)?;
+    let k = rope_suffix(&heads.get(1)?.contiguous()?, prefix, cos, sin)?;
+    let v = heads.get(2)?.contiguous()?;
+    attention(&q, &k, &v, scale, false, compute)?
+        .transpose(1, 2)?
+        .reshape((b, t, d))
+}

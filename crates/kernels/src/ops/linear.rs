@@ -1,0 +1,388 @@
+//! `y = x W^T + b` on one GEMM that accumulates onto the bias or a residual stream, in f32
+//! (gemm) or bf16 (the packed kernels of [`crate::bf16`]), with a backward pass for training.
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::ops::with_best_simd;
+
+use super::{expand, f32_slice, fast_path, fused, CResult, CHUNK};
+use crate::bf16::{self, Compute, PackedB, PackedCache};
+
+/// `y = x W^T + b` as one GEMM that accumulates onto the bias (no separate broadcast pass).
+/// Under bf16 the GEMM reads the weight packed once in `cache` (or packed per call without one).
+struct LinearOp {
+    compute: Compute,
+    cache: Option<PackedCache>,
+}
+
+impl LinearOp {
+    fn new(compute: Compute, cache: Option<&PackedCache>) -> Self {
+        Self {
+            compute,
+            cache: cache.cloned(),
+        }
+    }
+}
+
+/// What a linear layer's GEMM accumulates onto.
+#[derive(Clone, Copy)]
+enum Accumulate<'a> {
+    Nothing,
+    Bias(&'a [f32]),
+    /// A residual stream (same shape as the output), plus the bias if any.
+    Residual(&'a [f32], Option<&'a [f32]>),
+}
+
+fn linear_cpu(
+    op: &LinearOp,
+    x: &[f32],
+    xl: &Layout,
+    w: &[f32],
+    onto: Accumulate,
+    out_features: usize,
+) -> CResult<(CpuStorage, Shape)> {
+    let dims = xl.shape().dims();
+    let in_features = *dims.last().unwrap_or(&0);
+    let rows = xl.shape().elem_count() / in_features.max(1);
+    let mut dst = vec![0f32; rows * out_features];
+    let rows_per_task = (CHUNK / out_features.max(1)).max(1);
+    match onto {
+        Accumulate::Nothing => {}
+        Accumulate::Bias(b) => dst
+            .par_chunks_mut(out_features)
+            .for_each(|row| row.copy_from_slice(b)),
+        Accumulate::Residual(r, bias) => dst
+            .par_chunks_mut(rows_per_task * out_features)
+            .zip(r.par_chunks(rows_per_task * out_features))
+            .for_each(|(d, r)| match bias {
+                Some(b) => with_best_simd!(for (drow, rrow) in d
+                    .chunks_exact_mut(out_features)
+                    .zip(r.chunks_exact(out_features))
+                {
+                    for ((o, rv), bv) in drow.iter_mut().zip(rrow).zip(b) {
+                        *o = rv + bv;
+                    }
+                }),
+                None => d.copy_from_slice(r),
+            }),
+    }
+    let read_dst = !matches!(onto, Accumulate::Nothing);
+    match (rows > 0 && out_features > 0, op.compute) {
+        (false, _) => {}
+        (true, Compute::Bf16(kernel)) => {
+            let pack = || vec![PackedB::from_linear_weight(w, out_features, in_features)];
+            let per_call;
+            let packed = match &op.cache {
+                Some(cache) => &cache.get_or_pack(pack)[0],
+                None => {
+                    per_call = pack();
+                    &per_call[0]
+                }
+            };
+            // SAFETY: x is `rows x in` row-major and dst `rows x out`, matching the strides.
+            unsafe {
+                bf16::gemm::matmul_packed(
+                    kernel,
+                    rows,
+                    out_features,
+                    dst.as_mut_ptr(),
+                    1,
+                    out_features as isize,
+                    read_dst,
+                    x.as_ptr(),
+                    1,
+                    in_features as isize,
+                    packed,
+                    1.0,
+                    1.0,
+                    true,
+                );
+            }
+        }
+        (true, Compute::F32) => {
+            // `gemm` takes dot-product paths for tiny problems (one row, or rows x out <=
+            // 256), which sum in another order than its main kernel. Padding the rows keeps
+            // every call on the main kernel, so a row's result does not depend on how many
+            // rows are batched with it (the server batches requests).
+            let padded_rows = rows.max(2).max(256 / out_features + 1);
+            if padded_rows > rows {
+                let mut x_padded = vec![0f32; padded_rows * in_features];
+                x_padded[..x.len()].copy_from_slice(x);
+                let mut dst_padded = vec![0f32; padded_rows * out_features];
+                dst_padded[..dst.len()].copy_from_slice(&dst);
+                f32_linear_gemm(
+                    (padded_rows, in_features, out_features),
+                    &x_padded,
+                    w,
+                    &mut dst_padded,
+                    read_dst,
+                );
+                let used = dst.len();
+                dst.copy_from_slice(&dst_padded[..used]);
+            } else {
+                f32_linear_gemm((rows, in_features, out_features), x, w, &mut dst, read_dst);
+            }
+        }
+    }
+    let mut out_dims = dims.to_vec();
+    *out_dims
+        .last_mut()
+        .expect("linear input has a last dimension") = out_features;
+    Ok((CpuStorage::F32(dst), Shape::from_dims(&out_dims)))
+}
+
+/// `dst (+)= x W^T` in f32 with `gemm`: `x` is `rows x in`, `w` is `[out, in]` and `dst` is
+/// `rows x out`, all contiguous row-major.
+fn f32_linear_gemm(
+    (rows, in_features, out_features): (usize, usize, usize),
+    x: &[f32],
+    w: &[f32],
+    dst: &mut [f32],
+    read_dst: bool,
+) {
+    assert!(
+        x.len() >= rows * in_features
+            && w.len() >= out_features * in_features
+            && dst.len() >= rows * out_features,
+        "linear buffers smaller than their shapes"
+    );
+    // SAFETY: the asserted sizes make the pointers cover `rows x in`, `out x in` and
+    // `rows x out` contiguous row-major buffers, matching the strides passed.
+    unsafe {
+        gemm::gemm(
+            rows,
+            out_features,
+            in_features,
+            dst.as_mut_ptr(),
+            1,
+            out_features as isize,
+            read_dst,
+            x.as_ptr(),
+            1,
+            in_features as isize,
+            // W is [out, in] row-major, so W^T has column stride `in` and row stride 1.
+            w.as_ptr(),
+            in_features as isize,
+            1,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm_parallelism(),
+        );
+    }
+}
+
+pub fn gemm_parallelism() -> gemm::Parallelism {
+    match rayon::current_num_threads() {
+        0 | 1 => gemm::Parallelism::None,
+        n => gemm::Parallelism::Rayon(n),
+    }
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "unidwm-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        linear_cpu(self, x, l1, w, Accumulate::Nothing, l2.dims()[0])
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = linear_backward(x, w, grad, false)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// Gradients of `y = x W^T (+ b)` from `dy`: `dx = dy W`, `dW = dy^T x` and, with `bias`,
+/// `db` the column sums of `dy`.
+fn linear_backward(
+    x: &Tensor,
+    w: &Tensor,
+    grad: &Tensor,
+    bias: bool,
+) -> CResult<(Tensor, Tensor, Option<Tensor>)> {
+    let (out_features, in_features) = w.dims2()?;
+    let rows = x.elem_count() / in_features.max(1);
+    // Detached: the gradients are plain tensors, not part of the graph.
+    let dy = grad.detach().contiguous()?.reshape((rows, out_features))?;
+    let x2 = x.detach().reshape((rows, in_features))?;
+    let dx = dy.matmul(&w.detach())?.reshape(x.shape())?;
+    let dw = dy.t()?.matmul(&x2)?;
+    let db = if bias {
+        Some(expand::column_sums(&dy)?)
+    } else {
+        None
+    };
+    Ok((dx, dw, db))
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "unidwm-linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        let b = f32_slice(s3, l3, "linear bias")?;
+        linear_cpu(self, x, l1, w, Accumulate::Bias(b), l2.dims()[0])
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = linear_backward(x, w, grad, true)?;
+        Ok((Some(dx), Some(dw), db))
+    }
+}
+
+/// `x W^T + b` for `x` of any rank; `weight` is `[out, in]`.
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> CResult<Tensor> {
+    linear_cached(x, weight, bias, Compute::F32, None)
+}
+
+/// [`linear`], with the weight's bf16 packing kept in `cache` (see [`PackedCache`]).
+pub fn linear_cached(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    compute: Compute,
+    cache: Option<&PackedCache>,
+) -> CResult<Tensor> {
+    let mut all = vec![x, weight];
+    all.extend(bias);
+    if fast_path(&all) {
+        let x = x.contiguous()?;
+        let weight = weight.contiguous()?;
+        let op = LinearOp::new(compute, cache);
+        match bias {
+            Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &op),
+            None => x.apply_op2_no_bwd(&weight, &op),
+        }
+    } else if fused::applies(&all) && x.rank() >= 1 {
+        // Training on the CPU: the same kernel, with a backward pass (one node, no bias
+        // broadcast or reshapes in the graph).
+        let x = x.contiguous()?;
+        let weight = weight.contiguous()?;
+        let op = LinearOp::new(compute, cache);
+        match bias {
+            Some(b) => x.apply_op3(&weight, &b.contiguous()?, op),
+            None => x.apply_op2(&weight, op),
+        }
+    } else {
+        let dims = x.dims().to_vec();
+        let in_features = *dims.last().unwrap_or(&0);
+        let rows = x.elem_count() / in_features.max(1);
+        let y = x.reshape((rows, in_features))?.matmul(&weight.t()?)?;
+        let y = match bias {
+            Some(b) => (&y + expand(b, y.shape())?)?,
+            None => y,
+        };
+        let mut out_dims = dims;
+        *out_dims.last_mut().expect("rank >= 1") = weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+}
+
+/// `residual + x W^T + b` in one GEMM pass (the residual stream is the GEMM's accumulator).
+struct LinearResidualOp {
+    bias: Option<Vec<f32>>,
+    linear: LinearOp,
+}
+
+impl CustomOp3 for LinearResidualOp {
+    fn name(&self) -> &'static str {
+        "unidwm-linear-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        let r = f32_slice(s3, l3, "residual")?;
+        let onto = Accumulate::Residual(r, self.bias.as_deref());
+        linear_cpu(&self.linear, x, l1, w, onto, l2.dims()[0])
+    }
+}
+
+/// `residual + x W^T + b`; `residual` has the output's shape.
+pub fn linear_residual(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    residual: &Tensor,
+) -> CResult<Tensor> {
+    linear_residual_cached(x, weight, bias, residual, Compute::F32, None)
+}
+
+/// [`linear_residual`], with the weight's bf16 packing kept in `cache`.
+pub fn linear_residual_cached(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    residual: &Tensor,
+    compute: Compute,
+    cache: Option<&PackedCache>,
+) -> CResult<Tensor> {
+    let mut all = vec![x, weight, residual];
+    all.extend(bias);
+    if fast_path(&all) {
+        let op = LinearResidualOp {
+            bias: bias.map(|b| b.to_vec1::<f32>()).transpose()?,
+            linear: LinearOp::new(compute, cache),
+        };
+        let y = x.contiguous()?.apply_op3_no_bwd(
+            &weight.contiguous()?,
+            &residual.contiguous()?,
+            &op,
+        )?;
+        if y.dims() != residual.dims() {
+            candle_core::bail!(
+                "linear_residual: output {:?} does not match residual {:?}",
+                y.dims(),
+                residual.dims()
+            );
+        }
+        Ok(y)
+    } else {
+        residual + linear(x, weight, bias)?
+    }
+}

@@ -1,0 +1,264 @@
+//! The fast paths of this module against their composed Candle references.
+
+use super::*;
+use candle_core::{DType, Tensor, D};
+
+use crate::bf16::Compute;
+use crate::testing::{max_abs_diff, uniform};
+
+fn randn(shape: &[usize], seed: u64) -> Tensor {
+    uniform(shape, seed, 3.0)
+}
+
+#[test]
+fn exp_matches_std() {
+    for i in -8700..8800i32 {
+        let x = i as f32 * 0.01;
+        let (a, b) = (fast_exp(x), x.exp());
+        assert!(((a - b) / b).abs() < 3e-7, "exp({x}) = {a}, expected {b}");
+    }
+}
+
+#[test]
+fn activations_match_candle() {
+    let x = randn(&[3, 1000], 1);
+    for op in [Unary::GeluErf, Unary::GeluTanh, Unary::Silu, Unary::Relu] {
+        let fast = op.forward(&x).unwrap();
+        let reference = op.reference(&x).unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 2e-6, "{op:?}");
+    }
+}
+
+#[test]
+fn activation_gradients_match_candle() {
+    let x = randn(&[3, 1000], 8);
+    let weights = randn(&[3, 1000], 9);
+    for op in [Unary::GeluTanh, Unary::Silu] {
+        let grad_of = |f: &dyn Fn(&Tensor) -> CResult<Tensor>| {
+            let var = candle_core::Var::from_tensor(&x).unwrap();
+            let loss = f(var.as_tensor())
+                .unwrap()
+                .mul(&weights)
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            loss.backward()
+                .unwrap()
+                .get(var.as_tensor())
+                .unwrap()
+                .clone()
+        };
+        let fast = grad_of(&|t| op.forward(t));
+        let reference = grad_of(&|t| op.reference(t));
+        assert!(max_abs_diff(&fast, &reference) < 1e-5, "{op:?}");
+    }
+}
+
+#[test]
+fn layer_norm_matches_composition() {
+    let x = (randn(&[7, 96], 2) + 50.0).unwrap();
+    let w = randn(&[96], 3);
+    let b = randn(&[96], 4);
+    let fast = layer_norm(&x, &w, &b, 1e-5).unwrap();
+    let x64 = x.to_dtype(DType::F64).unwrap();
+    let mean = x64.mean_keepdim(D::Minus1).unwrap();
+    let c = x64.broadcast_sub(&mean).unwrap();
+    let var = c.sqr().unwrap().mean_keepdim(D::Minus1).unwrap();
+    let reference = c
+        .broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+        .unwrap()
+        .broadcast_mul(&w.to_dtype(DType::F64).unwrap())
+        .unwrap()
+        .broadcast_add(&b.to_dtype(DType::F64).unwrap())
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
+    assert!(max_abs_diff(&fast, &reference) < 1e-4);
+}
+
+/// A row's result is the same bits however many rows share the call: the server batches
+/// requests and promises the serial answers. Shapes cover gemm's one-row and tiny paths.
+#[test]
+fn linear_rows_do_not_depend_on_the_batch() {
+    for (rows, others, inp, out) in [
+        (1, 2, 64, 128),
+        (8, 16, 128, 3),
+        (1, 1, 4, 128),
+        (3, 60, 33, 17),
+    ] {
+        let x = randn(&[rows, inp], 11);
+        let more = Tensor::cat(&[&x, &randn(&[others, inp], 12)], 0).unwrap();
+        let w = randn(&[out, inp], 13);
+        let b = randn(&[out], 14);
+        let alone = linear(&x, &w, Some(&b)).unwrap();
+        let batched = linear(&more, &w, Some(&b))
+            .unwrap()
+            .narrow(0, 0, rows)
+            .unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert_eq!(
+            bits(&alone),
+            bits(&batched),
+            "{rows}+{others} rows, {inp} -> {out}"
+        );
+    }
+}
+
+#[test]
+fn linear_matches_matmul() {
+    let x = randn(&[2, 5, 33], 5);
+    let w = randn(&[17, 33], 6);
+    let b = randn(&[17], 7);
+    let fast = linear(&x, &w, Some(&b)).unwrap();
+    let reference = x
+        .broadcast_matmul(&w.t().unwrap())
+        .unwrap()
+        .broadcast_add(&b)
+        .unwrap();
+    assert!(max_abs_diff(&fast, &reference) < 1e-4);
+    let fast = linear(&x, &w, None).unwrap();
+    let reference = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+    assert!(max_abs_diff(&fast, &reference) < 1e-4);
+}
+
+/// The training path's own backward pass (`dx = dy W`, `dW = dy^T x`, `db` the column
+/// sums) against Candle's gradients of the composed matmul and broadcast bias.
+#[test]
+fn linear_gradients_match_the_composed_linear() {
+    use candle_core::Var;
+    let x = Var::from_tensor(&randn(&[2, 5, 33], 8)).unwrap();
+    let w = Var::from_tensor(&randn(&[17, 33], 9)).unwrap();
+    let b = Var::from_tensor(&randn(&[17], 10)).unwrap();
+    let weights = randn(&[2, 5, 17], 11);
+    let loss = |y: &Tensor| (y * &weights).unwrap().sqr().unwrap().sum_all().unwrap();
+    for bias in [Some(b.as_tensor()), None] {
+        let ours = linear(&x, &w, bias).unwrap();
+        let composed = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+        let composed = match bias {
+            Some(b) => composed.broadcast_add(b).unwrap(),
+            None => composed,
+        };
+        assert!(max_abs_diff(&ours, &composed) < 1e-4);
+        let (g1, g2) = (
+            loss(&ours).backward().unwrap(),
+            loss(&composed).backward().unwrap(),
+        );
+        let mut vars = vec![&x, &w];
+        if bias.is_some() {
+            vars.push(&b);
+        }
+        for v in vars {
+            let (a, r) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+            crate::testing::assert_close(a, r, 1e-5, &format!("{:?}", v.dims()));
+        }
+        assert_eq!(g1.get(&b).is_some(), bias.is_some());
+    }
+}
+#[test]
+fn linear_residual_matches_composition() {
+    let x = randn(&[2, 5, 33], 11);
+    let w = randn(&[17, 33], 12);
+    let b = randn(&[17], 13);
+    let r = randn(&[2, 5, 17], 14);
+    for bias in [Some(&b), None] {
+        let fast = linear_residual(&x, &w, bias, &r).unwrap();
+        let reference = (&r + linear(&x, &w, bias).unwrap()).unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-5);
+    }
+}
+
+#[test]
+fn packed_self_attention_matches_composition() {
+    let (b, t, heads, hd, prefix) = (2, 7, 3, 8, 2);
+    let qkv = randn(&[b, t, 3 * heads * hd], 15);
+    let angles = randn(&[t - prefix, hd / 2], 16);
+    let angles = Tensor::cat(&[&angles, &angles], 1).unwrap();
+    let (cos, sin) = (angles.cos().unwrap(), angles.sin().unwrap());
+    let fast = packed_self_attention(&qkv, heads, prefix, &cos, &sin, Compute::F32).unwrap();
+    let f64s = |x: &Tensor| x.to_dtype(DType::F64).unwrap();
+    let reference = packed_self_attention(&f64s(&qkv), heads, prefix, &f64s(&cos), &f64s(&sin), Compute::F32)
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
+    assert_eq!(fast.dims(), &[b, t, heads * hd]);
+    assert!(max_abs_diff(&fast, &reference) < 1e-5);
+}
+
+#[test]
+fn attention_matches_composition() {
+    let q = randn(&[2, 3, 6, 8], 8);
+    let k = randn(&[2, 3, 6, 8], 9);
+    let v = randn(&[2, 3, 6, 5], 10);
+    for causal in [false, true] {
+        let fast = attention(&q, &k, &v, 0.3, causal, Compute::F32).unwrap();
+        // Force the composed path by asking for it on an f64 copy.
+        let reference = attention(
+            &q.to_dtype(DType::F64).unwrap(),
+            &k.to_dtype(DType::F64).unwrap(),
+            &v.to_dtype(DType::F64).unwrap(),
+            0.3,
+            causal,
+            Compute::F32,
+        )
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
+        assert!(max_abs_diff(&fast, &reference) < 1e-5, "causal={causal}");
+    }
+    // Causal: the first query sees only the first key, so its output is v[0].
+    let out = attention(&q, &k, &v, 0.3, true, Compute::F32).unwrap();
+    let first = out.narrow(2, 0, 1).unwrap();
+    let v0 = v.narrow(2, 0, 1).unwrap();
+    assert!(max_abs_diff(&first, &v0) < 1e-6);
+}
+
+#[test]
+fn channel_norms_match_compositions() {
+    let x = (randn(&[5, 3, 40], 11) + 2.0).unwrap();
+    let w = randn(&[40], 12);
+    let b = randn(&[40], 13);
+    let r = randn(&[5, 3, 40], 14);
+    for bias in [None, Some(&b)] {
+        for residual in [None, Some(&r)] {
+            let fast = rms_norm(&x, &w, bias, 1e-5, residual).unwrap();
+            let x64 = x.to_dtype(DType::F64).unwrap();
+            let to64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+            let reference = rms_norm(
+                &x64,
+                &to64(&w),
+                bias.map(to64).as_ref(),
+                1e-5,
+                residual.map(to64).as_ref(),
+            )
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+            assert!(max_abs_diff(&fast, &reference) < 1e-5);
+        }
+    }
+    let fast = channel_affine(&x, &w, &b, Some(&r)).unwrap();
+    let reference = ((x.broadcast_mul(&w).unwrap().broadcast_add(&b).unwrap()) + &r).unwrap();
+    assert!(max_abs_diff(&fast, &reference) < 1e-5);
+}
+
+#[test]
+fn glu_silu_and_add_match_compositions() {
+    let x = randn(&[4, 2, 18], 15);
+    let fast = glu_silu(&x).unwrap();
+    let reference = x
+        .narrow(2, 0, 9)
+        .unwrap()
+        .mul(&x.narrow(2, 9, 9).unwrap().silu().unwrap())
+        .unwrap();
+    assert!(max_abs_diff(&fast, &reference) < 1e-5);
+    let y = randn(&[4, 2, 18], 16);
+    assert!(max_abs_diff(&add(&x, &y).unwrap(), &(&x + &y).unwrap()) < 1e-6);
+}

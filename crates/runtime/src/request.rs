@@ -1,0 +1,711 @@
+//! The request contract: one validated request type per task, built by one function
+//! ([`validate`]) from a transport-neutral [`RawRequest`]. HTTP (multipart and JSON), the Open
+//! Inference Protocol (REST and gRPC), `unidwm.v1.WorldModel` and the CLI only map their wire
+//! format to a [`RawRequest`]; every check and every limit lives here, so the transports cannot
+//! drift apart, and the pipeline takes only what passed.
+
+use image::RgbImage;
+
+use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
+pub use unidwm_core::refusal::{quote, Refusal, RequestError};
+use unidwm_models::image_input::{decode_image, image_size, ModelFrame};
+
+/// Most future frames one predict request may ask for.
+pub const MAX_HORIZON: usize = 16;
+/// Most Euler steps one request may ask for.
+pub const MAX_STEPS: usize = 200;
+
+/// The three tasks, before their options are checked.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TaskKind {
+    Plan,
+    Reconstruct,
+    Predict,
+}
+
+impl TaskKind {
+    pub const ALL: [TaskKind; 3] = [TaskKind::Plan, TaskKind::Reconstruct, TaskKind::Predict];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskKind::Plan => "plan",
+            TaskKind::Reconstruct => "reconstruct",
+            TaskKind::Predict => "predict",
+        }
+    }
+
+    /// The options ([`RawOptions`]) this task takes.
+    pub fn options(self) -> &'static [&'static str] {
+        match self {
+            TaskKind::Plan => &["steps", "seed"],
+            TaskKind::Reconstruct => &[],
+            TaskKind::Predict => &["horizon", "steps", "seed"],
+        }
+    }
+
+    /// By name (the OIP `task` parameter).
+    pub fn parse(field: &str, text: &str) -> Result<Self, RequestError> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name().eq_ignore_ascii_case(text.trim()))
+            .ok_or_else(|| {
+                RequestError::malformed(
+                    field,
+                    format!(
+                        "{field}: unknown task `{}` (expected plan, reconstruct or predict)",
+                        quote(text)
+                    ),
+                )
+            })
+    }
+}
+
+/// Pixels per frame accepted by default (`--max-image-pixels`): a 32-megapixel frame, four
+/// times a 4K camera's.
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 1 << 25;
+
+/// What the model takes (its history length and input size, from its config) and how large a
+/// frame may be.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ModelLimits {
+    pub history_frames: usize,
+    /// `(height, width)` the static encoder reads: frames are resized to it as they are decoded.
+    pub input_size: (usize, usize),
+    /// Width x height of one frame, checked from the image header before decoding.
+    pub max_image_pixels: u64,
+}
+
+impl ModelLimits {
+    pub fn new(history_frames: usize, input_size: (usize, usize)) -> Self {
+        Self {
+            history_frames,
+            input_size,
+            max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
+        }
+    }
+}
+
+/// A number as a transport carried it: parsed and range-checked here.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RawNumber {
+    Int(i64),
+    Unsigned(u64),
+    /// Query strings and string parameters.
+    Text(String),
+    /// A value of another type; the text says which.
+    Other(String),
+}
+
+/// The options of a request as given; absent ones take the model's defaults.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RawOptions {
+    pub horizon: Option<RawNumber>,
+    pub steps: Option<RawNumber>,
+    pub seed: Option<RawNumber>,
+}
+
+/// One history frame as a transport carried it.
+pub enum RawFrame {
+    /// A PNG or JPEG file.
+    Encoded { name: String, bytes: Vec<u8> },
+    /// Pixels already (OIP's UINT8 tensors).
+    Decoded(RgbImage),
+}
+
+/// The `ego` of a request as given.
+#[derive(Default)]
+pub enum RawEgo {
+    #[default]
+    Absent,
+    /// JSON text (a multipart part, a JSON body field, a CLI file).
+    Json(String),
+    /// Already structured (gRPC messages, OIP tensors).
+    Given(EgoInput),
+}
+
+/// A request before any check: what every transport extracts from its wire format.
+#[derive(Default)]
+pub struct RawRequest {
+    pub frames: Vec<RawFrame>,
+    pub ego: RawEgo,
+    pub command: Option<String>,
+    pub options: RawOptions,
+}
+
+/// The checked history every task reads: 1 to `history_frames` frames that arrived at one
+/// size, oldest first, resized to the model's input size; one finite ego status per frame, and
+/// the current command.
+#[derive(Clone, Debug)]
+pub struct History {
+    frames: Vec<ModelFrame>,
+    ego: Vec<EgoStatus>,
+    command: DrivingCommand,
+}
+
+impl History {
+    /// A history of decoded images (the CLI, the evaluator, tests): each is checked, then
+    /// resized to the model's input size as [`validate`] does it.
+    pub fn from_images(
+        images: &[RgbImage],
+        ego: EgoInput,
+        command: DrivingCommand,
+        limits: &ModelLimits,
+    ) -> Result<Self, RequestError> {
+        check_frame_count(images.len(), limits)?;
+        let frames = images
+            .iter()
+            .map(|image| {
+                check_frame_size("frame", image.dimensions(), limits.max_image_pixels)?;
+                Ok(model_frame(image, limits))
+            })
+            .collect::<Result<_, RequestError>>()?;
+        Self::new(frames, ego, command, limits)
+    }
+
+    /// The one check of a history, whatever built it (a transport, the CLI, the evaluator).
+    pub fn new(
+        frames: Vec<ModelFrame>,
+        ego: EgoInput,
+        command: DrivingCommand,
+        limits: &ModelLimits,
+    ) -> Result<Self, RequestError> {
+        check_frame_count(frames.len(), limits)?;
+        let first = frames[0].source_size();
+        if let Some((i, f)) = frames
+            .iter()
+            .enumerate()
+            .find(|(_, f)| f.source_size() != first)
+        {
+            let (w, h) = f.source_size();
+            return Err(RequestError::unacceptable(
+                "frames",
+                format!(
+                    "frames differ in size: frame 0 is {}x{}, frame {i} is {w}x{h} (width x height)",
+                    first.0, first.1,
+                ),
+            ));
+        }
+        if let Some(f) = frames.iter().find(|f| f.size() != limits.input_size) {
+            let (h, w) = f.size();
+            return Err(RequestError::unacceptable(
+                "frames",
+                format!(
+                    "a frame resized to {w}x{h}, where the model reads {}x{} (width x height)",
+                    limits.input_size.1, limits.input_size.0
+                ),
+            ));
+        }
+        let n = frames.len();
+        let ego = match ego {
+            EgoInput::One(s) => vec![s; n],
+            EgoInput::PerFrame(v) if v.len() == n => v,
+            EgoInput::PerFrame(v) => {
+                return Err(RequestError::unacceptable(
+                    "ego",
+                    format!(
+                        "ego: {} statuses for {n} frames (give one object, or a list with one per frame)",
+                        v.len()
+                    ),
+                ))
+            }
+        };
+        if let Some(i) = ego
+            .iter()
+            .position(|s| s.values().iter().any(|v| !v.is_finite()))
+        {
+            return Err(RequestError::unacceptable(
+                "ego",
+                format!("ego: status {i} has a NaN or infinite value"),
+            ));
+        }
+        Ok(Self {
+            frames,
+            ego,
+            command,
+        })
+    }
+
+    /// Oldest first, at the model's input size.
+    pub fn frames(&self) -> &[ModelFrame] {
+        &self.frames
+    }
+
+    /// `(width, height)` the frames arrived at.
+    pub fn source_size(&self) -> (u32, u32) {
+        self.frames[0].source_size()
+    }
+
+    /// One status per frame.
+    pub fn ego(&self) -> &[EgoStatus] {
+        &self.ego
+    }
+
+    pub fn command(&self) -> DrivingCommand {
+        self.command
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+}
+
+/// The diffusion sampling of a request: Euler steps of the task's DiT (the model's default
+/// when `None`) and the noise seed (the same seed gives the same outputs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Sampling {
+    steps: Option<usize>,
+    seed: u64,
+}
+
+impl Sampling {
+    pub fn new(steps: Option<usize>, seed: u64) -> Result<Self, RequestError> {
+        if let Some(s) = steps {
+            in_range("steps", s as u64, MAX_STEPS)?;
+        }
+        Ok(Self { steps, seed })
+    }
+
+    pub fn steps(&self) -> Option<usize> {
+        self.steps
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+}
+
+/// Plan: the trajectory after the history.
+#[derive(Clone, Debug)]
+pub struct PlanRequest {
+    pub history: History,
+    /// Of the trajectory DiT.
+    pub sampling: Sampling,
+}
+
+/// Reconstruct: depth, points and ego poses of every history frame.
+#[derive(Clone, Debug)]
+pub struct ReconstructRequest {
+    pub history: History,
+}
+
+/// Predict: the next `horizon` frames (and the plan).
+#[derive(Clone, Debug)]
+pub struct PredictRequest {
+    pub history: History,
+    horizon: usize,
+    /// Of the frame DiT; the plan uses the model's default steps and the same seed.
+    pub sampling: Sampling,
+}
+
+impl PredictRequest {
+    pub fn new(history: History, horizon: usize, sampling: Sampling) -> Result<Self, RequestError> {
+        in_range("horizon", horizon as u64, MAX_HORIZON)?;
+        Ok(Self {
+            history,
+            horizon,
+            sampling,
+        })
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+}
+
+/// A task's validated request, built from its history and checked options.
+pub trait TaskInput: Sized + Send + 'static {
+    const KIND: TaskKind;
+    fn from_parts(history: History, options: &Options) -> Result<Self, RequestError>;
+    fn history(&self) -> &History;
+}
+
+impl TaskInput for PlanRequest {
+    const KIND: TaskKind = TaskKind::Plan;
+    fn from_parts(history: History, options: &Options) -> Result<Self, RequestError> {
+        Ok(Self {
+            history,
+            sampling: Sampling::new(options.steps, options.seed)?,
+        })
+    }
+    fn history(&self) -> &History {
+        &self.history
+    }
+}
+
+impl TaskInput for ReconstructRequest {
+    const KIND: TaskKind = TaskKind::Reconstruct;
+    fn from_parts(history: History, _: &Options) -> Result<Self, RequestError> {
+        Ok(Self { history })
+    }
+    fn history(&self) -> &History {
+        &self.history
+    }
+}
+
+impl TaskInput for PredictRequest {
+    const KIND: TaskKind = TaskKind::Predict;
+    fn from_parts(history: History, options: &Options) -> Result<Self, RequestError> {
+        let sampling = Sampling::new(options.steps, options.seed)?;
+        PredictRequest::new(history, options.horizon, sampling)
+    }
+    fn history(&self) -> &History {
+        &self.history
+    }
+}
+
+/// Checks and decodes a raw request for task `T`: options and command first, the frame count
+/// before any frame is decoded, then the frames (one at a time, each resized to the model's
+/// input size as it is decoded) and the history.
+pub fn validate<T: TaskInput>(raw: RawRequest, limits: &ModelLimits) -> Result<T, RequestError> {
+    let options = Options::parse(T::KIND, &raw.options)?;
+    let command = parse_command(raw.command.as_deref())?;
+    let ego = parse_ego(raw.ego)?;
+    check_frame_count(raw.frames.len(), limits)?;
+    let frames = decode_frames(raw.frames, limits)?;
+    let history = History::new(frames, ego, command, limits)?;
+    T::from_parts(history, &options)
+}
+
+fn check_frame_count(n: usize, limits: &ModelLimits) -> Result<(), RequestError> {
+    if n == 0 || n > limits.history_frames {
+        return Err(RequestError::unacceptable(
+            "frames",
+            format!(
+                "{n} frames given; the model takes 1 to {} history frames, oldest first",
+                limits.history_frames
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Refuses a frame of no pixels, or of more than `max_pixels` (read from its header, before a
+/// small file that declares a huge image is decoded).
+fn check_frame_size(name: &str, (w, h): (u32, u32), max_pixels: u64) -> Result<(), RequestError> {
+    let pixels = u64::from(w) * u64::from(h);
+    if pixels == 0 {
+        return Err(RequestError::unacceptable(
+            "frames",
+            format!("{}: {w}x{h} is an empty image", quote(name)),
+        ));
+    }
+    if pixels > max_pixels {
+        return Err(RequestError::unacceptable(
+            "frame",
+            format!(
+                "{}: {w}x{h} is {pixels} pixels, over the server's {max_pixels}-pixel limit \
+                 (--max-image-pixels)",
+                quote(name)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn model_frame(image: &RgbImage, limits: &ModelLimits) -> ModelFrame {
+    let (height, width) = limits.input_size;
+    ModelFrame::from_rgb(image, height, width)
+}
+
+/// Decodes and resizes the frames one at a time, each full-size image dropped as soon as it is
+/// resized: a request then holds model-size frames, and at most one frame at its full size.
+fn decode_frames(
+    frames: Vec<RawFrame>,
+    limits: &ModelLimits,
+) -> Result<Vec<ModelFrame>, RequestError> {
+    frames
+        .into_iter()
+        .map(|f| match f {
+            RawFrame::Encoded { name, bytes } => {
+                let malformed = |e: unidwm_core::Error| RequestError::malformed("frame", e.to_string());
+                let size = image_size(&bytes, &name).map_err(malformed)?;
+                check_frame_size(&name, size, limits.max_image_pixels)?;
+                let image = decode_image(&bytes, &name).map_err(malformed)?;
+                drop(bytes);
+                Ok(model_frame(&image, limits))
+            }
+            RawFrame::Decoded(image) => {
+                check_frame_size("frame", image.dimensions(), limits.max_image_pixels)?;
+                Ok(model_frame(&image, limits))
+            }
+        })
+        .collect()
+}
+
+/// The checked options of a task (defaults filled in).
+pub struct Options {
+    horizon: usize,
+    steps: Option<usize>,
+    seed: u64,
+}
+
+impl Options {
+    fn parse(task: TaskKind, raw: &RawOptions) -> Result<Self, RequestError> {
+        let given = [
+            ("horizon", &raw.horizon),
+            ("steps", &raw.steps),
+            ("seed", &raw.seed),
+        ];
+        if let Some((name, _)) = given
+            .iter()
+            .find(|(name, v)| v.is_some() && !task.options().contains(name))
+        {
+            return Err(RequestError::malformed(
+                name,
+                format!(
+                    "{name}: {} takes no `{name}` option (it takes: {})",
+                    task.name(),
+                    if task.options().is_empty() {
+                        "none".to_string()
+                    } else {
+                        task.options().join(", ")
+                    }
+                ),
+            ));
+        }
+        let horizon = match &raw.horizon {
+            Some(v) => in_range("horizon", number("horizon", v)?, MAX_HORIZON)?,
+            None => 1,
+        };
+        let steps = match &raw.steps {
+            Some(v) => Some(in_range("steps", number("steps", v)?, MAX_STEPS)?),
+            None => None,
+        };
+        let seed = match &raw.seed {
+            Some(v) => number("seed", v)?,
+            None => 0,
+        };
+        Ok(Self {
+            horizon,
+            steps,
+            seed,
+        })
+    }
+}
+
+/// A non-negative integer.
+fn number(name: &str, raw: &RawNumber) -> Result<u64, RequestError> {
+    let not_a_number = |what: String| {
+        RequestError::malformed(
+            name,
+            format!("{name}: {what} is not a non-negative integer"),
+        )
+    };
+    match raw {
+        RawNumber::Unsigned(v) => Ok(*v),
+        RawNumber::Int(v) => u64::try_from(*v).map_err(|_| not_a_number(v.to_string())),
+        RawNumber::Text(t) => t
+            .trim()
+            .parse::<u64>()
+            .map_err(|_| not_a_number(format!("`{}`", quote(t)))),
+        RawNumber::Other(what) => Err(not_a_number(quote(what))),
+    }
+}
+
+fn in_range(name: &str, v: u64, max: usize) -> Result<usize, RequestError> {
+    if v == 0 || v > max as u64 {
+        return Err(RequestError::unacceptable(
+            name,
+            format!("{name}: {v} is out of range (1 to {max})"),
+        ));
+    }
+    Ok(v as usize)
+}
+
+/// The `command` field; absent or empty means `unknown`.
+pub fn parse_command(text: Option<&str>) -> Result<DrivingCommand, RequestError> {
+    match text.map(str::trim) {
+        None | Some("") => Ok(DrivingCommand::Unknown),
+        Some(t) => t.parse().map_err(|_| {
+            RequestError::malformed(
+                "command",
+                format!(
+                    "unknown driving command `{}` (expected left, straight, right or unknown)",
+                    quote(t)
+                ),
+            )
+        }),
+    }
+}
+
+fn parse_ego(raw: RawEgo) -> Result<EgoInput, RequestError> {
+    match raw {
+        RawEgo::Absent => Ok(EgoInput::default()),
+        RawEgo::Json(text) if text.trim().is_empty() || text.trim() == "null" => {
+            Ok(EgoInput::default())
+        }
+        RawEgo::Json(text) => parse_ego_json(&text),
+        RawEgo::Given(ego) => Ok(ego),
+    }
+}
+
+/// The `ego` JSON: one status object for every frame, or a list with one per frame. Parsed
+/// once, as a value, so each problem names the entry at fault.
+pub fn parse_ego_json(text: &str) -> Result<EgoInput, RequestError> {
+    let value: serde_json::Value = serde_json::from_str(text).map_err(|_| {
+        RequestError::malformed("ego", format!("ego: not valid JSON: `{}`", quote(text)))
+    })?;
+    let one = |v: serde_json::Value, at: String| {
+        serde_json::from_value::<EgoStatus>(v)
+            .map_err(|e| RequestError::unacceptable("ego", format!("ego: {at}{e}")))
+    };
+    match value {
+        serde_json::Value::Array(items) => items
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| one(v, format!("entry {i}: ")))
+            .collect::<Result<Vec<_>, _>>()
+            .map(EgoInput::PerFrame),
+        v @ serde_json::Value::Object(_) => Ok(EgoInput::One(one(v, String::new())?)),
+        _ => Err(RequestError::unacceptable(
+            "ego",
+            "ego: expected an ego status object or an array of them",
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LIMITS: ModelLimits = ModelLimits {
+        history_frames: 4,
+        input_size: (4, 8),
+        max_image_pixels: 64,
+    };
+
+    fn frame(w: u32, h: u32) -> RawFrame {
+        RawFrame::Decoded(RgbImage::new(w, h))
+    }
+
+    fn raw(frames: Vec<RawFrame>) -> RawRequest {
+        RawRequest {
+            frames,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_plan_takes_steps_and_seed_and_predict_a_horizon() {
+        let mut r = raw(vec![frame(8, 4), frame(8, 4)]);
+        r.options.steps = Some(RawNumber::Text("3".into()));
+        r.options.seed = Some(RawNumber::Unsigned(7));
+        let plan: PlanRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!((plan.sampling.steps(), plan.sampling.seed()), (Some(3), 7));
+        assert_eq!(plan.history.ego().len(), 2);
+        let mut r = raw(vec![frame(8, 4)]);
+        r.options.horizon = Some(RawNumber::Int(2));
+        let p: PredictRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!(p.horizon(), 2);
+    }
+
+    #[test]
+    fn each_problem_names_its_field_and_refusal() {
+        let check = |task, r: RawRequest, field: &str, refusal| {
+            let e = match task {
+                TaskKind::Plan => validate::<PlanRequest>(r, &LIMITS).err(),
+                TaskKind::Reconstruct => validate::<ReconstructRequest>(r, &LIMITS).err(),
+                TaskKind::Predict => validate::<PredictRequest>(r, &LIMITS).err(),
+            }
+            .expect("refused");
+            assert_eq!((e.field.as_str(), e.refusal), (field, refusal), "{e}");
+        };
+        use Refusal::*;
+        check(TaskKind::Plan, raw(vec![]), "frames", Unacceptable);
+        check(
+            TaskKind::Plan,
+            raw((0..5).map(|_| frame(2, 2)).collect()),
+            "frames",
+            Unacceptable,
+        );
+        check(
+            TaskKind::Plan,
+            raw(vec![frame(2, 2), frame(3, 2)]),
+            "frames",
+            Unacceptable,
+        );
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.horizon = Some(RawNumber::Int(2));
+        check(TaskKind::Plan, r, "horizon", Malformed);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.steps = Some(RawNumber::Int(0));
+        check(TaskKind::Plan, r, "steps", Unacceptable);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.seed = Some(RawNumber::Int(-1));
+        check(TaskKind::Plan, r, "seed", Malformed);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.options.horizon = Some(RawNumber::Unsigned(MAX_HORIZON as u64 + 1));
+        check(TaskKind::Predict, r, "horizon", Unacceptable);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.command = Some("sideways".into());
+        check(TaskKind::Plan, r, "command", Malformed);
+        let mut r = raw(vec![frame(2, 2), frame(2, 2)]);
+        r.ego = RawEgo::Json(r#"[{"velocity":[1,0]}]"#.into());
+        check(TaskKind::Plan, r, "ego", Unacceptable);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.ego = RawEgo::Json("{not json".into());
+        check(TaskKind::Plan, r, "ego", Malformed);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.ego = RawEgo::Given(EgoInput::One(EgoStatus::from_values([
+            f32::NAN,
+            0.0,
+            0.0,
+            0.0,
+        ])));
+        check(TaskKind::Plan, r, "ego", Unacceptable);
+        let r = raw(vec![RawFrame::Encoded {
+            name: "frame 0".into(),
+            bytes: b"not an image".to_vec(),
+        }]);
+        check(TaskKind::Plan, r, "frame", Malformed);
+    }
+
+    #[test]
+    fn a_frame_over_the_pixel_limit_is_refused_before_decoding() {
+        // A PNG header that declares 60000 x 60000 pixels and holds no image data.
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&60_000u32.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+        let mut png = b"\x89PNG\r\n\x1a\n\0\0\0\r".to_vec();
+        png.extend_from_slice(&ihdr);
+        png.extend_from_slice(&crate::export::crc32(&ihdr).to_be_bytes());
+        // The decoder reads up to the first image data chunk: an empty one, then the end.
+        for chunk in [b"IDAT", b"IEND"] {
+            png.extend_from_slice(&[0, 0, 0, 0]);
+            png.extend_from_slice(chunk);
+            png.extend_from_slice(&crate::export::crc32(chunk).to_be_bytes());
+        }
+        let r = raw(vec![RawFrame::Encoded {
+            name: "bomb.png".into(),
+            bytes: png,
+        }]);
+        let e = validate::<PlanRequest>(r, &LIMITS).unwrap_err();
+        assert_eq!(
+            (e.field.as_str(), e.refusal),
+            ("frame", Refusal::Unacceptable),
+            "{}",
+            e.message
+        );
+        assert!(e.message.contains("60000x60000"), "{}", e.message);
+        let e = validate::<PlanRequest>(raw(vec![frame(9, 8)]), &LIMITS).unwrap_err();
+        assert_eq!(e.field, "frame");
+        assert!(validate::<PlanRequest>(raw(vec![frame(8, 8)]), &LIMITS).is_ok());
+    }
+
+    #[test]
+    fn null_or_empty_ego_means_absent_and_long_input_is_quoted_short() {
+        let mut r = raw(vec![frame(2, 2)]);
+        r.ego = RawEgo::Json("null".into());
+        let req: ReconstructRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!(req.history.ego(), &[EgoStatus::default()]);
+        let mut r = raw(vec![frame(2, 2)]);
+        r.command = Some("x".repeat(1 << 20));
+        let e = validate::<PlanRequest>(r, &LIMITS).unwrap_err();
+        assert!(e.message.len() < 200, "{}", e.message.len());
+    }
+}

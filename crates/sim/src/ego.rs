@@ -1,0 +1,673 @@
+//! Scenario sampling (the route, the lead vehicle, oncoming traffic) and the ego's drive: a
+//! kinematic bicycle model at 20 Hz, pure-pursuit steering along the right-lane centre,
+//! curve-limited speed planning and IDM car following.
+
+use std::f64::consts::{FRAC_PI_2, PI};
+
+use super::road::{Path, Piece, Roads, JUNCTION_HALF, LANE_OFFSET};
+use super::Rand;
+use unidwm_core::domain::DrivingCommand;
+
+/// Simulation sub-step (20 Hz).
+pub const DT: f64 = 0.05;
+/// Sub-steps per 2 Hz frame.
+pub const STEPS_PER_FRAME: usize = 10;
+pub const WHEELBASE: f64 = 2.7;
+/// Steering limit (rad).
+pub const MAX_STEER: f64 = 0.6;
+/// Lateral acceleration limit of the speed planner (m/s^2).
+const A_LAT: f64 = 2.5;
+/// Comfortable deceleration towards slower parts of the route (m/s^2).
+const B_PLAN: f64 = 1.8;
+/// Ego front bumper ahead of the rear axle; half the length and width of every vehicle.
+pub const EGO_FRONT: f64 = 3.7;
+pub const VEHICLE_HALF_LEN: f64 = 2.25;
+pub const VEHICLE_HALF_WIDTH: f64 = 0.9;
+/// Ego rear bumper behind the rear axle: the ego is the same 4.5 m x 1.8 m car as the others.
+pub const EGO_REAR: f64 = 2.0 * VEHICLE_HALF_LEN - EGO_FRONT;
+/// Where the ego starts on its path (the road starts 25 m behind it).
+const START_S: f64 = 25.0;
+/// Substeps of history before the last history frame plus warm-up.
+const MIN_T0: usize = 90;
+const FUTURE_STEPS: usize = 8 * STEPS_PER_FRAME;
+
+/// What a sequence shows, as sampled from its seed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Scenario {
+    /// A 4-way junction; `distance` is the planned distance (m) from the ego's rear axle to
+    /// the junction's entry edge at the last history frame (negative: inside it).
+    Intersection { turn: DrivingCommand, distance: f32 },
+    /// A curve of centreline `radius` (m) turning `angle` rad (left positive); `distance` to
+    /// its start at the last history frame (negative: inside or past it).
+    Curve {
+        radius: f32,
+        angle: f32,
+        distance: f32,
+    },
+    /// A straight road with a lead vehicle in the ego's lane.
+    LeadVehicle {
+        mode: LeadMode,
+        /// Initial bumper-to-bumper gap at the start of the warm-up (m).
+        initial_gap: f32,
+        /// The lead's initial speed (m/s).
+        speed: f32,
+    },
+}
+
+/// The lead vehicle's speed profile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LeadMode {
+    /// Constant speed.
+    Cruise,
+    /// Brakes to a stop at some time.
+    BrakeToStop,
+    /// Brakes to a lower speed.
+    BrakeToSlow,
+    /// Standing still all along.
+    Stopped,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Lead {
+    s0: f64,
+    v0: f64,
+    t_brake: f64,
+    decel: f64,
+    v_final: f64,
+}
+
+impl Lead {
+    fn speed(&self, t: f64) -> f64 {
+        if t < self.t_brake {
+            self.v0
+        } else {
+            (self.v0 - self.decel * (t - self.t_brake)).max(self.v_final)
+        }
+    }
+}
+
+/// Another moving (or waiting) vehicle, which does not interact with the ego.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Mover {
+    /// In the oncoming lane of the ego's route, `s_rel` metres ahead of the ego (along its path)
+    /// at the last history frame, driving towards it at `v`.
+    OnPath { s_rel: f64, v: f64 },
+    /// Along a straight lane line through (x, y) in direction (dx, dy), at `q0` metres along it
+    /// at the last history frame, at speed `v`.
+    OnLine {
+        x: f64,
+        y: f64,
+        dx: f64,
+        dy: f64,
+        q0: f64,
+        v: f64,
+    },
+}
+
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct JunctionInfo {
+    pub entry_s: f64,
+    pub exit_s: f64,
+    pub turn: DrivingCommand,
+}
+
+enum Stop {
+    AtS(f64),
+    AtStep(usize),
+}
+
+pub(crate) struct Route {
+    pub path: Path,
+    pub roads: Roads,
+    pub junction: Option<JunctionInfo>,
+    pub lead: Option<Lead>,
+    pub movers: Vec<Mover>,
+    pub scenario: Scenario,
+    pub target_speed: f64,
+    stop: Stop,
+}
+
+fn left(h: f64) -> (f64, f64) {
+    (-h.sin(), h.cos())
+}
+
+fn add_straight(path: &mut Path, roads: &mut Roads, len: f64) {
+    let (x, y, h) = path.end();
+    let (lx, ly) = left(h);
+    roads.add(Piece::straight(
+        x + lx * LANE_OFFSET,
+        y + ly * LANE_OFFSET,
+        h,
+        len,
+    ));
+    path.push(0.0, len, f64::INFINITY);
+}
+
+/// A curve of centreline radius `r` turning `sweep` rad, left for sign = +1.
+fn add_curve(path: &mut Path, roads: &mut Roads, r: f64, sweep: f64, sign: f64) {
+    let (x, y, h) = path.end();
+    let (lx, ly) = left(h);
+    let (clx, cly) = (x + lx * LANE_OFFSET, y + ly * LANE_OFFSET);
+    let (cx, cy) = (clx + lx * sign * r, cly + ly * sign * r);
+    roads.add(Piece::Curve {
+        cx,
+        cy,
+        r,
+        phi0: (cly - cy).atan2(clx - cx),
+        sweep,
+        sign,
+    });
+    let r_ego = r + sign * LANE_OFFSET;
+    path.push(sign / r_ego, sweep * r_ego, f64::INFINITY);
+}
+
+/// A junction entered at the path's end; returns its centre and the entry heading.
+fn add_junction(
+    path: &mut Path,
+    roads: &mut Roads,
+    turn: DrivingCommand,
+    cap: f64,
+) -> (f64, f64, f64) {
+    let (x, y, h) = path.end();
+    let (lx, ly) = left(h);
+    let (cx, cy) = (
+        x + lx * LANE_OFFSET + h.cos() * JUNCTION_HALF,
+        y + ly * LANE_OFFSET + h.sin() * JUNCTION_HALF,
+    );
+    roads.add(Piece::junction(cx, cy, h));
+    let out_arm = match turn {
+        DrivingCommand::Left => {
+            let r = JUNCTION_HALF + LANE_OFFSET;
+            path.push(1.0 / r, r * FRAC_PI_2, cap);
+            1
+        }
+        DrivingCommand::Right => {
+            let r = JUNCTION_HALF - LANE_OFFSET;
+            path.push(-1.0 / r, r * FRAC_PI_2, cap);
+            3
+        }
+        _ => {
+            path.push(0.0, 2.0 * JUNCTION_HALF, f64::INFINITY);
+            0
+        }
+    };
+    for arm in [0, 1, 3] {
+        if arm == out_arm {
+            continue;
+        }
+        let a = h + arm as f64 * FRAC_PI_2;
+        roads.add(Piece::straight(
+            cx + a.cos() * JUNCTION_HALF,
+            cy + a.sin() * JUNCTION_HALF,
+            a,
+            110.0,
+        ));
+    }
+    (cx, cy, h)
+}
+
+/// Vehicles waiting at the junction on the arm in direction `a` (pointing out of the junction).
+fn waiting_queue(r: &mut Rand, movers: &mut Vec<Mover>, cx: f64, cy: f64, a: f64) {
+    let n = r.below(3);
+    let (dx, dy) = (-a.cos(), -a.sin());
+    // Right of the travel direction (towards the junction).
+    let (rx, ry) = (dy, -dx);
+    for i in 0..n {
+        movers.push(Mover::OnLine {
+            x: cx + rx * LANE_OFFSET,
+            y: cy + ry * LANE_OFFSET,
+            dx,
+            dy,
+            q0: -(JUNCTION_HALF + 1.5 + VEHICLE_HALF_LEN) - 7.0 * i as f64 - r.range(0.0, 1.5),
+            v: 0.0,
+        });
+    }
+}
+
+pub(crate) fn sample_route(seed: u64, command: Option<DrivingCommand>) -> Route {
+    let mut r = Rand::new(seed, "sim.route");
+    let kind = match command {
+        Some(_) => 0,
+        None => r.below(3),
+    };
+    let target_speed = r.range(6.0, 14.0);
+    let turn_speed = r.range(5.0, 7.0);
+    let yaw0 = r.range(-PI, PI);
+    let mut path = Path::new(0.0, 0.0, yaw0);
+    let mut roads = Roads::default();
+    let mut movers = Vec::new();
+    // Distance travelled from the start to the last history frame (at most target speed).
+    let approach = target_speed * 4.5 + 10.0 + r.range(0.0, 20.0);
+    // Where the feature starts given the wanted distance to it at the last history frame.
+    let place = |distance: f64| {
+        let mut s_target = START_S + approach;
+        let mut s_feature = s_target + distance;
+        if s_feature < 30.0 {
+            s_target += 30.0 - s_feature;
+            s_feature = 30.0;
+        }
+        (s_target, s_feature)
+    };
+    match kind {
+        0 => {
+            let turn = command.unwrap_or_else(|| {
+                [
+                    DrivingCommand::Left,
+                    DrivingCommand::Straight,
+                    DrivingCommand::Right,
+                ][r.below(3)]
+            });
+            let distance = if command.is_some() {
+                r.range(0.0, 20.0)
+            } else {
+                r.range(-8.0, 40.0)
+            };
+            let (s_target, s_feature) = place(distance);
+            add_straight(&mut path, &mut roads, s_feature);
+            let entry_s = path.len();
+            let (cx, cy, h) = add_junction(&mut path, &mut roads, turn, turn_speed);
+            let exit_s = path.len();
+            add_straight(&mut path, &mut roads, 170.0);
+            // Oncoming traffic through the junction on the straight-ahead arm (never crossing
+            // a left turn), and vehicles waiting on the side arms.
+            if turn != DrivingCommand::Left {
+                let (dx, dy) = (-h.cos(), -h.sin());
+                for _ in 0..r.below(4) {
+                    movers.push(Mover::OnLine {
+                        x: cx + dy * LANE_OFFSET,
+                        y: cy - dx * LANE_OFFSET,
+                        dx,
+                        dy,
+                        q0: r.range(-110.0, 40.0),
+                        v: r.range(5.0, 12.0),
+                    });
+                }
+            }
+            for arm in [1.0, 3.0] {
+                waiting_queue(&mut r, &mut movers, cx, cy, h + arm * FRAC_PI_2);
+            }
+            Route {
+                path,
+                roads,
+                junction: Some(JunctionInfo {
+                    entry_s,
+                    exit_s,
+                    turn,
+                }),
+                lead: None,
+                movers,
+                scenario: Scenario::Intersection {
+                    turn,
+                    distance: distance as f32,
+                },
+                target_speed,
+                stop: Stop::AtS(s_target),
+            }
+        }
+        1 => {
+            let radius = r.range(40.0, 150.0);
+            let sweep = r.range(0.4, 1.6);
+            let sign = if r.chance(0.5) { 1.0 } else { -1.0 };
+            let arc = sweep * (radius + sign * LANE_OFFSET);
+            let distance = r.range(-(arc + 15.0), 35.0);
+            let (s_target, s_feature) = place(distance);
+            add_straight(&mut path, &mut roads, s_feature);
+            add_curve(&mut path, &mut roads, radius, sweep, sign);
+            add_straight(&mut path, &mut roads, 170.0);
+            for _ in 0..r.below(4) {
+                movers.push(Mover::OnPath {
+                    s_rel: r.range(15.0, 160.0),
+                    v: r.range(5.0, 12.0),
+                });
+            }
+            Route {
+                path,
+                roads,
+                junction: None,
+                lead: None,
+                movers,
+                scenario: Scenario::Curve {
+                    radius: radius as f32,
+                    angle: (sign * sweep) as f32,
+                    distance: distance as f32,
+                },
+                target_speed,
+                stop: Stop::AtS(s_target),
+            }
+        }
+        _ => {
+            add_straight(&mut path, &mut roads, 700.0);
+            let mode = match r.below(20) {
+                0..=6 => LeadMode::Cruise,
+                7..=12 => LeadMode::BrakeToStop,
+                13..=15 => LeadMode::BrakeToSlow,
+                _ => LeadMode::Stopped,
+            };
+            let (v0, gap) = match mode {
+                LeadMode::Stopped => (0.0, r.range(35.0, 100.0)),
+                LeadMode::Cruise => (
+                    (target_speed * r.range(0.4, 1.0)).max(3.0),
+                    r.range(10.0, 40.0),
+                ),
+                _ => (
+                    (target_speed * r.range(0.6, 1.0)).max(3.0),
+                    r.range(10.0, 35.0),
+                ),
+            };
+            let (t_brake, decel, v_final) = match mode {
+                LeadMode::BrakeToStop => (r.range(2.0, 8.0), r.range(1.5, 4.0), 0.0),
+                LeadMode::BrakeToSlow => {
+                    (r.range(2.0, 8.0), r.range(1.5, 3.5), v0 * r.range(0.2, 0.6))
+                }
+                _ => (f64::INFINITY, 0.0, v0),
+            };
+            for _ in 0..r.below(4) {
+                movers.push(Mover::OnPath {
+                    s_rel: r.range(15.0, 160.0),
+                    v: r.range(5.0, 12.0),
+                });
+            }
+            let t0 = ((4.5 + r.range(0.0, 2.5)) / DT).round() as usize;
+            Route {
+                path,
+                roads,
+                junction: None,
+                lead: Some(Lead {
+                    s0: START_S + EGO_FRONT + gap + VEHICLE_HALF_LEN,
+                    v0,
+                    t_brake,
+                    decel,
+                    v_final,
+                }),
+                movers,
+                scenario: Scenario::LeadVehicle {
+                    mode,
+                    initial_gap: gap as f32,
+                    speed: v0 as f32,
+                },
+                target_speed,
+                stop: Stop::AtStep(t0),
+            }
+        }
+    }
+}
+
+/// The ego's state at one sub-step; `delta` and `accel` are what it applies during it.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Step {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub v: f64,
+    pub delta: f64,
+    pub accel: f64,
+    /// Arc length of the ego's projection on its path.
+    pub s: f64,
+}
+
+pub(crate) struct Drive {
+    pub route: Route,
+    pub steps: Vec<Step>,
+    /// The lead's arc length along the path at each sub-step.
+    pub lead_s: Vec<f64>,
+    /// Sub-step of the last history frame.
+    pub t0: usize,
+}
+
+impl Drive {
+    /// Sub-step of frame `f`: 0..=3 history (oldest first), 4 the next frame, 4 + j the j-th
+    /// future pose (j = 1..=8 ending at +4 s).
+    pub fn frame_step(&self, f: usize) -> usize {
+        self.t0 + f * STEPS_PER_FRAME - 3 * STEPS_PER_FRAME
+    }
+
+    /// The command at the last history frame.
+    pub fn command(&self) -> DrivingCommand {
+        let s = self.steps[self.t0].s;
+        match self.route.junction {
+            Some(j)
+                if j.turn != DrivingCommand::Straight && s <= j.exit_s && j.entry_s - s <= 40.0 =>
+            {
+                j.turn
+            }
+            _ => DrivingCommand::Straight,
+        }
+    }
+
+    /// Poses (x, y, heading) of the other vehicles at sub-step `i`.
+    pub fn vehicles(&self, i: usize) -> Vec<(f64, f64, f64)> {
+        self.vehicle_states(i)
+            .into_iter()
+            .map(|v| (v.x, v.y, v.h))
+            .collect()
+    }
+
+    /// The other vehicles at sub-step `i` (also past the last stored step), each with a stable
+    /// id: 0 the lead, 1 + k the k-th mover.
+    pub fn vehicle_states(&self, i: usize) -> Vec<VehicleState> {
+        let path = &self.route.path;
+        let t = (i as f64 - self.t0 as f64) * DT;
+        let mut out = Vec::new();
+        if let Some(l) = &self.route.lead {
+            let p = path.pose(self.lead_s_at(i));
+            out.push(VehicleState {
+                id: 0,
+                x: p.x,
+                y: p.y,
+                h: p.h,
+                v: l.speed(i as f64 * DT),
+            });
+        }
+        let s_ego0 = self.steps[self.t0].s;
+        for (k, m) in self.route.movers.iter().enumerate() {
+            let id = 1 + k;
+            match *m {
+                Mover::OnPath { s_rel, v } => {
+                    let s = s_ego0 + s_rel - v * t;
+                    if s < 0.0 || s > path.len() {
+                        continue;
+                    }
+                    let p = path.pose(s);
+                    let (lx, ly) = left(p.h);
+                    out.push(VehicleState {
+                        id,
+                        x: p.x + lx * 2.0 * LANE_OFFSET,
+                        y: p.y + ly * 2.0 * LANE_OFFSET,
+                        h: p.h + PI,
+                        v,
+                    });
+                }
+                Mover::OnLine {
+                    x,
+                    y,
+                    dx,
+                    dy,
+                    q0,
+                    v,
+                } => {
+                    let q = q0 + v * t;
+                    out.push(VehicleState {
+                        id,
+                        x: x + dx * q,
+                        y: y + dy * q,
+                        h: dy.atan2(dx),
+                        v,
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    /// The lead's arc length at sub-step `i`; past the drive's end it goes on with the same
+    /// integration as [`drive`] (the scorer looks up to 0.9 s beyond the 4 s horizon).
+    fn lead_s_at(&self, i: usize) -> f64 {
+        let last = self.lead_s.len() - 1;
+        let Some(l) = &self.route.lead else {
+            return 0.0;
+        };
+        let mut s = self.lead_s[i.min(last)];
+        for j in last..i {
+            let t = j as f64 * DT;
+            s += 0.5 * (l.speed(t) + l.speed(t + DT)) * DT;
+        }
+        s
+    }
+}
+
+/// Another vehicle at one sub-step: world pose and speed (m/s).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct VehicleState {
+    pub id: usize,
+    pub x: f64,
+    pub y: f64,
+    pub h: f64,
+    pub v: f64,
+}
+
+pub(crate) fn drive(seed: u64, command: Option<DrivingCommand>) -> Drive {
+    let route = sample_route(seed, command);
+    let path = &route.path;
+    let vt = route.target_speed;
+    let p0 = path.pose(START_S);
+    let (mut x, mut y, mut yaw) = (p0.x, p0.y, p0.h);
+    let mut v = vt;
+    let mut delta = 0.0f64;
+    let mut s = START_S;
+    let mut lead_s = route.lead.map(|l| l.s0).unwrap_or(0.0);
+    let mut steps = Vec::new();
+    let mut leads = Vec::new();
+    let mut t0 = None;
+    loop {
+        let i = steps.len();
+        let t = i as f64 * DT;
+        s = path.project(x, y, s);
+        // Pure pursuit on the lane centre.
+        let ld = (3.0 + 0.5 * v).clamp(4.0, 12.0);
+        let tp = path.pose(s + ld);
+        let (dx, dy) = (tp.x - x, tp.y - y);
+        let lx = yaw.cos() * dx + yaw.sin() * dy;
+        let ly = -yaw.sin() * dx + yaw.cos() * dy;
+        let curv = 2.0 * ly / (lx * lx + ly * ly).max(1e-6);
+        let cmd = (WHEELBASE * curv).atan().clamp(-MAX_STEER, MAX_STEER);
+        delta += (cmd - delta).clamp(-0.8 * DT, 0.8 * DT);
+        // Speed: curve and turn limits ahead, reachable at a comfortable deceleration.
+        let mut v_allow = vt;
+        for j in 0..=40 {
+            let ds = 2.0 * j as f64;
+            let p = path.pose(s + ds);
+            let lim = vt.min(p.cap).min((A_LAT / p.k.abs().max(1e-9)).sqrt());
+            v_allow = v_allow.min((lim * lim + 2.0 * B_PLAN * ds).sqrt());
+        }
+        let mut a = (1.2 * (v_allow - v)).clamp(-4.0, 1.5);
+        let mut v_lead = 0.0;
+        if let Some(l) = &route.lead {
+            v_lead = l.speed(t);
+            let gap = (lead_s - VEHICLE_HALF_LEN - (s + EGO_FRONT)).max(0.1);
+            let dv = v - v_lead;
+            let s_star = (2.5 + v * 1.5 + v * dv / (2.0 * (1.5f64 * 2.0).sqrt())).max(0.0);
+            let a_idm = 1.5 * (1.0 - (v / vt).powi(4) - (s_star / gap).powi(2));
+            a = a.min(a_idm);
+        }
+        let a = a.clamp(-7.0, 2.0);
+        let v_new = (v + a * DT).max(0.0);
+        steps.push(Step {
+            x,
+            y,
+            yaw,
+            v,
+            delta,
+            accel: (v_new - v) / DT,
+            s,
+        });
+        leads.push(lead_s);
+        if t0.is_none() {
+            let reached = match route.stop {
+                Stop::AtS(target) => s >= target,
+                Stop::AtStep(k) => i >= k,
+            };
+            if reached || i >= 3000 {
+                t0 = Some(i.max(MIN_T0));
+            }
+        }
+        if let Some(t0) = t0 {
+            if i >= t0 + FUTURE_STEPS {
+                break;
+            }
+        }
+        // Kinematic bicycle at the rear axle (midpoint heading over the step).
+        let vm = 0.5 * (v + v_new);
+        let dyaw = vm * delta.tan() / WHEELBASE * DT;
+        x += vm * DT * (yaw + 0.5 * dyaw).cos();
+        y += vm * DT * (yaw + 0.5 * dyaw).sin();
+        yaw += dyaw;
+        v = v_new;
+        if let Some(l) = &route.lead {
+            let v_next = l.speed(t + DT);
+            lead_s += 0.5 * (v_lead + v_next) * DT;
+        }
+    }
+    Drive {
+        t0: t0.unwrap(),
+        route,
+        steps,
+        lead_s: leads,
+    }
+}
+
+impl Drive {
+    /// Pose (x, y, heading) of sub-step `i` in the last history frame's ego frame.
+    pub fn relative_pose(&self, i: usize) -> [f64; 3] {
+        let p = &self.steps[i];
+        self.to_reference([p.x, p.y, p.yaw])
+    }
+
+    /// A world pose in the last history frame's ego frame.
+    pub fn to_reference(&self, [x, y, h]: [f64; 3]) -> [f64; 3] {
+        let r = &self.steps[self.t0];
+        let (dx, dy) = (x - r.x, y - r.y);
+        let (c, s) = (r.yaw.cos(), r.yaw.sin());
+        [
+            c * dx + s * dy,
+            -s * dx + c * dy,
+            super::road::wrap_angle(h - r.yaw),
+        ]
+    }
+
+    /// A point of the last history frame's ego frame in the world.
+    pub fn to_world(&self, [x, y]: [f64; 2]) -> [f64; 2] {
+        let r = &self.steps[self.t0];
+        let (c, s) = (r.yaw.cos(), r.yaw.sin());
+        [r.x + c * x - s * y, r.y + s * x + c * y]
+    }
+
+    pub fn motion(&self, seed: u64) -> super::Motion {
+        let f32s = |p: [f64; 3]| [p[0] as f32, p[1] as f32, p[2] as f32];
+        let ego = (0..super::HISTORY_FRAMES)
+            .map(|f| {
+                let st = &self.steps[self.frame_step(f)];
+                super::EgoState {
+                    velocity: [st.v as f32, 0.0],
+                    acceleration: [
+                        st.accel as f32,
+                        (st.v * st.v * st.delta.tan() / WHEELBASE) as f32,
+                    ],
+                }
+            })
+            .collect();
+        let history_poses = (0..super::HISTORY_FRAMES)
+            .map(|f| f32s(self.relative_pose(self.frame_step(f))))
+            .collect();
+        let future_poses =
+            std::array::from_fn(|j| f32s(self.relative_pose(self.t0 + (j + 1) * STEPS_PER_FRAME)));
+        super::Motion {
+            seed,
+            scenario: self.route.scenario,
+            command: self.command(),
+            ego,
+            history_poses,
+            future_poses,
+            next_speed: self.steps[self.frame_step(super::HISTORY_FRAMES)].v as f32,
+        }
+    }
+}
