@@ -6,7 +6,7 @@
 //! `cargo run --release --example bf16_gemm_bench [-- --iters 20 MxKxN ...]`
 use std::time::Instant;
 
-use unidwm::bf16::{self, gemm::matmul_packed, Compute, PackedB};
+use unidwm::bf16::{self, gemm::matmul_packed_row_major, Compute, PackedB};
 
 fn median_seconds(iters: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -72,22 +72,9 @@ fn main() {
                         false,
                         unidwm::ops::gemm_parallelism(),
                     ),
-                    Compute::Bf16(kernel) => matmul_packed(
-                        kernel,
-                        m,
-                        n,
-                        y.as_mut_ptr(),
-                        1,
-                        n as isize,
-                        false,
-                        x.as_ptr(),
-                        1,
-                        k as isize,
-                        &packed,
-                        0.0,
-                        1.0,
-                        true,
-                    ),
+                    Compute::Bf16(kernel) => {
+                        matmul_packed_row_major(kernel, (m, n), &mut y, false, &x, &packed, true)
+                    }
                 }
                 std::hint::black_box(&y);
             });

@@ -59,7 +59,12 @@ fn main() -> unidwm::Result<()> {
     let only = std::env::args().nth(2);
     let runs = |model: &str| only.as_deref().is_none_or(|o| o == model);
     let encoder = preset_static_encoder("sim")?;
-    let cfg = WorldModelConfig::preset("sim", &encoder, "static_encoder", Some(unidwm::sim::FRONT_CAMERA))?;
+    let cfg = WorldModelConfig::preset(
+        "sim",
+        &encoder,
+        "static_encoder",
+        Some(unidwm::sim::FRONT_CAMERA),
+    )?;
     let c = cfg.frame_dit.latent_dim;
     let n = cfg.history_frames;
     let randn = |dims: &[usize]| Tensor::randn(0f32, 1., dims, &dev);

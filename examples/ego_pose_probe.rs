@@ -14,7 +14,11 @@ use unidwm::sim::VALIDATION_SEEDS;
 
 fn main() -> unidwm::Result<()> {
     let model_dir = std::env::args().nth(1).map(std::path::PathBuf::from);
-    let p = Pipeline::new(load_model(model_dir.as_deref(), &Device::Cpu, unidwm::bf16::Compute::F32)?);
+    let p = Pipeline::new(load_model(
+        model_dir.as_deref(),
+        &Device::Cpu,
+        unidwm::bf16::Compute::F32,
+    )?);
     let (h, w) = (p.config().input.height, p.config().input.width);
     let mut history = PoseErrorAccumulator::default();
     let mut last_step = PoseErrorAccumulator::default();

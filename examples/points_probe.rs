@@ -14,7 +14,13 @@ use unidwm::sim::{MAX_DEPTH_M, VALIDATION_SEEDS};
 
 fn main() -> unidwm::Result<()> {
     let model_dir = std::env::args().nth(1).map(std::path::PathBuf::from);
-    let load = || load_model(model_dir.as_deref(), &Device::Cpu, unidwm::bf16::Compute::F32);
+    let load = || {
+        load_model(
+            model_dir.as_deref(),
+            &Device::Cpu,
+            unidwm::bf16::Compute::F32,
+        )
+    };
     let with_camera = Pipeline::new(load()?);
     if with_camera.config().camera.is_none() {
         return Err(unidwm::Error::invalid("the model has no `camera` section"));

@@ -61,8 +61,10 @@ async fn main() {
     let frame = std::fs::read(frame_path).expect("the fixture image");
 
     // Bare pipeline: decode + plan, in this process, one at a time.
-    let pipeline =
-        Pipeline::new(embedded_model(&candle_core::Device::Cpu, unidwm::bf16::Compute::F32).expect("embedded model"));
+    let pipeline = Pipeline::new(
+        embedded_model(&candle_core::Device::Cpu, unidwm::bf16::Compute::F32)
+            .expect("embedded model"),
+    );
     let history = History::from_images(
         &[decode_image(&frame, "frame").unwrap()],
         EgoInput::default(),

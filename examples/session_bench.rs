@@ -30,6 +30,7 @@ struct Args {
     size: String,
 }
 
+/// The median of `v`.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -47,6 +48,12 @@ fn frame(k: usize, h: u32, w: u32) -> Vec<u8> {
     png_bytes(&image).expect("PNG encoding")
 }
 
+/// Sends `request` and parses its answer as JSON.
+async fn json_answer(request: reqwest::RequestBuilder) -> serde_json::Value {
+    request.send().await.unwrap().json().await.unwrap()
+}
+
+/// A multipart `frame` part holding the PNG `bytes`.
 fn frame_part(bytes: &[u8]) -> reqwest::multipart::Part {
     reqwest::multipart::Part::bytes(bytes.to_vec()).file_name("frame.png")
 }
@@ -65,24 +72,14 @@ async fn main() {
     }
     let base = support::serve(&extra, Duration::from_secs(900)).await;
     let client = reqwest::Client::new();
-    let model: serde_json::Value = client
-        .get(format!("{base}/v2/models/unidwm"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = json_answer(client.get(format!("{base}/v2/models/unidwm"))).await;
     let frames: Vec<Vec<u8>> = (0..args.pushes + 4).map(|k| frame(k, h, w)).collect();
-    let created: serde_json::Value = client
-        .post(format!("{base}/v1/sessions"))
-        .json(&serde_json::json!({"command": "straight", "ttl_s": 3600}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let created = json_answer(
+        client
+            .post(format!("{base}/v1/sessions"))
+            .json(&serde_json::json!({"command": "straight", "ttl_s": 3600})),
+    )
+    .await;
     let id = created["session_id"].as_str().unwrap().to_string();
     let push = |k: usize| {
         let form = reqwest::multipart::Form::new().part("frame", frame_part(&frames[k]));

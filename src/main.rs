@@ -10,10 +10,10 @@ use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
 
 use cli::timing::timed;
+use unidwm::{Error, Result};
 use unidwm_kernels::bf16::{Compute, Precision};
 use unidwm_models::image_input::read_image;
 use unidwm_models::static_encoder::StaticEncoder;
-use unidwm::{Error, Result};
 
 #[derive(Parser)]
 #[command(name = "unidwm", version, about = "UniDWM driving world model")]

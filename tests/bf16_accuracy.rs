@@ -25,17 +25,10 @@ fn kernels_here() -> Vec<&'static str> {
 
 /// `unidwm args...` with `UNIDWM_BF16_KERNEL=kernel` (and no inherited precision).
 fn run_with_kernel(kernel: &str, args: &[&str]) -> Run {
-    let out = Command::new(env!("CARGO_BIN_EXE_unidwm"))
+    run(Command::new(env!("CARGO_BIN_EXE_unidwm"))
         .args(args)
         .env("UNIDWM_BF16_KERNEL", kernel)
-        .env_remove("UNIDWM_PRECISION")
-        .output()
-        .expect("run unidwm");
-    Run {
-        code: out.status.code(),
-        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
-    }
+        .env_remove("UNIDWM_PRECISION"))
 }
 
 /// (max abs error / max |reference|, 1 - mean cosine similarity over `dim`).

@@ -58,7 +58,12 @@ fn assert_close(what: &str, ours: &Tensor, expected: &Tensor) {
 }
 
 fn load(name: &str) -> StaticEncoder {
-    StaticEncoder::load(&dcae_dir().join(name), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap()
+    StaticEncoder::load(
+        &dcae_dir().join(name),
+        &Device::Cpu,
+        unidwm::bf16::Compute::F32,
+    )
+    .unwrap()
 }
 
 #[test]

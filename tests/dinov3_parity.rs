@@ -25,7 +25,12 @@ fn model_matches_transformers_on_reference_pixels() {
     let reference = reference();
     let pixels = &reference["pixel_values"];
     for name in CONFIGS {
-        let encoder = StaticEncoder::load(&dinov3_dir().join(name), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+        let encoder = StaticEncoder::load(
+            &dinov3_dir().join(name),
+            &Device::Cpu,
+            unidwm::bf16::Compute::F32,
+        )
+        .unwrap();
         let features = encoder.encode_pixels(pixels).unwrap().features;
         let expected = &reference[&format!("{name}.last_hidden_state")];
         let err = max_abs_diff(&features, expected);
@@ -134,7 +139,8 @@ fn sharded_checkpoint_loads_the_same_model() {
     .unwrap();
 
     let reference = reference();
-    let encoder = StaticEncoder::load(dir.path(), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+    let encoder =
+        StaticEncoder::load(dir.path(), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
     let features = encoder
         .encode_pixels(&reference["pixel_values"])
         .unwrap()

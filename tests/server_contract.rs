@@ -10,7 +10,6 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor};
 use serde_json::Value;
 use server_support::{form, image, image_path, Server};
-use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 use unidwm::server::proto::unidwm::{self as pb};
 
 const A: &str = "astronaut_224x384.png";
@@ -47,9 +46,7 @@ async fn grpc_plan_takes_steps_and_seed_and_answers_as_http_does() {
             poses
         }
     };
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut world = server.world_model().await;
     let grpc_plan = |steps: u32, seed: u64| pb::PlanRequest {
         input: Some(pb::FrameInput {
             frames: vec![image(A), image(A)],
@@ -88,12 +85,9 @@ async fn grpc_plan_takes_steps_and_seed_and_answers_as_http_does() {
 #[tokio::test]
 async fn the_cli_refuses_mixed_frame_sizes_with_the_servers_message() {
     let server = Server::start(&[]).await;
-    let r = reqwest::Client::new()
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A, C], &[]))
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_form(&reqwest::Client::new(), "/v1/plan", form(&[A, C], &[]))
+        .await;
     assert_eq!(r.status(), 422);
     let body: Value = r.json().await.unwrap();
     assert_eq!(body["field"], "frames");
@@ -149,9 +143,7 @@ async fn an_internal_fault_answers_500_and_internal_with_the_request_id_only() {
     );
     assert!(body["field"].is_null(), "{body}");
 
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut world = server.world_model().await;
     let mut request = tonic::Request::new(pb::PlanRequest {
         input: Some(pb::FrameInput {
             frames: vec![image(A)],
@@ -168,12 +160,9 @@ async fn an_internal_fault_answers_500_and_internal_with_the_request_id_only() {
     assert!(!e.message().contains("non-finite"), "{e}");
     assert_eq!(e.metadata().get("x-request-id").unwrap(), "fault-43");
     // Client mistakes stay client errors on the same server.
-    let r = reqwest::Client::new()
-        .post(server.url("/v1/plan?steps=0"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_form(&reqwest::Client::new(), "/v1/plan?steps=0", form(&[A], &[]))
+        .await;
     assert_eq!(r.status(), 422);
 }
 
@@ -205,22 +194,15 @@ async fn versioned_oip_paths_null_ego_and_absurd_flags() {
     let body = serde_json::json!({"inputs": [
         {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 8, 8, 3], "data": pixels}
     ]});
-    let r = client
-        .post(server.url("/v2/models/unidwm/versions/1/infer"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_json(&client, "/v2/models/unidwm/versions/1/infer", &body)
+        .await;
     assert_eq!(r.status(), 200);
     // `ego: null` means absent.
     use base64::Engine as _;
     let frame = base64::engine::general_purpose::STANDARD.encode(image(A));
-    let r = client
-        .post(server.url("/v1/plan"))
-        .json(&serde_json::json!({"frames": [frame], "ego": null}))
-        .send()
-        .await
-        .unwrap();
+    let body = serde_json::json!({"frames": [frame], "ego": null});
+    let r = server.post_json(&client, "/v1/plan", &body).await;
     assert_eq!(r.status(), 200);
 }
 
@@ -240,14 +222,7 @@ fn assert_matches_schema(doc: &Value, schema: &str, instance: &Value) {
 async fn real_requests_and_answers_match_the_generated_openapi_document() {
     let server = Server::start(&[]).await;
     let client = reqwest::Client::new();
-    let doc: Value = client
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc = server.get_json(&client, "/openapi.json").await;
     // Every route of the router is in the document, with its method.
     for (method, path) in [
         ("post", "/v1/plan"),
@@ -264,34 +239,25 @@ async fn real_requests_and_answers_match_the_generated_openapi_document() {
     ] {
         assert!(doc["paths"][path][method].is_object(), "{method} {path}");
     }
-    let plan = client
-        .post(server.url("/v1/plan?steps=2"))
-        .multipart(form(&[A], &[("command", "left")]))
-        .send()
-        .await
-        .unwrap();
+    let plan = server
+        .post_form(
+            &client,
+            "/v1/plan?steps=2",
+            form(&[A], &[("command", "left")]),
+        )
+        .await;
     assert_eq!(plan.status(), 200);
     assert_matches_schema(&doc, "PlanReply", &plan.json().await.unwrap());
-    let rec = client
-        .post(server.url("/v1/reconstruct"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    assert_matches_schema(&doc, "ReconstructReply", &rec.json().await.unwrap());
-    let pred = client
-        .post(server.url("/v1/predict?steps=1"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    assert_matches_schema(&doc, "PredictReply", &pred.json().await.unwrap());
-    let refused = client
-        .post(server.url("/v1/plan?steps=0"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    for (path, schema) in [
+        ("/v1/reconstruct", "ReconstructReply"),
+        ("/v1/predict?steps=1", "PredictReply"),
+    ] {
+        let reply = server.post_form(&client, path, form(&[A], &[])).await;
+        assert_matches_schema(&doc, schema, &reply.json().await.unwrap());
+    }
+    let refused = server
+        .post_form(&client, "/v1/plan?steps=0", form(&[A], &[]))
+        .await;
     assert_eq!(refused.status(), 422);
     let body: Value = refused.json().await.unwrap();
     assert_matches_schema(&doc, "ErrorBody", &body);
@@ -303,21 +269,17 @@ async fn real_requests_and_answers_match_the_generated_openapi_document() {
     let created: Value = created.json().await.unwrap();
     assert_matches_schema(&doc, "SessionCreated", &created);
     let id = created["session_id"].as_str().unwrap();
-    let pushed = client
-        .post(server.url(&format!("/v1/sessions/{id}/frames?include=depth")))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let pushed = server
+        .post_form(
+            &client,
+            &format!("/v1/sessions/{id}/frames?include=depth"),
+            form(&[A], &[]),
+        )
+        .await;
     assert_matches_schema(&doc, "SessionPushReply", &pushed.json().await.unwrap());
-    let state: Value = client
-        .get(server.url(&format!("/v1/sessions/{id}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let state = server
+        .get_json(&client, &format!("/v1/sessions/{id}"))
+        .await;
     assert_matches_schema(&doc, "SessionState", &state);
     // The schemas are not vacuous: a wrong body fails them.
     let wrong = serde_json::json!({"trajectory": {"poses": "none"}, "model": {}});
@@ -330,14 +292,7 @@ async fn real_requests_and_answers_match_the_generated_openapi_document() {
 async fn routes_that_name_a_model_or_session_document_their_404() {
     let server = Server::start(&[]).await;
     let client = reqwest::Client::new();
-    let doc: Value = client
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc = server.get_json(&client, "/openapi.json").await;
     let paths = doc["paths"].as_object().unwrap();
     let mut checked = 0;
     for (path, ops) in paths.iter().filter(|(p, _)| p.contains('{')) {
@@ -356,7 +311,7 @@ async fn routes_that_name_a_model_or_session_document_their_404() {
         "/v2/models/nope/ready",
         "/v1/sessions/nope",
     ] {
-        let r = client.get(server.url(path)).send().await.unwrap();
+        let r = server.get(&client, path).await;
         assert_eq!(r.status(), 404, "{path}");
         let body: Value = r.json().await.unwrap();
         assert_matches_schema(&doc, "ErrorBody", &body);

@@ -8,7 +8,10 @@ use std::time::Duration;
 use server_support::{form, metric, metric_sum, Server};
 
 const A: &str = "astronaut_224x384.png";
+/// Flags under which the engine runs each request alone, as soon as it comes.
+const ONE_AT_A_TIME: [&str; 4] = ["--max-batch", "1", "--batch-window-ms", "0"];
 
+/// Plans the fixture frame: the status, or 0 if the request failed.
 async fn plan(client: &reqwest::Client, server: &Server) -> u16 {
     client
         .post(server.url("/v1/plan"))
@@ -41,15 +44,7 @@ async fn concurrent_requests_run_in_fewer_batches() {
 
 #[tokio::test]
 async fn a_full_queue_answers_429_at_once() {
-    let server = Server::start(&[
-        "--queue-size",
-        "1",
-        "--max-batch",
-        "1",
-        "--batch-window-ms",
-        "0",
-    ])
-    .await;
+    let server = Server::start(&[&["--queue-size", "1"][..], &ONE_AT_A_TIME].concat()).await;
     let client = reqwest::Client::new();
     let statuses = futures_join(10, || plan(&client, &server)).await;
     let ok = statuses.iter().filter(|s| **s == 200).count();
@@ -73,15 +68,7 @@ async fn a_full_queue_answers_429_at_once() {
 async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
     // Long enough for the engine to take the second request before its own timeout on a
     // loaded machine; the first, of 3200 DiT steps, runs far past it.
-    let server = Server::start(&[
-        "--request-timeout-s",
-        "5",
-        "--max-batch",
-        "1",
-        "--batch-window-ms",
-        "0",
-    ])
-    .await;
+    let server = Server::start(&[&["--request-timeout-s", "5"][..], &ONE_AT_A_TIME].concat()).await;
     let client = reqwest::Client::new();
     // A long predict runs past the timeout (504); another's client gives up once the engine
     // has its request (giving up on a clock instead raced the admission on a loaded machine:

@@ -13,18 +13,23 @@ use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 use unidwm::server::proto::unidwm::{self as pb};
 
 const A: &str = "astronaut_224x384.png";
+/// The OIP REST inference path of the served model.
+const INFER: &str = "/v2/models/unidwm/infer";
 
+/// Asserts the server still plans a plain request (after whatever was refused before).
+async fn assert_still_serving(client: &reqwest::Client, server: &Server) {
+    let r = server.post_form(client, "/v1/plan", form(&[A], &[])).await;
+    assert_eq!(r.status(), 200);
+}
+
+/// POSTs `body` to the OIP REST inference path: the status and the JSON answer (null if none).
 async fn infer(client: &reqwest::Client, server: &Server, body: Value) -> (u16, Value) {
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_json(client, INFER, &body).await;
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
 }
 
+/// An OIP REST body of one FRAMES tensor of `shape` with JSON `data`.
 fn frames(shape: Value, data: Value) -> Value {
     json!({"inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": shape, "data": data}]})
 }
@@ -96,9 +101,7 @@ async fn declared_sizes_are_checked_never_allocated() {
     assert_eq!((status, v["field"].as_str()), (422, Some("FRAMES")), "{v}");
 
     // The same huge B over gRPC ModelInfer.
-    let mut grpc = GrpcInferenceServiceClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut grpc = server.inference().await;
     let request = oip::ModelInferRequest {
         model_name: "unidwm".into(),
         inputs: vec![oip::model_infer_request::InferInputTensor {
@@ -115,28 +118,18 @@ async fn declared_sizes_are_checked_never_allocated() {
 
     // An image bomb: a 60000 x 60000 JPEG header in 20 kB is refused before decoding.
     let bomb = jpeg_bomb();
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(reqwest::multipart::Form::new().part(
-            "frame",
-            reqwest::multipart::Part::bytes(bomb).file_name("bomb.jpg"),
-        ))
-        .send()
-        .await
-        .unwrap();
+    let bomb = reqwest::multipart::Form::new().part(
+        "frame",
+        reqwest::multipart::Part::bytes(bomb).file_name("bomb.jpg"),
+    );
+    let r = server.post_form(&client, "/v1/plan", bomb).await;
     assert_eq!(r.status(), 422);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["field"], "frame", "{v}");
     assert!(v["error"].as_str().unwrap().contains("60000x60000"), "{v}");
 
     // Still serving.
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200);
+    assert_still_serving(&client, &server).await;
 }
 
 #[tokio::test]
@@ -186,25 +179,12 @@ async fn api_keys_guard_inference_and_metadata_but_not_probes() {
         assert_eq!(r.status(), 200, "{open}");
     }
     // The page is served whole; its calls send the key the user enters.
-    let page = client
-        .get(server.url("/ui"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let page = server.get(&client, "/ui").await.text().await.unwrap();
     assert!(page.contains("<title>UniDWM</title>") && page.contains("Authorization"));
-    let r = client
-        .get(server.url("/v2/models/unidwm"))
-        .send()
-        .await
-        .unwrap();
+    let r = server.get(&client, "/v2/models/unidwm").await;
     assert_eq!(r.status(), 401);
 
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut world = server.world_model().await;
     let request = || pb::PlanRequest {
         input: Some(pb::FrameInput {
             frames: vec![image(A)],
@@ -295,11 +275,7 @@ async fn slow_bodies_get_408_and_open_connections_are_bounded() {
         "a third connection is not served while two are open"
     );
     drop(first);
-    let r = reqwest::Client::new()
-        .get(server.url("/health/live"))
-        .send()
-        .await
-        .unwrap();
+    let r = server.get(&reqwest::Client::new(), "/health/live").await;
     assert_eq!(r.status(), 200);
 }
 
@@ -314,19 +290,11 @@ async fn grpc_connections_share_the_connection_limit_and_their_streams_are_bound
         }
     }
     let server = Server::start(&["--max-connections", "2", "--grpc-max-streams", "1"]).await;
-    let channel = tonic::transport::Channel::from_shared(server.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let channel = server.channel().await;
     // An open `Drive` session holds the connection's only stream: another call on the same
     // connection waits until it ends.
     let mut world = WorldModelClient::new(channel.clone());
-    let (tx, rx) = tokio::sync::mpsc::channel::<pb::DriveRequest>(1);
-    let outbound =
-        futures_util::stream::unfold(rx, |mut rx: tokio::sync::mpsc::Receiver<_>| async move {
-            rx.recv().await.map(|m| (m, rx))
-        });
+    let (tx, outbound) = server_support::outbound::<pb::DriveRequest>(1);
     let session = world.drive(outbound).await.unwrap().into_inner();
     let mut probe = GrpcInferenceServiceClient::new(channel.clone());
     let live = || oip::ServerLiveRequest {};
@@ -374,9 +342,7 @@ async fn a_grpc_message_that_never_arrives_is_answered_within_the_timeouts() {
     use std::time::{Duration, Instant};
     let server = Server::start(&["--body-timeout-s", "1", "--request-timeout-s", "1"]).await;
     // A unary call whose request message never comes: headers, then an open, silent body.
-    let (_tx, rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, std::io::Error>>(1);
-    let silent =
-        futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|m| (m, rx)) });
+    let (_tx, silent) = server_support::outbound::<Result<Vec<u8>, std::io::Error>>(1);
     let client = reqwest::Client::builder()
         .http2_prior_knowledge()
         .build()
@@ -491,28 +457,19 @@ async fn binary_bytes_shapes_are_checked_never_allocated() {
              "parameters": {"binary_data_size": 12}},
             {"name": "COMMAND", "datatype": "BYTES", "shape": [declared],
              "parameters": {"binary_data_size": 8}},
-        ]})
-        .to_string();
-        let mut body = header.clone().into_bytes();
-        body.extend_from_slice(&[0; 12]);
-        body.extend_from_slice(&4u32.to_le_bytes());
-        body.extend_from_slice(b"left");
-        let r = client
-            .post(server.url("/v2/models/unidwm/infer"))
-            .header("content-type", "application/octet-stream")
-            .header("inference-header-content-length", header.len())
-            .body(body)
-            .send()
-            .await
-            .expect("answered, not aborted");
+        ]});
+        let mut raw = vec![0; 12];
+        raw.extend_from_slice(&4u32.to_le_bytes());
+        raw.extend_from_slice(b"left");
+        let r = server
+            .post_binary_tensors(&client, INFER, &header, &raw)
+            .await;
         assert_eq!(r.status(), 400, "{declared}");
         let v: Value = r.json().await.unwrap();
         assert_eq!(v["field"], "COMMAND", "{v}");
     }
     // The same over gRPC ModelInfer's raw contents.
-    let mut grpc = GrpcInferenceServiceClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut grpc = server.inference().await;
     let tensor =
         |name: &str, datatype: &str, shape: Vec<i64>| oip::model_infer_request::InferInputTensor {
             name: name.into(),
@@ -535,13 +492,7 @@ async fn binary_bytes_shapes_are_checked_never_allocated() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
     assert!(e.message().contains("COMMAND"), "{e}");
     // Still serving.
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200);
+    assert_still_serving(&client, &server).await;
 }
 
 #[tokio::test]
@@ -581,42 +532,17 @@ async fn truncated_jpegs_are_refused_and_frames_are_counted_before_decoding() {
 
 #[tokio::test]
 async fn json_logs_carry_no_query_strings_or_keys() {
-    use std::io::{BufRead, BufReader};
-    use std::process::{Command, Stdio};
     let logs = tempfile::NamedTempFile::new().unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_unidwm"))
-        .args([
-            "serve",
-            "--addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-        ])
-        .args(["--log-format", "json", "--api-key", "k3y-s3cr3t"])
+    let mut command =
+        server_support::serve_command(&["--log-format", "json", "--api-key", "k3y-s3cr3t"]);
+    command
         .env("RUST_LOG", "info,tower_http=debug")
-        .stdout(Stdio::piped())
-        .stderr(logs.reopen().unwrap())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let listening: Value = serde_json::from_str(&line).unwrap();
-    let url = format!("http://{}", listening["http"].as_str().unwrap());
+        .stderr(logs.reopen().unwrap());
+    let server = Server::spawn_command(command);
+    server.wait_ready().await;
     let client = reqwest::Client::new();
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
-    while client
-        .get(format!("{url}/health/ready"))
-        .send()
-        .await
-        .map_or(true, |r| r.status() != 200)
-    {
-        assert!(std::time::Instant::now() < deadline, "not ready");
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
     let r = client
-        .post(format!("{url}/v1/plan?seed=424242&steps=2"))
+        .post(server.url("/v1/plan?seed=424242&steps=2"))
         .header("authorization", "Bearer k3y-s3cr3t")
         .multipart(form(&[A], &[]))
         .send()
@@ -624,14 +550,13 @@ async fn json_logs_carry_no_query_strings_or_keys() {
         .unwrap();
     assert_eq!(r.status(), 200);
     let r = client
-        .post(format!("{url}/v1/plan?seed=424242"))
+        .post(server.url("/v1/plan?seed=424242"))
         .header("x-api-key", "wr0ng-k3y")
         .send()
         .await
         .unwrap();
     assert_eq!(r.status(), 401);
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(server); // kills the server and waits for it, so the log is complete
     let text = std::fs::read_to_string(logs.path()).unwrap();
     let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
     for l in &lines {
@@ -676,7 +601,7 @@ async fn shutdown_does_not_wait_for_a_body_that_never_arrives() {
 async fn metrics_need_the_key_with_metrics_auth() {
     let server = Server::start(&["--api-key", "m3trics", "--metrics-auth"]).await;
     let client = reqwest::Client::new();
-    let r = client.get(server.url("/metrics")).send().await.unwrap();
+    let r = server.get(&client, "/metrics").await;
     assert_eq!(r.status(), 401);
     let r = client
         .get(server.url("/metrics"))
@@ -687,11 +612,7 @@ async fn metrics_need_the_key_with_metrics_auth() {
     assert_eq!(r.status(), 200);
     assert!(r.text().await.unwrap().contains("unidwm_"));
     // Probes stay open.
-    let r = client
-        .get(server.url("/health/ready"))
-        .send()
-        .await
-        .unwrap();
+    let r = server.get(&client, "/health/ready").await;
     assert_eq!(r.status(), 200);
 }
 
@@ -721,17 +642,9 @@ async fn json_bodies_are_bounded_and_binary_tensors_are_not() {
     let header = json!({"inputs": [
         {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3],
          "parameters": {"binary_data_size": pixels.len()}},
-    ]})
-    .to_string();
-    let mut body = header.clone().into_bytes();
-    body.extend_from_slice(&pixels);
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .header("content-type", "application/octet-stream")
-        .header("inference-header-content-length", header.len())
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+    ]});
+    let r = server
+        .post_binary_tensors(&client, INFER, &header, &pixels)
+        .await;
     assert_eq!(r.status(), 200);
 }

@@ -6,11 +6,11 @@ mod server_support;
 use base64::Engine;
 use serde_json::{json, Value};
 use server_support::{form, image, metric, tensor, Server, MODEL_H, MODEL_W};
-use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 use unidwm::server::proto::unidwm::{self as pb};
 
 const A: &str = "astronaut_224x384.png";
 
+/// Asserts `r` is a JSON error of `status` naming `field`; its message.
 async fn json_error(r: reqwest::Response, status: u16, field: &str) -> String {
     let got = r.status().as_u16();
     let v: Value = r.json().await.unwrap();
@@ -58,12 +58,8 @@ async fn plan_from_multipart_and_json_with_request_id() {
 
     // The same request as JSON gives the same trajectory (same seed).
     let b64 = base64::engine::general_purpose::STANDARD.encode(image(A));
-    let r = client
-        .post(server.url("/v1/plan"))
-        .json(&json!({"frames": [b64, b64], "command": "left"}))
-        .send()
-        .await
-        .unwrap();
+    let body = json!({"frames": [b64, b64], "command": "left"});
+    let r = server.post_json(&client, "/v1/plan", &body).await;
     assert_eq!(r.status(), 200);
     assert!(
         r.headers().contains_key("x-request-id"),
@@ -73,12 +69,8 @@ async fn plan_from_multipart_and_json_with_request_id() {
     assert_eq!(w["trajectory"], v["trajectory"]);
 
     // A per-frame ego list changes the input, and is accepted.
-    let r = client
-        .post(server.url("/v1/plan?seed=3"))
-        .json(&json!({"frames": [b64, b64], "ego": [{"velocity": [1, 0]}, {"velocity": [2, 0]}]}))
-        .send()
-        .await
-        .unwrap();
+    let body = json!({"frames": [b64, b64], "ego": [{"velocity": [1, 0]}, {"velocity": [2, 0]}]});
+    let r = server.post_json(&client, "/v1/plan?seed=3", &body).await;
     assert_eq!(r.status(), 200);
 }
 
@@ -154,12 +146,14 @@ async fn reconstruct_in_json_npz_and_ply() {
 async fn predict_json_and_png() {
     let server = Server::start(&[]).await;
     let client = reqwest::Client::new();
-    let r = client
-        .post(server.url("/v1/predict?format=json&horizon=2&steps=1&seed=7"))
-        .multipart(form(&[A], &[("command", "straight")]))
-        .send()
-        .await
-        .unwrap();
+    let straight = || form(&[A], &[("command", "straight")]);
+    let r = server
+        .post_form(
+            &client,
+            "/v1/predict?format=json&horizon=2&steps=1&seed=7",
+            straight(),
+        )
+        .await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     let frames = v["frames"].as_array().unwrap();
@@ -175,12 +169,9 @@ async fn predict_json_and_png() {
     assert_eq!(tensor(&frames[1]["depth"]).0, [MODEL_H, MODEL_W]);
     assert_eq!(v["trajectory"]["poses"].as_array().unwrap().len(), 8);
 
-    let r = client
-        .post(server.url("/v1/predict?format=png&steps=1&seed=7"))
-        .multipart(form(&[A], &[("command", "straight")]))
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_form(&client, "/v1/predict?format=png&steps=1&seed=7", straight())
+        .await;
     assert_eq!(r.status(), 200);
     assert_eq!(r.headers()["content-type"], "image/png");
     let bytes = r.bytes().await.unwrap();
@@ -248,53 +239,33 @@ async fn each_error_class_has_its_status_and_field() {
     .await;
     assert!(msg.contains("backwards"), "{msg}");
 
-    let r = client
-        .post(server.url("/v1/reconstruct?format=obj"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    json_error(r, 400, "format").await;
-    let r = client
-        .post(server.url("/v1/predict?horizon=0"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    json_error(r, 422, "horizon").await;
-    let r = client
-        .post(server.url("/v1/plan?sed=1"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
-    json_error(r, 400, "sed").await;
+    for (path, status, field) in [
+        ("/v1/reconstruct?format=obj", 400, "format"),
+        ("/v1/predict?horizon=0", 422, "horizon"),
+        ("/v1/plan?sed=1", 400, "sed"),
+    ] {
+        let r = server.post_form(&client, path, form(&[A], &[])).await;
+        json_error(r, status, field).await;
+    }
     // Refused before the body is read: the server still reads it off the connection, so a
     // client that is still sending gets the answer, not a broken pipe.
     let nearly_full = reqwest::multipart::Form::new().part(
         "frame",
         reqwest::multipart::Part::bytes(vec![0u8; 1000 << 10]).file_name("big.png"),
     );
-    let r = client
-        .post(server.url("/v1/plan?sed=1"))
-        .multipart(nearly_full)
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_form(&client, "/v1/plan?sed=1", nearly_full)
+        .await;
     json_error(r, 400, "sed").await;
 
     // 413 over the 1 MiB limit, both with a declared length and as JSON.
     // (Their own client: the server closes a connection whose body it refused unread.)
     let big = vec![0u8; 2 << 20];
-    let r = reqwest::Client::new()
-        .post(server.url("/v1/plan"))
-        .multipart(
-            reqwest::multipart::Form::new()
-                .part("frame", reqwest::multipart::Part::bytes(big.clone())),
-        )
-        .send()
-        .await
-        .unwrap();
+    let over =
+        reqwest::multipart::Form::new().part("frame", reqwest::multipart::Part::bytes(big.clone()));
+    let r = server
+        .post_form(&reqwest::Client::new(), "/v1/plan", over)
+        .await;
     json_error(r, 413, "body").await;
     let r = reqwest::Client::new()
         .post(server.url("/v1/plan"))
@@ -306,9 +277,7 @@ async fn each_error_class_has_its_status_and_field() {
     json_error(r, 413, "body").await;
 
     // gRPC messages have the same limit.
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut world = server.world_model().await;
     let input = pb::FrameInput {
         frames: vec![vec![0u8; 2 << 20]],
         ..Default::default()
@@ -321,22 +290,8 @@ async fn each_error_class_has_its_status_and_field() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
-    json_error(
-        client.get(server.url("/v1/nothing")).send().await.unwrap(),
-        404,
-        "path",
-    )
-    .await;
-    json_error(
-        client
-            .get(server.url("/v2/models/other"))
-            .send()
-            .await
-            .unwrap(),
-        404,
-        "model",
-    )
-    .await;
+    json_error(server.get(&client, "/v1/nothing").await, 404, "path").await;
+    json_error(server.get(&client, "/v2/models/other").await, 404, "model").await;
 
     // The server is still up after all that.
     let r = plan(form(&[A], &[])).await.unwrap();
@@ -362,47 +317,17 @@ async fn readiness_is_503_until_the_model_is_ready() {
     // Warm-up requests keep the model from being ready for a while after the ports are bound.
     let server = Server::spawn(&["--warmup-requests", "6"]);
     let client = reqwest::Client::new();
-    let first = client
-        .get(server.url("/health/ready"))
-        .send()
-        .await
-        .unwrap();
+    let first = server.get(&client, "/health/ready").await;
     assert_eq!(first.status(), 503);
-    assert_eq!(
-        client
-            .get(server.url("/v2/health/ready"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        503
-    );
-    assert_eq!(
-        client
-            .get(server.url("/health/live"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let ready = server.get(&client, "/v2/health/ready").await;
+    assert_eq!(ready.status(), 503);
+    let live = server.get(&client, "/health/live").await;
+    assert_eq!(live.status(), 200);
+    let r = server.post_form(&client, "/v1/plan", form(&[A], &[])).await;
     assert_eq!(r.status(), 503, "requests before readiness are refused");
     server.wait_ready().await;
-    assert_eq!(
-        client
-            .get(server.url("/v2/health/ready"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    let ready = server.get(&client, "/v2/health/ready").await;
+    assert_eq!(ready.status(), 200);
 
     let text = server.metrics().await;
     for series in [
@@ -421,12 +346,7 @@ async fn readiness_is_503_until_the_model_is_ready() {
         info.contains("precision=\"") && info.contains("kernel=\""),
         "{info}"
     );
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_form(&client, "/v1/plan", form(&[A], &[])).await;
     assert_eq!(r.status(), 200);
     let text = server.metrics().await;
     for series in [
@@ -439,14 +359,7 @@ async fn readiness_is_503_until_the_model_is_ready() {
         assert!(text.contains(series), "{series} in\n{text}");
     }
 
-    let doc: Value = client
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc = server.get_json(&client, "/openapi.json").await;
     for path in [
         "/v1/plan",
         "/v1/reconstruct",

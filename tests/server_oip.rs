@@ -7,14 +7,14 @@ use std::collections::HashMap;
 
 use serde_json::{json, Value};
 use server_support::{form, image, Server, MODEL_H, MODEL_W};
-use unidwm::server::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
 use unidwm::server::proto::inference::{
     self as oip, infer_parameter::ParameterChoice, InferParameter,
 };
-use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 use unidwm::server::proto::unidwm::{self as pb};
 
 const A: &str = "astronaut_224x384.png";
+/// The OIP REST inference path of the served model.
+const INFER: &str = "/v2/models/unidwm/infer";
 
 /// The astronaut fixture as raw RGB, `[224, 384, 3]`.
 fn pixels() -> Vec<u8> {
@@ -38,12 +38,7 @@ async fn rest_metadata_health_and_json_infer() {
     assert_eq!(get("/v2/health/live").await.unwrap().status(), 200);
     assert_eq!(get("/v2/health/ready").await.unwrap().status(), 200);
     assert_eq!(get("/v2/models/unidwm/ready").await.unwrap().status(), 200);
-    let meta: Value = get("/v2/models/unidwm")
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let meta = server.get_json(&client, "/v2/models/unidwm").await;
     let names = |k: &str| -> Vec<String> {
         meta[k]
             .as_array()
@@ -81,12 +76,7 @@ async fn rest_metadata_health_and_json_infer() {
             {"name": "COMMAND", "datatype": "BYTES", "shape": [1], "data": ["right"]}
         ],
     });
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_json(&client, INFER, &body).await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["id"], "req-1");
@@ -97,20 +87,12 @@ async fn rest_metadata_health_and_json_infer() {
     assert_eq!(out["data"].as_array().unwrap().len(), 48);
 
     // Unknown model and malformed tensors.
-    let r = client
-        .post(server.url("/v2/models/gpt/infer"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_json(&client, "/v2/models/gpt/infer", &body)
+        .await;
     assert_eq!(r.status(), 404);
     let bad = json!({"inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 2, 2, 3], "data": [1, 2]}]});
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .json(&bad)
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_json(&client, INFER, &bad).await;
     assert_eq!(r.status(), 400);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["field"], "FRAMES", "{v}");
@@ -118,12 +100,7 @@ async fn rest_metadata_health_and_json_infer() {
         {"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, 1, 1, 3], "data": [1, 2, 3]},
         {"name": "EGO", "datatype": "FP32", "shape": [1, 3], "data": [1, 2, 3]}
     ]});
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .json(&nan)
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_json(&client, INFER, &nan).await;
     assert_eq!(r.status(), 422);
 }
 
@@ -138,17 +115,9 @@ async fn rest_binary_tensor_extension() {
         "outputs": [{"name": "TRAJECTORY", "parameters": {"binary_data": true}}],
         "parameters": {"task": "plan"}
     });
-    let head = serde_json::to_vec(&head).unwrap();
-    let mut body = head.clone();
-    body.extend_from_slice(&raw);
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .header("Inference-Header-Content-Length", head.len())
-        .header("content-type", "application/octet-stream")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_binary_tensors(&client, INFER, &head, &raw)
+        .await;
     assert_eq!(r.status(), 200);
     let json_len: usize = r.headers()["inference-header-content-length"]
         .to_str()
@@ -166,12 +135,9 @@ async fn rest_binary_tensor_extension() {
     assert_eq!(poses.len(), 24);
 
     // The same frame through the task API plans the same trajectory.
-    let plan: Value = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A], &[]))
-        .send()
+    let plan: Value = server
+        .post_form(&client, "/v1/plan", form(&[A], &[]))
         .await
-        .unwrap()
         .json()
         .await
         .unwrap();
@@ -190,6 +156,7 @@ async fn rest_binary_tensor_extension() {
     assert_eq!(poses, expected);
 }
 
+/// An OIP request parameter holding the string `s`.
 fn string_param(s: &str) -> InferParameter {
     InferParameter {
         parameter_choice: Some(ParameterChoice::StringParam(s.into())),
@@ -199,9 +166,7 @@ fn string_param(s: &str) -> InferParameter {
 #[tokio::test]
 async fn grpc_world_model_inference_service_and_health() {
     let server = Server::start(&[]).await;
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut world = server.world_model().await;
     let input = pb::FrameInput {
         frames: vec![image(A), image(A)],
         ego: vec![pb::EgoStatus {
@@ -243,60 +208,41 @@ async fn grpc_world_model_inference_service_and_health() {
     assert!(pred.frames[0].png.starts_with(b"\x89PNG"));
 
     // Errors: INVALID_ARGUMENT naming the problem.
-    let mut bad = input.clone();
-    bad.command = "sideways".into();
-    let e = world
-        .plan(pb::PlanRequest {
-            input: Some(bad),
-            steps: 0,
-        })
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::InvalidArgument);
-    assert!(e.message().contains("sideways"), "{}", e.message());
-    let mut bad = input.clone();
-    bad.frames[1] = b"garbage".to_vec();
-    let e = world
-        .plan(pb::PlanRequest {
-            input: Some(bad),
-            steps: 0,
-        })
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::InvalidArgument);
-    let mut bad = input.clone();
-    bad.ego[0].velocity = vec![f32::NAN, 0.0];
-    let e = world
-        .plan(pb::PlanRequest {
-            input: Some(bad),
-            steps: 0,
-        })
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::InvalidArgument);
-    assert!(e.message().contains("NaN"), "{}", e.message());
-
+    let mut bad_command = input.clone();
+    bad_command.command = "sideways".into();
+    let mut bad_frame = input.clone();
+    bad_frame.frames[1] = b"garbage".to_vec();
+    let mut nan_ego = input.clone();
+    nan_ego.ego[0].velocity = vec![f32::NAN, 0.0];
     // Over tonic's 4 MiB default message limit: read (the limit is the body limit), then refused.
     let big = pb::FrameInput {
         frames: vec![vec![0u8; 5 << 20]],
         ..input.clone()
     };
-    let e = world
-        .plan(pb::PlanRequest {
-            input: Some(big),
-            steps: 0,
-        })
-        .await
-        .unwrap_err();
-    assert_eq!(
-        e.code(),
-        tonic::Code::InvalidArgument,
-        "a 5 MiB message is read, then rejected as an image"
-    );
+    for (what, bad, named) in [
+        ("an unknown command", bad_command, Some("sideways")),
+        ("an undecodable frame", bad_frame, None),
+        ("a NaN velocity", nan_ego, Some("NaN")),
+        (
+            "a 5 MiB message is read, then rejected as an image",
+            big,
+            None,
+        ),
+    ] {
+        let e = world
+            .plan(pb::PlanRequest {
+                input: Some(bad),
+                steps: 0,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{what}");
+        if let Some(named) = named {
+            assert!(e.message().contains(named), "{}", e.message());
+        }
+    }
 
-    let mut oip_client = GrpcInferenceServiceClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut oip_client = server.inference().await;
     assert!(
         oip_client
             .server_live(oip::ServerLiveRequest {})
@@ -354,12 +300,7 @@ async fn grpc_world_model_inference_service_and_health() {
     assert_eq!(r.outputs[0].shape, [1, 1, 3]);
     assert_eq!(r.raw_output_contents[0].len(), 12);
 
-    let channel = tonic::transport::Channel::from_shared(server.grpc.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
     for service in ["", "unidwm.v1.WorldModel", "inference.GRPCInferenceService"] {
         let status = health
             .check(tonic_health::pb::HealthCheckRequest {

@@ -10,12 +10,13 @@ use std::time::Duration;
 
 use serde_json::{json, Value};
 use server_support::{metric, Server};
-use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 use unidwm::server::proto::unidwm::{self as pb};
 
 const STEPS: u32 = 2;
 const SEED: u64 = 3;
 const TOLERANCE: f32 = 1e-5;
+/// The OIP REST inference path of the served model.
+const INFER: &str = "/v2/models/unidwm/infer";
 
 /// A drive of six 128x224 frames from `unidwm sim`: seed A's history and next frame, then seed
 /// B's first frame; each with an ego status of its own.
@@ -24,6 +25,7 @@ struct Drive {
     ego: Vec<Value>,
 }
 
+/// Writes `unidwm sim --seed seed` into `out`.
 fn sim(seed: u64, out: &Path) {
     let run = common::unidwm(&[
         "sim",
@@ -35,6 +37,7 @@ fn sim(seed: u64, out: &Path) {
     assert_eq!(run.code, Some(0), "{}", run.stderr);
 }
 
+/// Simulates the two drives into `dir` and collects the six frames of [`Drive`].
 fn drive(dir: &Path) -> Drive {
     let (a, b) = (dir.join("a"), dir.join("b"));
     sim(1_000_001, &a);
@@ -59,10 +62,12 @@ fn tiny_model(dir: &Path) -> String {
     out.to_str().unwrap().to_string()
 }
 
+/// The trajectory poses of a JSON plan answer.
 fn poses(v: &Value) -> Vec<[f32; 3]> {
     serde_json::from_value(v["trajectory"]["poses"].clone()).expect("poses")
 }
 
+/// Asserts two trajectories agree within [`TOLERANCE`].
 fn assert_close(a: &[[f32; 3]], b: &[[f32; 3]], what: &str) {
     assert_eq!(a.len(), b.len(), "{what}");
     let err = a
@@ -74,6 +79,7 @@ fn assert_close(a: &[[f32; 3]], b: &[[f32; 3]], what: &str) {
     assert!(err <= TOLERANCE, "{what}: max abs difference {err}");
 }
 
+/// A session push form: one frame, its ego status and optionally a command.
 fn frame_form(frame: &[u8], ego: &Value, command: Option<&str>) -> reqwest::multipart::Form {
     let form = reqwest::multipart::Form::new()
         .part(
@@ -106,29 +112,22 @@ async fn stateless(
     form = form
         .text("ego", serde_json::to_string(&ego).unwrap())
         .text("command", command.to_string());
-    let r = client
-        .post(server.url(&format!("/v1/plan?steps={STEPS}&seed={SEED}")))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let path = format!("/v1/plan?steps={STEPS}&seed={SEED}");
+    let r = server.post_form(client, &path, form).await;
     assert_eq!(r.status(), 200);
     poses(&r.json().await.unwrap())
 }
 
+/// Opens an HTTP session with `body` as its options; its id.
 async fn open(client: &reqwest::Client, server: &Server, body: Value) -> String {
-    let r = client
-        .post(server.url("/v1/sessions"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_json(client, "/v1/sessions", &body).await;
     assert_eq!(r.status(), 201);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["window"], 4, "{v}");
     v["session_id"].as_str().unwrap().to_string()
 }
 
+/// Pushes one frame (with the test's steps and seed) to session `id`: the answer.
 async fn push(
     client: &reqwest::Client,
     server: &Server,
@@ -137,14 +136,9 @@ async fn push(
     ego: &Value,
     command: Option<&str>,
 ) -> reqwest::Response {
-    client
-        .post(server.url(&format!(
-            "/v1/sessions/{id}/frames?steps={STEPS}&seed={SEED}"
-        )))
-        .multipart(frame_form(frame, ego, command))
-        .send()
-        .await
-        .unwrap()
+    let path = format!("/v1/sessions/{id}/frames?steps={STEPS}&seed={SEED}");
+    let form = frame_form(frame, ego, command);
+    server.post_form(client, &path, form).await
 }
 
 #[tokio::test]
@@ -181,27 +175,16 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
         let want = stateless(&client, &server, &reversed, window(k), "right").await;
         assert_close(&got, &want, &format!("interleaved session, push {k}"));
     }
-    let v: Value = client
-        .get(server.url(&format!("/v1/sessions/{left}")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let v = server
+        .get_json(&client, &format!("/v1/sessions/{left}"))
+        .await;
     assert_eq!(v["frames_in_window"], 4);
     assert_eq!(v["frame_size"], json!({"width": 224, "height": 128}));
     assert!(v["expires_in_s"].as_f64().unwrap() > 0.0);
 
     // gRPC Drive: the stream is the session.
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
-    let (tx, rx) = tokio::sync::mpsc::channel(1);
-    let outbound =
-        futures_util::stream::unfold(rx, |mut rx: tokio::sync::mpsc::Receiver<_>| async move {
-            rx.recv().await.map(|m| (m, rx))
-        });
+    let mut world = server.world_model().await;
+    let (tx, outbound) = server_support::outbound(1);
     let mut inbound = world.drive(outbound).await.unwrap().into_inner();
     for (k, want) in expected.iter().enumerate() {
         let e = &d.ego[k];
@@ -265,12 +248,8 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
                 json!({"name": "COMMAND", "datatype": "BYTES", "shape": [1], "data": ["left"]}),
             );
         }
-        let r = client
-            .post(server.url("/v2/models/unidwm/infer"))
-            .json(&json!({"inputs": inputs, "parameters": params}))
-            .send()
-            .await
-            .unwrap();
+        let body = json!({"inputs": inputs, "parameters": params});
+        let r = server.post_json(&client, INFER, &body).await;
         assert_eq!(r.status(), 200);
         let v: Value = r.json().await.unwrap();
         let data: Vec<f32> = serde_json::from_value(v["outputs"][0]["data"].clone()).unwrap();
@@ -280,26 +259,15 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
     // The sequence ended with its last request: its id is unknown again.
     let img = image::load_from_memory(&d.frames[0]).unwrap().to_rgb8();
     let (w, h) = img.dimensions();
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .json(&json!({
-            "inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3], "data": img.as_raw()}],
-            "parameters": {"sequence_id": 7}
-        }))
-        .send()
-        .await
-        .unwrap();
+    let body = json!({
+        "inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3], "data": img.as_raw()}],
+        "parameters": {"sequence_id": 7}
+    });
+    let r = server.post_json(&client, INFER, &body).await;
     assert_eq!(r.status(), 400);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["field"], "sequence_id", "{v}");
-    let meta: Value = client
-        .get(server.url("/v2"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let meta = server.get_json(&client, "/v2").await;
     assert!(meta["extensions"]
         .as_array()
         .unwrap()
@@ -328,11 +296,7 @@ async fn sessions_expire_are_bounded_deleted_and_keep_one_frame_size() {
     assert_eq!(v["field"], "session");
     // TTL: b is idle past its second and is evicted.
     tokio::time::sleep(Duration::from_millis(2500)).await;
-    let r = client
-        .get(server.url(&format!("/v1/sessions/{b}")))
-        .send()
-        .await
-        .unwrap();
+    let r = server.get(&client, &format!("/v1/sessions/{b}")).await;
     assert_eq!(r.status(), 404);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["field"], "session");
@@ -351,18 +315,13 @@ async fn sessions_expire_are_bounded_deleted_and_keep_one_frame_size() {
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["field"], "frame", "{v}");
     // DELETE, then 404 for everything about it.
-    let r = client
-        .delete(server.url(&format!("/v1/sessions/{a}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 204);
-    let r = client
-        .delete(server.url(&format!("/v1/sessions/{a}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 404);
+    let delete = || {
+        client
+            .delete(server.url(&format!("/v1/sessions/{a}")))
+            .send()
+    };
+    assert_eq!(delete().await.unwrap().status(), 204);
+    assert_eq!(delete().await.unwrap().status(), 404);
     let r = push(&client, &server, &a, &d.frames[1], &d.ego[1], None).await;
     assert_eq!(r.status(), 404);
     let text = server.metrics().await;
@@ -375,14 +334,8 @@ async fn a_drive_stream_ends_cleanly_on_shutdown() {
     let tmp = tempfile::tempdir().unwrap();
     let d = drive(tmp.path());
     let mut server = Server::start(&[]).await;
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
-    let (tx, rx) = tokio::sync::mpsc::channel(2);
-    let outbound =
-        futures_util::stream::unfold(rx, |mut rx: tokio::sync::mpsc::Receiver<_>| async move {
-            rx.recv().await.map(|m| (m, rx))
-        });
+    let mut world = server.world_model().await;
+    let (tx, outbound) = server_support::outbound(2);
     let mut inbound = world.drive(outbound).await.unwrap().into_inner();
     let message = |k: usize| pb::DriveRequest {
         frame: d.frames[k].clone(),

@@ -9,13 +9,12 @@ use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
 use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
 use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
 use tonic_reflection::pb::v1::ServerReflectionRequest;
-use unidwm::server::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
 use unidwm::server::proto::inference::{self as oip, model_config::SchedulingChoice};
 use unidwm::server::proto::unidwm as pb;
-use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 
 const A: &str = "astronaut_224x384.png";
 
+/// GETs `path`: the status and the JSON answer.
 async fn get(server: &Server, path: &str) -> (u16, Value) {
     let r = reqwest::get(server.url(path)).await.unwrap();
     (r.status().as_u16(), r.json().await.unwrap())
@@ -72,9 +71,7 @@ async fn model_config_matches_the_metadata_and_the_flags() {
     assert!(extensions.contains(&json!("statistics")));
 
     // gRPC ModelConfig carries the same.
-    let mut grpc = GrpcInferenceServiceClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut grpc = server.inference().await;
     let c = grpc
         .model_config(oip::ModelConfigRequest {
             name: "unidwm".into(),
@@ -103,6 +100,7 @@ async fn model_config_matches_the_metadata_and_the_flags() {
     assert_eq!(err.code(), tonic::Code::NotFound);
 }
 
+/// The number at `path` in the first model's statistics.
 fn count(stats: &Value, path: &[&str]) -> u64 {
     let mut v = &stats["model_stats"][0];
     for p in path {
@@ -121,32 +119,21 @@ async fn statistics_count_what_the_engine_ran() {
     assert_eq!(count(&before, &["inference_count"]), 0);
     assert_eq!(count(&before, &["last_inference"]), 0);
 
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let r = server.post_form(&client, "/v1/plan", form(&[A], &[])).await;
     assert_eq!(r.status(), 200);
     // An OIP request of two items counts two inferences.
     let frames = vec![7u8; 2 * 2 * 2 * 3];
     let body = json!({"inputs": [
         {"name": "FRAMES", "datatype": "UINT8", "shape": [2, 1, 2, 2, 3], "data": frames}
     ]});
-    let r = client
-        .post(server.url("/v2/models/unidwm/infer"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_json(&client, "/v2/models/unidwm/infer", &body)
+        .await;
     assert_eq!(r.status(), 200);
     // A refused request never reaches the engine: not counted.
-    let r = client
-        .post(server.url("/v1/plan"))
-        .multipart(form(&[A, A, A, A, A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_form(&client, "/v1/plan", form(&[A, A, A, A, A], &[]))
+        .await;
     assert_eq!(r.status(), 422);
 
     let (_, after) = get(&server, "/v2/models/stats").await;
@@ -177,9 +164,7 @@ async fn statistics_count_what_the_engine_ran() {
     assert_eq!((status, &v["field"]), (404, &json!("model")));
 
     // gRPC ModelStatistics: the same numbers, for the model or (empty name) every model.
-    let mut grpc = GrpcInferenceServiceClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut grpc = server.inference().await;
     for name in ["unidwm", ""] {
         let s = grpc
             .model_statistics(oip::ModelStatisticsRequest {
@@ -200,17 +185,9 @@ async fn statistics_count_what_the_engine_ran() {
     }
 }
 
-async fn channel(url: String) -> tonic::transport::Channel {
-    tonic::transport::Channel::from_shared(url)
-        .unwrap()
-        .connect()
-        .await
-        .unwrap()
-}
-
-/// The service names listed by gRPC reflection at `url`.
-async fn reflected_services(url: String) -> Vec<String> {
-    let mut client = ServerReflectionClient::new(channel(url).await);
+/// The service names listed by gRPC reflection on `server`.
+async fn reflected_services(server: &Server) -> Vec<String> {
+    let mut client = ServerReflectionClient::new(server.channel().await);
     let request = ServerReflectionRequest {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
@@ -229,6 +206,7 @@ async fn reflected_services(url: String) -> Vec<String> {
     }
 }
 
+/// A stream holding only `item`: the requests of a streaming call that sends one message.
 fn one_message<T: Send + 'static>(item: T) -> impl futures_util::Stream<Item = T> {
     futures_util::stream::iter([item])
 }
@@ -236,7 +214,7 @@ fn one_message<T: Send + 'static>(item: T) -> impl futures_util::Stream<Item = T
 #[tokio::test]
 async fn reflection_lists_every_service() {
     let server = Server::start(&[]).await;
-    let services = reflected_services(server.grpc.clone()).await;
+    let services = reflected_services(&server).await;
     for s in [
         "unidwm.v1.WorldModel",
         "inference.GRPCInferenceService",
@@ -250,19 +228,14 @@ async fn reflection_lists_every_service() {
 async fn single_port_serves_http_and_grpc_on_one_port() {
     let server = Server::start(&["--single-port"]).await;
     assert_eq!(server.http, server.grpc);
-    let r = reqwest::Client::new()
-        .post(server.url("/v1/plan?seed=3"))
-        .multipart(form(&[A], &[]))
-        .send()
-        .await
-        .unwrap();
+    let r = server
+        .post_form(&reqwest::Client::new(), "/v1/plan?seed=3", form(&[A], &[]))
+        .await;
     assert_eq!(r.status(), 200);
     let http: Value = r.json().await.unwrap();
     assert_eq!(http["trajectory"]["poses"].as_array().unwrap().len(), 8);
 
-    let mut world = WorldModelClient::connect(server.grpc.clone())
-        .await
-        .unwrap();
+    let mut world = server.world_model().await;
     let plan = world
         .plan(pb::PlanRequest {
             input: Some(pb::FrameInput {
@@ -285,8 +258,7 @@ async fn single_port_serves_http_and_grpc_on_one_port() {
         poses[0].x
     );
     // Health and reflection on the same port too.
-    let mut health =
-        tonic_health::pb::health_client::HealthClient::new(channel(server.grpc.clone()).await);
+    let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
     let h = health
         .check(tonic_health::pb::HealthCheckRequest {
             service: String::new(),
@@ -298,7 +270,7 @@ async fn single_port_serves_http_and_grpc_on_one_port() {
         h.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
-    assert!(reflected_services(server.grpc.clone())
+    assert!(reflected_services(&server)
         .await
         .contains(&"unidwm.v1.WorldModel".to_string()));
 }

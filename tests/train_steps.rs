@@ -44,7 +44,12 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     // Two stage-2 steps: a mid-stage checkpoint holds both DiTs' optimisers.
     let mut trainer = Trainer::new(options(dir.path(), [2, 1, 2]), &Device::Cpu).unwrap();
     trainer.run().unwrap();
-    let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+    let model = unidwm::models::world_model::WorldModel::load(
+        dir.path(),
+        &Device::Cpu,
+        unidwm::bf16::Compute::F32,
+    )
+    .unwrap();
     assert!(model.config.trained);
     // Stage 2 rendered its sequences once, into the checkpoint directory.
     let chunk = dir
@@ -158,7 +163,8 @@ fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_
         panic!("not a DC-AE")
     };
     assert_ne!(cfg.scaling_factor, 1.0);
-    unidwm::static_encoder::StaticEncoder::load(&enc_dir, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+    unidwm::static_encoder::StaticEncoder::load(&enc_dir, &Device::Cpu, unidwm::bf16::Compute::F32)
+        .unwrap();
     assert!(!dir.path().join("config.json").exists());
     // Resuming with another autoencoder is refused: the checkpoint is not its.
     let mut opts = options(dir.path(), steps);
@@ -171,7 +177,12 @@ fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_
     again.run().unwrap();
     let stages: Vec<usize> = again.reports.iter().map(|r| r.stage).collect();
     assert_eq!(stages, [1, 2]);
-    let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+    let model = unidwm::models::world_model::WorldModel::load(
+        dir.path(),
+        &Device::Cpu,
+        unidwm::bf16::Compute::F32,
+    )
+    .unwrap();
     assert_eq!(model.config.grid(), (8, 14));
     assert_eq!(model.config.static_encoder.channels, 16);
 }
@@ -238,7 +249,12 @@ fn an_f8_autoencoder_read_in_2x2_tokens_has_the_f16_grid_and_predicts_frames() {
         .unwrap()
         .run()
         .unwrap();
-    let model = unidwm::models::world_model::WorldModel::load(dir.path(), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+    let model = unidwm::models::world_model::WorldModel::load(
+        dir.path(),
+        &Device::Cpu,
+        unidwm::bf16::Compute::F32,
+    )
+    .unwrap();
     // 8x14 latent cells of 16 channels: 4x7 tokens of 64.
     assert_eq!(model.config.grid(), (4, 7));
     assert_eq!(model.config.static_encoder.channels, 64);

@@ -20,16 +20,29 @@ use unidwm::request::{
 
 fn tiny_config() -> WorldModelConfig {
     let arch = preset_static_encoder("tiny").unwrap();
-    WorldModelConfig::preset("tiny", &arch, "static_encoder", Some(unidwm::sim::FRONT_CAMERA)).unwrap()
+    WorldModelConfig::preset(
+        "tiny",
+        &arch,
+        "static_encoder",
+        Some(unidwm::sim::FRONT_CAMERA),
+    )
+    .unwrap()
 }
 
 fn tiny(seed: u64) -> Pipeline {
     let arch = preset_static_encoder("tiny").unwrap();
     let cfg = tiny_config();
     Pipeline::new(
-        WorldModel::random(cfg, &arch, None, seed, &Device::Cpu, unidwm::bf16::Compute::F32)
-            .unwrap()
-            .model,
+        WorldModel::random(
+            cfg,
+            &arch,
+            None,
+            seed,
+            &Device::Cpu,
+            unidwm::bf16::Compute::F32,
+        )
+        .unwrap()
+        .model,
     )
 }
 
@@ -211,9 +224,16 @@ fn point_maps_are_depth_unprojected_and_placed_in_the_current_frame() {
     let mut cfg = tiny_config();
     cfg.camera = None;
     let headless = Pipeline::new(
-        WorldModel::random(cfg, &arch, None, 1, &Device::Cpu, unidwm::bf16::Compute::F32)
-            .unwrap()
-            .model,
+        WorldModel::random(
+            cfg,
+            &arch,
+            None,
+            1,
+            &Device::Cpu,
+            unidwm::bf16::Compute::F32,
+        )
+        .unwrap()
+        .model,
     );
     let rec_head = headless.reconstruct(&req.reconstruct()).unwrap();
     assert_eq!(
@@ -408,9 +428,16 @@ fn trajectory_dit_reads_the_ego_status_of_the_last_frames() {
     assert_eq!(old.trajectory_dit.ego_history, 0);
     let arch = preset_static_encoder("tiny").unwrap();
     let old = Pipeline::new(
-        WorldModel::random(old, &arch, None, 3, &Device::Cpu, unidwm::bf16::Compute::F32)
-            .unwrap()
-            .model,
+        WorldModel::random(
+            old,
+            &arch,
+            None,
+            3,
+            &Device::Cpu,
+            unidwm::bf16::Compute::F32,
+        )
+        .unwrap()
+        .model,
     );
     let dit = &old.model().trajectory_dit;
     let plain = |ego: &Tensor| {
@@ -552,7 +579,8 @@ fn init_save_load_round_trip() {
     assert_eq!(cfg["trained"], false);
     assert_eq!(cfg["sampling"]["frame_steps"], 100);
     assert_eq!(cfg["sampling"]["trajectory_steps"], 5);
-    let loaded = Pipeline::new(WorldModel::load(&dir, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap());
+    let loaded =
+        Pipeline::new(WorldModel::load(&dir, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap());
     let req = request(2, 0);
     let fresh = tiny(6);
     assert_eq!(
@@ -776,7 +804,13 @@ fn the_sim_preset_is_the_shipped_default() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/default");
     let (shipped, shipped_arch) = model_static_arch(&dir).unwrap();
     let arch = preset_static_encoder("sim").unwrap();
-    let mut preset = WorldModelConfig::preset("sim", &arch, "static_encoder", Some(unidwm::sim::FRONT_CAMERA)).unwrap();
+    let mut preset = WorldModelConfig::preset(
+        "sim",
+        &arch,
+        "static_encoder",
+        Some(unidwm::sim::FRONT_CAMERA),
+    )
+    .unwrap();
     (preset.trained, preset.seed) = (shipped.trained, shipped.seed);
     assert_eq!(preset, shipped);
     // The shipped autoencoder is the preset's, its scaling factor calibrated by stage 0.

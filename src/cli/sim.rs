@@ -4,10 +4,10 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 
+use unidwm::{Error, Result};
 use unidwm_core::domain::DrivingCommand;
 use unidwm_runtime::export::npy_f32;
 use unidwm_sim::{generate, Frame, SimOptions};
-use unidwm::{Error, Result};
 
 #[derive(Args)]
 pub struct SimArgs {

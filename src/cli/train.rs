@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use candle_core::Device;
 use clap::Args;
 
+use unidwm_core::Result;
 use unidwm_models::world_model::StaticEncoderArch;
 use unidwm_train::{TrainOptions, Trainer};
-use unidwm_core::Result;
 
 #[derive(Args)]
 pub struct TrainArgs {

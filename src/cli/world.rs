@@ -7,21 +7,21 @@ use candle_core::{Device, Tensor};
 use clap::{Args, Subcommand};
 use image::RgbImage;
 
+use unidwm::embedded::{load_model, EMBEDDED_PRESET};
 use unidwm_core::camera::CameraConfig;
 use unidwm_core::domain::{DrivingCommand, EgoInput};
-use unidwm::embedded::{load_model, EMBEDDED_PRESET};
-use unidwm_runtime::export::{reconstruction_npz, reconstruction_ply};
+use unidwm_core::rng::Rng;
+use unidwm_kernels::bf16::Compute;
 use unidwm_models::world_model::{
     model_static_arch, parameter_counts, preset_static_encoder, Component, StaticEncoderArch,
     WorldModel, WorldModelConfig,
 };
+use unidwm_runtime::export::{reconstruction_npz, reconstruction_ply};
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::{
     validate, History, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
     RawRequest, ReconstructRequest, RequestError, Sampling, TaskInput,
 };
-use unidwm_core::rng::Rng;
-use unidwm_kernels::bf16::Compute;
 
 use super::timing::timed;
 use unidwm::{Error, Result};
@@ -131,7 +131,11 @@ pub fn run(cmd: WorldCommand, compute: Compute) -> Result<()> {
             seed,
         } => init(&preset, &out, static_encoder.as_deref(), seed, compute),
         WorldCommand::Pack { model, out } => {
-            unidwm_models::weights::pack_model_dir(&model, &out, unidwm_models::weights::SHIPPED_DTYPE)?;
+            unidwm_models::weights::pack_model_dir(
+                &model,
+                &out,
+                unidwm_models::weights::SHIPPED_DTYPE,
+            )?;
             // The packed model must load as it will be served.
             WorldModel::load(&out, &Device::Cpu, compute)?;
             eprintln!("packed {} into {} (f16)", model.display(), out.display());
@@ -415,14 +419,43 @@ fn bench(
     frame_steps: Option<usize>,
     compute: Compute,
 ) -> Result<()> {
-    let device = Device::Cpu;
     let (mut cfg, arch) = preset_config(preset)?;
     cfg.seed = Some(0);
     let start = Instant::now();
-    let model = WorldModel::random(cfg, &arch, None, 0, &device, compute)?.model;
+    let model = WorldModel::random(cfg, &arch, None, 0, &Device::Cpu, compute)?.model;
     let init_s = start.elapsed().as_secs_f64();
     let pipeline = Pipeline::new(model);
     let cfg = pipeline.config().clone();
+    let history = noise_history(&pipeline, frames)?;
+    let mut stages = serde_json::Map::new();
+    let mut put = |name: &str, s: f64| {
+        stages.insert(name.to_string(), serde_json::json!((s * 1e4).round() / 1e4));
+    };
+    time_components(&pipeline, &history, iters, &mut put)?;
+    time_tasks(&pipeline, &history, frame_steps, iters, &mut put)?;
+    let counts = parameter_counts(&cfg, &arch)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "preset": preset,
+            "frames": frames,
+            "input": [cfg.input.height, cfg.input.width],
+            "frame_steps": frame_steps.unwrap_or(cfg.sampling.frame_steps),
+            "trajectory_steps": cfg.sampling.trajectory_steps,
+            "threads": rayon::current_num_threads(),
+            "precision": compute.precision_name(),
+            "kernel": compute.kernel_name(),
+            "random_init_s": (init_s * 100.0).round() / 100.0,
+            "median_s": stages,
+            "parameters": counts,
+        })
+    );
+    Ok(())
+}
+
+/// `frames` frames of seeded noise at the model's input size, as a checked history.
+fn noise_history(pipeline: &Pipeline, frames: usize) -> Result<History> {
+    let cfg = pipeline.config();
     let (h, w) = (cfg.input.height, cfg.input.width);
     let images: Vec<RgbImage> = (0..frames)
         .map(|i| {
@@ -434,22 +467,26 @@ fn bench(
             RgbImage::from_raw(w as u32, h as u32, data).expect("image buffer matches its size")
         })
         .collect();
-    let history = History::from_images(
+    Ok(History::from_images(
         &images,
         EgoInput::default(),
         DrivingCommand::Straight,
         &pipeline.limits(),
-    )?;
-    let plan_request = PlanRequest {
-        history: history.clone(),
-        sampling: Sampling::default(),
-    };
-    let reconstruct_request = ReconstructRequest {
-        history: history.clone(),
-    };
-    let predict_request = PredictRequest::new(history.clone(), 1, Sampling::new(frame_steps, 0)?)?;
+    )?)
+}
+
+/// Median times of each network on `history`: the encoders, the decoders and one step of each
+/// DiT.
+fn time_components(
+    pipeline: &Pipeline,
+    history: &History,
+    iters: usize,
+    put: &mut impl FnMut(&str, f64),
+) -> Result<()> {
+    let cfg = pipeline.config();
+    let frames = history.frames().len();
     let tokens = pipeline.static_tokens(history.frames())?;
-    let (ego, command) = pipeline.ego_tensors(&history)?;
+    let (ego, command) = pipeline.ego_tensors(history)?;
     let z = pipeline.dynamic(&tokens, &ego)?;
     let last = z.narrow(1, frames - 1, 1)?;
     let model = pipeline.model();
@@ -460,13 +497,9 @@ fn bench(
     let pose = Tensor::zeros(
         (1, cfg.trajectory_dit.poses, 3),
         candle_core::DType::F32,
-        &device,
+        &Device::Cpu,
     )?;
-    let steps = frame_steps.unwrap_or(cfg.sampling.frame_steps);
-    let mut stages = serde_json::Map::new();
-    let mut put = |name: &str, s: f64| {
-        stages.insert(name.to_string(), serde_json::json!((s * 1e4).round() / 1e4));
-    };
+    let origins = vec![unidwm_core::domain::ORIGIN; frames];
     put(
         "static_encoder",
         time(iters, || pipeline.static_tokens(history.frames()))?,
@@ -475,7 +508,6 @@ fn bench(
         "dynamic_encoder",
         time(iters, || pipeline.dynamic(&tokens, &ego))?,
     );
-    let origins = vec![unidwm_core::domain::ORIGIN; frames];
     put(
         "geometry_decoder",
         time(iters, || pipeline.geometry(&z, &origins))?,
@@ -503,6 +535,25 @@ fn bench(
                 .velocity(&pose, &[0.5], &command, &tctx)
         })?,
     );
+    Ok(())
+}
+
+/// Median times of the three tasks, whole, on `history`.
+fn time_tasks(
+    pipeline: &Pipeline,
+    history: &History,
+    frame_steps: Option<usize>,
+    iters: usize,
+    put: &mut impl FnMut(&str, f64),
+) -> Result<()> {
+    let plan_request = PlanRequest {
+        history: history.clone(),
+        sampling: Sampling::default(),
+    };
+    let reconstruct_request = ReconstructRequest {
+        history: history.clone(),
+    };
+    let predict_request = PredictRequest::new(history.clone(), 1, Sampling::new(frame_steps, 0)?)?;
     put("plan", time(iters, || pipeline.plan(&plan_request))?);
     put(
         "reconstruct",
@@ -511,23 +562,6 @@ fn bench(
     put(
         "predict_1_frame",
         time(iters, || pipeline.predict(&predict_request))?,
-    );
-    let counts = parameter_counts(&cfg, &arch)?;
-    println!(
-        "{}",
-        serde_json::json!({
-            "preset": preset,
-            "frames": frames,
-            "input": [h, w],
-            "frame_steps": steps,
-            "trajectory_steps": cfg.sampling.trajectory_steps,
-            "threads": rayon::current_num_threads(),
-            "precision": compute.precision_name(),
-            "kernel": compute.kernel_name(),
-            "random_init_s": (init_s * 100.0).round() / 100.0,
-            "median_s": stages,
-            "parameters": counts,
-        })
     );
     Ok(())
 }

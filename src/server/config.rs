@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use clap::{Args, ValueEnum};
 
-use super::sessions::SessionSettings;
+use super::listener::ConnectionLimits;
+use unidwm_runtime::engine::EngineSettings;
+use unidwm_runtime::sessions::SessionSettings;
 
 /// `--max-json-mb`'s default.
 pub const DEFAULT_MAX_JSON_MB: u64 = 16;
@@ -153,6 +155,30 @@ impl ServeArgs {
         SessionSettings {
             max_sessions: self.max_sessions as usize,
             ttl: Duration::from_secs_f64(self.session_ttl_s),
+        }
+    }
+
+    pub fn engine_settings(&self) -> EngineSettings {
+        EngineSettings {
+            max_image_pixels: self.max_image_pixels,
+            max_batch_items: self.max_batch_items as usize,
+            max_batch: self.max_batch as usize,
+            batch_window: Duration::from_millis(self.batch_window_ms),
+            queue_size: self.queue_size as usize,
+            max_queued_work: self.max_queued_work,
+            timeout: Duration::from_secs_f64(self.request_timeout_s.max(0.001)),
+        }
+    }
+
+    /// The bounds every connection is served under, on both ports.
+    pub fn connection_limits(&self) -> ConnectionLimits {
+        ConnectionLimits {
+            header_timeout: Duration::from_secs_f64(self.header_timeout_s),
+            max_streams: self.grpc_max_streams,
+            concurrency: self.grpc_concurrency as usize,
+            grpc_call_timeout: Duration::from_secs_f64(
+                self.body_timeout_s + self.request_timeout_s,
+            ),
         }
     }
 }

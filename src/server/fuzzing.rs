@@ -17,7 +17,7 @@ use super::tasks::{self, FramesKey};
 use super::{grpc, oip_rest};
 use unidwm_runtime::request::{
     parse_ego_json, validate, ModelLimits, PlanRequest, PredictRequest, RawEgo, RawFrame,
-    RawRequest, ReconstructRequest, TaskKind,
+    RawRequest, ReconstructRequest, SessionFrameRequest, TaskKind,
 };
 
 /// The limits the fuzzed requests are checked against: the embedded model's history length and
@@ -52,6 +52,7 @@ fn validate_all(task: TaskKind, raws: Vec<RawRequest>) -> Result<(), ApiError> {
             TaskKind::Plan => validate::<PlanRequest>(raw, &LIMITS).map(drop),
             TaskKind::Reconstruct => validate::<ReconstructRequest>(raw, &LIMITS).map(drop),
             TaskKind::Predict => validate::<PredictRequest>(raw, &LIMITS).map(drop),
+            TaskKind::SessionFrame => validate::<SessionFrameRequest>(raw, &LIMITS).map(drop),
         }
         .map_err(ApiError::from)
         .map_err(oip::tensor_field)?;

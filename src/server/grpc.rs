@@ -21,9 +21,10 @@ use super::listener::{ConnectionLimits, LimitedListener};
 use super::oip::{self, Data, InTensor, Param};
 use super::proto::inference as pb_oip;
 use super::proto::unidwm as pb;
-use super::sessions::{push, EndReason, Include};
+use super::sessions::{push, EndReason};
 use super::triton;
 use super::AppState;
+use tonic::service::interceptor::InterceptedService;
 use unidwm_core::domain::{EgoInput, EgoStatus, Pose};
 use unidwm_core::error::panic_message;
 use unidwm_runtime::export::{f32_le_bytes, png_bytes};
@@ -32,7 +33,6 @@ use unidwm_runtime::request::{
     PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
     ReconstructRequest, TaskInput,
 };
-use tonic::service::interceptor::InterceptedService;
 
 use pb::world_model_server::{WorldModel, WorldModelServer};
 use pb_oip::grpc_inference_service_server::{GrpcInferenceService, GrpcInferenceServiceServer};
@@ -92,13 +92,22 @@ pub async fn routes(
             .max_encoding_message_size(limit),
         grpc_interceptor(state.keys.clone()),
     );
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    // Both reflection versions: grpcurl and tonic clients ask `v1`; Python's grpcio-reflection,
+    // older grpcurl and Postman ask `v1alpha`.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection()
         .build_v1()
         .map_err(|e| format!("gRPC reflection: {e}"))?;
+    let reflection_v1alpha = reflection()
+        .build_v1alpha()
+        .map_err(|e| format!("gRPC reflection: {e}"))?;
     Ok(tonic::service::Routes::new(health)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(world)
         .add_service(inference))
 }
@@ -158,17 +167,25 @@ async fn handled<T>(
     body: impl std::future::Future<Output = Result<T, ApiError>>,
 ) -> Result<GrpcResponse<T>, Status> {
     let id = request_id(metadata);
-    let outcome = AssertUnwindSafe(body).catch_unwind().await;
-    let result = match outcome {
+    caught(&id, body)
+        .await
+        .map(GrpcResponse::new)
+        .map_err(|e| e.with_request_id(&id).into())
+}
+
+/// A handler body's result, a panic inside it answered as an internal error (its text goes to
+/// the log) so that the server and the other calls go on.
+async fn caught<T>(
+    id: &str,
+    body: impl std::future::Future<Output = Result<T, ApiError>>,
+) -> Result<T, ApiError> {
+    match AssertUnwindSafe(body).catch_unwind().await {
         Ok(result) => result,
         Err(panic) => {
             tracing::error!(request_id = %id, "a gRPC handler panicked: {}", panic_message(panic.as_ref()));
             Err(ApiError::internal("a request handler panicked"))
         }
-    };
-    result
-        .map(GrpcResponse::new)
-        .map_err(|e| e.with_request_id(&id).into())
+    }
 }
 
 pub struct WorldModelService(AppState);
@@ -322,7 +339,7 @@ async fn drive_session(
             Ok(Some(m)) => m,
             Ok(None) | Err(_) => break,
         };
-        let answer = async {
+        let answer = caught(&id, async {
             let engine = state.engine()?;
             let sid = match &session {
                 Some(sid) => sid.clone(),
@@ -334,12 +351,12 @@ async fn drive_session(
                 }
             };
             let handle = state.sessions.get(&sid)?;
-            let pushed = push(engine, &handle, drive_request(m)?, Include::Nothing).await?;
+            let pushed = push(engine, &handle, drive_request(m)?).await?;
             Ok::<_, ApiError>(pb::DriveResponse {
                 trajectory: Some(trajectory(&pushed.plan.trajectory)),
                 frames_in_window: pushed.frames_in_window as u32,
             })
-        }
+        })
         .await;
         let failed = answer.is_err();
         let sent = out

@@ -26,7 +26,7 @@ use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use super::error::{ApiError, ErrorKind};
 use super::telemetry::{IN_FLIGHT, REQUESTS, REQUEST_SECONDS};
-use super::{health, oip_rest, openapi, session_routes, tasks, triton, AppState};
+use super::{health, oip_rest, openapi, session_routes, tasks, triton, wire, AppState};
 use unidwm_core::error::panic_message;
 
 pub const REQUEST_ID: &str = super::error::REQUEST_ID_HEADER;
@@ -284,9 +284,12 @@ async fn json_errors(State(limit): State<usize>, req: Request<Body>, next: Next)
         .headers()
         .get(header::CONTENT_TYPE)
         .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
-    let response = if response.status() == StatusCode::PAYLOAD_TOO_LARGE && !is_json {
+    let status = response.status();
+    let response = if status == StatusCode::PAYLOAD_TOO_LARGE && !is_json {
         tasks::too_large(limit).into_response()
-    } else if response.status().is_client_error() || response.status().is_server_error() {
+    } else if (status.is_client_error() || status.is_server_error()) && !is_json {
+        json_body_for(response)
+    } else if status.is_client_error() || status.is_server_error() {
         response
     } else {
         return response;
@@ -311,6 +314,30 @@ async fn json_errors(State(limit): State<usize>, req: Request<Body>, next: Next)
         }
         _ => Response::from_parts(parts, Body::from(bytes)),
     }
+}
+
+/// An error answered outside our handlers (axum's 405 for a wrong method, an extractor's
+/// refusal) with the same JSON body as ours, naming the status; its headers (axum adds
+/// `Allow` to a 405) stay.
+fn json_body_for(response: Response) -> Response {
+    let (mut parts, _) = response.into_parts();
+    let error = parts
+        .status
+        .canonical_reason()
+        .unwrap_or("error")
+        .to_lowercase();
+    let body = serde_json::to_vec(&wire::ErrorBody {
+        error,
+        field: None,
+        request_id: None,
+    })
+    .unwrap_or_default();
+    parts.headers.remove(header::CONTENT_LENGTH);
+    parts.headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    Response::from_parts(parts, Body::from(body))
 }
 
 /// A handler panic answers 500 with the generic message; the panic text goes to the log.
@@ -349,5 +376,30 @@ mod tests {
             "the panic text stays in the log: {v}"
         );
         assert_eq!(v["error"], super::super::error::INTERNAL_MESSAGE);
+    }
+
+    #[tokio::test]
+    async fn a_wrong_method_answers_405_with_the_json_error_body() {
+        async fn plan() -> &'static str {
+            "planned"
+        }
+        let app: Router = Router::new()
+            .route("/v1/plan", post(plan))
+            .layer(middleware::from_fn_with_state(1024usize, json_errors));
+        let request = Request::get("/v1/plan")
+            .header(REQUEST_ID, "r-7")
+            .body(Body::empty())
+            .unwrap();
+        let response = app.oneshot(request).await.unwrap();
+        assert_eq!(response.status(), StatusCode::METHOD_NOT_ALLOWED);
+        assert!(response.headers().contains_key(header::ALLOW));
+        assert_eq!(response.headers()[header::CONTENT_TYPE], "application/json");
+        let body = axum::body::to_bytes(response.into_body(), 1 << 16)
+            .await
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(v["error"], "method not allowed", "{v}");
+        assert!(v["field"].is_null());
+        assert_eq!(v["request_id"], "r-7");
     }
 }

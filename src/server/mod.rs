@@ -43,19 +43,19 @@ use image::RgbImage;
 use metrics_exporter_prometheus::PrometheusHandle;
 use tokio::sync::watch;
 
-use unidwm_core::domain::EgoInput;
 use crate::embedded::{load_model, EMBEDDED_PRESET};
-use unidwm_kernels::bf16::Compute;
-use unidwm_core::error::{Error, Result};
-use unidwm_runtime::pipeline::Pipeline;
-use unidwm_runtime::request::{History, PlanRequest, Sampling};
 use auth::ApiKeys;
 use config::ServeArgs;
-use engine::{Engine, EngineSettings, ModelInfo};
+use engine::{Engine, ModelInfo};
 use error::{ApiError, ErrorKind};
 use listener::LimitedListener;
 use sessions::{SessionSettings, Sessions};
 use telemetry::MODEL_INFO;
+use unidwm_core::domain::EgoInput;
+use unidwm_core::error::{Error, Result};
+use unidwm_kernels::bf16::Compute;
+use unidwm_runtime::pipeline::Pipeline;
+use unidwm_runtime::request::{History, PlanRequest, Sampling};
 
 /// What every handler shares.
 #[derive(Clone)]
@@ -199,24 +199,49 @@ fn warm_up(pipeline: &Pipeline, requests: usize) -> Result<()> {
     Ok(())
 }
 
-async fn run(args: ServeArgs, compute: Compute) -> Result<()> {
-    // Listen before loading, so that probes see 503 (not refused connections) while loading.
-    let http_listener = bind(args.addr, "--addr").await?;
-    let grpc_listener = match args.single_port {
+/// The bound listeners and the addresses they report (port 0 picks free ports).
+struct Listeners {
+    http: tokio::net::TcpListener,
+    /// `None` in single-port mode: gRPC shares the HTTP listener.
+    grpc: Option<tokio::net::TcpListener>,
+    http_addr: String,
+    grpc_addr: String,
+}
+
+/// Binds the ports and says so on stdout in one machine-readable line. Listening comes before
+/// loading, so that probes see 503 (not refused connections) while the model loads.
+async fn listen(args: &ServeArgs) -> Result<Listeners> {
+    let http = bind(args.addr, "--addr").await?;
+    let grpc = match args.single_port {
         true => None,
         false => Some(bind(args.grpc_addr, "--grpc-addr").await?),
     };
     let local =
         |l: &tokio::net::TcpListener| l.local_addr().map(|a| a.to_string()).unwrap_or_default();
-    let http_addr = local(&http_listener);
-    let grpc_addr = grpc_listener.as_ref().map_or(http_addr.clone(), local);
+    let http_addr = local(&http);
+    let grpc_addr = grpc.as_ref().map_or(http_addr.clone(), local);
+    println!(
+        "{}",
+        serde_json::json!({"event": "listening", "http": http_addr, "grpc": grpc_addr})
+    );
+    tracing::info!(http = %http_addr, grpc = %grpc_addr, "listening; loading the model");
+    Ok(Listeners {
+        http,
+        grpc,
+        http_addr,
+        grpc_addr,
+    })
+}
+
+/// The shared state, with a warning when the ports are open beyond loopback without a key.
+fn app_state(args: &ServeArgs, listeners: &Listeners) -> AppState {
     let keys = ApiKeys::new(&args.api_key, args.metrics_auth);
     let loopback_only =
         args.addr.ip().is_loopback() && (args.single_port || args.grpc_addr.ip().is_loopback());
     if !keys.enabled() && !loopback_only {
         tracing::warn!(
-            http = %http_addr,
-            grpc = %grpc_addr,
+            http = %listeners.http_addr,
+            grpc = %listeners.grpc_addr,
             "listening beyond loopback without an API key: anyone who reaches these ports can \
              run inference (set --api-key, or serve behind an authenticating proxy)"
         );
@@ -224,107 +249,91 @@ async fn run(args: ServeArgs, compute: Compute) -> Result<()> {
     let mut state = AppState::new(args.body_limit_bytes(), args.session_settings(), keys);
     state.body_timeout = Duration::from_secs_f64(args.body_timeout_s);
     state.json_limit = args.json_limit_bytes();
-    // Idle sessions are evicted within a second of their TTL, even if nobody asks for them.
-    let sweeper = state.sessions.clone();
+    state
+}
+
+/// Idle sessions are evicted within a second of their TTL, even if nobody asks for them.
+fn spawn_session_sweeper(sessions: Arc<Sessions>) {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs(1));
         loop {
             tick.tick().await;
-            sweeper.sweep();
+            sessions.sweep();
         }
     });
-    // One machine-readable line on stdout with the bound addresses (port 0 picks free ports).
-    println!(
-        "{}",
-        serde_json::json!({"event": "listening", "http": http_addr, "grpc": grpc_addr})
-    );
-    tracing::info!(http = %http_addr, grpc = %grpc_addr, "listening; loading the model");
+}
 
-    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+/// On SIGTERM or Ctrl-C: refuse new requests and tell the servers to drain.
+fn spawn_signal_handler(state: &AppState, shutdown: watch::Sender<bool>) {
     let draining = state.draining.clone();
-    let signal_tx = shutdown_tx.clone();
     tokio::spawn(async move {
         wait_for_signal().await;
         draining.store(true, Ordering::SeqCst);
         tracing::info!("shutdown requested: refusing new requests, answering accepted ones");
-        let _ = signal_tx.send(true);
+        let _ = shutdown.send(true);
     });
+}
 
+/// Serves HTTP and gRPC (on two listeners, or one) until `shutdown` and the drain.
+async fn serve_listeners(
+    args: &ServeArgs,
+    listeners: Listeners,
+    state: &AppState,
+    shutdown: watch::Receiver<bool>,
+) -> Result<(), String> {
     // One bound on open connections over both ports.
-    let connection_slots = Arc::new(tokio::sync::Semaphore::new(args.max_connections as usize));
-    let limits = listener::ConnectionLimits {
-        header_timeout: Duration::from_secs_f64(args.header_timeout_s),
-        max_streams: args.grpc_max_streams,
-        concurrency: args.grpc_concurrency as usize,
-        grpc_call_timeout: Duration::from_secs_f64(args.body_timeout_s + args.request_timeout_s),
-    };
+    let slots = Arc::new(tokio::sync::Semaphore::new(args.max_connections as usize));
+    let limits = args.connection_limits();
     let app = http::router(state.clone(), &args.cors_origin)
-        .map_err(|e| Error::invalid(format!("--cors-origin: {e}")))?;
-    let servers = async {
-        match grpc_listener {
-            Some(grpc_listener) => {
-                let http = listener::serve(
-                    LimitedListener::new(http_listener, connection_slots.clone()),
-                    app,
-                    limits,
-                    shutdown_signalled(shutdown_rx.clone()),
-                );
-                let grpc = grpc::serve(
-                    state.clone(),
-                    LimitedListener::new(grpc_listener, connection_slots),
-                    limits,
-                    shutdown_rx.clone(),
-                );
-                let http = async {
-                    http.await;
-                    Ok::<_, String>(())
-                };
-                tokio::try_join!(http, grpc).map(|_| ())
-            }
-            None => {
-                let grpc = grpc::routes(state.clone(), shutdown_rx.clone()).await?;
-                listener::serve(
-                    LimitedListener::new(http_listener, connection_slots),
-                    single_port(app, grpc),
-                    limits,
-                    shutdown_signalled(shutdown_rx.clone()),
-                )
-                .await;
-                Ok(())
-            }
+        .map_err(|e| format!("--cors-origin: {e}"))?;
+    let http_listener = LimitedListener::new(listeners.http, slots.clone());
+    let http_done = shutdown_signalled(shutdown.clone());
+    match listeners.grpc {
+        Some(grpc_listener) => {
+            let http = async {
+                listener::serve(http_listener, app, limits, http_done).await;
+                Ok::<_, String>(())
+            };
+            let grpc_listener = LimitedListener::new(grpc_listener, slots);
+            let grpc = grpc::serve(state.clone(), grpc_listener, limits, shutdown);
+            tokio::try_join!(http, grpc).map(|_| ())
         }
-    };
-
-    let settings = EngineSettings {
-        max_image_pixels: args.max_image_pixels,
-        max_batch_items: args.max_batch_items as usize,
-        max_batch: args.max_batch as usize,
-        batch_window: Duration::from_millis(args.batch_window_ms),
-        queue_size: args.queue_size as usize,
-        max_queued_work: args.max_queued_work,
-        timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
-    };
-    let engine_slot = state.engine.clone();
-    let draining = state.draining.clone();
-    // Loads the model, then runs the engine; resolves when the engine stops (an error if it
-    // stopped on its own: a server without its model or engine cannot serve).
-    let loader = args.clone();
-    let engine_lifetime = async move {
-        let (pipeline, info) = tokio::task::spawn_blocking(move || load(&loader, compute))
-            .await
-            .map_err(|e| Error::internal(format!("model loading failed: {e}")))??;
-        let (engine, worker) = Engine::start(pipeline, info, settings)
-            .map_err(|e| Error::internal(format!("could not start the engine thread: {e}")))?;
-        let _ = engine_slot.set(engine);
-        tracing::info!("model ready");
-        let _ = tokio::task::spawn_blocking(move || worker.join()).await;
-        if draining.load(Ordering::SeqCst) {
+        None => {
+            let grpc = grpc::routes(state.clone(), shutdown).await?;
+            listener::serve(http_listener, single_port(app, grpc), limits, http_done).await;
             Ok(())
-        } else {
-            Err(Error::internal("the engine thread died; exiting"))
         }
-    };
-    tokio::pin!(engine_lifetime);
+    }
+}
+
+/// Loads the model, then runs the engine; resolves when the engine stops (an error if it
+/// stopped on its own: a server without its model or engine cannot serve).
+async fn engine_lifetime(args: ServeArgs, compute: Compute, state: AppState) -> Result<()> {
+    let settings = args.engine_settings();
+    let (pipeline, info) = tokio::task::spawn_blocking(move || load(&args, compute))
+        .await
+        .map_err(|e| Error::internal(format!("model loading failed: {e}")))??;
+    let (engine, worker) = Engine::start(pipeline, info, settings)
+        .map_err(|e| Error::internal(format!("could not start the engine thread: {e}")))?;
+    let _ = state.engine.set(engine);
+    tracing::info!("model ready");
+    let _ = tokio::task::spawn_blocking(move || worker.join()).await;
+    if state.draining.load(Ordering::SeqCst) {
+        Ok(())
+    } else {
+        Err(Error::internal("the engine thread died; exiting"))
+    }
+}
+
+async fn run(args: ServeArgs, compute: Compute) -> Result<()> {
+    let listeners = listen(&args).await?;
+    let state = app_state(&args, &listeners);
+    spawn_session_sweeper(state.sessions.clone());
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    spawn_signal_handler(&state, shutdown_tx.clone());
+    let servers = serve_listeners(&args, listeners, &state, shutdown_rx.clone());
+    let engine = engine_lifetime(args.clone(), compute, state.clone());
+    tokio::pin!(engine);
     let grace = Duration::from_secs_f64(args.shutdown_grace_s.max(0.0));
     let deadline = async {
         shutdown_signalled(shutdown_rx.clone()).await;
@@ -336,7 +345,7 @@ async fn run(args: ServeArgs, compute: Compute) -> Result<()> {
             tracing::info!("all accepted requests answered; exiting");
             Ok(())
         }
-        result = &mut engine_lifetime => {
+        result = &mut engine => {
             // The engine ended before any shutdown: stop serving and fail.
             let _ = shutdown_tx.send(true);
             result

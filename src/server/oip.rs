@@ -13,7 +13,7 @@ use serde_json::{json, Value};
 use super::engine::{Engine, ModelInfo, Submit};
 use super::error::{ApiError, ErrorKind};
 use super::input::validated;
-use super::sessions::{push, EndReason, Include, Sessions};
+use super::sessions::{push, EndReason, Sessions};
 use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm_runtime::export::f32_le_bytes;
 use unidwm_runtime::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
@@ -228,6 +228,7 @@ pub(super) fn task_options(
         horizon: number("horizon"),
         steps: number("steps"),
         seed: number("seed"),
+        include: None,
     };
     Ok((task, options))
 }
@@ -533,9 +534,7 @@ async fn infer_sequence(
             ),
         )
     })?;
-    let pushed = push(engine, &session, raw, Include::Nothing)
-        .await
-        .map_err(tensor_field)?;
+    let pushed = push(engine, &session, raw).await.map_err(tensor_field)?;
     if seq.end {
         sessions.remove(&seq.key, EndReason::Closed);
     }
@@ -575,6 +574,13 @@ pub async fn infer(
         }
         (None, TaskKind::Predict) => {
             predict_outputs(&run_all::<PredictRequest>(engine, raws).await?, &info)
+        }
+        // `task` names a stateless task ([`TaskKind::ALL`]); a session's frames are a sequence.
+        (None, TaskKind::SessionFrame) => {
+            return Err(ApiError::bad_request(
+                "task",
+                "task: a session frame is sent as a sequence (sequence_id)",
+            ))
         }
     };
     Ok(tensors

@@ -1,10 +1,9 @@
 //! `/v1/sessions`: streaming driving sessions over HTTP (see [`super::sessions`]).
 
-use std::collections::HashMap;
 use std::time::Instant;
 
 use axum::body::Bytes;
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -12,11 +11,11 @@ use serde_json::{json, Value};
 
 use super::error::ApiError;
 use super::sessions::{push, ttl_from_secs, EndReason, Include};
-use super::tasks::{read_input, FramesKey};
+use super::tasks::{query_options, read_input, FramesKey};
 use super::telemetry::REQUEST_SECONDS;
 use super::wire;
 use super::AppState;
-use unidwm_runtime::request::{parse_command, quote, RawNumber};
+use unidwm_runtime::request::{parse_command, quote, TaskKind};
 
 /// `POST /v1/sessions` with an optional `{"command": "...", "ttl_s": N}`: 201 with the id.
 #[utoipa::path(
@@ -127,28 +126,15 @@ pub async fn delete(
 pub async fn push_frame(
     State(state): State<AppState>,
     Path(id): Path<String>,
-    Query(query): Query<HashMap<String, String>>,
     req: axum::extract::Request,
 ) -> Result<Response, ApiError> {
     let start = Instant::now();
-    let allowed = ["steps", "seed", "include"];
-    if let Some(k) = query.keys().find(|k| !allowed.contains(&k.as_str())) {
-        let k = quote(k);
-        return Err(ApiError::bad_request(
-            &k,
-            format!(
-                "unknown query parameter `{k}` (this endpoint takes {})",
-                allowed.join(", ")
-            ),
-        ));
-    }
-    let include = Include::parse(query.get("include").map_or("", String::as_str))?;
+    let (_, options) = query_options(TaskKind::SessionFrame, req.uri())?;
     let engine = state.engine()?;
     let session = state.sessions.get(&id)?;
     let mut raw = read_input(req, state.body_limit, FramesKey::Frame).await?;
-    raw.options.steps = query.get("steps").map(|v| RawNumber::Text(v.clone()));
-    raw.options.seed = query.get("seed").map(|v| RawNumber::Text(v.clone()));
-    let pushed = push(engine, &session, raw, include).await?;
+    raw.options = options;
+    let pushed = push(engine, &session, raw).await?;
     let mut body = wire::SessionPushReply {
         trajectory: (&pushed.plan.trajectory).into(),
         frames_in_window: pushed.frames_in_window,
@@ -168,7 +154,7 @@ pub async fn push_frame(
             };
             Some(wire::Tensor::new(shape, v))
         };
-        match include {
+        match pushed.include {
             Include::Depth => {
                 body.depth = tensor(1, &g.depth);
                 body.depth_conf = tensor(1, &g.depth_conf);

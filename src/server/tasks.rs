@@ -135,7 +135,7 @@ impl Format {
     /// The formats an endpoint answers in, by query name.
     fn of(task: TaskKind) -> &'static [(&'static str, Format)] {
         match task {
-            TaskKind::Plan => &[("json", Format::Json)],
+            TaskKind::Plan | TaskKind::SessionFrame => &[("json", Format::Json)],
             TaskKind::Reconstruct => &[
                 ("json", Format::Json),
                 ("npz", Format::Npz),
@@ -181,7 +181,7 @@ fn parse_query(
     query: &HashMap<String, String>,
 ) -> Result<(RenderOptions, RawOptions), ApiError> {
     let rendering: &[&str] = match task {
-        TaskKind::Plan => &[],
+        TaskKind::Plan | TaskKind::SessionFrame => &[],
         TaskKind::Reconstruct => &["format", "min_conf"],
         TaskKind::Predict => &["format"],
     };
@@ -238,6 +238,7 @@ fn parse_query(
         horizon: text("horizon"),
         steps: text("steps"),
         seed: text("seed"),
+        include: query.get("include").cloned(),
     };
     Ok((RenderOptions { format, min_conf }, options))
 }

@@ -7,40 +7,24 @@ use std::process::Command;
 
 use candle_core::{Device, Tensor};
 
+/// The `tests/fixtures` folder.
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests")
         .join("fixtures")
 }
 
+/// Every tensor of the safetensors file at `path`, on the CPU.
 pub fn load_tensors(path: &Path) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(path, &Device::Cpu)
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shapes differ");
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
+pub use unidwm_kernels::testing::max_abs_diff;
 
+/// The largest absolute value of `a` (its largest difference from zero).
 pub fn max_abs(a: &Tensor) -> f32 {
-    a.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    max_abs_diff(a, &a.zeros_like().unwrap())
 }
 
 /// Output of one run of the `unidwm` binary.
@@ -50,11 +34,15 @@ pub struct Run {
     pub stderr: String,
 }
 
+/// Runs the `unidwm` binary with `args` to completion.
 pub fn unidwm(args: &[&str]) -> Run {
-    let out = Command::new(env!("CARGO_BIN_EXE_unidwm"))
-        .args(args)
-        .output()
-        .expect("run unidwm");
+    run(Command::new(env!("CARGO_BIN_EXE_unidwm")).args(args))
+}
+
+/// Runs a prepared command (the `unidwm` binary with its arguments and environment) to
+/// completion.
+pub fn run(command: &mut Command) -> Run {
+    let out = command.output().expect("run unidwm");
     Run {
         code: out.status.code(),
         stdout: String::from_utf8_lossy(&out.stdout).into_owned(),

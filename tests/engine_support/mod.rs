@@ -119,8 +119,7 @@ pub fn predict(
 /// counts share every stage (encoders, trajectory and frame DiT steps, decoders), and each
 /// answer is bit for bit the one the request gets alone, with the model's layers at `compute`.
 pub async fn mixed_requests_share_every_stage_with_serial_results(compute: Compute) {
-    let (engine, worker, reference) =
-        engine_at(settings(32, 0, Duration::from_secs(120)), compute);
+    let (engine, worker, reference) = engine_at(settings(32, 0, Duration::from_secs(120)), compute);
     let plans = [
         plan(&reference, 1, 1, DrivingCommand::Left, 3),
         plan(&reference, 3, 2, DrivingCommand::Right, 4),

@@ -6,10 +6,15 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+use tonic::transport::Channel;
+use unidwm::server::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
+use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
+
 /// The embedded default model's input size `(H, W)`: outputs come at this resolution.
 pub const MODEL_H: usize = 64;
 pub const MODEL_W: usize = 112;
 
+/// A running `unidwm serve` process, killed when dropped.
 pub struct Server {
     child: Child,
     /// `http://127.0.0.1:PORT`
@@ -22,19 +27,19 @@ impl Server {
     /// Starts the server with the embedded model and `args`, once it has bound its ports
     /// (the model may still be loading).
     pub fn spawn(args: &[&str]) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_unidwm"))
-            .args([
-                "serve",
-                "--addr",
-                "127.0.0.1:0",
-                "--grpc-addr",
-                "127.0.0.1:0",
-            ])
-            .args(args)
+        let mut command = serve_command(args);
+        command
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
+            .stderr(Stdio::inherit());
+        Server::spawn_command(command)
+    }
+
+    /// Starts a prepared [`serve_command`] (its stdout is taken for the listening line), once
+    /// it has bound its ports.
+    pub fn spawn_command(mut command: Command) -> Server {
+        let mut child = command
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
             .spawn()
             .expect("starting unidwm serve");
         let stdout = child.stdout.take().expect("piped stdout");
@@ -59,10 +64,12 @@ impl Server {
         server
     }
 
+    /// The server's HTTP URL of `path`.
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.http)
     }
 
+    /// Waits (up to 120 s) until `/health/ready` answers 200.
     pub async fn wait_ready(&self) {
         let client = reqwest::Client::new();
         let deadline = Instant::now() + Duration::from_secs(120);
@@ -77,6 +84,85 @@ impl Server {
         panic!("the server was not ready within 120 s");
     }
 
+    /// POSTs the multipart `form` to `path` with `client`: the answer, whatever its status.
+    pub async fn post_form(
+        &self,
+        client: &reqwest::Client,
+        path: &str,
+        form: reqwest::multipart::Form,
+    ) -> reqwest::Response {
+        client
+            .post(self.url(path))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    /// POSTs `body` as JSON to `path` with `client`: the answer, whatever its status.
+    pub async fn post_json(
+        &self,
+        client: &reqwest::Client,
+        path: &str,
+        body: &serde_json::Value,
+    ) -> reqwest::Response {
+        client.post(self.url(path)).json(body).send().await.unwrap()
+    }
+
+    /// POSTs an OIP body in the binary tensor extension to `path`: the JSON `header`, then
+    /// the tensors' raw bytes.
+    pub async fn post_binary_tensors(
+        &self,
+        client: &reqwest::Client,
+        path: &str,
+        header: &serde_json::Value,
+        raw: &[u8],
+    ) -> reqwest::Response {
+        let header = header.to_string();
+        let mut body = header.clone().into_bytes();
+        body.extend_from_slice(raw);
+        client
+            .post(self.url(path))
+            .header("content-type", "application/octet-stream")
+            .header("inference-header-content-length", header.len())
+            .body(body)
+            .send()
+            .await
+            .expect("answered, not aborted")
+    }
+
+    /// GETs `path` with `client`: the answer, whatever its status.
+    pub async fn get(&self, client: &reqwest::Client, path: &str) -> reqwest::Response {
+        client.get(self.url(path)).send().await.unwrap()
+    }
+
+    /// GETs `path` with `client` and parses the answer as JSON.
+    pub async fn get_json(&self, client: &reqwest::Client, path: &str) -> serde_json::Value {
+        self.get(client, path).await.json().await.unwrap()
+    }
+
+    /// A gRPC channel to the server.
+    pub async fn channel(&self) -> Channel {
+        Channel::from_shared(self.grpc.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap()
+    }
+
+    /// A client of the `unidwm.v1.WorldModel` gRPC service, on a connection of its own.
+    pub async fn world_model(&self) -> WorldModelClient<Channel> {
+        WorldModelClient::connect(self.grpc.clone()).await.unwrap()
+    }
+
+    /// A client of the Open Inference Protocol gRPC service, on a connection of its own.
+    pub async fn inference(&self) -> GrpcInferenceServiceClient<Channel> {
+        GrpcInferenceServiceClient::connect(self.grpc.clone())
+            .await
+            .unwrap()
+    }
+
+    /// The Prometheus text of `/metrics`.
     pub async fn metrics(&self) -> String {
         reqwest::get(self.url("/metrics"))
             .await
@@ -108,6 +194,36 @@ impl Server {
     }
 }
 
+/// `unidwm serve` with the embedded model on loopback ports picked by the OS, then `args`.
+pub fn serve_command(args: &[&str]) -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_unidwm"));
+    command
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+        ])
+        .args(args);
+    command
+}
+
+/// A sender and the stream of what it sends: the outbound half of a streaming gRPC call.
+pub fn outbound<T: Send + 'static>(
+    capacity: usize,
+) -> (
+    tokio::sync::mpsc::Sender<T>,
+    impl futures_util::Stream<Item = T>,
+) {
+    let (tx, rx) = tokio::sync::mpsc::channel(capacity);
+    let stream =
+        futures_util::stream::unfold(rx, |mut rx: tokio::sync::mpsc::Receiver<T>| async move {
+            rx.recv().await.map(|m| (m, rx))
+        });
+    (tx, stream)
+}
+
 impl Drop for Server {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -115,12 +231,14 @@ impl Drop for Server {
     }
 }
 
+/// The path of the fixture image `name`.
 pub fn image_path(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/images")
         .join(name)
 }
 
+/// The bytes of the fixture image `name`.
 pub fn image(name: &str) -> Vec<u8> {
     std::fs::read(image_path(name)).unwrap()
 }

@@ -22,20 +22,20 @@ use candle_core::Device;
 use image::RgbImage;
 use serde::Serialize;
 
-use unidwm_core::domain::{EgoInput, EgoStatus, ORIGIN};
-use unidwm_core::error::{Error, Result};
-use unidwm_models::image_input::resize_rgb;
-use unidwm_runtime::pipeline::{to_rgb, Pipeline, RgbFrame};
-use unidwm_runtime::request::{History, PredictRequest, Sampling};
-use unidwm_sim::{self as sim, Sequence};
-pub use unidwm_sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
-use unidwm_models::static_encoder::StaticEncoder;
 use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
 use metrics::{
     chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator, ImageQuality,
     ImageQualityAccumulator, PoseErrorAccumulator, PsnrAccumulator, RgbView, MAX_DEPTH,
 };
 use pdm::{PdmScores, PlannerAccumulator, PlannerScores};
+use unidwm_core::domain::{EgoInput, EgoStatus, ORIGIN};
+use unidwm_core::error::{Error, Result};
+use unidwm_models::image_input::resize_rgb;
+use unidwm_models::static_encoder::StaticEncoder;
+use unidwm_runtime::pipeline::{to_rgb, Pipeline, RgbFrame};
+use unidwm_runtime::request::{History, PredictRequest, Sampling};
+use unidwm_sim::{self as sim, Sequence};
+pub use unidwm_sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
 
 /// Seeds of the Ego-MLP baseline's training data (inside [`TRAIN_SEEDS`]).
 pub const EGO_MLP_TRAIN_SEEDS: Range<u64> = 0..20_000;

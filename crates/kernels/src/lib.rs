@@ -5,5 +5,7 @@
 
 pub mod bf16;
 pub mod conv;
+mod cpu;
 pub mod ops;
+mod simd;
 pub mod testing;

@@ -6,11 +6,11 @@
 //! Tensor names follow the DiT / VGGT convention: `attn.qkv`, `attn.proj`, `mlp.fc1`,
 //! `mlp.fc2`, `norm1`, `norm2`, `adaLN_modulation`.
 
-use candle_core::{Device, Module, Tensor, D};
 use crate::vars::Vars;
+use candle_core::{Device, Module, Tensor, D};
 
-use unidwm_core::error::{Error, Result};
 use crate::layers::{self, LayerNorm, Linear};
+use unidwm_core::error::{Error, Result};
 use unidwm_kernels::ops::{self, Unary};
 
 /// LayerNorm epsilon of every block (DiT and VGGT use 1e-6).

@@ -10,8 +10,10 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use candle_core::safetensors::MmapedSafetensors;
+use candle_core::Result as CResult;
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
+use candle_nn::Init;
 use candle_nn::VarBuilder;
 
 use unidwm_core::error::{Error, Result};
@@ -39,14 +41,7 @@ impl StrictBackend {
 }
 
 impl SimpleBackend for StrictBackend {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        _h: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> CResult<Tensor> {
         match self.shapes.get(name) {
             None => {
                 self.note(
@@ -72,7 +67,7 @@ impl SimpleBackend for StrictBackend {
         }
     }
 
-    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> CResult<Tensor> {
         self.note(name, None);
         self.tensors.load(name, dev)?.to_dtype(dtype)
     }

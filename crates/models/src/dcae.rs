@@ -17,11 +17,11 @@ mod config;
 
 pub use config::{DcAeConfig, PerStage};
 
-use candle_core::Tensor;
 use crate::vars::Vars;
+use candle_core::Tensor;
 
-use unidwm_core::error::{Error, Result};
 use blocks::{Decoder, Encoder};
+use unidwm_core::error::{Error, Result};
 
 /// diffusers' `AutoencoderDC`: encoder and decoder.
 #[derive(Debug, Clone)]

@@ -4,12 +4,12 @@
 //! Sequence layout: `[cls, registers..., patches...]`. 2D rotary position embeddings are
 //! applied to the patch tokens only, computed from patch-centre coordinates in [-1, 1].
 
-use candle_core::{DType, Device, Module, Tensor, D};
 use crate::vars::Vars;
+use candle_core::{DType, Device, Module, Tensor, D};
 use serde::Deserialize;
 
-use unidwm_core::error::{Error, Result};
 use crate::layers::{self, Activation, LayerNorm, Linear};
+use unidwm_core::error::{Error, Result};
 use unidwm_kernels::ops;
 
 fn default_true() -> bool {

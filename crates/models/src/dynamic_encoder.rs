@@ -4,13 +4,13 @@
 //! channel count `c`; the layers run at `width`, with linear projections in and out where the
 //! two differ (DC-AE's c = 32).
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 use serde::{Deserialize, Serialize};
 
-use unidwm_core::error::{Error, Result};
 use crate::blocks::{self, Block, NORM_EPS};
 use crate::layers::{self, LayerNorm, Linear};
+use unidwm_core::error::{Error, Result};
 use unidwm_kernels::ops::Unary;
 
 use unidwm_core::domain::EGO_STATUS_DIM;

@@ -2,13 +2,13 @@
 //! projected to `width`, through four self-attention blocks that attend across frames, then a
 //! linear head giving `(x, y, heading)` per frame in the current (last) ego frame.
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 use serde::{Deserialize, Serialize};
 
-use unidwm_core::error::{Error, Result};
 use crate::blocks::{self, Block, NORM_EPS};
 use crate::layers::{self, LayerNorm, Linear};
+use unidwm_core::error::{Error, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

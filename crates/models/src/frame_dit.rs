@@ -8,13 +8,13 @@
 //! noisy frame: they are computed once per generated frame ([`FrameDit::context`]) and every
 //! sampling step only runs the noisy frame, attending to the cached history keys and values.
 
-use candle_core::{Device, Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Device, Module, Tensor};
 use serde::{Deserialize, Serialize};
 
-use unidwm_core::error::{Error, Result};
 use crate::blocks::{self, DitBlock, FinalLayer, KvPrefix, TimestepEmbedder};
 use crate::layers::{self, Linear};
+use unidwm_core::error::{Error, Result};
 
 use unidwm_core::domain::COMMAND_DIM;
 

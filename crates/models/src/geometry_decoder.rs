@@ -6,14 +6,14 @@
 //! and a camera-frame point map with their aleatoric confidences, using VGGT's activations:
 //! depth `exp`, points `inv_log` (`sign(x) (e^|x| - 1)`), confidences `1 + exp`.
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 use serde::{Deserialize, Serialize};
 
-use unidwm_kernels::conv::{self, resize_bilinear_align_corners};
-use unidwm_core::error::{Error, Result};
 use crate::blocks::{self, Block, NORM_EPS};
 use crate::layers::{self, Conv2d, ConvSpec, LayerNorm, Linear};
+use unidwm_core::error::{Error, Result};
+use unidwm_kernels::conv::{self, resize_bilinear_align_corners};
 use unidwm_kernels::ops::{self, Unary};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -149,11 +149,7 @@ impl OutputHeads {
         )?;
         Ok(Self {
             conv1,
-            conv2: Linear::from_weights(
-                weight,
-                Some(Tensor::cat(&[&bd, &bp], 0)?),
-                vb.compute(),
-            ),
+            conv2: Linear::from_weights(weight, Some(Tensor::cat(&[&bd, &bp], 0)?), vb.compute()),
         })
     }
 
@@ -368,7 +364,11 @@ mod tests {
                 tensors.insert(format!("{head}.{name}"), randn(&shape, seed));
             }
         }
-        let vb = Vars::f32(candle_nn::VarBuilder::from_tensors(tensors.clone(), DType::F32, &Device::Cpu));
+        let vb = Vars::f32(candle_nn::VarBuilder::from_tensors(
+            tensors.clone(),
+            DType::F32,
+            &Device::Cpu,
+        ));
         let heads = OutputHeads::new(cin, hidden, vb).unwrap();
         let x = randn(&[2, 6, 7, cin], 100);
         let joint = heads.forward(&x).unwrap();

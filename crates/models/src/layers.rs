@@ -2,12 +2,12 @@
 //! and attention, each loaded from a [`Vars`] with checkpoint names and running on the
 //! fast kernels of [`unidwm_kernels::ops`] where they apply.
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 
+use unidwm_core::error::{Error, Result};
 use unidwm_kernels::bf16::{Compute, PackedCache};
 use unidwm_kernels::conv;
-use unidwm_core::error::{Error, Result};
 use unidwm_kernels::ops::{self, Unary};
 
 /// `y = x W^T + b`; `weight` is `[out, in]` as in PyTorch checkpoints.
@@ -189,7 +189,14 @@ pub fn attention(
     compute: Compute,
 ) -> Result<Tensor> {
     let d = q.dim(candle_core::D::Minus1)?;
-    Ok(ops::attention(q, k, v, 1.0 / (d as f64).sqrt(), causal, compute)?)
+    Ok(ops::attention(
+        q,
+        k,
+        v,
+        1.0 / (d as f64).sqrt(),
+        causal,
+        compute,
+    )?)
 }
 
 /// 2D convolution on channel-last tensors (`[N, H, W, C]`), loaded with PyTorch's names and

@@ -2,13 +2,13 @@
 //! of a frame projected to `width`, ViT blocks, a final LayerNorm and a linear layer to one
 //! `patch x patch x 3` patch per token, unpatchified to the image. Pixels are in [-1, 1].
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 use serde::{Deserialize, Serialize};
 
-use unidwm_core::error::{Error, Result};
 use crate::blocks::{self, Block, NORM_EPS};
 use crate::layers::{self, LayerNorm, Linear};
+use unidwm_core::error::{Error, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -7,11 +7,11 @@ use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
 
 use crate::checkpoint::Checkpoint;
-use unidwm_core::error::{Error, Result};
-use crate::image_input::{frames_to_tensor, images_to_tensor, ModelFrame, PixelNorm};
 use crate::dcae::{DcAe, DcAeConfig};
 use crate::dinov3::{Dinov3, Dinov3Config};
+use crate::image_input::{frames_to_tensor, images_to_tensor, ModelFrame, PixelNorm};
 use crate::vars::Vars;
+use unidwm_core::error::{Error, Result};
 use unidwm_kernels::bf16::Compute;
 
 /// A loaded static encoder.
@@ -82,7 +82,10 @@ impl StaticEncoder {
                 cfg.validate().map_err(|e| Error::config(&config_path, e))?;
                 let files = weight_files(dir, "model.safetensors")?;
                 let mut ckpt = Checkpoint::open(&files, &files[0])?;
-                let model = Dinov3::new(&cfg, Vars::new(ckpt.var_builder(DType::F32, device), compute))?;
+                let model = Dinov3::new(
+                    &cfg,
+                    Vars::new(ckpt.var_builder(DType::F32, device), compute),
+                )?;
                 ckpt.finish(Dinov3::TRAINING_ONLY_TENSORS)?;
                 Ok(StaticEncoder::Dinov3(model))
             }

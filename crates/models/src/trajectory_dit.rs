@@ -8,14 +8,14 @@
 //! is trained to reconstruct poses, not velocities: on the synthetic world a regressor read the
 //! future from the raw status better than from z's ego tokens (0.53 vs 0.65 m held-out ADE).
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 use serde::{Deserialize, Serialize};
 
-use unidwm_core::domain::COMMAND_DIM;
-use unidwm_core::error::{Error, Result};
 use crate::blocks::{self, DitBlock, FinalLayer, TimestepEmbedder};
 use crate::layers::{self, Linear};
+use unidwm_core::domain::COMMAND_DIM;
+use unidwm_core::error::{Error, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -7,8 +7,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
+use candle_core::Result as CResult;
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
+use candle_nn::Init;
 use candle_nn::VarBuilder;
 
 use unidwm_core::error::{Error, Result};
@@ -56,14 +58,7 @@ fn random_tensor(
 }
 
 impl SimpleBackend for CreatingBackend {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        _h: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> CResult<Tensor> {
         let mut created = self.created.lock().expect("weight recorder lock");
         if let Some(t) = created.get(name) {
             if t.dims() != s.dims() {
@@ -82,12 +77,7 @@ impl SimpleBackend for CreatingBackend {
         t.to_dtype(dtype)
     }
 
-    fn get_unchecked(
-        &self,
-        name: &str,
-        _dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> CResult<Tensor> {
         candle_core::bail!("tensor `{name}` requested without a shape while creating weights")
     }
 

@@ -31,16 +31,16 @@ use unidwm_kernels::bf16::Compute;
 use crate::vars::Vars;
 
 use crate::checkpoint::Checkpoint;
-use unidwm_core::error::{Error, Result};
 use crate::dynamic_encoder::DynamicEncoder;
 use crate::ego_decoder::EgoDecoder;
 use crate::frame_dit::FrameDit;
 use crate::geometry_decoder::GeometryDecoder;
 use crate::pixel_decoder::PixelDecoder;
-use crate::trajectory_dit::TrajectoryDit;
-use unidwm_core::rng::Rng;
 use crate::static_encoder::StaticEncoder;
+use crate::trajectory_dit::TrajectoryDit;
 use crate::weights::WeightRecorder;
+use unidwm_core::error::{Error, Result};
+use unidwm_core::rng::Rng;
 
 /// The RGB decoder: the ViT pixel decoder, or the frozen DC-AE decoder of the static encoder.
 pub enum RgbDecoder {
@@ -133,9 +133,9 @@ impl WorldModel {
         })?;
         let rgb_decoder = match (&cfg.rgb_decoder.kind, &cfg.rgb_decoder.pixel_vit) {
             (RgbDecoderKind::PixelVit, Some(p)) => {
-                RgbDecoder::PixelVit(
-                    weights.build("rgb_decoder", device, compute, |vb| PixelDecoder::new(p, vb))?,
-                )
+                RgbDecoder::PixelVit(weights.build("rgb_decoder", device, compute, |vb| {
+                    PixelDecoder::new(p, vb)
+                })?)
             }
             (RgbDecoderKind::PixelVit, None) => {
                 return Err(Error::invalid("rgb_decoder: pixel_vit section missing"))
@@ -152,8 +152,9 @@ impl WorldModel {
         let ego_decoder = weights.build("ego_decoder", device, compute, |vb| {
             EgoDecoder::new(&cfg.ego_decoder, vb)
         })?;
-        let frame_dit =
-            weights.build("frame_dit", device, compute, |vb| FrameDit::new(&cfg.frame_dit, vb))?;
+        let frame_dit = weights.build("frame_dit", device, compute, |vb| {
+            FrameDit::new(&cfg.frame_dit, vb)
+        })?;
         let trajectory_dit = weights.build("trajectory_dit", device, compute, |vb| {
             TrajectoryDit::new(&cfg.trajectory_dit, vb)
         })?;
@@ -178,7 +179,13 @@ impl WorldModel {
         let static_encoder = StaticEncoder::load(&enc_dir, device, compute)?;
         let arch = StaticEncoderArch::read(&enc_dir)?;
         check_static(&config, &arch, &dir.join("config.json"))?;
-        Self::assemble(config, static_encoder, &mut Weights::Dir(dir), device, compute)
+        Self::assemble(
+            config,
+            static_encoder,
+            &mut Weights::Dir(dir),
+            device,
+            compute,
+        )
     }
 
     /// A model with seeded random weights for `config`. The static encoder is loaded from

@@ -15,18 +15,18 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-use crate::error::{RuntimeError, ErrorKind};
-use crate::scheduler::{InFlight, StepReport};
+use crate::error::{ErrorKind, RuntimeError};
 pub use crate::info::{ModelInfo, MODEL_NAME};
-use crate::work::{Admission, Job};
-pub use crate::work::Submit;
-use crate::statistics::InferenceStatistics;
 use crate::metrics::{
     BATCHES, BATCH_SIZE, DROPPED, QUEUED_WORK, QUEUE_DEPTH, QUEUE_SECONDS, REJECTED, STAGE_SECONDS,
     STEP_SECONDS, STEP_SIZE,
 };
 use crate::pipeline::Pipeline;
 use crate::request::ModelLimits;
+use crate::scheduler::{InFlight, StepReport};
+use crate::statistics::InferenceStatistics;
+pub use crate::work::Submit;
+use crate::work::{Admission, Job};
 
 /// How often an idle worker looks whether the engine is closing.
 const IDLE_POLL: Duration = Duration::from_millis(50);

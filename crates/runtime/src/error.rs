@@ -130,7 +130,10 @@ mod tests {
     #[test]
     fn contract_refusals_are_the_clients_and_everything_else_the_servers() {
         let e = RuntimeError::from_library(RequestError::malformed("frame", "frame 0: bad").into());
-        assert_eq!((e.kind, e.field.as_deref()), (ErrorKind::BadRequest, Some("frame")));
+        assert_eq!(
+            (e.kind, e.field.as_deref()),
+            (ErrorKind::BadRequest, Some("frame"))
+        );
         assert!(e.kind.is_client_error());
         for fault in [
             Error::config("m", "broken"),
@@ -140,7 +143,11 @@ mod tests {
             let e = RuntimeError::from_library(fault);
             assert_eq!(e.kind, ErrorKind::Internal);
             assert!(!e.kind.is_client_error());
-            assert_eq!(e.public_message(), INTERNAL_MESSAGE, "the detail stays in the log");
+            assert_eq!(
+                e.public_message(),
+                INTERNAL_MESSAGE,
+                "the detail stays in the log"
+            );
         }
         assert!(!ErrorKind::QueueFull.is_client_error());
     }

@@ -7,9 +7,9 @@ use std::path::Path;
 use candle_core::Device;
 use image::RgbImage;
 
+use crate::pipeline::{FrameGeometry, ReconstructResponse};
 use unidwm_core::error::{Error, Result};
 use unidwm_models::image_input::{frames_to_tensor, ModelFrame, PixelNorm};
-use crate::pipeline::{FrameGeometry, ReconstructResponse};
 
 pub(crate) fn crc32(data: &[u8]) -> u32 {
     let mut table = [0u32; 256];

@@ -55,4 +55,3 @@ impl ModelInfo {
         ModelLimits::new(self.history_frames, (self.height, self.width))
     }
 }
-

@@ -9,7 +9,10 @@ use crate::metrics::STAGE_SECONDS;
 use crate::request::{validate, ModelLimits, RawRequest, TaskInput};
 
 /// The validated request of task `T`, or the contract's refusal.
-pub async fn validated<T: TaskInput>(raw: RawRequest, limits: ModelLimits) -> Result<T, RuntimeError> {
+pub async fn validated<T: TaskInput>(
+    raw: RawRequest,
+    limits: ModelLimits,
+) -> Result<T, RuntimeError> {
     let start = Instant::now();
     let request = tokio::task::spawn_blocking(move || validate::<T>(raw, &limits))
         .await

@@ -8,21 +8,21 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use crate::request::{
+    History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
+};
 use unidwm_core::domain::{
     compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
     ORIGIN,
 };
 use unidwm_core::error::{Error, Result};
-use unidwm_models::image_input::ModelFrame;
 use unidwm_models::flow::{seeded_noise, Euler};
 use unidwm_models::frame_dit::FrameContext;
 use unidwm_models::geometry_decoder::Geometry;
+use unidwm_models::image_input::ModelFrame;
+use unidwm_models::static_encoder::StaticEncoder;
 use unidwm_models::trajectory_dit::TrajectoryContext;
 use unidwm_models::world_model::{RgbDecoder, WorldModel, WorldModelConfig};
-use crate::request::{
-    History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
-};
-use unidwm_models::static_encoder::StaticEncoder;
 
 /// `poses[i]` = `(x forward, y left, heading rad)` at `(i + 1) * interval_s` seconds, in the
 /// current ego frame.

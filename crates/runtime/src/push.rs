@@ -3,8 +3,8 @@
 
 use candle_core::Tensor;
 
-use crate::error::RuntimeError;
 use crate::pipeline::{FrameGeometry, Pipeline, PlanResponse};
+pub use crate::request::Include;
 use crate::request::{History, Sampling};
 use unidwm_core::domain::{EgoStatus, ORIGIN};
 
@@ -14,32 +14,6 @@ pub struct WindowFrame {
     /// Static tokens `[1, 1, l, c]`.
     pub tokens: Tensor,
     pub ego: EgoStatus,
-}
-
-/// What the newest frame's reconstruction adds to a push's answer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum Include {
-    #[default]
-    Nothing,
-    Depth,
-    Points,
-}
-
-impl Include {
-    pub fn parse(text: &str) -> Result<Self, RuntimeError> {
-        match text.trim().to_ascii_lowercase().as_str() {
-            "" => Ok(Include::Nothing),
-            "depth" => Ok(Include::Depth),
-            "points" => Ok(Include::Points),
-            _ => Err(RuntimeError::bad_request(
-                "include",
-                format!(
-                    "include: `{}` is not depth or points",
-                    crate::request::quote(text)
-                ),
-            )),
-        }
-    }
 }
 
 /// The engine's work for one push: the new frame (a one-frame history with its ego status and

@@ -15,15 +15,18 @@ pub const MAX_HORIZON: usize = 16;
 /// Most Euler steps one request may ask for.
 pub const MAX_STEPS: usize = 200;
 
-/// The three tasks, before their options are checked.
+/// The three tasks, and one frame of a streaming session, before their options are checked.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TaskKind {
     Plan,
     Reconstruct,
     Predict,
+    /// One frame pushed to a streaming session, answered with the plan of its window.
+    SessionFrame,
 }
 
 impl TaskKind {
+    /// The tasks a stateless request names (the OIP `task` parameter).
     pub const ALL: [TaskKind; 3] = [TaskKind::Plan, TaskKind::Reconstruct, TaskKind::Predict];
 
     pub fn name(self) -> &'static str {
@@ -31,6 +34,7 @@ impl TaskKind {
             TaskKind::Plan => "plan",
             TaskKind::Reconstruct => "reconstruct",
             TaskKind::Predict => "predict",
+            TaskKind::SessionFrame => "session frame",
         }
     }
 
@@ -40,6 +44,7 @@ impl TaskKind {
             TaskKind::Plan => &["steps", "seed"],
             TaskKind::Reconstruct => &[],
             TaskKind::Predict => &["horizon", "steps", "seed"],
+            TaskKind::SessionFrame => &["steps", "seed", "include"],
         }
     }
 
@@ -102,6 +107,8 @@ pub struct RawOptions {
     pub horizon: Option<RawNumber>,
     pub steps: Option<RawNumber>,
     pub seed: Option<RawNumber>,
+    /// What a session frame's answer adds (`depth` or `points`).
+    pub include: Option<String>,
 }
 
 /// One history frame as a transport carried it.
@@ -316,6 +323,15 @@ impl PredictRequest {
     }
 }
 
+/// One frame of a streaming session: a one-frame history (its ego status and command), how
+/// the window's plan is sampled, and what the answer adds.
+#[derive(Clone, Debug)]
+pub struct SessionFrameRequest {
+    pub frame: History,
+    pub sampling: Sampling,
+    pub include: Include,
+}
+
 /// A task's validated request, built from its history and checked options.
 pub trait TaskInput: Sized + Send + 'static {
     const KIND: TaskKind;
@@ -346,6 +362,20 @@ impl TaskInput for ReconstructRequest {
     }
 }
 
+impl TaskInput for SessionFrameRequest {
+    const KIND: TaskKind = TaskKind::SessionFrame;
+    fn from_parts(frame: History, options: &Options) -> Result<Self, RequestError> {
+        Ok(Self {
+            frame,
+            sampling: Sampling::new(options.steps, options.seed)?,
+            include: options.include,
+        })
+    }
+    fn history(&self) -> &History {
+        &self.frame
+    }
+}
+
 impl TaskInput for PredictRequest {
     const KIND: TaskKind = TaskKind::Predict;
     fn from_parts(history: History, options: &Options) -> Result<Self, RequestError> {
@@ -364,10 +394,22 @@ pub fn validate<T: TaskInput>(raw: RawRequest, limits: &ModelLimits) -> Result<T
     let options = Options::parse(T::KIND, &raw.options)?;
     let command = parse_command(raw.command.as_deref())?;
     let ego = parse_ego(raw.ego)?;
+    check_session_frame(T::KIND, raw.frames.len())?;
     check_frame_count(raw.frames.len(), limits)?;
     let frames = decode_frames(raw.frames, limits)?;
     let history = History::new(frames, ego, command, limits)?;
     T::from_parts(history, &options)
+}
+
+/// A session push is one frame: refused before any frame is decoded.
+fn check_session_frame(task: TaskKind, n: usize) -> Result<(), RequestError> {
+    if task == TaskKind::SessionFrame && n != 1 {
+        return Err(RequestError::unacceptable(
+            "frame",
+            format!("a session push carries exactly one frame ({n} given)"),
+        ));
+    }
+    Ok(())
 }
 
 fn check_frame_count(n: usize, limits: &ModelLimits) -> Result<(), RequestError> {
@@ -421,7 +463,8 @@ fn decode_frames(
         .into_iter()
         .map(|f| match f {
             RawFrame::Encoded { name, bytes } => {
-                let malformed = |e: unidwm_core::Error| RequestError::malformed("frame", e.to_string());
+                let malformed =
+                    |e: unidwm_core::Error| RequestError::malformed("frame", e.to_string());
                 let size = image_size(&bytes, &name).map_err(malformed)?;
                 check_frame_size(&name, size, limits.max_image_pixels)?;
                 let image = decode_image(&bytes, &name).map_err(malformed)?;
@@ -441,18 +484,20 @@ pub struct Options {
     horizon: usize,
     steps: Option<usize>,
     seed: u64,
+    include: Include,
 }
 
 impl Options {
     fn parse(task: TaskKind, raw: &RawOptions) -> Result<Self, RequestError> {
         let given = [
-            ("horizon", &raw.horizon),
-            ("steps", &raw.steps),
-            ("seed", &raw.seed),
+            ("horizon", raw.horizon.is_some()),
+            ("steps", raw.steps.is_some()),
+            ("seed", raw.seed.is_some()),
+            ("include", raw.include.is_some()),
         ];
         if let Some((name, _)) = given
             .iter()
-            .find(|(name, v)| v.is_some() && !task.options().contains(name))
+            .find(|(name, given)| *given && !task.options().contains(name))
         {
             return Err(RequestError::malformed(
                 name,
@@ -479,11 +524,36 @@ impl Options {
             Some(v) => number("seed", v)?,
             None => 0,
         };
+        let include = Include::parse(raw.include.as_deref().unwrap_or(""))?;
         Ok(Self {
             horizon,
             steps,
             seed,
+            include,
         })
+    }
+}
+
+/// What the newest frame's reconstruction adds to a session frame's answer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Include {
+    #[default]
+    Nothing,
+    Depth,
+    Points,
+}
+
+impl Include {
+    pub fn parse(text: &str) -> Result<Self, RequestError> {
+        match text.trim().to_ascii_lowercase().as_str() {
+            "" => Ok(Include::Nothing),
+            "depth" => Ok(Include::Depth),
+            "points" => Ok(Include::Points),
+            _ => Err(RequestError::malformed(
+                "include",
+                format!("include: `{}` is not depth or points", quote(text)),
+            )),
+        }
     }
 }
 
@@ -610,6 +680,7 @@ mod tests {
                 TaskKind::Plan => validate::<PlanRequest>(r, &LIMITS).err(),
                 TaskKind::Reconstruct => validate::<ReconstructRequest>(r, &LIMITS).err(),
                 TaskKind::Predict => validate::<PredictRequest>(r, &LIMITS).err(),
+                TaskKind::SessionFrame => validate::<SessionFrameRequest>(r, &LIMITS).err(),
             }
             .expect("refused");
             assert_eq!((e.field.as_str(), e.refusal), (field, refusal), "{e}");

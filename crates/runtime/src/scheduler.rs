@@ -21,13 +21,13 @@ use std::time::Instant;
 use candle_core::Tensor;
 
 use crate::error::RuntimeError;
-use crate::push::PushReply;
-use unidwm_core::error::panic_message;
 use crate::pipeline::{
     EncodedHistory, FrameGeometry, Pipeline, PlanResponse, PredictResponse, RgbFrame, Rollout,
     Trajectory, TrajectorySampler,
 };
+use crate::push::PushReply;
 use crate::request::History;
+use unidwm_core::error::panic_message;
 
 use crate::work::{Job, Reply, Work};
 
@@ -357,7 +357,11 @@ fn encode(pipeline: &Pipeline, chosen: Vec<Active>) -> Vec<Outcome> {
 }
 
 /// A request's stage after its encoders.
-fn after_encode(pipeline: &Pipeline, work: &Work, enc: EncodedHistory) -> unidwm_core::Result<Stage> {
+fn after_encode(
+    pipeline: &Pipeline,
+    work: &Work,
+    enc: EncodedHistory,
+) -> unidwm_core::Result<Stage> {
     Ok(match work {
         Work::Plan(r, _) => Stage::Plan(pipeline.start_trajectory(&enc, &r.sampling)?),
         Work::Reconstruct(..) => Stage::Reconstruct(enc),
@@ -429,7 +433,9 @@ fn after_trajectory_step(pipeline: &Pipeline, mut active: Active) -> Outcome {
             let stage = guarded(|| {
                 let trajectory = pipeline.finish_trajectory(sampler)?;
                 let Work::Predict(r, _) = &active.job.work else {
-                    return Err(unidwm_core::Error::internal("a predict stage on another task"));
+                    return Err(unidwm_core::Error::internal(
+                        "a predict stage on another task",
+                    ));
                 };
                 let rollout =
                     pipeline.start_rollout(&enc.latent, &enc.command, r.horizon(), &r.sampling)?;

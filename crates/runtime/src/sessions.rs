@@ -17,16 +17,15 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-
 use crate::engine::Engine;
-pub use crate::push::Include;
-use crate::push::{PushRequest, WindowFrame};
-use crate::error::{RuntimeError, ErrorKind};
+use crate::error::{ErrorKind, RuntimeError};
 use crate::input::validated;
 use crate::metrics::{SESSIONS_ACTIVE, SESSION_EVICTIONS};
-use unidwm_core::domain::DrivingCommand;
 use crate::pipeline::{FrameGeometry, PlanResponse};
-use crate::request::{PlanRequest, RawRequest};
+pub use crate::push::Include;
+use crate::push::{PushRequest, WindowFrame};
+use crate::request::{RawRequest, SessionFrameRequest};
+use unidwm_core::domain::DrivingCommand;
 
 /// Limits of the store (`--max-sessions`, `--session-ttl-s`).
 #[derive(Clone, Copy, Debug)]
@@ -214,34 +213,27 @@ impl Sessions {
 pub struct Pushed {
     pub plan: PlanResponse,
     pub frames_in_window: usize,
+    /// What the push asked to add, and [`Pushed::geometry`] holds.
+    pub include: Include,
     pub geometry: Option<FrameGeometry>,
 }
 
-/// Pushes one frame into `session`: validates it through the request contract (one frame, the
-/// session's command when the push names none, the first frame's size), runs it on the engine
-/// with the window, and slides the window. Holds the session for the whole push, so pushes to
-/// one session are answered in order.
+/// Pushes one frame into `session`: validates it through the request contract (as a
+/// [`SessionFrameRequest`], with the session's command when the push names none), checks it
+/// against the session's first frame's size, runs it on the engine with the window, and slides
+/// the window. Holds the session for the whole push, so pushes to one session are answered in
+/// order.
 pub async fn push(
     engine: &Engine,
     session: &SessionRef,
     mut raw: RawRequest,
-    include: Include,
 ) -> Result<Pushed, RuntimeError> {
     let mut s = session.lock().await;
-    if raw.frames.len() != 1 {
-        return Err(RuntimeError::unprocessable(
-            "frame",
-            format!(
-                "a session push carries exactly one frame ({} given)",
-                raw.frames.len()
-            ),
-        ));
-    }
     if raw.command.as_deref().is_none_or(|c| c.trim().is_empty()) {
         raw.command = Some(s.command.name().to_string());
     }
-    let request: PlanRequest = validated(raw, engine.limits()).await?;
-    let size = request.history.source_size();
+    let request: SessionFrameRequest = validated(raw, engine.limits()).await?;
+    let size = request.frame.source_size();
     match s.frame_size {
         Some(first) if first != size => {
             return Err(RuntimeError::unprocessable(
@@ -262,10 +254,11 @@ pub async fn push(
         .skip(s.window.len() - keep)
         .cloned()
         .collect();
-    let command = request.history.command();
+    let command = request.frame.command();
+    let include = request.include;
     let reply = engine
         .submit(PushRequest {
-            frame: request.history,
+            frame: request.frame,
             window: earlier,
             sampling: request.sampling,
             include,
@@ -281,6 +274,7 @@ pub async fn push(
     Ok(Pushed {
         plan: reply.plan,
         frames_in_window: s.window.len(),
+        include,
         geometry: reply.geometry,
     })
 }

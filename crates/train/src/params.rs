@@ -112,7 +112,11 @@ impl Params {
         let backend: Box<dyn SimpleBackend> = Box::new(VarBackend {
             vars: self.vars.clone(),
         });
-        Vars::f32(VarBuilder::from_backend(backend, DType::F32, self.device.clone()))
+        Vars::f32(VarBuilder::from_backend(
+            backend,
+            DType::F32,
+            self.device.clone(),
+        ))
     }
 
     /// A builder over detached copies: the component is frozen (no gradients flow into it, and
@@ -128,10 +132,7 @@ impl Params {
     }
 
     /// A builder over `value` of every tensor (values that are not variables: frozen).
-    fn frozen_through(
-        &self,
-        value: impl Fn(&Tensor) -> Result<Tensor>,
-    ) -> Result<Vars<'static>> {
+    fn frozen_through(&self, value: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Vars<'static>> {
         let tensors = self
             .vars
             .iter()

@@ -1,13 +1,14 @@
 //! Scaled-dot-product attention (plain and causal) and DINOv3's packed self-attention with
 //! rotary embeddings on the patch tokens.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor, D};
+use candle_core::{CpuStorage, Shape, Tensor, D};
 use rayon::prelude::*;
 
-use crate::ops::with_best_simd;
+use crate::simd::with_best_simd;
 
-use super::{f32_slice, fast_exp, fast_path, lane_max, lane_sum, CResult, SendPtr};
-use crate::bf16::{self, Compute};
+use super::numerics::softmax_visible;
+use crate::bf16::{self, Compute, StridedMatrix};
+use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
 
 /// Scaled dot-product attention over `[..., T, d]` queries and `[..., S, d]` keys / values,
 /// one task per leading index, each running its own small GEMMs (no cross-thread split of
@@ -18,23 +19,11 @@ struct AttentionOp {
     compute: Compute,
 }
 
-impl CustomOp3 for AttentionOp {
-    fn name(&self) -> &'static str {
-        "unidwm-attention"
-    }
+impl F32Kernel<3> for AttentionOp {
+    const NAME: &'static str = "unidwm-attention";
+    const INPUTS: [&'static str; 3] = ["attention queries", "attention keys", "attention values"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let q = f32_slice(s1, l1, "attention queries")?;
-        let k = f32_slice(s2, l2, "attention keys")?;
-        let v = f32_slice(s3, l3, "attention values")?;
+    fn forward(&self, [(q, l1), (k, l2), (v, l3)]: F32Inputs<3>) -> CResult<(CpuStorage, Shape)> {
         let qd = l1.dims();
         let r = qd.len();
         let (t, d) = (qd[r - 2], qd[r - 1]);
@@ -56,16 +45,10 @@ impl CustomOp3 for AttentionOp {
                         t,
                         s,
                         d,
-                        scores.as_mut_ptr(),
-                        1,
-                        s as isize,
+                        StridedMatrix::new(scores.as_mut_ptr(), 1, s as isize),
                         false,
-                        qb.as_ptr(),
-                        1,
-                        d as isize,
-                        kb.as_ptr(),
-                        d as isize,
-                        1,
+                        StridedMatrix::new(qb.as_ptr(), 1, d as isize),
+                        StridedMatrix::new(kb.as_ptr(), d as isize, 1),
                         0.0,
                         scale,
                         gemm::Parallelism::None,
@@ -74,12 +57,7 @@ impl CustomOp3 for AttentionOp {
                 with_best_simd!(for (i, row) in scores.chunks_exact_mut(s).enumerate() {
                     // Query i sees keys up to i + (s - t) when causal.
                     let visible = if causal { (i + 1 + s - t).min(s) } else { s };
-                    let (kept, masked) = row.split_at_mut(visible);
-                    masked.iter_mut().for_each(|x| *x = 0.0);
-                    let max = lane_max(kept);
-                    kept.iter_mut().for_each(|x| *x = fast_exp(*x - max));
-                    let inv = 1.0 / lane_sum(kept);
-                    kept.iter_mut().for_each(|x| *x *= inv);
+                    softmax_visible(row, visible);
                 });
                 // SAFETY: as above.
                 unsafe {
@@ -88,16 +66,10 @@ impl CustomOp3 for AttentionOp {
                         t,
                         dv,
                         s,
-                        o.as_mut_ptr(),
-                        1,
-                        dv as isize,
+                        StridedMatrix::new(o.as_mut_ptr(), 1, dv as isize),
                         false,
-                        scores.as_ptr(),
-                        1,
-                        s as isize,
-                        vb.as_ptr(),
-                        1,
-                        dv as isize,
+                        StridedMatrix::new(scores.as_ptr(), 1, s as isize),
+                        StridedMatrix::new(vb.as_ptr(), 1, dv as isize),
                         0.0,
                         1.0,
                         gemm::Parallelism::None,
@@ -136,11 +108,11 @@ pub fn attention(
         q.contiguous()?.apply_op3_no_bwd(
             &k.contiguous()?,
             &v.contiguous()?,
-            &AttentionOp {
+            &KernelOp(AttentionOp {
                 scale: scale as f32,
                 causal,
                 compute,
-            },
+            }),
         )
     } else {
         let scores = (q.matmul(&k.t()?)? * scale)?;
@@ -197,23 +169,14 @@ impl PackedSelfAttentionOp {
     }
 }
 
-impl CustomOp3 for PackedSelfAttentionOp {
-    fn name(&self) -> &'static str {
-        "unidwm-packed-self-attention"
-    }
+impl F32Kernel<3> for PackedSelfAttentionOp {
+    const NAME: &'static str = "unidwm-packed-self-attention";
+    const INPUTS: [&'static str; 3] = ["packed qkv", "rope cos", "rope sin"];
 
-    fn cpu_fwd(
+    fn forward(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
+        [(qkv, l1), (cos, l2), (sin, l3)]: F32Inputs<3>,
     ) -> CResult<(CpuStorage, Shape)> {
-        let qkv = f32_slice(s1, l1, "packed qkv")?;
-        let cos = f32_slice(s2, l2, "rope cos")?;
-        let sin = f32_slice(s3, l3, "rope sin")?;
         let (b, t, d3) = l1.shape().dims3()?;
         let d = d3 / 3;
         let h = self.num_heads;
@@ -245,26 +208,17 @@ impl CustomOp3 for PackedSelfAttentionOp {
                         t,
                         t,
                         hd,
-                        scores.as_mut_ptr(),
-                        1,
-                        t as isize,
+                        StridedMatrix::new(scores.as_mut_ptr(), 1, t as isize),
                         false,
-                        q.as_ptr(),
-                        1,
-                        hd as isize,
-                        k.as_ptr(),
-                        hd as isize,
-                        1,
+                        StridedMatrix::new(q.as_ptr(), 1, hd as isize),
+                        StridedMatrix::new(k.as_ptr(), hd as isize, 1),
                         0.0,
                         self.scale,
                         gemm::Parallelism::None,
                     );
                 }
                 with_best_simd!(for row in scores.chunks_exact_mut(t) {
-                    let max = lane_max(row);
-                    row.iter_mut().for_each(|x| *x = fast_exp(*x - max));
-                    let inv = 1.0 / lane_sum(row);
-                    row.iter_mut().for_each(|x| *x *= inv);
+                    softmax_visible(row, t);
                 });
                 // SAFETY: v is read in place with row stride 3D; this task alone writes the
                 // [t, hd] block of `out` at rows of batch bi, columns of head hi.
@@ -276,16 +230,10 @@ impl CustomOp3 for PackedSelfAttentionOp {
                         t,
                         hd,
                         t,
-                        dst,
-                        1,
-                        d as isize,
+                        StridedMatrix::new(dst, 1, d as isize),
                         false,
-                        scores.as_ptr(),
-                        1,
-                        t as isize,
-                        v,
-                        1,
-                        d3 as isize,
+                        StridedMatrix::new(scores.as_ptr(), 1, t as isize),
+                        StridedMatrix::new(v, 1, d3 as isize),
                         0.0,
                         1.0,
                         gemm::Parallelism::None,
@@ -338,9 +286,11 @@ pub fn packed_self_attention(
             scale: scale as f32,
             compute,
         };
-        return qkv
-            .contiguous()?
-            .apply_op3_no_bwd(&cos.contiguous()?, &sin.contiguous()?, &op);
+        return qkv.contiguous()?.apply_op3_no_bwd(
+            &cos.contiguous()?,
+            &sin.contiguous()?,
+            &KernelOp(op),
+        );
     }
     let heads = qkv
         .reshape((b, t, 3, num_heads, hd))?

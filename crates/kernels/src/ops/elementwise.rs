@@ -1,10 +1,12 @@
 //! Elementwise kernels: the activations (GELU in both forms, SiLU, ReLU) with their
 //! backward passes, GLU-SiLU and the plain sum of two tensors.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
 
-use super::{f32_slice, fast_exp, fast_path, with_best_simd, CResult, CHUNK};
+use super::numerics::fast_exp;
+use crate::cpu::{f32_slice, fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
+use crate::simd::with_best_simd;
 
 /// erf(x) as PyTorch's vectorised CPU kernel computes it (Abramowitz & Stegun 7.1.26), so
 /// GELU matches its numbers closely.
@@ -126,20 +128,11 @@ impl Unary {
 /// `grad * f'(x)` for an activation `f`: the backward pass of [`Unary`].
 struct UnaryGrad(Unary);
 
-impl CustomOp2 for UnaryGrad {
-    fn name(&self) -> &'static str {
-        "unidwm-unary-grad"
-    }
+impl F32Kernel<2> for UnaryGrad {
+    const NAME: &'static str = "unidwm-unary-grad";
+    const INPUTS: [&'static str; 2] = ["activation input", "activation gradient"];
 
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        x_layout: &Layout,
-        gs: &CpuStorage,
-        g_layout: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(xs, x_layout, "activation input")?;
-        let g = f32_slice(gs, g_layout, "activation gradient")?;
+    fn forward(&self, [(x, x_layout), (g, _)]: F32Inputs<2>) -> CResult<(CpuStorage, Shape)> {
         if x.len() != g.len() {
             candle_core::bail!("activation gradient: {} vs {} elements", g.len(), x.len());
         }
@@ -171,7 +164,7 @@ impl CustomOp1 for Unary {
         }
         let grad = arg
             .contiguous()?
-            .apply_op2_no_bwd(&grad_res.contiguous()?, &UnaryGrad(*self))?;
+            .apply_op2_no_bwd(&grad_res.contiguous()?, &KernelOp(UnaryGrad(*self)))?;
         Ok(Some(grad))
     }
 }
@@ -228,20 +221,11 @@ pub fn glu_silu(x: &Tensor) -> CResult<Tensor> {
 /// Elementwise `a + b` for tensors of the same shape, multi-threaded.
 struct AddOp;
 
-impl CustomOp2 for AddOp {
-    fn name(&self) -> &'static str {
-        "unidwm-add"
-    }
+impl F32Kernel<2> for AddOp {
+    const NAME: &'static str = "unidwm-add";
+    const INPUTS: [&'static str; 2] = ["add lhs", "add rhs"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let a = f32_slice(s1, l1, "add lhs")?;
-        let b = f32_slice(s2, l2, "add rhs")?;
+    fn forward(&self, [(a, l1), (b, _)]: F32Inputs<2>) -> CResult<(CpuStorage, Shape)> {
         let mut dst = vec![0f32; a.len()];
         dst.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
@@ -260,7 +244,8 @@ pub fn add(a: &Tensor, b: &Tensor) -> CResult<Tensor> {
         candle_core::bail!("add: shapes {:?} and {:?} differ", a.dims(), b.dims());
     }
     if fast_path(&[a, b]) {
-        a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &AddOp)
+        a.contiguous()?
+            .apply_op2_no_bwd(&b.contiguous()?, &KernelOp(AddOp))
     } else {
         a + b
     }

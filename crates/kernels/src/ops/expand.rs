@@ -10,7 +10,7 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{f32_slice, CResult};
+use crate::cpu::{f32_slice, CResult};
 
 /// `x` broadcast to `shape`, as `x.broadcast_as(shape)`. When `x` is tracked for gradients on
 /// the CPU in f32 and its broadcast dims are consecutive (a bias `[D]` over `[N, D]`, a

@@ -13,17 +13,18 @@
 //! - [`qkv_attention`]: multi-head scaled-dot-product attention read straight from the packed
 //!   `qkv` projection `[N, S, 3D]`, written head-merged as `[N, S, D]`.
 //!
-//! The composed forms in [`crate::ops`] and [`unidwm_models::blocks`] stay the reference: the
+//! The composed forms in [`crate::ops`] and `unidwm_models::blocks` stay the reference: the
 //! tests check these gradients against them.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::ops::with_best_simd;
+use crate::simd::with_best_simd;
 
 use super::expand::{sum_mid, Blocks};
-use super::{f32_slice, fast_exp, lane_max, lane_sum, row_stats, CResult, SendPtr};
-use crate::bf16::{self, Compute};
+use super::numerics::{row_stats, softmax_visible};
+use crate::bf16::{self, Compute, StridedMatrix};
+use crate::cpu::{f32_slice, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
 
 /// Rows per parallel task of the row-wise kernels.
 const ROWS_PER_TASK: usize = 64;
@@ -140,23 +141,14 @@ impl NormAffine {
     }
 }
 
-impl CustomOp3 for NormAffine {
-    fn name(&self) -> &'static str {
-        "unidwm-norm-affine"
-    }
+impl F32Kernel<3> for NormAffine {
+    const NAME: &'static str = "unidwm-norm-affine";
+    const INPUTS: [&'static str; 3] = ["norm input", "norm shift", "norm scale"];
 
-    fn cpu_fwd(
+    fn forward(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
+        [(x, l1), (shift, _), (scale, _)]: F32Inputs<3>,
     ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "norm input")?;
-        let shift = f32_slice(s2, l2, "norm shift")?;
-        let scale = f32_slice(s3, l3, "norm scale")?;
         let dim = l1.dims()[l1.dims().len() - 1];
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(ROWS_PER_TASK * dim)
@@ -179,14 +171,11 @@ impl CustomOp3 for NormAffine {
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn bwd(
+    fn backward(
         &self,
-        x: &Tensor,
-        shift: &Tensor,
-        scale: &Tensor,
-        _res: &Tensor,
+        [x, shift, scale]: [&Tensor; 3],
         grad: &Tensor,
-    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> CResult<[Option<Tensor>; 3]> {
         let dim = x.dim(candle_core::D::Minus1)?;
         let (dx, xhat_dy) = with_f32(x, "norm input", |x| {
             with_f32(scale, "norm scale", |scale| {
@@ -222,11 +211,11 @@ impl CustomOp3 for NormAffine {
         })?;
         let d_shift = with_f32(grad, "norm gradient", |dy| sum_mid(dy, self.blocks))?;
         let d_scale = sum_mid(&xhat_dy, self.blocks)?;
-        Ok((
+        Ok([
             Some(tensor(dx, x.shape())?),
             Some(tensor(d_shift, shift.shape())?),
             Some(tensor(d_scale, scale.shape())?),
-        ))
+        ])
     }
 }
 
@@ -250,11 +239,11 @@ pub fn norm_affine(
     x.contiguous()?.apply_op3(
         &shift.contiguous()?,
         &scale.contiguous()?,
-        NormAffine {
+        KernelOp(NormAffine {
             eps: eps as f32,
             one_plus,
             blocks,
-        },
+        }),
     )
 }
 
@@ -263,23 +252,11 @@ struct GatedResidual {
     blocks: Blocks,
 }
 
-impl CustomOp3 for GatedResidual {
-    fn name(&self) -> &'static str {
-        "unidwm-gated-residual"
-    }
+impl F32Kernel<3> for GatedResidual {
+    const NAME: &'static str = "unidwm-gated-residual";
+    const INPUTS: [&'static str; 3] = ["residual", "gated branch", "gate"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "residual")?;
-        let h = f32_slice(s2, l2, "gated branch")?;
-        let gate = f32_slice(s3, l3, "gate")?;
+    fn forward(&self, [(x, l1), (h, l2), (gate, _)]: F32Inputs<3>) -> CResult<(CpuStorage, Shape)> {
         if x.len() != h.len() {
             candle_core::bail!("gated residual: {:?} and {:?} differ", l1.dims(), l2.dims());
         }
@@ -306,14 +283,7 @@ impl CustomOp3 for GatedResidual {
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        _x: &Tensor,
-        h: &Tensor,
-        gate: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn backward(&self, [_x, h, gate]: [&Tensor; 3], grad: &Tensor) -> CResult<[Option<Tensor>; 3]> {
         let dim = h.dim(candle_core::D::Minus1)?;
         let (dh, h_dy) = with_f32(h, "gated branch", |h| {
             with_f32(gate, "gate", |gate| {
@@ -333,11 +303,11 @@ impl CustomOp3 for GatedResidual {
             })
         })?;
         let d_gate = sum_mid(&h_dy, self.blocks)?;
-        Ok((
+        Ok([
             Some(grad.contiguous()?),
             Some(tensor(dh, h.shape())?),
             Some(tensor(d_gate, gate.shape())?),
-        ))
+        ])
     }
 }
 
@@ -350,7 +320,7 @@ pub fn gated_residual(x: &Tensor, h: &Tensor, gate: &Tensor) -> CResult<Tensor> 
     x.contiguous()?.apply_op3(
         &h.contiguous()?,
         &gate.contiguous()?,
-        GatedResidual { blocks },
+        KernelOp(GatedResidual { blocks }),
     )
 }
 
@@ -401,16 +371,10 @@ unsafe fn small_gemm(
         m,
         n,
         k,
-        dst,
-        dst_cs,
-        dst_rs,
+        StridedMatrix::new(dst, dst_cs, dst_rs),
         false,
-        lhs,
-        lhs_cs,
-        lhs_rs,
-        rhs,
-        rhs_cs,
-        rhs_rs,
+        StridedMatrix::new(lhs, lhs_cs, lhs_rs),
+        StridedMatrix::new(rhs, rhs_cs, rhs_rs),
         0.0,
         beta,
         gemm::Parallelism::None,
@@ -457,12 +421,7 @@ impl QkvAttention {
         );
         with_best_simd!(for (i, row) in p.chunks_exact_mut(s).enumerate() {
             let visible = if self.causal { i + 1 } else { s };
-            let (kept, masked) = row.split_at_mut(visible);
-            masked.iter_mut().for_each(|x| *x = 0.0);
-            let max = lane_max(kept);
-            kept.iter_mut().for_each(|x| *x = fast_exp(*x - max));
-            let inv = 1.0 / lane_sum(kept);
-            kept.iter_mut().for_each(|x| *x *= inv);
+            softmax_visible(row, visible);
         });
     }
 }
@@ -584,7 +543,7 @@ impl CustomOp1 for QkvAttention {
 
 /// Multi-head self-attention read from a packed projection `qkv` `[..., S, 3D]` (per token
 /// `[3, heads, D / heads]`), returning `[..., S, D]` with the heads side by side: the
-/// composed split, attention and merge of [`unidwm_models::blocks::Attention`] as one node.
+/// composed split, attention and merge of `unidwm_models::blocks::Attention` as one node.
 /// `causal`: token i sees tokens `..= i`. See [`applies`].
 pub fn qkv_attention(qkv: &Tensor, heads: usize, scale: f64, causal: bool) -> CResult<Tensor> {
     qkv.contiguous()?.apply_op1(QkvAttention {
@@ -707,12 +666,19 @@ mod tests {
                 .permute((2, 0, 3, 1, 4))
                 .unwrap();
             let part = |i: usize| parts.get(i).unwrap().contiguous().unwrap();
-            let theirs = crate::ops::attention(&part(0), &part(1), &part(2), scale, causal, Compute::F32)
-                .unwrap()
-                .transpose(1, 2)
-                .unwrap()
-                .reshape((n, s, d))
-                .unwrap();
+            let theirs = super::super::attention::attention(
+                &part(0),
+                &part(1),
+                &part(2),
+                scale,
+                causal,
+                Compute::F32,
+            )
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((n, s, d))
+            .unwrap();
             assert_close(&ours, &theirs, "forward");
             let (a, b) = (
                 &grads(&[&qkv], &ours, &w)[0],

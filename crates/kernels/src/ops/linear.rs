@@ -1,13 +1,15 @@
 //! `y = x W^T + b` on one GEMM that accumulates onto the bias or a residual stream, in f32
 //! (gemm) or bf16 (the packed kernels of [`crate::bf16`]), with a backward pass for training.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::ops::with_best_simd;
+use crate::simd::with_best_simd;
 
-use super::{expand, f32_slice, fast_path, fused, CResult, CHUNK};
-use crate::bf16::{self, Compute, PackedB, PackedCache};
+use super::{expand, fused};
+use crate::bf16::gemm::matmul_packed_row_major;
+use crate::bf16::{Compute, PackedB, PackedCache};
+use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
 
 /// `y = x W^T + b` as one GEMM that accumulates onto the bias (no separate broadcast pass).
 /// Under bf16 the GEMM reads the weight packed once in `cache` (or packed per call without one).
@@ -80,25 +82,15 @@ fn linear_cpu(
                     &per_call[0]
                 }
             };
-            // SAFETY: x is `rows x in` row-major and dst `rows x out`, matching the strides.
-            unsafe {
-                bf16::gemm::matmul_packed(
-                    kernel,
-                    rows,
-                    out_features,
-                    dst.as_mut_ptr(),
-                    1,
-                    out_features as isize,
-                    read_dst,
-                    x.as_ptr(),
-                    1,
-                    in_features as isize,
-                    packed,
-                    1.0,
-                    1.0,
-                    true,
-                );
-            }
+            matmul_packed_row_major(
+                kernel,
+                (rows, out_features),
+                &mut dst,
+                read_dst,
+                x,
+                packed,
+                true,
+            );
         }
         (true, Compute::F32) => {
             // `gemm` takes dot-product paths for tiny problems (one row, or rows x out <=
@@ -182,32 +174,17 @@ pub fn gemm_parallelism() -> gemm::Parallelism {
     }
 }
 
-impl CustomOp2 for LinearOp {
-    fn name(&self) -> &'static str {
-        "unidwm-linear"
-    }
+impl F32Kernel<2> for LinearOp {
+    const NAME: &'static str = "unidwm-linear";
+    const INPUTS: [&'static str; 2] = ["linear input", "linear weight"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "linear input")?;
-        let w = f32_slice(s2, l2, "linear weight")?;
+    fn forward(&self, [(x, l1), (w, l2)]: F32Inputs<2>) -> CResult<(CpuStorage, Shape)> {
         linear_cpu(self, x, l1, w, Accumulate::Nothing, l2.dims()[0])
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> CResult<(Option<Tensor>, Option<Tensor>)> {
+    fn backward(&self, [x, w]: [&Tensor; 2], grad: &Tensor) -> CResult<[Option<Tensor>; 2]> {
         let (dx, dw, _) = linear_backward(x, w, grad, false)?;
-        Ok((Some(dx), Some(dw)))
+        Ok([Some(dx), Some(dw)])
     }
 }
 
@@ -234,36 +211,17 @@ fn linear_backward(
     Ok((dx, dw, db))
 }
 
-impl CustomOp3 for LinearOp {
-    fn name(&self) -> &'static str {
-        "unidwm-linear-bias"
-    }
+impl F32Kernel<3> for LinearOp {
+    const NAME: &'static str = "unidwm-linear-bias";
+    const INPUTS: [&'static str; 3] = ["linear input", "linear weight", "linear bias"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "linear input")?;
-        let w = f32_slice(s2, l2, "linear weight")?;
-        let b = f32_slice(s3, l3, "linear bias")?;
+    fn forward(&self, [(x, l1), (w, l2), (b, _)]: F32Inputs<3>) -> CResult<(CpuStorage, Shape)> {
         linear_cpu(self, x, l1, w, Accumulate::Bias(b), l2.dims()[0])
     }
 
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn backward(&self, [x, w, _b]: [&Tensor; 3], grad: &Tensor) -> CResult<[Option<Tensor>; 3]> {
         let (dx, dw, db) = linear_backward(x, w, grad, true)?;
-        Ok((Some(dx), Some(dw), db))
+        Ok([Some(dx), Some(dw), db])
     }
 }
 
@@ -287,8 +245,8 @@ pub fn linear_cached(
         let weight = weight.contiguous()?;
         let op = LinearOp::new(compute, cache);
         match bias {
-            Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &op),
-            None => x.apply_op2_no_bwd(&weight, &op),
+            Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &KernelOp(op)),
+            None => x.apply_op2_no_bwd(&weight, &KernelOp(op)),
         }
     } else if fused::applies(&all) && x.rank() >= 1 {
         // Training on the CPU: the same kernel, with a backward pass (one node, no bias
@@ -297,8 +255,8 @@ pub fn linear_cached(
         let weight = weight.contiguous()?;
         let op = LinearOp::new(compute, cache);
         match bias {
-            Some(b) => x.apply_op3(&weight, &b.contiguous()?, op),
-            None => x.apply_op2(&weight, op),
+            Some(b) => x.apply_op3(&weight, &b.contiguous()?, KernelOp(op)),
+            None => x.apply_op2(&weight, KernelOp(op)),
         }
     } else {
         let dims = x.dims().to_vec();
@@ -321,23 +279,11 @@ struct LinearResidualOp {
     linear: LinearOp,
 }
 
-impl CustomOp3 for LinearResidualOp {
-    fn name(&self) -> &'static str {
-        "unidwm-linear-residual"
-    }
+impl F32Kernel<3> for LinearResidualOp {
+    const NAME: &'static str = "unidwm-linear-residual";
+    const INPUTS: [&'static str; 3] = ["linear input", "linear weight", "residual"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "linear input")?;
-        let w = f32_slice(s2, l2, "linear weight")?;
-        let r = f32_slice(s3, l3, "residual")?;
+    fn forward(&self, [(x, l1), (w, l2), (r, _)]: F32Inputs<3>) -> CResult<(CpuStorage, Shape)> {
         let onto = Accumulate::Residual(r, self.bias.as_deref());
         linear_cpu(&self.linear, x, l1, w, onto, l2.dims()[0])
     }
@@ -372,7 +318,7 @@ pub fn linear_residual_cached(
         let y = x.contiguous()?.apply_op3_no_bwd(
             &weight.contiguous()?,
             &residual.contiguous()?,
-            &op,
+            &KernelOp(op),
         )?;
         if y.dims() != residual.dims() {
             candle_core::bail!(

@@ -1,10 +1,13 @@
 //! Normalisations over the last dimension (LayerNorm, RMSNorm) and the per-channel affine
 //! map, each optionally adding a residual in the same pass.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
 
-use super::{expand, f32_slice, fast_path, fused, row_stats, with_best_simd, CResult, CHUNK};
+use super::numerics::row_stats;
+use super::{expand, fused};
+use crate::cpu::{f32_slice, fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
+use crate::simd::with_best_simd;
 
 /// LayerNorm over the last dimension with a two-pass (centred) variance, as PyTorch computes
 /// it; Candle's CPU kernel uses E[x^2] - E[x]^2, which loses precision on large activations.
@@ -12,23 +15,14 @@ struct LayerNormOp {
     eps: f32,
 }
 
-impl CustomOp3 for LayerNormOp {
-    fn name(&self) -> &'static str {
-        "unidwm-layer-norm"
-    }
+impl F32Kernel<3> for LayerNormOp {
+    const NAME: &'static str = "unidwm-layer-norm";
+    const INPUTS: [&'static str; 3] = ["layer norm input", "layer norm weight", "layer norm bias"];
 
-    fn cpu_fwd(
+    fn forward(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
+        [(x, l1), (weight, _), (bias, _)]: F32Inputs<3>,
     ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "layer norm input")?;
-        let weight = f32_slice(s2, l2, "layer norm weight")?;
-        let bias = f32_slice(s3, l3, "layer norm bias")?;
         let dim = weight.len();
         let eps = self.eps;
         let mut dst = vec![0f32; x.len()];
@@ -53,7 +47,7 @@ impl CustomOp3 for LayerNormOp {
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> CResult<Tensor> {
     if fast_path(&[x, weight, bias]) {
         x.contiguous()?
-            .apply_op3_no_bwd(weight, bias, &LayerNormOp { eps: eps as f32 })
+            .apply_op3_no_bwd(weight, bias, &KernelOp(LayerNormOp { eps: eps as f32 }))
     } else if fused::applies(&[x, weight, bias]) {
         fused::norm_affine(x, bias, weight, eps, false)
     } else {
@@ -144,20 +138,11 @@ impl CustomOp1 for RowNorm {
     }
 }
 
-impl CustomOp2 for RowNorm {
-    fn name(&self) -> &'static str {
-        "unidwm-row-norm-residual"
-    }
+impl F32Kernel<2> for RowNorm {
+    const NAME: &'static str = "unidwm-row-norm-residual";
+    const INPUTS: [&'static str; 2] = ["norm input", "norm residual"];
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "norm input")?;
-        let r = f32_slice(s2, l2, "norm residual")?;
+    fn forward(&self, [(x, l1), (r, _)]: F32Inputs<2>) -> CResult<(CpuStorage, Shape)> {
         Ok((CpuStorage::F32(self.run(x, Some(r))), l1.shape().clone()))
     }
 }
@@ -172,7 +157,7 @@ fn row_norm_apply(x: &Tensor, op: RowNorm, residual: Option<&Tensor>) -> CResult
             if r.dims() != x.dims() {
                 candle_core::bail!("residual {:?} does not match {:?}", r.dims(), x.dims());
             }
-            x.apply_op2_no_bwd(&r.contiguous()?, &op)
+            x.apply_op2_no_bwd(&r.contiguous()?, &KernelOp(op))
         }
         None => x.apply_op1_no_bwd(&op),
     }

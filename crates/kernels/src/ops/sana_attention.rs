@@ -3,8 +3,8 @@
 
 use candle_core::Tensor;
 
-use super::SendPtr;
-use crate::bf16::Compute;
+use crate::bf16::{Compute, StridedMatrix};
+use crate::cpu::SendPtr;
 
 type Result<T> = candle_core::Result<T>;
 
@@ -66,11 +66,10 @@ pub fn sana_attention_reference(qkv: &Tensor, head_dim: usize, linear: bool) -> 
         v.matmul(&scores.broadcast_div(&sum)?)?
     };
     // [b, heads, d, n] -> [b, h, w, heads * d]
-    Ok(out
-        .reshape((b, heads * d, n))?
+    out.reshape((b, heads * d, n))?
         .transpose(1, 2)?
         .reshape((b, h, w, heads * d))?
-        .contiguous()?)
+        .contiguous()
 }
 
 struct SanaAttentionOp {
@@ -107,109 +106,131 @@ impl candle_core::CustomOp1 for SanaAttentionOp {
         (0..b * heads).into_par_iter().for_each(|task| {
             let (bi, hi) = (task / heads, task % heads);
             let base = &x[bi * n * ctot..(bi + 1) * n * ctot];
-            let col = hi * 3 * d;
-            // Gather this head's relu(q), relu(k) [n, d] and [v, 1] [n, d + 1].
-            let mut q = vec![0f32; n * d];
-            let mut k = vec![0f32; n * d];
-            let mut v = vec![1f32; n * (d + 1)];
-            for p in 0..n {
-                let row = &base[p * ctot + col..p * ctot + col + 3 * d];
-                for i in 0..d {
-                    q[p * d + i] = row[i].max(0.0);
-                    k[p * d + i] = row[d + i].max(0.0);
-                    v[p * (d + 1) + i] = row[2 * d + i];
-                }
-            }
+            let head = Head::gather(base, ctot, hi * 3 * d, n, d);
             let write = |p: usize, i: usize, value: f32| {
                 // SAFETY: (bi, p, hi * d + i) is written by this task only.
                 unsafe { *dst.get().add((bi * n + p) * cout + hi * d + i) = value };
             };
             if linear {
-                // kv[i][j] = sum_p v[p][i] k[p][j], i in 0..=d (the last row sums k).
-                let mut kv = vec![0f32; (d + 1) * d];
-                let mut o = vec![0f32; n * (d + 1)];
-                // SAFETY: all buffers are local, contiguous and sized as the strides imply.
-                unsafe {
-                    crate::bf16::matmul(
-                        compute,
-                        d + 1,
-                        d,
-                        n,
-                        kv.as_mut_ptr(),
-                        1,
-                        d as isize,
-                        false,
-                        v.as_ptr(),
-                        (d + 1) as isize,
-                        1,
-                        k.as_ptr(),
-                        1,
-                        d as isize,
-                        0.0,
-                        1.0,
-                        gemm::Parallelism::None,
-                    );
-                    // o[p][i] = sum_j q[p][j] kv[i][j]
-                    crate::bf16::matmul(
-                        compute,
-                        n,
-                        d + 1,
-                        d,
-                        o.as_mut_ptr(),
-                        1,
-                        (d + 1) as isize,
-                        false,
-                        q.as_ptr(),
-                        1,
-                        d as isize,
-                        kv.as_ptr(),
-                        d as isize,
-                        1,
-                        0.0,
-                        1.0,
-                        gemm::Parallelism::None,
-                    );
-                }
-                for p in 0..n {
-                    let row = &o[p * (d + 1)..(p + 1) * (d + 1)];
-                    let den = row[d] + ATTENTION_EPS;
-                    for (i, value) in row[..d].iter().enumerate() {
-                        write(p, i, value / den);
-                    }
-                }
+                head.linear_attention(compute, write);
             } else {
-                // scores[kp][qp] = k[kp] . q[qp], normalised over kp.
-                let mut s = vec![0f32; n * n];
-                for kp in 0..n {
-                    for qp in 0..n {
-                        let mut acc = 0f32;
-                        for i in 0..d {
-                            acc += k[kp * d + i] * q[qp * d + i];
-                        }
-                        s[kp * n + qp] = acc;
-                    }
-                }
-                for qp in 0..n {
-                    let sum: f32 = (0..n).map(|kp| s[kp * n + qp]).sum::<f32>() + ATTENTION_EPS;
-                    for kp in 0..n {
-                        s[kp * n + qp] /= sum;
-                    }
-                }
-                for qp in 0..n {
-                    for i in 0..d {
-                        let mut acc = 0f32;
-                        for kp in 0..n {
-                            acc += v[kp * (d + 1) + i] * s[kp * n + qp];
-                        }
-                        write(qp, i, acc);
-                    }
-                }
+                head.quadratic_attention(write);
             }
         });
         Ok((
             candle_core::CpuStorage::F32(out),
             candle_core::Shape::from_dims(&[b, h, w, cout]),
         ))
+    }
+}
+
+/// One head of one image, gathered from the channel-last input: `relu(q)`, `relu(k)`
+/// (`[n, d]`) and `[v, 1]` (`[n, d + 1]`, the ones column giving the normaliser).
+struct Head {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    n: usize,
+    d: usize,
+}
+
+impl Head {
+    /// The head whose `[q | k | v]` channels start at `col` in each of the `n` pixels of
+    /// `base` (`ctot` channels per pixel).
+    fn gather(base: &[f32], ctot: usize, col: usize, n: usize, d: usize) -> Self {
+        // Gather this head's relu(q), relu(k) [n, d] and [v, 1] [n, d + 1].
+        let mut q = vec![0f32; n * d];
+        let mut k = vec![0f32; n * d];
+        let mut v = vec![1f32; n * (d + 1)];
+        for p in 0..n {
+            let row = &base[p * ctot + col..p * ctot + col + 3 * d];
+            for i in 0..d {
+                q[p * d + i] = row[i].max(0.0);
+                k[p * d + i] = row[d + i].max(0.0);
+                v[p * (d + 1) + i] = row[2 * d + i];
+            }
+        }
+        Self { q, k, v, n, d }
+    }
+
+    /// Linear form: `relu(q) (relu(k)^T [v, 1])`, each row divided by its last column
+    /// (+ eps); `write(p, i, value)` receives output pixel `p`, channel `i`.
+    fn linear_attention(&self, compute: Compute, write: impl Fn(usize, usize, f32)) {
+        let Self { q, k, v, n, d } = self;
+        let (n, d) = (*n, *d);
+        // kv[i][j] = sum_p v[p][i] k[p][j], i in 0..=d (the last row sums k).
+        let mut kv = vec![0f32; (d + 1) * d];
+        let mut o = vec![0f32; n * (d + 1)];
+        // SAFETY: all buffers are local, contiguous and sized as the strides imply.
+        unsafe {
+            crate::bf16::matmul(
+                compute,
+                d + 1,
+                d,
+                n,
+                StridedMatrix::new(kv.as_mut_ptr(), 1, d as isize),
+                false,
+                StridedMatrix::new(v.as_ptr(), (d + 1) as isize, 1),
+                StridedMatrix::new(k.as_ptr(), 1, d as isize),
+                0.0,
+                1.0,
+                gemm::Parallelism::None,
+            );
+            // o[p][i] = sum_j q[p][j] kv[i][j]
+            crate::bf16::matmul(
+                compute,
+                n,
+                d + 1,
+                d,
+                StridedMatrix::new(o.as_mut_ptr(), 1, (d + 1) as isize),
+                false,
+                StridedMatrix::new(q.as_ptr(), 1, d as isize),
+                StridedMatrix::new(kv.as_ptr(), d as isize, 1),
+                0.0,
+                1.0,
+                gemm::Parallelism::None,
+            );
+        }
+        for p in 0..n {
+            let row = &o[p * (d + 1)..(p + 1) * (d + 1)];
+            let den = row[d] + ATTENTION_EPS;
+            for (i, value) in row[..d].iter().enumerate() {
+                write(p, i, value / den);
+            }
+        }
+    }
+
+    /// Quadratic form (small maps): scores `relu(k)^T relu(q)` normalised over keys (+ eps),
+    /// then applied to `v`; `write` as for [`Head::linear_attention`].
+    fn quadratic_attention(&self, write: impl Fn(usize, usize, f32)) {
+        let Self { q, k, v, n, d } = self;
+        let (n, d) = (*n, *d);
+        // scores[kp][qp] = k[kp] . q[qp], normalised over kp.
+        let mut s = vec![0f32; n * n];
+        for kp in 0..n {
+            for qp in 0..n {
+                let mut acc = 0f32;
+                for i in 0..d {
+                    acc += k[kp * d + i] * q[qp * d + i];
+                }
+                s[kp * n + qp] = acc;
+            }
+        }
+        for qp in 0..n {
+            let sum: f32 = (0..n).map(|kp| s[kp * n + qp]).sum::<f32>() + ATTENTION_EPS;
+            for kp in 0..n {
+                s[kp * n + qp] /= sum;
+            }
+        }
+        for qp in 0..n {
+            for i in 0..d {
+                let mut acc = 0f32;
+                for kp in 0..n {
+                    acc += v[kp * (d + 1) + i] * s[kp * n + qp];
+                }
+                write(qp, i, acc);
+            }
+        }
     }
 }
 

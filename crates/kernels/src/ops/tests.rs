@@ -4,6 +4,7 @@ use super::*;
 use candle_core::{DType, Tensor, D};
 
 use crate::bf16::Compute;
+use crate::cpu::CResult;
 use crate::testing::{max_abs_diff, uniform};
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {
@@ -184,10 +185,17 @@ fn packed_self_attention_matches_composition() {
     let (cos, sin) = (angles.cos().unwrap(), angles.sin().unwrap());
     let fast = packed_self_attention(&qkv, heads, prefix, &cos, &sin, Compute::F32).unwrap();
     let f64s = |x: &Tensor| x.to_dtype(DType::F64).unwrap();
-    let reference = packed_self_attention(&f64s(&qkv), heads, prefix, &f64s(&cos), &f64s(&sin), Compute::F32)
-        .unwrap()
-        .to_dtype(DType::F32)
-        .unwrap();
+    let reference = packed_self_attention(
+        &f64s(&qkv),
+        heads,
+        prefix,
+        &f64s(&cos),
+        &f64s(&sin),
+        Compute::F32,
+    )
+    .unwrap()
+    .to_dtype(DType::F32)
+    .unwrap();
     assert_eq!(fast.dims(), &[b, t, heads * hd]);
     assert!(max_abs_diff(&fast, &reference) < 1e-5);
 }

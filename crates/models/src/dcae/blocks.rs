@@ -1,12 +1,12 @@
 //! The encoder and decoder of DC-AE and their blocks (ResBlock, EfficientViT with Sana's
 //! multi-scale linear attention, down / up blocks), on channel-last activations.
 
-use candle_core::{Module, Tensor};
 use crate::vars::Vars;
+use candle_core::{Module, Tensor};
 
-use unidwm_kernels::conv::{self, Conv2d, DepthwiseConv2d, GroupedPointwise};
-use unidwm_core::error::Result;
 use crate::layers::{self, Linear};
+use unidwm_core::error::Result;
+use unidwm_kernels::conv::{self, Conv2d, DepthwiseConv2d, GroupedPointwise};
 use unidwm_kernels::ops::{self, Unary};
 
 use super::config::*;
@@ -82,12 +82,7 @@ pub(super) fn load_conv(
 }
 
 /// A 1x1 convolution as a linear layer over channels.
-pub(super) fn load_pointwise(
-    vb: &Vars,
-    cin: usize,
-    cout: usize,
-    bias: bool,
-) -> Result<Linear> {
+pub(super) fn load_pointwise(vb: &Vars, cin: usize, cout: usize, bias: bool) -> Result<Linear> {
     let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
     let b = if bias {
         Some(vb.get(cout, "bias")?)
@@ -468,11 +463,11 @@ pub(super) struct Decoder {
 impl Decoder {
     pub(super) fn new(
         cfg: &DcAeConfig,
-        r: &Resolved,
+        resolved: &Resolved,
         vb: Vars,
         ignored: &mut Vec<String>,
     ) -> Result<Self> {
-        let st = &r.decoder;
+        let st = &resolved.decoder;
         let n = st.len();
         let last = st[n - 1].channels;
         let conv_in = load_conv(&vb.pp("conv_in"), cfg.latent_channels, last, 3, 1, true)?;
@@ -485,7 +480,7 @@ impl Decoder {
                 layers.push(Layer::Up(UpBlock::new(
                     st[i + 1].channels,
                     stage.channels,
-                    r.interpolate,
+                    resolved.interpolate,
                     true,
                     vb_stage.pp(0),
                 )?));
@@ -519,7 +514,7 @@ impl Decoder {
             EdgeConv::Up(UpBlock::new(
                 channels,
                 cfg.in_channels,
-                r.interpolate,
+                resolved.interpolate,
                 false,
                 vb.pp("conv_out"),
             )?)
@@ -531,7 +526,7 @@ impl Decoder {
                 .then_some(last / cfg.latent_channels),
             layers,
             norm_out: Norm::load(NormType::Rms, channels, vb.pp("norm_out"), ignored)?,
-            conv_act: r.conv_act,
+            conv_act: resolved.conv_act,
             conv_out,
         })
     }

@@ -7,8 +7,6 @@ use std::path::{Path, PathBuf};
 use crate::vars::Vars;
 use serde::{Deserialize, Serialize};
 
-use unidwm_core::camera::CameraConfig;
-use unidwm_core::error::{Error, Result};
 use crate::dcae::{DcAe, DcAeConfig};
 use crate::dinov3::{Dinov3, Dinov3Config};
 use crate::dynamic_encoder::DynamicEncoderConfig;
@@ -16,8 +14,10 @@ use crate::ego_decoder::EgoDecoderConfig;
 use crate::frame_dit::FrameDitConfig;
 use crate::geometry_decoder::GeometryDecoderConfig;
 use crate::pixel_decoder::PixelDecoderConfig;
-use crate::trajectory_dit::TrajectoryDitConfig;
 use crate::static_encoder::{weight_files, StaticEncoder};
+use crate::trajectory_dit::TrajectoryDitConfig;
+use unidwm_core::camera::CameraConfig;
+use unidwm_core::error::{Error, Result};
 
 pub const FORMAT: &str = "unidwm";
 pub const FORMAT_VERSION: u32 = 1;
@@ -318,6 +318,32 @@ pub(super) fn dinov3_hf_config(c: &Dinov3Config) -> serde_json::Value {
 impl WorldModelConfig {
     /// Checks the sections against each other; the message names the field at fault.
     pub fn validate(&self) -> std::result::Result<(), String> {
+        self.validate_format()?;
+        self.validate_static_encoder()?;
+        self.validate_sampling()?;
+        self.validate_latent_dims()?;
+        self.validate_rgb_decoder()?;
+        self.dynamic_encoder.validate()?;
+        self.geometry_decoder.validate()?;
+        if let Some(camera) = &self.camera {
+            camera.validate()?;
+        }
+        self.ego_decoder.validate()?;
+        self.frame_dit.validate()?;
+        self.trajectory_dit.validate()?;
+        if self
+            .trajectory
+            .pose_scale
+            .iter()
+            .any(|v| v.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater))
+            || self.trajectory.interval_s.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+        {
+            return Err("`trajectory` scales and interval must be positive".into());
+        }
+        Ok(())
+    }
+
+    fn validate_format(&self) -> std::result::Result<(), String> {
         if self.format != FORMAT {
             return Err(format!(
                 "`format` is `{}`, expected `{FORMAT}`",
@@ -330,6 +356,11 @@ impl WorldModelConfig {
                 self.version
             ));
         }
+        Ok(())
+    }
+
+    /// The input must tile into the encoder's stride; DINOv3 takes no token patches.
+    fn validate_static_encoder(&self) -> std::result::Result<(), String> {
         let s = &self.static_encoder;
         if s.stride == 0
             || !self.input.height.is_multiple_of(s.stride)
@@ -347,6 +378,11 @@ impl WorldModelConfig {
                 s.token_patch
             ));
         }
+        Ok(())
+    }
+
+    /// The history length and the samplers' settings.
+    fn validate_sampling(&self) -> std::result::Result<(), String> {
         if self.history_frames == 0 {
             return Err("`history_frames` must be at least 1".into());
         }
@@ -366,7 +402,12 @@ impl WorldModelConfig {
                 "`sampling.frame_time_shift` is {shift}; it must be finite and positive"
             ));
         }
-        let c = s.channels;
+        Ok(())
+    }
+
+    /// Every network that reads the latent reads it at the static encoder's channels.
+    fn validate_latent_dims(&self) -> std::result::Result<(), String> {
+        let c = self.static_encoder.channels;
         let dims = [
             (
                 "dynamic_encoder.static_dim",
@@ -387,6 +428,12 @@ impl WorldModelConfig {
                 ));
             }
         }
+        Ok(())
+    }
+
+    fn validate_rgb_decoder(&self) -> std::result::Result<(), String> {
+        let s = &self.static_encoder;
+        let c = s.channels;
         match (self.rgb_decoder.kind, &self.rgb_decoder.pixel_vit, s.kind) {
             (RgbDecoderKind::PixelVit, Some(p), _) => {
                 if p.latent_dim != c || p.patch_size != s.stride {
@@ -404,23 +451,6 @@ impl WorldModelConfig {
             (RgbDecoderKind::Dcae, _, StaticEncoderKind::Dinov3) => {
                 return Err("`rgb_decoder.kind` dcae needs a DC-AE static encoder".into())
             }
-        }
-        self.dynamic_encoder.validate()?;
-        self.geometry_decoder.validate()?;
-        if let Some(camera) = &self.camera {
-            camera.validate()?;
-        }
-        self.ego_decoder.validate()?;
-        self.frame_dit.validate()?;
-        self.trajectory_dit.validate()?;
-        if self
-            .trajectory
-            .pose_scale
-            .iter()
-            .any(|v| v.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater))
-            || self.trajectory.interval_s.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
-        {
-            return Err("`trajectory` scales and interval must be positive".into());
         }
         Ok(())
     }

@@ -1,8 +1,6 @@
 //! The presets: `tiny` (tests), `sim` (the trained default's architecture) and the paper's
 //! `unidwm-dinov3-b` and `unidwm-dcae`, with the static encoders they are built with.
 
-use unidwm_core::camera::CameraConfig;
-use unidwm_core::error::{Error, Result};
 use crate::dinov3::Dinov3Config;
 use crate::dynamic_encoder::DynamicEncoderConfig;
 use crate::ego_decoder::EgoDecoderConfig;
@@ -10,6 +8,8 @@ use crate::frame_dit::FrameDitConfig;
 use crate::geometry_decoder::GeometryDecoderConfig;
 use crate::pixel_decoder::PixelDecoderConfig;
 use crate::trajectory_dit::TrajectoryDitConfig;
+use unidwm_core::camera::CameraConfig;
+use unidwm_core::error::{Error, Result};
 
 use super::format::*;
 
@@ -146,37 +146,116 @@ impl WorldModelConfig {
         encoder_path: &str,
         camera: Option<CameraConfig>,
     ) -> Result<Self> {
-        if !PRESETS.contains(&name) {
-            return Err(unknown_preset(name));
-        }
+        let scale = Scale::of(name).ok_or_else(|| unknown_preset(name))?;
         let c = encoder.channels() * token_patch * token_patch;
-        let paper = !matches!(name, "tiny" | "sim");
-        let sim = name == "sim";
-        // Paper sizes (Sec. 4.1): dynamic encoder 12 layers / 170M, frame DiT 12 layers / 459M,
-        // trajectory DiT 16 layers / 33M.
-        let (dyn_w, dyn_d, dyn_h) = match (paper, sim) {
-            (true, _) => (768, 12, 12),
-            (false, true) => (128, 4, 4),
-            (false, false) => (64, 2, 2),
+        let config = Self {
+            format: FORMAT.into(),
+            version: FORMAT_VERSION,
+            preset: name.into(),
+            trained: false,
+            seed: None,
+            input: scale.input(),
+            history_frames: 4,
+            static_encoder: StaticEncoderSection {
+                kind: encoder.kind(),
+                path: encoder_path.into(),
+                stride: encoder.stride() * token_patch,
+                channels: c,
+                token_patch,
+            },
+            dynamic_encoder: scale.dynamic_encoder(c),
+            geometry_decoder: scale.geometry_decoder(c),
+            rgb_decoder: scale.rgb_decoder(encoder, c),
+            ego_decoder: scale.ego_decoder(c),
+            frame_dit: scale.frame_dit(c),
+            trajectory_dit: scale.trajectory_dit(c),
+            sampling: scale.sampling(),
+            trajectory: TrajectorySection {
+                interval_s: 0.5,
+                pose_scale: [20.0, 5.0, 0.5],
+            },
+            camera,
         };
-        let (geo_w, geo_h) = if paper { (768, 12) } else { (64, 2) };
-        let (feat, oc, hidden) = if paper {
+        config.validate().map_err(Error::invalid)?;
+        Ok(config)
+    }
+}
+
+/// The sizes a preset's networks come in: the paper's (Sec. 4.1: dynamic encoder 12 layers /
+/// 170M, frame DiT 12 layers / 459M, trajectory DiT 16 layers / 33M), the synthetic world's
+/// default, or the tiny one the tests build.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Scale {
+    Paper,
+    Sim,
+    Tiny,
+}
+
+impl Scale {
+    fn of(preset: &str) -> Option<Self> {
+        match preset {
+            "tiny" => Some(Scale::Tiny),
+            "sim" => Some(Scale::Sim),
+            p if PRESETS.contains(&p) => Some(Scale::Paper),
+            _ => None,
+        }
+    }
+
+    /// `(width, depth, heads)` of a transformer: the paper's size, the sim's, the tiny one.
+    fn transformer(self, paper: (usize, usize, usize)) -> (usize, usize, usize) {
+        match self {
+            Scale::Paper => paper,
+            Scale::Sim => (128, 4, 4),
+            Scale::Tiny => (64, 2, 2),
+        }
+    }
+
+    fn input(self) -> InputSize {
+        // NAVSIM's 224x384 (paper Sec. 4.1); the sim default trains at a quarter of the area.
+        match self {
+            Scale::Sim => InputSize {
+                height: 64,
+                width: 112,
+            },
+            _ => InputSize {
+                height: 224,
+                width: 384,
+            },
+        }
+    }
+
+    fn dynamic_encoder(self, c: usize) -> DynamicEncoderConfig {
+        let (width, depth, heads) = self.transformer((768, 12, 12));
+        DynamicEncoderConfig {
+            static_dim: c,
+            width,
+            depth,
+            heads,
+            mlp_ratio: 4.0,
+        }
+    }
+
+    fn geometry_decoder(self, c: usize) -> GeometryDecoderConfig {
+        let paper = self == Scale::Paper;
+        let (features, out_channels, head_hidden) = if paper {
             (256, [256, 512, 1024, 1024], 32)
         } else {
             (32, [16, 32, 64, 64], 16)
         };
-        let (ego_w, ego_h) = if paper { (512, 8) } else { (64, 2) };
-        let (fd_w, fd_d, fd_h) = match (paper, sim) {
-            (true, _) => (1024, 12, 16),
-            (false, true) => (128, 4, 4),
-            (false, false) => (64, 2, 2),
-        };
-        let (td_w, td_d, td_h) = match (paper, sim) {
-            (true, _) => (336, 16, 8),
-            (false, true) => (128, 4, 4),
-            (false, false) => (64, 2, 2),
-        };
-        let rgb_decoder = match encoder.kind() {
+        GeometryDecoderConfig {
+            latent_dim: c,
+            width: if paper { 768 } else { 64 },
+            heads: if paper { 12 } else { 2 },
+            mlp_ratio: 4.0,
+            features,
+            out_channels,
+            head_hidden,
+        }
+    }
+
+    fn rgb_decoder(self, encoder: &StaticEncoderArch, c: usize) -> RgbDecoderSection {
+        let paper = self == Scale::Paper;
+        match encoder.kind() {
             StaticEncoderKind::Dinov3 => RgbDecoderSection {
                 kind: RgbDecoderKind::PixelVit,
                 pixel_vit: Some(PixelDecoderConfig {
@@ -192,103 +271,66 @@ impl WorldModelConfig {
                 kind: RgbDecoderKind::Dcae,
                 pixel_vit: None,
             },
-        };
-        let config = Self {
-            format: FORMAT.into(),
-            version: FORMAT_VERSION,
-            preset: name.into(),
-            trained: false,
-            seed: None,
-            // NAVSIM's 224x384 (paper Sec. 4.1); the sim default trains at a quarter of the area.
-            input: if sim {
-                InputSize {
-                    height: 64,
-                    width: 112,
-                }
-            } else {
-                InputSize {
-                    height: 224,
-                    width: 384,
-                }
+        }
+    }
+
+    fn ego_decoder(self, c: usize) -> EgoDecoderConfig {
+        let paper = self == Scale::Paper;
+        EgoDecoderConfig {
+            latent_dim: c,
+            width: if paper { 512 } else { 64 },
+            depth: 4,
+            heads: if paper { 8 } else { 2 },
+            mlp_ratio: 4.0,
+        }
+    }
+
+    fn frame_dit(self, c: usize) -> FrameDitConfig {
+        let (width, depth, heads) = self.transformer((1024, 12, 16));
+        FrameDitConfig {
+            latent_dim: c,
+            width,
+            depth,
+            heads,
+            mlp_ratio: 4.0,
+        }
+    }
+
+    fn trajectory_dit(self, c: usize) -> TrajectoryDitConfig {
+        let (width, depth, heads) = self.transformer((336, 16, 8));
+        TrajectoryDitConfig {
+            latent_dim: c,
+            width,
+            depth,
+            heads,
+            mlp_ratio: 4.0,
+            poses: 8,
+            ego_history: 4,
+        }
+    }
+
+    fn sampling(self) -> SamplingConfig {
+        match self {
+            // Chosen on the validation seeds for the trained default (docs/training.md): 2
+            // frame steps beat 10 on the next frame's PSNR on every validation slice (in a
+            // fifth of the DiT evaluations), scaled-down noise beats both 0 and 1 on the next
+            // frame, the second step at tau 2/3 (shift 0.5) instead of 1/2 sharpens the frame
+            // at no cost in PSNR, and deterministic plans beat sampled ones, more so at 10
+            // steps than 5.
+            Scale::Sim => SamplingConfig {
+                frame_steps: 2,
+                trajectory_steps: 10,
+                frame_temperature: 0.2,
+                trajectory_temperature: 0.0,
+                frame_time_shift: 0.5,
             },
-            history_frames: 4,
-            static_encoder: StaticEncoderSection {
-                kind: encoder.kind(),
-                path: encoder_path.into(),
-                stride: encoder.stride() * token_patch,
-                channels: c,
-                token_patch,
+            _ => SamplingConfig {
+                frame_steps: 100,
+                trajectory_steps: 5,
+                frame_temperature: 1.0,
+                trajectory_temperature: 1.0,
+                frame_time_shift: 1.0,
             },
-            dynamic_encoder: DynamicEncoderConfig {
-                static_dim: c,
-                width: dyn_w,
-                depth: dyn_d,
-                heads: dyn_h,
-                mlp_ratio: 4.0,
-            },
-            geometry_decoder: GeometryDecoderConfig {
-                latent_dim: c,
-                width: geo_w,
-                heads: geo_h,
-                mlp_ratio: 4.0,
-                features: feat,
-                out_channels: oc,
-                head_hidden: hidden,
-            },
-            rgb_decoder,
-            ego_decoder: EgoDecoderConfig {
-                latent_dim: c,
-                width: ego_w,
-                depth: 4,
-                heads: ego_h,
-                mlp_ratio: 4.0,
-            },
-            frame_dit: FrameDitConfig {
-                latent_dim: c,
-                width: fd_w,
-                depth: fd_d,
-                heads: fd_h,
-                mlp_ratio: 4.0,
-            },
-            trajectory_dit: TrajectoryDitConfig {
-                latent_dim: c,
-                width: td_w,
-                depth: td_d,
-                heads: td_h,
-                mlp_ratio: 4.0,
-                poses: 8,
-                ego_history: 4,
-            },
-            sampling: if sim {
-                // Chosen on the validation seeds for the trained default (docs/training.md):
-                // 2 frame steps beat 10 on the next frame's PSNR on every validation slice (in
-                // a fifth of the DiT evaluations), scaled-down noise beats both 0 and 1 on the
-                // next frame, the second step at tau 2/3 (shift 0.5) instead of 1/2 sharpens
-                // the frame at no cost in PSNR, and deterministic plans beat sampled ones,
-                // more so at 10 steps than 5.
-                SamplingConfig {
-                    frame_steps: 2,
-                    trajectory_steps: 10,
-                    frame_temperature: 0.2,
-                    trajectory_temperature: 0.0,
-                    frame_time_shift: 0.5,
-                }
-            } else {
-                SamplingConfig {
-                    frame_steps: 100,
-                    trajectory_steps: 5,
-                    frame_temperature: 1.0,
-                    trajectory_temperature: 1.0,
-                    frame_time_shift: 1.0,
-                }
-            },
-            trajectory: TrajectorySection {
-                interval_s: 0.5,
-                pose_scale: [20.0, 5.0, 0.5],
-            },
-            camera,
-        };
-        config.validate().map_err(Error::invalid)?;
-        Ok(config)
+        }
     }
 }

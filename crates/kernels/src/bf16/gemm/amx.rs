@@ -1,0 +1,116 @@
+//! The AMX kernel: tiles 0-3 accumulate the 2 x 2 blocks of 16 x 16 f32, tiles 4-5 hold the
+//! two A tiles and 6-7 the two B tiles of one k block.
+
+use super::layout::Line;
+
+/// Palette 1, all eight tiles 16 rows x 64 bytes.
+#[repr(C, align(64))]
+struct Config {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+const CONFIG: Config = Config {
+    palette: 1,
+    start_row: 0,
+    reserved: [0; 14],
+    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+};
+
+/// The tile configuration for this thread while alive; released on drop so that the OS
+/// need not save 8 KiB of tile data on every context switch.
+pub struct Tiles(());
+
+impl Tiles {
+    pub fn configure() -> Self {
+        // SAFETY: only reachable with `Kernel::Amx`, which `features()` grants after the
+        // CPU, the OS and the tile-data permission were all checked.
+        unsafe {
+            std::arch::asm!("ldtilecfg [{0}]", in(reg) &CONFIG, options(nostack, readonly));
+        }
+        Tiles(())
+    }
+}
+
+impl Drop for Tiles {
+    fn drop(&mut self) {
+        // SAFETY: as in `configure`.
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    }
+}
+
+/// `d (+)= A B` straight in the destination: a whole 32 x 32 f32 block at `d` with rows
+/// `stride` bytes apart, loaded first when `accumulate`. Requirements as for [`block`].
+///
+/// # Safety
+/// `d` must point at 32 rows of 32 writable f32, `stride` bytes apart.
+#[inline]
+pub unsafe fn block_in_place(
+    a: *const Line,
+    b: *const Line,
+    kblocks: usize,
+    d: *mut f32,
+    stride: isize,
+    accumulate: bool,
+) {
+    debug_assert!(kblocks >= 1);
+    let lower = d.offset(16 * stride / 4);
+    if accumulate {
+        std::arch::asm!(
+            "tileloadd tmm0, [{d} + {s}*1]",
+            "tileloadd tmm1, [{d} + {s}*1 + 64]",
+            "tileloadd tmm2, [{l} + {s}*1]",
+            "tileloadd tmm3, [{l} + {s}*1 + 64]",
+            d = in(reg) d, l = in(reg) lower, s = in(reg) stride,
+            options(nostack, readonly),
+        );
+    } else {
+        std::arch::asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+    }
+    std::arch::asm!(
+        "2:",
+        "tileloadd tmm4, [{a} + {s}*1]",
+        "tileloadd tmm5, [{a} + {s}*1 + 1024]",
+        "tileloadd tmm6, [{b} + {s}*1]",
+        "tileloadd tmm7, [{b} + {s}*1 + 1024]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "add {a}, 2048",
+        "add {b}, 2048",
+        "dec {kb}",
+        "jnz 2b",
+        "tilestored [{d} + {ds}*1], tmm0",
+        "tilestored [{d} + {ds}*1 + 64], tmm1",
+        "tilestored [{l} + {ds}*1], tmm2",
+        "tilestored [{l} + {ds}*1 + 64], tmm3",
+        a = inout(reg) a => _,
+        b = inout(reg) b => _,
+        kb = inout(reg) kblocks => _,
+        s = in(reg) 64usize,
+        d = in(reg) d,
+        l = in(reg) lower,
+        ds = in(reg) stride,
+        options(nostack),
+    );
+}
+
+/// `c = A B` for one 32-row A panel and one 32-column B panel over `kblocks` k blocks.
+/// Requires a live [`Tiles`] on this thread and `kblocks >= 1`.
+#[inline]
+pub fn block(a: *const Line, b: *const Line, kblocks: usize, c: &mut [f32; 1024]) {
+    // SAFETY: c is one 32 x 32 f32 block with 128-byte rows; the panels and the tiles are
+    // as `block_in_place` needs them (caller).
+    unsafe { block_in_place(a, b, kblocks, c.as_mut_ptr(), 128, false) }
+}

@@ -1,0 +1,36 @@
+//! The packed layout's unit, a 64-byte line of 32 bf16 values, its block sizes, and the
+//! f32 <-> bf16 conversions: what the packing and both kernels share.
+
+/// bf16 values per line (and k per block).
+pub(super) const KB: usize = 32;
+/// Rows / columns per register block (2 x 2 AMX tiles of 16 x 16 f32).
+pub(super) const MR: usize = 32;
+pub(super) const NR: usize = 32;
+/// Lines per packed (panel, k block): 32 rows of A, or two 16-line B tiles.
+pub(super) const LINES: usize = 32;
+
+/// One AMX tile row: 32 bf16 values, 64-byte aligned.
+#[repr(C, align(64))]
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Line(pub(super) [u16; KB]);
+
+pub(super) const ZERO_LINE: Line = Line([0; KB]);
+
+/// f32 -> bf16 with round-to-nearest-even, as `vcvtne2ps2bf16` and PyTorch round (NaNs stay
+/// quiet NaNs).
+#[inline(always)]
+pub fn to_bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    if x.is_nan() {
+        ((b >> 16) as u16) | 0x40
+    } else {
+        rounded
+    }
+}
+
+/// bf16 -> f32 (exact).
+#[inline(always)]
+pub fn from_bf16(x: u16) -> f32 {
+    f32::from_bits((x as u32) << 16)
+}

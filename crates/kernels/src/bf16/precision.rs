@@ -1,0 +1,295 @@
+//! What the user asks for ([`Precision`]), what runs ([`Compute`], on one [`Kernel`]), and
+//! the CPU features that decide between them. Below both `gemm` and the layers that hold a
+//! [`Compute`].
+
+use std::sync::OnceLock;
+
+/// The environment variable that forces one bf16 kernel (`amx` or `avx512-bf16`), so tests and
+/// CI can run every path the machine has.
+pub const KERNEL_ENV: &str = "UNIDWM_BF16_KERNEL";
+
+/// What the user asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    /// f32 everywhere (bit-for-bit the reference path).
+    F32,
+    /// bf16 GEMMs with f32 accumulation; an error if the CPU has no bf16 instructions.
+    Bf16,
+    /// bf16 where the CPU has AMX-BF16 or AVX512-BF16, else f32.
+    Auto,
+}
+
+/// A bf16 GEMM kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// AMX tiles: `tdpbf16ps` on 16 x 32 by 32 x 16 blocks.
+    Amx,
+    /// AVX-512 `vdpbf16ps`: 16 lanes of 2-element dot products.
+    Avx512Bf16,
+}
+
+impl Kernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Amx => "amx",
+            Kernel::Avx512Bf16 => "avx512-bf16",
+        }
+    }
+
+    fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "amx" => Some(Kernel::Amx),
+            "avx512-bf16" | "avx512bf16" | "avx512" => Some(Kernel::Avx512Bf16),
+            _ => None,
+        }
+    }
+}
+
+/// What runs: f32, or bf16 on one kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Compute {
+    F32,
+    Bf16(Kernel),
+}
+
+impl Compute {
+    /// `"f32"` or `"bf16"`.
+    pub fn precision_name(self) -> &'static str {
+        match self {
+            Compute::F32 => "f32",
+            Compute::Bf16(_) => "bf16",
+        }
+    }
+
+    /// `"f32"`, `"amx"` or `"avx512-bf16"`.
+    pub fn kernel_name(self) -> &'static str {
+        match self {
+            Compute::F32 => "f32",
+            Compute::Bf16(k) => k.name(),
+        }
+    }
+
+    pub fn kernel(self) -> Option<Kernel> {
+        match self {
+            Compute::F32 => None,
+            Compute::Bf16(k) => Some(k),
+        }
+    }
+}
+
+impl std::fmt::Display for Compute {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Compute::F32 => write!(f, "f32"),
+            Compute::Bf16(k) => write!(f, "bf16 ({})", k.name()),
+        }
+    }
+}
+
+/// The bf16 instructions this CPU and kernel let us use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Features {
+    /// CPUID reports AMX-TILE and AMX-BF16, the OS enables tile state in XCR0, and the kernel
+    /// granted this process the tile-data permission (`arch_prctl(ARCH_REQ_XCOMP_PERM)`).
+    pub amx: bool,
+    /// CPUID reports AVX512F and AVX512-BF16 (and the OS saves zmm state).
+    pub avx512_bf16: bool,
+}
+
+impl Features {
+    /// The kernels usable here, fastest first.
+    pub fn kernels(self) -> Vec<Kernel> {
+        let mut k = Vec::new();
+        if self.amx {
+            k.push(Kernel::Amx);
+        }
+        if self.avx512_bf16 {
+            k.push(Kernel::Avx512Bf16);
+        }
+        k
+    }
+}
+
+/// Detects the features once per process (requesting AMX permission the first time).
+pub fn features() -> Features {
+    static FEATURES: OnceLock<Features> = OnceLock::new();
+    *FEATURES.get_or_init(detect)
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> Features {
+    use std::arch::x86_64::__cpuid_count;
+    let avx512_bf16 =
+        std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16");
+    // `is_x86_feature_detected!("amx-*")` is unstable; read CPUID leaf 7 directly.
+    let leaf7 = __cpuid_count(7, 0);
+    let cpu_amx = (leaf7.edx >> 24) & 1 == 1 && (leaf7.edx >> 22) & 1 == 1;
+    let xsave = std::is_x86_feature_detected!("xsave") && (__cpuid_count(1, 0).ecx >> 27) & 1 == 1;
+    // XCR0 bits 17 (XTILECFG) and 18 (XTILEDATA): the OS manages tile state.
+    let os_amx = xsave && {
+        let (lo, _hi): (u32, u32);
+        // SAFETY: xgetbv with ecx = 0 is valid whenever OSXSAVE is set (checked above).
+        unsafe {
+            std::arch::asm!("xgetbv", in("ecx") 0u32, out("eax") lo, out("edx") _hi,
+                            options(nomem, nostack, preserves_flags));
+        }
+        lo & (0b11 << 17) == 0b11 << 17
+    };
+    let amx = cpu_amx && os_amx && request_tile_permission();
+    Features { amx, avx512_bf16 }
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> Features {
+    Features {
+        amx: false,
+        avx512_bf16: false,
+    }
+}
+
+/// Linux keeps AMX tile data disabled until a process asks for it (the state is 8 KiB per
+/// thread); without the permission the first tile instruction faults.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn request_tile_permission() -> bool {
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: arch_prctl with these arguments only changes this process's permission.
+    unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        ) == 0
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            "auto" => Ok(Precision::Auto),
+            _ => Err(format!("`{s}`: expected f32, bf16 or auto")),
+        }
+    }
+}
+
+impl Precision {
+    /// The compute path for this request on this CPU. [`KERNEL_ENV`] picks the bf16 kernel
+    /// (an error if this CPU lacks it); otherwise the fastest available one.
+    pub fn resolve(self) -> Result<Compute, String> {
+        let forced = std::env::var(KERNEL_ENV).ok().filter(|v| !v.is_empty());
+        resolve_with(self, features(), forced.as_deref())
+    }
+}
+
+fn resolve_with(
+    precision: Precision,
+    features: Features,
+    forced: Option<&str>,
+) -> Result<Compute, String> {
+    if precision == Precision::F32 {
+        return Ok(Compute::F32);
+    }
+    let available = features.kernels();
+    let kernel = match forced {
+        Some(name) => {
+            let k = Kernel::from_name(name).ok_or_else(|| {
+                format!("{KERNEL_ENV}=`{name}`: unknown kernel (expected amx or avx512-bf16)")
+            })?;
+            if !available.contains(&k) {
+                return Err(format!(
+                    "{KERNEL_ENV}=`{name}`: this CPU (or the OS) does not provide {}",
+                    k.name()
+                ));
+            }
+            Some(k)
+        }
+        None => available.first().copied(),
+    };
+    match (kernel, precision) {
+        (Some(k), _) => Ok(Compute::Bf16(k)),
+        (None, Precision::Auto) => Ok(Compute::F32),
+        (None, _) => Err(
+            "--precision bf16: this CPU has neither AMX-BF16 (with the OS's tile permission) \
+             nor AVX512-BF16"
+                .into(),
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BOTH: Features = Features {
+        amx: true,
+        avx512_bf16: true,
+    };
+    const AVX_ONLY: Features = Features {
+        amx: false,
+        avx512_bf16: true,
+    };
+    const NONE: Features = Features {
+        amx: false,
+        avx512_bf16: false,
+    };
+
+    #[test]
+    fn resolution_follows_the_cpu_and_the_override() {
+        use Precision::*;
+        assert_eq!(resolve_with(F32, BOTH, None), Ok(Compute::F32));
+        assert_eq!(
+            resolve_with(Auto, BOTH, None),
+            Ok(Compute::Bf16(Kernel::Amx))
+        );
+        assert_eq!(
+            resolve_with(Auto, AVX_ONLY, None),
+            Ok(Compute::Bf16(Kernel::Avx512Bf16))
+        );
+        assert_eq!(resolve_with(Auto, NONE, None), Ok(Compute::F32));
+        assert!(resolve_with(Bf16, NONE, None).is_err());
+        assert_eq!(
+            resolve_with(Bf16, BOTH, Some("avx512-bf16")),
+            Ok(Compute::Bf16(Kernel::Avx512Bf16))
+        );
+        let err = resolve_with(Auto, AVX_ONLY, Some("amx")).unwrap_err();
+        assert!(err.contains("does not provide amx"), "{err}");
+        assert!(resolve_with(Bf16, BOTH, Some("tpu")).is_err());
+        // f32 ignores the kernel override.
+        assert_eq!(resolve_with(F32, NONE, Some("amx")), Ok(Compute::F32));
+    }
+
+    #[test]
+    fn detection_agrees_with_cpuid_and_std() {
+        let f = features();
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert_eq!(
+                f.avx512_bf16,
+                std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512bf16")
+            );
+            let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
+            if f.amx {
+                assert_eq!((edx >> 22) & 1, 1, "AMX-BF16 bit");
+                assert_eq!((edx >> 24) & 1, 1, "AMX-TILE bit");
+            }
+            // /proc/cpuinfo is what `lscpu` reads; on Linux it must agree with CPUID.
+            if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
+                let flags = info.lines().find(|l| l.starts_with("flags")).unwrap_or("");
+                let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+                assert_eq!(f.avx512_bf16, has("avx512_bf16") && has("avx512f"));
+                if has("amx_bf16") && has("amx_tile") {
+                    // The kernel lists AMX only when it manages tile state, so the permission
+                    // request must succeed.
+                    assert!(f.amx, "cpuinfo lists AMX but detection refused it");
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        assert_eq!(f, NONE);
+    }
+}

@@ -1,0 +1,129 @@
+//! [`Conv2d`]: the dense convolution layer, and the choice of kernel its weights are prepared
+//! for.
+
+use candle_core::Tensor;
+
+use super::im2col::im2col_conv2d;
+use super::kernel_rows::ConvSameOp;
+use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
+use super::winograd::{winograd_weights, WinogradOp};
+use crate::bf16::{Compute, PackedCache};
+use crate::cpu::{fast_path, CResult, KernelOp};
+use crate::ops;
+
+/// Dense 2D convolution with "same" padding (`k / 2`) on channel-last tensors.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    form: ConvForm,
+    bias: Tensor,
+    kernel: usize,
+    stride: usize,
+    out_channels: usize,
+    /// The precision its GEMMs run at.
+    compute: Compute,
+    /// The GEMM weights in bf16, packed on first use under bf16 compute.
+    packed: PackedCache,
+}
+
+/// The weight, prepared once for the kernel that will run it.
+#[derive(Debug, Clone)]
+enum ConvForm {
+    /// PyTorch's `[C_out, C_in, k, k]`, run by Candle's conv2d (strided convolutions, devices
+    /// and dtypes without a fast kernel).
+    Torch(Tensor),
+    /// k = 1: `[C_out, C_in]`, a linear layer over channels.
+    Linear(Tensor),
+    /// k = 3: Winograd F(2x2, 3x3) weights `U = G g G^T`, `[16, C_in, C_out]`.
+    Winograd(Tensor),
+    /// Other k: `[k, k * C_in, C_out]`; row `dx * C_in + c` of slab `dy` is `w[:, c, dy, dx]`.
+    Rows(Tensor),
+}
+
+impl Conv2d {
+    /// From a PyTorch `Conv2d` weight `[C_out, C_in, k, k]` (odd k, padding k / 2).
+    /// `compute` is the precision it will run at, fixed here because it decides the weights'
+    /// form (Winograd only under f32).
+    pub fn from_torch(
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        stride: usize,
+        compute: Compute,
+    ) -> CResult<Self> {
+        let (co, ci, kh, kw) = weight.dims4()?;
+        if kh != kw || kh % 2 == 0 || stride == 0 {
+            candle_core::bail!("conv2d: only odd square kernels and positive strides supported");
+        }
+        let bias = match bias {
+            Some(b) => b.contiguous()?,
+            None => Tensor::zeros(co, weight.dtype(), weight.device())?,
+        };
+        let form = if stride != 1 || !fast_path(&[weight, &bias]) {
+            ConvForm::Torch(weight.contiguous()?)
+        } else if kh == 1 {
+            ConvForm::Linear(weight.reshape((co, ci))?.contiguous()?)
+        } else if kh == 3 && compute == Compute::F32 {
+            // Not under bf16: Winograd's transformed operands lose more to bf16 rounding than
+            // a direct convolution does (DC-AE decoder error 1.7x autocast's; docs/precision.md).
+            ConvForm::Winograd(winograd_weights(weight)?)
+        } else {
+            ConvForm::Rows(weight.permute((2, 3, 1, 0))?.contiguous()?.reshape((
+                kh,
+                kw * ci,
+                co,
+            ))?)
+        };
+        Ok(Self {
+            form,
+            bias,
+            kernel: kh,
+            stride,
+            out_channels: co,
+            compute,
+            packed: PackedCache::default(),
+        })
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.out_channels
+    }
+
+    /// `x`: `[N, H, W, C_in]` -> `[N, H', W', C_out]`.
+    pub fn forward(&self, x: &Tensor) -> CResult<Tensor> {
+        let fast = || -> CResult<Tensor> {
+            if !fast_path(&[x]) {
+                candle_core::bail!("conv2d: weights are prepared for f32 CPU input");
+            }
+            x.contiguous()
+        };
+        match &self.form {
+            ConvForm::Torch(w) if x.device().is_cpu() && (x.track_op() || w.track_op()) => {
+                im2col_conv2d(x, w, &self.bias, self.stride)
+            }
+            ConvForm::Torch(w) => {
+                let y = nhwc_to_nchw(x)?.conv2d(w, self.kernel / 2, self.stride, 1, 1)?;
+                let y = y.broadcast_add(&self.bias.reshape((1, self.out_channels, 1, 1))?)?;
+                nchw_to_nhwc(&y)
+            }
+            ConvForm::Linear(w) => {
+                ops::linear_cached(x, w, Some(&self.bias), self.compute, Some(&self.packed))
+            }
+            ConvForm::Winograd(u) => fast()?.apply_op3_no_bwd(
+                u,
+                &self.bias,
+                &KernelOp(WinogradOp {
+                    compute: self.compute,
+                    packed: &self.packed,
+                }),
+            ),
+            ConvForm::Rows(w) => fast()?.apply_op3_no_bwd(
+                w,
+                &self.bias,
+                &KernelOp(ConvSameOp {
+                    kernel: self.kernel,
+                    compute: self.compute,
+                    packed: &self.packed,
+                }),
+            ),
+        }
+    }
+}

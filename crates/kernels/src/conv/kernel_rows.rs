@@ -1,0 +1,238 @@
+//! k x k "same" convolution (stride 1) as k GEMMs over a padded copy of the input, one per
+//! kernel row: in channel-last layout the k taps of one kernel row are contiguous in memory,
+//! so each kernel row is one GEMM with K = k * C_in whose left-hand rows overlap.
+
+use candle_core::{CpuStorage, Shape};
+use rayon::prelude::*;
+
+use crate::bf16::{self, Compute, Kernel, PackedB, PackedCache, StridedMatrix};
+use crate::cpu::{CResult, F32Inputs, F32Kernel, SendPtr};
+
+pub(super) struct ConvSameOp<'a> {
+    pub(super) kernel: usize,
+    pub(super) compute: Compute,
+    /// The k kernel-row slabs (`[k * C_in, C_out]`) in bf16.
+    pub(super) packed: &'a PackedCache,
+}
+
+/// The shapes of one convolution: the image, the kernel, and the zero-padded input the GEMMs
+/// read (`p = k / 2` on every side, `hp x wp` pixels per image, `img_len` elements apart).
+#[derive(Clone, Copy)]
+struct PaddedInput {
+    h: usize,
+    wd: usize,
+    ci: usize,
+    co: usize,
+    k: usize,
+    p: usize,
+    hp: usize,
+    wp: usize,
+    img_len: usize,
+}
+
+impl PaddedInput {
+    fn new(h: usize, wd: usize, ci: usize, co: usize, k: usize) -> Self {
+        let p = k / 2;
+        let (hp, wp) = (h + 2 * p, wd + 2 * p);
+        // The last kernel row of the last extended output row reads k - 1 pixels past the
+        // padded image.
+        let img_len = (hp * wp + k - 1) * ci;
+        Self {
+            h,
+            wd,
+            ci,
+            co,
+            k,
+            p,
+            hp,
+            wp,
+            img_len,
+        }
+    }
+}
+
+/// One work item: `m` extended output rows of image `img`, from row `q0`.
+#[derive(Clone, Copy)]
+struct RowBlock {
+    img: usize,
+    q0: usize,
+    m: usize,
+}
+
+impl F32Kernel<3> for ConvSameOp<'_> {
+    const NAME: &'static str = "unidwm-conv2d-nhwc";
+    const INPUTS: [&'static str; 3] = ["conv input", "conv weight", "conv bias"];
+
+    fn forward(&self, [(x, l1), (w, _), (bias, _)]: F32Inputs<3>) -> CResult<(CpuStorage, Shape)> {
+        let (n, h, wd, ci) = l1.shape().dims4()?;
+        let co = bias.len();
+        let g = PaddedInput::new(h, wd, ci, co, self.kernel);
+        let padded = pad_input(x, n, &g);
+        // The output over the padded width ("extended" rows q = y * wp + x; columns x >= W are
+        // discarded), in blocks of rows small enough to stay in L2 while the k GEMMs
+        // accumulate into them; one single-threaded GEMM chain per block and thread.
+        let packed = self.packed_weights(w, &g);
+        let ext_rows = h * g.wp;
+        let block = (128 * 1024 / co.max(1)).clamp(64, 1024);
+        let blocks_per_img = ext_rows.div_ceil(block);
+        let mut out = vec![0f32; n * h * wd * co];
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        (0..n * blocks_per_img).into_par_iter().for_each_init(
+            || vec![0f32; block * co],
+            |acc, task| {
+                let (img, bi) = (task / blocks_per_img, task % blocks_per_img);
+                let q0 = bi * block;
+                let rows = RowBlock {
+                    img,
+                    q0,
+                    m: block.min(ext_rows - q0),
+                };
+                let acc = &mut acc[..rows.m * co];
+                let base = &padded[img * g.img_len..(img + 1) * g.img_len];
+                accumulate_kernel_rows(&g, rows, base, w, bias, packed, acc);
+                // SAFETY: each valid (img, y, x) belongs to exactly one block.
+                unsafe { store_valid_columns(&g, rows, acc, out_ptr) };
+            },
+        );
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[n, h, wd, co])))
+    }
+}
+
+impl ConvSameOp<'_> {
+    /// Under bf16, the kernel and the k kernel-row slabs packed (once, on first use); `None`
+    /// under f32.
+    fn packed_weights(&self, w: &[f32], g: &PaddedInput) -> Option<(Kernel, &[PackedB])> {
+        let PaddedInput { ci, co, k, .. } = *g;
+        match self.compute {
+            Compute::F32 => None,
+            Compute::Bf16(kernel) => Some((
+                kernel,
+                self.packed.get_or_pack(|| {
+                    (0..k)
+                        // SAFETY: slab dy is the contiguous [k * ci, co] block dy of `w`.
+                        .map(|dy| unsafe {
+                            PackedB::pack(
+                                k * ci,
+                                co,
+                                w.as_ptr().add(dy * k * ci * co),
+                                co as isize,
+                                1,
+                            )
+                        })
+                        .collect()
+                }),
+            )),
+        }
+    }
+}
+
+/// `n` images of `[H, W, C_in]` copied into the middle of their zero-padded buffers
+/// ([`PaddedInput`]).
+fn pad_input(x: &[f32], n: usize, g: &PaddedInput) -> Vec<f32> {
+    let PaddedInput {
+        h,
+        wd,
+        ci,
+        p,
+        hp,
+        wp,
+        img_len,
+        ..
+    } = *g;
+    let mut padded = vec![0f32; n * img_len];
+    for img in 0..n {
+        let src = &x[img * h * wd * ci..(img + 1) * h * wd * ci];
+        let dst = &mut padded[img * img_len..img * img_len + hp * wp * ci];
+        dst.par_chunks_mut(wp * ci)
+            .enumerate()
+            .for_each(|(y, row)| {
+                if y < p || y >= h + p {
+                    return;
+                }
+                let s = &src[(y - p) * wd * ci..(y - p + 1) * wd * ci];
+                row[p * ci..(p + wd) * ci].copy_from_slice(s);
+            });
+    }
+    padded
+}
+
+/// `acc` (`[m, C_out]`) = bias + the k kernel rows' GEMMs for the block's extended rows, read
+/// from `base`, the image's padded buffer.
+fn accumulate_kernel_rows(
+    g: &PaddedInput,
+    rows: RowBlock,
+    base: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    packed: Option<(Kernel, &[PackedB])>,
+    acc: &mut [f32],
+) {
+    let PaddedInput { ci, co, k, wp, .. } = *g;
+    let RowBlock { q0, m, .. } = rows;
+    acc.chunks_exact_mut(co)
+        .for_each(|r| r.copy_from_slice(bias));
+    for dy in 0..k {
+        // SAFETY: lhs rows q0..q0+m start at (q + dy * wp) * ci and span k * ci
+        // elements, all within the image's padded buffer (see `img_len`); rhs is
+        // the [k*ci, co] slab dy of `w`; dst is the local [m, co] block.
+        if let Some((kernel, packed)) = packed {
+            unsafe {
+                bf16::gemm::matmul_packed(
+                    kernel,
+                    m,
+                    co,
+                    StridedMatrix::new(acc.as_mut_ptr(), 1, co as isize),
+                    true,
+                    StridedMatrix::new(base.as_ptr().add((q0 + dy * wp) * ci), 1, ci as isize),
+                    &packed[dy],
+                    1.0,
+                    1.0,
+                    false,
+                );
+            }
+            continue;
+        }
+        unsafe {
+            gemm::gemm(
+                m,
+                co,
+                k * ci,
+                acc.as_mut_ptr(),
+                1,
+                co as isize,
+                true,
+                base.as_ptr().add((q0 + dy * wp) * ci),
+                1,
+                ci as isize,
+                w.as_ptr().add(dy * k * ci * co),
+                1,
+                co as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+}
+
+/// Copies the block's extended rows that are real output pixels (columns `x < W`) to `out`.
+///
+/// # Safety
+/// `out` must point at the `[N, H, W, C_out]` output, and no other thread may write this
+/// block's pixels meanwhile.
+unsafe fn store_valid_columns(g: &PaddedInput, rows: RowBlock, acc: &[f32], out: SendPtr) {
+    let PaddedInput { h, wd, co, wp, .. } = *g;
+    let RowBlock { img, q0, .. } = rows;
+    for (r, row) in acc.chunks_exact(co).enumerate() {
+        let q = q0 + r;
+        let (y, xx) = (q / wp, q % wp);
+        if xx < wd {
+            let o = ((img * h + y) * wd + xx) * co;
+            // SAFETY: each valid (img, y, x) belongs to exactly one block (caller).
+            unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.get().add(o), co) };
+        }
+    }
+}

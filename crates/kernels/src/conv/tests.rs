@@ -1,0 +1,200 @@
+use super::im2col::im2col_conv2d;
+use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
+use super::rearrange::Rearrange;
+use super::*;
+use crate::bf16::Compute;
+use crate::testing::{max_abs_diff, uniform};
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Tensor};
+
+fn randn(shape: &[usize], seed: u64) -> Tensor {
+    uniform(shape, seed, 1.0)
+}
+
+/// Candle's NCHW operation `f` applied to the channel-last `x`, its result channel-last.
+fn via_nchw(x: &Tensor, f: impl FnOnce(&Tensor) -> Tensor) -> Tensor {
+    nchw_to_nhwc(&f(&nhwc_to_nchw(x).unwrap())).unwrap()
+}
+
+/// `y` (NCHW) plus a per-channel `bias`, when there is one.
+fn with_channel_bias(y: Tensor, bias: Option<&Tensor>) -> Tensor {
+    match bias {
+        Some(b) => y
+            .broadcast_add(&b.reshape((1, b.dim(0).unwrap(), 1, 1)).unwrap())
+            .unwrap(),
+        None => y,
+    }
+}
+
+/// Asserts that `fast` and `reference` differ by less than `tol` anywhere.
+fn assert_near(fast: &Tensor, reference: &Tensor, tol: f32, what: &str) {
+    let err = max_abs_diff(fast, reference);
+    assert!(err < tol, "{what}: max abs error {err}");
+}
+
+/// The gradients of `sum(y * weights)`.
+fn weighted_sum_gradients(y: &Tensor, weights: &Tensor) -> GradStore {
+    y.mul(weights)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap()
+}
+
+#[test]
+fn depthwise_matches_candle_grouped_conv() {
+    for (k, bias) in [(3, true), (5, false), (1, true)] {
+        let (n, h, w, c) = (2, 7, 11, 37);
+        let x = randn(&[n, h, w, c], 1);
+        let weight = randn(&[c, 1, k, k], 2);
+        let b = randn(&[c], 3);
+        let conv = DepthwiseConv2d::from_torch(&weight, bias.then_some(&b)).unwrap();
+        let fast = conv.forward(&x).unwrap();
+        // Candle's own grouped convolution on NCHW data, independent of our weight layout.
+        let reference = via_nchw(&x, |x| {
+            with_channel_bias(
+                x.conv2d(&weight, k / 2, 1, 1, c).unwrap(),
+                bias.then_some(&b),
+            )
+        });
+        assert_near(&fast, &reference, 1e-5, &format!("k={k}"));
+        assert!(max_abs_diff(&fast, &x) > 0.1, "k={k}: output equals input");
+    }
+}
+
+#[test]
+fn dense_conv_matches_candle_conv() {
+    for (k, ci, co) in [(3, 5, 7), (1, 6, 4), (5, 3, 2)] {
+        let x = randn(&[2, 6, 9, ci], 4);
+        let weight = randn(&[co, ci, k, k], 5);
+        let b = randn(&[co], 6);
+        let conv = Conv2d::from_torch(&weight, Some(&b), 1, Compute::F32).unwrap();
+        let fast = conv.forward(&x).unwrap();
+        let reference = via_nchw(&x, |x| {
+            with_channel_bias(x.conv2d(&weight, k / 2, 1, 1, 1).unwrap(), Some(&b))
+        });
+        assert_near(&fast, &reference, 1e-4, &format!("k={k}"));
+    }
+}
+
+/// The training convolution (im2col / col2im) gives Candle's values and gradients.
+#[test]
+fn training_conv_matches_candle_values_and_gradients() {
+    for (k, stride) in [(3, 1), (1, 1), (3, 2)] {
+        let (ci, co) = (3, 4);
+        let x = candle_core::Var::from_tensor(&randn(&[2, 5, 6, ci], 20)).unwrap();
+        let w = candle_core::Var::from_tensor(&randn(&[co, ci, k, k], 21)).unwrap();
+        let b = candle_core::Var::from_tensor(&randn(&[co], 22)).unwrap();
+        let ours = im2col_conv2d(&x, &w, &b, stride).unwrap();
+        let reference = via_nchw(&x, |x| {
+            with_channel_bias(x.conv2d(&w, k / 2, stride, 1, 1).unwrap(), Some(&b))
+        });
+        assert_near(&ours, &reference, 1e-4, &format!("k={k} s={stride}"));
+        if stride != 1 {
+            // Candle's own strided backward mis-sizes odd outputs; values suffice here.
+            continue;
+        }
+        let probe = randn(ours.dims(), 23);
+        let g1 = weighted_sum_gradients(&ours, &probe);
+        let g2 = weighted_sum_gradients(&reference, &probe);
+        for v in [&x, &w, &b] {
+            let err = max_abs_diff(g1.get(v).unwrap(), g2.get(v).unwrap());
+            assert!(err < 1e-4, "k={k} s={stride}: gradient error {err}");
+        }
+    }
+}
+
+const REARRANGEMENTS: [Rearrange; 4] = [
+    Rearrange::Unshuffle(2),
+    Rearrange::Shuffle(2),
+    Rearrange::GroupMean(4),
+    Rearrange::RepeatInterleave(3),
+];
+
+/// Each rearrangement's backward pass is its adjoint.
+#[test]
+fn rearrangement_gradients_match_candle_compositions() {
+    for op in REARRANGEMENTS {
+        let x = candle_core::Var::from_tensor(&randn(&[2, 4, 6, 8], 24)).unwrap();
+        let y = op.apply(&x).unwrap();
+        let r = op.reference(&x).unwrap();
+        let weights = randn(y.dims(), 25);
+        let g1 = weighted_sum_gradients(&y, &weights);
+        let g2 = weighted_sum_gradients(&r, &weights);
+        let err = max_abs_diff(g1.get(&x).unwrap(), g2.get(&x).unwrap());
+        assert!(err < 1e-5, "{op:?}: gradient error {err}");
+    }
+}
+
+#[test]
+fn grouped_pointwise_matches_candle_conv() {
+    let (ci, co, g) = (12, 12, 4);
+    let x = randn(&[2, 3, 5, ci], 7);
+    let weight = randn(&[co, ci / g, 1, 1], 8);
+    let conv = GroupedPointwise::from_torch(&weight, g, Compute::F32).unwrap();
+    let fast = conv.forward(&x).unwrap();
+    let reference = via_nchw(&x, |x| x.conv2d(&weight, 0, 1, 1, g).unwrap());
+    assert_near(&fast, &reference, 1e-5, "grouped pointwise");
+}
+
+/// Element `index` of `x`, as a scalar.
+fn element(x: &Tensor, index: [usize; 4]) -> f32 {
+    index
+        .iter()
+        .fold(x.clone(), |t, &i| t.get(i).unwrap())
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn rearrangements_match_candle_compositions() {
+    let x = randn(&[2, 4, 6, 8], 9);
+    for op in REARRANGEMENTS {
+        let fast = op.apply(&x).unwrap();
+        let reference = op.reference(&x).unwrap();
+        assert_near(&fast, &reference, 1e-6, &format!("{op:?}"));
+    }
+    // Shuffle undoes unshuffle, and unshuffle puts pixel (2y+i, 2x+j) at channel c*4+i*2+j.
+    let u = pixel_unshuffle(&x, 2).unwrap();
+    assert_eq!(max_abs_diff(&pixel_shuffle(&u, 2).unwrap(), &x), 0.0);
+    assert_eq!(
+        element(&u, [1, 1, 2, 3 * 4 + 2 + 1]),
+        element(&x, [1, 3, 5, 3])
+    );
+}
+
+#[test]
+fn patch_conv_transpose_matches_candle() {
+    for (k, bias) in [(2, true), (4, false)] {
+        let (ci, co) = (5, 3);
+        let x = randn(&[2, 3, 4, ci], 10);
+        let weight = randn(&[ci, co, k, k], 11);
+        let b = randn(&[co], 12);
+        let conv =
+            PatchConvTranspose2d::from_torch(&weight, bias.then_some(&b), Compute::F32).unwrap();
+        let fast = conv.forward(&x).unwrap();
+        let reference = via_nchw(&x, |x| {
+            let y = x.conv_transpose2d(&weight, 0, 0, k, 1).unwrap();
+            with_channel_bias(y, bias.then_some(&b))
+        });
+        assert_near(&fast, &reference, 1e-5, &format!("k={k}"));
+    }
+}
+
+#[test]
+fn bilinear_resize_matches_candle() {
+    let x = randn(&[2, 5, 7, 6], 13);
+    for (h, w) in [(10, 14), (23, 9), (1, 3), (5, 7)] {
+        let fast = resize_bilinear_align_corners(&x, h, w).unwrap();
+        let reference = via_nchw(&x, |x| x.upsample_bilinear2d(h, w, true).unwrap());
+        assert_near(&fast, &reference, 1e-5, &format!("{h}x{w}"));
+    }
+    // Corners are copied exactly and the midpoint of a 2 -> 3 resize is the mean.
+    let x = Tensor::from_vec(vec![1f32, 3.0], (1, 1, 2, 1), &Device::Cpu).unwrap();
+    let y = resize_bilinear_align_corners(&x, 1, 3).unwrap();
+    assert_eq!(
+        y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        [1.0, 2.0, 3.0]
+    );
+}
