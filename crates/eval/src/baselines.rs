@@ -174,35 +174,7 @@ impl EgoMlp {
             .broadcast_sub(&output_mean)?
             .broadcast_div(&output_std)?;
 
-        // Seeded initialisation (Candle's CPU RNG cannot be seeded): weights N(0, 2 / fan_in)
-        // (He), the last layer scaled down, biases zero.
-        let mut vars = Vec::new();
-        let mut layers = Vec::new();
-        for (i, (fan_in, fan_out)) in [
-            (INPUTS, opts.hidden),
-            (opts.hidden, opts.hidden),
-            (opts.hidden, OUTPUTS),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let gain = if i == 2 { 0.1 } else { 1.0 };
-            let scale = gain * (2.0 / fan_in as f32).sqrt();
-            let w: Vec<f32> = Rng::for_name(seed, &format!("ego_mlp.{i}.weight"))
-                .normals(fan_in * fan_out)
-                .into_iter()
-                .map(|v| v * scale)
-                .collect();
-            let w = Var::from_tensor(&Tensor::from_vec(w, (fan_out, fan_in), &device)?)?;
-            let b = Var::zeros(fan_out, DType::F32, &device)?;
-            layers.push(Linear::new(
-                w.as_tensor().clone(),
-                Some(b.as_tensor().clone()),
-            ));
-            vars.push(w);
-            vars.push(b);
-        }
-        let layers: [Linear; 3] = layers.try_into().expect("three layers");
+        let (layers, vars) = Self::init_layers(seed, opts.hidden, &device)?;
         let mut opt = AdamW::new(
             vars,
             ParamsAdamW {
@@ -245,6 +217,35 @@ impl EgoMlp {
             device,
             loss_curve,
         })
+    }
+
+    /// Seeded initialisation (Candle's CPU RNG cannot be seeded): weights N(0, 2 / fan_in)
+    /// (He), the last layer scaled down, biases zero; with the variables the optimiser trains.
+    fn init_layers(seed: u64, hidden: usize, device: &Device) -> Result<([Linear; 3], Vec<Var>)> {
+        let mut vars = Vec::new();
+        let mut layers = Vec::new();
+        for (i, (fan_in, fan_out)) in [(INPUTS, hidden), (hidden, hidden), (hidden, OUTPUTS)]
+            .into_iter()
+            .enumerate()
+        {
+            let gain = if i == 2 { 0.1 } else { 1.0 };
+            let scale = gain * (2.0 / fan_in as f32).sqrt();
+            let w: Vec<f32> = Rng::for_name(seed, &format!("ego_mlp.{i}.weight"))
+                .normals(fan_in * fan_out)
+                .into_iter()
+                .map(|v| v * scale)
+                .collect();
+            let w = Var::from_tensor(&Tensor::from_vec(w, (fan_out, fan_in), device)?)?;
+            let b = Var::zeros(fan_out, DType::F32, device)?;
+            layers.push(Linear::new(
+                w.as_tensor().clone(),
+                Some(b.as_tensor().clone()),
+            ));
+            vars.push(w);
+            vars.push(b);
+        }
+        let layers: [Linear; 3] = layers.try_into().expect("three layers");
+        Ok((layers, vars))
     }
 
     fn forward_layers(layers: &[Linear; 3], x: &Tensor) -> candle_core::Result<Tensor> {

@@ -391,33 +391,13 @@ impl Evaluator<'_> {
         lap("pdm");
 
         // Geometry of the last history frame, as `reconstruct` gives it: the geometry decoder
-        // decodes each frame on its own (src/models/geometry_decoder.rs), so decoding the last
+        // decodes each frame on its own (crates/models/src/geometry_decoder.rs), so decoding the last
         // frame alone gives the same output at a quarter of the cost. The points of every frame
         // are in the last frame's camera frame (the last frame at the ego origin), so for the
         // last frame they compare with its own camera-frame points.
         let frames_in = encoded.latent.dim(1)?;
         let last_z = encoded.latent.narrow(1, frames_in - 1, 1)?;
-        let geometry = pipeline.geometry(&last_z, &[ORIGIN])?;
-        let pred = geometry
-            .first()
-            .ok_or_else(|| Error::internal("the geometry decoder returned no frames"))?;
-        let gt = &seq.history[n - 1];
-        if (pred.height, pred.width) != (gt.height, gt.width) {
-            return Err(Error::internal(format!(
-                "geometry is {}x{}, the frames are {}x{}",
-                pred.height, pred.width, gt.height, gt.width
-            )));
-        }
-        scores.depth.add(&pred.depth, &gt.depth, MAX_DEPTH);
-        let valid: Vec<bool> = gt
-            .depth
-            .iter()
-            .map(|&d| depth_valid(d, MAX_DEPTH))
-            .collect();
-        scores.points.add(chamfer(
-            &points_at(&pred.points, &valid),
-            &points_at(&gt.points, &valid),
-        ));
+        score_last_frame_geometry(pipeline, &last_z, &seq.history[n - 1], scores)?;
         lap("geometry");
 
         // Next frame, as `predict` with one future frame gives it (its plan, sampled with the
@@ -458,21 +438,65 @@ impl Evaluator<'_> {
         )?;
         lap("autoencoder");
         if let Some(dir) = &self.pictures {
-            let rgb = |data: Vec<u8>| RgbFrame {
-                height: h,
-                width: w,
-                data,
-            };
-            let panels = [
-                rgb(last_gt),
-                rgb(next_gt),
-                frame.image.clone(),
-                autoencoded.unwrap_or_else(|| rgb(vec![0; h * w * 3])),
-            ];
-            pictures::write(&dir.join(format!("seed-{seed}.png")), &panels)?;
+            let panels = [last_gt, next_gt, frame.image.data.clone()];
+            write_pictures(dir, seed, (h, w), panels, autoencoded)?;
         }
         Ok(stages)
     }
+}
+
+/// The seed's picture: the last true frame, the true next frame, the prediction and the
+/// autoencoded next frame (black when the encoder cannot decode), side by side.
+fn write_pictures(
+    dir: &std::path::Path,
+    seed: u64,
+    (h, w): (usize, usize),
+    [last_gt, next_gt, predicted]: [Vec<u8>; 3],
+    autoencoded: Option<RgbFrame>,
+) -> Result<()> {
+    let rgb = |data: Vec<u8>| RgbFrame {
+        height: h,
+        width: w,
+        data,
+    };
+    let panels = [
+        rgb(last_gt),
+        rgb(next_gt),
+        rgb(predicted),
+        autoencoded.unwrap_or_else(|| rgb(vec![0; h * w * 3])),
+    ];
+    pictures::write(&dir.join(format!("seed-{seed}.png")), &panels)
+}
+
+/// Scores the geometry decoder's depth and points of the last history frame (`last_z`)
+/// against the true frame `gt`.
+fn score_last_frame_geometry(
+    pipeline: &Pipeline,
+    last_z: &candle_core::Tensor,
+    gt: &sim::Frame,
+    scores: &mut Scores,
+) -> Result<()> {
+    let geometry = pipeline.geometry(last_z, &[ORIGIN])?;
+    let pred = geometry
+        .first()
+        .ok_or_else(|| Error::internal("the geometry decoder returned no frames"))?;
+    if (pred.height, pred.width) != (gt.height, gt.width) {
+        return Err(Error::internal(format!(
+            "geometry is {}x{}, the frames are {}x{}",
+            pred.height, pred.width, gt.height, gt.width
+        )));
+    }
+    scores.depth.add(&pred.depth, &gt.depth, MAX_DEPTH);
+    let valid: Vec<bool> = gt
+        .depth
+        .iter()
+        .map(|&d| depth_valid(d, MAX_DEPTH))
+        .collect();
+    scores.points.add(chamfer(
+        &points_at(&pred.points, &valid),
+        &points_at(&gt.points, &valid),
+    ));
+    Ok(())
 }
 
 impl Scores {

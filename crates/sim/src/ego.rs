@@ -233,162 +233,195 @@ pub(crate) fn sample_route(seed: u64, command: Option<DrivingCommand>) -> Route 
     let target_speed = r.range(6.0, 14.0);
     let turn_speed = r.range(5.0, 7.0);
     let yaw0 = r.range(-PI, PI);
-    let mut path = Path::new(0.0, 0.0, yaw0);
-    let mut roads = Roads::default();
-    let mut movers = Vec::new();
     // Distance travelled from the start to the last history frame (at most target speed).
     let approach = target_speed * 4.5 + 10.0 + r.range(0.0, 20.0);
-    // Where the feature starts given the wanted distance to it at the last history frame.
-    let place = |distance: f64| {
-        let mut s_target = START_S + approach;
+    let start = RouteStart {
+        path: Path::new(0.0, 0.0, yaw0),
+        roads: Roads::default(),
+        movers: Vec::new(),
+        target_speed,
+        turn_speed,
+        approach,
+    };
+    match kind {
+        0 => intersection_route(&mut r, command, start),
+        1 => curve_route(&mut r, start),
+        _ => lead_vehicle_route(&mut r, start),
+    }
+}
+
+/// What every scenario's route starts from: the path and roads so far (none), the other
+/// vehicles, and the ego's speeds and approach drawn first.
+struct RouteStart {
+    path: Path,
+    roads: Roads,
+    movers: Vec<Mover>,
+    target_speed: f64,
+    turn_speed: f64,
+    /// Distance from the start to the last history frame.
+    approach: f64,
+}
+
+impl RouteStart {
+    /// Where the feature starts given the wanted distance to it at the last history frame:
+    /// `(s of the last history frame, s of the feature)`.
+    fn place(&self, distance: f64) -> (f64, f64) {
+        let mut s_target = START_S + self.approach;
         let mut s_feature = s_target + distance;
         if s_feature < 30.0 {
             s_target += 30.0 - s_feature;
             s_feature = 30.0;
         }
         (s_target, s_feature)
+    }
+}
+
+/// A junction ahead (turning as `command` says, or a random turn), with oncoming and waiting
+/// traffic.
+fn intersection_route(
+    r: &mut Rand,
+    command: Option<DrivingCommand>,
+    mut start: RouteStart,
+) -> Route {
+    let turn = command.unwrap_or_else(|| {
+        [
+            DrivingCommand::Left,
+            DrivingCommand::Straight,
+            DrivingCommand::Right,
+        ][r.below(3)]
+    });
+    let distance = if command.is_some() {
+        r.range(0.0, 20.0)
+    } else {
+        r.range(-8.0, 40.0)
     };
-    match kind {
-        0 => {
-            let turn = command.unwrap_or_else(|| {
-                [
-                    DrivingCommand::Left,
-                    DrivingCommand::Straight,
-                    DrivingCommand::Right,
-                ][r.below(3)]
+    let (s_target, s_feature) = start.place(distance);
+    add_straight(&mut start.path, &mut start.roads, s_feature);
+    let entry_s = start.path.len();
+    let (cx, cy, h) = add_junction(&mut start.path, &mut start.roads, turn, start.turn_speed);
+    let exit_s = start.path.len();
+    add_straight(&mut start.path, &mut start.roads, 170.0);
+    // Oncoming traffic through the junction on the straight-ahead arm (never crossing
+    // a left turn), and vehicles waiting on the side arms.
+    if turn != DrivingCommand::Left {
+        let (dx, dy) = (-h.cos(), -h.sin());
+        for _ in 0..r.below(4) {
+            start.movers.push(Mover::OnLine {
+                x: cx + dy * LANE_OFFSET,
+                y: cy - dx * LANE_OFFSET,
+                dx,
+                dy,
+                q0: r.range(-110.0, 40.0),
+                v: r.range(5.0, 12.0),
             });
-            let distance = if command.is_some() {
-                r.range(0.0, 20.0)
-            } else {
-                r.range(-8.0, 40.0)
-            };
-            let (s_target, s_feature) = place(distance);
-            add_straight(&mut path, &mut roads, s_feature);
-            let entry_s = path.len();
-            let (cx, cy, h) = add_junction(&mut path, &mut roads, turn, turn_speed);
-            let exit_s = path.len();
-            add_straight(&mut path, &mut roads, 170.0);
-            // Oncoming traffic through the junction on the straight-ahead arm (never crossing
-            // a left turn), and vehicles waiting on the side arms.
-            if turn != DrivingCommand::Left {
-                let (dx, dy) = (-h.cos(), -h.sin());
-                for _ in 0..r.below(4) {
-                    movers.push(Mover::OnLine {
-                        x: cx + dy * LANE_OFFSET,
-                        y: cy - dx * LANE_OFFSET,
-                        dx,
-                        dy,
-                        q0: r.range(-110.0, 40.0),
-                        v: r.range(5.0, 12.0),
-                    });
-                }
-            }
-            for arm in [1.0, 3.0] {
-                waiting_queue(&mut r, &mut movers, cx, cy, h + arm * FRAC_PI_2);
-            }
-            Route {
-                path,
-                roads,
-                junction: Some(JunctionInfo {
-                    entry_s,
-                    exit_s,
-                    turn,
-                }),
-                lead: None,
-                movers,
-                scenario: Scenario::Intersection {
-                    turn,
-                    distance: distance as f32,
-                },
-                target_speed,
-                stop: Stop::AtS(s_target),
-            }
         }
-        1 => {
-            let radius = r.range(40.0, 150.0);
-            let sweep = r.range(0.4, 1.6);
-            let sign = if r.chance(0.5) { 1.0 } else { -1.0 };
-            let arc = sweep * (radius + sign * LANE_OFFSET);
-            let distance = r.range(-(arc + 15.0), 35.0);
-            let (s_target, s_feature) = place(distance);
-            add_straight(&mut path, &mut roads, s_feature);
-            add_curve(&mut path, &mut roads, radius, sweep, sign);
-            add_straight(&mut path, &mut roads, 170.0);
-            for _ in 0..r.below(4) {
-                movers.push(Mover::OnPath {
-                    s_rel: r.range(15.0, 160.0),
-                    v: r.range(5.0, 12.0),
-                });
-            }
-            Route {
-                path,
-                roads,
-                junction: None,
-                lead: None,
-                movers,
-                scenario: Scenario::Curve {
-                    radius: radius as f32,
-                    angle: (sign * sweep) as f32,
-                    distance: distance as f32,
-                },
-                target_speed,
-                stop: Stop::AtS(s_target),
-            }
-        }
-        _ => {
-            add_straight(&mut path, &mut roads, 700.0);
-            let mode = match r.below(20) {
-                0..=6 => LeadMode::Cruise,
-                7..=12 => LeadMode::BrakeToStop,
-                13..=15 => LeadMode::BrakeToSlow,
-                _ => LeadMode::Stopped,
-            };
-            let (v0, gap) = match mode {
-                LeadMode::Stopped => (0.0, r.range(35.0, 100.0)),
-                LeadMode::Cruise => (
-                    (target_speed * r.range(0.4, 1.0)).max(3.0),
-                    r.range(10.0, 40.0),
-                ),
-                _ => (
-                    (target_speed * r.range(0.6, 1.0)).max(3.0),
-                    r.range(10.0, 35.0),
-                ),
-            };
-            let (t_brake, decel, v_final) = match mode {
-                LeadMode::BrakeToStop => (r.range(2.0, 8.0), r.range(1.5, 4.0), 0.0),
-                LeadMode::BrakeToSlow => {
-                    (r.range(2.0, 8.0), r.range(1.5, 3.5), v0 * r.range(0.2, 0.6))
-                }
-                _ => (f64::INFINITY, 0.0, v0),
-            };
-            for _ in 0..r.below(4) {
-                movers.push(Mover::OnPath {
-                    s_rel: r.range(15.0, 160.0),
-                    v: r.range(5.0, 12.0),
-                });
-            }
-            let t0 = ((4.5 + r.range(0.0, 2.5)) / DT).round() as usize;
-            Route {
-                path,
-                roads,
-                junction: None,
-                lead: Some(Lead {
-                    s0: START_S + EGO_FRONT + gap + VEHICLE_HALF_LEN,
-                    v0,
-                    t_brake,
-                    decel,
-                    v_final,
-                }),
-                movers,
-                scenario: Scenario::LeadVehicle {
-                    mode,
-                    initial_gap: gap as f32,
-                    speed: v0 as f32,
-                },
-                target_speed,
-                stop: Stop::AtStep(t0),
-            }
-        }
+    }
+    for arm in [1.0, 3.0] {
+        waiting_queue(r, &mut start.movers, cx, cy, h + arm * FRAC_PI_2);
+    }
+    Route {
+        path: start.path,
+        roads: start.roads,
+        junction: Some(JunctionInfo {
+            entry_s,
+            exit_s,
+            turn,
+        }),
+        lead: None,
+        movers: start.movers,
+        scenario: Scenario::Intersection {
+            turn,
+            distance: distance as f32,
+        },
+        target_speed: start.target_speed,
+        stop: Stop::AtS(s_target),
+    }
+}
+
+/// A curve ahead, with vehicles along the path.
+fn curve_route(r: &mut Rand, mut start: RouteStart) -> Route {
+    let radius = r.range(40.0, 150.0);
+    let sweep = r.range(0.4, 1.6);
+    let sign = if r.chance(0.5) { 1.0 } else { -1.0 };
+    let arc = sweep * (radius + sign * LANE_OFFSET);
+    let distance = r.range(-(arc + 15.0), 35.0);
+    let (s_target, s_feature) = start.place(distance);
+    add_straight(&mut start.path, &mut start.roads, s_feature);
+    add_curve(&mut start.path, &mut start.roads, radius, sweep, sign);
+    add_straight(&mut start.path, &mut start.roads, 170.0);
+    for _ in 0..r.below(4) {
+        start.movers.push(Mover::OnPath {
+            s_rel: r.range(15.0, 160.0),
+            v: r.range(5.0, 12.0),
+        });
+    }
+    Route {
+        path: start.path,
+        roads: start.roads,
+        junction: None,
+        lead: None,
+        movers: start.movers,
+        scenario: Scenario::Curve {
+            radius: radius as f32,
+            angle: (sign * sweep) as f32,
+            distance: distance as f32,
+        },
+        target_speed: start.target_speed,
+        stop: Stop::AtS(s_target),
+    }
+}
+
+/// A straight road behind a lead vehicle that cruises, brakes or stands.
+fn lead_vehicle_route(r: &mut Rand, mut start: RouteStart) -> Route {
+    add_straight(&mut start.path, &mut start.roads, 700.0);
+    let mode = match r.below(20) {
+        0..=6 => LeadMode::Cruise,
+        7..=12 => LeadMode::BrakeToStop,
+        13..=15 => LeadMode::BrakeToSlow,
+        _ => LeadMode::Stopped,
+    };
+    let (v0, gap) = match mode {
+        LeadMode::Stopped => (0.0, r.range(35.0, 100.0)),
+        LeadMode::Cruise => (
+            (start.target_speed * r.range(0.4, 1.0)).max(3.0),
+            r.range(10.0, 40.0),
+        ),
+        _ => (
+            (start.target_speed * r.range(0.6, 1.0)).max(3.0),
+            r.range(10.0, 35.0),
+        ),
+    };
+    let (t_brake, decel, v_final) = match mode {
+        LeadMode::BrakeToStop => (r.range(2.0, 8.0), r.range(1.5, 4.0), 0.0),
+        LeadMode::BrakeToSlow => (r.range(2.0, 8.0), r.range(1.5, 3.5), v0 * r.range(0.2, 0.6)),
+        _ => (f64::INFINITY, 0.0, v0),
+    };
+    for _ in 0..r.below(4) {
+        start.movers.push(Mover::OnPath {
+            s_rel: r.range(15.0, 160.0),
+            v: r.range(5.0, 12.0),
+        });
+    }
+    let t0 = ((4.5 + r.range(0.0, 2.5)) / DT).round() as usize;
+    Route {
+        path: start.path,
+        roads: start.roads,
+        junction: None,
+        lead: Some(Lead {
+            s0: START_S + EGO_FRONT + gap + VEHICLE_HALF_LEN,
+            v0,
+            t_brake,
+            decel,
+            v_final,
+        }),
+        movers: start.movers,
+        scenario: Scenario::LeadVehicle {
+            mode,
+            initial_gap: gap as f32,
+            speed: v0 as f32,
+        },
+        target_speed: start.target_speed,
+        stop: Stop::AtStep(t0),
     }
 }
 

@@ -433,6 +433,50 @@ fn covering(objects: &[(usize, [f32; 4])], u: f32, v: f32, out: &mut Vec<usize>)
     );
 }
 
+/// The screen rectangles of the scene's boxes and spheres (those in front of the camera), by
+/// object index: what a row and then a pixel narrow down to the objects they may see.
+fn object_bounds(scene: &Scene, cam: &Camera, r: &[[f32; 3]; 3], o: [f32; 3]) -> ObjectBounds {
+    let box_bounds: Vec<(usize, [f32; 4])> = scene
+        .boxes
+        .iter()
+        .enumerate()
+        .filter_map(|(i, b)| {
+            let (c, s) = scene.rot[i];
+            let corners = (0..8).map(move |k| {
+                let lx = if k & 1 == 0 { -b.half[0] } else { b.half[0] };
+                let ly = if k & 2 == 0 { -b.half[1] } else { b.half[1] };
+                let lz = if k & 4 == 0 { -b.half[2] } else { b.half[2] };
+                [
+                    b.center[0] + c * lx - s * ly,
+                    b.center[1] + s * lx + c * ly,
+                    b.center[2] + lz,
+                ]
+            });
+            screen_bounds(corners, cam, r, o).map(|bb| (i, bb))
+        })
+        .collect();
+    let sphere_bounds: Vec<(usize, [f32; 4])> = scene
+        .spheres
+        .iter()
+        .enumerate()
+        .filter_map(|(i, sp)| {
+            let corners = (0..8).map(move |k| {
+                let f = |bit: usize| if k & bit == 0 { -sp.radius } else { sp.radius };
+                [
+                    sp.center[0] + f(1),
+                    sp.center[1] + f(2),
+                    sp.center[2] + f(4),
+                ]
+            });
+            screen_bounds(corners, cam, r, o).map(|bb| (i, bb))
+        })
+        .collect();
+    (box_bounds, sphere_bounds)
+}
+
+/// Screen rectangles `[u0, v0, u1, v1]` of boxes and of spheres, each with its object's index.
+type ObjectBounds = (Vec<(usize, [f32; 4])>, Vec<(usize, [f32; 4])>);
+
 /// Renders RGB (s x s supersampled) of a camera at `cam_to_world` and, with `geometry`, its
 /// z-depth and point map (empty without: at s > 1 they cost a trace per pixel of their own).
 pub(crate) fn render(
@@ -452,41 +496,7 @@ pub(crate) fn render(
             r[2][0] * ray[0] + r[2][1] * ray[1] + r[2][2] * ray[2],
         ]
     };
-    let box_bounds: Vec<(usize, [f32; 4])> = scene
-        .boxes
-        .iter()
-        .enumerate()
-        .filter_map(|(i, b)| {
-            let (c, s) = scene.rot[i];
-            let corners = (0..8).map(move |k| {
-                let lx = if k & 1 == 0 { -b.half[0] } else { b.half[0] };
-                let ly = if k & 2 == 0 { -b.half[1] } else { b.half[1] };
-                let lz = if k & 4 == 0 { -b.half[2] } else { b.half[2] };
-                [
-                    b.center[0] + c * lx - s * ly,
-                    b.center[1] + s * lx + c * ly,
-                    b.center[2] + lz,
-                ]
-            });
-            screen_bounds(corners, cam, &r, o).map(|bb| (i, bb))
-        })
-        .collect();
-    let sphere_bounds: Vec<(usize, [f32; 4])> = scene
-        .spheres
-        .iter()
-        .enumerate()
-        .filter_map(|(i, sp)| {
-            let corners = (0..8).map(move |k| {
-                let f = |bit: usize| if k & bit == 0 { -sp.radius } else { sp.radius };
-                [
-                    sp.center[0] + f(1),
-                    sp.center[1] + f(2),
-                    sp.center[2] + f(4),
-                ]
-            });
-            screen_bounds(corners, cam, &r, o).map(|bb| (i, bb))
-        })
-        .collect();
+    let (box_bounds, sphere_bounds) = object_bounds(scene, cam, &r, o);
     let (w, h) = (cam.width, cam.height);
     let inv_ss = 1.0 / ss as f32;
     let rows: Vec<(Vec<u8>, Vec<f32>, Vec<f32>)> = (0..h)

@@ -115,78 +115,16 @@ fn decor(seed: u64, roads: &Roads) -> (Vec<SceneBox>, Vec<Sphere>) {
             Piece::Junction { .. } => continue,
         };
         for side in [-1.0, 1.0] {
-            // Buildings behind the sidewalk.
-            let mut a = r.range(0.0, 8.0);
-            loop {
-                let w = r.range(8.0, 25.0);
-                if a + w > len {
-                    break;
-                }
-                let depth = r.range(8.0, 18.0);
-                let height = r.range(6.0, 25.0);
-                let sagitta = w * w / (8.0 * r_inner.max(10.0));
-                let setback = r.range(0.5, 4.0) + sagitta;
-                let d = side * (WALK_OUT + setback + depth / 2.0);
-                let (x, y, h) = piece.local_to_world(a + w / 2.0, d);
-                let base = FACADES[(r.below(4) + facade_shift) % FACADES.len()];
-                let color = jitter(&mut r, base, 0.12);
-                if footprint_clear(roads, x, y, w / 2.0, depth / 2.0, h) {
-                    boxes.push(SceneBox {
-                        center: [x as f32, y as f32, (height / 2.0) as f32],
-                        half: [
-                            (w / 2.0) as f32,
-                            (depth / 2.0) as f32,
-                            (height / 2.0) as f32,
-                        ],
-                        yaw: h as f32,
-                        color,
-                        kind: ObjectKind::Building,
-                    });
-                }
-                a += w + if r.chance(0.15) {
-                    r.range(10.0, 25.0)
-                } else {
-                    r.range(0.5, 6.0)
-                };
-            }
-            // Poles and trees on the sidewalk.
-            let mut a = r.range(2.0, 15.0);
-            while a < len - 2.0 {
-                let (x, y, h) = piece.local_to_world(a, side * 5.6);
-                let tree = r.chance(0.55);
-                let tall = r.range(0.0, 1.0);
-                let size = r.range(0.0, 1.0);
-                let shade = r.range(0.8, 1.15) as f32;
-                a += r.range(10.0, 30.0);
-                if roads.surface(x, y) != Surface::Sidewalk {
-                    continue;
-                }
-                if tree {
-                    let th = 2.0 + 1.5 * tall;
-                    let radius = 1.4 + 1.0 * size;
-                    boxes.push(SceneBox {
-                        center: [x as f32, y as f32, (th / 2.0) as f32],
-                        half: [0.15, 0.15, (th / 2.0) as f32],
-                        yaw: h as f32,
-                        color: [0.36, 0.25, 0.16],
-                        kind: ObjectKind::Trunk,
-                    });
-                    spheres.push(Sphere {
-                        center: [x as f32, y as f32, (th + 0.7 * radius) as f32],
-                        radius: radius as f32,
-                        color: [0.16 * shade, 0.4 * shade, 0.14 * shade],
-                    });
-                } else {
-                    let ph = 5.0 + 3.0 * tall;
-                    boxes.push(SceneBox {
-                        center: [x as f32, y as f32, (ph / 2.0) as f32],
-                        half: [0.1, 0.1, (ph / 2.0) as f32],
-                        yaw: h as f32,
-                        color: [0.42 * shade, 0.43 * shade, 0.45 * shade],
-                        kind: ObjectKind::Pole,
-                    });
-                }
-            }
+            buildings(
+                &mut r,
+                roads,
+                piece,
+                (len, r_inner),
+                side,
+                facade_shift,
+                &mut boxes,
+            );
+            street_furniture(&mut r, roads, piece, len, side, &mut boxes, &mut spheres);
             // Parked vehicles at the kerb of straight roads.
             if let Piece::Straight { .. } = piece {
                 let mut a = r.range(5.0, 40.0);
@@ -209,6 +147,102 @@ fn decor(seed: u64, roads: &Roads) -> (Vec<SceneBox>, Vec<Sphere>) {
         }
     }
     (boxes, spheres)
+}
+
+/// The buildings behind one side's sidewalk of a road piece of length `len` (`r_inner`: the
+/// inner radius of a curve, infinite on a straight), in the order the seed draws them.
+fn buildings(
+    r: &mut Rand,
+    roads: &Roads,
+    piece: &Piece,
+    (len, r_inner): (f64, f64),
+    side: f64,
+    facade_shift: usize,
+    boxes: &mut Vec<SceneBox>,
+) {
+    // Buildings behind the sidewalk.
+    let mut a = r.range(0.0, 8.0);
+    loop {
+        let w = r.range(8.0, 25.0);
+        if a + w > len {
+            break;
+        }
+        let depth = r.range(8.0, 18.0);
+        let height = r.range(6.0, 25.0);
+        let sagitta = w * w / (8.0 * r_inner.max(10.0));
+        let setback = r.range(0.5, 4.0) + sagitta;
+        let d = side * (WALK_OUT + setback + depth / 2.0);
+        let (x, y, h) = piece.local_to_world(a + w / 2.0, d);
+        let base = FACADES[(r.below(4) + facade_shift) % FACADES.len()];
+        let color = jitter(r, base, 0.12);
+        if footprint_clear(roads, x, y, w / 2.0, depth / 2.0, h) {
+            boxes.push(SceneBox {
+                center: [x as f32, y as f32, (height / 2.0) as f32],
+                half: [
+                    (w / 2.0) as f32,
+                    (depth / 2.0) as f32,
+                    (height / 2.0) as f32,
+                ],
+                yaw: h as f32,
+                color,
+                kind: ObjectKind::Building,
+            });
+        }
+        a += w + if r.chance(0.15) {
+            r.range(10.0, 25.0)
+        } else {
+            r.range(0.5, 6.0)
+        };
+    }
+}
+
+/// The poles and trees on one side's sidewalk of a road piece.
+fn street_furniture(
+    r: &mut Rand,
+    roads: &Roads,
+    piece: &Piece,
+    len: f64,
+    side: f64,
+    boxes: &mut Vec<SceneBox>,
+    spheres: &mut Vec<Sphere>,
+) {
+    let mut a = r.range(2.0, 15.0);
+    while a < len - 2.0 {
+        let (x, y, h) = piece.local_to_world(a, side * 5.6);
+        let tree = r.chance(0.55);
+        let tall = r.range(0.0, 1.0);
+        let size = r.range(0.0, 1.0);
+        let shade = r.range(0.8, 1.15) as f32;
+        a += r.range(10.0, 30.0);
+        if roads.surface(x, y) != Surface::Sidewalk {
+            continue;
+        }
+        if tree {
+            let th = 2.0 + 1.5 * tall;
+            let radius = 1.4 + 1.0 * size;
+            boxes.push(SceneBox {
+                center: [x as f32, y as f32, (th / 2.0) as f32],
+                half: [0.15, 0.15, (th / 2.0) as f32],
+                yaw: h as f32,
+                color: [0.36, 0.25, 0.16],
+                kind: ObjectKind::Trunk,
+            });
+            spheres.push(Sphere {
+                center: [x as f32, y as f32, (th + 0.7 * radius) as f32],
+                radius: radius as f32,
+                color: [0.16 * shade, 0.4 * shade, 0.14 * shade],
+            });
+        } else {
+            let ph = 5.0 + 3.0 * tall;
+            boxes.push(SceneBox {
+                center: [x as f32, y as f32, (ph / 2.0) as f32],
+                half: [0.1, 0.1, (ph / 2.0) as f32],
+                yaw: h as f32,
+                color: [0.42 * shade, 0.43 * shade, 0.45 * shade],
+                kind: ObjectKind::Pole,
+            });
+        }
+    }
 }
 
 /// The camera-to-frame transform of an ego at (x, y, yaw) in that frame.
