@@ -1,6 +1,6 @@
-//! [`with_best_simd!`]: the one macro of the crate, below every module that uses it (the
-//! f32 kernels of `ops` and `conv`, and the bf16 GEMM's packing), imported by path as
-//! `use crate::simd::with_best_simd;`.
+//! [`with_best_simd!`]: the crate's one macro shared across modules, below every module that
+//! uses it (the f32 kernels of `ops` and `conv`, and the bf16 GEMM's packing), imported by
+//! path as `use crate::simd::with_best_simd;`.
 
 /// Runs `body` compiled for AVX-512 when the CPU has it (Candle's own build targets baseline
 /// x86-64), so that plain loops over f32 slices vectorise 16 wide.

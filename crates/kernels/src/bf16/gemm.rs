@@ -42,6 +42,7 @@ const TASK_N: usize = 8;
 /// `ptr + i * rs + j * cs` (strides in elements).
 #[derive(Clone, Copy, Debug)]
 pub struct StridedMatrix<P> {
+    /// Where element `(0, 0)` is.
     pub ptr: P,
     /// The column stride, from element `(i, j)` to `(i, j + 1)`.
     pub cs: isize,
