@@ -41,6 +41,7 @@ async fn timed_plan(client: &reqwest::Client, url: &str, frame: &[u8]) -> f64 {
     t.elapsed().as_secs_f64()
 }
 
+/// The latency percentile `p` (0 to 1) of ascending `sorted` latencies.
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
     sorted[i.min(sorted.len() - 1)]
@@ -59,14 +60,36 @@ async fn main() {
         "/tests/fixtures/images/astronaut_224x384.png"
     );
     let frame = std::fs::read(frame_path).expect("the fixture image");
+    let bare_p50 = bare_plan_p50(&frame);
 
-    // Bare pipeline: decode + plan, in this process, one at a time.
+    let flags = ["--queue-size", "256", "--request-timeout-s", "600"];
+    let base = support::serve(&flags.map(String::from), Duration::from_secs(120)).await;
+    let client = reqwest::Client::new();
+
+    println!("bare pipeline plan (1 frame): p50 {:.1} ms", bare_p50 * 1e3);
+    let idle_p50 = print_levels(&client, &base, &frame, &levels, per_level, bare_p50).await;
+    print_plans_behind_predicts(&client, &base, &frame, per_level, idle_p50).await;
+    print_steps(
+        &client
+            .get(format!("{base}/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap(),
+    );
+}
+
+/// The median time of the bare pipeline (decode + plan, in this process, one at a time) on
+/// `frame`.
+fn bare_plan_p50(frame: &[u8]) -> f64 {
     let pipeline = Pipeline::new(
         embedded_model(&candle_core::Device::Cpu, unidwm::bf16::Compute::F32)
             .expect("embedded model"),
     );
     let history = History::from_images(
-        &[decode_image(&frame, "frame").unwrap()],
+        &[decode_image(frame, "frame").unwrap()],
         EgoInput::default(),
         DrivingCommand::Unknown,
         &pipeline.limits(),
@@ -85,24 +108,29 @@ async fn main() {
         })
         .collect();
     bare.sort_by(f64::total_cmp);
-    let bare_p50 = percentile(&bare, 0.5);
-    drop(pipeline);
+    percentile(&bare, 0.5)
+}
 
-    let flags = ["--queue-size", "256", "--request-timeout-s", "600"];
-    let base = support::serve(&flags.map(String::from), Duration::from_secs(120)).await;
-    let client = reqwest::Client::new();
-
-    println!("bare pipeline plan (1 frame): p50 {:.1} ms", bare_p50 * 1e3);
+/// Prints the latency and throughput of `per_level` plans at each concurrency of `levels`;
+/// the p50 at concurrency 1, if measured.
+async fn print_levels(
+    client: &reqwest::Client,
+    base: &str,
+    frame: &[u8],
+    levels: &[usize],
+    per_level: usize,
+    bare_p50: f64,
+) -> Option<f64> {
     println!("concurrency  requests  p50_ms  p99_ms  req_per_s  overhead_at_p50");
     let mut throughput = Vec::new();
     let mut idle_p50 = None;
-    for &c in &levels {
+    for &c in levels {
         let url = format!("{base}/v1/plan");
         let start = Instant::now();
         let mut latencies = Vec::with_capacity(per_level);
         let per_worker = per_level.div_ceil(c);
         let workers = (0..c).map(|_| {
-            let (client, url, frame) = (client.clone(), url.clone(), frame.clone());
+            let (client, url, frame) = (client.clone(), url.clone(), frame.to_vec());
             async move {
                 let mut out = Vec::with_capacity(per_worker);
                 for _ in 0..per_worker {
@@ -142,12 +170,22 @@ async fn main() {
             top_rate / base_rate
         );
     }
+    idle_p50
+}
 
-    // Plans behind 3 long predicts: the engine interleaves them at every Euler step.
+/// Prints the latency of `per_level` plans sent one at a time behind 3 long predicts (the
+/// engine interleaves them at every Euler step), against the idle p50.
+async fn print_plans_behind_predicts(
+    client: &reqwest::Client,
+    base: &str,
+    frame: &[u8],
+    per_level: usize,
+    idle_p50: Option<f64>,
+) {
     let predict_url = format!("{base}/v1/predict?horizon=16&steps=200");
     let predicts: Vec<_> = (0..3)
         .map(|_| {
-            let (client, url, frame) = (client.clone(), predict_url.clone(), frame.clone());
+            let (client, url, frame) = (client.clone(), predict_url.clone(), frame.to_vec());
             tokio::spawn(async move { client.post(&url).multipart(frame_form(frame)).send().await })
         })
         .collect();
@@ -155,7 +193,7 @@ async fn main() {
     let url = format!("{base}/v1/plan");
     let mut behind = Vec::with_capacity(per_level);
     for _ in 0..per_level {
-        behind.push(timed_plan(&client, &url, &frame).await);
+        behind.push(timed_plan(client, &url, frame).await);
     }
     let predicts_running = predicts.iter().filter(|p| !p.is_finished()).count();
     for p in predicts {
@@ -171,16 +209,6 @@ async fn main() {
     if let Some(idle) = idle_p50 {
         println!("p99 behind predicts / idle p50: {:.2}", p99 / idle);
     }
-    print_steps(
-        &client
-            .get(format!("{base}/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap(),
-    );
 }
 
 /// Mean time and requests per engine step, by step, from the server's metrics.

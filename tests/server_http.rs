@@ -179,85 +179,70 @@ async fn predict_json_and_png() {
     assert_eq!(bytes.as_ref(), png.as_slice());
 }
 
-#[tokio::test]
-async fn each_error_class_has_its_status_and_field() {
-    let server = Server::start(&["--body-limit-mb", "1"]).await;
-    let client = reqwest::Client::new();
-    let plan =
-        |form: reqwest::multipart::Form| client.post(server.url("/v1/plan")).multipart(form).send();
-
+/// Plan forms the server refuses: each answers its status, naming its field (and the problem).
+async fn assert_bad_plan_forms_are_refused(server: &Server, client: &reqwest::Client) {
     let bad_image = reqwest::multipart::Form::new().part(
         "frame",
         reqwest::multipart::Part::bytes(b"not an image".to_vec()).file_name("x.png"),
     );
-    let msg = json_error(plan(bad_image).await.unwrap(), 400, "frame").await;
-    assert!(msg.contains("x.png"), "{msg}");
-
-    let msg = json_error(
-        plan(form(&["coffee.png", "rocket.jpg"], &[]))
-            .await
-            .unwrap(),
-        422,
-        "frames",
-    )
-    .await;
-    assert!(msg.contains("differ in size"), "{msg}");
-    json_error(plan(form(&[A; 5], &[])).await.unwrap(), 422, "frames").await;
-    json_error(
-        plan(form(&[], &[("command", "left")])).await.unwrap(),
-        422,
-        "frames",
-    )
-    .await;
-
     let ego_list = r#"[{"velocity":[1,0]},{"velocity":[1,0]},{"velocity":[1,0]}]"#;
-    json_error(
-        plan(form(&[A, A], &[("ego", ego_list)])).await.unwrap(),
-        422,
-        "ego",
-    )
-    .await;
-    json_error(
-        plan(form(&[A], &[("ego", r#"{"velocity":[1,2,3]}"#)]))
-            .await
-            .unwrap(),
-        422,
-        "ego",
-    )
-    .await;
-    json_error(
-        plan(form(&[A], &[("ego", "{velocity")])).await.unwrap(),
-        400,
-        "ego",
-    )
-    .await;
-    let msg = json_error(
-        plan(form(&[A], &[("command", "backwards")])).await.unwrap(),
-        400,
-        "command",
-    )
-    .await;
-    assert!(msg.contains("backwards"), "{msg}");
-
-    for (path, status, field) in [
-        ("/v1/reconstruct?format=obj", 400, "format"),
-        ("/v1/predict?horizon=0", 422, "horizon"),
-        ("/v1/plan?sed=1", 400, "sed"),
+    let velocity_3d = r#"{"velocity":[1,2,3]}"#;
+    for (what, body, status, field, named) in [
+        ("not an image", bad_image, 400, "frame", Some("x.png")),
+        (
+            "frames of two sizes",
+            form(&["coffee.png", "rocket.jpg"], &[]),
+            422,
+            "frames",
+            Some("differ in size"),
+        ),
+        ("five frames", form(&[A; 5], &[]), 422, "frames", None),
+        (
+            "no frame",
+            form(&[], &[("command", "left")]),
+            422,
+            "frames",
+            None,
+        ),
+        (
+            "three egos for two frames",
+            form(&[A, A], &[("ego", ego_list)]),
+            422,
+            "ego",
+            None,
+        ),
+        (
+            "a 3D velocity",
+            form(&[A], &[("ego", velocity_3d)]),
+            422,
+            "ego",
+            None,
+        ),
+        (
+            "ego that is not JSON",
+            form(&[A], &[("ego", "{velocity")]),
+            400,
+            "ego",
+            None,
+        ),
+        (
+            "an unknown command",
+            form(&[A], &[("command", "backwards")]),
+            400,
+            "command",
+            Some("backwards"),
+        ),
     ] {
-        let r = server.post_form(&client, path, form(&[A], &[])).await;
-        json_error(r, status, field).await;
+        let r = server.post_form(client, "/v1/plan", body).await;
+        let msg = json_error(r, status, field).await;
+        if let Some(named) = named {
+            assert!(msg.contains(named), "{what}: {msg}");
+        }
     }
-    // Refused before the body is read: the server still reads it off the connection, so a
-    // client that is still sending gets the answer, not a broken pipe.
-    let nearly_full = reqwest::multipart::Form::new().part(
-        "frame",
-        reqwest::multipart::Part::bytes(vec![0u8; 1000 << 10]).file_name("big.png"),
-    );
-    let r = server
-        .post_form(&client, "/v1/plan?sed=1", nearly_full)
-        .await;
-    json_error(r, 400, "sed").await;
+}
 
+/// Bodies over a 1 MiB `--body-limit-mb`: 413 over HTTP, OUT_OF_RANGE over gRPC.
+async fn assert_bodies_over_the_limit_are_refused(server: &Server) {
     // 413 over the 1 MiB limit, both with a declared length and as JSON.
     // (Their own client: the server closes a connection whose body it refused unread.)
     let big = vec![0u8; 2 << 20];
@@ -290,11 +275,38 @@ async fn each_error_class_has_its_status_and_field() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
+}
+
+#[tokio::test]
+async fn each_error_class_has_its_status_and_field() {
+    let server = Server::start(&["--body-limit-mb", "1"]).await;
+    let client = reqwest::Client::new();
+    assert_bad_plan_forms_are_refused(&server, &client).await;
+    for (path, status, field) in [
+        ("/v1/reconstruct?format=obj", 400, "format"),
+        ("/v1/predict?horizon=0", 422, "horizon"),
+        ("/v1/plan?sed=1", 400, "sed"),
+    ] {
+        let r = server.post_form(&client, path, form(&[A], &[])).await;
+        json_error(r, status, field).await;
+    }
+    // Refused before the body is read: the server still reads it off the connection, so a
+    // client that is still sending gets the answer, not a broken pipe.
+    let nearly_full = reqwest::multipart::Form::new().part(
+        "frame",
+        reqwest::multipart::Part::bytes(vec![0u8; 1000 << 10]).file_name("big.png"),
+    );
+    let r = server
+        .post_form(&client, "/v1/plan?sed=1", nearly_full)
+        .await;
+    json_error(r, 400, "sed").await;
+
+    assert_bodies_over_the_limit_are_refused(&server).await;
     json_error(server.get(&client, "/v1/nothing").await, 404, "path").await;
     json_error(server.get(&client, "/v2/models/other").await, 404, "model").await;
 
     // The server is still up after all that.
-    let r = plan(form(&[A], &[])).await.unwrap();
+    let r = server.post_form(&client, "/v1/plan", form(&[A], &[])).await;
     assert_eq!(r.status(), 200);
     let text = server.metrics().await;
     assert!(

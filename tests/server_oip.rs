@@ -166,6 +166,13 @@ fn string_param(s: &str) -> InferParameter {
 #[tokio::test]
 async fn grpc_world_model_inference_service_and_health() {
     let server = Server::start(&[]).await;
+    assert_world_model_answers_and_refuses(&server).await;
+    assert_inference_service_answers(&server).await;
+    assert_every_service_is_serving(&server).await;
+}
+
+/// unidwm.v1 over gRPC: plan, reconstruct and predict answer; bad inputs are INVALID_ARGUMENT.
+async fn assert_world_model_answers_and_refuses(server: &Server) {
     let mut world = server.world_model().await;
     let input = pb::FrameInput {
         frames: vec![image(A), image(A)],
@@ -241,7 +248,10 @@ async fn grpc_world_model_inference_service_and_health() {
             assert!(e.message().contains(named), "{}", e.message());
         }
     }
+}
 
+/// The Open Inference Protocol over gRPC: liveness, readiness, metadata and a raw-tensor infer.
+async fn assert_inference_service_answers(server: &Server) {
     let mut oip_client = server.inference().await;
     assert!(
         oip_client
@@ -299,7 +309,10 @@ async fn grpc_world_model_inference_service_and_health() {
     assert_eq!(r.outputs.len(), 1);
     assert_eq!(r.outputs[0].shape, [1, 1, 3]);
     assert_eq!(r.raw_output_contents[0].len(), 12);
+}
 
+/// gRPC health reports the server and each of its services as serving.
+async fn assert_every_service_is_serving(server: &Server) {
     let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
     for service in ["", "unidwm.v1.WorldModel", "inference.GRPCInferenceService"] {
         let status = health

@@ -141,6 +141,103 @@ async fn push(
     server.post_form(client, &path, form).await
 }
 
+/// gRPC `Drive` (the stream is the session) over the drive's frames, turning left, answers the
+/// `expected` plans in turn.
+async fn assert_drive_stream_plans_as(server: &Server, d: &Drive, expected: &[Vec<[f32; 3]>]) {
+    let mut world = server.world_model().await;
+    let (tx, outbound) = server_support::outbound(1);
+    let mut inbound = world.drive(outbound).await.unwrap().into_inner();
+    for (k, want) in expected.iter().enumerate() {
+        let e = &d.ego[k];
+        let pair = |key: &str| -> Vec<f32> { serde_json::from_value(e[key].clone()).unwrap() };
+        tx.send(pb::DriveRequest {
+            frame: d.frames[k].clone(),
+            ego: Some(pb::EgoStatus {
+                velocity: pair("velocity"),
+                acceleration: pair("acceleration"),
+            }),
+            command: if k == 0 { "left".into() } else { String::new() },
+            steps: Some(STEPS),
+            seed: Some(SEED),
+        })
+        .await
+        .unwrap();
+        let answer = inbound
+            .message()
+            .await
+            .unwrap()
+            .expect("an answer per message");
+        assert_eq!(answer.frames_in_window as usize, (k + 1).min(4));
+        let got: Vec<[f32; 3]> = answer
+            .trajectory
+            .unwrap()
+            .poses
+            .iter()
+            .map(|p| [p.x, p.y, p.heading])
+            .collect();
+        assert_close(&got, want, &format!("gRPC Drive message {k}"));
+    }
+    drop(tx);
+    assert!(
+        inbound.message().await.unwrap().is_none(),
+        "the stream ends cleanly"
+    );
+}
+
+/// The Open Inference Protocol's sequence extension, as tritonclient sends it: one sequence
+/// over the drive's frames answers the `expected` plans, and its id is unknown once it ended.
+async fn assert_oip_sequence_plans_as(
+    client: &reqwest::Client,
+    server: &Server,
+    d: &Drive,
+    expected: &[Vec<[f32; 3]>],
+) {
+    for (k, want) in expected.iter().enumerate() {
+        let img = image::load_from_memory(&d.frames[k]).unwrap().to_rgb8();
+        let (w, h) = img.dimensions();
+        let e = &d.ego[k];
+        let ego: Vec<f32> = [
+            &e["velocity"][0],
+            &e["velocity"][1],
+            &e["acceleration"][0],
+            &e["acceleration"][1],
+        ]
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+        let mut params = json!({"sequence_id": 7, "steps": STEPS, "seed": SEED});
+        params["sequence_start"] = json!(k == 0);
+        params["sequence_end"] = json!(k == 5);
+        let mut inputs = vec![
+            json!({"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3], "data": img.as_raw()}),
+            json!({"name": "EGO", "datatype": "FP32", "shape": [1, 4], "data": ego}),
+        ];
+        if k == 0 {
+            inputs.push(
+                json!({"name": "COMMAND", "datatype": "BYTES", "shape": [1], "data": ["left"]}),
+            );
+        }
+        let body = json!({"inputs": inputs, "parameters": params});
+        let r = server.post_json(client, INFER, &body).await;
+        assert_eq!(r.status(), 200);
+        let v: Value = r.json().await.unwrap();
+        let data: Vec<f32> = serde_json::from_value(v["outputs"][0]["data"].clone()).unwrap();
+        let got: Vec<[f32; 3]> = data.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+        assert_close(&got, want, &format!("OIP sequence request {k}"));
+    }
+    // The sequence ended with its last request: its id is unknown again.
+    let img = image::load_from_memory(&d.frames[0]).unwrap().to_rgb8();
+    let (w, h) = img.dimensions();
+    let body = json!({
+        "inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3], "data": img.as_raw()}],
+        "parameters": {"sequence_id": 7}
+    });
+    let r = server.post_json(client, INFER, &body).await;
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["field"], "sequence_id", "{v}");
+}
+
 #[tokio::test]
 async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport() {
     let tmp = tempfile::tempdir().unwrap();
@@ -182,91 +279,8 @@ async fn every_push_plans_as_the_stateless_plan_of_its_window_on_every_transport
     assert_eq!(v["frame_size"], json!({"width": 224, "height": 128}));
     assert!(v["expires_in_s"].as_f64().unwrap() > 0.0);
 
-    // gRPC Drive: the stream is the session.
-    let mut world = server.world_model().await;
-    let (tx, outbound) = server_support::outbound(1);
-    let mut inbound = world.drive(outbound).await.unwrap().into_inner();
-    for (k, want) in expected.iter().enumerate() {
-        let e = &d.ego[k];
-        let pair = |key: &str| -> Vec<f32> { serde_json::from_value(e[key].clone()).unwrap() };
-        tx.send(pb::DriveRequest {
-            frame: d.frames[k].clone(),
-            ego: Some(pb::EgoStatus {
-                velocity: pair("velocity"),
-                acceleration: pair("acceleration"),
-            }),
-            command: if k == 0 { "left".into() } else { String::new() },
-            steps: Some(STEPS),
-            seed: Some(SEED),
-        })
-        .await
-        .unwrap();
-        let answer = inbound
-            .message()
-            .await
-            .unwrap()
-            .expect("an answer per message");
-        assert_eq!(answer.frames_in_window as usize, (k + 1).min(4));
-        let got: Vec<[f32; 3]> = answer
-            .trajectory
-            .unwrap()
-            .poses
-            .iter()
-            .map(|p| [p.x, p.y, p.heading])
-            .collect();
-        assert_close(&got, want, &format!("gRPC Drive message {k}"));
-    }
-    drop(tx);
-    assert!(
-        inbound.message().await.unwrap().is_none(),
-        "the stream ends cleanly"
-    );
-
-    // The Open Inference Protocol's sequence extension, as tritonclient sends it.
-    for (k, want) in expected.iter().enumerate() {
-        let img = image::load_from_memory(&d.frames[k]).unwrap().to_rgb8();
-        let (w, h) = img.dimensions();
-        let e = &d.ego[k];
-        let ego: Vec<f32> = [
-            &e["velocity"][0],
-            &e["velocity"][1],
-            &e["acceleration"][0],
-            &e["acceleration"][1],
-        ]
-        .iter()
-        .map(|v| v.as_f64().unwrap() as f32)
-        .collect();
-        let mut params = json!({"sequence_id": 7, "steps": STEPS, "seed": SEED});
-        params["sequence_start"] = json!(k == 0);
-        params["sequence_end"] = json!(k == 5);
-        let mut inputs = vec![
-            json!({"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3], "data": img.as_raw()}),
-            json!({"name": "EGO", "datatype": "FP32", "shape": [1, 4], "data": ego}),
-        ];
-        if k == 0 {
-            inputs.push(
-                json!({"name": "COMMAND", "datatype": "BYTES", "shape": [1], "data": ["left"]}),
-            );
-        }
-        let body = json!({"inputs": inputs, "parameters": params});
-        let r = server.post_json(&client, INFER, &body).await;
-        assert_eq!(r.status(), 200);
-        let v: Value = r.json().await.unwrap();
-        let data: Vec<f32> = serde_json::from_value(v["outputs"][0]["data"].clone()).unwrap();
-        let got: Vec<[f32; 3]> = data.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
-        assert_close(&got, want, &format!("OIP sequence request {k}"));
-    }
-    // The sequence ended with its last request: its id is unknown again.
-    let img = image::load_from_memory(&d.frames[0]).unwrap().to_rgb8();
-    let (w, h) = img.dimensions();
-    let body = json!({
-        "inputs": [{"name": "FRAMES", "datatype": "UINT8", "shape": [1, 1, h, w, 3], "data": img.as_raw()}],
-        "parameters": {"sequence_id": 7}
-    });
-    let r = server.post_json(&client, INFER, &body).await;
-    assert_eq!(r.status(), 400);
-    let v: Value = r.json().await.unwrap();
-    assert_eq!(v["field"], "sequence_id", "{v}");
+    assert_drive_stream_plans_as(&server, &d, &expected).await;
+    assert_oip_sequence_plans_as(&client, &server, &d, &expected).await;
     let meta = server.get_json(&client, "/v2").await;
     assert!(meta["extensions"]
         .as_array()

@@ -18,6 +18,7 @@ use unidwm::request::{
     History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
 };
 
+/// The tiny preset's config over the tiny static encoder, with the simulator's front camera.
 fn tiny_config() -> WorldModelConfig {
     let arch = preset_static_encoder("tiny").unwrap();
     WorldModelConfig::preset(
@@ -29,9 +30,15 @@ fn tiny_config() -> WorldModelConfig {
     .unwrap()
 }
 
+/// A pipeline over random tiny weights drawn from `seed`.
 fn tiny(seed: u64) -> Pipeline {
+    tiny_with(tiny_config(), seed)
+}
+
+/// A pipeline over random weights for `cfg` (on the tiny static encoder) drawn from `seed`, in
+/// f32.
+fn tiny_with(cfg: WorldModelConfig, seed: u64) -> Pipeline {
     let arch = preset_static_encoder("tiny").unwrap();
-    let cfg = tiny_config();
     Pipeline::new(
         WorldModel::random(
             cfg,
@@ -220,21 +227,9 @@ fn point_maps_are_depth_unprojected_and_placed_in_the_current_frame() {
     }
 
     // The same weights without a camera: the point head's maps, not the unprojection.
-    let arch = preset_static_encoder("tiny").unwrap();
     let mut cfg = tiny_config();
     cfg.camera = None;
-    let headless = Pipeline::new(
-        WorldModel::random(
-            cfg,
-            &arch,
-            None,
-            1,
-            &Device::Cpu,
-            unidwm::bf16::Compute::F32,
-        )
-        .unwrap()
-        .model,
-    );
+    let headless = tiny_with(cfg, 1);
     let rec_head = headless.reconstruct(&req.reconstruct()).unwrap();
     assert_eq!(
         rec_head.frames[3].depth, last.depth,
@@ -426,19 +421,7 @@ fn trajectory_dit_reads_the_ego_status_of_the_last_frames() {
         .remove("ego_history");
     let old: WorldModelConfig = serde_json::from_value(json).unwrap();
     assert_eq!(old.trajectory_dit.ego_history, 0);
-    let arch = preset_static_encoder("tiny").unwrap();
-    let old = Pipeline::new(
-        WorldModel::random(
-            old,
-            &arch,
-            None,
-            3,
-            &Device::Cpu,
-            unidwm::bf16::Compute::F32,
-        )
-        .unwrap()
-        .model,
-    );
+    let old = tiny_with(old, 3);
     let dit = &old.model().trajectory_dit;
     let plain = |ego: &Tensor| {
         let ctx = dit.context(&current, ego).unwrap();

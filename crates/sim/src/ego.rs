@@ -4,8 +4,10 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
+use super::random::Rand;
 use super::road::{Path, Piece, Roads, JUNCTION_HALF, LANE_OFFSET};
-use super::Rand;
+use super::scenario::{LeadMode, Scenario};
+use super::sequence::{EgoState, Motion, HISTORY_FRAMES};
 use unidwm_core::domain::DrivingCommand;
 
 /// Simulation sub-step (20 Hz).
@@ -30,42 +32,6 @@ const START_S: f64 = 25.0;
 /// Substeps of history before the last history frame plus warm-up.
 const MIN_T0: usize = 90;
 const FUTURE_STEPS: usize = 8 * STEPS_PER_FRAME;
-
-/// What a sequence shows, as sampled from its seed.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Scenario {
-    /// A 4-way junction; `distance` is the planned distance (m) from the ego's rear axle to
-    /// the junction's entry edge at the last history frame (negative: inside it).
-    Intersection { turn: DrivingCommand, distance: f32 },
-    /// A curve of centreline `radius` (m) turning `angle` rad (left positive); `distance` to
-    /// its start at the last history frame (negative: inside or past it).
-    Curve {
-        radius: f32,
-        angle: f32,
-        distance: f32,
-    },
-    /// A straight road with a lead vehicle in the ego's lane.
-    LeadVehicle {
-        mode: LeadMode,
-        /// Initial bumper-to-bumper gap at the start of the warm-up (m).
-        initial_gap: f32,
-        /// The lead's initial speed (m/s).
-        speed: f32,
-    },
-}
-
-/// The lead vehicle's speed profile.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum LeadMode {
-    /// Constant speed.
-    Cruise,
-    /// Brakes to a stop at some time.
-    BrakeToStop,
-    /// Brakes to a lower speed.
-    BrakeToSlow,
-    /// Standing still all along.
-    Stopped,
-}
 
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Lead {
@@ -674,12 +640,12 @@ impl Drive {
         [r.x + c * x - s * y, r.y + s * x + c * y]
     }
 
-    pub fn motion(&self, seed: u64) -> super::Motion {
+    pub fn motion(&self, seed: u64) -> Motion {
         let f32s = |p: [f64; 3]| [p[0] as f32, p[1] as f32, p[2] as f32];
-        let ego = (0..super::HISTORY_FRAMES)
+        let ego = (0..HISTORY_FRAMES)
             .map(|f| {
                 let st = &self.steps[self.frame_step(f)];
-                super::EgoState {
+                EgoState {
                     velocity: [st.v as f32, 0.0],
                     acceleration: [
                         st.accel as f32,
@@ -688,19 +654,19 @@ impl Drive {
                 }
             })
             .collect();
-        let history_poses = (0..super::HISTORY_FRAMES)
+        let history_poses = (0..HISTORY_FRAMES)
             .map(|f| f32s(self.relative_pose(self.frame_step(f))))
             .collect();
         let future_poses =
             std::array::from_fn(|j| f32s(self.relative_pose(self.t0 + (j + 1) * STEPS_PER_FRAME)));
-        super::Motion {
+        Motion {
             seed,
             scenario: self.route.scenario,
             command: self.command(),
             ego,
             history_poses,
             future_poses,
-            next_speed: self.steps[self.frame_step(super::HISTORY_FRAMES)].v as f32,
+            next_speed: self.steps[self.frame_step(HISTORY_FRAMES)].v as f32,
         }
     }
 }

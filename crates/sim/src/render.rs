@@ -5,9 +5,9 @@
 use rayon::prelude::*;
 
 use super::road::{surface_of, Piece, Surface};
+use unidwm_core::camera::Camera;
 
 const RAISE: f32 = super::road::RAISE as f32;
-use super::Camera;
 
 /// Nothing is hit beyond this distance (m): sky.
 pub const MAX_DISTANCE: f32 = 120.0;

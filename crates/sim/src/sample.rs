@@ -8,7 +8,10 @@
 
 use image::RgbImage;
 
-use super::{generate, Sequence, SimOptions, World, FPS_HZ, HISTORY_FRAMES};
+use super::generate::generate;
+use super::options::SimOptions;
+use super::sequence::{Sequence, FPS_HZ, HISTORY_FRAMES};
+use super::world::World;
 use unidwm_core::domain::{DrivingCommand, EGO_STATUS_DIM};
 use unidwm_core::error::Result;
 

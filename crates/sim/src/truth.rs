@@ -6,7 +6,8 @@
 use super::ego::{Drive, DT, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
 use super::render::ObjectKind;
 use super::road::Surface;
-use super::{EgoState, World};
+use super::sequence::EgoState;
+use super::world::World;
 use unidwm_core::domain::DrivingCommand;
 use unidwm_core::error::{Error, Result};
 

@@ -3,11 +3,13 @@
 
 use image::RgbImage;
 
+use super::camera::{front_camera, FRONT_CAMERA};
 use super::ego::{drive, Drive, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
+use super::options::{check_command, SimOptions};
+use super::random::Rand;
 use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DISTANCE};
 use super::road::{Piece, Roads, Surface, WALK_OUT};
-use super::FRONT_CAMERA;
-use super::{check_command, Frame, Motion, Rand, SimOptions, HISTORY_FRAMES};
+use super::sequence::{Frame, Motion, HISTORY_FRAMES};
 use unidwm_core::domain::DrivingCommand;
 use unidwm_core::error::{Error, Result};
 
@@ -401,7 +403,7 @@ impl World {
     ) -> Result<(Vec<u8>, Vec<f32>, Vec<f32>)> {
         opts.validate()?;
         let scene = self.scene(frame)?;
-        let cam = super::front_camera(opts.height, opts.width);
+        let cam = front_camera(opts.height, opts.width);
         Ok(render(
             &scene,
             &cam,
