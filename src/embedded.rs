@@ -12,7 +12,7 @@ use candle_core::Device;
 
 use unidwm_core::error::{Error, Result};
 use unidwm_kernels::bf16::Compute;
-use unidwm_models::world_model::WorldModel;
+use unidwm_models::world_model::{WorldModel, WorldModelConfig};
 
 /// The embedded model's architecture preset.
 pub const EMBEDDED_PRESET: &str = "sim";
@@ -116,6 +116,16 @@ pub fn embedded_model_dir() -> Result<PathBuf> {
 /// The embedded default model, its layers to run at `compute`.
 pub fn embedded_model(device: &Device, compute: Compute) -> Result<WorldModel> {
     WorldModel::load(&embedded_model_dir()?, device, compute)
+}
+
+/// The configuration of the model in `dir`, or of the embedded default when `dir` is `None`,
+/// without loading any weights.
+pub fn model_config(dir: Option<&Path>) -> Result<WorldModelConfig> {
+    match dir {
+        Some(dir) => WorldModelConfig::read(dir),
+        None => serde_json::from_slice(FILES[0].1)
+            .map_err(|e| Error::internal(format!("the embedded model's config.json: {e}"))),
+    }
 }
 
 /// The model in `dir`, or the embedded default when `dir` is `None`, to run at `compute`.

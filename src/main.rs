@@ -206,15 +206,19 @@ fn run(cli: Cli) -> Result<()> {
         Command::Encode { .. } | Command::Train(_) | Command::Sim(_) => Precision::F32,
         _ => Precision::Auto,
     };
-    let compute = cli
-        .precision
-        .unwrap_or(default)
-        .resolve()
-        .map_err(Error::invalid)?;
-    tracing::info!(%compute, "precision");
+    let precision = cli.precision.unwrap_or(default);
+    let shapes = match (&cli.command, precision) {
+        (_, Precision::F32 | Precision::Bf16) => Vec::new(),
+        (Command::Serve(args), _) => cli::kernels::shapes_of(args.model.as_deref(), None),
+        (Command::World(c), _) => cli::kernels::shapes_of(c.model_dir(), c.preset()),
+        (Command::Eval(args), _) => cli::kernels::shapes_of(args.model_dir(), None),
+        _ => cli::kernels::shapes_of(None, None),
+    };
+    let kernels = cli::kernels::choose_logged(precision, &shapes)?;
+    let compute = kernels.compute;
     match cli.command {
-        Command::World(c) => cli::world::run(c, compute),
-        Command::Serve(args) => unidwm::server::serve(args, compute),
+        Command::World(c) => cli::world::run(c, &kernels),
+        Command::Serve(args) => unidwm::server::serve(args, kernels),
         Command::Eval(args) => cli::eval::run(args, compute),
         Command::EvalAutoencoder(args) => cli::eval::run_autoencoder(args, compute),
         Command::Sim(args) => cli::sim::run(args),

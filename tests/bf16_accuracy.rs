@@ -183,9 +183,35 @@ fn info_reports_the_precision_and_the_forced_kernel() {
             (Some("f32"), Some("f32"))
         );
     }
-    // auto (the default) takes the fastest kernel, or f32 without one.
+    // auto (the default) times f32 and every kernel here on the preset's GEMM shapes, takes
+    // the fastest (never one slower than f32) and reports what it measured and checked.
     let v = json(&run_with_kernel("", &["info", "--preset", "tiny"]));
-    assert_eq!(v["kernel"], here.first().copied().unwrap_or("f32"));
+    let report = &v["kernels"];
+    assert_eq!(report["requested"], "auto", "{v}");
+    assert_eq!(report["kernel"], v["kernel"], "{v}");
+    let timed: Vec<&str> = report["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["kernel"].as_str().unwrap())
+        .collect();
+    let mut expected = vec!["f32"];
+    expected.extend(&here);
+    assert_eq!(timed, expected, "{v}");
+    let speed = |k: &str| {
+        report["candidates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["kernel"] == k)
+            .map(|c| c["gflops"].as_f64().unwrap())
+            .unwrap()
+    };
+    let chosen = v["kernel"].as_str().unwrap();
+    assert!(speed(chosen) >= speed("f32"), "{v}");
+    assert_eq!(report["self_check"]["passed"], true, "{v}");
+    assert_eq!(report["self_check"]["kernel"], chosen, "{v}");
+    assert!(!report["cpu"]["model"].as_str().unwrap().is_empty(), "{v}");
     let run = run_with_kernel("tpu", &["info", "--preset", "tiny", "--precision", "bf16"]);
     assert_clean_failure(&run, &["unknown kernel"]);
 }

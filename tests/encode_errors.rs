@@ -73,7 +73,7 @@ fn truncated_png() {
     let cut = dir.path().join("cut.png");
     std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
     let run = encode(&encoder_fixture(), "224x384", &[cut.to_str().unwrap()]);
-    assert_clean_failure(&run, &["cut.png", "not a decodable"]);
+    assert_clean_failure(&run, &["cut.png", "truncated PNG data"]);
 }
 
 #[test]

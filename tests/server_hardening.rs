@@ -496,7 +496,7 @@ async fn binary_bytes_shapes_are_checked_never_allocated() {
 }
 
 #[tokio::test]
-async fn truncated_jpegs_are_refused_and_frames_are_counted_before_decoding() {
+async fn truncated_images_are_refused_and_frames_are_counted_before_decoding() {
     let server = Server::start(&[]).await;
     let client = reqwest::Client::new();
     let post =
@@ -505,14 +505,20 @@ async fn truncated_jpegs_are_refused_and_frames_are_counted_before_decoding() {
         reqwest::multipart::Part::bytes(bytes).file_name(name.to_string())
     };
     // Half a JPEG: libjpeg warns "premature end of data" and would fill the rest with grey.
+    // Half a PNG: the decoder runs out of data inside the pixels.
     let jpeg = image("rocket.jpg");
-    let half = jpeg[..jpeg.len() / 2].to_vec();
-    let r = post(reqwest::multipart::Form::new().part("frame", part(half, "half.jpg")))
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 400);
-    let v: Value = r.json().await.unwrap();
-    assert_eq!(v["field"], "frame", "{v}");
+    let png = image("coffee.png");
+    for (cut, name) in [(&jpeg, "half.jpg"), (&png, "half.png")] {
+        let half = cut[..cut.len() / 2].to_vec();
+        let r = post(reqwest::multipart::Form::new().part("frame", part(half, name)))
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{name}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["field"], "frame", "{v}");
+        let error = v["error"].as_str().unwrap_or_default();
+        assert!(error.contains("truncated"), "{name}: {v}");
+    }
     // Five undecodable frames: the count (the model takes 1 to 4) is refused first, so none is
     // decoded.
     let mut five = reqwest::multipart::Form::new();

@@ -50,14 +50,25 @@ async fn rest_metadata_health_and_json_infer() {
     assert_eq!(names("inputs"), ["FRAMES", "EGO", "COMMAND"]);
     assert!(names("outputs").contains(&"TRAJECTORY".to_string()));
     assert_eq!(meta["parameters"]["trained"], true);
-    // The GEMM precision in force: `auto` by default, bf16 where this CPU has a kernel.
-    let kernel = unidwm::bf16::features()
+    // The GEMM precision in force: `auto` by default, which timed f32 and every bf16 kernel
+    // here and took the fastest that passed its self-check.
+    let parameters = &meta["parameters"];
+    let kernel = parameters["kernel"].as_str().unwrap();
+    let here: Vec<&str> = unidwm::bf16::features()
         .kernels()
-        .first()
-        .map_or("f32", |k| k.name());
-    assert_eq!(meta["parameters"]["kernel"], kernel);
+        .iter()
+        .map(|k| k.name())
+        .collect();
+    assert!(kernel == "f32" || here.contains(&kernel), "{parameters}");
     let precision = if kernel == "f32" { "f32" } else { "bf16" };
-    assert_eq!(meta["parameters"]["precision"], precision);
+    assert_eq!(parameters["precision"], precision);
+    assert_eq!(parameters["kernels"]["kernel"], kernel, "{parameters}");
+    assert_eq!(parameters["kernels"]["self_check"]["passed"], true);
+    assert_eq!(
+        parameters["kernels"]["candidates"].as_array().map(Vec::len),
+        Some(1 + here.len()),
+        "{parameters}"
+    );
 
     // Two batch items at a quarter of the model's size: resized by the server.
     let small = image::imageops::resize(

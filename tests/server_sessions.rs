@@ -359,8 +359,10 @@ async fn a_drive_stream_ends_cleanly_on_shutdown() {
     tx.send(message(0)).await.unwrap();
     assert!(inbound.message().await.unwrap().is_some());
     tx.send(message(1)).await.unwrap();
+    // Time for the second push to reach the server, which then works on it (or has answered it).
+    tokio::time::sleep(Duration::from_millis(300)).await;
     server.terminate();
-    // Whatever was in flight is answered; then the stream ends without an error.
+    // The push in flight is answered; then the stream ends without an error.
     let mut answers = 0;
     loop {
         match inbound.message().await {
@@ -369,7 +371,10 @@ async fn a_drive_stream_ends_cleanly_on_shutdown() {
             Err(e) => panic!("the stream ended with an error: {e}"),
         }
     }
-    assert!(answers <= 1);
+    assert_eq!(
+        answers, 1,
+        "the push sent before SIGTERM is answered, nothing after it"
+    );
     let status = server
         .wait_exit(Duration::from_secs(30))
         .expect("the server exits");

@@ -5,10 +5,6 @@ mod server_support;
 
 use serde_json::{json, Value};
 use server_support::{form, Server};
-use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-use tonic_reflection::pb::v1::ServerReflectionRequest;
 use unidwm::server::proto::inference::{self as oip, model_config::SchedulingChoice};
 use unidwm::server::proto::unidwm as pb;
 
@@ -185,25 +181,34 @@ async fn statistics_count_what_the_engine_ran() {
     }
 }
 
-/// The service names listed by gRPC reflection on `server`.
-async fn reflected_services(server: &Server) -> Vec<String> {
-    let mut client = ServerReflectionClient::new(server.channel().await);
-    let request = ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    };
-    let mut replies = client
-        .server_reflection_info(one_message(request))
-        .await
-        .unwrap()
-        .into_inner();
-    let reply = replies.message().await.unwrap().unwrap();
-    match reply.message_response {
-        Some(MessageResponse::ListServicesResponse(list)) => {
-            list.service.into_iter().map(|s| s.name).collect()
+/// The service names listed by gRPC reflection on `server`, over the reflection protocol's
+/// package `$pb` (`v1` or `v1alpha`: the same messages in two packages, so one body for both).
+macro_rules! reflected_services {
+    ($server:expr, $pb:ident) => {{
+        use tonic_reflection::pb::$pb::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::$pb::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::$pb::server_reflection_response::MessageResponse;
+        use tonic_reflection::pb::$pb::ServerReflectionRequest;
+        let mut client = ServerReflectionClient::new($server.channel().await);
+        let request = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut replies = client
+            .server_reflection_info(one_message(request))
+            .await
+            .unwrap()
+            .into_inner();
+        let reply = replies.message().await.unwrap().unwrap();
+        match reply.message_response {
+            Some(MessageResponse::ListServicesResponse(list)) => list
+                .service
+                .into_iter()
+                .map(|s| s.name)
+                .collect::<Vec<String>>(),
+            other => panic!("not a service list: {other:?}"),
         }
-        other => panic!("not a service list: {other:?}"),
-    }
+    }};
 }
 
 /// A stream holding only `item`: the requests of a streaming call that sends one message.
@@ -212,16 +217,34 @@ fn one_message<T: Send + 'static>(item: T) -> impl futures_util::Stream<Item = T
 }
 
 #[tokio::test]
-async fn reflection_lists_every_service() {
+async fn reflection_lists_every_service_over_v1_and_v1alpha() {
     let server = Server::start(&[]).await;
-    let services = reflected_services(&server).await;
+    // Python's grpcio-reflection, older grpcurl and Postman ask v1alpha; newer clients v1.
+    let over_v1 = reflected_services!(server, v1);
+    let over_v1alpha = reflected_services!(server, v1alpha);
     for s in [
         "unidwm.v1.WorldModel",
         "inference.GRPCInferenceService",
         "grpc.health.v1.Health",
     ] {
-        assert!(services.iter().any(|n| n == s), "{s} in {services:?}");
+        assert!(over_v1.iter().any(|n| n == s), "{s} in {over_v1:?}");
     }
+    // Each lists the same services, and itself as the reflection service.
+    let without_reflection = |names: &[String]| -> Vec<String> {
+        let mut kept: Vec<String> = names
+            .iter()
+            .filter(|n| !n.starts_with("grpc.reflection."))
+            .cloned()
+            .collect();
+        kept.sort();
+        kept
+    };
+    assert_eq!(
+        without_reflection(&over_v1),
+        without_reflection(&over_v1alpha)
+    );
+    assert!(over_v1.contains(&"grpc.reflection.v1.ServerReflection".to_string()));
+    assert!(over_v1alpha.contains(&"grpc.reflection.v1alpha.ServerReflection".to_string()));
 }
 
 #[tokio::test]
@@ -270,7 +293,6 @@ async fn single_port_serves_http_and_grpc_on_one_port() {
         h.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
-    assert!(reflected_services(&server)
-        .await
-        .contains(&"unidwm.v1.WorldModel".to_string()));
+    let services = reflected_services!(server, v1);
+    assert!(services.contains(&"unidwm.v1.WorldModel".to_string()));
 }

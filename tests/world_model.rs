@@ -575,9 +575,15 @@ fn init_save_load_round_trip() {
         fresh.reconstruct(&req.reconstruct()).unwrap()
     );
     // The same counts from the directory as from the preset.
-    let from_dir = unidwm(&["info", "--model", dir.to_str().unwrap()]);
-    let from_preset = unidwm(&["info", "--preset", "tiny"]);
-    assert_eq!(from_dir.stdout, from_preset.stdout);
+    // (The kernel report's measured speeds differ from run to run: compared apart.)
+    let counts = |args: &[&str]| -> serde_json::Value {
+        let mut v: serde_json::Value = serde_json::from_str(&unidwm(args).stdout).unwrap();
+        let report = v.as_object_mut().unwrap().remove("kernels").unwrap();
+        assert_eq!(report["self_check"]["passed"], true, "{report}");
+        v
+    };
+    let from_dir = counts(&["info", "--model", dir.to_str().unwrap()]);
+    assert_eq!(from_dir, counts(&["info", "--preset", "tiny"]));
 }
 
 #[test]

@@ -52,6 +52,9 @@ def check_kustomize(problems):
             kubernetes_validate.validate(d, K8S_VERSION, strict=True)
         except kubernetes_validate.ValidationError as e:
             problems.append(f"{name}: {e.message} at {'.'.join(map(str, e.path))}")
+    service = next(d for d in docs if d["kind"] == "Service")
+    if service["spec"].get("sessionAffinity") != "ClientIP":
+        problems.append("Service: sessionAffinity must be ClientIP (sessions live in a replica)")
     deployment = next(d for d in docs if d["kind"] == "Deployment")
     pod = deployment["spec"]["template"]["spec"]
     env = {e["name"]: e["value"] for e in pod["containers"][0]["env"]}

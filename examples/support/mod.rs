@@ -31,9 +31,8 @@ pub async fn serve(extra: &[String], ready_within: Duration) -> String {
     ];
     argv.extend_from_slice(extra);
     let serve = Serve::parse_from(argv);
-    std::thread::spawn(move || {
-        unidwm::server::serve(serve.args, unidwm::bf16::Compute::F32).expect("server")
-    });
+    let f32 = unidwm::selection::choose(unidwm::bf16::Precision::F32, &[]).expect("f32 runs");
+    std::thread::spawn(move || unidwm::server::serve(serve.args, f32).expect("server"));
     let base = format!("http://127.0.0.1:{http}");
     let client = reqwest::Client::new();
     let deadline = Instant::now() + ready_within;

@@ -56,6 +56,13 @@ pub struct EvalArgs {
     pictures: Option<PathBuf>,
 }
 
+impl EvalArgs {
+    /// The model directory evaluated; `None` for the embedded default.
+    pub fn model_dir(&self) -> Option<&std::path::Path> {
+        self.model.as_deref()
+    }
+}
+
 /// The `--seeds` help, spelled from the seed ranges themselves.
 fn seeds_help() -> String {
     use unidwm_sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};

@@ -12,11 +12,13 @@ use unidwm_core::camera::CameraConfig;
 use unidwm_core::domain::{DrivingCommand, EgoInput};
 use unidwm_core::rng::Rng;
 use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::selection::KernelChoice;
 use unidwm_models::world_model::{
     model_static_arch, parameter_counts, preset_static_encoder, Component, StaticEncoderArch,
     WorldModel, WorldModelConfig,
 };
 use unidwm_runtime::export::{reconstruction_npz, reconstruction_ply};
+use unidwm_runtime::info::kernel_report;
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::{
     validate, History, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
@@ -120,10 +122,36 @@ pub enum WorldCommand {
     },
 }
 
-/// Runs one `unidwm world` command, its models built to run at `compute`.
-pub fn run(cmd: WorldCommand, compute: Compute) -> Result<()> {
+impl WorldCommand {
+    /// The model directory the command loads, if it names one.
+    pub fn model_dir(&self) -> Option<&Path> {
+        match self {
+            WorldCommand::Info { model, .. } => model.as_deref(),
+            WorldCommand::Pack { model, .. } => Some(model),
+            WorldCommand::Plan(r)
+            | WorldCommand::Reconstruct { request: r, .. }
+            | WorldCommand::Predict { request: r, .. } => r.model.as_deref(),
+            WorldCommand::Init { .. } | WorldCommand::BenchWorld { .. } => None,
+        }
+    }
+
+    /// The preset the command builds, if it names one.
+    pub fn preset(&self) -> Option<&str> {
+        match self {
+            WorldCommand::Info { preset, .. } => preset.as_deref(),
+            WorldCommand::Init { preset, .. } | WorldCommand::BenchWorld { preset, .. } => {
+                Some(preset)
+            }
+            _ => None,
+        }
+    }
+}
+
+/// Runs one `unidwm world` command, its models built to run on the chosen kernel.
+pub fn run(cmd: WorldCommand, kernels: &KernelChoice) -> Result<()> {
+    let compute = kernels.compute;
     match cmd {
-        WorldCommand::Info { preset, model } => info(preset.as_deref(), model.as_deref(), compute),
+        WorldCommand::Info { preset, model } => info(preset.as_deref(), model.as_deref(), kernels),
         WorldCommand::Init {
             preset,
             out,
@@ -181,13 +209,13 @@ fn preset_camera(preset: &str) -> Option<CameraConfig> {
     matches!(preset, "tiny" | "sim").then_some(unidwm_sim::FRONT_CAMERA)
 }
 
-fn preset_config(preset: &str) -> Result<(WorldModelConfig, StaticEncoderArch)> {
+pub fn preset_config(preset: &str) -> Result<(WorldModelConfig, StaticEncoderArch)> {
     let arch = preset_static_encoder(preset)?;
     let cfg = WorldModelConfig::preset(preset, &arch, "static_encoder", preset_camera(preset))?;
     Ok((cfg, arch))
 }
 
-fn info(preset: Option<&str>, model: Option<&Path>, compute: Compute) -> Result<()> {
+fn info(preset: Option<&str>, model: Option<&Path>, kernels: &KernelChoice) -> Result<()> {
     let (cfg, arch) = match (preset, model) {
         (_, Some(dir)) => model_static_arch(dir)?,
         (Some(p), None) => preset_config(p)?,
@@ -203,11 +231,12 @@ fn info(preset: Option<&str>, model: Option<&Path>, compute: Compute) -> Result<
         })
         .collect();
     println!(
-        "{{\"preset\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\"}}",
+        "{{\"preset\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\",\"kernels\":{}}}",
         to_json(&cfg.preset)?,
         components.join(","),
-        compute.precision_name(),
-        compute.kernel_name()
+        kernels.compute.precision_name(),
+        kernels.compute.kernel_name(),
+        kernel_report(kernels)
     );
     Ok(())
 }

@@ -321,60 +321,95 @@ fn drive_request(m: pb::DriveRequest) -> Result<RawRequest, ApiError> {
     })
 }
 
-/// Answers a `Drive` stream's messages in order until the client closes it, a message is bad,
-/// or the server drains (the push in flight is answered first). The session ends with it.
-async fn drive_session(
-    state: AppState,
-    id: String,
-    mut inbound: tonic::Streaming<pb::DriveRequest>,
+/// What a `Drive` stream does with each message; the order, the panic guard and the draining
+/// are [`answer_in_order`]'s, the same for every stream.
+trait DriveSteps: Send {
+    /// The answer to one message.
+    fn answer(
+        &mut self,
+        m: pb::DriveRequest,
+    ) -> impl std::future::Future<Output = Result<pb::DriveResponse, ApiError>> + Send;
+    /// Resolves once the server starts draining.
+    fn draining(&self) -> impl std::future::Future<Output = ()> + Send;
+}
+
+/// Answers a stream's messages in order until the client closes it, a message is bad or
+/// panics (answered INTERNAL, as a unary call would be), or the server drains (the message in
+/// flight is answered first).
+async fn answer_in_order<S>(
+    id: &str,
+    mut inbound: S,
+    steps: &mut impl DriveSteps,
     out: tokio::sync::mpsc::Sender<Result<pb::DriveResponse, Status>>,
-) {
-    let mut session: Option<String> = None;
+) where
+    S: futures_util::Stream<Item = Result<pb::DriveRequest, Status>> + Unpin,
+{
+    use futures_util::StreamExt;
     loop {
         let message = tokio::select! {
-            m = inbound.message() => m,
-            _ = wait_draining(&state) => break,
+            m = inbound.next() => m,
+            _ = steps.draining() => break,
         };
-        let m = match message {
-            Ok(Some(m)) => m,
-            Ok(None) | Err(_) => break,
-        };
-        let answer = caught(&id, async {
-            let engine = state.engine()?;
-            let sid = match &session {
-                Some(sid) => sid.clone(),
-                None => {
-                    let command = unidwm_runtime::request::parse_command(Some(&m.command))?;
-                    let created = state.sessions.create(command, None)?;
-                    session = Some(created.id.clone());
-                    created.id
-                }
-            };
-            let handle = state.sessions.get(&sid)?;
-            let pushed = push(engine, &handle, drive_request(m)?).await?;
-            Ok::<_, ApiError>(pb::DriveResponse {
-                trajectory: Some(trajectory(&pushed.plan.trajectory)),
-                frames_in_window: pushed.frames_in_window as u32,
-            })
-        })
-        .await;
+        let Some(Ok(m)) = message else { break };
+        let answer = caught(id, steps.answer(m)).await;
         let failed = answer.is_err();
         let sent = out
-            .send(answer.map_err(|e| e.with_request_id(&id).into()))
+            .send(answer.map_err(|e| e.with_request_id(id).into()))
             .await;
         if failed || sent.is_err() {
             break;
         }
     }
-    if let Some(sid) = session {
-        state.sessions.remove(&sid, EndReason::Closed);
+}
+
+/// A `Drive` stream's session: opened by the first message (whose command it keeps), one push
+/// per message, closed when the stream ends.
+struct SessionSteps {
+    state: AppState,
+    session: Option<String>,
+}
+
+impl DriveSteps for SessionSteps {
+    async fn answer(&mut self, m: pb::DriveRequest) -> Result<pb::DriveResponse, ApiError> {
+        let engine = self.state.engine()?;
+        let sid = match &self.session {
+            Some(sid) => sid.clone(),
+            None => {
+                let command = unidwm_runtime::request::parse_command(Some(&m.command))?;
+                let created = self.state.sessions.create(command, None)?;
+                self.session = Some(created.id.clone());
+                created.id
+            }
+        };
+        let handle = self.state.sessions.get(&sid)?;
+        let pushed = push(engine, &handle, drive_request(m)?).await?;
+        Ok(pb::DriveResponse {
+            trajectory: Some(trajectory(&pushed.plan.trajectory)),
+            frames_in_window: pushed.frames_in_window as u32,
+        })
+    }
+
+    async fn draining(&self) {
+        while !self.state.is_draining() {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
     }
 }
 
-/// Resolves once the server starts draining.
-async fn wait_draining(state: &AppState) {
-    while !state.is_draining() {
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+/// Serves one `Drive` stream; its session ends with it.
+async fn drive_session(
+    state: AppState,
+    id: String,
+    inbound: tonic::Streaming<pb::DriveRequest>,
+    out: tokio::sync::mpsc::Sender<Result<pb::DriveResponse, Status>>,
+) {
+    let mut steps = SessionSteps {
+        state,
+        session: None,
+    };
+    answer_in_order(&id, inbound, &mut steps, out).await;
+    if let Some(sid) = steps.session {
+        steps.state.sessions.remove(&sid, EndReason::Closed);
     }
 }
 
@@ -692,5 +727,77 @@ mod tests {
         assert!(status.message().contains("req-7"), "{}", status.message());
         assert!(!status.message().contains("secret"), "{}", status.message());
         assert_eq!(status.metadata().get(REQUEST_ID_HEADER).unwrap(), "req-7");
+    }
+
+    /// A stream whose `panic_at`-th message panics (None: never), and never drains.
+    struct Scripted {
+        panic_at: Option<u32>,
+        seen: u32,
+    }
+
+    impl DriveSteps for Scripted {
+        async fn answer(&mut self, _m: pb::DriveRequest) -> Result<pb::DriveResponse, ApiError> {
+            self.seen += 1;
+            if Some(self.seen) == self.panic_at {
+                panic!("secret detail of a failed push");
+            }
+            Ok(pb::DriveResponse {
+                trajectory: None,
+                frames_in_window: self.seen,
+            })
+        }
+
+        async fn draining(&self) {
+            std::future::pending::<()>().await
+        }
+    }
+
+    /// The answers a stream of four messages gets.
+    async fn drive_four(panic_at: Option<u32>) -> Vec<Result<u32, Status>> {
+        let inbound = futures_util::stream::iter((0..4).map(|_| Ok(pb::DriveRequest::default())));
+        let (tx, mut rx) = tokio::sync::mpsc::channel(8);
+        let task = tokio::spawn(async move {
+            let mut steps = Scripted { panic_at, seen: 0 };
+            answer_in_order("req-9", inbound, &mut steps, tx).await;
+        });
+        let mut answers = Vec::new();
+        while let Some(a) = rx.recv().await {
+            answers.push(a.map(|r| r.frames_in_window));
+        }
+        task.await.expect("the stream's task itself does not panic");
+        answers
+    }
+
+    /// A push that panics ends its own stream with INTERNAL (its text in the log only), after
+    /// the answers before it; a stream beside it gets every answer.
+    #[tokio::test]
+    async fn a_panicking_push_ends_its_stream_with_internal_and_others_go_on() {
+        let (failing, healthy) = tokio::join!(drive_four(Some(2)), drive_four(None));
+        assert_eq!(failing.len(), 2, "{failing:?}");
+        assert_eq!(failing[0].as_ref().ok(), Some(&1));
+        let status = failing[1].as_ref().unwrap_err();
+        assert_eq!(status.code(), tonic::Code::Internal);
+        assert!(status.message().contains("req-9"), "{}", status.message());
+        assert!(!status.message().contains("secret"), "{}", status.message());
+        let healthy: Vec<u32> = healthy.into_iter().map(|a| a.unwrap()).collect();
+        assert_eq!(healthy, [1, 2, 3, 4]);
+    }
+
+    /// The Python client's gRPC messages come from this descriptor of unidwm.proto; it must be
+    /// the one this server was built with. `UNIDWM_BLESS=1 cargo test python_clients` writes it.
+    #[test]
+    fn the_python_clients_descriptor_is_the_servers() {
+        const BUILT: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/unidwm_world_model.desc"));
+        let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("clients/python/src/unidwm_client/unidwm.desc");
+        if std::env::var_os("UNIDWM_BLESS").is_some() {
+            std::fs::write(&shipped, BUILT).unwrap();
+        }
+        let on_disk = std::fs::read(&shipped).unwrap_or_default();
+        assert!(
+            on_disk == BUILT,
+            "{} differs from proto/unidwm.proto as built: run UNIDWM_BLESS=1 cargo test python_clients",
+            shipped.display()
+        );
     }
 }

@@ -53,7 +53,8 @@ use sessions::{SessionSettings, Sessions};
 use telemetry::MODEL_INFO;
 use unidwm_core::domain::EgoInput;
 use unidwm_core::error::{Error, Result};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::selection::KernelChoice;
+use unidwm_runtime::info::kernel_report;
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::{History, PlanRequest, Sampling};
 
@@ -121,9 +122,9 @@ impl AppState {
     }
 }
 
-/// Runs the server until SIGTERM or Ctrl-C, then drains.
-/// Serves the model of `args`, its layers built to run at `compute`, until a shutdown signal.
-pub fn serve(args: ServeArgs, compute: Compute) -> Result<()> {
+/// Serves the model of `args`, its layers built to run on the chosen kernel, until SIGTERM or
+/// Ctrl-C, then drains.
+pub fn serve(args: ServeArgs, kernels: KernelChoice) -> Result<()> {
     telemetry::init_logging(args.log_format);
     if let Some(n) = args.threads.filter(|n| *n > 0) {
         // Candle's CPU kernels size their pools from this variable and rayon's global pool.
@@ -137,7 +138,7 @@ pub fn serve(args: ServeArgs, compute: Compute) -> Result<()> {
         .thread_name("unidwm-io")
         .build()
         .map_err(|e| Error::internal(format!("could not start the async runtime: {e}")))?;
-    runtime.block_on(run(args, compute))
+    runtime.block_on(run(args, kernels))
 }
 
 async fn bind(addr: std::net::SocketAddr, flag: &str) -> Result<tokio::net::TcpListener> {
@@ -147,15 +148,16 @@ async fn bind(addr: std::net::SocketAddr, flag: &str) -> Result<tokio::net::TcpL
 }
 
 /// Loads the model, runs the warm-up plans and describes it (on a blocking thread).
-fn load(args: &ServeArgs, compute: Compute) -> Result<(Pipeline, ModelInfo)> {
+fn load(args: &ServeArgs, kernels: &KernelChoice) -> Result<(Pipeline, ModelInfo)> {
     let start = Instant::now();
-    let model = load_model(args.model.as_deref(), &Device::Cpu, compute)?;
+    let model = load_model(args.model.as_deref(), &Device::Cpu, kernels.compute)?;
     let pipeline = Pipeline::new(model);
     let (preset, source) = match &args.model {
         Some(dir) => (pipeline.config().preset.clone(), dir.display().to_string()),
         None => (EMBEDDED_PRESET.to_string(), "embedded".to_string()),
     };
-    let info = ModelInfo::of(&pipeline, &preset, &source);
+    let mut info = ModelInfo::of(&pipeline, &preset, &source);
+    info.kernels = kernel_report(kernels);
     tracing::info!(seconds = start.elapsed().as_secs_f64(), "model loaded");
     metrics::gauge!(MODEL_INFO, "name" => info.name.clone(),
         "preset" => info.preset.clone(),
@@ -308,9 +310,9 @@ async fn serve_listeners(
 
 /// Loads the model, then runs the engine; resolves when the engine stops (an error if it
 /// stopped on its own: a server without its model or engine cannot serve).
-async fn engine_lifetime(args: ServeArgs, compute: Compute, state: AppState) -> Result<()> {
+async fn engine_lifetime(args: ServeArgs, kernels: KernelChoice, state: AppState) -> Result<()> {
     let settings = args.engine_settings();
-    let (pipeline, info) = tokio::task::spawn_blocking(move || load(&args, compute))
+    let (pipeline, info) = tokio::task::spawn_blocking(move || load(&args, &kernels))
         .await
         .map_err(|e| Error::internal(format!("model loading failed: {e}")))??;
     let (engine, worker) = Engine::start(pipeline, info, settings)
@@ -325,14 +327,14 @@ async fn engine_lifetime(args: ServeArgs, compute: Compute, state: AppState) -> 
     }
 }
 
-async fn run(args: ServeArgs, compute: Compute) -> Result<()> {
+async fn run(args: ServeArgs, kernels: KernelChoice) -> Result<()> {
     let listeners = listen(&args).await?;
     let state = app_state(&args, &listeners);
     spawn_session_sweeper(state.sessions.clone());
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     spawn_signal_handler(&state, shutdown_tx.clone());
     let servers = serve_listeners(&args, listeners, &state, shutdown_rx.clone());
-    let engine = engine_lifetime(args.clone(), compute, state.clone());
+    let engine = engine_lifetime(args.clone(), kernels, state.clone());
     tokio::pin!(engine);
     let grace = Duration::from_secs_f64(args.shutdown_grace_s.max(0.0));
     let deadline = async {

@@ -18,8 +18,8 @@ use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm_runtime::export::f32_le_bytes;
 use unidwm_runtime::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
 use unidwm_runtime::request::{
-    quote, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions, RawRequest,
-    ReconstructRequest, TaskInput, TaskKind,
+    quote, quote_shape, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
+    RawRequest, ReconstructRequest, TaskInput, TaskKind,
 };
 
 /// The extensions this server implements (OIP server metadata).
@@ -180,7 +180,8 @@ pub fn metadata_json(info: &ModelInfo) -> Value {
         "inputs": specs(input_specs()),
         "outputs": specs(output_specs(info)),
         "parameters": {"preset": info.preset, "trained": info.trained, "source": info.source,
-                       "precision": info.precision, "kernel": info.kernel},
+                       "precision": info.precision, "kernel": info.kernel,
+                       "kernels": info.kernels},
     })
 }
 
@@ -245,8 +246,8 @@ pub fn element_count(name: &str, shape: &[i64]) -> Result<usize, ApiError> {
             ApiError::unprocessable(
                 name,
                 format!(
-                    "{name}: shape {:?} has a negative dimension or too many elements",
-                    &shape[..shape.len().min(8)]
+                    "{name}: shape {} has a negative dimension or too many elements",
+                    quote_shape(shape)
                 ),
             )
         })
@@ -259,8 +260,9 @@ fn dims(t: &InTensor, rank: &[usize]) -> Result<Vec<usize>, ApiError> {
         return Err(ApiError::unprocessable(
             &t.name,
             format!(
-                "{}: shape {:?} is not of rank {rank:?} with non-negative dimensions",
-                t.name, t.shape
+                "{}: shape {} is not of rank {rank:?} with non-negative dimensions",
+                t.name,
+                quote_shape(&t.shape)
             ),
         ));
     }
@@ -270,10 +272,10 @@ fn dims(t: &InTensor, rank: &[usize]) -> Result<Vec<usize>, ApiError> {
         return Err(ApiError::bad_request(
             &t.name,
             format!(
-                "{}: {} values for shape {:?}",
+                "{}: {} values for shape {}",
                 t.name,
                 t.data.len(),
-                t.shape
+                quote_shape(&t.shape)
             ),
         ));
     }
@@ -759,5 +761,18 @@ mod tests {
             data: Data::U8(Vec::new()),
         };
         assert_eq!(dims(&t, &[5]).unwrap_err().kind, ErrorKind::BadRequest);
+    }
+
+    #[test]
+    fn a_long_shape_is_quoted_by_its_prefix() {
+        let t = InTensor {
+            name: "FRAMES".into(),
+            datatype: "UINT8".into(),
+            shape: vec![1; 100_000],
+            data: Data::U8(Vec::new()),
+        };
+        let e = dims(&t, &[5]).unwrap_err();
+        assert!(e.message.len() < 200, "{}", e.message);
+        assert!(e.message.contains("(100000 dimensions)"), "{}", e.message);
     }
 }

@@ -3,12 +3,15 @@ target/release) on free loopback ports, and makes a `unidwm sim` sequence."""
 
 import json
 import os
+import socket
 import subprocess
 import time
 from pathlib import Path
 
 import httpx
 import pytest
+
+from unidwm_client import Client
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -23,10 +26,18 @@ def binary() -> str:
     pytest.exit("no unidwm binary: run `cargo build` or set UNIDWM_BIN", returncode=2)
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 class Server:
-    def __init__(self, *args: str):
+    """`unidwm serve` on the given loopback addresses (free ports by default)."""
+
+    def __init__(self, *args: str, addr: str = "127.0.0.1:0", grpc_addr: str = "127.0.0.1:0"):
         self.proc = subprocess.Popen(
-            [binary(), "serve", "--addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", *args],
+            [binary(), "serve", "--addr", addr, "--grpc-addr", grpc_addr, *args],
             stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
             env={**os.environ, "RUST_LOG": "warn"},
         )
@@ -44,6 +55,11 @@ class Server:
             time.sleep(0.05)
         self.stop()
         raise RuntimeError("the server was not ready within 120 s")
+
+    def kill(self):
+        """SIGKILL, as a crash or an evicted pod: nothing is drained or saved."""
+        self.proc.kill()
+        self.proc.wait(30)
 
     def stop(self):
         self.proc.terminate()
@@ -68,3 +84,9 @@ def sequence(tmp_path_factory):
                    check=True, stdout=subprocess.DEVNULL)
     meta = json.loads((out / "sequence.json").read_text())
     return {"dir": out, "frames": [out / f for f in meta["frames"]], "meta": meta}
+
+
+@pytest.fixture()
+def client(server):
+    with Client(server.http) as c:
+        yield c

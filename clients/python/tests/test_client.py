@@ -11,12 +11,6 @@ from unidwm_client import AsyncClient, Client, Trajectory, UniDWMError
 H, W = 64, 112  # the embedded model's input size: outputs come at it
 
 
-@pytest.fixture()
-def client(server):
-    with Client(server.http) as c:
-        yield c
-
-
 def test_health_and_metadata(client):
     assert client.health() == {"live": True, "ready": True}
     meta = client.metadata()

@@ -5,6 +5,9 @@
 /// Characters of a user's input quoted back in an error message.
 const QUOTE_CHARS: usize = 100;
 
+/// Dimensions of a client's shape quoted back in an error message.
+const QUOTE_DIMS: usize = 8;
+
 /// Whose mistake a refused request is, which decides its status (400 or 422).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Refusal {
@@ -48,4 +51,36 @@ pub fn quote(text: &str) -> String {
         s.push_str("...");
     }
     s
+}
+
+/// A client's shape for an error message: its first [`QUOTE_DIMS`] dimensions, and how many
+/// there are in all when that is more (a shape is as long as the client makes it).
+pub fn quote_shape<T: std::fmt::Debug>(shape: &[T]) -> String {
+    let shown: Vec<String> = shape
+        .iter()
+        .take(QUOTE_DIMS)
+        .map(|d| format!("{d:?}"))
+        .collect();
+    if shape.len() > QUOTE_DIMS {
+        format!("[{}, ... ({} dimensions)]", shown.join(", "), shape.len())
+    } else {
+        format!("[{}]", shown.join(", "))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_input_is_quoted_by_its_prefix() {
+        assert_eq!(quote("abc"), "abc");
+        assert_eq!(quote(&"x".repeat(500)).len(), QUOTE_CHARS + 3);
+        assert_eq!(quote_shape(&[1, 2, 3]), "[1, 2, 3]");
+        let long: Vec<i64> = (0..10_000).collect();
+        assert_eq!(
+            quote_shape(&long),
+            "[0, 1, 2, 3, 4, 5, 6, 7, ... (10000 dimensions)]"
+        );
+    }
 }

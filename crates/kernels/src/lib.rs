@@ -7,5 +7,6 @@ pub mod bf16;
 pub mod conv;
 mod cpu;
 pub mod ops;
+pub mod selection;
 mod simd;
 pub mod testing;

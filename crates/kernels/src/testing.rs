@@ -51,3 +51,22 @@ pub fn uniform(shape: &[usize], seed: u64, half_width: f32) -> Tensor {
         .collect();
     Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
 }
+
+/// Runs `check` on every compute path this CPU has, f32 and each bf16 kernel, and prints a
+/// `SKIPPED` line (visible with `--nocapture`, and in the output of a failing run) for each
+/// path this build has that the CPU lacks: a kernel test never passes silently on a machine
+/// that could not run its subject, and never leaves out a kernel the machine has.
+pub fn each_compute(test: &str, mut check: impl FnMut(crate::bf16::Compute)) {
+    let here = crate::bf16::features().kernels();
+    for compute in crate::selection::ALL_COMPUTES {
+        match compute.kernel() {
+            Some(k) if !here.contains(&k) => {
+                println!(
+                    "SKIPPED {test} on {}: this CPU (or its OS) lacks it",
+                    k.name()
+                );
+            }
+            _ => check(compute),
+        }
+    }
+}

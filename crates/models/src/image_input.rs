@@ -85,8 +85,19 @@ pub fn decode_image(bytes: &[u8], name: &str) -> Result<RgbImage> {
         return decode_jpeg(bytes).map_err(image_error);
     }
     let decoded = image::load_from_memory_with_format(bytes, format)
-        .map_err(|e| image_error(e.to_string()))?;
+        .map_err(|e| image_error(png_error(e)))?;
     Ok(decoded.into_rgb8())
+}
+
+/// A PNG decoder's error in words: data that ends early (the png crate's `UnexpectedEof`, which
+/// the image crate passes on as an I/O error) is said to be truncated, as for a JPEG.
+fn png_error(e: image::ImageError) -> String {
+    match e {
+        image::ImageError::IoError(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
+            "truncated PNG data".to_string()
+        }
+        other => other.to_string(),
+    }
 }
 
 /// Decodes a JPEG with libjpeg-turbo's decoder (islow IDCT, fancy upsampling: its defaults),

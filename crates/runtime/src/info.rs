@@ -1,6 +1,9 @@
 //! What the served model is: its name, preset, input size, precision and default step
 //! counts, as the engine's admission, the metrics and every transport's metadata read it.
 
+use serde_json::{json, Value};
+use unidwm_kernels::selection::KernelChoice;
+
 use crate::pipeline::Pipeline;
 use crate::request::ModelLimits;
 
@@ -23,6 +26,8 @@ pub struct ModelInfo {
     /// GEMM precision: `f32` or `bf16` (see `unidwm_kernels::bf16`), and its kernel.
     pub precision: String,
     pub kernel: String,
+    /// How the kernel was chosen ([`kernel_report`]); null when not known.
+    pub kernels: Value,
     /// Default Euler steps of the trajectory and frame DiTs (what a request without `steps`
     /// costs).
     pub trajectory_steps: usize,
@@ -45,6 +50,7 @@ impl ModelInfo {
             interval_s: cfg.trajectory.interval_s,
             precision: pipeline.model().compute.precision_name().to_string(),
             kernel: pipeline.model().compute.kernel_name().to_string(),
+            kernels: Value::Null,
             trajectory_steps: cfg.sampling.trajectory_steps,
             frame_steps: cfg.sampling.frame_steps,
         }
@@ -53,5 +59,37 @@ impl ModelInfo {
     /// What the request contract checks requests against, with the default pixel limit.
     pub fn limits(&self) -> ModelLimits {
         ModelLimits::new(self.history_frames, (self.height, self.width))
+    }
+}
+
+/// The kernel choice as `unidwm info` and the model metadata report it: the CPU and the
+/// instruction sets used, each timed candidate's GFLOP/s, what runs, and the self-check.
+pub fn kernel_report(choice: &KernelChoice) -> Value {
+    let candidates: Vec<Value> = choice
+        .candidates
+        .iter()
+        .map(|c| json!({"kernel": c.compute.kernel_name(), "gflops": round2(c.gflops)}))
+        .collect();
+    json!({
+        "cpu": {"model": choice.cpu.model, "features": choice.cpu.features},
+        "requested": choice.requested.name(),
+        "precision": choice.compute.precision_name(),
+        "kernel": choice.compute.kernel_name(),
+        "candidates": candidates,
+        "self_check": {
+            "kernel": choice.self_check.compute.kernel_name(),
+            "passed": choice.self_check.passed,
+            "worst_fraction_of_bound": round2(choice.self_check.worst_fraction_of_bound),
+        },
+        "fallback": choice.fallback,
+    })
+}
+
+/// Two decimals, for a report read by people (and a finite number for JSON).
+fn round2(x: f64) -> f64 {
+    if x.is_finite() {
+        (x * 100.0).round() / 100.0
+    } else {
+        f64::MAX
     }
 }

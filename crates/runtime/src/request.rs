@@ -7,7 +7,7 @@
 use image::RgbImage;
 
 use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
-pub use unidwm_core::refusal::{quote, Refusal, RequestError};
+pub use unidwm_core::refusal::{quote, quote_shape, Refusal, RequestError};
 use unidwm_models::image_input::{decode_image, image_size, ModelFrame};
 
 /// Most future frames one predict request may ask for.

@@ -9,6 +9,8 @@ from __future__ import annotations
 import base64
 import io
 import json
+import uuid
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
 
@@ -107,6 +109,7 @@ class Call:
     data: Optional[Dict[str, str]] = None
     json: Any = None
     ok: Sequence[int] = (200,)
+    headers: Dict[str, str] = field(default_factory=dict)
 
 
 def _options(**values: Any) -> Dict[str, Any]:
@@ -125,6 +128,67 @@ def _json(r: httpx.Response) -> Any:
 
 def _plan(r: httpx.Response) -> Trajectory:
     return trajectory(r.json()["trajectory"])
+
+
+def _pushed(r: httpx.Response) -> "tuple[Trajectory, int]":
+    v = r.json()
+    return trajectory(v["trajectory"]), int(v["frames_in_window"])
+
+
+@dataclass(frozen=True)
+class _Sent:
+    """One push as it went over the wire (the frame encoded, the ego as JSON)."""
+
+    frame: bytes
+    ego: Optional[str]
+    command: Optional[str]
+    steps: Optional[int]
+    seed: Optional[int]
+
+    @staticmethod
+    def of(frame, ego=None, command=None, steps=None, seed=None) -> "_Sent":
+        if ego is not None and not isinstance(ego, Mapping) and np.asarray(ego).ndim != 1:
+            raise ValueError("a push carries one ego status")
+        return _Sent(encode_frame(frame), ego_json(ego), command, steps, seed)
+
+
+class _Window:
+    """The pushes in the server's window of a session, oldest first, to replay into a new
+    session when the server no longer knows the old one (it restarted, or the push reached
+    another replica). The server keeps the last frames (`frames_in_window` of them, each with
+    its ego status) and the last command named; a plan depends on nothing else, so replaying
+    them, each with the command in force when it was pushed, gives the new session the old
+    one's state. Replayed pushes ask for one trajectory step: their plans are thrown away."""
+
+    def __init__(self, command: Optional[str]) -> None:
+        self._command = command
+        self._sent: "deque[_Sent]" = deque()
+
+    def keep(self, sent: _Sent, frames_in_window: int) -> None:
+        self._command = sent.command or self._command
+        self._sent.append(_Sent(sent.frame, sent.ego, self._command, sent.steps, sent.seed))
+        while len(self._sent) > frames_in_window:
+            self._sent.popleft()
+
+    def replay(self) -> List[_Sent]:
+        return [_Sent(s.frame, s.ego, s.command, 1, s.seed) for s in self._sent]
+
+    def clear(self) -> None:
+        self._sent.clear()
+
+
+# Sent with every request of one session, for ingresses that route on a header (docs/deploy.md).
+SESSION_KEY_HEADER = "x-unidwm-session-key"
+
+
+def _keyed(call: Call, key: str) -> Call:
+    call.headers[SESSION_KEY_HEADER] = key
+    return call
+
+
+def _lost(e: UniDWMError) -> bool:
+    """The server answered that it does not know the session."""
+    return e.status == 404 and e.field == "session"
 
 
 def _npz(r: httpx.Response) -> Dict[str, np.ndarray]:
@@ -178,16 +242,17 @@ class _Calls:
     @staticmethod
     def open_session(command=None, ttl_s=None) -> Call:
         body = _options(command=command, ttl_s=ttl_s)
-        return Call("POST", "/v1/sessions", lambda r: r.json()["session_id"], json=body,
-                    ok=(201,))
+        return Call("POST", "/v1/sessions", _json, json=body, ok=(201,))
 
     @staticmethod
     def push(session_id, frame, ego=None, command=None, steps=None, seed=None) -> Call:
-        if ego is not None and not isinstance(ego, Mapping) and np.asarray(ego).ndim != 1:
-            raise ValueError("a push carries one ego status")
-        files, data = _form([encode_frame(frame)], ego_json(ego), command)
-        return Call("POST", f"/v1/sessions/{session_id}/frames", _plan,
-                    _options(steps=steps, seed=seed), files, data)
+        return _Calls.push_sent(session_id, _Sent.of(frame, ego, command, steps, seed))
+
+    @staticmethod
+    def push_sent(session_id, sent: "_Sent") -> Call:
+        files, data = _form([sent.frame], sent.ego, sent.command)
+        return Call("POST", f"/v1/sessions/{session_id}/frames", _pushed,
+                    _options(steps=sent.steps, seed=sent.seed), files, data)
 
     @staticmethod
     def close_session(session_id) -> Call:
@@ -224,7 +289,7 @@ class Client:
 
     def _run(self, call: Call) -> Any:
         r = self._http.request(call.method, call.path, params=call.params, files=call.files,
-                               data=call.data, json=call.json)
+                               data=call.data, json=call.json, headers=call.headers)
         return _answer(call, r)
 
     def plan(self, frames, ego=None, command=None, steps=None, seed=None) -> Trajectory:
@@ -245,9 +310,9 @@ class Client:
     def metadata(self) -> Dict[str, Any]:
         return self._run(_Calls.metadata())
 
-    def session(self, command=None, ttl_s=None) -> "Session":
+    def session(self, command=None, ttl_s=None, replay: bool = True) -> "Session":
         """A streaming session (`/v1/sessions`), as a context manager that closes it."""
-        return Session(self, command, ttl_s)
+        return Session(self, command, ttl_s, replay)
 
     def close(self) -> None:
         self._http.close()
@@ -262,25 +327,49 @@ class Client:
 class Session:
     """One car's stream: each `push` sends one frame (and its ego status) and returns the plan
     of the last frames in the window (`frames_in_window` of them, up to the model's history).
-    Opened on entering the `with` block (or at the first push), closed on leaving it."""
+    Opened on entering the `with` block (or at the first push), closed on leaving it.
 
-    def __init__(self, client: Client, command=None, ttl_s=None):
-        self._client, self._command, self._ttl = client, command, ttl_s
+    When the server answers that it does not know the session (it restarted, or the push
+    reached another replica), the session is opened anew and the frames of its window are
+    pushed again before this one (`replay=False` turns that off): that push is slower, and its
+    plan is the one the old session would have given. `replays` counts them."""
+
+    def __init__(self, client: Client, command=None, ttl_s=None, replay: bool = True):
+        self._client, self._command, self._ttl, self._replay = client, command, ttl_s, replay
+        self._window = _Window(command)
         self.id: Optional[str] = None
+        self.key = uuid.uuid4().hex
+        self.replays = 0
+        self.frames_in_window = 0
 
     def open(self) -> "Session":
         if self.id is None:
-            self.id = self._client._run(_Calls.open_session(self._command, self._ttl))
+            created = self._client._run(_keyed(_Calls.open_session(self._command, self._ttl), self.key))
+            self.id = created["session_id"]
         return self
 
     def push(self, frame: Frame, ego=None, command=None, steps=None, seed=None) -> Trajectory:
+        sent = _Sent.of(frame, ego, command, steps, seed)
         self.open()
-        return self._client._run(_Calls.push(self.id, frame, ego, command, steps, seed))
+        try:
+            plan, in_window = self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
+        except UniDWMError as e:
+            if not (self._replay and _lost(e)):
+                raise
+            self.id, self.replays = None, self.replays + 1
+            self.open()
+            for old in self._window.replay():
+                self._client._run(_keyed(_Calls.push_sent(self.id, old), self.key))
+            plan, in_window = self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
+        self._window.keep(sent, in_window)
+        self.frames_in_window = in_window
+        return plan
 
     def close(self) -> None:
         if self.id is not None:
-            self._client._run(_Calls.close_session(self.id))
+            self._client._run(_keyed(_Calls.close_session(self.id), self.key))
             self.id = None
+            self._window.clear()
 
     def __enter__(self) -> "Session":
         return self.open()
@@ -299,7 +388,8 @@ class AsyncClient:
 
     async def _run(self, call: Call) -> Any:
         r = await self._http.request(call.method, call.path, params=call.params,
-                                     files=call.files, data=call.data, json=call.json)
+                                     files=call.files, data=call.data, json=call.json,
+                                     headers=call.headers)
         return _answer(call, r)
 
     async def plan(self, frames, ego=None, command=None, steps=None, seed=None) -> Trajectory:
@@ -319,8 +409,8 @@ class AsyncClient:
     async def metadata(self) -> Dict[str, Any]:
         return await self._run(_Calls.metadata())
 
-    def session(self, command=None, ttl_s=None) -> "AsyncSession":
-        return AsyncSession(self, command, ttl_s)
+    def session(self, command=None, ttl_s=None, replay: bool = True) -> "AsyncSession":
+        return AsyncSession(self, command, ttl_s, replay)
 
     async def aclose(self) -> None:
         await self._http.aclose()
@@ -333,26 +423,46 @@ class AsyncClient:
 
 
 class AsyncSession:
-    """`Session` for `AsyncClient`: `async with client.session() as s: await s.push(...)`."""
+    """`Session` for `AsyncClient`: `async with client.session() as s: await s.push(...)`,
+    with the same replay when the server has lost the session."""
 
-    def __init__(self, client: AsyncClient, command=None, ttl_s=None):
-        self._client, self._command, self._ttl = client, command, ttl_s
+    def __init__(self, client: AsyncClient, command=None, ttl_s=None, replay: bool = True):
+        self._client, self._command, self._ttl, self._replay = client, command, ttl_s, replay
+        self._window = _Window(command)
         self.id: Optional[str] = None
+        self.key = uuid.uuid4().hex
+        self.replays = 0
+        self.frames_in_window = 0
 
     async def open(self) -> "AsyncSession":
         if self.id is None:
-            self.id = await self._client._run(_Calls.open_session(self._command, self._ttl))
+            created = await self._client._run(_keyed(_Calls.open_session(self._command, self._ttl), self.key))
+            self.id = created["session_id"]
         return self
 
     async def push(self, frame: Frame, ego=None, command=None, steps=None,
                    seed=None) -> Trajectory:
+        sent = _Sent.of(frame, ego, command, steps, seed)
         await self.open()
-        return await self._client._run(_Calls.push(self.id, frame, ego, command, steps, seed))
+        try:
+            plan, in_window = await self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
+        except UniDWMError as e:
+            if not (self._replay and _lost(e)):
+                raise
+            self.id, self.replays = None, self.replays + 1
+            await self.open()
+            for old in self._window.replay():
+                await self._client._run(_keyed(_Calls.push_sent(self.id, old), self.key))
+            plan, in_window = await self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
+        self._window.keep(sent, in_window)
+        self.frames_in_window = in_window
+        return plan
 
     async def close(self) -> None:
         if self.id is not None:
-            await self._client._run(_Calls.close_session(self.id))
+            await self._client._run(_keyed(_Calls.close_session(self.id), self.key))
             self.id = None
+            self._window.clear()
 
     async def __aenter__(self) -> "AsyncSession":
         return await self.open()

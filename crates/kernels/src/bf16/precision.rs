@@ -177,6 +177,15 @@ impl std::str::FromStr for Precision {
 }
 
 impl Precision {
+    /// `"f32"`, `"bf16"` or `"auto"`, as `--precision` takes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+            Precision::Auto => "auto",
+        }
+    }
+
     /// The compute path for this request on this CPU. [`KERNEL_ENV`] picks the bf16 kernel
     /// (an error if this CPU lacks it); otherwise the fastest available one.
     pub fn resolve(self) -> Result<Compute, String> {

@@ -18,6 +18,7 @@ use crate::static_encoder::{weight_files, StaticEncoder};
 use crate::trajectory_dit::TrajectoryDitConfig;
 use unidwm_core::camera::CameraConfig;
 use unidwm_core::error::{Error, Result};
+use unidwm_kernels::selection::GemmShape;
 
 pub const FORMAT: &str = "unidwm";
 pub const FORMAT_VERSION: u32 = 1;
@@ -459,6 +460,40 @@ impl WorldModelConfig {
     pub fn grid(&self) -> (usize, usize) {
         let s = self.static_encoder.stride;
         (self.input.height / s, self.input.width / s)
+    }
+
+    /// The shapes of the transformer GEMMs that a plan runs most (attention projections and
+    /// MLPs of the dynamic encoder, the frame DiT and the trajectory DiT, at their token
+    /// counts), for `--precision auto` to time its kernels on.
+    pub fn gemm_shapes(&self) -> Vec<GemmShape> {
+        let (gh, gw) = self.grid();
+        let frame_tokens = gh * gw;
+        // The dynamic encoder sees every history frame's tokens and its ego token.
+        let world_tokens = self.history_frames * (frame_tokens + 1);
+        let blocks = [
+            (
+                world_tokens,
+                self.dynamic_encoder.width,
+                self.dynamic_encoder.mlp_ratio,
+            ),
+            (frame_tokens, self.frame_dit.width, self.frame_dit.mlp_ratio),
+            (
+                self.trajectory_dit.poses,
+                self.trajectory_dit.width,
+                self.trajectory_dit.mlp_ratio,
+            ),
+        ];
+        blocks
+            .into_iter()
+            .flat_map(|(m, width, ratio)| {
+                let hidden = (width as f64 * ratio).round() as usize;
+                [(width, 3 * width), (width, hidden), (hidden, width)].map(|(k, n)| GemmShape {
+                    m,
+                    k,
+                    n,
+                })
+            })
+            .collect()
     }
 
     pub fn read(dir: &Path) -> Result<Self> {

@@ -1,5 +1,6 @@
 use super::*;
 use crate::bf16::features;
+use crate::testing::each_compute;
 
 /// Deterministic values in [-1, 1).
 fn values(n: usize, seed: u64) -> Vec<f32> {
@@ -155,10 +156,13 @@ fn check(
     }
 }
 
-fn computes() -> Vec<Compute> {
-    let mut c = vec![Compute::F32];
-    c.extend(features().kernels().into_iter().map(Compute::Bf16));
-    c
+/// Runs `check` on each bf16 kernel here, with a `SKIPPED` line for each one missing.
+fn each_kernel(test: &str, mut check: impl FnMut(Kernel)) {
+    each_compute(test, |compute| {
+        if let Some(k) = compute.kernel() {
+            check(k)
+        }
+    });
 }
 
 #[test]
@@ -174,16 +178,19 @@ fn ragged_strided_and_transposed_shapes_match_f64() {
         (130, 290, 65),
         (16, 16, 768),
     ];
-    for compute in computes() {
-        for &(m, n, k) in &shapes {
-            for a_t in [Rows, Cols, Strided] {
-                for b_t in [Rows, Cols, Strided] {
-                    check(compute, m, n, k, a_t, b_t, true, m > 100);
+    each_compute(
+        "ragged_strided_and_transposed_shapes_match_f64",
+        |compute| {
+            for &(m, n, k) in &shapes {
+                for a_t in [Rows, Cols, Strided] {
+                    for b_t in [Rows, Cols, Strided] {
+                        check(compute, m, n, k, a_t, b_t, true, m > 100);
+                    }
                 }
+                check(compute, m, n, k, Rows, Cols, false, true);
             }
-            check(compute, m, n, k, Rows, Cols, false, true);
-        }
-    }
+        },
+    );
 }
 
 #[test]
@@ -208,15 +215,18 @@ fn a_rows_result_does_not_depend_on_the_rows_beside_it() {
     let w = values(out_f * in_f, 4);
     let bias = values(out_f, 5);
     let packed = PackedB::from_linear_weight(&w, out_f, in_f);
-    for kernel in features().kernels() {
-        let run = |m: usize| {
-            let mut y: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
-            matmul_packed_row_major(kernel, (m, out_f), &mut y, true, &x, &packed, true);
-            y
-        };
-        let (alone, together) = (run(29), run(58));
-        assert_eq!(alone[..], together[..29 * out_f], "{kernel:?}");
-    }
+    each_kernel(
+        "a_rows_result_does_not_depend_on_the_rows_beside_it",
+        |kernel| {
+            let run = |m: usize| {
+                let mut y: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
+                matmul_packed_row_major(kernel, (m, out_f), &mut y, true, &x, &packed, true);
+                y
+            };
+            let (alone, together) = (run(29), run(58));
+            assert_eq!(alone[..], together[..29 * out_f], "{kernel:?}");
+        },
+    );
 }
 
 #[test]
@@ -225,7 +235,7 @@ fn prepacked_weights_match_per_call_packing() {
     let x = values(m * in_f, 1);
     let w = values(out_f * in_f, 2);
     let packed = PackedB::from_linear_weight(&w, out_f, in_f);
-    for kernel in features().kernels() {
+    each_kernel("prepacked_weights_match_per_call_packing", |kernel| {
         let mut y1 = vec![0f32; m * out_f];
         let mut y2 = vec![0f32; m * out_f];
         matmul_packed_row_major(kernel, (m, out_f), &mut y1, false, &x, &packed, true);
@@ -245,14 +255,14 @@ fn prepacked_weights_match_per_call_packing() {
             );
         }
         assert_eq!(y1, y2, "{kernel:?}");
-    }
+    });
 }
 
 #[test]
 fn the_kernels_agree() {
     let kernels = features().kernels();
     if kernels.len() < 2 {
-        eprintln!("only {kernels:?} here: nothing to compare");
+        println!("SKIPPED the_kernels_agree: it needs two bf16 kernels, this CPU has {kernels:?}");
         return;
     }
     let (m, n, k) = (77, 91, 300);
@@ -276,7 +286,7 @@ fn the_kernels_agree() {
 #[test]
 fn two_threads_use_tiles_at_once() {
     if !features().amx {
-        eprintln!("no AMX here");
+        println!("SKIPPED two_threads_use_tiles_at_once: this CPU (or its OS) lacks amx");
         return;
     }
     // Different shapes per thread, each repeated, each checked: tile state is per thread,

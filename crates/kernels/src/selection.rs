@@ -1,0 +1,414 @@
+//! Choosing what runs, by measurement: `--precision auto` times every compute path this CPU
+//! has (f32 and each bf16 kernel) on the model's own GEMM shapes, through the layers' own entry
+//! point ([`linear_cached`]), and takes the fastest whose self-check passes; never one slower
+//! than f32. Every choice, `auto` or not, is checked first on a fixed problem against an f64
+//! product of the inputs as the kernel sees them, so a kernel that computes wrong numbers on
+//! this CPU is caught before it serves.
+
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+
+use crate::bf16::gemm::{from_bf16, to_bf16};
+use crate::bf16::{features, Compute, Kernel, PackedCache, Precision};
+use crate::ops::linear_cached;
+
+/// How much faster than f32 a bf16 path must measure to be chosen: bf16 rounds the GEMM
+/// inputs, so a tie goes to the exact path.
+const BF16_MARGIN: f64 = 1.10;
+/// Time spent per candidate and shape (after one warm-up call that also packs the weight).
+const TIME_PER_SHAPE: Duration = Duration::from_millis(40);
+const MAX_REPS: usize = 50;
+
+/// One GEMM of a layer: `[m, k] x [k, n]` (m rows of activations, a `[n, k]` weight).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GemmShape {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+}
+
+impl GemmShape {
+    pub fn flops(self) -> f64 {
+        2.0 * (self.m * self.k * self.n) as f64
+    }
+}
+
+/// The processor, as a report names it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CpuInfo {
+    /// The CPUID brand string (`lscpu`'s "Model name").
+    pub model: String,
+    /// The instruction sets the kernels use that this CPU has.
+    pub features: Vec<&'static str>,
+}
+
+/// One compute path's measured speed on the shapes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Candidate {
+    pub compute: Compute,
+    /// All the shapes' flops over their fastest times.
+    pub gflops: f64,
+}
+
+/// The chosen path run on a fixed problem against an f64 product of the same inputs (rounded
+/// to bf16 first for a bf16 kernel): the largest error as a fraction of the f32 accumulation
+/// bound `k * eps * sum |a b|` of its element.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SelfCheck {
+    pub compute: Compute,
+    pub worst_fraction_of_bound: f64,
+    pub passed: bool,
+}
+
+/// What runs, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KernelChoice {
+    pub requested: Precision,
+    pub compute: Compute,
+    pub cpu: CpuInfo,
+    /// Empty unless `auto` timed them.
+    pub candidates: Vec<Candidate>,
+    pub self_check: SelfCheck,
+    /// Why `compute` is not what was measured fastest or asked for, if it is not.
+    pub fallback: Option<String>,
+}
+
+/// Resolves `precision` on this CPU: `auto` by timing `shapes` (the model's own), an explicit
+/// precision as asked; then self-checks the choice. `auto` falls back to f32 (with a warning in
+/// `fallback`) when the chosen bf16 kernel fails its check; `bf16` is an error then.
+pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice, String> {
+    let asked = precision.resolve()?;
+    let candidates = match precision {
+        Precision::Auto => paths(asked)
+            .into_iter()
+            .map(|c| measure(c, shapes))
+            .collect(),
+        _ => Vec::new(),
+    };
+    let fastest = fastest(asked, &candidates);
+    let check = self_check(fastest);
+    let (compute, self_check, fallback) = match (check.passed, precision, fastest) {
+        (true, ..) => (fastest, check, None),
+        (false, Precision::Auto, Compute::Bf16(k)) => (
+            Compute::F32,
+            self_check(Compute::F32),
+            Some(format!(
+                "{} failed its self-check ({:.1}x the error bound): f32 instead",
+                k.name(),
+                check.worst_fraction_of_bound
+            )),
+        ),
+        (false, ..) => {
+            return Err(format!(
+                "the {fastest} GEMM computes wrong numbers on this CPU ({:.1}x the error \
+                 bound on the self-check)",
+                check.worst_fraction_of_bound
+            ))
+        }
+    };
+    Ok(KernelChoice {
+        requested: precision,
+        compute,
+        cpu: cpu_info(),
+        candidates,
+        self_check,
+        fallback,
+    })
+}
+
+/// The paths `auto` times: f32, and every bf16 kernel here (only the forced one when
+/// `UNIDWM_BF16_KERNEL` names one, which `resolve` reported as `asked`).
+fn paths(asked: Compute) -> Vec<Compute> {
+    let forced = std::env::var_os(crate::bf16::KERNEL_ENV).is_some_and(|v| !v.is_empty());
+    let mut paths = vec![Compute::F32];
+    match (forced, asked) {
+        (true, Compute::Bf16(k)) => paths.push(Compute::Bf16(k)),
+        _ => paths.extend(features().kernels().into_iter().map(Compute::Bf16)),
+    }
+    paths
+}
+
+/// The measured fastest path (a bf16 one only by [`BF16_MARGIN`] over f32); `asked` when
+/// nothing was measured.
+fn fastest(asked: Compute, candidates: &[Candidate]) -> Compute {
+    let Some(f32_speed) = candidates
+        .iter()
+        .find(|c| c.compute == Compute::F32)
+        .map(|c| c.gflops)
+    else {
+        return asked;
+    };
+    candidates
+        .iter()
+        .filter(|c| c.compute == Compute::F32 || c.gflops >= BF16_MARGIN * f32_speed)
+        .max_by(|a, b| a.gflops.total_cmp(&b.gflops))
+        .map_or(Compute::F32, |c| c.compute)
+}
+
+/// Deterministic values in [-1, 1) (a 64-bit LCG), the same on every machine.
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+fn matrix(rows: usize, cols: usize, seed: u64) -> Tensor {
+    Tensor::from_vec(values(rows * cols, seed), (rows, cols), &Device::Cpu)
+        .expect("a fresh buffer of the right length")
+}
+
+/// `compute`'s speed over `shapes`, through the layers' entry point with a packed weight.
+fn measure(compute: Compute, shapes: &[GemmShape]) -> Candidate {
+    let (mut flops, mut seconds) = (0.0, 0.0);
+    for (i, &s) in shapes.iter().enumerate() {
+        let x = matrix(s.m, s.k, 2 * i as u64 + 1);
+        let w = matrix(s.n, s.k, 2 * i as u64 + 2);
+        let cache = PackedCache::default();
+        let run = || linear_cached(&x, &w, None, compute, Some(&cache)).map(drop);
+        if run().is_err() {
+            continue;
+        }
+        let (start, mut best) = (Instant::now(), f64::INFINITY);
+        for _ in 0..MAX_REPS {
+            let t = Instant::now();
+            if run().is_err() {
+                break;
+            }
+            best = best.min(t.elapsed().as_secs_f64());
+            if start.elapsed() >= TIME_PER_SHAPE {
+                break;
+            }
+        }
+        if best.is_finite() {
+            flops += s.flops();
+            seconds += best;
+        }
+    }
+    Candidate {
+        compute,
+        gflops: if seconds > 0.0 {
+            flops / seconds / 1e9
+        } else {
+            0.0
+        },
+    }
+}
+
+/// The self-check's problem: ragged in every dimension (edge blocks everywhere).
+const CHECK_SHAPE: GemmShape = GemmShape {
+    m: 37,
+    k: 301,
+    n: 53,
+};
+
+fn check_inputs() -> (Vec<f32>, Vec<f32>) {
+    let GemmShape { m, k, n } = CHECK_SHAPE;
+    (values(m * k, 11), values(n * k, 12))
+}
+
+/// Runs `compute` on the fixed problem and compares it with the f64 product of the inputs as
+/// the kernel sees them.
+pub fn self_check(compute: Compute) -> SelfCheck {
+    let GemmShape { m, k, n } = CHECK_SHAPE;
+    let (x, w) = check_inputs();
+    let got = Tensor::from_vec(x, (m, k), &Device::Cpu)
+        .and_then(|xt| {
+            let wt = Tensor::from_vec(w, (n, k), &Device::Cpu)?;
+            linear_cached(&xt, &wt, None, compute, Some(&PackedCache::default()))?
+                .flatten_all()?
+                .to_vec1::<f32>()
+        })
+        .unwrap_or_default();
+    let worst = worst_fraction_of_bound(compute, &got);
+    SelfCheck {
+        compute,
+        worst_fraction_of_bound: worst,
+        passed: worst <= 1.0,
+    }
+}
+
+/// `got`'s largest error against the exact product, as a fraction of its element's f32
+/// accumulation bound; infinite for a result of the wrong size or with a NaN.
+fn worst_fraction_of_bound(compute: Compute, got: &[f32]) -> f64 {
+    let GemmShape { m, k, n } = CHECK_SHAPE;
+    if got.len() != m * n {
+        return f64::INFINITY;
+    }
+    let (x, w) = check_inputs();
+    let seen = |v: f32| match compute {
+        Compute::F32 => f64::from(v),
+        Compute::Bf16(_) => f64::from(from_bf16(to_bf16(v))),
+    };
+    let mut worst: f64 = 0.0;
+    for (idx, g) in got.iter().enumerate() {
+        let (i, j) = (idx / n, idx % n);
+        let (mut exact, mut magnitude) = (0.0f64, 0.0f64);
+        for p in 0..k {
+            let product = seen(x[i * k + p]) * seen(w[j * k + p]);
+            exact += product;
+            magnitude += product.abs();
+        }
+        let bound = k as f64 * f64::from(f32::EPSILON) * magnitude + f64::from(f32::MIN_POSITIVE);
+        let error = (f64::from(*g) - exact).abs();
+        worst = worst.max(if error.is_nan() {
+            f64::INFINITY
+        } else {
+            error / bound
+        });
+    }
+    worst
+}
+
+/// The CPUID brand string and the kernels' instruction sets found here.
+pub fn cpu_info() -> CpuInfo {
+    CpuInfo {
+        model: brand_string(),
+        features: used_features(),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn brand_string() -> String {
+    use std::arch::x86_64::__cpuid;
+    // Leaf 0x8000_0000 says how far the extended leaves go; the brand string is leaves
+    // 0x8000_0002..=4 when present.
+    let top = __cpuid(0x8000_0000).eax;
+    if top < 0x8000_0004 {
+        return "unknown x86_64".to_string();
+    }
+    let bytes: Vec<u8> = (0x8000_0002u32..=0x8000_0004)
+        .flat_map(|leaf| {
+            let r = __cpuid(leaf);
+            [r.eax, r.ebx, r.ecx, r.edx]
+        })
+        .flat_map(u32::to_le_bytes)
+        .collect();
+    String::from_utf8_lossy(&bytes)
+        .trim_matches(|c: char| c == '\0' || c.is_whitespace())
+        .to_string()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn brand_string() -> String {
+    std::env::consts::ARCH.to_string()
+}
+
+#[cfg(target_arch = "x86_64")]
+fn used_features() -> Vec<&'static str> {
+    let bf16 = features();
+    [
+        ("avx2", std::is_x86_feature_detected!("avx2")),
+        ("fma", std::is_x86_feature_detected!("fma")),
+        ("avx512f", std::is_x86_feature_detected!("avx512f")),
+        ("avx512bf16", bf16.avx512_bf16),
+        ("amx-bf16", bf16.amx),
+    ]
+    .into_iter()
+    .filter_map(|(name, has)| has.then_some(name))
+    .collect()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn used_features() -> Vec<&'static str> {
+    Vec::new()
+}
+
+/// A kernel this build knows, for test reports.
+pub const ALL_COMPUTES: [Compute; 3] = [
+    Compute::F32,
+    Compute::Bf16(Kernel::Amx),
+    Compute::Bf16(Kernel::Avx512Bf16),
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::each_compute;
+
+    #[test]
+    fn every_path_here_passes_its_self_check() {
+        each_compute("self_check", |compute| {
+            let check = self_check(compute);
+            assert!(check.passed, "{compute}: {check:?}");
+        });
+    }
+
+    #[test]
+    fn wrong_numbers_fail_the_self_check() {
+        let GemmShape { m, k, n } = CHECK_SHAPE;
+        let (x, w) = check_inputs();
+        let product = |round: bool| -> Vec<f32> {
+            let r = |v: f32| if round { from_bf16(to_bf16(v)) } else { v };
+            (0..m * n)
+                .map(|idx| {
+                    let (i, j) = (idx / n, idx % n);
+                    (0..k).map(|p| r(x[i * k + p]) * r(w[j * k + p])).sum()
+                })
+                .collect()
+        };
+        let (exact, rounded) = (product(false), product(true));
+        assert!(worst_fraction_of_bound(Compute::F32, &exact) <= 1.0);
+        let bf16 = Compute::Bf16(Kernel::Avx512Bf16);
+        assert!(worst_fraction_of_bound(bf16, &rounded) <= 1.0);
+        // A kernel that rounds to bf16 where f32 was asked, or the reverse.
+        assert!(worst_fraction_of_bound(Compute::F32, &rounded) > 1.0);
+        assert!(worst_fraction_of_bound(bf16, &exact) > 1.0);
+        // One element off by a hundredth (the bound there is about 0.003: k = 301 products of
+        // values in [-1, 1)); a result cut short.
+        let mut off = exact.clone();
+        off[m * n / 2] += 0.01;
+        assert!(worst_fraction_of_bound(Compute::F32, &off) > 1.0);
+        assert_eq!(
+            worst_fraction_of_bound(Compute::F32, &exact[1..]),
+            f64::INFINITY
+        );
+    }
+
+    #[test]
+    fn auto_times_every_path_and_never_picks_a_slower_one() {
+        let shapes = [GemmShape {
+            m: 64,
+            k: 128,
+            n: 96,
+        }];
+        let choice = choose(Precision::Auto, &shapes).unwrap();
+        assert!(choice.candidates.iter().any(|c| c.compute == Compute::F32));
+        assert_eq!(choice.candidates.len(), paths(choice.compute).len());
+        let speed = |c: Compute| {
+            choice
+                .candidates
+                .iter()
+                .find(|x| x.compute == c)
+                .map_or(0.0, |x| x.gflops)
+        };
+        assert!(speed(choice.compute) >= speed(Compute::F32), "{choice:?}");
+        assert!(choice.self_check.passed, "{choice:?}");
+        assert!(!choice.cpu.model.is_empty());
+    }
+
+    #[test]
+    fn the_margin_keeps_f32_on_a_near_tie() {
+        let c = |compute, gflops| Candidate { compute, gflops };
+        let bf16 = Compute::Bf16(Kernel::Avx512Bf16);
+        assert_eq!(
+            fastest(bf16, &[c(Compute::F32, 100.0), c(bf16, 105.0)]),
+            Compute::F32
+        );
+        assert_eq!(
+            fastest(bf16, &[c(Compute::F32, 100.0), c(bf16, 200.0)]),
+            bf16
+        );
+        assert_eq!(
+            fastest(Compute::F32, &[c(Compute::F32, 100.0), c(bf16, 50.0)]),
+            Compute::F32
+        );
+        assert_eq!(fastest(bf16, &[]), bf16);
+    }
+}
