@@ -273,7 +273,17 @@ def _health(live: httpx.Response, ready: httpx.Response) -> Dict[str, bool]:
     return {"live": live.status_code == 200, "ready": ready.status_code == 200}
 
 
-class Client:
+class _ClosedOnExit:
+    """A context manager whose exit calls `close()`."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class Client(_ClosedOnExit):
     """A blocking client: `Client("http://127.0.0.1:8080", api_key=None, timeout=60.0)`.
 
     `frames` arguments take file paths, PNG/JPEG bytes, PIL images or HxWx3 uint8 arrays (one,
@@ -317,14 +327,48 @@ class Client:
     def close(self) -> None:
         self._http.close()
 
-    def __enter__(self) -> "Client":
-        return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+class _SessionCalls:
+    """What `Session` and `AsyncSession` share: the session's id, its routing key, the window
+    to replay, and the calls they send (each carrying the key)."""
+
+    def __init__(self, command=None, ttl_s=None, replay: bool = True):
+        self._command, self._ttl, self._replay = command, ttl_s, replay
+        self._window = _Window(command)
+        self.id: Optional[str] = None
+        self.key = uuid.uuid4().hex
+        self.replays = 0
+        self.frames_in_window = 0
+
+    def _open_call(self) -> Call:
+        return _keyed(_Calls.open_session(self._command, self._ttl), self.key)
+
+    def _push_call(self, sent: _Sent) -> Call:
+        return _keyed(_Calls.push_sent(self.id, sent), self.key)
+
+    def _close_call(self) -> Call:
+        return _keyed(_Calls.close_session(self.id), self.key)
+
+    def _lost(self, e: UniDWMError) -> bool:
+        """Whether to replay: the server does not know the session, and replay is on. The
+        session then has no id until it is opened again."""
+        if not (self._replay and _lost(e)):
+            return False
+        self.id, self.replays = None, self.replays + 1
+        return True
+
+    def _answered(self, sent: _Sent, answer: "tuple[Trajectory, int]") -> Trajectory:
+        plan, in_window = answer
+        self._window.keep(sent, in_window)
+        self.frames_in_window = in_window
+        return plan
+
+    def _closed(self) -> None:
+        self.id = None
+        self._window.clear()
 
 
-class Session:
+class Session(_SessionCalls):
     """One car's stream: each `push` sends one frame (and its ego status) and returns the plan
     of the last frames in the window (`frames_in_window` of them, up to the model's history).
     Opened on entering the `with` block (or at the first push), closed on leaving it.
@@ -335,41 +379,32 @@ class Session:
     plan is the one the old session would have given. `replays` counts them."""
 
     def __init__(self, client: Client, command=None, ttl_s=None, replay: bool = True):
-        self._client, self._command, self._ttl, self._replay = client, command, ttl_s, replay
-        self._window = _Window(command)
-        self.id: Optional[str] = None
-        self.key = uuid.uuid4().hex
-        self.replays = 0
-        self.frames_in_window = 0
+        super().__init__(command, ttl_s, replay)
+        self._client = client
 
     def open(self) -> "Session":
         if self.id is None:
-            created = self._client._run(_keyed(_Calls.open_session(self._command, self._ttl), self.key))
-            self.id = created["session_id"]
+            self.id = self._client._run(self._open_call())["session_id"]
         return self
 
     def push(self, frame: Frame, ego=None, command=None, steps=None, seed=None) -> Trajectory:
         sent = _Sent.of(frame, ego, command, steps, seed)
         self.open()
         try:
-            plan, in_window = self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
+            answer = self._client._run(self._push_call(sent))
         except UniDWMError as e:
-            if not (self._replay and _lost(e)):
+            if not self._lost(e):
                 raise
-            self.id, self.replays = None, self.replays + 1
             self.open()
             for old in self._window.replay():
-                self._client._run(_keyed(_Calls.push_sent(self.id, old), self.key))
-            plan, in_window = self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
-        self._window.keep(sent, in_window)
-        self.frames_in_window = in_window
-        return plan
+                self._client._run(self._push_call(old))
+            answer = self._client._run(self._push_call(sent))
+        return self._answered(sent, answer)
 
     def close(self) -> None:
         if self.id is not None:
-            self._client._run(_keyed(_Calls.close_session(self.id), self.key))
-            self.id = None
-            self._window.clear()
+            self._client._run(self._close_call())
+            self._closed()
 
     def __enter__(self) -> "Session":
         return self.open()
@@ -422,22 +457,17 @@ class AsyncClient:
         await self.aclose()
 
 
-class AsyncSession:
+class AsyncSession(_SessionCalls):
     """`Session` for `AsyncClient`: `async with client.session() as s: await s.push(...)`,
     with the same replay when the server has lost the session."""
 
     def __init__(self, client: AsyncClient, command=None, ttl_s=None, replay: bool = True):
-        self._client, self._command, self._ttl, self._replay = client, command, ttl_s, replay
-        self._window = _Window(command)
-        self.id: Optional[str] = None
-        self.key = uuid.uuid4().hex
-        self.replays = 0
-        self.frames_in_window = 0
+        super().__init__(command, ttl_s, replay)
+        self._client = client
 
     async def open(self) -> "AsyncSession":
         if self.id is None:
-            created = await self._client._run(_keyed(_Calls.open_session(self._command, self._ttl), self.key))
-            self.id = created["session_id"]
+            self.id = (await self._client._run(self._open_call()))["session_id"]
         return self
 
     async def push(self, frame: Frame, ego=None, command=None, steps=None,
@@ -445,24 +475,20 @@ class AsyncSession:
         sent = _Sent.of(frame, ego, command, steps, seed)
         await self.open()
         try:
-            plan, in_window = await self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
+            answer = await self._client._run(self._push_call(sent))
         except UniDWMError as e:
-            if not (self._replay and _lost(e)):
+            if not self._lost(e):
                 raise
-            self.id, self.replays = None, self.replays + 1
             await self.open()
             for old in self._window.replay():
-                await self._client._run(_keyed(_Calls.push_sent(self.id, old), self.key))
-            plan, in_window = await self._client._run(_keyed(_Calls.push_sent(self.id, sent), self.key))
-        self._window.keep(sent, in_window)
-        self.frames_in_window = in_window
-        return plan
+                await self._client._run(self._push_call(old))
+            answer = await self._client._run(self._push_call(sent))
+        return self._answered(sent, answer)
 
     async def close(self) -> None:
         if self.id is not None:
-            await self._client._run(_keyed(_Calls.close_session(self.id), self.key))
-            self.id = None
-            self._window.clear()
+            await self._client._run(self._close_call())
+            self._closed()
 
     async def __aenter__(self) -> "AsyncSession":
         return await self.open()

@@ -25,7 +25,8 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from ._frames import Frame, decode_png, encode_frames
-from .client import Prediction, Trajectory, UniDWMError, _Sent, _Window, ego_json
+from .client import (Prediction, Trajectory, UniDWMError, _ClosedOnExit, _Sent, _Window,
+                     ego_json)
 
 SERVICE = "/unidwm.v1.WorldModel/"
 
@@ -96,7 +97,7 @@ def _poses(poses: Any) -> np.ndarray:
     return np.asarray([[p.x, p.y, p.heading] for p in poses], dtype=np.float32)
 
 
-class GrpcClient:
+class GrpcClient(_ClosedOnExit):
     """A blocking gRPC client: `GrpcClient("127.0.0.1:8081", api_key=None, timeout=60.0)`."""
 
     def __init__(self, target: str = "127.0.0.1:8081", api_key: Optional[str] = None,
@@ -151,12 +152,6 @@ class GrpcClient:
     def close(self) -> None:
         self._channel.close()
 
-    def __enter__(self) -> "GrpcClient":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
 
 class _Stream:
     """One open `Drive` call: messages go in through a queue, answers come back in order."""
@@ -191,7 +186,7 @@ class _Stream:
         self._answers.cancel()
 
 
-class GrpcSession:
+class GrpcSession(_ClosedOnExit):
     """`Session` over `Drive` streams: the first push opens a stream (its command the
     session's), each push answers the plan of the window. When a stream breaks because the
     server went away or lost it (UNAVAILABLE, NOT_FOUND, or the stream ended), a new stream is
@@ -242,9 +237,3 @@ class GrpcSession:
     def close(self) -> None:
         self._drop_stream()
         self._window.clear()
-
-    def __enter__(self) -> "GrpcSession":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
