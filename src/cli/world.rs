@@ -55,12 +55,14 @@ pub struct RequestArgs {
 
 #[derive(Subcommand)]
 pub enum WorldCommand {
-    /// Print the parameter count of each component as JSON.
+    /// Print the parameter count of each component, the precision and how the kernel was
+    /// chosen (the CPU, each candidate's measured speed, the self-check) as JSON.
     Info {
         /// A preset: tiny, unidwm-dinov3-b, unidwm-dcae.
-        #[arg(long, required_unless_present = "model", conflicts_with = "model")]
+        #[arg(long, conflicts_with = "model")]
         preset: Option<String>,
-        /// A model directory.
+        /// A model directory; the embedded default model when neither this nor --preset is
+        /// given.
         #[arg(long)]
         model: Option<PathBuf>,
     },
@@ -219,7 +221,7 @@ fn info(preset: Option<&str>, model: Option<&Path>, kernels: &KernelChoice) -> R
     let (cfg, arch) = match (preset, model) {
         (_, Some(dir)) => model_static_arch(dir)?,
         (Some(p), None) => preset_config(p)?,
-        (None, None) => return Err(Error::invalid("info needs --preset or --model")),
+        (None, None) => model_static_arch(&unidwm::embedded::embedded_model_dir()?)?,
     };
     let counts = parameter_counts(&cfg, &arch)?;
     // Components in the documented order (a JSON map would sort them).

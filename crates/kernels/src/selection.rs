@@ -17,7 +17,7 @@ use crate::ops::linear_cached;
 /// inputs, so a tie goes to the exact path.
 const BF16_MARGIN: f64 = 1.10;
 /// Time spent per candidate and shape (after one warm-up call that also packs the weight).
-const TIME_PER_SHAPE: Duration = Duration::from_millis(40);
+const TIME_PER_SHAPE: Duration = Duration::from_millis(20);
 const MAX_REPS: usize = 50;
 
 /// One GEMM of a layer: `[m, k] x [k, n]` (m rows of activations, a `[n, k]` weight).
@@ -39,6 +39,9 @@ impl GemmShape {
 pub struct CpuInfo {
     /// The CPUID brand string (`lscpu`'s "Model name").
     pub model: String,
+    /// `family F model M stepping S` (CPUID leaf 1, as `lscpu` shows them): what tells the
+    /// generations apart where the brand string does not (a VM's "AMD EPYC").
+    pub signature: String,
     /// The instruction sets the kernels use that this CPU has.
     pub features: Vec<&'static str>,
 }
@@ -270,8 +273,29 @@ fn worst_fraction_of_bound(compute: Compute, got: &[f32]) -> f64 {
 pub fn cpu_info() -> CpuInfo {
     CpuInfo {
         model: brand_string(),
+        signature: signature(),
         features: used_features(),
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn signature() -> String {
+    let eax = std::arch::x86_64::__cpuid(1).eax;
+    let (base_family, ext_family) = ((eax >> 8) & 0xf, (eax >> 20) & 0xff);
+    let (base_model, ext_model) = ((eax >> 4) & 0xf, (eax >> 16) & 0xf);
+    // The extended fields count only from family 15 (and, for the model, Intel's family 6).
+    let family = base_family + if base_family == 0xf { ext_family } else { 0 };
+    let model = if base_family == 0xf || base_family == 0x6 {
+        (ext_model << 4) | base_model
+    } else {
+        base_model
+    };
+    format!("family {family} model {model} stepping {}", eax & 0xf)
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn signature() -> String {
+    String::new()
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -68,10 +68,14 @@ pub fn kernel_report(choice: &KernelChoice) -> Value {
     let candidates: Vec<Value> = choice
         .candidates
         .iter()
-        .map(|c| json!({"kernel": c.compute.kernel_name(), "gflops": round2(c.gflops)}))
+        .map(|c| json!({"kernel": c.compute.kernel_name(), "gflops": rounded(c.gflops, 2)}))
         .collect();
     json!({
-        "cpu": {"model": choice.cpu.model, "features": choice.cpu.features},
+        "cpu": {
+            "model": choice.cpu.model,
+            "signature": choice.cpu.signature,
+            "features": choice.cpu.features,
+        },
         "requested": choice.requested.name(),
         "precision": choice.compute.precision_name(),
         "kernel": choice.compute.kernel_name(),
@@ -79,16 +83,17 @@ pub fn kernel_report(choice: &KernelChoice) -> Value {
         "self_check": {
             "kernel": choice.self_check.compute.kernel_name(),
             "passed": choice.self_check.passed,
-            "worst_fraction_of_bound": round2(choice.self_check.worst_fraction_of_bound),
+            "worst_fraction_of_bound": rounded(choice.self_check.worst_fraction_of_bound, 4),
         },
         "fallback": choice.fallback,
     })
 }
 
-/// Two decimals, for a report read by people (and a finite number for JSON).
-fn round2(x: f64) -> f64 {
+/// `x` to `decimals` places, for a report read by people (and a finite number for JSON).
+fn rounded(x: f64, decimals: i32) -> f64 {
+    let scale = 10f64.powi(decimals);
     if x.is_finite() {
-        (x * 100.0).round() / 100.0
+        (x * scale).round() / scale
     } else {
         f64::MAX
     }
