@@ -157,7 +157,10 @@ fn strict_jpeg_errors() -> mozjpeg_sys::jpeg_error_mgr {
     extern "C-unwind" fn emit_message(cinfo: &mut jpeg_common_struct, level: c_int) {
         // SAFETY: as in `message`.
         let code = unsafe { (*cinfo.err).msg_code };
-        if level < 0 && code == mozjpeg_sys::JWRN_JPEG_EOF as c_int {
+        // The data ends (EOF), or a marker (such as the end-of-image a writer appends to a cut
+        // file) comes before the scan's data does: libjpeg fills the missing rows either way.
+        let cut_short = [mozjpeg_sys::JWRN_JPEG_EOF, mozjpeg_sys::JWRN_HIT_MARKER];
+        if level < 0 && cut_short.iter().any(|c| *c as c_int == code) {
             std::panic::resume_unwind(Box::new("truncated JPEG data".to_string()));
         }
     }
@@ -419,6 +422,30 @@ pub fn images_to_tensor(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const JPEG: &[u8] = include_bytes!("../../../tests/fixtures/images/rocket.jpg");
+    const PNG: &[u8] = include_bytes!("../../../tests/fixtures/images/coffee.png");
+
+    #[test]
+    fn images_cut_short_are_refused_as_truncated() {
+        assert!(decode_image(JPEG, "whole.jpg").is_ok());
+        assert!(decode_image(PNG, "whole.png").is_ok());
+        let half_jpeg = &JPEG[..JPEG.len() / 2];
+        // A cut file with the end-of-image marker appended, as some writers leave it.
+        let closed_jpeg = [half_jpeg, &[0xff, 0xd9]].concat();
+        let half_png = &PNG[..PNG.len() / 2];
+        for (bytes, name) in [
+            (half_jpeg, "half.jpg"),
+            (&closed_jpeg[..], "closed.jpg"),
+            (half_png, "half.png"),
+        ] {
+            let Err(e) = decode_image(bytes, name) else {
+                panic!("{name} decoded, its missing rows filled in");
+            };
+            let e = e.to_string();
+            assert!(e.contains(name) && e.contains("truncated"), "{e}");
+        }
+    }
 
     /// The reference order of work: the whole image to planar f32 in [0, 1], then the resize.
     fn resized_from_a_full_copy(image: &RgbImage, height: usize, width: usize) -> Vec<f32> {
