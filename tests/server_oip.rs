@@ -53,6 +53,8 @@ async fn rest_metadata_health_and_json_infer() {
     // The GEMM precision in force: `auto` by default, which timed f32 and every bf16 kernel
     // here and took the fastest that passed its self-check.
     let parameters = &meta["parameters"];
+    // The size every frame is resized to, and the outputs come at.
+    assert_eq!(parameters["working_size"], json!([64, 112]), "{parameters}");
     let kernel = parameters["kernel"].as_str().unwrap();
     let here: Vec<&str> = unidwm::bf16::features()
         .kernels()

@@ -233,8 +233,9 @@ fn info(preset: Option<&str>, model: Option<&Path>, kernels: &KernelChoice) -> R
         })
         .collect();
     println!(
-        "{{\"preset\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\",\"kernels\":{}}}",
+        "{{\"preset\":{},\"input\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\",\"kernels\":{}}}",
         to_json(&cfg.preset)?,
+        to_json(&cfg.input)?,
         components.join(","),
         kernels.compute.precision_name(),
         kernels.compute.kernel_name(),

@@ -180,6 +180,7 @@ pub fn metadata_json(info: &ModelInfo) -> Value {
         "inputs": specs(input_specs()),
         "outputs": specs(output_specs(info)),
         "parameters": {"preset": info.preset, "trained": info.trained, "source": info.source,
+                       "working_size": [info.height, info.width],
                        "precision": info.precision, "kernel": info.kernel,
                        "kernels": info.kernels},
     })
