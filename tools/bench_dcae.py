@@ -4,8 +4,9 @@
 Builds a random-weight f32c32-in-1.0 folder in the diffusers layout (once, shared with
 `make_dcae_fixtures.py --full`), saves one random input batch, times diffusers' `encode` and
 `decode` (torch.inference_mode) in f32 and under `torch.autocast("cpu", dtype=torch.bfloat16)`,
-and `unidwm bench --precision f32` and `--precision bf16` on the same folder and input, and prints
-the medians and the ratios unidwm / PyTorch per precision. Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
+and `unidwm bench --precision auto` (the default), `f32` and `bf16` (where the CPU has a bf16
+kernel) on the same folder and input, and prints the medians, each of ours as a ratio to
+PyTorch's faster setting. Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
 grouped conv2d) when its example binary is built.
 
   cargo build --release --bin unidwm --example depthwise_bench && python tools/bench_dcae.py [--iters 3]
@@ -67,21 +68,29 @@ def main() -> None:
         out = subprocess.run(
             [args.unidwm, "bench", "--encoder", model_dir, "--input", input_path,
              "--iters", str(args.iters), "--precision", precision],
-            check=True, capture_output=True, text=True,
+            capture_output=True, text=True,
         )
+        if out.returncode != 0:
+            return None
         r = json.loads(out.stdout)
         return r["median_s"], r["decode_median_s"], r["kernel"]
 
-    enc, dec, _ = ours("f32")
-    enc16, dec16, kernel = ours("bf16")
     print(f"DC-AE f32c32-in-1.0, encoder {tuple(pixels.shape)} -> decoder {tuple(latent.shape)}, "
-          f"{torch.get_num_threads()} threads, median of {args.iters}")
-    for part, t32, o32, t16, o16 in [("encoder", torch_enc, enc, torch_enc16, enc16),
-                                     ("decoder", torch_dec, dec, torch_dec16, dec16)]:
-        print(f"  {part} f32 : PyTorch {torch.__version__} eager {t32:.3f} s, unidwm {o32:.3f} s, "
-              f"ratio {o32 / t32:.2f}x")
-        print(f"  {part} bf16: PyTorch autocast {t16:.3f} s, unidwm ({kernel}) {o16:.3f} s, "
-              f"ratio {o16 / t16:.2f}x")
+          f"{torch.get_num_threads()} threads, median of {args.iters}; PyTorch {torch.__version__}")
+    theirs = {"encoder": {"f32 eager": torch_enc, "bf16 autocast": torch_enc16},
+              "decoder": {"f32 eager": torch_dec, "bf16 autocast": torch_dec16}}
+    for part, times in theirs.items():
+        fastest = min(times, key=times.get)
+        for name, t in times.items():
+            print(f"  {part}: PyTorch {name} {t:.3f} s" + ("  (fastest)" if name == fastest else ""))
+        for precision in ("auto", "f32", "bf16"):
+            result = ours(precision)
+            if result is None:
+                print(f"  {part}: unidwm --precision {precision}: not run here (no bf16 kernel)")
+                continue
+            t = result[0] if part == "encoder" else result[1]
+            print(f"  {part}: unidwm --precision {precision} ({result[2]}) {t:.3f} s, "
+                  f"{t / times[fastest]:.2f}x PyTorch's fastest ({fastest})")
 
     if os.path.exists(args.depthwise_bench):
         print(subprocess.run([args.depthwise_bench], check=True, capture_output=True, text=True).stdout, end="")

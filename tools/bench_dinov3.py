@@ -3,11 +3,13 @@
 Builds a random-weight ViT-B/16 folder in the Hugging Face layout (once), saves one random input
 batch and times, in this one run, on the same folder and input:
 
-* f32: transformers eager (torch.inference_mode) and `unidwm bench --precision f32`;
-* bf16: transformers with SDPA under `torch.autocast("cpu", dtype=torch.bfloat16)` and
-  `unidwm bench --precision bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation);
+* PyTorch: transformers f32 eager, f32 SDPA, and SDPA under
+  `torch.autocast("cpu", dtype=torch.bfloat16)` (torch.inference_mode);
+* unidwm: `unidwm bench --precision auto` (the default: the kernel chosen by measurement), `f32`
+  and `bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation; said not to run on a CPU
+  without them);
 
-and prints the medians and the ratios unidwm / PyTorch per precision.
+and prints each median and each of ours as a ratio to PyTorch's fastest setting.
 
   cargo build --release && python tools/bench_dinov3.py [--iters 5]
 """
@@ -57,27 +59,37 @@ def main() -> None:
                 times.append(time.perf_counter() - t0)
         return statistics.median(times)
 
-    torch_f32 = torch_median(model, False)
     sdpa = DINOv3ViTModel.from_pretrained(model_dir, attn_implementation="sdpa").eval()
-    torch_bf16 = torch_median(sdpa, True)
+    torch_times = {
+        "f32 eager": torch_median(model, False),
+        "f32 SDPA": torch_median(sdpa, False),
+        "bf16 autocast + SDPA": torch_median(sdpa, True),
+    }
     del model, sdpa
 
     def ours(precision):
         out = subprocess.run(
             [args.unidwm, "bench", "--encoder", model_dir, "--input", input_path,
              "--iters", str(args.iters), "--precision", precision],
-            check=True, capture_output=True, text=True,
+            capture_output=True, text=True,
         )
-        return json.loads(out.stdout)
+        if out.returncode != 0:
+            return None, out.stderr.strip().splitlines()[-1:]
+        return json.loads(out.stdout), None
 
-    f32, bf16 = ours("f32"), ours("bf16")
+    fastest = min(torch_times, key=torch_times.get)
     print(f"DINOv3 ViT-B/16, batch {args.batch} x 3 x 224 x 384, {torch.get_num_threads()} threads, "
-          f"median of {args.iters}")
-    print(f"  f32 : PyTorch {torch.__version__} eager {torch_f32:.3f} s, unidwm {f32['median_s']:.3f} s, "
-          f"ratio {f32['median_s'] / torch_f32:.2f}x")
-    print(f"  bf16: PyTorch autocast + SDPA {torch_bf16:.3f} s, unidwm ({bf16['kernel']}) "
-          f"{bf16['median_s']:.3f} s, ratio {bf16['median_s'] / torch_bf16:.2f}x")
-    print(f"  unidwm bf16 / f32: {bf16['median_s'] / f32['median_s']:.2f}x")
+          f"median of {args.iters}; PyTorch {torch.__version__}")
+    for name, t in torch_times.items():
+        print(f"  PyTorch {name}: {t:.3f} s" + ("  (fastest)" if name == fastest else ""))
+    for precision in ("auto", "f32", "bf16"):
+        report, error = ours(precision)
+        if report is None:
+            print(f"  unidwm --precision {precision}: not run here ({' '.join(error)})")
+            continue
+        ratio = report["median_s"] / torch_times[fastest]
+        print(f"  unidwm --precision {precision} ({report['kernel']}): {report['median_s']:.3f} s, "
+              f"{ratio:.2f}x PyTorch's fastest ({fastest})")
 
 
 if __name__ == "__main__":
