@@ -155,3 +155,48 @@ fn oip_json_tensor_data_costs_less_than_its_text() {
     );
     eprintln!("oip json: {text} bytes of text, peak {parsing} B");
 }
+
+/// Histogram samples that nobody scrapes are folded into their buckets by the server's upkeep
+/// thread, so a server's metrics do not grow with the requests it answers; without it they
+/// do (the control), since the recorder keeps every sample until it renders them.
+#[test]
+fn unscraped_histograms_do_not_grow_with_their_samples() {
+    use metrics_exporter_prometheus::PrometheusBuilder;
+    use std::time::Duration;
+    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
+    const CHUNKS: usize = 20;
+    const SAMPLES: usize = 20_000;
+    let growth = |upkeep: bool| {
+        let recorder = PrometheusBuilder::new()
+            .set_buckets(&[0.01, 0.1, 1.0])
+            .unwrap()
+            .build_recorder();
+        let interval = Duration::from_millis(20);
+        if upkeep {
+            unidwm::server::telemetry::keep_up(recorder.handle(), interval);
+        }
+        let histogram = metrics::with_local_recorder(&recorder, || {
+            metrics::histogram!(unidwm::server::telemetry::REQUEST_SECONDS)
+        });
+        // Warm up the buckets and the thread, then count what the samples leave behind.
+        histogram.record(0.05);
+        std::thread::sleep(interval * 3);
+        let base = LIVE.load(Ordering::SeqCst);
+        for _ in 0..CHUNKS {
+            for i in 0..SAMPLES {
+                histogram.record((i % 100) as f64 / 100.0);
+            }
+            std::thread::sleep(interval * 3);
+        }
+        LIVE.load(Ordering::SeqCst).saturating_sub(base)
+    };
+    let kept = growth(false);
+    let folded = growth(true);
+    let samples = CHUNKS * SAMPLES;
+    // A kept sample is an f64 and an Instant: at least 16 bytes each.
+    assert!(kept >= 16 * samples, "control: {kept} bytes for {samples} samples");
+    assert!(
+        folded < kept / 20,
+        "{folded} bytes left by {samples} samples with upkeep (without: {kept})"
+    );
+}

@@ -387,6 +387,7 @@ def main():
     p.add_argument("--sim-seed", type=int, default=7,
                    help="seed of the `unidwm sim` sequence for sessions and 4-frame plans")
     p.add_argument("--sample-s", type=float, default=5.0)
+    p.add_argument("--rss-log", help="write every RSS sample here (CSV: seconds, KiB)")
     p.add_argument("--binary", default=None,
                    help="unidwm binary (default: the newer of target/release and target/debug)")
     p.add_argument("--url", help="a running server (host:port), with --pid")
@@ -660,6 +661,9 @@ def main():
         proc.terminate()
         proc.wait(timeout=60)
 
+    if args.rss_log:
+        with open(args.rss_log, "w") as f:
+            f.write("seconds,rss_kib\n" + "".join(f"{t:.1f},{r}\n" for t, r in samples))
     warm = args.warmup_minutes * 60
     after = [r for t, r in samples if t >= warm] or [samples[-1][1]]
     warm_rss, end_rss, peak = after[0], samples[-1][1], max(after)

@@ -2,6 +2,7 @@
 //! `unidwm_runtime::metrics`, re-exported) so that every recorder and the docs agree.
 
 use std::sync::OnceLock;
+use std::time::Duration;
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
@@ -42,9 +43,28 @@ pub fn metrics_handle() -> PrometheusHandle {
             metrics::gauge!(IN_FLIGHT).set(0.0);
             metrics::gauge!(SESSIONS_ACTIVE).set(0.0);
             metrics::gauge!(QUEUED_WORK).set(0.0);
+            keep_up(handle.clone(), UPKEEP_INTERVAL);
             handle
         })
         .clone()
+}
+
+/// How often histogram samples are folded into their buckets.
+pub const UPKEEP_INTERVAL: Duration = Duration::from_secs(5);
+
+/// Folds `handle`'s histogram samples into their buckets every `every`, on a thread of its own.
+/// The recorder keeps each sample until then or until a scrape renders them, so without this
+/// a server that nobody scrapes grows by every request it answers.
+pub fn keep_up(handle: PrometheusHandle, every: Duration) {
+    let spawned = std::thread::Builder::new()
+        .name("unidwm-metrics".into())
+        .spawn(move || loop {
+            std::thread::sleep(every);
+            handle.run_upkeep();
+        });
+    if let Err(e) = spawned {
+        tracing::warn!("metrics upkeep not started ({e}): histograms drain only when scraped");
+    }
 }
 
 fn describe() {
