@@ -194,7 +194,10 @@ fn unscraped_histograms_do_not_grow_with_their_samples() {
     let folded = growth(true);
     let samples = CHUNKS * SAMPLES;
     // A kept sample is an f64 and an Instant: at least 16 bytes each.
-    assert!(kept >= 16 * samples, "control: {kept} bytes for {samples} samples");
+    assert!(
+        kept >= 16 * samples,
+        "control: {kept} bytes for {samples} samples"
+    );
     assert!(
         folded < kept / 20,
         "{folded} bytes left by {samples} samples with upkeep (without: {kept})"
