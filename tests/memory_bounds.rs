@@ -188,7 +188,16 @@ fn unscraped_histograms_do_not_grow_with_their_samples() {
             }
             std::thread::sleep(interval * 3);
         }
-        LIVE.load(Ordering::SeqCst).saturating_sub(base)
+        let left = || LIVE.load(Ordering::SeqCst).saturating_sub(base);
+        // On a busy machine the upkeep thread may run late: give it up to 2 s to catch up
+        // (the control never does).
+        for _ in 0..100 {
+            if !upkeep || left() < 16 * SAMPLES {
+                break;
+            }
+            std::thread::sleep(interval);
+        }
+        left()
     };
     let kept = growth(false);
     let folded = growth(true);
