@@ -112,10 +112,21 @@ fn a_requests_memory_follows_the_model_size_not_the_cameras_pixels() {
         ..Default::default()
     };
     let small: PlanRequest = validate(small, &limits).unwrap();
-    pipeline.plan(&small).unwrap();
-    let (_, planning_small) = peak_of(|| pipeline.plan(&small).unwrap());
-    let (plan, planning) = peak_of(|| pipeline.plan(&request).unwrap());
-    assert!(!plan.trajectory.poses.is_empty());
+    // Each plan's least peak of three, after both have run: the kernels' per-thread scratch
+    // is allocated the first time a pool thread takes a piece of work, which depends on the
+    // scheduling of the moment (on a busy machine, a thread that never ran it before).
+    let least_peak = |request: &PlanRequest| {
+        (0..3)
+            .map(|_| peak_of(|| pipeline.plan(request).unwrap()).1)
+            .min()
+            .unwrap()
+    };
+    for _ in 0..2 {
+        pipeline.plan(&small).unwrap();
+        assert!(!pipeline.plan(&request).unwrap().trajectory.poses.is_empty());
+    }
+    let planning_small = least_peak(&small);
+    let planning = least_peak(&request);
     assert!(
         planning <= planning_small + planning_small / 20 + (64 << 10),
         "planning on {width}x{height} frames peaked at {planning} bytes, on {w}x{h} frames at \

@@ -8,8 +8,9 @@
 //! arrive while others run join them at their next step (continuous batching).
 //!
 //! Cheap stages (trajectory steps, encoding, reconstruct decoders) go first, so a plan behind
-//! long predicts waits for about one frame-DiT step; a frame step still runs at least every
-//! [`FRAME_STEP_EVERY`] steps, so a stream of plans cannot starve a predict.
+//! long predicts waits for about one frame-DiT step; a frame step and a decoder step still run
+//! at least every [`FRAME_STEP_EVERY`] steps while their work waits, so a stream of plans
+//! cannot starve a predict or a reconstruct.
 //!
 //! Batching never changes an answer: every batched kernel computes each request's rows as it
 //! would alone (see `ops::linear`'s padding and the bf16 kernel's edge blocks), which
@@ -31,7 +32,8 @@ use unidwm_core::error::panic_message;
 
 use crate::work::{Job, Reply, Work};
 
-/// A frame-DiT step runs at least once every this many steps while frame work waits.
+/// A frame-DiT step, and a decoder step, runs at least once every this many steps while its
+/// work waits.
 pub const FRAME_STEP_EVERY: usize = 16;
 
 /// Runs model code, turning its errors and panics into API errors. A panic answers 500 with a
@@ -151,8 +153,9 @@ pub struct StepReport {
 #[derive(Default)]
 pub struct InFlight {
     active: Vec<Active>,
-    /// Steps since the last frame-DiT step.
+    /// Steps since the last frame-DiT step, and since the last decoder step.
     since_frame_step: usize,
+    since_decode_step: usize,
 }
 
 impl InFlight {
@@ -192,11 +195,10 @@ impl InFlight {
         let Some(kind) = self.next_kind() else {
             return StepReport::default();
         };
-        if kind == StepKind::Frame {
-            self.since_frame_step = 0;
-        } else {
-            self.since_frame_step += 1;
-        }
+        let restart =
+            |since: &mut usize, of: StepKind| *since = if kind == of { 0 } else { *since + 1 };
+        restart(&mut self.since_frame_step, StepKind::Frame);
+        restart(&mut self.since_decode_step, StepKind::Decode);
         let (mut chosen, rest): (Vec<Active>, Vec<Active>) = std::mem::take(&mut self.active)
             .into_iter()
             .partition(|a| a.stage.kind() == kind);
@@ -235,23 +237,40 @@ impl InFlight {
         report
     }
 
-    /// Cheap stages first, except that frame work waiting for [`FRAME_STEP_EVERY`] steps goes
-    /// next. Trajectory steps go before the encoders: requests that arrive meanwhile gather
-    /// into one encoder batch instead of paying for an encoder pass each.
+    /// The stage every request waiting on it runs next ([`next_kind`]).
     fn next_kind(&self) -> Option<StepKind> {
         let has = |k: StepKind| self.active.iter().any(|a| a.stage.kind() == k);
-        if has(StepKind::Frame) && self.since_frame_step >= FRAME_STEP_EVERY {
-            return Some(StepKind::Frame);
-        }
-        [
-            StepKind::Trajectory,
-            StepKind::Encode,
-            StepKind::Decode,
-            StepKind::Frame,
-        ]
-        .into_iter()
-        .find(|&k| has(k))
+        next_kind(has, self.since_frame_step, self.since_decode_step)
     }
+}
+
+/// Cheap stages first (`has` says which have work), except that frame or decoder work that
+/// has waited [`FRAME_STEP_EVERY`] steps goes next, frames first, so a stream of plans starves
+/// neither a predict nor a reconstruct. Trajectory steps go before the encoders: requests that
+/// arrive meanwhile gather into one encoder batch instead of paying for an encoder pass each.
+fn next_kind(
+    has: impl Fn(StepKind) -> bool,
+    since_frame_step: usize,
+    since_decode_step: usize,
+) -> Option<StepKind> {
+    let starved = [
+        (StepKind::Frame, since_frame_step),
+        (StepKind::Decode, since_decode_step),
+    ];
+    if let Some((kind, _)) = starved
+        .into_iter()
+        .find(|&(k, since)| has(k) && since >= FRAME_STEP_EVERY)
+    {
+        return Some(kind);
+    }
+    [
+        StepKind::Trajectory,
+        StepKind::Encode,
+        StepKind::Decode,
+        StepKind::Frame,
+    ]
+    .into_iter()
+    .find(|&k| has(k))
 }
 
 enum Outcome {
@@ -559,5 +578,37 @@ fn finish<T: 'static>(
             tracing::error!("a {} request reached another task's stage", head.task);
             Outcome::Finished(head)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The next stage when `waiting` have work.
+    fn next(waiting: &[StepKind], since_frame: usize, since_decode: usize) -> Option<StepKind> {
+        next_kind(|k| waiting.contains(&k), since_frame, since_decode)
+    }
+
+    #[test]
+    fn cheap_stages_go_first_until_frames_or_decoders_have_waited_their_turn() {
+        use StepKind::*;
+        let all = [Frame, Decode, Encode, Trajectory];
+        assert_eq!(next(&all, 0, 0), Some(Trajectory));
+        assert_eq!(next(&[Frame, Decode, Encode], 0, 0), Some(Encode));
+        assert_eq!(next(&[Frame, Decode], 0, 0), Some(Decode));
+        assert_eq!(next(&[], 99, 99), None);
+        // A stream of plans: trajectory work always waits, yet the others get their turn.
+        assert_eq!(next(&all, FRAME_STEP_EVERY, 0), Some(Frame));
+        assert_eq!(next(&all, 0, FRAME_STEP_EVERY), Some(Decode));
+        assert_eq!(next(&all, FRAME_STEP_EVERY, FRAME_STEP_EVERY), Some(Frame));
+        assert_eq!(
+            next(
+                &[Trajectory, Decode],
+                FRAME_STEP_EVERY,
+                FRAME_STEP_EVERY - 1
+            ),
+            Some(Trajectory)
+        );
     }
 }
