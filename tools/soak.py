@@ -17,9 +17,10 @@ over the first `--latency-window-s` after warm-up and over the last. The server'
 process listening on the HTTP port) must stay the same and alive for the whole run.
 
 At the end it prints the requests by status class and by kind, every 5xx, the latencies,
-process restarts, and the RSS after warm-up (first / peak / last); it exits 1 if any request
-got a 5xx or a transport error, the server restarted or died, or the end RSS is more than 10%
-above the post-warm-up RSS.
+process restarts, the RSS after warm-up (first / peak / last) and the heap in use
+(`unidwm_heap_in_use_bytes`, median over the first latency window after warm-up and over the
+last); it exits 1 if any request got a 5xx or a transport error, the server restarted or died,
+the end RSS is more than 10% above the post-warm-up RSS, or the heap in use grew by more than 5%.
 
 Standard library only (gRPC sessions need unidwm_client[grpc]):
     python3 tools/soak.py --minutes 20 [--binary target/release/unidwm] [--workers 4] [--rate 20]
@@ -271,6 +272,26 @@ def rss_kib(pid):
             if line.startswith("VmRSS:"):
                 return int(line.split()[1])
     raise RuntimeError("no VmRSS")
+
+
+def heap_in_use(host, port):
+    """The server's `unidwm_heap_in_use_bytes` gauge (bytes), or None where it has none."""
+    try:
+        c = http.client.HTTPConnection(host, int(port), timeout=10)
+        c.request("GET", "/metrics")
+        text = c.getresponse().read().decode()
+        c.close()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith("unidwm_heap_in_use_bytes "):
+            return float(line.split()[1])
+    return None
+
+
+def window_median(samples, lo, hi):
+    vals = sorted(v for t, v in samples if lo <= t < hi)
+    return vals[len(vals) // 2] if vals else None
 
 
 def start_time(pid):
@@ -640,8 +661,12 @@ def main():
             samples.append((time.time() - start, rss_kib(current)))
         except (OSError, RuntimeError):
             pass
+        heap = heap_in_use(host, port)
+        if heap is not None:
+            heap_samples.append((time.time() - start, heap))
         return alive
 
+    heap_samples = []
     was_alive = True
     while time.time() < stop and any(t.is_alive() for t in threads):
         alive = sample()
@@ -712,7 +737,20 @@ def main():
     print(f"RSS after warm-up ({args.warmup_minutes:g} min): {warm_rss / 1024:.1f} MiB; "
           f"peak after: {peak / 1024:.1f} MiB; at end: {end_rss / 1024:.1f} MiB "
           f"({growth * 100:+.1f}%)")
-    ok = not fivexx and growth <= 0.10 and restarts == 0 and down_samples == 0 and alive_at_end
+    # The leak check: the heap the server holds (what it allocated and has not freed), median
+    # over the first latency window after warm-up against the last. Resident memory also
+    # rises with each new peak of concurrent work, as the allocator keeps what it freed.
+    heap_growth = None
+    first = window_median(heap_samples, warm, warm + win)
+    last = window_median(heap_samples, elapsed - win, elapsed + 1)
+    if first and last:
+        heap_growth = (last - first) / first
+        print(f"heap in use (median over {win:g} s): {first / 2**20:.1f} MiB after warm-up, "
+              f"{last / 2**20:.1f} MiB at the end ({heap_growth * 100:+.1f}%)")
+    else:
+        print("heap in use: the server reports no unidwm_heap_in_use_bytes")
+    ok = (not fivexx and growth <= 0.10 and restarts == 0 and down_samples == 0
+          and alive_at_end and (heap_growth is None or heap_growth <= 0.05))
     print("soak: " + ("HOLDS" if ok else "FAILS"))
     sys.exit(0 if ok else 1)
 

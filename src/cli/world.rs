@@ -439,9 +439,16 @@ fn predict(args: &RequestArgs, out: &Path, future: usize, compute: Compute) -> R
     Ok(())
 }
 
-/// Median seconds of `iters` runs after one warm-up.
-fn time<T>(iters: usize, f: impl FnMut() -> Result<T>) -> Result<f64> {
-    Ok(timed(iters, f)?.median_s)
+/// Median seconds of `iters` runs after one warm-up, and of more for a stage that fast: at
+/// least a second of runs in all (at most 50), so that a burst of other work on the host does
+/// not decide the median of a 0.1 s stage.
+fn time<T>(iters: usize, mut f: impl FnMut() -> Result<T>) -> Result<f64> {
+    let first = timed(iters, &mut f)?.median_s;
+    let wanted = ((1.0 / first.max(1e-6)).ceil() as usize).min(50);
+    if wanted <= iters {
+        return Ok(first);
+    }
+    Ok(timed(wanted, f)?.median_s)
 }
 
 fn bench(

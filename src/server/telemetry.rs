@@ -13,6 +13,8 @@ pub const REQUESTS: &str = "unidwm_requests_total";
 pub const REQUEST_SECONDS: &str = "unidwm_request_duration_seconds";
 pub const IN_FLIGHT: &str = "unidwm_in_flight_requests";
 pub const MODEL_INFO: &str = "unidwm_model_info";
+pub const HEAP_IN_USE: &str = "unidwm_heap_in_use_bytes";
+pub const HEAP_KEPT_FREE: &str = "unidwm_heap_kept_free_bytes";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
@@ -43,6 +45,7 @@ pub fn metrics_handle() -> PrometheusHandle {
             metrics::gauge!(IN_FLIGHT).set(0.0);
             metrics::gauge!(SESSIONS_ACTIVE).set(0.0);
             metrics::gauge!(QUEUED_WORK).set(0.0);
+            record_heap();
             keep_up(handle.clone(), UPKEEP_INTERVAL);
             handle
         })
@@ -61,9 +64,20 @@ pub fn keep_up(handle: PrometheusHandle, every: Duration) {
         .spawn(move || loop {
             std::thread::sleep(every);
             handle.run_upkeep();
+            record_heap();
         });
     if let Err(e) = spawned {
         tracing::warn!("metrics upkeep not started ({e}): histograms drain only when scraped");
+    }
+}
+
+/// The heap gauges: a leak shows as `in_use` that keeps rising under steady traffic, where
+/// resident memory alone also rises with every new peak of concurrent work, as the allocator
+/// keeps what it freed (`unidwm_core::memory::keep_freed_memory`).
+fn record_heap() {
+    if let Some(heap) = unidwm_core::memory::heap_usage() {
+        metrics::gauge!(HEAP_IN_USE).set(heap.in_use as f64);
+        metrics::gauge!(HEAP_KEPT_FREE).set(heap.kept_free as f64);
     }
 }
 
@@ -84,6 +98,16 @@ fn describe() {
         STAGE_SECONDS,
         Unit::Seconds,
         "Time per stage: decode (images), inference (engine batch), encode (response)."
+    );
+    describe_gauge!(
+        HEAP_IN_USE,
+        Unit::Bytes,
+        "Bytes the process holds in allocated heap blocks (glibc mallinfo2, every 5 s)."
+    );
+    describe_gauge!(
+        HEAP_KEPT_FREE,
+        Unit::Bytes,
+        "Freed heap bytes the allocator keeps for reuse (resident, not leaked)."
     );
     describe_histogram!(BATCH_SIZE, "Requests per engine batch.");
     describe_counter!(BATCHES, "Engine batches run.");

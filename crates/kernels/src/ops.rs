@@ -19,7 +19,7 @@ mod sana_attention;
 #[cfg(test)]
 mod tests;
 
-pub use attention::{attention, packed_self_attention, rope_suffix};
+pub use attention::{attention, packed_attention, packed_self_attention, rope_suffix};
 pub use elementwise::{add, glu_silu, Unary};
 pub use expand::expand;
 pub use linear::{

@@ -16,9 +16,13 @@ use crate::ops::linear_cached;
 /// How much faster than f32 a bf16 path must measure to be chosen: bf16 rounds the GEMM
 /// inputs, so a tie goes to the exact path.
 const BF16_MARGIN: f64 = 1.10;
-/// Time spent per candidate and shape (after one warm-up call that also packs the weight).
-const TIME_PER_SHAPE: Duration = Duration::from_millis(20);
-const MAX_REPS: usize = 50;
+/// Time spent per candidate and shape in each round (after one warm-up call that also packs
+/// the weight), and the rounds: the candidates take turns, round by round, so that a burst of
+/// other work on the host slows every path alike rather than the one timed at that moment
+/// (one 20 ms window each flipped the choice on a busy machine).
+const TIME_PER_SHAPE: Duration = Duration::from_millis(5);
+const ROUNDS: usize = 4;
+const MAX_REPS: usize = 20;
 
 /// One GEMM of a layer: `[m, k] x [k, n]` (m rows of activations, a `[n, k]` weight).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -83,10 +87,7 @@ pub struct KernelChoice {
 pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice, String> {
     let asked = precision.resolve()?;
     let candidates = match precision {
-        Precision::Auto => paths(asked)
-            .into_iter()
-            .map(|c| measure(c, shapes))
-            .collect(),
+        Precision::Auto => measure_in_turns(&paths(asked), shapes),
         _ => Vec::new(),
     };
     let fastest = fastest(asked, &candidates);
@@ -167,41 +168,75 @@ fn matrix(rows: usize, cols: usize, seed: u64) -> Tensor {
         .expect("a fresh buffer of the right length")
 }
 
-/// `compute`'s speed over `shapes`, through the layers' entry point with a packed weight.
-fn measure(compute: Compute, shapes: &[GemmShape]) -> Candidate {
-    let (mut flops, mut seconds) = (0.0, 0.0);
-    for (i, &s) in shapes.iter().enumerate() {
-        let x = matrix(s.m, s.k, 2 * i as u64 + 1);
-        let w = matrix(s.n, s.k, 2 * i as u64 + 2);
-        let cache = PackedCache::default();
-        let run = || linear_cached(&x, &w, None, compute, Some(&cache)).map(drop);
+/// Each path's speed over `shapes`, through the layers' entry point with a packed weight:
+/// every shape's fastest call over [`ROUNDS`] rounds in which the paths take turns.
+fn measure_in_turns(paths: &[Compute], shapes: &[GemmShape]) -> Vec<Candidate> {
+    let problems: Vec<(GemmShape, Tensor, Tensor)> = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| {
+            (
+                s,
+                matrix(s.m, s.k, 2 * i as u64 + 1),
+                matrix(s.n, s.k, 2 * i as u64 + 2),
+            )
+        })
+        .collect();
+    // One cache per (path, shape): `vec![cache; n]` would clone one shared cache n times.
+    let caches: Vec<Vec<PackedCache>> = paths
+        .iter()
+        .map(|_| problems.iter().map(|_| PackedCache::default()).collect())
+        .collect();
+    let mut best = vec![vec![f64::INFINITY; problems.len()]; paths.len()];
+    for _ in 0..ROUNDS {
+        for (p, &compute) in paths.iter().enumerate() {
+            for (j, (_, x, w)) in problems.iter().enumerate() {
+                let run = || linear_cached(x, w, None, compute, Some(&caches[p][j])).map(drop);
+                best[p][j] = best[p][j].min(fastest_call(run));
+            }
+        }
+    }
+    paths
+        .iter()
+        .zip(&best)
+        .map(|(&compute, times)| {
+            let (flops, seconds) = problems
+                .iter()
+                .zip(times)
+                .filter(|(_, t)| t.is_finite())
+                .fold((0.0, 0.0), |(f, s), ((shape, ..), t)| {
+                    (f + shape.flops(), s + t)
+                });
+            Candidate {
+                compute,
+                gflops: if seconds > 0.0 {
+                    flops / seconds / 1e9
+                } else {
+                    0.0
+                },
+            }
+        })
+        .collect()
+}
+
+/// The fastest of repeated calls of `run` within [`TIME_PER_SHAPE`], after one warm-up call;
+/// infinite when it fails.
+fn fastest_call(run: impl Fn() -> candle_core::Result<()>) -> f64 {
+    if run().is_err() {
+        return f64::INFINITY;
+    }
+    let (start, mut best) = (Instant::now(), f64::INFINITY);
+    for _ in 0..MAX_REPS {
+        let t = Instant::now();
         if run().is_err() {
-            continue;
+            return f64::INFINITY;
         }
-        let (start, mut best) = (Instant::now(), f64::INFINITY);
-        for _ in 0..MAX_REPS {
-            let t = Instant::now();
-            if run().is_err() {
-                break;
-            }
-            best = best.min(t.elapsed().as_secs_f64());
-            if start.elapsed() >= TIME_PER_SHAPE {
-                break;
-            }
-        }
-        if best.is_finite() {
-            flops += s.flops();
-            seconds += best;
+        best = best.min(t.elapsed().as_secs_f64());
+        if start.elapsed() >= TIME_PER_SHAPE {
+            break;
         }
     }
-    Candidate {
-        compute,
-        gflops: if seconds > 0.0 {
-            flops / seconds / 1e9
-        } else {
-            0.0
-        },
-    }
+    best
 }
 
 /// The self-check's problem: ragged in every dimension (edge blocks everywhere).
@@ -397,11 +432,19 @@ mod tests {
 
     #[test]
     fn auto_times_every_path_and_never_picks_a_slower_one() {
-        let shapes = [GemmShape {
-            m: 64,
-            k: 128,
-            n: 96,
-        }];
+        // Two shapes, so that each keeps a packed weight of its own.
+        let shapes = [
+            GemmShape {
+                m: 64,
+                k: 128,
+                n: 96,
+            },
+            GemmShape {
+                m: 40,
+                k: 96,
+                n: 160,
+            },
+        ];
         let choice = choose(Precision::Auto, &shapes).unwrap();
         assert!(choice.candidates.iter().any(|c| c.compute == Compute::F32));
         assert_eq!(choice.candidates.len(), paths(choice.compute).len());

@@ -93,7 +93,18 @@ impl Attention {
                 ops::fused::qkv_attention(&qkv, self.heads, 1.0 / (hd as f64).sqrt(), causal)?;
             return Ok(self.proj.forward(&out)?);
         }
-        Ok(self.forward_with_prefix(x, causal, None)?.0)
+        if !ops::fused::runs_on(&[x, self.qkv.weight()]) {
+            return Ok(self.forward_with_prefix(x, causal, None)?.0);
+        }
+        // Inference on the CPU: attended where the heads lie in the q|k|v projection, at the
+        // layer's precision.
+        let dims = x.dims().to_vec();
+        let (s, d) = (dims[dims.len() - 2], dims[dims.len() - 1]);
+        let n: usize = dims[..dims.len() - 2].iter().product();
+        let qkv = self.qkv.forward(&x.reshape((n, s, d))?)?;
+        let out = ops::packed_attention(&qkv, self.heads, causal, self.qkv.compute())?
+            .ok_or_else(|| Error::internal("packed attention refused an f32 CPU projection"))?;
+        Ok(self.proj.forward(&out)?.reshape(dims)?)
     }
 }
 
@@ -148,7 +159,7 @@ pub fn mlp_hidden(dim: usize, ratio: f64) -> usize {
 /// `x + h * gate`, with `gate` broadcast over the token axis (AdaLN-Zero's gated residual);
 /// one fused node in training on the CPU.
 fn gated_residual(x: &Tensor, h: &Tensor, gate: &Tensor) -> Result<Tensor> {
-    if ops::fused::applies(&[x, h, gate]) {
+    if ops::fused::runs_on(&[x, h, gate]) {
         return Ok(ops::fused::gated_residual(x, h, gate)?);
     }
     Ok((x + (h * ops::expand(gate, h.shape())?)?)?)

@@ -141,7 +141,7 @@ impl LayerNorm {
     /// token axis. In training on the CPU a parameter-free norm and its modulation are one
     /// fused node ([`ops::fused::norm_affine`]).
     pub fn forward_modulated(&self, x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-        if !self.affine && ops::fused::applies(&[x, shift, scale]) {
+        if !self.affine && ops::fused::runs_on(&[x, shift, scale]) {
             return Ok(ops::fused::norm_affine(x, shift, scale, self.eps, true)?);
         }
         let h = self.forward(x)?;

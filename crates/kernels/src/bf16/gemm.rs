@@ -25,13 +25,13 @@ mod tests;
 
 use rayon::prelude::*;
 
-use self::layout::{Line, LINES, MR, NR};
+use self::layout::{APanel, Line, KB, LINES, MR, NR};
 use self::pack::{pack_a_into, pack_b_into};
 use super::precision::{Compute, Kernel};
 use crate::simd::with_best_simd;
 
 pub use self::layout::{from_bf16, to_bf16};
-pub use self::pack::PackedB;
+pub use self::pack::{round_into, PackedB};
 
 /// Register blocks per parallel task: 4 x 8 blocks = 128 rows x 256 columns, so a task's
 /// A panels and B panels stay in L2 while it sweeps them.
@@ -174,10 +174,69 @@ pub unsafe fn matmul_packed(
     }
     let mut a = SCRATCH_A.take();
     pack_a_into(&mut a, m, k, lhs.ptr, lhs.rs, lhs.cs, a_scale, parallel);
+    // dst = dst + lhs rhs (or = lhs rhs): no scaling, so tiles can accumulate in dst.
+    let direct = dst.cs == 1 && beta == 1.0 && (alpha == 1.0 || !read_dst);
+    let lhs = Lhs::Packed(&a);
+    run_product(kernel, (m, n), lhs, rhs, &out, direct, parallel);
+    SCRATCH_A.set(a);
+}
+
+/// `dst (+)= lhs rhs` (added to dst when `read_dst`) with the lhs already in bf16 and read
+/// where it lies, unpacked: row `i` is the `rhs.k()` values at `lhs + i * rs` (elements).
+/// A convolution's kernel rows are such rows of its padded input, so it converts that input
+/// once instead of packing it again for every kernel row.
+///
+/// # Safety
+/// `rhs.k()` must be a multiple of 32 and `rs` of 2 (the kernels read k in aligned pairs).
+/// The kernels read whole panels of 32 rows: rows up to `m` rounded up to 32 must be readable
+/// (their results are discarded). `dst` (row-major, `dst_rs` apart) must not alias the lhs.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn matmul_bf16_rows(
+    kernel: Kernel,
+    (m, n): (usize, usize),
+    dst: *mut f32,
+    dst_rs: isize,
+    read_dst: bool,
+    lhs: *const u16,
+    rs: isize,
+    rhs: &PackedB,
+    parallel: bool,
+) {
+    assert!(n <= rhs.n, "rhs has {} columns, {n} asked", rhs.n);
+    assert!(
+        rhs.k % KB == 0 && rs % 2 == 0,
+        "bf16 rows: k = {} and the row stride {rs} must be whole blocks and pairs",
+        rhs.k
+    );
+    if m == 0 || n == 0 || rhs.k == 0 {
+        return;
+    }
+    let out = Out {
+        dst: SendMut(dst),
+        rs: dst_rs,
+        cs: 1,
+        read_dst,
+        alpha: 1.0,
+        beta: 1.0,
+    };
+    let lhs = Lhs::Rows(BfRows { ptr: lhs, rs });
+    run_product(kernel, (m, n), lhs, rhs, &out, true, parallel);
+}
+
+/// Runs the product over its register blocks, in parallel tasks when asked.
+unsafe fn run_product(
+    kernel: Kernel,
+    (m, n): (usize, usize),
+    lhs: Lhs<'_>,
+    rhs: &PackedB,
+    out: &Out,
+    direct: bool,
+    parallel: bool,
+) {
     let (mblocks, nblocks) = (m.div_ceil(MR), n.div_ceil(NR));
     let product = Product {
         kernel,
-        a_lines: &a,
+        lhs,
         rhs,
         kblocks: rhs.kblocks(),
         m,
@@ -185,9 +244,8 @@ pub unsafe fn matmul_packed(
         mblocks,
         nblocks,
         task_cols: nblocks.div_ceil(TASK_N),
-        // dst = dst + lhs rhs (or = lhs rhs): no scaling, so tiles can accumulate in dst.
-        direct: dst.cs == 1 && beta == 1.0 && (alpha == 1.0 || !read_dst),
-        out: &out,
+        direct,
+        out,
     };
     let tasks = mblocks.div_ceil(TASK_M) * product.task_cols;
     if parallel && tasks > 1 {
@@ -198,7 +256,42 @@ pub unsafe fn matmul_packed(
         let mut c = Block::default();
         (0..tasks).for_each(|task| product.run_task(task, &mut c));
     }
-    SCRATCH_A.set(a);
+}
+
+/// bf16 rows in memory, `rs` elements apart.
+#[derive(Clone, Copy)]
+struct BfRows {
+    ptr: *const u16,
+    rs: isize,
+}
+
+/// The lhs as the kernels read it.
+#[derive(Clone, Copy)]
+enum Lhs<'a> {
+    /// Packed for this call into panels of lines.
+    Packed(&'a [Line]),
+    /// bf16 rows read in place ([`matmul_bf16_rows`]).
+    Rows(BfRows),
+}
+
+// SAFETY: the rows are only read, from buffers that outlive the product.
+unsafe impl Send for Lhs<'_> {}
+unsafe impl Sync for Lhs<'_> {}
+
+impl Lhs<'_> {
+    /// Where register block `mb`'s 32 rows are.
+    fn panel(&self, mb: usize, kblocks: usize) -> APanel {
+        match *self {
+            Lhs::Packed(lines) => APanel::packed(lines, mb, kblocks),
+            Lhs::Rows(BfRows { ptr, rs }) => APanel {
+                // SAFETY (of the offset): rows up to the panel's end are readable (caller of
+                // `matmul_bf16_rows`).
+                ptr: unsafe { ptr.offset((mb * MR) as isize * rs) } as *const u8,
+                row: rs * 2,
+                kblock: (KB * 2) as isize,
+            },
+        }
+    }
 }
 
 /// [`matmul_packed`] on row-major slices: `dst` (`m x n`) `= lhs rhs`, or `+=` onto it when
@@ -228,7 +321,7 @@ pub fn matmul_packed_row_major(
 /// blocks (row-major over a grid `task_cols` wide).
 struct Product<'a> {
     kernel: Kernel,
-    a_lines: &'a [Line],
+    lhs: Lhs<'a>,
     rhs: &'a PackedB,
     kblocks: usize,
     m: usize,
@@ -253,15 +346,15 @@ impl Product<'_> {
         for nb in tj * TASK_N..((tj + 1) * TASK_N).min(self.nblocks) {
             let bp = self.rhs.lines[nb * kblocks * LINES..].as_ptr();
             for mb in ti * TASK_M..((ti + 1) * TASK_M).min(self.mblocks) {
-                let ap = self.a_lines[mb * kblocks * LINES..].as_ptr();
+                let ap = self.lhs.panel(mb, kblocks);
                 let (rows, cols) = (MR.min(self.m - mb * MR), NR.min(self.n - nb * NR));
-                if self.kernel == Kernel::Amx && self.direct {
+                if self.direct {
                     let out = self.out;
                     let d = out
                         .dst
                         .get()
                         .offset((mb * MR) as isize * out.rs + (nb * NR) as isize);
-                    self.amx_block_in_dst(ap, bp, d, rows, cols, c);
+                    self.block_in_dst(ap, bp, d, rows, cols, c);
                     continue;
                 }
                 match self.kernel {
@@ -273,14 +366,14 @@ impl Product<'_> {
         }
     }
 
-    /// One `rows x cols` block accumulated by the AMX tiles in dst itself, at `d` (a direct
+    /// One `rows x cols` block accumulated by the kernel in dst itself, at `d` (a direct
     /// product), through `c` when the block is an edge one.
     ///
     /// # Safety
     /// `d` is the block's top-left element of dst; this task alone writes the block.
-    unsafe fn amx_block_in_dst(
+    unsafe fn block_in_dst(
         &self,
-        ap: *const Line,
+        ap: APanel,
         bp: *const Line,
         d: *mut f32,
         rows: usize,
@@ -288,9 +381,13 @@ impl Product<'_> {
         c: &mut Block,
     ) {
         let (out, kblocks, read_dst) = (self.out, self.kblocks, self.out.read_dst);
+        let in_place = |d: *mut f32, stride: isize, accumulate: bool| match self.kernel {
+            Kernel::Amx => amx::block_in_place(ap, bp, kblocks, d, stride * 4, accumulate),
+            Kernel::Avx512Bf16 => avx512::block_in_place(ap, bp, kblocks, d, stride, accumulate),
+        };
         if rows == MR && cols == NR {
-            // Whole block, plain accumulate: the tiles load and store dst itself.
-            amx::block_in_place(ap, bp, kblocks, d, out.rs * 4, read_dst);
+            // Whole block, plain accumulate: the kernel loads and stores dst itself.
+            in_place(d, out.rs, read_dst);
             return;
         }
         // An edge block accumulates onto a copy of its part of dst, in the
@@ -303,7 +400,7 @@ impl Product<'_> {
                 c.0[r * NR..r * NR + cols].copy_from_slice(src);
             }
         }
-        amx::block_in_place(ap, bp, kblocks, c.0.as_mut_ptr(), (NR * 4) as isize, true);
+        in_place(c.0.as_mut_ptr(), NR as isize, true);
         for r in 0..rows {
             let dst = std::slice::from_raw_parts_mut(d.offset(r as isize * out.rs), cols);
             dst.copy_from_slice(&c.0[r * NR..r * NR + cols]);

@@ -67,11 +67,11 @@ impl F32Kernel<3> for ConvSameOp<'_> {
         let (n, h, wd, ci) = l1.shape().dims4()?;
         let co = bias.len();
         let g = PaddedInput::new(h, wd, ci, co, self.kernel);
-        let padded = pad_input(x, n, &g);
+        let packed = self.packed_weights(w, &g);
+        let padded = PaddedRows::new(x, n, &g, packed.is_some());
         // The output over the padded width ("extended" rows q = y * wp + x; columns x >= W are
         // discarded), in blocks of rows small enough to stay in L2 while the k GEMMs
         // accumulate into them; one single-threaded GEMM chain per block and thread.
-        let packed = self.packed_weights(w, &g);
         let ext_rows = h * g.wp;
         let block = (128 * 1024 / co.max(1)).clamp(64, 1024);
         let blocks_per_img = ext_rows.div_ceil(block);
@@ -88,8 +88,7 @@ impl F32Kernel<3> for ConvSameOp<'_> {
                     m: block.min(ext_rows - q0),
                 };
                 let acc = &mut acc[..rows.m * co];
-                let base = &padded[img * g.img_len..(img + 1) * g.img_len];
-                accumulate_kernel_rows(&g, rows, base, w, bias, packed, acc);
+                accumulate_kernel_rows(&g, rows, &padded, w, bias, packed, acc);
                 // SAFETY: each valid (img, y, x) belongs to exactly one block.
                 unsafe { store_valid_columns(&g, rows, acc, out_ptr) };
             },
@@ -126,9 +125,47 @@ impl ConvSameOp<'_> {
     }
 }
 
-/// `n` images of `[H, W, C_in]` copied into the middle of their zero-padded buffers
-/// ([`PaddedInput`]).
-fn pad_input(x: &[f32], n: usize, g: &PaddedInput) -> Vec<f32> {
+/// The zero-padded input the GEMMs read ([`PaddedInput`]), one buffer of `img_len` elements
+/// per image.
+enum PaddedRows {
+    F32(Vec<f32>),
+    /// Rounded to bf16 once, read in place by every kernel row's GEMM
+    /// ([`bf16::gemm::matmul_bf16_rows`]): packing each kernel row's lhs instead would round
+    /// every input value k * k times. Followed by `MR` rows of slack, as the kernels read
+    /// whole 32-row panels.
+    Bf16(Vec<u16>),
+}
+
+/// Rows of slack after the last bf16 image (a GEMM panel's height).
+const PANEL_ROWS: usize = 32;
+
+impl PaddedRows {
+    /// bf16 when the GEMMs run in bf16 and a kernel row is whole 32-value k blocks
+    /// (`k * C_in` a multiple of 32), else f32.
+    fn new(x: &[f32], n: usize, g: &PaddedInput, bf16: bool) -> Self {
+        if bf16 && (g.k * g.ci).is_multiple_of(32) {
+            PaddedRows::Bf16(pad_input(
+                x,
+                n,
+                g,
+                PANEL_ROWS * g.ci,
+                bf16::gemm::round_into,
+            ))
+        } else {
+            PaddedRows::F32(pad_input(x, n, g, 0, |s, d| d.copy_from_slice(s)))
+        }
+    }
+}
+
+/// `n` images of `[H, W, C_in]` written by `put` into the middle of their zero-padded buffers
+/// ([`PaddedInput`]), followed by `slack` zeros.
+fn pad_input<T: Copy + Default + Send>(
+    x: &[f32],
+    n: usize,
+    g: &PaddedInput,
+    slack: usize,
+    put: impl Fn(&[f32], &mut [T]) + Sync,
+) -> Vec<T> {
     let PaddedInput {
         h,
         wd,
@@ -139,7 +176,7 @@ fn pad_input(x: &[f32], n: usize, g: &PaddedInput) -> Vec<f32> {
         img_len,
         ..
     } = *g;
-    let mut padded = vec![0f32; n * img_len];
+    let mut padded = vec![T::default(); n * img_len + slack];
     for img in 0..n {
         let src = &x[img * h * wd * ci..(img + 1) * h * wd * ci];
         let dst = &mut padded[img * img_len..img * img_len + hp * wp * ci];
@@ -150,70 +187,93 @@ fn pad_input(x: &[f32], n: usize, g: &PaddedInput) -> Vec<f32> {
                     return;
                 }
                 let s = &src[(y - p) * wd * ci..(y - p + 1) * wd * ci];
-                row[p * ci..(p + wd) * ci].copy_from_slice(s);
+                put(s, &mut row[p * ci..(p + wd) * ci]);
             });
     }
     padded
 }
 
 /// `acc` (`[m, C_out]`) = bias + the k kernel rows' GEMMs for the block's extended rows, read
-/// from `base`, the image's padded buffer.
+/// from the image's padded buffer.
 fn accumulate_kernel_rows(
     g: &PaddedInput,
     rows: RowBlock,
-    base: &[f32],
+    padded: &PaddedRows,
     w: &[f32],
     bias: &[f32],
     packed: Option<(Kernel, &[PackedB])>,
     acc: &mut [f32],
 ) {
-    let PaddedInput { ci, co, k, wp, .. } = *g;
-    let RowBlock { q0, m, .. } = rows;
+    let PaddedInput {
+        ci,
+        co,
+        k,
+        wp,
+        img_len,
+        ..
+    } = *g;
+    let RowBlock { img, q0, m } = rows;
     acc.chunks_exact_mut(co)
         .for_each(|r| r.copy_from_slice(bias));
     for dy in 0..k {
-        // SAFETY: lhs rows q0..q0+m start at (q + dy * wp) * ci and span k * ci
-        // elements, all within the image's padded buffer (see `img_len`); rhs is
-        // the [k*ci, co] slab dy of `w`; dst is the local [m, co] block.
-        if let Some((kernel, packed)) = packed {
-            unsafe {
+        // The lhs rows q0..q0+m start at (q + dy * wp) * ci and span k * ci elements, all
+        // within the image's padded buffer (see `img_len`); the rhs is the [k*ci, co] slab dy
+        // of `w`; dst is the local [m, co] block.
+        let start = img * img_len + (q0 + dy * wp) * ci;
+        match (padded, packed) {
+            (PaddedRows::Bf16(base), Some((kernel, packed))) => unsafe {
+                // SAFETY: as above, and the rows up to the last 32-row panel's end lie within
+                // the next image's buffer or the slack after the last one.
+                bf16::gemm::matmul_bf16_rows(
+                    kernel,
+                    (m, co),
+                    acc.as_mut_ptr(),
+                    co as isize,
+                    true,
+                    base[start..].as_ptr(),
+                    ci as isize,
+                    &packed[dy],
+                    false,
+                );
+            },
+            (PaddedRows::F32(base), Some((kernel, packed))) => unsafe {
                 bf16::gemm::matmul_packed(
                     kernel,
                     m,
                     co,
                     StridedMatrix::new(acc.as_mut_ptr(), 1, co as isize),
                     true,
-                    StridedMatrix::new(base.as_ptr().add((q0 + dy * wp) * ci), 1, ci as isize),
+                    StridedMatrix::new(base[start..].as_ptr(), 1, ci as isize),
                     &packed[dy],
                     1.0,
                     1.0,
                     false,
                 );
-            }
-            continue;
-        }
-        unsafe {
-            gemm::gemm(
-                m,
-                co,
-                k * ci,
-                acc.as_mut_ptr(),
-                1,
-                co as isize,
-                true,
-                base.as_ptr().add((q0 + dy * wp) * ci),
-                1,
-                ci as isize,
-                w.as_ptr().add(dy * k * ci * co),
-                1,
-                co as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
+            },
+            (PaddedRows::F32(base), None) => unsafe {
+                gemm::gemm(
+                    m,
+                    co,
+                    k * ci,
+                    acc.as_mut_ptr(),
+                    1,
+                    co as isize,
+                    true,
+                    base[start..].as_ptr(),
+                    1,
+                    ci as isize,
+                    w.as_ptr().add(dy * k * ci * co),
+                    1,
+                    co as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            },
+            (PaddedRows::Bf16(_), None) => unreachable!("bf16 rows are made for bf16 weights"),
         }
     }
 }

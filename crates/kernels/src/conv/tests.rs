@@ -78,6 +78,48 @@ fn dense_conv_matches_candle_conv() {
     }
 }
 
+/// `x` with every element rounded to bf16 (what a bf16 GEMM multiplies).
+fn rounded_to_bf16(x: &Tensor) -> Tensor {
+    use crate::bf16::gemm::{from_bf16, to_bf16};
+    let v: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+    let r: Vec<f32> = v.into_iter().map(|v| from_bf16(to_bf16(v))).collect();
+    Tensor::from_vec(r, x.dims(), x.device()).unwrap()
+}
+
+/// Under each bf16 kernel, the dense convolution is Candle's convolution of the bf16-rounded
+/// input and weight, up to f32 summation order: with `k * C_in` a multiple of 32 its kernel
+/// rows read the padded bf16 input in place (several row blocks, ragged 32-row panels, two
+/// images), otherwise they pack it.
+#[test]
+fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
+    crate::testing::each_compute("dense_conv_in_bf16", |compute| {
+        if compute == Compute::F32 {
+            return;
+        }
+        for (k, ci, co, h, w) in [(3, 64, 512, 20, 30), (5, 32, 40, 6, 9), (3, 5, 7, 6, 9)] {
+            let x = randn(&[2, h, w, ci], 30);
+            let weight = randn(&[co, ci, k, k], 31);
+            let b = randn(&[co], 32);
+            let conv = Conv2d::from_torch(&weight, Some(&b), 1, compute).unwrap();
+            let fast = conv.forward(&x).unwrap();
+            let (xr, wr) = (rounded_to_bf16(&x), rounded_to_bf16(&weight));
+            let reference = via_nchw(&xr, |x| {
+                with_channel_bias(x.conv2d(&wr, k / 2, 1, 1, 1).unwrap(), Some(&b))
+            });
+            // |terms| <= 1 and k * k * ci of them: f32 reordering stays far below 1e-3.
+            let what = format!("{compute} k={k} ci={ci} co={co}");
+            assert_near(&fast, &reference, 1e-3, &what);
+            let unrounded = via_nchw(&x, |x| {
+                with_channel_bias(x.conv2d(&weight, k / 2, 1, 1, 1).unwrap(), Some(&b))
+            });
+            assert!(
+                max_abs_diff(&fast, &unrounded) > 1e-3,
+                "{what}: the bf16 path gave the f32 result"
+            );
+        }
+    });
+}
+
 /// The training convolution (im2col / col2im) gives Candle's values and gradients.
 #[test]
 fn training_conv_matches_candle_values_and_gradients() {

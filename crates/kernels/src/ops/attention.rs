@@ -83,6 +83,17 @@ impl F32Kernel<3> for AttentionOp {
     }
 }
 
+/// The precision of an attention's products for `t` queries and `s` keys: f32 below 16 of
+/// either (temporal attention over a few frames), where a 32 x 32 bf16 block would be under
+/// half full and packing costs more than f32 multiplies.
+fn products_compute(t: usize, s: usize, compute: Compute) -> Compute {
+    if t < 16 || s < 16 {
+        Compute::F32
+    } else {
+        compute
+    }
+}
+
 /// softmax(q k^T * scale [+ causal mask]) v. `causal` lets query i see keys `..= i + S - T`.
 /// `compute` picks the GEMMs' precision (f32 below 16 queries or keys whatever it says).
 pub fn attention(
@@ -97,14 +108,7 @@ pub fn attention(
         candle_core::bail!("attention: q, k, v must have the same rank >= 2");
     }
     if fast_path(&[q, k, v]) {
-        // Fewer than 16 queries or keys (temporal attention over a few frames) would fill
-        // under half of a 32 x 32 bf16 block: packing costs more than f32 multiplies.
-        let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
-        let compute = if t < 16 || s < 16 {
-            Compute::F32
-        } else {
-            compute
-        };
+        let compute = products_compute(q.dim(D::Minus2)?, k.dim(D::Minus2)?, compute);
         q.contiguous()?.apply_op3_no_bwd(
             &k.contiguous()?,
             &v.contiguous()?,
@@ -149,8 +153,11 @@ pub fn attention(
 /// side by side. One fused pass per (batch, head): no head split, RoPE or transpose copies.
 struct PackedSelfAttentionOp {
     num_heads: usize,
+    /// Tokens before the rotated ones (all `T`: no rotary embeddings).
     prefix: usize,
     scale: f32,
+    /// Token i sees tokens `..= i`.
+    causal: bool,
     compute: Compute,
 }
 
@@ -217,8 +224,9 @@ impl F32Kernel<3> for PackedSelfAttentionOp {
                         gemm::Parallelism::None,
                     );
                 }
-                with_best_simd!(for row in scores.chunks_exact_mut(t) {
-                    softmax_visible(row, t);
+                let causal = self.causal;
+                with_best_simd!(for (i, row) in scores.chunks_exact_mut(t).enumerate() {
+                    softmax_visible(row, if causal { i + 1 } else { t });
                 });
                 // SAFETY: v is read in place with row stride 3D; this task alone writes the
                 // [t, hd] block of `out` at rows of batch bi, columns of head hi.
@@ -284,7 +292,8 @@ pub fn packed_self_attention(
             num_heads,
             prefix,
             scale: scale as f32,
-            compute,
+            causal: false,
+            compute: products_compute(t, t, compute),
         };
         return qkv.contiguous()?.apply_op3_no_bwd(
             &cos.contiguous()?,
@@ -301,4 +310,33 @@ pub fn packed_self_attention(
     attention(&q, &k, &v, scale, false, compute)?
         .transpose(1, 2)?
         .reshape((b, t, d))
+}
+
+/// Multi-head self-attention from a packed q|k|v projection `[B, T, 3*D]` (per token
+/// `[3, heads, D / heads]`, a `qkv` linear layer's output) without rotary embeddings:
+/// softmax(q k^T / sqrt(hd) [+ causal mask]) v, heads side by side, `[B, T, D]`. One task per
+/// (batch, head) reads its head where it lies: none of the head split, contiguous copies and
+/// merge that the composed form (`None` when the fast path does not apply) costs.
+pub fn packed_attention(
+    qkv: &Tensor,
+    num_heads: usize,
+    causal: bool,
+    compute: Compute,
+) -> CResult<Option<Tensor>> {
+    let (_, t, d3) = qkv.dims3()?;
+    if !fast_path(&[qkv]) || d3 % (3 * num_heads) != 0 {
+        return Ok(None);
+    }
+    let hd = d3 / 3 / num_heads;
+    let no_rope = Tensor::zeros((0, hd), qkv.dtype(), qkv.device())?;
+    let op = PackedSelfAttentionOp {
+        num_heads,
+        prefix: t,
+        scale: 1.0 / (hd as f32).sqrt(),
+        causal,
+        compute: products_compute(t, t, compute),
+    };
+    qkv.contiguous()?
+        .apply_op3_no_bwd(&no_rope, &no_rope, &KernelOp(op))
+        .map(Some)
 }

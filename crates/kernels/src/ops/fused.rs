@@ -32,10 +32,17 @@ const ROWS_PER_TASK: usize = 64;
 /// Whether a fused training op applies: every tensor an f32 CPU tensor, at least one of them
 /// tracked for gradients (untracked calls take the inference kernels).
 pub fn applies(tensors: &[&Tensor]) -> bool {
+    runs_on(tensors) && tensors.iter().any(|t| t.track_op())
+}
+
+/// Whether the fused kernels can run these tensors: every one an f32 CPU tensor. Inference
+/// takes [`norm_affine`] and [`gated_residual`] too: composed from Candle operations, a
+/// modulated LayerNorm is five passes over memory and a gated residual three, each with an
+/// allocation of its own, where these are one.
+pub fn runs_on(tensors: &[&Tensor]) -> bool {
     tensors
         .iter()
         .all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32)
-        && tensors.iter().any(|t| t.track_op())
 }
 
 /// Runs `f` on the elements of `t` (made contiguous), an f32 CPU tensor.

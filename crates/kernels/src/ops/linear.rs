@@ -47,28 +47,8 @@ fn linear_cpu(
     let dims = xl.shape().dims();
     let in_features = *dims.last().unwrap_or(&0);
     let rows = xl.shape().elem_count() / in_features.max(1);
-    let mut dst = vec![0f32; rows * out_features];
-    let rows_per_task = (CHUNK / out_features.max(1)).max(1);
-    match onto {
-        Accumulate::Nothing => {}
-        Accumulate::Bias(b) => dst
-            .par_chunks_mut(out_features)
-            .for_each(|row| row.copy_from_slice(b)),
-        Accumulate::Residual(r, bias) => dst
-            .par_chunks_mut(rows_per_task * out_features)
-            .zip(r.par_chunks(rows_per_task * out_features))
-            .for_each(|(d, r)| match bias {
-                Some(b) => with_best_simd!(for (drow, rrow) in d
-                    .chunks_exact_mut(out_features)
-                    .zip(r.chunks_exact(out_features))
-                {
-                    for ((o, rv), bv) in drow.iter_mut().zip(rrow).zip(b) {
-                        *o = rv + bv;
-                    }
-                }),
-                None => d.copy_from_slice(r),
-            }),
-    }
+    let dst = output_onto(onto, rows, out_features)?;
+    let mut dst = dst;
     let read_dst = !matches!(onto, Accumulate::Nothing);
     match (rows > 0 && out_features > 0, op.compute) {
         (false, _) => {}
@@ -122,6 +102,57 @@ fn linear_cpu(
         .last_mut()
         .expect("linear input has a last dimension") = out_features;
     Ok((CpuStorage::F32(dst), Shape::from_dims(&out_dims)))
+}
+
+/// The output buffer, holding what the product is added onto: zeros (which the product
+/// overwrites), the bias in every row, or the residual plus the bias. The latter two are
+/// written into fresh memory rather than over zeros: zeroing a buffer only to overwrite it was
+/// a pass of its own (2-3 % of a bf16 DINOv3 forward, as `memset`).
+fn output_onto(onto: Accumulate, rows: usize, out_features: usize) -> CResult<Vec<f32>> {
+    let len = rows * out_features;
+    let (bias, residual) = match onto {
+        Accumulate::Nothing => return Ok(vec![0f32; len]),
+        Accumulate::Bias(b) => (Some(b), None),
+        Accumulate::Residual(r, b) => (b, Some(r)),
+    };
+    if bias.is_some_and(|b| b.len() != out_features) || residual.is_some_and(|r| r.len() != len) {
+        candle_core::bail!(
+            "linear: bias or residual of the wrong size for a [{rows}, {out_features}] output"
+        );
+    }
+    let rows_per_task = (CHUNK / out_features.max(1)).max(1);
+    let mut dst: Vec<f32> = Vec::with_capacity(len);
+    let spare = &mut dst.spare_capacity_mut()[..len];
+    match onto {
+        Accumulate::Nothing => {} // returned above
+        Accumulate::Bias(b) => spare.par_chunks_mut(out_features).for_each(|row| {
+            for (d, v) in row.iter_mut().zip(b) {
+                d.write(*v);
+            }
+        }),
+        Accumulate::Residual(r, bias) => spare
+            .par_chunks_mut(rows_per_task * out_features)
+            .zip(r.par_chunks(rows_per_task * out_features))
+            .for_each(|(d, r)| match bias {
+                Some(b) => with_best_simd!(for (drow, rrow) in d
+                    .chunks_exact_mut(out_features)
+                    .zip(r.chunks_exact(out_features))
+                {
+                    for ((o, rv), bv) in drow.iter_mut().zip(rrow).zip(b) {
+                        o.write(rv + bv);
+                    }
+                }),
+                None => {
+                    for (o, v) in d.iter_mut().zip(r) {
+                        o.write(*v);
+                    }
+                }
+            }),
+    }
+    // SAFETY: every one of the `len` elements was written above (the bias has `out_features`
+    // values and the residual `len`, checked at the top).
+    unsafe { dst.set_len(len) };
+    Ok(dst)
 }
 
 /// `dst (+)= x W^T` in f32 with `gemm`: `x` is `rows x in`, `w` is `[out, in]` and `dst` is

@@ -200,6 +200,38 @@ fn packed_self_attention_matches_composition() {
     assert!(max_abs_diff(&fast, &reference) < 1e-5);
 }
 
+/// The packed attention (no rotary embeddings) is the head split, `attention` and head merge,
+/// plain and causal, on every compute path: f32 below 16 tokens, the CPU's bf16 kernels above
+/// (compared with the composition at the same precision, which packs the same bf16 operands).
+#[test]
+fn packed_attention_matches_split_attention_and_merge() {
+    crate::testing::each_compute("packed_attention", |compute| {
+        for (b, t, heads, hd) in [(2, 7, 3, 8), (1, 40, 2, 32)] {
+            let qkv = randn(&[b, t, 3 * heads * hd], 17);
+            let parts = qkv
+                .reshape((b, t, 3, heads, hd))
+                .unwrap()
+                .permute((2, 0, 3, 1, 4))
+                .unwrap();
+            let part = |i: usize| parts.get(i).unwrap().contiguous().unwrap();
+            for causal in [false, true] {
+                let fast = packed_attention(&qkv, heads, causal, compute)
+                    .unwrap()
+                    .unwrap();
+                let scale = 1.0 / (hd as f64).sqrt();
+                let reference = attention(&part(0), &part(1), &part(2), scale, causal, compute)
+                    .unwrap()
+                    .transpose(1, 2)
+                    .unwrap()
+                    .reshape((b, t, heads * hd))
+                    .unwrap();
+                let err = max_abs_diff(&fast, &reference);
+                assert!(err < 1e-5, "{compute} t={t} causal={causal}: {err}");
+            }
+        }
+    });
+}
+
 #[test]
 fn attention_matches_composition() {
     let q = randn(&[2, 3, 6, 8], 8);

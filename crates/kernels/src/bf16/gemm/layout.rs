@@ -16,6 +16,28 @@ pub(super) struct Line(pub(super) [u16; KB]);
 
 pub(super) const ZERO_LINE: Line = Line([0; KB]);
 
+/// Where a kernel reads one 32-row A panel: line `r` (row `r`'s 32 k values) of k block `kb`
+/// at `ptr + r * row + kb * kblock` bytes. A packed panel has `row` = 64 and `kblock` = 2048
+/// (32 lines a block); bf16 rows already in memory (a convolution's padded input) are read
+/// where they lie, with `row` their stride and `kblock` = 64.
+#[derive(Clone, Copy)]
+pub(super) struct APanel {
+    pub(super) ptr: *const u8,
+    pub(super) row: isize,
+    pub(super) kblock: isize,
+}
+
+impl APanel {
+    /// Panel `pi` of a packed lhs of `kblocks` k blocks.
+    pub(super) fn packed(lines: &[Line], pi: usize, kblocks: usize) -> Self {
+        Self {
+            ptr: lines[pi * kblocks * LINES..].as_ptr() as *const u8,
+            row: std::mem::size_of::<Line>() as isize,
+            kblock: (LINES * std::mem::size_of::<Line>()) as isize,
+        }
+    }
+}
+
 /// f32 -> bf16 with round-to-nearest-even, as `vcvtne2ps2bf16` and PyTorch round (NaNs stay
 /// quiet NaNs).
 #[inline(always)]

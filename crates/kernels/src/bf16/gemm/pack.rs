@@ -183,21 +183,29 @@ pub(super) unsafe fn pack_a_into(
 ) {
     let kblocks = k.div_ceil(KB);
     let panels = m.div_ceil(MR);
-    lines.clear();
-    lines.resize(panels * kblocks * LINES, ZERO_LINE);
+    // Every line is written below (the rows past `m` and the k tails as zeros), so the reused
+    // buffer is not cleared first: zeroing all of it on every call cost as much as a pass of
+    // the packing itself.
+    let len = panels * kblocks * LINES;
+    lines.truncate(len);
+    lines.resize(len, ZERO_LINE);
     let src = SendConst(src);
     let pack_panel = move |pi: usize, panel: &mut [Line]| {
         let src = src.get();
         for r in 0..MR {
             let i = pi * MR + r;
             if i >= m {
-                break;
+                for kb in 0..kblocks {
+                    panel[kb * LINES + r] = ZERO_LINE;
+                }
+                continue;
             }
             let row = src.offset(i as isize * rs);
             for kb in 0..kblocks {
                 let line = &mut panel[kb * LINES + r].0;
                 let p0 = kb * KB;
                 let len = KB.min(k - p0);
+                line[len..].fill(0);
                 if cs == 1 {
                     let vals = std::slice::from_raw_parts(row.add(p0), len);
                     if scale == 1.0 {
@@ -225,7 +233,19 @@ pub(super) unsafe fn pack_a_into(
     }
 }
 
-/// Rounds up to 32 contiguous f32 into one line (the tail stays as it was: zero).
+/// Rounds `src` to bf16 into `dst` (as long as `src`), as [`to_bf16`] does.
+pub fn round_into(src: &[f32], dst: &mut [u16]) {
+    assert_eq!(
+        src.len(),
+        dst.len(),
+        "bf16 rounding: buffers of different lengths"
+    );
+    with_best_simd!(for (d, v) in dst.iter_mut().zip(src) {
+        *d = to_bf16(*v);
+    })
+}
+
+/// Rounds up to 32 contiguous f32 into the start of one line.
 #[inline(always)]
 fn convert_line(vals: &[f32], line: &mut [u16; KB]) {
     with_best_simd!(for (d, v) in line.iter_mut().zip(vals) {
