@@ -358,6 +358,13 @@ async fn readiness_is_503_until_the_model_is_ready() {
         info.contains("precision=\"") && info.contains("kernel=\""),
         "{info}"
     );
+    if unidwm::memory::heap_usage().is_some() {
+        // The heap the process holds: tens of MB with the model loaded, never zero.
+        let held = metric(&text, "unidwm_heap_in_use_bytes");
+        assert!(held > 1e6, "unidwm_heap_in_use_bytes {held}");
+    } else {
+        println!("SKIPPED the heap gauges: this allocator is not glibc's");
+    }
     let r = server.post_form(&client, "/v1/plan", form(&[A], &[])).await;
     assert_eq!(r.status(), 200);
     let text = server.metrics().await;
