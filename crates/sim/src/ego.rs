@@ -8,6 +8,7 @@ use super::random::Rand;
 use super::road::{Path, Piece, Roads, JUNCTION_HALF, LANE_OFFSET};
 use super::scenario::{LeadMode, Scenario};
 use super::sequence::{EgoState, Motion, HISTORY_FRAMES};
+use super::vehicle::advance;
 use unidwm_core::domain::DrivingCommand;
 
 /// Simulation sub-step (20 Hz).
@@ -93,11 +94,26 @@ pub(crate) struct Route {
     stop: Stop,
 }
 
+impl Route {
+    /// The command at arc length `s` of the path: the junction's turn from 40 m before its
+    /// entry until its exit, straight elsewhere.
+    pub fn command_at(&self, s: f64) -> DrivingCommand {
+        match self.junction {
+            Some(j)
+                if j.turn != DrivingCommand::Straight && s <= j.exit_s && j.entry_s - s <= 40.0 =>
+            {
+                j.turn
+            }
+            _ => DrivingCommand::Straight,
+        }
+    }
+}
+
 fn left(h: f64) -> (f64, f64) {
     (-h.sin(), h.cos())
 }
 
-fn add_straight(path: &mut Path, roads: &mut Roads, len: f64) {
+pub(crate) fn add_straight(path: &mut Path, roads: &mut Roads, len: f64) {
     let (x, y, h) = path.end();
     let (lx, ly) = left(h);
     roads.add(Piece::straight(
@@ -422,15 +438,7 @@ impl Drive {
 
     /// The command at the last history frame.
     pub fn command(&self) -> DrivingCommand {
-        let s = self.steps[self.t0].s;
-        match self.route.junction {
-            Some(j)
-                if j.turn != DrivingCommand::Straight && s <= j.exit_s && j.entry_s - s <= 40.0 =>
-            {
-                j.turn
-            }
-            _ => DrivingCommand::Straight,
-        }
+        self.route.command_at(self.steps[self.t0].s)
     }
 
     /// Poses (x, y, heading) of the other vehicles at sub-step `i`.
@@ -525,7 +533,12 @@ pub(crate) struct VehicleState {
 }
 
 pub(crate) fn drive(seed: u64, command: Option<DrivingCommand>) -> Drive {
-    let route = sample_route(seed, command);
+    drive_route(sample_route(seed, command), FUTURE_STEPS)
+}
+
+/// The expert's drive along `route` until `future_steps` sub-steps after the last history
+/// frame.
+pub(crate) fn drive_route(route: Route, future_steps: usize) -> Drive {
     let path = &route.path;
     let vt = route.target_speed;
     let p0 = path.pose(START_S);
@@ -590,16 +603,11 @@ pub(crate) fn drive(seed: u64, command: Option<DrivingCommand>) -> Drive {
             }
         }
         if let Some(t0) = t0 {
-            if i >= t0 + FUTURE_STEPS {
+            if i >= t0 + future_steps {
                 break;
             }
         }
-        // Kinematic bicycle at the rear axle (midpoint heading over the step).
-        let vm = 0.5 * (v + v_new);
-        let dyaw = vm * delta.tan() / WHEELBASE * DT;
-        x += vm * DT * (yaw + 0.5 * dyaw).cos();
-        y += vm * DT * (yaw + 0.5 * dyaw).sin();
-        yaw += dyaw;
+        (x, y, yaw) = advance((x, y, yaw), (v, v_new), delta, WHEELBASE, DT);
         v = v_new;
         if let Some(l) = &route.lead {
             let v_next = l.speed(t + DT);

@@ -19,9 +19,14 @@
 //! - `generate`: a seed's sequence, with its frames or without them.
 //! - `sample`: a sequence as training and evaluation read it.
 //! - `truth`: what a plan is scored against (surfaces, lanes, objects over time, the reference).
+//! - `vehicle`: the sim car's limits and its kinematic bicycle step.
+//! - `tracker`: following a plan of poses with the car (pure pursuit and a speed loop).
+//! - `episode`: a closed-loop episode's world (20 s of route, scripted vehicles, the expert)
+//!   and the camera rendered from any ego pose at any time.
 
 mod camera;
 mod ego;
+mod episode;
 mod generate;
 mod options;
 mod random;
@@ -30,7 +35,9 @@ mod road;
 mod sample;
 mod scenario;
 mod sequence;
+mod tracker;
 mod truth;
+mod vehicle;
 mod world;
 
 pub use camera::{
@@ -39,6 +46,7 @@ pub use camera::{
 pub use ego::{
     DT, EGO_FRONT, EGO_REAR, MAX_STEER, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH, WHEELBASE,
 };
+pub use episode::{Episode, EPISODE_MARGIN_SECONDS, EPISODE_SECONDS};
 pub use generate::{generate, generate_motion, generate_motion_with};
 pub use options::SimOptions;
 pub use render::{Hit, HitKind, ObjectKind, Scene, SceneBox, Sphere, MAX_DISTANCE};
@@ -46,7 +54,9 @@ pub use road::{Surface, RAISE};
 pub use sample::{sample, Sample, MAX_DEPTH_M};
 pub use scenario::{LeadMode, Scenario};
 pub use sequence::{EgoState, Frame, Motion, Sequence, FPS_HZ, FUTURE_POSES, HISTORY_FRAMES};
+pub use tracker::{track, PlanTracker};
 pub use truth::{Track, Truth};
+pub use vehicle::{CarLimits, CarState, SIM_CAR};
 pub use world::World;
 
 pub use unidwm_core::camera::{transform_point, Camera};
@@ -63,3 +73,9 @@ pub const VALIDATION_SEEDS: std::ops::Range<u64> = 2_000_000..2_001_000;
 /// 7_000_000..7_000_200, 8_000_000..8_000_200, 9_000_000..9_000_200, 9_100_000..9_100_200 and
 /// 9_200_000..9_200_200, have been looked at, each for one shipped default.)
 pub const TEST_SEEDS: std::ops::Range<u64> = 9_300_000..9_301_000;
+
+/// The seeds closed-loop work is developed and tuned on (the tracker, the reference planner,
+/// the scores' tests); disjoint from every range above.
+pub const CLOSED_LOOP_DEV_SEEDS: std::ops::Range<u64> = 12_000_000..12_001_000;
+/// The seeds of closed-loop figures, evaluated once at the end; none looked at so far.
+pub const CLOSED_LOOP_TEST_SEEDS: std::ops::Range<u64> = 13_000_000..13_001_000;

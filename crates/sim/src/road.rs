@@ -191,6 +191,22 @@ impl Path {
         }
     }
 
+    /// Arc length of the path point closest to (px, py) over the whole path (a route never
+    /// comes back near itself, so the nearest segment is the one the point is along).
+    pub fn project_any(&self, px: f64, py: f64) -> f64 {
+        let n = self.segs.len();
+        let mut best = (f64::INFINITY, 0.0);
+        for (i, g) in self.segs.iter().enumerate() {
+            let ds = g.closest(px, py, i == 0, i == n - 1);
+            let (x, y, _) = g.at(ds);
+            let d2 = (x - px).powi(2) + (y - py).powi(2);
+            if d2 < best.0 {
+                best = (d2, g.s0 + ds);
+            }
+        }
+        best.1
+    }
+
     /// Arc length of the path point closest to (px, py), searched near `guess`.
     pub fn project(&self, px: f64, py: f64, guess: f64) -> f64 {
         let n = self.segs.len();
@@ -462,6 +478,18 @@ impl Roads {
             .collect();
         lanes.dedup();
         lanes
+    }
+
+    /// The legal driving directions (headings, rad) of the lanes containing (x, y): a piece's
+    /// right lane runs along it, its left lane against it (none inside a junction's square).
+    pub fn lane_headings(&self, x: f64, y: f64) -> Vec<f64> {
+        self.near(x, y)
+            .filter_map(|(_, p)| {
+                let (along, d) = p.local(x, y)?;
+                let (_, _, h) = p.local_to_world(along, 0.0);
+                (d.abs() <= HALF_ROAD).then_some(if d > 0.0 { wrap_angle(h + PI) } else { h })
+            })
+            .collect()
     }
 
     /// Whether (x, y) is on the road surface of a junction.

@@ -37,7 +37,12 @@ pub struct Truth {
 
 impl Truth {
     pub fn new(seed: u64, command: Option<DrivingCommand>) -> Result<Self> {
-        let world = World::new(seed, command)?;
+        Ok(Self::from_world(World::new(seed, command)?, STATIC_RADIUS))
+    }
+
+    /// The truth of a world, with the static decor within `static_radius` metres of the ego at
+    /// t = 0.
+    pub(crate) fn from_world(world: World, static_radius: f64) -> Self {
         let drive = world.drive();
         // Ids after the lead (0) and the movers (1..).
         let first_static = 1 + drive.route.movers.len();
@@ -48,7 +53,7 @@ impl Truth {
             .filter_map(|(j, b)| {
                 let [x, y, yaw] =
                     drive.to_reference([b.center[0] as f64, b.center[1] as f64, b.yaw as f64]);
-                (x.hypot(y) < STATIC_RADIUS).then_some(Track {
+                (x.hypot(y) < static_radius).then_some(Track {
                     id: first_static + j,
                     vehicle: b.kind == ObjectKind::Vehicle,
                     center: [x, y],
@@ -58,7 +63,11 @@ impl Truth {
                 })
             })
             .collect();
-        Ok(Self { world, statics })
+        Self { world, statics }
+    }
+
+    pub(crate) fn world(&self) -> &World {
+        &self.world
     }
 
     fn drive(&self) -> &Drive {

@@ -256,21 +256,25 @@ impl World {
     /// Builds the world of `seed` (an intersection with that turn when `command` is given).
     pub fn new(seed: u64, command: Option<DrivingCommand>) -> Result<Self> {
         check_command(command)?;
-        let drive = drive(seed, command);
+        Ok(Self::with_drive(seed, drive(seed, command)))
+    }
+
+    /// The world of `seed` around a drive of it (its decor follows the drive's roads).
+    pub(crate) fn with_drive(seed: u64, drive: Drive) -> Self {
         let (boxes, spheres) = decor(seed, &drive.route.roads);
         let mut r = Rand::new(seed, "sim.vehicles");
         let n = 1 + drive.route.movers.len();
         let vehicle_colors = (0..n)
             .map(|_| CAR_COLORS[r.below(CAR_COLORS.len())])
             .collect();
-        Ok(Self {
+        Self {
             seed,
             drive,
             boxes,
             spheres,
             palette: palette(seed),
             vehicle_colors,
-        })
+        }
     }
 
     pub fn seed(&self) -> u64 {
@@ -322,6 +326,12 @@ impl World {
     /// Everything within [`MAX_DISTANCE`] of (and not behind) the frame's camera.
     pub fn scene(&self, frame: usize) -> Result<Scene> {
         let m = self.cam_to_world(frame)?;
+        Ok(self.scene_at(&m, self.drive.frame_step(frame)))
+    }
+
+    /// Everything within [`MAX_DISTANCE`] of (and not behind) a camera at `m` (camera to world),
+    /// the other vehicles where they are at sub-step `step`.
+    fn scene_at(&self, m: &[f32; 12], step: usize) -> Scene {
         let (cx, cy) = (m[3], m[7]);
         let (fx, fy) = (m[2], m[6]);
         let near = |p: [f32; 3], radius: f32| {
@@ -339,7 +349,6 @@ impl World {
             })
             .copied()
             .collect();
-        let step = self.drive.frame_step(frame);
         for (i, (x, y, h)) in self.drive.vehicles(step).into_iter().enumerate() {
             let b = SceneBox {
                 center: [x as f32, y as f32, VEHICLE_HALF[2]],
@@ -372,7 +381,24 @@ impl World {
             })
             .copied()
             .collect();
-        Ok(Scene::new(boxes, spheres, roads, self.palette))
+        Scene::new(boxes, spheres, roads, self.palette)
+    }
+
+    /// The RGB image of the front camera of an ego at world pose `[x, y, yaw]` at sub-step
+    /// `step` (the other vehicles where they are then).
+    pub(crate) fn render_rgb_at(
+        &self,
+        pose: [f64; 3],
+        step: usize,
+        opts: &SimOptions,
+    ) -> Result<RgbImage> {
+        opts.validate()?;
+        let m = camera_pose(pose[0], pose[1], pose[2]);
+        let scene = self.scene_at(&m, step);
+        let cam = front_camera(opts.height, opts.width);
+        let (rgb, _, _) = render(&scene, &cam, &m, opts.supersample, false);
+        RgbImage::from_raw(opts.width as u32, opts.height as u32, rgb)
+            .ok_or_else(|| Error::internal("the renderer returned an image of the wrong size"))
     }
 
     /// Renders a frame (0..=3 history, 4 next).
