@@ -10,6 +10,8 @@
 //! JSON the command prints.
 
 pub mod baselines;
+mod comfort;
+mod footprints;
 pub mod metrics;
 pub mod pdm;
 pub mod pictures;

@@ -27,36 +27,26 @@
 use serde::Serialize;
 
 use super::baselines::INTERVAL_S as PLAN_INTERVAL_S;
+use super::comfort::comfortable;
+use super::footprints::{ego_center, ego_corners, intersects, is_ahead, is_behind, track_corners};
 use super::metrics::PlanningAccumulator;
 use unidwm_core::error::{Error, Result};
-use unidwm_sim::{Track, Truth, EGO_FRONT, EGO_REAR, VEHICLE_HALF_WIDTH};
+use unidwm_sim::{Track, Truth};
 
 /// navsim's proposal sampling: 40 intervals of 0.1 s.
 pub const INTERVAL_S: f64 = 0.1;
 pub const STEPS: usize = 40;
 /// TTC looks this many intervals ahead (0, 0.3, 0.6, 0.9 s).
-const TTC_LOOKAHEAD: [usize; 4] = [0, 3, 6, 9];
+pub(crate) const TTC_LOOKAHEAD: [usize; 4] = [0, 3, 6, 9];
 /// Below this ego speed (m/s) navsim skips the TTC check.
 const TTC_STOPPED_SPEED: f64 = 5e-3;
 /// At most this speed (m/s) an ego or a track counts as stopped in a collision.
 const STOPPED_SPEED: f64 = 5e-2;
 /// EP is 1 for everyone when no plan progresses more than this (m).
 const PROGRESS_THRESHOLD: f64 = 5.0;
-/// An object is ahead within this angle of the ego's heading, behind beyond the other (deg).
-const AHEAD_DEG: f64 = 30.0;
-const BEHIND_DEG: f64 = 150.0;
 const WEIGHT_EP: f64 = 5.0;
 const WEIGHT_TTC: f64 = 5.0;
 const WEIGHT_C: f64 = 2.0;
-
-/// navsim's comfort bounds (`pdm_comfort_metrics.py`).
-const MAX_LON_ACCEL: f64 = 2.40;
-const MIN_LON_ACCEL: f64 = -4.05;
-const MAX_ABS_LAT_ACCEL: f64 = 4.89;
-const MAX_ABS_JERK: f64 = 8.37;
-const MAX_ABS_LON_JERK: f64 = 4.13;
-const MAX_ABS_YAW_ACCEL: f64 = 1.93;
-const MAX_ABS_YAW_RATE: f64 = 0.95;
 
 /// What the scorer reads of a world, in the ego frame at t = 0 (x forward, y left).
 pub trait Scene {
@@ -349,75 +339,14 @@ fn wrap(a: f64) -> f64 {
     }
 }
 
-/// Corners of the ego's box at a rear-axle pose: front left, rear left, rear right, front right
-/// (navsim's order).
-fn ego_corners([x, y, h]: [f64; 3]) -> [[f64; 2]; 4] {
-    let (c, s) = (h.cos(), h.sin());
-    let at = |l: f64, w: f64| [x + c * l - s * w, y + s * l + c * w];
-    let w = VEHICLE_HALF_WIDTH;
-    [
-        at(EGO_FRONT, w),
-        at(-EGO_REAR, w),
-        at(-EGO_REAR, -w),
-        at(EGO_FRONT, -w),
-    ]
-}
-
-fn ego_center([x, y, h]: [f64; 3]) -> [f64; 2] {
-    let l = 0.5 * (EGO_FRONT - EGO_REAR);
-    [x + h.cos() * l, y + h.sin() * l]
-}
-
-fn track_corners(t: &Track) -> [[f64; 2]; 4] {
-    let (c, s) = (t.yaw.cos(), t.yaw.sin());
-    let [hl, hw] = t.half;
-    let at = |l: f64, w: f64| [t.center[0] + c * l - s * w, t.center[1] + s * l + c * w];
-    [at(hl, hw), at(-hl, hw), at(-hl, -hw), at(hl, -hw)]
-}
-
-/// Whether two convex polygons (or a segment and a polygon) touch: no separating axis among
-/// their edge normals.
-fn intersects(a: &[[f64; 2]], b: &[[f64; 2]]) -> bool {
-    let separated = |poly: &[[f64; 2]]| {
-        (0..poly.len()).any(|i| {
-            let (p, q) = (poly[i], poly[(i + 1) % poly.len()]);
-            let axis = [p[1] - q[1], q[0] - p[0]];
-            let range = |pts: &[[f64; 2]]| {
-                pts.iter()
-                    .map(|v| v[0] * axis[0] + v[1] * axis[1])
-                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| {
-                        (lo.min(d), hi.max(d))
-                    })
-            };
-            let ((alo, ahi), (blo, bhi)) = (range(a), range(b));
-            ahi < blo || bhi < alo
-        })
-    };
-    !separated(a) && !separated(b)
-}
-
-/// The angle (rad) between the ego's heading and the direction to a point; NaN on the ego.
-fn relative_angle([x, y, h]: [f64; 3], p: [f64; 2]) -> f64 {
-    let (dx, dy) = (p[0] - x, p[1] - y);
-    ((h.cos() * dx + h.sin() * dy) / dx.hypot(dy)).acos()
-}
-
-fn is_ahead(pose: [f64; 3], p: [f64; 2]) -> bool {
-    relative_angle(pose, p) < AHEAD_DEG.to_radians()
-}
-
-fn is_behind(pose: [f64; 3], p: [f64; 2]) -> bool {
-    relative_angle(pose, p) > BEHIND_DEG.to_radians()
-}
-
 /// Where the ego's box is at one state.
-struct Area {
-    corners: [[f64; 2]; 4],
-    multiple_lanes: bool,
-    off_road: bool,
+pub(crate) struct Area {
+    pub corners: [[f64; 2]; 4],
+    pub multiple_lanes: bool,
+    pub off_road: bool,
 }
 
-fn area(scene: &dyn Scene, pose: [f64; 3]) -> Area {
+pub(crate) fn area(scene: &dyn Scene, pose: [f64; 3]) -> Area {
     let corners = ego_corners(pose);
     let lanes: Vec<Vec<usize>> = corners.iter().map(|&c| scene.lanes(c)).collect();
     let mut touched: Vec<usize> = lanes.iter().flatten().copied().collect();
@@ -436,11 +365,7 @@ fn area(scene: &dyn Scene, pose: [f64; 3]) -> Area {
 fn partial(scene: &dyn Scene, tracks: &[Vec<Track>], states: &[State]) -> Partial {
     let areas: Vec<Area> = states.iter().map(|s| area(scene, s.pose)).collect();
     // Objects the ego already overlaps at t = 0 are never blamed on the plan.
-    let initial: Vec<usize> = tracks[0]
-        .iter()
-        .filter(|t| intersects(&areas[0].corners, &track_corners(t)))
-        .map(|t| t.id)
-        .collect();
+    let initial = Collisions::initial(&areas[0], &tracks[0]);
     Partial {
         nc: no_collision(tracks, states, &areas, initial.clone()),
         dac: if areas.iter().any(|a| a.off_road) {
@@ -449,7 +374,11 @@ fn partial(scene: &dyn Scene, tracks: &[Vec<Track>], states: &[State]) -> Partia
             1.0
         },
         ttc: time_to_collision(scene, tracks, states, &areas, initial),
-        c: if comfortable(states) { 1.0 } else { 0.0 },
+        c: if comfortable(states, states.len()) {
+            1.0
+        } else {
+            0.0
+        },
         progress: (scene.progress(ego_center(states[STEPS].pose))
             - scene.progress(ego_center(states[0].pose)))
         .max(0.0),
@@ -460,13 +389,46 @@ fn no_collision(
     tracks: &[Vec<Track>],
     states: &[State],
     areas: &[Area],
-    mut ignored: Vec<usize>,
+    ignored: Vec<usize>,
 ) -> f64 {
+    let mut collisions = Collisions::new(ignored);
     let mut score = 1.0f64;
     for (k, (s, a)) in states.iter().zip(areas).enumerate() {
-        for t in &tracks[k] {
+        if let Some(at_fault) = collisions.check(s, a, &tracks[k]) {
+            score = score.min(at_fault);
+        }
+    }
+    score
+}
+
+/// The at-fault collisions of a drive, state by state: an object the ego touches without
+/// fault is not blamed later either.
+pub(crate) struct Collisions {
+    ignored: Vec<usize>,
+}
+
+impl Collisions {
+    /// `ignored`: objects never blamed (those the ego already overlaps at the start).
+    pub(crate) fn new(ignored: Vec<usize>) -> Self {
+        Self { ignored }
+    }
+
+    /// The ids of the objects the ego's box overlaps at the start.
+    pub(crate) fn initial(area: &Area, tracks: &[Track]) -> Vec<usize> {
+        tracks
+            .iter()
+            .filter(|t| intersects(&area.corners, &track_corners(t)))
+            .map(|t| t.id)
+            .collect()
+    }
+
+    /// The worst at-fault collision at one state: 0 with a vehicle, 0.5 with a static object,
+    /// None without one.
+    pub(crate) fn check(&mut self, s: &State, a: &Area, tracks: &[Track]) -> Option<f64> {
+        let mut worst: Option<f64> = None;
+        for t in tracks {
             let corners = track_corners(t);
-            if ignored.contains(&t.id) || !intersects(&a.corners, &corners) {
+            if self.ignored.contains(&t.id) || !intersects(&a.corners, &corners) {
                 continue;
             }
             // navsim's collision types: a stopped ego or a rear-end by the other is not the
@@ -483,16 +445,17 @@ fn no_collision(
                 intersects(&bumper, &corners) || a.multiple_lanes || a.off_road
             };
             if at_fault {
-                score = score.min(if t.vehicle { 0.0 } else { 0.5 });
+                let score = if t.vehicle { 0.0 } else { 0.5 };
+                worst = Some(worst.map_or(score, |w: f64| w.min(score)));
             } else {
-                ignored.push(t.id);
+                self.ignored.push(t.id);
             }
         }
+        worst
     }
-    score
 }
 
-fn time_to_collision(
+pub(crate) fn time_to_collision(
     scene: &dyn Scene,
     tracks: &[Vec<Track>],
     states: &[State],
@@ -524,133 +487,9 @@ fn time_to_collision(
     1.0
 }
 
-/// Savitzky-Golay filtering as scipy's `savgol_filter(mode="interp")` does it: the `deriv`-th
-/// derivative of the least-squares polynomial of order `poly` over the `window` samples around
-/// each one (the first or last `window` at the ends), samples `delta` apart. An even window
-/// is evaluated at the sample rather than half a sample off its centre.
-fn savgol(y: &[f64], window: usize, poly: usize, deriv: usize, delta: f64) -> Vec<f64> {
-    let n = y.len();
-    let w = window.min(n);
-    let half = w / 2;
-    (0..n)
-        .map(|i| {
-            let start = i.saturating_sub(half).min(n - w);
-            // Normal equations of the fit in u = (sample - i) * delta.
-            let m = poly + 1;
-            let mut ata = vec![vec![0.0f64; m]; m];
-            let mut aty = vec![0.0f64; m];
-            for (j, &v) in y.iter().enumerate().skip(start).take(w) {
-                let u = (j as f64 - i as f64) * delta;
-                let pows: Vec<f64> = (0..m).map(|e| u.powi(e as i32)).collect();
-                for r in 0..m {
-                    aty[r] += pows[r] * v;
-                    for c in 0..m {
-                        ata[r][c] += pows[r] * pows[c];
-                    }
-                }
-            }
-            let coef = solve(ata, aty);
-            coef[deriv] * (1..=deriv).product::<usize>() as f64
-        })
-        .collect()
-}
-
-/// Gaussian elimination with partial pivoting of a small dense system.
-fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
-    let m = b.len();
-    for col in 0..m {
-        let pivot = (col..m)
-            .max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))
-            .unwrap_or(col);
-        a.swap(col, pivot);
-        b.swap(col, pivot);
-        let pivot_row = a[col].clone();
-        for row in col + 1..m {
-            let f = a[row][col] / pivot_row[col];
-            for (x, p) in a[row][col..].iter_mut().zip(&pivot_row[col..]) {
-                *x -= f * p;
-            }
-            b[row] -= f * b[col];
-        }
-    }
-    let mut x = vec![0.0; m];
-    for row in (0..m).rev() {
-        let rest: f64 = (row + 1..m).map(|c| a[row][c] * x[c]).sum();
-        x[row] = (b[row] - rest) / a[row][row];
-    }
-    x
-}
-
-/// navsim's `ego_is_comfortable`, with its filter windows (41 samples for accelerations and
-/// jerks, 8 for the acceleration under a jerk, 5 for yaw rate and yaw acceleration).
-fn comfortable(states: &[State]) -> bool {
-    let n = states.len();
-    let within = |v: &[f64], lo: f64, hi: f64| v.iter().all(|&x| x > lo && x < hi);
-    let lon: Vec<f64> = states.iter().map(|s| s.accel[0]).collect();
-    let lat: Vec<f64> = states.iter().map(|s| s.accel[1]).collect();
-    let mag: Vec<f64> = states
-        .iter()
-        .map(|s| s.accel[0].hypot(s.accel[1]))
-        .collect();
-    let jerk = |a: &[f64]| savgol(&savgol(a, 8, 2, 0, INTERVAL_S), n, 2, 1, INTERVAL_S);
-    let mut heading = Vec::with_capacity(n);
-    for s in states {
-        let h = match heading.last() {
-            Some(&prev) => prev + wrap(s.pose[2] - prev),
-            None => s.pose[2],
-        };
-        heading.push(h);
-    }
-    within(
-        &savgol(&lon, n, 2, 0, INTERVAL_S),
-        MIN_LON_ACCEL,
-        MAX_LON_ACCEL,
-    ) && within(
-        &savgol(&lat, n, 2, 0, INTERVAL_S),
-        -MAX_ABS_LAT_ACCEL,
-        MAX_ABS_LAT_ACCEL,
-    ) && within(&jerk(&mag), -MAX_ABS_JERK, MAX_ABS_JERK)
-        && within(&jerk(&lon), -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
-        && within(
-            &savgol(&heading, 5, 3, 2, INTERVAL_S),
-            -MAX_ABS_YAW_ACCEL,
-            MAX_ABS_YAW_ACCEL,
-        )
-        && within(
-            &savgol(&heading, 5, 2, 1, INTERVAL_S),
-            -MAX_ABS_YAW_RATE,
-            MAX_ABS_YAW_RATE,
-        )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn savgol_is_exact_on_polynomials() {
-        // A quadratic: any window of order >= 2 recovers it and its derivatives, ends included.
-        let y: Vec<f64> = (0..41)
-            .map(|i| {
-                let t = i as f64 * 0.1;
-                1.0 - 2.0 * t + 0.5 * t * t
-            })
-            .collect();
-        for window in [5, 8, 41] {
-            let d1 = savgol(&y, window, 2, 1, 0.1);
-            let d0 = savgol(&y, window, 2, 0, 0.1);
-            for (i, (a, b)) in d0.iter().zip(&d1).enumerate() {
-                let t = i as f64 * 0.1;
-                assert!((a - y[i]).abs() < 1e-9, "window {window} value at {i}");
-                assert!(
-                    (b - (-2.0 + t)).abs() < 1e-9,
-                    "window {window} slope at {i}"
-                );
-            }
-        }
-        let d2 = savgol(&y, 5, 3, 2, 0.1);
-        assert!(d2.iter().all(|v| (v - 1.0).abs() < 1e-7), "{d2:?}");
-    }
 
     #[test]
     fn interpolation_passes_the_knots_and_holds_after_them() {
@@ -693,7 +532,7 @@ mod tests {
                 "{st:?}"
             );
         }
-        assert!(comfortable(&s));
+        assert!(comfortable(&s, s.len()));
     }
 
     /// Lane 0 is |y| <= 1.75; lane 1, y >= 0.5, overlaps it (as lane connectors do).
@@ -734,19 +573,5 @@ mod tests {
         // A corner outside every lane is off the road, not in another lane.
         let off = area(&Overlapping, [0.0, -1.5, 0.0]);
         assert!(off.off_road && !off.multiple_lanes);
-    }
-
-    #[test]
-    fn boxes_touch_or_separate() {
-        let a = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
-        let shifted = |dx: f64| a.map(|p| [p[0] + dx, p[1] + 0.5]);
-        assert!(intersects(&a, &shifted(0.9)));
-        assert!(intersects(&a, &shifted(1.0)));
-        assert!(!intersects(&a, &shifted(1.01)));
-        // A diamond whose bounding box overlaps but whose edges do not.
-        let diamond = [[2.3, 1.5], [1.5, 2.3], [0.7, 1.5], [1.5, 0.7]];
-        assert!(!intersects(&a, &diamond));
-        assert!(intersects(&[[0.5, -1.0], [0.5, 2.0]], &a));
-        assert!(!intersects(&[[1.5, -1.0], [1.5, 2.0]], &a));
     }
 }
