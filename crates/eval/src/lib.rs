@@ -10,6 +10,7 @@
 //! JSON the command prints.
 
 pub mod baselines;
+pub mod closed_loop;
 mod comfort;
 mod footprints;
 pub mod metrics;
