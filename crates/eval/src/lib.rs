@@ -278,7 +278,7 @@ fn check_held_out(seeds: &Range<u64>, allow_train_seeds: bool) -> Result<()> {
 }
 
 /// The Ego-MLP baseline, trained on ego status only.
-fn train_ego_mlp(opts: &EvalOptions, log: &dyn Fn(String)) -> Result<EgoMlp> {
+pub fn train_ego_mlp(opts: &EvalOptions, log: &dyn Fn(String)) -> Result<EgoMlp> {
     let start = Instant::now();
     let samples = ego_samples(opts.ego_mlp_train_seeds.clone())?;
     log(format!(

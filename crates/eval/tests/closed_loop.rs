@@ -175,3 +175,43 @@ fn standing_still_makes_no_progress_and_leaving_the_road_ends_the_episode() {
         left.scores.drivable_area_compliance == 0.0 || left.scores.no_at_fault_collisions < 1.0
     );
 }
+
+#[test]
+fn the_animation_has_a_frame_per_plan_with_the_plan_drawn() {
+    let seed = CLOSED_LOOP_DEV_SEEDS.start + 7;
+    let episode = Episode::new(seed, None).unwrap();
+    let opts = EpisodeOptions {
+        steps: 3,
+        ..EpisodeOptions::default()
+    };
+    let record = run_episode(&episode, &mut ReferencePlanner::new(&episode), &opts).unwrap();
+    let path = std::env::temp_dir().join(format!("unidwm-animation-{}.png", std::process::id()));
+    unidwm_eval::closed_loop::write_animation(&path, &episode, &record).unwrap();
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let control = reader.info().animation_control.expect("an animated PNG");
+    assert_eq!(control.num_frames, 3);
+    let (w, h) = (reader.info().width, reader.info().height);
+    assert_eq!((w, h), (448 + 4 + 256, 256));
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let mut frames = 0;
+    while reader.next_frame(&mut buf).is_ok() {
+        // The plan's colour on both panels: the camera's left part and the bird's-eye view.
+        let plan = |u0: u32, u1: u32| {
+            (0..h).any(|v| {
+                (u0..u1).any(|u| {
+                    let i = 3 * (v * w + u) as usize;
+                    buf[i..i + 3] == [0, 230, 255]
+                })
+            })
+        };
+        assert!(plan(0, 448), "frame {frames}: no plan on the camera");
+        assert!(
+            plan(452, w),
+            "frame {frames}: no plan on the bird's-eye view"
+        );
+        frames += 1;
+    }
+    assert_eq!(frames, 3);
+    std::fs::remove_file(&path).unwrap();
+}

@@ -8,10 +8,14 @@
 //! - [`runner`]: the loop and what it records ([`EpisodeRecord`]).
 //! - [`scores`]: the score of an episode, term by term ([`ClosedLoopScores`]).
 //! - [`planners`]: constant velocity, the Ego-MLP and the privileged reference.
+//! - [`animation`]: the episode as an APNG (camera with the plan, bird's-eye view).
+//! - [`table`]: the means over episodes, per planner, beside the open-loop PDM score.
 
+pub mod animation;
 pub mod planners;
 pub mod runner;
 pub mod scores;
+pub mod table;
 
 use image::RgbImage;
 
@@ -19,9 +23,13 @@ use unidwm_core::domain::DrivingCommand;
 use unidwm_core::error::Result;
 use unidwm_sim::EgoState;
 
+pub use animation::{animation_frame, write_animation};
 pub use planners::{ConstantVelocityPlanner, EgoMlpPlanner, ReferencePlanner};
-pub use runner::{run_episode, EpisodeOptions, EpisodeRecord, StepRecord};
+pub use runner::{
+    run_episode, EpisodeOptions, EpisodeRecord, StepRecord, PLAN_INTERVAL_S, PLAN_STEP_S,
+};
 pub use scores::{ClosedLoopScores, EpisodeEnd};
+pub use table::{markdown_table, open_loop_pdms, ClosedLoopAccumulator, ClosedLoopRow};
 
 /// A plan: 8 rear-axle poses `(x, y, heading)` at 0.5 s in the ego frame of the frame it was
 /// planned at (x forward, y left).
