@@ -11,6 +11,7 @@
 //! targets (`unidwm::models::dinov3`, `unidwm::request`, ...); code inside the workspace names
 //! the crates themselves.
 
+pub mod drive;
 pub mod embedded;
 pub mod server;
 

@@ -67,6 +67,9 @@ enum Command {
     /// Evaluate a static autoencoder alone (its reconstruction of held-out sim frames, as
     /// `eval` scores `reconstruction`); prints JSON.
     EvalAutoencoder(cli::eval::EvalAutoencoderArgs),
+    /// Drive one closed-loop episode of the sim with a planner (the model by default) and
+    /// write DIR/episode.json: every pose, plan and score (docs/closed_loop.md).
+    Drive(cli::drive::DriveArgs),
     /// Serve the model over HTTP (task API, Open Inference Protocol) and gRPC.
     Serve(unidwm::server::config::ServeArgs),
     /// Encode images with a static encoder from a Hugging Face folder.
@@ -212,6 +215,7 @@ fn run(cli: Cli) -> Result<()> {
         (Command::Serve(args), _) => cli::kernels::shapes_of(args.model.as_deref(), None),
         (Command::World(c), _) => cli::kernels::shapes_of(c.model_dir(), c.preset()),
         (Command::Eval(args), _) => cli::kernels::shapes_of(args.model_dir(), None),
+        (Command::Drive(args), _) => cli::kernels::shapes_of(args.model_dir(), None),
         _ => cli::kernels::shapes_of(None, None),
     };
     let kernels = cli::kernels::choose_logged(precision, &shapes)?;
@@ -221,6 +225,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => unidwm::server::serve(args, kernels),
         Command::Eval(args) => cli::eval::run(args, compute),
         Command::EvalAutoencoder(args) => cli::eval::run_autoencoder(args, compute),
+        Command::Drive(args) => cli::drive::run(args, compute),
         Command::Sim(args) => cli::sim::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Encode {

@@ -6,6 +6,8 @@ use std::path::PathBuf;
 use candle_core::Device;
 use clap::Args;
 
+use super::closed_loop_eval::{self, ClosedLoopRun};
+use super::drive_planners::{parse_planners, PlannerSetup};
 use crate::{parse_size, Size};
 use unidwm::embedded::load_model;
 use unidwm::{Error, Result};
@@ -54,6 +56,23 @@ pub struct EvalArgs {
     /// predicted next frame and the autoencoder's reconstruction of the true one, side by side.
     #[arg(long, value_name = "DIR")]
     pictures: Option<PathBuf>,
+    /// The closed loop instead (docs/closed_loop.md): each planner drives the episode of
+    /// every seed (inside CLOSED_LOOP_DEV_SEEDS or CLOSED_LOOP_TEST_SEEDS) for 20 s; prints a
+    /// Markdown table per planner.
+    #[arg(long)]
+    closed_loop: bool,
+    /// With --closed-loop: the planners, comma-separated.
+    #[arg(long, default_value = "model,constant-velocity,ego-mlp,reference")]
+    planners: String,
+    /// With --closed-loop: the model plans on this running server (`http://host:port`).
+    #[arg(long, value_name = "URL")]
+    server: Option<String>,
+    /// The server's API key, when it asks for one.
+    #[arg(long, env = "UNIDWM_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// With --closed-loop: also write the table's rows as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
 }
 
 impl EvalArgs {
@@ -85,6 +104,26 @@ pub fn run(args: EvalArgs, compute: Compute) -> Result<()> {
         Some(s) => eval::parse_seed_range("--ego-mlp-seeds", s)?,
         None => defaults.ego_mlp_train_seeds.clone(),
     };
+    if args.closed_loop {
+        let planners = parse_planners(&args.planners)?;
+        return closed_loop_eval::run(ClosedLoopRun {
+            seeds,
+            planners: &planners,
+            setup: PlannerSetup {
+                kinds: &planners,
+                model_dir: args.model.as_deref(),
+                server: args.server.as_deref(),
+                api_key: args.api_key.as_deref(),
+                compute,
+                ego_mlp: EvalOptions {
+                    ego_mlp_steps: args.ego_mlp_steps,
+                    ego_mlp_train_seeds,
+                    ..defaults
+                },
+            },
+            json: args.json.as_deref(),
+        });
+    }
     if args.frame_steps == Some(0) || args.trajectory_steps == Some(0) {
         return Err(Error::invalid(
             "--frame-steps / --trajectory-steps must be positive",

@@ -1,5 +1,8 @@
 //! Subcommands of the `unidwm` binary, one module per group.
 
+pub mod closed_loop_eval;
+pub mod drive;
+pub mod drive_planners;
 pub mod eval;
 pub mod kernels;
 pub mod sim;

@@ -1,0 +1,194 @@
+//! `unidwm drive` and `unidwm eval --closed-loop` end to end: the model drives a short episode
+//! in process and through a running server's HTTP sessions, and both give the same episode;
+//! `episode.json` holds every pose, plan and score; bad flags fail with one clear line.
+
+mod common;
+mod server_support;
+
+use std::path::Path;
+use std::process::Command;
+
+use serde_json::Value;
+use server_support::{metric, serve_command, Server};
+use unidwm_sim::CLOSED_LOOP_DEV_SEEDS;
+
+/// Plans per test episode: the three warm-up frames and a full window of the model's own.
+const STEPS: usize = 4;
+
+/// Both sides on the exact f32 path: `auto` picks its kernel by timing, per process.
+fn drive(args: &[&str]) -> common::Run {
+    common::run(
+        Command::new(env!("CARGO_BIN_EXE_unidwm"))
+            .env("UNIDWM_PRECISION", "f32")
+            .arg("drive")
+            .args(args),
+    )
+}
+
+fn episode(dir: &Path) -> Value {
+    let text = std::fs::read_to_string(dir.join("episode.json")).expect("episode.json");
+    serde_json::from_str(&text).expect("episode.json is JSON")
+}
+
+fn drive_model(seed: u64, out: &Path, server: Option<&str>) -> Value {
+    let (seed, steps) = (seed.to_string(), STEPS.to_string());
+    let mut args = vec!["--seed", &seed, "--steps", &steps, "--out"];
+    args.push(out.to_str().unwrap());
+    if let Some(url) = server {
+        args.extend(["--server", url]);
+    }
+    let run = drive(&args);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let summary: Value = serde_json::from_str(run.stdout.trim()).expect("a JSON summary line");
+    assert_eq!(summary["planner"], "model");
+    episode(out)
+}
+
+#[tokio::test]
+async fn the_model_drives_the_same_episode_in_process_and_over_http() {
+    let mut command = serve_command(&[]);
+    command
+        .env("UNIDWM_PRECISION", "f32")
+        .env("RUST_LOG", "warn");
+    let server = Server::spawn_command(command);
+    server.wait_ready().await;
+    let dir = tempfile::tempdir().unwrap();
+    let seed = CLOSED_LOOP_DEV_SEEDS.start + 3;
+    let local = drive_model(seed, &dir.path().join("local"), None);
+    let remote = drive_model(seed, &dir.path().join("remote"), Some(&server.http));
+
+    // 0.5 s per plan at the sim's 0.05 s step, t = 0 included (unless it ended early).
+    let poses = local["poses"].as_array().unwrap();
+    assert!(
+        poses.len() <= STEPS * 10 + 1 && poses.len() > 10,
+        "{}",
+        poses.len()
+    );
+    assert_eq!(poses[0].as_array().unwrap().len(), 3);
+    let plans: Vec<&Value> = local["steps"].as_array().unwrap().iter().collect();
+    assert!(!plans.is_empty());
+    assert_eq!(plans[0]["plan"].as_array().unwrap().len(), 8);
+    for term in [
+        "composite",
+        "no_at_fault_collisions",
+        "drivable_area_compliance",
+        "driving_direction_compliance",
+        "making_progress",
+        "ego_progress",
+        "time_to_collision",
+        "speed_limit_compliance",
+        "comfort",
+    ] {
+        let v = local["scores"][term].as_f64();
+        assert!(v.is_some_and(|v| (0.0..=1.0).contains(&v)), "{term}: {v:?}");
+    }
+    // The model moved the car: the poses are not a replay of the start.
+    assert_ne!(poses[0], poses[poses.len() - 1]);
+
+    for key in ["poses", "speeds", "steps", "scores", "end"] {
+        assert_eq!(
+            local[key], remote[key],
+            "{key} differs in process and over HTTP"
+        );
+    }
+    // The server's sessions were closed after the episode.
+    let text = server.metrics().await;
+    assert_eq!(metric(&text, "unidwm_sessions_active"), 0.0, "{text}");
+}
+
+#[test]
+fn a_baseline_drives_a_full_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let seed = (CLOSED_LOOP_DEV_SEEDS.start + 5).to_string();
+    let out = dir.path().join("cv");
+    let run = drive(&[
+        "--seed",
+        &seed,
+        "--planner",
+        "constant-velocity",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let e = episode(&out);
+    assert_eq!(e["planner"], "constant-velocity");
+    let steps = e["steps"].as_array().unwrap().len();
+    let poses = e["poses"].as_array().unwrap().len();
+    assert_eq!(poses, steps.min(40) * 10 + 1, "end {}", e["end"]);
+}
+
+#[test]
+fn bad_flags_fail_with_one_clear_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let cases: [(&[&str], &[&str]); 4] = [
+        (
+            &["--seed", "1", "--planner", "pid", "--out", out],
+            &["--planner pid", "constant-velocity"],
+        ),
+        (
+            &["--seed", "1", "--steps", "41", "--out", out],
+            &["--steps 41", "1 to 40"],
+        ),
+        (
+            &[
+                "--seed",
+                "1",
+                "--planner",
+                "reference",
+                "--server",
+                "http://127.0.0.1:1",
+                "--out",
+                out,
+            ],
+            &["--server", "reference"],
+        ),
+        (
+            &[
+                "--seed",
+                "1",
+                "--server",
+                "grpc://127.0.0.1:1",
+                "--out",
+                out,
+            ],
+            &["--server grpc://127.0.0.1:1", "http://"],
+        ),
+    ];
+    for (args, needles) in cases {
+        common::assert_clean_failure(&drive(args), needles);
+    }
+    let eval = common::unidwm(&["eval", "--closed-loop", "--seeds", "0..10"]);
+    common::assert_clean_failure(&eval, &["--seeds 0..10", "12000000..12001000"]);
+    let eval = common::unidwm(&[
+        "eval",
+        "--closed-loop",
+        "--seeds",
+        "12000000..12000001",
+        "--planners",
+        "reference,nope",
+    ]);
+    common::assert_clean_failure(&eval, &["nope", "unknown planner"]);
+}
+
+#[test]
+fn eval_closed_loop_prints_a_row_per_planner() {
+    let run = common::unidwm(&[
+        "eval",
+        "--closed-loop",
+        "--seeds",
+        "12000000..12000002",
+        "--planners",
+        "constant-velocity,reference",
+    ]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let rows: Vec<&str> = run.stdout.lines().filter(|l| l.starts_with("| ")).collect();
+    assert_eq!(rows.len(), 3, "{}", run.stdout);
+    assert!(rows[0].contains("composite") && rows[0].contains("open-loop PDMS"));
+    assert!(
+        rows[1].starts_with("| constant-velocity | 2 |"),
+        "{}",
+        rows[1]
+    );
+    assert!(rows[2].starts_with("| reference | 2 |"), "{}", rows[2]);
+}
