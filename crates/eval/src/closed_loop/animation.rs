@@ -143,17 +143,18 @@ fn bird_view(episode: &Episode, record: &EpisodeRecord, k: usize) -> RgbImage {
         .map(|p| frame.pixel([p[0], p[1]]))
         .collect();
     draw_path(&mut img, &trail, 1, TRAIL_COLOUR);
-    fill_quad(
-        &mut img,
-        &ego_corners(step.pose).map(|c| frame.pixel(c)),
-        EGO_COLOUR,
-    );
     let mut plan = vec![frame.pixel([step.pose[0], step.pose[1]])];
     plan.extend(step.plan.iter().map(|p| {
         let q = to_episode(step.pose, *p);
         frame.pixel([q[0], q[1]])
     }));
     draw_path(&mut img, &plan, 1, PLAN_COLOUR);
+    // The ego on top, so its plan does not hide it.
+    fill_quad(
+        &mut img,
+        &ego_corners(step.pose).map(|c| frame.pixel(c)),
+        EGO_COLOUR,
+    );
     img
 }
 
