@@ -71,10 +71,11 @@ pub fn keep_up(handle: PrometheusHandle, every: Duration) {
     }
 }
 
-/// The heap gauges: a leak shows as `in_use` that keeps rising under steady traffic, where
+/// Sets the heap gauges (every 5 s, and on each scrape): a leak shows as `in_use` that keeps
+/// rising under steady traffic, where
 /// resident memory alone also rises with every new peak of concurrent work, as the allocator
 /// keeps what it freed (`unidwm_core::memory::keep_freed_memory`).
-fn record_heap() {
+pub fn record_heap() {
     if let Some(heap) = unidwm_core::memory::heap_usage() {
         metrics::gauge!(HEAP_IN_USE).set(heap.in_use as f64);
         metrics::gauge!(HEAP_KEPT_FREE).set(heap.kept_free as f64);
@@ -102,7 +103,7 @@ fn describe() {
     describe_gauge!(
         HEAP_IN_USE,
         Unit::Bytes,
-        "Bytes the process holds in allocated heap blocks (glibc mallinfo2, every 5 s)."
+        "Bytes the process holds in allocated heap blocks, over every arena (glibc malloc_info)."
     );
     describe_gauge!(
         HEAP_KEPT_FREE,

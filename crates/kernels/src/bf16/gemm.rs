@@ -204,7 +204,7 @@ pub unsafe fn matmul_bf16_rows(
 ) {
     assert!(n <= rhs.n, "rhs has {} columns, {n} asked", rhs.n);
     assert!(
-        rhs.k % KB == 0 && rs % 2 == 0,
+        rhs.k.is_multiple_of(KB) && rs % 2 == 0,
         "bf16 rows: k = {} and the row stride {rs} must be whole blocks and pairs",
         rhs.k
     );
@@ -348,7 +348,11 @@ impl Product<'_> {
             for mb in ti * TASK_M..((ti + 1) * TASK_M).min(self.mblocks) {
                 let ap = self.lhs.panel(mb, kblocks);
                 let (rows, cols) = (MR.min(self.m - mb * MR), NR.min(self.n - nb * NR));
-                if self.direct {
+                // AMX only: the AVX512-BF16 kernel accumulating onto dst itself (a bias and
+                // the earlier kernel rows of a convolution already there) tripled the DC-AE
+                // decoder's error against autocast's (`bf16_accuracy`), where computing the
+                // product alone and adding it after keeps it at autocast's.
+                if self.direct && self.kernel == Kernel::Amx {
                     let out = self.out;
                     let d = out
                         .dst

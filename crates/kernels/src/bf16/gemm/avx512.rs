@@ -10,10 +10,9 @@ pub fn block(a: APanel, b: *const Line, kblocks: usize, c: &mut [f32; 1024]) {
     unsafe { block_in_place(a, b, kblocks, c.as_mut_ptr(), 32, false) }
 }
 
-/// `d (+)= A B` straight in the destination: a whole 32 x 32 f32 block at `d` with rows
-/// `stride` elements apart, loaded into the accumulators first when `accumulate` (a bias or
-/// an earlier kernel row already there). Going through a scratch block instead cost a tenth
-/// of a bf16 DINOv3 pass in stores.
+/// `d (+)= A B` for a whole 32 x 32 f32 block at `d` with rows `stride` elements apart,
+/// loaded into the accumulators first when `accumulate`. [`block`] runs it on a scratch block
+/// from zero; the product then adds that onto its destination.
 ///
 /// # Safety
 /// The CPU has AVX512F and AVX512-BF16; the panels are as for [`block`]; `d` points at 32
@@ -27,7 +26,6 @@ pub unsafe fn block_in_place(
     stride: isize,
     accumulate: bool,
 ) {
-    use std::arch::x86_64::*;
     // k in chunks of `K_CHUNK` blocks, each chunk's B lines (16 KiB) read by all four passes
     // while they are in L1: a pass over the whole of a long k (3072 in DINOv3's MLP) evicted
     // them before the next pass, and the kernel ran at half the speed it has on short k.
