@@ -370,7 +370,7 @@ impl Product<'_> {
         }
     }
 
-    /// One `rows x cols` block accumulated by the kernel in dst itself, at `d` (a direct
+    /// One `rows x cols` block accumulated by the AMX tiles in dst itself, at `d` (a direct
     /// product), through `c` when the block is an edge one.
     ///
     /// # Safety
@@ -385,9 +385,9 @@ impl Product<'_> {
         c: &mut Block,
     ) {
         let (out, kblocks, read_dst) = (self.out, self.kblocks, self.out.read_dst);
-        let in_place = |d: *mut f32, stride: isize, accumulate: bool| match self.kernel {
-            Kernel::Amx => amx::block_in_place(ap, bp, kblocks, d, stride * 4, accumulate),
-            Kernel::Avx512Bf16 => avx512::block_in_place(ap, bp, kblocks, d, stride, accumulate),
+        // Strides in elements; the AMX tiles take bytes.
+        let in_place = |d: *mut f32, stride: isize, accumulate: bool| {
+            amx::block_in_place(ap, bp, kblocks, d, stride * 4, accumulate)
         };
         if rows == MR && cols == NR {
             // Whole block, plain accumulate: the kernel loads and stores dst itself.
