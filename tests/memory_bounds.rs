@@ -112,21 +112,22 @@ fn a_requests_memory_follows_the_model_size_not_the_cameras_pixels() {
         ..Default::default()
     };
     let small: PlanRequest = validate(small, &limits).unwrap();
-    // Each plan's least peak of three, after both have run: the kernels' per-thread scratch
-    // is allocated the first time a pool thread takes a piece of work, which depends on the
-    // scheduling of the moment (on a busy machine, a thread that never ran it before).
-    let least_peak = |request: &PlanRequest| {
-        (0..3)
-            .map(|_| peak_of(|| pipeline.plan(request).unwrap()).1)
-            .min()
-            .unwrap()
-    };
-    for _ in 0..2 {
-        pipeline.plan(&small).unwrap();
-        assert!(!pipeline.plan(&request).unwrap().trajectory.poses.is_empty());
-    }
-    let planning_small = least_peak(&small);
-    let planning = least_peak(&request);
+    // Planned on one kernel thread: with two, the peak depends on which pieces of work the
+    // threads happen to hold at once (CI saw 9.2 MB and 10.1 MB for the same request), and
+    // the kernels' per-thread scratch on whether a thread has run that work before. What
+    // this test weighs is the frames the engine reads, which no thread count changes.
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let (planning_small, planning) = one_thread.install(|| {
+        for _ in 0..2 {
+            pipeline.plan(&small).unwrap();
+            assert!(!pipeline.plan(&request).unwrap().trajectory.poses.is_empty());
+        }
+        let peak = |request: &PlanRequest| peak_of(|| pipeline.plan(request).unwrap()).1;
+        (peak(&small), peak(&request))
+    });
     assert!(
         planning <= planning_small + planning_small / 20 + (64 << 10),
         "planning on {width}x{height} frames peaked at {planning} bytes, on {w}x{h} frames at \
