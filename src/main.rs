@@ -70,6 +70,9 @@ enum Command {
     /// Drive one closed-loop episode of the sim with a planner (the model by default) and
     /// write DIR/episode.json: every pose, plan and score (docs/closed_loop.md).
     Drive(cli::drive::DriveArgs),
+    /// Tune the model's planner on the states its own closed-loop driving reaches, labelled by
+    /// the privileged reference (DAgger, on training seeds; docs/closed_loop.md).
+    TunePlanner(cli::tune_planner::TunePlannerArgs),
     /// Serve the model over HTTP (task API, Open Inference Protocol) and gRPC.
     Serve(unidwm::server::config::ServeArgs),
     /// Encode images with a static encoder from a Hugging Face folder.
@@ -206,7 +209,9 @@ fn encode(
 fn run(cli: Cli) -> Result<()> {
     // encode is the parity tool and training keeps f32 master weights: both default to f32.
     let default = match cli.command {
-        Command::Encode { .. } | Command::Train(_) | Command::Sim(_) => Precision::F32,
+        Command::Encode { .. } | Command::Train(_) | Command::TunePlanner(_) | Command::Sim(_) => {
+            Precision::F32
+        }
         _ => Precision::Auto,
     };
     let precision = cli.precision.unwrap_or(default);
@@ -228,6 +233,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Drive(args) => cli::drive::run(args, compute),
         Command::Sim(args) => cli::sim::run(args),
         Command::Train(args) => cli::train::run(args),
+        Command::TunePlanner(args) => cli::tune_planner::run(args),
         Command::Encode {
             encoder,
             size,

@@ -1,5 +1,6 @@
 //! `unidwm drive` and `unidwm eval --closed-loop` end to end: the model drives a short episode
-//! in process and through a running server's HTTP sessions, and both give the same episode;
+//! in process, through a running server's HTTP sessions and through its gRPC Drive stream, and
+//! all three give the same episode;
 //! `episode.json` holds every pose, plan and score; bad flags fail with one clear line.
 
 mod common;
@@ -45,7 +46,7 @@ fn drive_model(seed: u64, out: &Path, server: Option<&str>) -> Value {
 }
 
 #[tokio::test]
-async fn the_model_drives_the_same_episode_in_process_and_over_http() {
+async fn the_model_drives_the_same_episode_in_process_over_http_and_over_grpc() {
     let mut command = serve_command(&[]);
     command
         .env("UNIDWM_PRECISION", "f32")
@@ -56,6 +57,8 @@ async fn the_model_drives_the_same_episode_in_process_and_over_http() {
     let seed = CLOSED_LOOP_DEV_SEEDS.start + 3;
     let local = drive_model(seed, &dir.path().join("local"), None);
     let remote = drive_model(seed, &dir.path().join("remote"), Some(&server.http));
+    let grpc_url = server.grpc.replace("http://", "grpc://");
+    let grpc = drive_model(seed, &dir.path().join("grpc"), Some(&grpc_url));
 
     // 0.5 s per plan at the sim's 0.05 s step, t = 0 included (unless it ended early).
     let poses = local["poses"].as_array().unwrap();
@@ -90,8 +93,12 @@ async fn the_model_drives_the_same_episode_in_process_and_over_http() {
             local[key], remote[key],
             "{key} differs in process and over HTTP"
         );
+        assert_eq!(
+            local[key], grpc[key],
+            "{key} differs in process and over gRPC"
+        );
     }
-    // The server's sessions were closed after the episode.
+    // The server's sessions were closed after the episodes.
     let text = server.metrics().await;
     assert_eq!(metric(&text, "unidwm_sessions_active"), 0.0, "{text}");
 }
@@ -148,11 +155,11 @@ fn bad_flags_fail_with_one_clear_line() {
                 "--seed",
                 "1",
                 "--server",
-                "grpc://127.0.0.1:1",
+                "https://127.0.0.1:1",
                 "--out",
                 out,
             ],
-            &["--server grpc://127.0.0.1:1", "http://"],
+            &["--server https://127.0.0.1:1", "grpc://HOST:PORT"],
         ),
     ];
     for (args, needles) in cases {

@@ -25,8 +25,9 @@ pub struct DriveArgs {
     /// Output directory: `episode.json`.
     #[arg(long)]
     out: PathBuf,
-    /// Plan on a running server (`http://host:port`) through its session API instead of in
-    /// this process; the model planner only.
+    /// Plan on a running server instead of in this process, the model planner only: through
+    /// its HTTP session API (`http://host:port`) or its gRPC Drive stream (`grpc://host:port`,
+    /// the server's gRPC port).
     #[arg(long, value_name = "URL")]
     server: Option<String>,
     /// The server's API key, when it asks for one.

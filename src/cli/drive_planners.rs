@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::str::FromStr;
 
-use unidwm::drive::{InProcessModel, ServerPlanner};
+use unidwm::drive::{GrpcPlanner, InProcessModel, ServerPlanner, ServerUrl};
 use unidwm::{Error, Result};
 use unidwm_eval::baselines::EgoMlp;
 use unidwm_eval::closed_loop::{ConstantVelocityPlanner, EgoMlpPlanner, Planner, ReferencePlanner};
@@ -75,7 +75,7 @@ pub fn parse_planners(s: &str) -> Result<Vec<PlannerKind>> {
 pub enum ModelSource {
     InProcess(Box<InProcessModel>),
     Server {
-        url: String,
+        url: ServerUrl,
         api_key: Option<String>,
     },
 }
@@ -102,9 +102,8 @@ impl PlannerSet {
         let model = if !setup.kinds.contains(&PlannerKind::Model) {
             None
         } else if let Some(url) = setup.server {
-            unidwm::drive::http_planner::check_server_url(url)?;
             Some(ModelSource::Server {
-                url: url.to_string(),
+                url: ServerUrl::parse(url)?,
                 api_key: setup.api_key.map(str::to_string),
             })
         } else {
@@ -136,9 +135,14 @@ impl PlannerSet {
             )),
             PlannerKind::Model => match self.model.as_ref().ok_or_else(missing)? {
                 ModelSource::InProcess(model) => Box::new(model.planner()?),
-                ModelSource::Server { url, api_key } => {
-                    Box::new(ServerPlanner::connect(url, api_key.as_deref())?)
-                }
+                ModelSource::Server {
+                    url: ServerUrl::Http(base),
+                    api_key,
+                } => Box::new(ServerPlanner::connect(base, api_key.as_deref())?),
+                ModelSource::Server {
+                    url: ServerUrl::Grpc(endpoint),
+                    api_key,
+                } => Box::new(GrpcPlanner::connect(endpoint, api_key.as_deref())?),
             },
         })
     }

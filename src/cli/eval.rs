@@ -64,7 +64,8 @@ pub struct EvalArgs {
     /// With --closed-loop: the planners, comma-separated.
     #[arg(long, default_value = "model,constant-velocity,ego-mlp,reference")]
     planners: String,
-    /// With --closed-loop: the model plans on this running server (`http://host:port`).
+    /// With --closed-loop: the model plans on this running server (`http://host:port` for its
+    /// session API, `grpc://host:port` for its gRPC Drive stream).
     #[arg(long, value_name = "URL")]
     server: Option<String>,
     /// The server's API key, when it asks for one.

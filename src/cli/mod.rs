@@ -8,4 +8,5 @@ pub mod kernels;
 pub mod sim;
 pub mod timing;
 pub mod train;
+pub mod tune_planner;
 pub mod world;

@@ -23,28 +23,11 @@ pub struct ServerPlanner {
     session_id: String,
 }
 
-/// Checks that `url` is an `http://` URL of a server; the one clear message for a bad flag.
-pub fn check_server_url(url: &str) -> Result<String> {
-    let base = url.trim().trim_end_matches('/');
-    let rest = base.strip_prefix("http://").ok_or_else(|| {
-        Error::invalid(format!(
-            "--server {url}: expected an HTTP URL such as http://127.0.0.1:8080 (https and \
-             gRPC are not spoken here)"
-        ))
-    })?;
-    if rest.is_empty() || rest.contains('/') {
-        return Err(Error::invalid(format!(
-            "--server {url}: expected http://HOST:PORT, with no path"
-        )));
-    }
-    Ok(base.to_string())
-}
-
 impl ServerPlanner {
-    /// Opens a session on the server at `url` (`http://host:port`), with the server's API key
-    /// when it asks for one.
-    pub fn connect(url: &str, api_key: Option<&str>) -> Result<Self> {
-        let base = check_server_url(url)?;
+    /// Opens a session on the server at `base` (`http://host:port`, see [`ServerUrl`]), with
+    /// the server's API key when it asks for one.
+    pub fn connect(base: &str, api_key: Option<&str>) -> Result<Self> {
+        let base = base.to_string();
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -101,7 +84,7 @@ impl ServerPlanner {
 }
 
 /// A frame as a PNG file (lossless: the server decodes the pixels the sim rendered).
-fn png_bytes(frame: &image::RgbImage) -> Result<Vec<u8>> {
+pub(crate) fn png_bytes(frame: &image::RgbImage) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
     frame
         .write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Png)

@@ -1,15 +1,18 @@
 //! The DiTs' rectified-flow losses (Eq. 9) on a fixed z: the frame DiT's next frame and the
 //! trajectory DiT's future poses, each from noise at drawn diffusion times.
 
-use candle_core::Tensor;
+use std::path::Path;
 
-use unidwm_core::error::Result;
+use candle_core::{Device, Tensor};
+
+use unidwm_core::error::{Error, Result};
 use unidwm_core::rng::Rng;
 use unidwm_models::frame_dit::{FrameContext, FrameDit};
 use unidwm_models::trajectory_dit::TrajectoryDit;
 use unidwm_models::world_model::Component;
 
 use crate::losses;
+use crate::params::{load_tensors, save_tensors};
 use crate::trainer::Trainer;
 
 /// The rectified-flow pair for `data` at per-row times `taus`: `x_tau = tau x_1 + (1 - tau) x_0`
@@ -58,12 +61,7 @@ impl FlowItems {
 
     /// A batch of `size` sequences drawn uniformly (with replacement) by `seed`.
     pub(crate) fn draw(&self, size: usize, seed: u64) -> Result<FlowItems> {
-        let count = self.z.dim(0)?;
-        let mut rng = Rng::new(seed ^ 0x6472_6177);
-        let picks: Vec<u32> = (0..size)
-            .map(|_| (rng.next_u64() % count as u64) as u32)
-            .collect();
-        let index = Tensor::new(picks.as_slice(), self.z.device())?;
+        let index = draw_rows(self.z.dim(0)?, size, seed, self.z.device())?;
         Ok(FlowItems {
             z: self.z.index_select(&index, 0)?,
             ego: self.ego.index_select(&index, 0)?,
@@ -71,6 +69,145 @@ impl FlowItems {
             future: self.future.index_select(&index, 0)?,
         })
     }
+
+    /// What the trajectory DiT reads of these sequences: the last history frame's z.
+    pub(crate) fn planner_items(&self) -> Result<PlannerItems> {
+        let n = self.z.dim(1)? - 1;
+        Ok(PlannerItems {
+            z: self.z.narrow(1, n - 1, 1)?.squeeze(1)?,
+            ego: self.ego.clone(),
+            command: self.command.clone(),
+            future: self.future.clone(),
+        })
+    }
+}
+
+/// `size` row indices of `count` rows, drawn uniformly (with replacement) by `seed`.
+fn draw_rows(count: usize, size: usize, seed: u64, device: &Device) -> Result<Tensor> {
+    if count == 0 {
+        return Err(Error::invalid("cannot draw a batch from no items"));
+    }
+    let mut rng = Rng::new(seed ^ 0x6472_6177);
+    let picks: Vec<u32> = (0..size)
+        .map(|_| (rng.next_u64() % count as u64) as u32)
+        .collect();
+    Ok(Tensor::new(picks.as_slice(), device)?)
+}
+
+/// What the trajectory DiT's flow loss reads of each item: the current frame's world state z
+/// `[B, T, c]`, the history's ego status `[B, n, 8]`, the command `[B, 4]` and the future poses
+/// `[B, 8, 3]` it should plan. Stage 2 takes them from its rendered sequences; the planner's
+/// tuning ([`crate::planner_tuning`]) from the states a closed loop visits.
+#[derive(Clone)]
+pub struct PlannerItems {
+    pub z: Tensor,
+    pub ego: Tensor,
+    pub command: Tensor,
+    pub future: Tensor,
+}
+
+impl PlannerItems {
+    const NAMES: [&'static str; 4] = ["z", "ego", "command", "future"];
+
+    pub fn len(&self) -> usize {
+        self.z.dim(0).unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// A batch of `size` items drawn uniformly (with replacement) by `seed`.
+    pub fn draw(&self, size: usize, seed: u64) -> Result<PlannerItems> {
+        let index = draw_rows(self.len(), size, seed, self.z.device())?;
+        self.select(&index)
+    }
+
+    fn select(&self, index: &Tensor) -> Result<PlannerItems> {
+        Ok(PlannerItems {
+            z: self.z.index_select(index, 0)?,
+            ego: self.ego.index_select(index, 0)?,
+            command: self.command.index_select(index, 0)?,
+            future: self.future.index_select(index, 0)?,
+        })
+    }
+
+    /// The items of every part, in order.
+    pub fn cat(parts: &[&PlannerItems]) -> Result<PlannerItems> {
+        let field = |f: fn(&PlannerItems) -> &Tensor| -> Result<Tensor> {
+            Ok(Tensor::cat(
+                &parts.iter().map(|p| f(p)).collect::<Vec<_>>(),
+                0,
+            )?)
+        };
+        Ok(PlannerItems {
+            z: field(|p| &p.z)?,
+            ego: field(|p| &p.ego)?,
+            command: field(|p| &p.command)?,
+            future: field(|p| &p.future)?,
+        })
+    }
+
+    fn tensors(&self) -> [&Tensor; 4] {
+        [&self.z, &self.ego, &self.command, &self.future]
+    }
+
+    /// Writes the items to a safetensors file (a temporary name first: a file present is whole).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let tmp = path.with_extension("tmp");
+        save_tensors(
+            Self::NAMES
+                .iter()
+                .zip(self.tensors())
+                .map(|(n, t)| (n.to_string(), t.clone())),
+            &tmp,
+        )?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    }
+
+    pub fn load(path: &Path, device: &Device) -> Result<PlannerItems> {
+        let mut map = load_tensors(path, device)?;
+        let mut take = |name: &str| {
+            map.remove(name).ok_or_else(|| {
+                Error::config(path, format!("planner items are missing tensor `{name}`"))
+            })
+        };
+        let items = PlannerItems {
+            z: take("z")?,
+            ego: take("ego")?,
+            command: take("command")?,
+            future: take("future")?,
+        };
+        let rows: Vec<usize> = items
+            .tensors()
+            .iter()
+            .map(|t| t.dim(0))
+            .collect::<std::result::Result<_, _>>()?;
+        if rows.iter().any(|&r| r != rows[0]) {
+            return Err(Error::config(
+                path,
+                format!("planner items of unequal counts {rows:?}"),
+            ));
+        }
+        Ok(items)
+    }
+}
+
+/// The trajectory DiT's rectified-flow loss (Eq. 9): the future poses, divided by the
+/// trajectory's `pose_scale`, from noise, given the current frame's z, with a diffusion time
+/// drawn per item.
+pub(crate) fn trajectory_flow_loss(
+    traj_dit: &TrajectoryDit,
+    pose_scale: &Tensor,
+    items: &PlannerItems,
+    seed: u64,
+) -> Result<Tensor> {
+    let ctx = traj_dit.context(&items.z, &items.ego)?;
+    let future = items.future.broadcast_div(pose_scale)?;
+    let taus = diffusion_times(seed ^ 0x7472_616a, future.dim(0)?);
+    let (x, velocity) = interpolate(&future, &taus, seed ^ 0x706f_7365)?;
+    let v = traj_dit.velocity(&x, &taus, &items.command, &ctx)?;
+    losses::mse(&v, &velocity)
 }
 
 impl Trainer {
@@ -133,22 +270,15 @@ impl Trainer {
             .collect()
     }
 
-    /// The trajectory DiT's rectified-flow loss (Eq. 9): the normalised future poses from noise,
-    /// given the current frame's z, with a diffusion time drawn per sequence.
+    /// The trajectory DiT's rectified-flow loss (Eq. 9) on stage-2 items.
     pub(crate) fn trajectory_flow_loss(&self, items: &FlowItems, seed: u64) -> Result<Tensor> {
         let cfg = &self.config;
-        let n = items.z.dim(1)? - 1;
         let traj_dit = TrajectoryDit::new(
             &cfg.trajectory_dit,
             self.params(Component::TrajectoryDit).var_builder(),
         )?;
-        let ctx = traj_dit.context(&items.z.narrow(1, n - 1, 1)?.squeeze(1)?, &items.ego)?;
         let pose_scale = Tensor::new(&cfg.trajectory.pose_scale, &self.device)?;
-        let future = items.future.broadcast_div(&pose_scale)?;
-        let taus = diffusion_times(seed ^ 0x7472_616a, future.dim(0)?);
-        let (x, velocity) = interpolate(&future, &taus, seed ^ 0x706f_7365)?;
-        let v = traj_dit.velocity(&x, &taus, &items.command, &ctx)?;
-        losses::mse(&v, &velocity)
+        trajectory_flow_loss(&traj_dit, &pose_scale, &items.planner_items()?, seed)
     }
 }
 

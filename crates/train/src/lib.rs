@@ -18,12 +18,14 @@
 //! and the geometry refinement), `flow_losses` (the DiTs' flow-matching losses), `stage2`
 //! (stage 2's rendered set and steps), `averages` (the DiTs' moving averages), `optimise`
 //! (optimisers and their steps), `checkpoint` (checkpoints and resuming), `progress` (progress
-//! display and reports), `export` (the model directory) and `run` (the stages in order).
+//! display and reports), `export` (the model directory), `run` (the stages in order) and
+//! `planner_tuning` (the trajectory DiT of a trained model alone, on closed-loop states).
 
 pub mod data;
 pub mod latents;
 pub mod losses;
 pub mod params;
+pub mod planner_tuning;
 pub mod sigreg;
 
 mod averages;
@@ -41,7 +43,9 @@ mod stage1;
 mod stage2;
 mod trainer;
 
+pub use flow_losses::PlannerItems;
 pub use options::TrainOptions;
+pub use planner_tuning::{tune_planner, PlannerTuning};
 pub use progress::{StageReport, StepLosses};
 pub use stage1::SIGREG_LAMBDA;
 pub use trainer::Trainer;

@@ -77,7 +77,7 @@ impl Params {
     }
 
     /// Every tensor becomes a variable of the same name.
-    fn from_tensors(
+    pub(crate) fn from_tensors(
         tensors: impl IntoIterator<Item = (String, Tensor)>,
         device: &Device,
     ) -> Result<Self> {

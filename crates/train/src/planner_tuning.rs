@@ -1,0 +1,120 @@
+//! Tuning a trained model's planner (the trajectory DiT) alone on planner items, with every
+//! other component as it is: the DAgger-style step of the closed loop (`unidwm tune-planner`),
+//! where the items are the states the model's own driving visits, labelled by a privileged
+//! teacher. The world state z the items hold is the served model's own, so the rest of the model
+//! must stay exactly as it was: only `trajectory_dit.safetensors` changes.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+
+use unidwm_core::error::{Error, Result};
+use unidwm_kernels::bf16::Compute;
+use unidwm_models::trajectory_dit::TrajectoryDit;
+use unidwm_models::world_model::{Component, WorldModel, WorldModelConfig};
+
+use crate::flow_losses::{trajectory_flow_loss, PlannerItems};
+use crate::params::{AdamW, AdamWConfig, Params};
+use crate::schedule::learning_rate;
+
+/// How the planner is tuned.
+#[derive(Debug, Clone, Copy)]
+pub struct PlannerTuning {
+    pub steps: usize,
+    /// Items per update.
+    pub batch: usize,
+    /// Peak learning rate (warm-up, then cosine decay to a tenth, as the stages' schedules).
+    pub lr: f64,
+    pub seed: u64,
+}
+
+impl PlannerTuning {
+    fn validate(&self) -> Result<()> {
+        if self.steps == 0 || self.batch == 0 {
+            return Err(Error::invalid(
+                "planner tuning needs at least one step and one item per batch",
+            ));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(Error::invalid(format!(
+                "planner tuning: the learning rate must be positive and finite, not {}",
+                self.lr
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The trajectory DiT's weights in `model_dir`, as f32 variables (a packed model keeps f16).
+fn planner_params(model_dir: &Path, device: &Device) -> Result<Params> {
+    let path = model_dir.join(format!("{}.safetensors", Component::TrajectoryDit.name()));
+    let params = Params::load(&path, device)?;
+    let as_f32: Vec<(String, Tensor)> = params
+        .vars()
+        .map(|(name, var)| Ok((name.clone(), var.as_tensor().to_dtype(DType::F32)?)))
+        .collect::<Result<_>>()?;
+    Params::from_tensors(as_f32, device)
+}
+
+/// Tunes the trajectory DiT of `model_dir` on `items` and writes the model, the tuned planner
+/// in f32 and every other file copied unchanged, to `out`. Returns each step's loss.
+pub fn tune_planner(
+    model_dir: &Path,
+    out: &Path,
+    items: &PlannerItems,
+    opts: &PlannerTuning,
+    device: &Device,
+) -> Result<Vec<f32>> {
+    opts.validate()?;
+    let config = WorldModelConfig::read(model_dir)?;
+    let params = planner_params(model_dir, device)?;
+    let mut adam = AdamW::new(
+        AdamWConfig {
+            lr: opts.lr,
+            ..AdamWConfig::default()
+        },
+        &[(Component::TrajectoryDit.name(), &params)],
+    )?;
+    let pose_scale = Tensor::new(&config.trajectory.pose_scale, device)?;
+    let mut losses = Vec::with_capacity(opts.steps);
+    for step in 0..opts.steps {
+        let seed = opts.seed.wrapping_add(step as u64);
+        let batch = items.draw(opts.batch, seed)?;
+        let dit = TrajectoryDit::new(&config.trajectory_dit, params.var_builder())?;
+        let loss = trajectory_flow_loss(&dit, &pose_scale, &batch, seed)?;
+        let value = loss.to_scalar::<f32>()?;
+        if !value.is_finite() {
+            return Err(Error::internal(format!(
+                "planner tuning step {}: the loss is not finite",
+                step + 1
+            )));
+        }
+        adam.step(&loss.backward()?, learning_rate(opts.lr, step, opts.steps))?;
+        losses.push(value);
+    }
+    write_tuned(model_dir, out, &params, device)?;
+    Ok(losses)
+}
+
+/// `model_dir` copied to `out` with the tuned planner in place of its own; the result must load
+/// as served.
+fn write_tuned(model_dir: &Path, out: &Path, planner: &Params, device: &Device) -> Result<()> {
+    copy_dir(model_dir, out)?;
+    planner.save(&out.join(format!("{}.safetensors", Component::TrajectoryDit.name())))?;
+    WorldModel::load(out, device, Compute::F32)?;
+    Ok(())
+}
+
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).map_err(|e| Error::io(to, e))?;
+    for entry in std::fs::read_dir(from).map_err(|e| Error::io(from, e))? {
+        let entry = entry.map_err(|e| Error::io(from, e))?;
+        let (src, dst) = (entry.path(), to.join(entry.file_name()));
+        if src.is_dir() {
+            copy_dir(&src, &dst)?;
+        } else {
+            std::fs::copy(&src, &dst).map_err(|e| Error::io(&src, e))?;
+        }
+    }
+    Ok(())
+}
