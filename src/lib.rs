@@ -1,7 +1,8 @@
 //! UniDWM: a driving world model served on Candle.
 //!
 //! This package is the top of the workspace: the server ([`server`]: HTTP, gRPC, the Open
-//! Inference Protocol, the UI) and the embedded default model ([`embedded`]); the command line
+//! Inference Protocol, the UI), the wire protocol ([`proto`]), the model as a closed-loop
+//! planner ([`drive`]) and the embedded default model ([`embedded`]); the command line
 //! is its binary. The layers below are crates of their own (see `docs/architecture.md`):
 //! `unidwm-core` (the shared vocabulary), `unidwm-kernels` (CPU kernels), `unidwm-models` (the
 //! networks), `unidwm-runtime` (the request contract, pipeline, scheduler and sessions), and
@@ -13,6 +14,7 @@
 
 pub mod drive;
 pub mod embedded;
+pub mod proto;
 pub mod server;
 
 pub use unidwm_core::{camera, domain, error, memory, rng};

@@ -103,6 +103,71 @@ async fn the_model_drives_the_same_episode_in_process_over_http_and_over_grpc() 
     assert_eq!(metric(&text, "unidwm_sessions_active"), 0.0, "{text}");
 }
 
+/// The events of a `/v1/drive` stream: `(event, data)` in order.
+fn sse_events(text: &str) -> Vec<(String, Value)> {
+    text.split("\n\n")
+        .filter(|block| !block.trim().is_empty())
+        .map(|block| {
+            let field = |name: &str| {
+                block
+                    .lines()
+                    .filter_map(|l| l.strip_prefix(name))
+                    .map(str::trim)
+                    .collect::<String>()
+            };
+            let data = serde_json::from_str(&field("data:")).expect("each event's data is JSON");
+            (field("event:"), data)
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn the_server_drives_an_episode_and_streams_each_plan_as_it_is_made() {
+    let server = Server::start(&[]).await;
+    let client = reqwest::Client::new();
+    let seed = CLOSED_LOOP_DEV_SEEDS.start + 3;
+    let response = server
+        .get(&client, &format!("/v1/drive?seed={seed}&steps={STEPS}"))
+        .await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(
+        response.headers()["content-type"],
+        "text/event-stream",
+        "{:?}",
+        response.headers()
+    );
+    let events = sse_events(&response.text().await.unwrap());
+    let (last, steps) = events.split_last().expect("events");
+    assert_eq!(last.0, "end", "{last:?}");
+    assert_eq!(steps.len(), STEPS, "this seed drives all its plans");
+    for (k, (name, step)) in steps.iter().enumerate() {
+        assert_eq!(name, "step");
+        assert_eq!(step["step"], k);
+        assert_eq!(step["plan"].as_array().unwrap().len(), 8);
+        let png = base64::Engine::decode(
+            &base64::engine::general_purpose::STANDARD,
+            step["frame_png_b64"].as_str().unwrap(),
+        )
+        .unwrap();
+        let frame = image::load_from_memory(&png).unwrap();
+        assert_eq!((frame.width(), frame.height()), (708, 256));
+        let composite = step["scores"]["composite"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&composite), "{composite}");
+    }
+    assert_eq!(last.1["end"], "completed");
+    assert_eq!(last.1["scores"], steps[STEPS - 1].1["scores"]);
+    // The drive's session was closed with its stream.
+    let text = server.metrics().await;
+    assert_eq!(metric(&text, "unidwm_sessions_active"), 0.0, "{text}");
+
+    for (query, field) in [("steps=3", "seed"), ("seed=1&steps=41", "steps")] {
+        let refused = server.get(&client, &format!("/v1/drive?{query}")).await;
+        assert_eq!(refused.status(), 400, "{query}");
+        let body: Value = refused.json().await.unwrap();
+        assert_eq!(body["field"], field, "{body}");
+    }
+}
+
 #[test]
 fn a_baseline_drives_a_full_episode() {
     let dir = tempfile::tempdir().unwrap();

@@ -10,9 +10,9 @@ use tonic::Streaming;
 
 use super::http_planner::png_bytes;
 use super::{ego_status, observed_frame, plan_of, MODEL_PLANNER};
-use crate::server::auth::API_KEY_HEADER;
-use crate::server::proto::unidwm::world_model_client::WorldModelClient;
-use crate::server::proto::unidwm::{DriveRequest, DriveResponse, EgoStatus};
+use crate::proto::unidwm::world_model_client::WorldModelClient;
+use crate::proto::unidwm::{DriveRequest, DriveResponse, EgoStatus};
+use crate::proto::API_KEY_HEADER;
 use unidwm_core::domain::Pose;
 use unidwm_core::error::{Error, Result};
 use unidwm_eval::closed_loop::{Observation, Plan, Planner};

@@ -9,6 +9,7 @@ use reqwest::multipart::{Form, Part};
 use serde_json::Value;
 
 use super::{ego_status, observed_frame, plan_of, MODEL_PLANNER};
+use crate::proto::API_KEY_HEADER;
 use unidwm_core::domain::Pose;
 use unidwm_core::error::{Error, Result};
 use unidwm_eval::closed_loop::{Observation, Plan, Planner};
@@ -55,7 +56,7 @@ impl ServerPlanner {
     fn request(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
         let builder = self.client.request(method, format!("{}{path}", self.base));
         match &self.api_key {
-            Some(key) => builder.header("x-api-key", key),
+            Some(key) => builder.header(API_KEY_HEADER, key),
             None => builder,
         }
     }

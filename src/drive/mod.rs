@@ -19,7 +19,7 @@ pub mod session_planner;
 pub use dagger::DaggerPlanner;
 pub use grpc_planner::GrpcPlanner;
 pub use http_planner::ServerPlanner;
-pub use session_planner::{InProcessModel, ModelPlanner};
+pub use session_planner::{InProcessModel, ModelPlanner, Waiter};
 
 use unidwm_core::domain::{EgoStatus, Pose};
 use unidwm_core::error::{Error, Result};

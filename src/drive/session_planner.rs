@@ -70,14 +70,7 @@ impl InProcessModel {
 
     /// A planner on a fresh session of this model.
     pub fn planner(&self) -> Result<ModelPlanner<'_>> {
-        let created = self
-            .sessions
-            .create(DrivingCommand::Unknown, None)
-            .map_err(|e| Error::internal(format!("closed loop: no session: {}", e.message)))?;
-        Ok(ModelPlanner {
-            model: self,
-            session_id: created.id,
-        })
+        ModelPlanner::on_sessions(&self.engine, &self.sessions, Waiter::Runtime(&self.runtime))
     }
 }
 
@@ -90,10 +83,49 @@ impl Drop for InProcessModel {
     }
 }
 
-/// One episode's session on an [`InProcessModel`].
+/// How a planner, which is synchronous, waits for its session's pushes (which are async).
+pub enum Waiter<'a> {
+    /// A runtime of its own (current-thread), driven by the planner's calls.
+    Runtime(&'a tokio::runtime::Runtime),
+    /// A multi-thread runtime (the server's), from a thread outside it (a blocking task's).
+    Handle(tokio::runtime::Handle),
+}
+
+impl Waiter<'_> {
+    fn block_on<F: std::future::Future>(&self, future: F) -> F::Output {
+        match self {
+            Waiter::Runtime(runtime) => runtime.block_on(future),
+            Waiter::Handle(handle) => handle.block_on(future),
+        }
+    }
+}
+
+/// One episode's session: on an [`InProcessModel`], or on a running server's own engine and
+/// session store (its `/v1/drive` route).
 pub struct ModelPlanner<'a> {
-    model: &'a InProcessModel,
+    engine: &'a Engine,
+    sessions: &'a Sessions,
+    waiter: Waiter<'a>,
     session_id: String,
+}
+
+impl<'a> ModelPlanner<'a> {
+    /// A planner on a fresh session of `sessions`, whose pushes run on `engine`.
+    pub fn on_sessions(
+        engine: &'a Engine,
+        sessions: &'a Sessions,
+        waiter: Waiter<'a>,
+    ) -> Result<Self> {
+        let created = sessions
+            .create(DrivingCommand::Unknown, None)
+            .map_err(|e| Error::internal(format!("closed loop: no session: {}", e.message)))?;
+        Ok(Self {
+            engine,
+            sessions,
+            waiter,
+            session_id: created.id,
+        })
+    }
 }
 
 impl Planner for ModelPlanner<'_> {
@@ -106,17 +138,16 @@ impl Planner for ModelPlanner<'_> {
     }
 
     fn plan(&mut self, observation: &Observation<'_>) -> Result<Plan> {
-        let m = self.model;
         let raw = RawRequest {
             frames: vec![RawFrame::Decoded(observed_frame(observation)?.clone())],
             ego: RawEgo::Given(EgoInput::One(ego_status(observation))),
             command: Some(observation.command.name().to_string()),
             options: Default::default(),
         };
-        let session = m.sessions.get(&self.session_id).map_err(session_error)?;
-        let pushed = m
-            .runtime
-            .block_on(push(&m.engine, &session, raw))
+        let session = self.sessions.get(&self.session_id).map_err(session_error)?;
+        let pushed = self
+            .waiter
+            .block_on(push(self.engine, &session, raw))
             .map_err(session_error)?;
         plan_of(&pushed.plan.trajectory.poses)
     }
@@ -124,7 +155,7 @@ impl Planner for ModelPlanner<'_> {
 
 impl Drop for ModelPlanner<'_> {
     fn drop(&mut self) {
-        self.model.sessions.remove(
+        self.sessions.remove(
             &self.session_id,
             unidwm_runtime::sessions::EndReason::Closed,
         );

@@ -13,7 +13,7 @@ use axum::response::{IntoResponse, Response};
 
 use super::error::{ApiError, ErrorKind};
 
-pub const API_KEY_HEADER: &str = "x-api-key";
+pub use crate::proto::API_KEY_HEADER;
 
 /// The accepted keys and what they guard.
 #[derive(Clone, Default)]
@@ -57,6 +57,7 @@ impl ApiKeys {
             || path.starts_with("/v2/health/")
             || path == "/openapi.json"
             || path == "/ui"
+            || path == "/ui/drive"
             || (path == "/metrics" && !self.metrics);
         self.enabled() && !open
     }

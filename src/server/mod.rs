@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod config;
+mod drive_route;
 pub mod error;
 pub mod fuzzing;
 mod grpc;
@@ -24,15 +25,8 @@ pub mod wire;
 // The engine and sessions live in the runtime crate; these paths keep the server's API.
 pub use unidwm_runtime::{engine, input, sessions, statistics};
 
-/// The generated gRPC code (servers and clients).
-pub mod proto {
-    pub mod unidwm {
-        tonic::include_proto!("unidwm.v1");
-    }
-    pub mod inference {
-        tonic::include_proto!("inference");
-    }
-}
+/// The generated gRPC code (servers and clients), where the server's modules name it.
+pub use crate::proto;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -72,6 +66,8 @@ pub struct AppState {
     /// Time a request body may take to arrive (`--body-timeout-s`); 408 after.
     pub body_timeout: Duration,
     metrics: PrometheusHandle,
+    /// Episodes `/v1/drive` may drive at once ([`drive_route::MAX_DRIVES`]).
+    pub drives: Arc<tokio::sync::Semaphore>,
 }
 
 impl AppState {
@@ -85,6 +81,7 @@ impl AppState {
             json_limit: (config::DEFAULT_MAX_JSON_MB as usize) << 20,
             body_timeout: Duration::from_secs(30),
             metrics: telemetry::metrics_handle(),
+            drives: Arc::new(tokio::sync::Semaphore::new(drive_route::MAX_DRIVES)),
         }
     }
 

@@ -26,7 +26,8 @@ use unidwm_sim::EgoState;
 pub use animation::{animation_frame, write_animation};
 pub use planners::{ConstantVelocityPlanner, EgoMlpPlanner, ReferencePlanner};
 pub use runner::{
-    run_episode, EpisodeOptions, EpisodeRecord, StepRecord, PLAN_INTERVAL_S, PLAN_STEP_S,
+    run_episode, EpisodeOptions, EpisodeRecord, EpisodeRun, StepRecord, PLAN_INTERVAL_S,
+    PLAN_STEP_S,
 };
 pub use scores::{ClosedLoopScores, EpisodeEnd};
 pub use table::{markdown_table, open_loop_pdms, ClosedLoopAccumulator, ClosedLoopRow};

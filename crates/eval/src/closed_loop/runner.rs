@@ -132,31 +132,75 @@ pub fn run_episode(
     planner: &mut dyn Planner,
     opts: &EpisodeOptions,
 ) -> Result<EpisodeRecord> {
-    let nominal_s = opts.steps as f64 * PLAN_STEP_S;
-    if opts.steps == 0 || nominal_s > EPISODE_SECONDS + 1e-9 {
-        return Err(Error::invalid(format!(
-            "closed loop: {} steps of {PLAN_STEP_S} s; an episode is 1 to {} steps",
-            opts.steps,
-            (EPISODE_SECONDS / PLAN_STEP_S).round()
-        )));
+    let mut run = EpisodeRun::start(episode, planner, opts)?;
+    while run.step(planner)? {}
+    run.record(planner)
+}
+
+/// An episode as it runs, one plan at a time: what a live view follows
+/// ([`EpisodeRun::step`], then [`EpisodeRun::record`] of the drive so far).
+pub struct EpisodeRun<'a> {
+    episode: &'a Episode,
+    opts: EpisodeOptions,
+    /// Every simulated state from t = 0.
+    cars: Vec<CarState>,
+    monitor: SafetyMonitor,
+    steps: Vec<StepRecord>,
+    end: EpisodeEnd,
+}
+
+/// Simulated steps between two scored states (the PDM score's 0.1 s).
+fn per_score() -> usize {
+    (crate::pdm::INTERVAL_S / DT).round() as usize
+}
+
+impl<'a> EpisodeRun<'a> {
+    /// Checks the options and feeds `planner` the warm-up frames (the expert's history).
+    pub fn start(
+        episode: &'a Episode,
+        planner: &mut dyn Planner,
+        opts: &EpisodeOptions,
+    ) -> Result<Self> {
+        let nominal_s = opts.steps as f64 * PLAN_STEP_S;
+        if opts.steps == 0 || nominal_s > EPISODE_SECONDS + 1e-9 {
+            return Err(Error::invalid(format!(
+                "closed loop: {} steps of {PLAN_STEP_S} s; an episode is 1 to {} steps",
+                opts.steps,
+                (EPISODE_SECONDS / PLAN_STEP_S).round()
+            )));
+        }
+        opts.camera.validate()?;
+        for f in 0..WARMUP_FRAMES {
+            let t = -PLAN_STEP_S * (WARMUP_FRAMES - f) as f64;
+            plan_at(episode, planner, &episode.expert(t)?, t, &opts.camera)?;
+        }
+        let start = episode.start();
+        Ok(Self {
+            episode,
+            opts: *opts,
+            cars: vec![start],
+            monitor: SafetyMonitor::new(episode, &scored_state(&start)),
+            steps: Vec::with_capacity(opts.steps),
+            end: EpisodeEnd::Completed,
+        })
     }
-    opts.camera.validate()?;
-    for f in 0..WARMUP_FRAMES {
-        let t = -PLAN_STEP_S * (WARMUP_FRAMES - f) as f64;
-        plan_at(episode, planner, &episode.expert(t)?, t, &opts.camera)?;
+
+    /// Whether the episode goes on: not ended, and plans left.
+    pub fn running(&self) -> bool {
+        self.end == EpisodeEnd::Completed && self.steps.len() < self.opts.steps
     }
-    let start = episode.start();
-    let mut cars = vec![start];
-    let mut monitor = SafetyMonitor::new(episode, &scored_state(&start));
-    let mut steps = Vec::with_capacity(opts.steps);
-    let mut end = EpisodeEnd::Completed;
-    let per_score = (crate::pdm::INTERVAL_S / DT).round() as usize;
-    for k in 0..opts.steps {
-        let t = k as f64 * PLAN_STEP_S;
-        let car = cars[cars.len() - 1];
-        let (plan, observation) = plan_at(episode, planner, &car, t, &opts.camera)?;
+
+    /// One plan and its 0.5 s of driving, each state checked; returns [`EpisodeRun::running`].
+    pub fn step(&mut self, planner: &mut dyn Planner) -> Result<bool> {
+        if !self.running() {
+            return Ok(false);
+        }
+        let episode = self.episode;
+        let t = self.steps.len() as f64 * PLAN_STEP_S;
+        let car = self.cars[self.cars.len() - 1];
+        let (plan, observation) = plan_at(episode, planner, &car, t, &self.opts.camera)?;
         let progress = episode.progress(ego_center(car.pose()));
-        steps.push(StepRecord {
+        self.steps.push(StepRecord {
             t,
             pose: car.pose(),
             speed: car.v,
@@ -165,33 +209,51 @@ pub fn run_episode(
             progress_m: progress,
             speed_limit: episode.speed_limit(progress),
         });
-        let driven = track(&car, &plan, PLAN_INTERVAL_S, PLAN_STEP_S, DT, &SIM_CAR);
-        for state in driven {
-            cars.push(state);
-            let i = cars.len() - 1;
-            if i % per_score == 0 {
-                let at = i as f64 * DT;
-                let event = monitor.check(episode, at, &scored_state(&state));
-                if let (EpisodeEnd::Completed, Some(e)) = (end, event) {
-                    end = e;
+        for state in track(&car, &plan, PLAN_INTERVAL_S, PLAN_STEP_S, DT, &SIM_CAR) {
+            self.cars.push(state);
+            let i = self.cars.len() - 1;
+            if i.is_multiple_of(per_score()) {
+                let event = self
+                    .monitor
+                    .check(episode, i as f64 * DT, &scored_state(&state));
+                if let (EpisodeEnd::Completed, Some(e)) = (self.end, event) {
+                    self.end = e;
                 }
             }
         }
-        if end != EpisodeEnd::Completed {
-            break;
-        }
+        Ok(self.running())
     }
-    let states: Vec<_> = cars.iter().step_by(per_score).map(scored_state).collect();
-    let scores = score_episode(episode, &states, &monitor, nominal_s)?;
-    Ok(EpisodeRecord {
-        seed: episode.seed(),
-        planner: planner.name(),
-        end,
-        duration_s: (cars.len() - 1) as f64 * DT,
-        interval_s: DT,
-        poses: cars.iter().map(CarState::pose).collect(),
-        speeds: cars.iter().map(|c| c.v).collect(),
-        steps,
-        scores,
-    })
+
+    /// The record of the drive so far, scored as an episode of the steps taken (of all
+    /// `opts.steps` once it has ended early or run them all).
+    pub fn record(&self, planner: &dyn Planner) -> Result<EpisodeRecord> {
+        let taken = if self.running() {
+            self.steps.len()
+        } else {
+            self.opts.steps
+        };
+        let states: Vec<_> = self
+            .cars
+            .iter()
+            .step_by(per_score())
+            .map(scored_state)
+            .collect();
+        let scores = score_episode(
+            self.episode,
+            &states,
+            &self.monitor,
+            taken as f64 * PLAN_STEP_S,
+        )?;
+        Ok(EpisodeRecord {
+            seed: self.episode.seed(),
+            planner: planner.name(),
+            end: self.end,
+            duration_s: (self.cars.len() - 1) as f64 * DT,
+            interval_s: DT,
+            poses: self.cars.iter().map(CarState::pose).collect(),
+            speeds: self.cars.iter().map(|c| c.v).collect(),
+            steps: self.steps.clone(),
+            scores,
+        })
+    }
 }
