@@ -6,7 +6,7 @@ opens `/ui`, follows its link to the Drive page, drives a short episode by filli
 and pressing Drive, and checks what a person would see: one camera / bird's-eye frame per plan
 (decoded, of the animation's size), the score table with every term in [0, 1], the ending in
 the status line; then that a bad form value shows the server's message instead. Optionally
-saves a screenshot of the finished page:
+saves a screenshot of the page after a full 20 s episode:
 
     python3 tools/ui_drive_check.py --unidwm target/debug/unidwm [--screenshot docs/ui-drive.png]
 
@@ -155,14 +155,15 @@ def run(args, tmp):
             return [f"the drive ended in {state}: " + page.eval(
                 "document.getElementById('status').textContent")]
         problems = check_episode(page)
-        if args.screenshot:
-            shot = page.call("Page.captureScreenshot", format="png")
-            pathlib.Path(args.screenshot).write_bytes(base64.b64decode(shot["data"]))
-            print(f"ui_drive_check: wrote {args.screenshot}")
         state = drive(page, SEED, 99)
         message = page.eval("document.getElementById('status').textContent")
         if state != "error" or "400 steps" not in message or "1 to 40" not in message:
             problems.append(f"steps=99 shows {state}: {message!r}")
+        if args.screenshot:
+            drive(page, SEED, 40)
+            shot = page.call("Page.captureScreenshot", format="png")
+            pathlib.Path(args.screenshot).write_bytes(base64.b64decode(shot["data"]))
+            print(f"ui_drive_check: wrote {args.screenshot} (a full 20 s episode)")
         return problems
     finally:
         browser.terminate()

@@ -36,6 +36,11 @@ pub struct TunePlannerArgs {
     /// beta); it halves each round after, as the model needs the teacher less.
     #[arg(long, default_value_t = 0.5)]
     teacher_share: f64,
+    /// Sim sequences of the training seeds from 700000 on (the open-loop data, at the expert's
+    /// own states with the sim's futures), half of every batch beside the closed-loop states, so
+    /// the planner keeps what it knew; 0: closed-loop states only.
+    #[arg(long, default_value_t = 3000)]
+    expert_sequences: u64,
     /// Optimiser steps of each round's tuning.
     #[arg(long, default_value_t = 2000)]
     steps: usize,
@@ -67,6 +72,13 @@ fn check_args(args: &TunePlannerArgs, seeds: &Range<u64>) -> Result<()> {
         return Err(Error::invalid(format!(
             "--seeds {}..{}: the planner is tuned on training seeds only, inside {}..{}",
             seeds.start, seeds.end, TRAIN_SEEDS.start, TRAIN_SEEDS.end
+        )));
+    }
+    if seeds.end > EXPERT_SEEDS_START {
+        return Err(Error::invalid(format!(
+            "--seeds {}..{}: the closed-loop seeds end before {EXPERT_SEEDS_START}, where the \
+             open-loop sequences mixed in begin",
+            seeds.start, seeds.end
         )));
     }
     if args.rounds == 0 || (seeds.end - seeds.start) < args.rounds as u64 {
@@ -107,6 +119,32 @@ fn collect(model_dir: &Path, seeds: Range<u64>, teacher_share: f64) -> Result<Pl
     PlannerItems::cat(&parts.iter().collect::<Vec<_>>())
 }
 
+/// The first training seed of the open-loop sequences mixed into the tuning (past any
+/// `--seeds` range one would drive).
+const EXPERT_SEEDS_START: u64 = 700_000;
+
+/// The open-loop sequences' items under the base model, rendered once into `out`.
+fn expert_set(base: &Path, out: &Path, count: u64) -> Result<Option<PlannerItems>> {
+    if count == 0 {
+        return Ok(None);
+    }
+    let path = out.join("expert-items.safetensors");
+    if path.is_file() {
+        return PlannerItems::load(&path, &Device::Cpu).map(Some);
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let t = Instant::now();
+    let pipeline = Pipeline::new(load_model(Some(base), &Device::Cpu, Compute::F32)?);
+    let seeds = EXPERT_SEEDS_START..EXPERT_SEEDS_START + count;
+    let items = unidwm::drive::dagger::expert_items(&pipeline, seeds)?;
+    items.save(&path)?;
+    eprintln!(
+        "tune-planner: {count} open-loop sequences encoded in {:.0} s",
+        t.elapsed().as_secs_f64()
+    );
+    Ok(Some(items))
+}
+
 pub fn run(args: TunePlannerArgs) -> Result<()> {
     let seeds = parse_seed_range("--seeds", &args.seeds)?;
     check_args(&args, &seeds)?;
@@ -120,6 +158,7 @@ pub fn run(args: TunePlannerArgs) -> Result<()> {
         lr: args.lr,
         seed: 0x7475_6e65,
     };
+    let expert = expert_set(&base, &args.out, args.expert_sequences)?;
     let mut driver = base.clone();
     let mut all: Vec<PlannerItems> = Vec::new();
     for (round, seeds) in round_seeds(&seeds, args.rounds).into_iter().enumerate() {
@@ -138,13 +177,17 @@ pub fn run(args: TunePlannerArgs) -> Result<()> {
         let model = dir.join("model");
         if !model.join("config.json").is_file() {
             let items = PlannerItems::cat(&all.iter().collect::<Vec<_>>())?;
+            let mut sets = vec![&items];
+            sets.extend(expert.as_ref());
             let t = Instant::now();
-            let losses = tune_planner(&base, &model, &items, &tuning, &Device::Cpu)?;
+            let losses = tune_planner(&base, &model, &sets, &tuning, &Device::Cpu)?;
             let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len().max(1) as f32;
             let tenth = (losses.len() / 10).max(1);
             eprintln!(
-                "tune-planner: round {round} tuned on {} states in {:.0} s, loss {:.4} -> {:.4}",
+                "tune-planner: round {round} tuned on {} closed-loop states and {} sequences in \
+                 {:.0} s, loss {:.4} -> {:.4}",
                 items.len(),
+                expert.as_ref().map_or(0, PlannerItems::len),
                 t.elapsed().as_secs_f64(),
                 mean(&losses[..tenth]),
                 mean(&losses[losses.len() - tenth..])

@@ -127,6 +127,47 @@ impl Planner for DaggerPlanner<'_> {
     }
 }
 
+/// The open-loop data the model was trained on, as planner items: the sim sequences of
+/// `seeds` (the expert's states, with the sim's own future poses as the targets), encoded by
+/// `pipeline`'s model as stage 2 encoded them. Tuning on these beside the closed-loop states
+/// keeps what the planner knew of the expert's own states.
+pub fn expert_items(pipeline: &Pipeline, seeds: std::ops::Range<u64>) -> Result<PlannerItems> {
+    use rayon::prelude::*;
+    let cfg = pipeline.config();
+    let (height, width) = (cfg.input.height, cfg.input.width);
+    let seeds: Vec<u64> = seeds.collect();
+    let mut parts = Vec::new();
+    for chunk in seeds.chunks(32) {
+        let samples: Vec<unidwm_sim::Sample> = chunk
+            .par_iter()
+            .map(|&seed| unidwm_sim::sample(seed, height, width))
+            .collect::<Result<_>>()?;
+        for sample in &samples {
+            parts.push(expert_item(pipeline, sample)?);
+        }
+    }
+    PlannerItems::cat(&parts.iter().collect::<Vec<_>>())
+}
+
+/// One sequence's item: its history through the static and dynamic encoders, its command and
+/// its future.
+fn expert_item(pipeline: &Pipeline, sample: &unidwm_sim::Sample) -> Result<PlannerItems> {
+    let n = sample.images.len() - 1;
+    let frames = pipeline.model_frames(&sample.images[..n]);
+    let tokens = pipeline.static_tokens(&frames)?;
+    let device = tokens.device();
+    let dim = unidwm_core::domain::EGO_STATUS_DIM;
+    let ego = Tensor::from_vec(sample.ego[..n * dim].to_vec(), (1, n, dim), device)?;
+    let z = pipeline.dynamic(&tokens, &ego)?;
+    let poses = sample.future.len() / 3;
+    Ok(PlannerItems {
+        z: z.narrow(1, n - 1, 1)?.squeeze(1)?,
+        ego,
+        command: Tensor::from_vec(sample.command.one_hot().to_vec(), (1, 4), device)?,
+        future: Tensor::from_vec(sample.future.clone(), (1, poses, 3), device)?,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use candle_core::Device;
@@ -197,5 +238,66 @@ mod tests {
         // Where the drives part, the states differ, and so do the teacher's plans for them.
         let last = |i: &PlannerItems| i.future.get(i.len() - 1).unwrap().to_vec2::<f32>().unwrap();
         assert_ne!(last(&items), last(&taught_items));
+    }
+
+    /// An open-loop item holds what the served planner reads when the sequence's frames, ego
+    /// statuses and command arrive as a plan request: the same z, ego status and command.
+    #[test]
+    fn expert_items_hold_what_a_plan_request_of_the_sequence_reads() {
+        use unidwm_core::domain::{EgoInput, EgoStatus};
+        use unidwm_runtime::request::{validate, PlanRequest, RawEgo, RawFrame, RawRequest};
+
+        let pipeline = Pipeline::new(embedded_model(&Device::Cpu, Compute::F32).unwrap());
+        let seed = TRAIN_SEEDS.start + 700_003;
+        let items = expert_items(&pipeline, seed..seed + 2).unwrap();
+        assert_eq!(items.len(), 2);
+        let cfg = pipeline.config();
+        let sample = unidwm_sim::sample(seed, cfg.input.height, cfg.input.width).unwrap();
+        let n = sample.images.len() - 1;
+        let statuses = sample.ego[..n * 8]
+            .chunks_exact(8)
+            .map(|r| EgoStatus {
+                velocity: [r[0], r[1]],
+                acceleration: [r[2], r[3]],
+                command: None,
+            })
+            .collect();
+        let raw = RawRequest {
+            frames: sample.images[..n]
+                .iter()
+                .map(|i| RawFrame::Decoded(i.clone()))
+                .collect(),
+            ego: RawEgo::Given(EgoInput::PerFrame(statuses)),
+            command: Some(sample.command.name().to_string()),
+            options: Default::default(),
+        };
+        let request: PlanRequest = validate(raw, &pipeline.limits()).unwrap();
+        let enc = pipeline.encode(&request.history).unwrap();
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let gap = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+            let gap = gap.to_scalar::<f32>().unwrap();
+            assert!(gap <= 1e-5, "{what} differs by {gap}");
+        };
+        let z = enc.latent.narrow(1, n - 1, 1).unwrap().squeeze(1).unwrap();
+        close(&items.z.narrow(0, 0, 1).unwrap(), &z, "z");
+        close(
+            &items.ego.narrow(0, 0, 1).unwrap(),
+            &enc.ego_status,
+            "the ego status",
+        );
+        close(
+            &items.command.narrow(0, 0, 1).unwrap(),
+            &enc.command,
+            "the command",
+        );
+        let future: Vec<f32> = items
+            .future
+            .get(0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(future, sample.future);
     }
 }

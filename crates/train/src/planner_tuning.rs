@@ -56,16 +56,24 @@ fn planner_params(model_dir: &Path, device: &Device) -> Result<Params> {
     Params::from_tensors(as_f32, device)
 }
 
-/// Tunes the trajectory DiT of `model_dir` on `items` and writes the model, the tuned planner
-/// in f32 and every other file copied unchanged, to `out`. Returns each step's loss.
+/// Tunes the trajectory DiT of `model_dir` on `sets` of items, each an equal share of every
+/// batch, and writes the model, the tuned planner in f32 and every other file copied unchanged,
+/// to `out`. Returns each step's loss.
 pub fn tune_planner(
     model_dir: &Path,
     out: &Path,
-    items: &PlannerItems,
+    sets: &[&PlannerItems],
     opts: &PlannerTuning,
     device: &Device,
 ) -> Result<Vec<f32>> {
     opts.validate()?;
+    if sets.is_empty() || opts.batch < sets.len() {
+        return Err(Error::invalid(format!(
+            "planner tuning: {} sets of items for batches of {}",
+            sets.len(),
+            opts.batch
+        )));
+    }
     let config = WorldModelConfig::read(model_dir)?;
     let params = planner_params(model_dir, device)?;
     let mut adam = AdamW::new(
@@ -79,7 +87,13 @@ pub fn tune_planner(
     let mut losses = Vec::with_capacity(opts.steps);
     for step in 0..opts.steps {
         let seed = opts.seed.wrapping_add(step as u64);
-        let batch = items.draw(opts.batch, seed)?;
+        let share = opts.batch / sets.len();
+        let parts = sets
+            .iter()
+            .enumerate()
+            .map(|(i, set)| set.draw(share, seed ^ ((i as u64) << 48)))
+            .collect::<Result<Vec<_>>>()?;
+        let batch = PlannerItems::cat(&parts.iter().collect::<Vec<_>>())?;
         let dit = TrajectoryDit::new(&config.trajectory_dit, params.var_builder())?;
         let loss = trajectory_flow_loss(&dit, &pose_scale, &batch, seed)?;
         let value = loss.to_scalar::<f32>()?;
