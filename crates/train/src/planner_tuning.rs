@@ -132,3 +132,73 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::options::TrainOptions;
+    use crate::trainer::Trainer;
+    use unidwm_models::flow::seeded_noise;
+
+    /// Random items of the planner's shapes for `config`.
+    fn items(config: &WorldModelConfig, count: usize, seed: u64) -> PlannerItems {
+        let cpu = Device::Cpu;
+        let tokens = 6;
+        let history = config.trajectory_dit.ego_history.max(1);
+        PlannerItems {
+            z: seeded_noise(
+                (count, tokens, config.trajectory_dit.latent_dim),
+                seed,
+                &cpu,
+            )
+            .unwrap(),
+            ego: seeded_noise((count, history, 8), seed + 1, &cpu).unwrap(),
+            command: Tensor::ones((count, 4), DType::F32, &cpu).unwrap(),
+            future: seeded_noise((count, config.trajectory_dit.poses, 3), seed + 2, &cpu).unwrap(),
+        }
+    }
+
+    /// Tuning fits the items it is given, writes a model that loads, and changes the planner's
+    /// file only; items survive a save and a load.
+    #[test]
+    fn tuning_fits_its_items_and_changes_only_the_planner() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = dir.path().join("base");
+        let trainer = Trainer::new(TrainOptions::small(&base), &Device::Cpu).unwrap();
+        trainer.write_model().unwrap();
+        let a = items(&trainer.config, 8, 1);
+        let b = items(&trainer.config, 4, 9);
+        let path = dir.path().join("items.safetensors");
+        a.save(&path).unwrap();
+        let loaded = PlannerItems::load(&path, &Device::Cpu).unwrap();
+        assert_eq!(
+            loaded.z.to_vec3::<f32>().unwrap(),
+            a.z.to_vec3::<f32>().unwrap()
+        );
+
+        let out = dir.path().join("tuned");
+        let opts = PlannerTuning {
+            steps: 60,
+            batch: 8,
+            lr: 3e-3,
+            seed: 5,
+        };
+        let losses = tune_planner(&base, &out, &[&loaded, &b], &opts, &Device::Cpu).unwrap();
+        let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
+        let (first, last) = (mean(&losses[..10]), mean(&losses[50..]));
+        assert!(last < 0.8 * first, "the loss went from {first} to {last}");
+        let planner = format!("{}.safetensors", Component::TrajectoryDit.name());
+        for entry in std::fs::read_dir(&base).unwrap() {
+            let name = entry.unwrap().file_name().into_string().unwrap();
+            let (before, after) = (base.join(&name), out.join(&name));
+            if before.is_dir() {
+                assert!(after.is_dir(), "{name}");
+                continue;
+            }
+            let same = std::fs::read(&before).unwrap() == std::fs::read(&after).unwrap();
+            assert_eq!(same, name != planner, "{name}");
+        }
+        let bad = PlannerTuning { batch: 1, ..opts };
+        assert!(tune_planner(&base, &out, &[&a, &b], &bad, &Device::Cpu).is_err());
+    }
+}
