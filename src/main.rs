@@ -71,7 +71,7 @@ enum Command {
     /// write DIR/episode.json: every pose, plan and score (docs/closed_loop.md).
     Drive(cli::drive::DriveArgs),
     /// Tune the model's planner on the states its own closed-loop driving reaches, labelled by
-    /// the privileged reference (DAgger, on training seeds; docs/closed_loop.md).
+    /// the sim's expert run from each of them (DAgger, on training seeds; docs/closed_loop.md).
     TunePlanner(cli::tune_planner::TunePlannerArgs),
     /// Serve the model over HTTP (task API, Open Inference Protocol) and gRPC.
     Serve(unidwm::server::config::ServeArgs),

@@ -19,7 +19,8 @@ pub struct DriveArgs {
     /// 12000000..12001000; figures on CLOSED_LOOP_TEST_SEEDS, 13000000..13001000).
     #[arg(long)]
     seed: u64,
-    /// model, constant-velocity, ego-mlp or reference (privileged: it sees the truth).
+    /// model, constant-velocity, ego-mlp, reference or expert (both privileged: they see the
+    /// truth).
     #[arg(long, default_value = "model")]
     planner: String,
     /// Output directory: `episode.json`.

@@ -7,7 +7,9 @@ use std::str::FromStr;
 use unidwm::drive::{GrpcPlanner, InProcessModel, ServerPlanner, ServerUrl};
 use unidwm::{Error, Result};
 use unidwm_eval::baselines::EgoMlp;
-use unidwm_eval::closed_loop::{ConstantVelocityPlanner, EgoMlpPlanner, Planner, ReferencePlanner};
+use unidwm_eval::closed_loop::{
+    ConstantVelocityPlanner, EgoMlpPlanner, ExpertPlanner, Planner, ReferencePlanner,
+};
 use unidwm_eval::{train_ego_mlp, EvalOptions};
 use unidwm_kernels::bf16::Compute;
 use unidwm_sim::Episode;
@@ -19,13 +21,15 @@ pub enum PlannerKind {
     ConstantVelocity,
     EgoMlp,
     Reference,
+    Expert,
 }
 
-pub const ALL_PLANNERS: [PlannerKind; 4] = [
+pub const ALL_PLANNERS: [PlannerKind; 5] = [
     PlannerKind::Model,
     PlannerKind::ConstantVelocity,
     PlannerKind::EgoMlp,
     PlannerKind::Reference,
+    PlannerKind::Expert,
 ];
 
 impl PlannerKind {
@@ -35,6 +39,7 @@ impl PlannerKind {
             PlannerKind::ConstantVelocity => "constant-velocity",
             PlannerKind::EgoMlp => "ego-mlp",
             PlannerKind::Reference => "reference",
+            PlannerKind::Expert => "expert",
         }
     }
 }
@@ -49,7 +54,7 @@ impl FromStr for PlannerKind {
             .ok_or_else(|| {
                 Error::invalid(format!(
                     "--planner {s}: unknown planner (expected model, constant-velocity, \
-                     ego-mlp or reference)"
+                     ego-mlp, reference or expert)"
                 ))
             })
     }
@@ -130,6 +135,7 @@ impl PlannerSet {
         Ok(match kind {
             PlannerKind::ConstantVelocity => Box::new(ConstantVelocityPlanner),
             PlannerKind::Reference => Box::new(ReferencePlanner::new(episode)),
+            PlannerKind::Expert => Box::new(ExpertPlanner::new(episode)),
             PlannerKind::EgoMlp => Box::new(EgoMlpPlanner::new(
                 self.ego_mlp.as_ref().ok_or_else(missing)?,
             )),

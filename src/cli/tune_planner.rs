@@ -14,7 +14,7 @@ use clap::Args;
 use unidwm::drive::DaggerPlanner;
 use unidwm::embedded::{embedded_model_dir, load_model};
 use unidwm::{Error, Result};
-use unidwm_eval::closed_loop::{run_episode, EpisodeOptions, ReferencePlanner};
+use unidwm_eval::closed_loop::{run_episode, EpisodeOptions, ExpertPlanner};
 use unidwm_eval::parse_seed_range;
 use unidwm_kernels::bf16::Compute;
 use unidwm_runtime::pipeline::Pipeline;
@@ -32,7 +32,7 @@ pub struct TunePlannerArgs {
     /// DAgger rounds: each drives with the model the round before tuned.
     #[arg(long, default_value_t = 1)]
     rounds: usize,
-    /// Share of the first round's steps driven by the reference instead of the model (DAgger's
+    /// Share of the first round's steps driven by the expert instead of the model (DAgger's
     /// beta); it halves each round after, as the model needs the teacher less.
     #[arg(long, default_value_t = 0.5)]
     teacher_share: f64,
@@ -98,12 +98,8 @@ fn collect(model_dir: &Path, seeds: Range<u64>, teacher_share: f64) -> Result<Pl
     let (start, total) = (Instant::now(), seeds.end - seeds.start);
     for (i, seed) in seeds.enumerate() {
         let episode = Episode::new(seed, None)?;
-        let mut planner = DaggerPlanner::new(
-            &pipeline,
-            ReferencePlanner::new(&episode),
-            teacher_share,
-            seed,
-        )?;
+        let mut planner =
+            DaggerPlanner::new(&pipeline, ExpertPlanner::new(&episode), teacher_share, seed)?;
         let record = run_episode(&episode, &mut planner, &opts)?;
         parts.extend(planner.items()?);
         if (i + 1) % 25 == 0 || i as u64 + 1 == total {

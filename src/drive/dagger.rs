@@ -1,13 +1,13 @@
 //! The planner's closed-loop training data, DAgger-style (Ross et al., 2011): the model drives
-//! the sim car, and at every state it reaches the privileged reference says what it should
-//! have planned. Open-loop training only ever shows the model the expert's own states; once its
+//! the sim car, and at every state it reaches the sim's expert, run from that state
+//! ([`ExpertPlanner`]), says what it should have planned. Open-loop training only ever shows the model the expert's own states; once its
 //! plans move the car it meets states the expert never drove (late into a turn, a metre off the
 //! lane centre, too close behind a lead) and nothing taught it how to recover from them.
 //!
 //! [`DaggerPlanner`] plans as a streaming session of the model does (the same window, ego
 //! status, command and sampling, through the runtime's own pipeline calls) and keeps, per state,
 //! what the trajectory DiT read (the current frame's z, the window's ego status, the command)
-//! with the reference's plan as the target: [`PlannerItems`] for
+//! with the expert's plan as the target: [`PlannerItems`] for
 //! [`unidwm_train::tune_planner`]. A share of the steps follows the teacher instead of the
 //! model (DAgger's beta), so the states also cover the expert's own and the episodes, which end
 //! at a collision or on leaving the road, last long enough to reach junctions.
@@ -20,16 +20,16 @@ use super::{ego_status, observed_frame, plan_of, MODEL_PLANNER};
 use unidwm_core::domain::EgoStatus;
 use unidwm_core::error::{Error, Result};
 use unidwm_core::rng::Rng;
-use unidwm_eval::closed_loop::{Observation, Plan, Planner, ReferencePlanner};
+use unidwm_eval::closed_loop::{ExpertPlanner, Observation, Plan, Planner};
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::Sampling;
 use unidwm_train::PlannerItems;
 
-/// The model drives (or, at a `teacher_share` of its steps, the reference does), and every
-/// state of a full window is kept with the reference's plan.
+/// The model drives (or, at a `teacher_share` of its steps, the expert does), and every
+/// state of a full window is kept with the expert's plan.
 pub struct DaggerPlanner<'a> {
     pipeline: &'a Pipeline,
-    teacher: ReferencePlanner<'a>,
+    teacher: ExpertPlanner<'a>,
     teacher_share: f64,
     rng: Rng,
     /// The session's window: each frame's static tokens `[1, 1, l, c]` and ego status.
@@ -40,7 +40,7 @@ pub struct DaggerPlanner<'a> {
 impl<'a> DaggerPlanner<'a> {
     pub fn new(
         pipeline: &'a Pipeline,
-        teacher: ReferencePlanner<'a>,
+        teacher: ExpertPlanner<'a>,
         teacher_share: f64,
         seed: u64,
     ) -> Result<Self> {
@@ -187,7 +187,7 @@ mod tests {
         share: f64,
     ) -> (EpisodeRecord, PlannerItems) {
         let mut planner =
-            DaggerPlanner::new(pipeline, ReferencePlanner::new(episode), share, 1).unwrap();
+            DaggerPlanner::new(pipeline, ExpertPlanner::new(episode), share, 1).unwrap();
         let opts = EpisodeOptions {
             steps: STEPS,
             ..EpisodeOptions::default()
@@ -197,8 +197,8 @@ mod tests {
     }
 
     /// With no teacher steps the DAgger planner drives exactly as the model's streaming
-    /// session does; with all of them, exactly as the reference does. Either way each state
-    /// after the warm-up is kept once, with the reference's plan as its target and what the
+    /// session does; with all of them, exactly as the expert does. Either way each state
+    /// after the warm-up is kept once, with the expert's plan as its target and what the
     /// trajectory DiT read of it.
     #[test]
     fn it_drives_as_the_session_or_the_teacher_and_keeps_the_teachers_plans() {
@@ -210,13 +210,13 @@ mod tests {
         let pipeline = Pipeline::new(embedded_model(&Device::Cpu, Compute::F32).unwrap());
         let model = InProcessModel::load(None, Compute::F32).unwrap();
         let session = run_episode(&episode, &mut model.planner().unwrap(), &opts).unwrap();
-        let reference = run_episode(&episode, &mut ReferencePlanner::new(&episode), &opts).unwrap();
-        assert_ne!(session.poses, reference.poses, "the test needs two drives");
+        let expert = run_episode(&episode, &mut ExpertPlanner::new(&episode), &opts).unwrap();
+        assert_ne!(session.poses, expert.poses, "the test needs two drives");
 
         let (driven, items) = dagger_episode(&pipeline, &episode, 0.0);
         assert_eq!(driven.poses, session.poses);
         let (taught, taught_items) = dagger_episode(&pipeline, &episode, 1.0);
-        assert_eq!(taught.poses, reference.poses);
+        assert_eq!(taught.poses, expert.poses);
 
         for (record, items) in [(&taught, &taught_items), (&driven, &items)] {
             assert_eq!(items.len(), record.steps.len());
@@ -235,7 +235,7 @@ mod tests {
             assert_eq!(items.ego.dims3().unwrap(), (record.steps.len(), history, 8));
             assert_eq!(items.command.dims2().unwrap(), (record.steps.len(), 4));
         }
-        // Where the drives part, the states differ, and so do the teacher's plans for them.
+        // Where the drives part, the states differ, and so do the expert's plans for them.
         let last = |i: &PlannerItems| i.future.get(i.len() - 1).unwrap().to_vec2::<f32>().unwrap();
         assert_ne!(last(&items), last(&taught_items));
     }

@@ -4,6 +4,7 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
+use super::expert::{controls, ExpertCar, LeadSeen};
 use super::random::Rand;
 use super::road::{Path, Piece, Roads, JUNCTION_HALF, LANE_OFFSET};
 use super::scenario::{LeadMode, Scenario};
@@ -19,9 +20,9 @@ pub const WHEELBASE: f64 = 2.7;
 /// Steering limit (rad).
 pub const MAX_STEER: f64 = 0.6;
 /// Lateral acceleration limit of the speed planner (m/s^2).
-const A_LAT: f64 = 2.5;
+pub(crate) const A_LAT: f64 = 2.5;
 /// Comfortable deceleration towards slower parts of the route (m/s^2).
-const B_PLAN: f64 = 1.8;
+pub(crate) const B_PLAN: f64 = 1.8;
 /// Ego front bumper ahead of the rear axle; half the length and width of every vehicle.
 pub const EGO_FRONT: f64 = 3.7;
 pub const VEHICLE_HALF_LEN: f64 = 2.25;
@@ -44,7 +45,7 @@ pub(crate) struct Lead {
 }
 
 impl Lead {
-    fn speed(&self, t: f64) -> f64 {
+    pub(crate) fn speed(&self, t: f64) -> f64 {
         if t < self.t_brake {
             self.v0
         } else {
@@ -508,7 +509,7 @@ impl Drive {
 
     /// The lead's arc length at sub-step `i`; past the drive's end it goes on with the same
     /// integration as [`drive`] (the scorer looks up to 0.9 s beyond the 4 s horizon).
-    fn lead_s_at(&self, i: usize) -> f64 {
+    pub(crate) fn lead_s_at(&self, i: usize) -> f64 {
         let last = self.lead_s.len() - 1;
         let Some(l) = &self.route.lead else {
             return 0.0;
@@ -554,34 +555,21 @@ pub(crate) fn drive_route(route: Route, future_steps: usize) -> Drive {
         let i = steps.len();
         let t = i as f64 * DT;
         s = path.project(x, y, s);
-        // Pure pursuit on the lane centre.
-        let ld = (3.0 + 0.5 * v).clamp(4.0, 12.0);
-        let tp = path.pose(s + ld);
-        let (dx, dy) = (tp.x - x, tp.y - y);
-        let lx = yaw.cos() * dx + yaw.sin() * dy;
-        let ly = -yaw.sin() * dx + yaw.cos() * dy;
-        let curv = 2.0 * ly / (lx * lx + ly * ly).max(1e-6);
-        let cmd = (WHEELBASE * curv).atan().clamp(-MAX_STEER, MAX_STEER);
-        delta += (cmd - delta).clamp(-0.8 * DT, 0.8 * DT);
-        // Speed: curve and turn limits ahead, reachable at a comfortable deceleration.
-        let mut v_allow = vt;
-        for j in 0..=40 {
-            let ds = 2.0 * j as f64;
-            let p = path.pose(s + ds);
-            let lim = vt.min(p.cap).min((A_LAT / p.k.abs().max(1e-9)).sqrt());
-            v_allow = v_allow.min((lim * lim + 2.0 * B_PLAN * ds).sqrt());
-        }
-        let mut a = (1.2 * (v_allow - v)).clamp(-4.0, 1.5);
-        let mut v_lead = 0.0;
-        if let Some(l) = &route.lead {
-            v_lead = l.speed(t);
-            let gap = (lead_s - VEHICLE_HALF_LEN - (s + EGO_FRONT)).max(0.1);
-            let dv = v - v_lead;
-            let s_star = (2.5 + v * 1.5 + v * dv / (2.0 * (1.5f64 * 2.0).sqrt())).max(0.0);
-            let a_idm = 1.5 * (1.0 - (v / vt).powi(4) - (s_star / gap).powi(2));
-            a = a.min(a_idm);
-        }
-        let a = a.clamp(-7.0, 2.0);
+        let v_lead = route.lead.as_ref().map_or(0.0, |l| l.speed(t));
+        let lead = route.lead.as_ref().map(|_| LeadSeen {
+            s: lead_s,
+            v: v_lead,
+        });
+        let car = ExpertCar {
+            x,
+            y,
+            yaw,
+            v,
+            delta,
+            s,
+        };
+        let a;
+        (delta, a) = controls(&route, &car, lead);
         let v_new = (v + a * DT).max(0.0);
         steps.push(Step {
             x,

@@ -154,6 +154,48 @@ impl Episode {
         drive.route.command_at(drive.steps[drive.t0].s + s)
     }
 
+    /// What the sim's expert would drive from the ego's `car` state (episode frame) at time
+    /// `t`: its poses every `interval_s` for `poses` of them, in the ego frame of `car` (the
+    /// plan a planner would make there). The expert's own law (pure pursuit on the lane
+    /// centre, the speed curves and turns allow, IDM behind the lead at the gap the ego
+    /// actually has), run from the ego's pose, speed and steering: the closed loop's teacher.
+    pub fn expert_plan(
+        &self,
+        car: &CarState,
+        t: f64,
+        poses: usize,
+        interval_s: f64,
+    ) -> Result<Vec<[f64; 3]>> {
+        let drive = self.world().drive();
+        let i = self.step_of(t)?;
+        let per_pose = (interval_s / DT).round() as usize;
+        if per_pose == 0 || ((per_pose as f64) * DT - interval_s).abs() > 1e-9 {
+            return Err(Error::invalid(format!(
+                "sim: an expert plan's interval is a multiple of {DT} s, not {interval_s}"
+            )));
+        }
+        let [x, y] = drive.to_world([car.x, car.y]);
+        let yaw = car.yaw + drive.steps[drive.t0].yaw;
+        let start = crate::expert::ExpertCar {
+            x,
+            y,
+            yaw,
+            v: car.v,
+            delta: car.steer,
+            s: drive.route.path.project_any(x, y),
+        };
+        let path = drive.expert_from(start, i, poses * per_pose);
+        let (c, s) = (yaw.cos(), yaw.sin());
+        Ok(path
+            .chunks_exact(per_pose)
+            .map(|chunk| {
+                let [px, py, ph] = chunk[per_pose - 1];
+                let (dx, dy) = (px - x, py - y);
+                [c * dx + s * dy, -s * dx + c * dy, wrap_angle(ph - yaw)]
+            })
+            .collect())
+    }
+
     /// The front camera's RGB image of an ego at `pose` (episode frame) at time `t`.
     pub fn render(&self, pose: [f64; 3], t: f64, opts: &SimOptions) -> Result<RgbImage> {
         let drive = self.world().drive();
@@ -168,6 +210,32 @@ impl Episode {
 mod tests {
     use super::*;
     use crate::World;
+
+    /// From the expert's own state the teacher's plan is the expert's own drive; from a state
+    /// a metre to the left of it, the plan steers back towards the lane centre.
+    #[test]
+    fn the_expert_plan_from_the_experts_state_is_its_own_future() {
+        let e = Episode::new(12_000_003, None).unwrap();
+        let t = 2.0;
+        let car = e.expert(t).unwrap();
+        let plan = e.expert_plan(&car, t, 8, 0.5).unwrap();
+        for (k, p) in plan.iter().enumerate() {
+            let truth = e.expert(t + 0.5 * (k + 1) as f64).unwrap();
+            let (dx, dy) = (truth.x - car.x, truth.y - car.y);
+            let (c, s) = (car.yaw.cos(), car.yaw.sin());
+            let want = [c * dx + s * dy, -s * dx + c * dy];
+            let gap = ((p[0] - want[0]).powi(2) + (p[1] - want[1]).powi(2)).sqrt();
+            assert!(gap < 1e-6, "pose {k}: {p:?} vs {want:?}");
+        }
+        let left = CarState {
+            x: car.x - car.yaw.sin(),
+            y: car.y + car.yaw.cos(),
+            ..car
+        };
+        let back = e.expert_plan(&left, t, 8, 0.5).unwrap();
+        assert!(back[7][1] < -0.7, "{:?}", back[7]);
+        assert!(e.expert_plan(&car, t, 8, 0.33).is_err());
+    }
 
     #[test]
     fn an_episode_starts_as_its_seeds_sequence_and_lasts() {

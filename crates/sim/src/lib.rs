@@ -27,6 +27,7 @@
 mod camera;
 mod ego;
 mod episode;
+mod expert;
 mod generate;
 mod options;
 mod random;

@@ -24,7 +24,7 @@ use unidwm_core::error::Result;
 use unidwm_sim::EgoState;
 
 pub use animation::{animation_frame, write_animation};
-pub use planners::{ConstantVelocityPlanner, EgoMlpPlanner, ReferencePlanner};
+pub use planners::{ConstantVelocityPlanner, EgoMlpPlanner, ExpertPlanner, ReferencePlanner};
 pub use runner::{
     run_episode, EpisodeOptions, EpisodeRecord, EpisodeRun, StepRecord, PLAN_INTERVAL_S,
     PLAN_STEP_S,

@@ -1,12 +1,14 @@
 //! Planners that need no model: constant velocity and the Ego-MLP (ego status only, as in the
-//! open-loop table), and the privileged reference, which sees the truth.
+//! open-loop table), and two privileged ones that see the truth: the reference, and the
+//! expert's own driving law run from the ego's actual state (the teacher of
+//! `unidwm tune-planner`).
 
 use std::collections::VecDeque;
 
 use super::{Observation, Plan, Planner};
 use crate::baselines::{constant_velocity, EgoMlp, HISTORY};
 use unidwm_core::error::Result;
-use unidwm_sim::{EgoState, Episode};
+use unidwm_sim::{CarState, EgoState, Episode, SIM_CAR};
 
 /// A plan's poses come every this many seconds.
 const INTERVAL_S: f64 = 0.5;
@@ -114,6 +116,55 @@ impl Planner for ReferencePlanner<'_> {
                 (-s * dx + c * dy) as f32,
                 (h - h0).sin().atan2((h - h0).cos()) as f32,
             ];
+        }
+        Ok(plan)
+    }
+}
+
+/// Privileged: the sim's expert driver run from the ego's actual state
+/// ([`Episode::expert_plan`]): pure pursuit back onto the lane centre, the speed the road ahead
+/// allows, IDM behind the lead at the gap the ego actually has. Unlike the reference it does not
+/// follow the expert's schedule, so its plan depends only on the state the ego is in, which is
+/// what a planner can learn from; it is the teacher of `unidwm tune-planner`.
+pub struct ExpertPlanner<'a> {
+    episode: &'a Episode,
+}
+
+impl<'a> ExpertPlanner<'a> {
+    pub fn new(episode: &'a Episode) -> Self {
+        Self { episode }
+    }
+}
+
+impl Planner for ExpertPlanner<'_> {
+    fn name(&self) -> String {
+        "expert".into()
+    }
+
+    fn plan(&mut self, observation: &Observation<'_>) -> Result<Plan> {
+        let [x, y, yaw] = observation.pose;
+        let v = f64::from(observation.ego.velocity[0]);
+        // The loop's lateral acceleration is v^2 tan(steer) / wheelbase; standing, no steer.
+        let lateral = f64::from(observation.ego.acceleration[1]);
+        let steer = if v > 0.1 {
+            (lateral * SIM_CAR.wheelbase / (v * v)).atan()
+        } else {
+            0.0
+        };
+        let car = CarState {
+            x,
+            y,
+            yaw,
+            v,
+            steer,
+            accel: f64::from(observation.ego.acceleration[0]),
+        };
+        let poses = self
+            .episode
+            .expert_plan(&car, observation.time_s, 8, INTERVAL_S)?;
+        let mut plan = [[0f32; 3]; 8];
+        for (out, p) in plan.iter_mut().zip(&poses) {
+            *out = [p[0] as f32, p[1] as f32, p[2] as f32];
         }
         Ok(plan)
     }
