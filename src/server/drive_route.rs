@@ -32,6 +32,10 @@ use unidwm_sim::Episode;
 /// Episodes driven at once: each holds a blocking thread and a session for its 20 s.
 pub const MAX_DRIVES: usize = 2;
 
+/// How long a client may leave an event unread before its drive is ended (one that stops
+/// reading would otherwise hold one of the [`MAX_DRIVES`] for as long as it stays connected).
+const SEND_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// The checked query: the episode's seed and its plans.
 fn drive_query(query: &HashMap<String, String>) -> Result<(u64, usize), ApiError> {
     if let Some(other) = query
@@ -86,9 +90,9 @@ pub async fn drive(
     let handle = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
         let _permit = permit;
-        if let Err(e) = drive_episode(&state, seed, steps, handle, &events) {
-            let body = ApiError::from_library(e).body();
-            let _ = events.blocking_send(Event::default().event("error").data(body.to_string()));
+        let sink = EventSink { events, handle };
+        if let Err(e) = drive_episode(&state, seed, steps, &sink) {
+            sink.send("error", &ApiError::from_library(e).body());
         }
     });
     let stream = stream::unfold(receiver, |mut r| async {
@@ -101,19 +105,14 @@ pub async fn drive(
 
 /// Drives the episode on this (blocking) thread, sending each step; stops early when the
 /// client has gone.
-fn drive_episode(
-    state: &AppState,
-    seed: u64,
-    steps: usize,
-    handle: tokio::runtime::Handle,
-    events: &mpsc::Sender<Event>,
-) -> Result<()> {
+fn drive_episode(state: &AppState, seed: u64, steps: usize, sink: &EventSink) -> Result<()> {
     let started = Instant::now();
     let episode = Episode::new(seed, None)?;
     let engine = state
         .engine()
         .map_err(|e| unidwm_core::error::Error::internal(e.message))?;
-    let mut planner = ModelPlanner::on_sessions(engine, &state.sessions, Waiter::Handle(handle))?;
+    let waiter = Waiter::Handle(sink.handle.clone());
+    let mut planner = ModelPlanner::on_sessions(engine, &state.sessions, waiter)?;
     let opts = EpisodeOptions {
         steps,
         ..EpisodeOptions::default()
@@ -139,7 +138,7 @@ fn drive_episode(
             "scores": record.scores,
             "frame_png_b64": base64::engine::general_purpose::STANDARD.encode(frame),
         });
-        if !send(events, "step", &data) {
+        if !sink.send("step", &data) {
             return Ok(());
         }
         if !going {
@@ -150,17 +149,26 @@ fn drive_episode(
                 "scores": record.scores,
                 "wall_s": started.elapsed().as_secs_f64(),
             });
-            send(events, "end", &end);
+            sink.send("end", &end);
             return Ok(());
         }
     }
 }
 
-/// Sends one event; false once the client has gone.
-fn send(events: &mpsc::Sender<Event>, name: &str, data: &Value) -> bool {
-    events
-        .blocking_send(Event::default().event(name).data(data.to_string()))
-        .is_ok()
+/// Where a drive's events go: the response stream, from the drive's blocking thread.
+struct EventSink {
+    events: mpsc::Sender<Event>,
+    handle: tokio::runtime::Handle,
+}
+
+impl EventSink {
+    /// Sends one event; false once the client has gone or left events unread too long.
+    fn send(&self, name: &str, data: &Value) -> bool {
+        let event = Event::default().event(name).data(data.to_string());
+        self.handle
+            .block_on(self.events.send_timeout(event, SEND_TIMEOUT))
+            .is_ok()
+    }
 }
 
 #[cfg(test)]
