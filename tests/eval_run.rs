@@ -21,6 +21,7 @@ fn eval_reports_every_metric() {
         trajectory_steps: Some(2),
         ego_mlp_train_seeds: 0..200,
         ego_mlp_steps: 50,
+        horizon: 2,
         progress: true,
         ..EvalOptions::default()
     };
@@ -42,7 +43,13 @@ fn eval_reports_every_metric() {
         "points.completeness",
         "points.overall",
         "next_frame.psnr",
-        "next_frame.copy_last_psnr",
+        "next_frame.edge_f1",
+        "next_frame.copy_last.psnr",
+        "next_frame.copy_last.ssim",
+        "next_frame.copy_last.edge_f1",
+        "next_frame.steps.0.predicted.psnr",
+        "next_frame.steps.1.predicted.edge_f1",
+        "next_frame.steps.1.copy_last.ssim",
         "next_frame.reconstruction_psnr",
         "next_frame.ssim",
         "next_frame.sharpness",
@@ -53,7 +60,12 @@ fn eval_reports_every_metric() {
         "reconstruction.sharpness",
         "reconstruction.colorfulness",
     ] {
-        let value = path.split('.').fold(&json, |v, k| &v[k]);
+        let value = path
+            .split('.')
+            .fold(&json, |v, k| match k.parse::<usize>() {
+                Ok(i) => &v[i],
+                Err(_) => &v[k],
+            });
         let x = value
             .as_f64()
             .unwrap_or_else(|| panic!("{path}: {value} is not a number in {json}"));
@@ -70,11 +82,17 @@ fn eval_reports_every_metric() {
         }
     }
     assert!(json["next_frame"]["ego_pose_error_m"].as_f64().unwrap() >= 0.0);
-    // One picture per sequence: four panels of the input size, enlarged, with gaps.
+    // Scored at the camera's size: the sim's frames, twice the model's.
     let (h, w) = (
-        pipeline.config().input.height as u32,
-        pipeline.config().input.width as u32,
+        2 * pipeline.config().input.height as u32,
+        2 * pipeline.config().input.width as u32,
     );
+    assert_eq!(json["next_frame"]["resolution"], serde_json::json!([h, w]));
+    let steps = json["next_frame"]["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 2);
+    assert_eq!(steps[1]["seconds"], 1.0);
+    assert_eq!(steps[0]["predicted"]["psnr"], json["next_frame"]["psnr"]);
+    // One picture per sequence: four panels at the camera's size, enlarged, with gaps.
     let scale = eval::pictures::SCALE;
     for seed in start..start + 2 {
         let path = pictures.join(format!("seed-{seed}.png"));

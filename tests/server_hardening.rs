@@ -654,3 +654,37 @@ async fn json_bodies_are_bounded_and_binary_tensors_are_not() {
         .await;
     assert_eq!(r.status(), 200);
 }
+
+/// Maps are answered at the frames' size, so their size is bounded by `--max-answer-pixels`:
+/// over it, predict and reconstruct (HTTP and OIP) answer 422 `frames` saying the limit, and a
+/// plan of the same frames still answers.
+#[tokio::test]
+async fn an_answer_larger_than_the_pixel_budget_is_refused_with_the_budget() {
+    // The astronaut is 384 x 224 = 86016 pixels.
+    let server = Server::start(&["--max-answer-pixels", "80000"]).await;
+    let client = reqwest::Client::new();
+    for path in ["/v1/reconstruct", "/v1/predict"] {
+        let r = server.post_form(&client, path, form(&[A], &[])).await;
+        assert_eq!(r.status(), 422, "{path}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["field"], "frames", "{path}: {v}");
+        let message = v["error"].as_str().unwrap();
+        assert!(
+            message.contains("384x224") && message.contains("80000 pixels"),
+            "{path}: {message}"
+        );
+    }
+    let pixels: Vec<u8> = vec![90; 300 * 300 * 3];
+    let mut body = frames(json!([1, 1, 300, 300, 3]), json!(pixels));
+    body["parameters"] = json!({"task": "reconstruct"});
+    let (status, v) = infer(&client, &server, body).await;
+    assert_eq!((status, v["field"].as_str()), (422, Some("FRAMES")), "{v}");
+    assert_still_serving(&client, &server).await;
+    let meta: Value = server
+        .get(&client, "/v2/models/unidwm")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(meta["parameters"]["max_answer_pixels"], 80000);
+}

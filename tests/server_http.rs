@@ -5,7 +5,7 @@ mod server_support;
 
 use base64::Engine;
 use serde_json::{json, Value};
-use server_support::{form, image, metric, tensor, Server, MODEL_H, MODEL_W};
+use server_support::{form, image, metric, tensor, Server, ASTRONAUT_H as A_H, ASTRONAUT_W as A_W};
 use unidwm::server::proto::unidwm::{self as pb};
 
 const A: &str = "astronaut_224x384.png";
@@ -88,11 +88,11 @@ async fn reconstruct_in_json_npz_and_ply() {
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     let (shape, depth) = tensor(&v["depth"]);
-    assert_eq!(shape, [2, MODEL_H, MODEL_W]);
+    assert_eq!(shape, [2, A_H, A_W]);
     assert!(depth.iter().all(|d| d.is_finite()));
-    assert_eq!(tensor(&v["points"]).0, [2, MODEL_H, MODEL_W, 3]);
-    assert_eq!(tensor(&v["depth_conf"]).0, [2, MODEL_H, MODEL_W]);
-    assert_eq!(tensor(&v["points_conf"]).0, [2, MODEL_H, MODEL_W]);
+    assert_eq!(tensor(&v["points"]).0, [2, A_H, A_W, 3]);
+    assert_eq!(tensor(&v["depth_conf"]).0, [2, A_H, A_W]);
+    assert_eq!(tensor(&v["points_conf"]).0, [2, A_H, A_W]);
     assert_eq!(tensor(&v["ego_poses"]).0, [2, 3]);
 
     let r = post("?format=npz").await.unwrap();
@@ -125,7 +125,7 @@ async fn reconstruct_in_json_npz_and_ply() {
     assert!(all.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
     assert!(String::from_utf8_lossy(&all[..300]).contains("property uchar red"));
     let n_all = vertices(&all);
-    assert_eq!(n_all, 2 * MODEL_H * MODEL_W);
+    assert_eq!(n_all, 2 * A_H * A_W);
     // Confidences are 1 + exp(c) > 1, so a threshold between drops some points.
     let (_, conf) = tensor(&v["points_conf"]);
     let mut sorted = conf.clone();
@@ -162,11 +162,8 @@ async fn predict_json_and_png() {
         .decode(frames[0]["png_b64"].as_str().unwrap())
         .unwrap();
     let img = image::load_from_memory(&png).unwrap();
-    assert_eq!(
-        (img.width() as usize, img.height() as usize),
-        (MODEL_W, MODEL_H)
-    );
-    assert_eq!(tensor(&frames[1]["depth"]).0, [MODEL_H, MODEL_W]);
+    assert_eq!((img.width() as usize, img.height() as usize), (A_W, A_H));
+    assert_eq!(tensor(&frames[1]["depth"]).0, [A_H, A_W]);
     assert_eq!(v["trajectory"]["poses"].as_array().unwrap().len(), 8);
 
     let r = server

@@ -6,7 +6,7 @@ mod server_support;
 use std::collections::HashMap;
 
 use serde_json::{json, Value};
-use server_support::{form, image, Server, MODEL_H, MODEL_W};
+use server_support::{form, image, Server, ASTRONAUT_H, ASTRONAUT_W};
 use unidwm::server::proto::inference::{
     self as oip, infer_parameter::ParameterChoice, InferParameter,
 };
@@ -214,8 +214,8 @@ async fn assert_world_model_answers_and_refuses(server: &Server) {
         .into_inner();
     assert_eq!(rec.frames.len(), 2);
     let depth = rec.frames[0].depth.as_ref().unwrap();
-    assert_eq!(depth.shape, [MODEL_H as i64, MODEL_W as i64]);
-    assert_eq!(depth.data.len(), MODEL_H * MODEL_W * 4);
+    assert_eq!(depth.shape, [ASTRONAUT_H as i64, ASTRONAUT_W as i64]);
+    assert_eq!(depth.data.len(), ASTRONAUT_H * ASTRONAUT_W * 4);
     let pred = world
         .predict(pb::PredictRequest {
             input: Some(input.clone()),

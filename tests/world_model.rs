@@ -146,7 +146,17 @@ fn component_shapes() {
     let pred = p.predict(&req.predict(2)).unwrap();
     assert_eq!(pred.frames.len(), 2);
     assert_eq!(pred.frames[0].latent_shape, [gh * gw + 1, c]);
-    assert_eq!(pred.frames[0].image.data.len(), h * w * 3);
+    // At the frames' 96 x 160 (width x height), not the model's working size.
+    let image = &pred.frames[0].image;
+    assert_eq!((image.height, image.width), (160, 96));
+    assert_eq!(image.data.len(), 160 * 96 * 3);
+    assert_eq!(
+        (
+            pred.frames[0].geometry.height,
+            pred.frames[0].geometry.width
+        ),
+        (160, 96)
+    );
     assert_ne!(pred.frames[0].latent, pred.frames[1].latent);
 }
 
@@ -195,8 +205,10 @@ fn point_maps_are_depth_unprojected_and_placed_in_the_current_frame() {
         .config()
         .camera
         .expect("the tiny preset has the sim's camera");
-    let (h, w) = (p.config().input.height, p.config().input.width);
     let req = request(4, 0);
+    // The maps come at the frames' size; each point is its pixel's depth unprojected at it.
+    let (h, w) = req.history.answer_size().unwrap();
+    assert_ne!((h, w), (p.config().input.height, p.config().input.width));
     let close = |a: &[f32], b: &[f32]| {
         a.len() == b.len()
             && a.iter()
@@ -701,8 +713,9 @@ fn cli_runs_every_request_end_to_end() {
     assert_eq!(rec.code, Some(0), "{}", rec.stderr);
     let bytes = std::fs::read(&npz).unwrap();
     assert_eq!(&bytes[..4], b"PK\x03\x04");
-    // depth 2x224x384, depth_conf, points x3, points_conf: 6 planes of f32 plus headers.
-    assert!(bytes.len() > 2 * 224 * 384 * 4 * 6);
+    // At coffee.png's 600 x 400, not the model's 384 x 224: depth 2x400x600, depth_conf,
+    // points x3, points_conf: 6 planes of f32 plus headers.
+    assert!(bytes.len() > 2 * 400 * 600 * 4 * 6);
     let ply = tmp.path().join("r.ply");
     let rec = unidwm(&[
         "reconstruct",
@@ -714,7 +727,7 @@ fn cli_runs_every_request_end_to_end() {
     ]);
     assert_eq!(rec.code, Some(0), "{}", rec.stderr);
     let bytes = std::fs::read(&ply).unwrap();
-    assert!(bytes.starts_with(b"ply\nformat binary_little_endian 1.0\nelement vertex 86016\n"));
+    assert!(bytes.starts_with(b"ply\nformat binary_little_endian 1.0\nelement vertex 240000\n"));
 
     let out = tmp.path().join("pred");
     let pred = unidwm(&[
@@ -733,7 +746,7 @@ fn cli_runs_every_request_end_to_end() {
     assert_eq!(pred.code, Some(0), "{}", pred.stderr);
     for k in 0..2 {
         let img = image::open(out.join(format!("frame_{k}.png"))).unwrap();
-        assert_eq!((img.width(), img.height()), (384, 224));
+        assert_eq!((img.width(), img.height()), (600, 400), "the frames' size");
         assert!(out.join(format!("depth_{k}.png")).is_file());
     }
     let v: serde_json::Value = serde_json::from_str(&pred.stdout).unwrap();

@@ -20,7 +20,7 @@ At the end it prints the requests by status class and by kind, every 5xx, the la
 process restarts, the RSS after warm-up (first / peak / last) and the heap in use
 (`unidwm_heap_in_use_bytes`, median over the first latency window after warm-up and over the
 last); it exits 1 if any request got a 5xx or a transport error, the server restarted or died,
-the end RSS is more than 10% above the post-warm-up RSS, or the heap in use grew by more than 5%.
+the end RSS is more than 5% above the post-warm-up RSS, or the heap in use grew by more than 5%.
 
 Standard library only (gRPC sessions need unidwm_client[grpc]):
     python3 tools/soak.py --minutes 20 [--binary target/release/unidwm] [--workers 4] [--rate 20]
@@ -749,7 +749,7 @@ def main():
               f"{last / 2**20:.1f} MiB at the end ({heap_growth * 100:+.1f}%)")
     else:
         print("heap in use: the server reports no unidwm_heap_in_use_bytes")
-    ok = (not fivexx and growth <= 0.10 and restarts == 0 and down_samples == 0
+    ok = (not fivexx and growth <= 0.05 and restarts == 0 and down_samples == 0
           and alive_at_end and (heap_growth is None or heap_growth <= 0.05))
     print("soak: " + ("HOLDS" if ok else "FAILS"))
     sys.exit(0 if ok else 1)

@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Screenshot of the server's page (`GET /ui`) after a plan and a prediction on a sim sequence.
 
-Renders a `unidwm sim` sequence, serves its frames on a loopback port, opens
-`/ui?frames=...&run=plan,predict` of a running server in headless Chromium (Debian's `chromium`
-package) and saves the screenshot:
+Renders a `unidwm sim` sequence with 4 frames of truth after its history, serves them on a
+loopback port, opens `/ui?frames=...&horizon=4&run=plan,predict` of a running server in headless
+Chromium (Debian's `chromium` package), so that the page shows the 4-frame rollout over the
+truth, and saves the screenshot:
 
     target/release/unidwm serve &
     python3 tools/ui_screenshot.py --server http://127.0.0.1:8080 --out docs/ui.png
@@ -47,25 +48,26 @@ def main():
         seq = pathlib.Path(tmp) / "seq"
         subprocess.run(
             [args.unidwm, "sim", "--seed", str(args.seed), "--command", args.command,
-             "--out", str(seq)],
+             "--future-frames", "4", "--out", str(seq)],
             check=True,
             capture_output=True,
         )
-        speed = json.loads((seq / "sequence.json").read_text())["ego"][-1]["velocity"][0]
+        sequence = json.loads((seq / "sequence.json").read_text())
+        speed = sequence["ego"][-1]["velocity"][0]
         handler = functools.partial(CorsHandler, directory=str(seq))
         files = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
         threading.Thread(target=files.serve_forever, daemon=True).start()
         base = f"http://127.0.0.1:{files.server_address[1]}"
-        frames = ",".join(f"{base}/frame{i}.png" for i in range(4))
+        frames = ",".join(f"{base}/{name}" for name in sequence["frames"] + sequence["future"])
         url = (f"{args.server}/ui?frames={frames}&command={args.command}"
-               f"&speed={speed:.2f}&run=plan,predict")
+               f"&speed={speed:.2f}&horizon=4&run=plan,predict")
         profile = pathlib.Path(tmp) / "profile"
         out = pathlib.Path(args.out).resolve()
         subprocess.run(
             [args.chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
              "--no-first-run", "--disable-background-networking", "--disable-component-update",
              "--disable-sync", f"--user-data-dir={profile}", "--hide-scrollbars",
-             "--window-size=1400,1040", "--virtual-time-budget=60000", f"--screenshot={out}",
+             "--window-size=1400,1320", "--virtual-time-budget=60000", f"--screenshot={out}",
              url],
             check=True,
             capture_output=True,

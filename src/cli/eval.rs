@@ -33,6 +33,10 @@ pub struct EvalArgs {
     /// Seed of the diffusion noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Frames each predict rolls out, each scored beside copy-last (`next_frame.steps`), up to
+    /// 8 (4 s, where the sim's truth ends).
+    #[arg(long, default_value_t = 1)]
+    horizon: usize,
     /// Sampling temperature of the frame DiT (default: the model's).
     #[arg(long)]
     frame_temperature: Option<f32>,
@@ -147,6 +151,7 @@ pub fn run(args: EvalArgs, compute: Compute) -> Result<()> {
         frame_steps: args.frame_steps,
         trajectory_steps: args.trajectory_steps,
         sampling_seed: args.seed,
+        horizon: args.horizon,
         ego_mlp_steps: args.ego_mlp_steps,
         ego_mlp_train_seeds,
         allow_train_seeds: args.allow_train_seeds,

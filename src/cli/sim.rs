@@ -7,7 +7,7 @@ use clap::Args;
 use unidwm::{Error, Result};
 use unidwm_core::domain::DrivingCommand;
 use unidwm_runtime::export::npy_f32;
-use unidwm_sim::{generate, Frame, SimOptions};
+use unidwm_sim::{generate, Frame, SimOptions, World, HISTORY_FRAMES, LAST_FRAME};
 
 #[derive(Args)]
 pub struct SimArgs {
@@ -26,17 +26,10 @@ pub struct SimArgs {
     /// Force an intersection scenario with this turn: left, straight or right.
     #[arg(long)]
     command: Option<String>,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let bad = || {
-        Error::invalid(format!(
-            "--size: `{s}` is not HEIGHTxWIDTH with positive integers, for example 128x224"
-        ))
-    };
-    let (h, w) = s.split_once(['x', 'X']).ok_or_else(bad)?;
-    let parse = |v: &str| v.trim().parse::<usize>().ok().filter(|n| *n > 0);
-    Ok((parse(h).ok_or_else(bad)?, parse(w).ok_or_else(bad)?))
+    /// Frames after the history to render, 0.5 s apart: `next.png` (with its depth), then
+    /// `future2.png` ... up to 8 (4 s): the truth of a rollout (`predict --horizon K`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=8))]
+    future_frames: u64,
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -56,7 +49,9 @@ fn write_frame(dir: &Path, png: &str, npy: &str, frame: &Frame) -> Result<()> {
 }
 
 pub fn run(args: SimArgs) -> Result<()> {
-    let (height, width) = parse_size(&args.size)?;
+    // Checked here, not by clap, so that a bad size is one line like every other error.
+    let crate::Size { height, width } =
+        crate::parse_size(&args.size).map_err(|e| Error::invalid(format!("--size: {e}")))?;
     let command = match args.command.as_deref() {
         None => None,
         Some(c) => {
@@ -87,6 +82,18 @@ pub fn run(args: SimArgs) -> Result<()> {
         names.push(png);
     }
     write_frame(dir, "next.png", "next_depth.npy", &seq.next)?;
+    let mut future = vec!["next.png".to_string()];
+    let world = World::new(args.seed, command)?;
+    for f in HISTORY_FRAMES + 1..(HISTORY_FRAMES + args.future_frames as usize).min(LAST_FRAME + 1)
+    {
+        let png = format!("future{}.png", f - HISTORY_FRAMES + 1);
+        let path = dir.join(&png);
+        world
+            .render_rgb(f, &opts)?
+            .save(&path)
+            .map_err(|e| Error::io(&path, std::io::Error::other(e.to_string())))?;
+        future.push(png);
+    }
     let cam = unidwm_sim::front_camera(height, width);
     let ego: Vec<serde_json::Value> = seq
         .ego
@@ -101,6 +108,7 @@ pub fn run(args: SimArgs) -> Result<()> {
         "history_poses": seq.history_poses,
         "frames": names,
         "next": "next.png",
+        "future": future,
         "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
     });
     let text = serde_json::to_string_pretty(&json)

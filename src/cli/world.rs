@@ -22,7 +22,7 @@ use unidwm_runtime::info::kernel_report;
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::{
     validate, History, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
-    RawRequest, ReconstructRequest, RequestError, Sampling, TaskInput,
+    RawRequest, ReconstructRequest, RequestError, Sampling, TaskInput, DEFAULT_MAX_ANSWER_PIXELS,
 };
 
 use super::timing::timed;
@@ -96,9 +96,9 @@ pub enum WorldCommand {
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
-        /// Future frames to generate.
-        #[arg(long, default_value_t = 1)]
-        frames: usize,
+        /// Future frames to roll out, 0.5 s apart (`--frames` is the old name).
+        #[arg(long, visible_alias = "frames", default_value_t = 1)]
+        horizon: usize,
     },
     /// Copy a model directory with its weights in f16 (half the size; loads as f32), as the
     /// shipped default in `weights/default` is stored.
@@ -121,6 +121,10 @@ pub enum WorldCommand {
         /// Frame DiT steps of the timed `predict` (default: the model's).
         #[arg(long)]
         frame_steps: Option<usize>,
+        /// Working size HEIGHTxWIDTH instead of the preset's: what a model that runs at the
+        /// camera's resolution would cost.
+        #[arg(long, value_parser = crate::parse_size)]
+        size: Option<crate::Size>,
     },
 }
 
@@ -186,9 +190,9 @@ pub fn run(cmd: WorldCommand, kernels: &KernelChoice) -> Result<()> {
         WorldCommand::Predict {
             request,
             out,
-            frames,
+            horizon,
         } => {
-            predict(&request, &out, frames, compute)?;
+            predict(&request, &out, horizon, compute)?;
             note_embedded(&request);
             Ok(())
         }
@@ -197,7 +201,8 @@ pub fn run(cmd: WorldCommand, kernels: &KernelChoice) -> Result<()> {
             frames,
             iters,
             frame_steps,
-        } => bench(&preset, frames, iters, frame_steps, compute),
+            size,
+        } => bench(&preset, frames, iters, frame_steps, size, compute),
     }
 }
 
@@ -233,9 +238,11 @@ fn info(preset: Option<&str>, model: Option<&Path>, kernels: &KernelChoice) -> R
         })
         .collect();
     println!(
-        "{{\"preset\":{},\"input\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\",\"kernels\":{}}}",
+        "{{\"preset\":{},\"input\":{},\"working_size\":{},\"max_answer_pixels\":{},\"components\":{{{}}},\"precision\":\"{}\",\"kernel\":\"{}\",\"kernels\":{}}}",
         to_json(&cfg.preset)?,
         to_json(&cfg.input)?,
+        to_json(&[cfg.input.height, cfg.input.width])?,
+        DEFAULT_MAX_ANSWER_PIXELS,
         components.join(","),
         kernels.compute.precision_name(),
         kernels.compute.kernel_name(),
@@ -339,7 +346,7 @@ fn refusal(e: RequestError, args: &RequestArgs) -> Error {
             None => "--ego".to_string(),
         },
         "steps" => "--steps".to_string(),
-        "horizon" => "--frames".to_string(),
+        "horizon" => "--horizon".to_string(),
         _ => return e.into(),
     };
     Error::invalid(format!("{flag}: {}", e.message))
@@ -456,10 +463,16 @@ fn bench(
     frames: usize,
     iters: usize,
     frame_steps: Option<usize>,
+    size: Option<crate::Size>,
     compute: Compute,
 ) -> Result<()> {
     let (mut cfg, arch) = preset_config(preset)?;
     cfg.seed = Some(0);
+    if let Some(crate::Size { height, width }) = size {
+        (cfg.input.height, cfg.input.width) = (height, width);
+        cfg.validate()
+            .map_err(|e| Error::invalid(format!("--size {height}x{width}: {e}")))?;
+    }
     let start = Instant::now();
     let model = WorldModel::random(cfg, &arch, None, 0, &Device::Cpu, compute)?.model;
     let init_s = start.elapsed().as_secs_f64();

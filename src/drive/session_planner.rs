@@ -15,13 +15,16 @@ use unidwm_eval::closed_loop::{Observation, Plan, Planner};
 use unidwm_kernels::bf16::Compute;
 use unidwm_runtime::engine::{Engine, EngineSettings, ModelInfo};
 use unidwm_runtime::pipeline::Pipeline;
-use unidwm_runtime::request::{RawEgo, RawFrame, RawRequest, DEFAULT_MAX_IMAGE_PIXELS};
+use unidwm_runtime::request::{
+    RawEgo, RawFrame, RawRequest, DEFAULT_MAX_ANSWER_PIXELS, DEFAULT_MAX_IMAGE_PIXELS,
+};
 use unidwm_runtime::sessions::{push, SessionSettings, Sessions, MAX_TTL};
 
 /// The engine's settings for one car: the server's defaults, with a timeout no plan reaches.
 fn engine_settings() -> EngineSettings {
     EngineSettings {
         max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
+        max_answer_pixels: DEFAULT_MAX_ANSWER_PIXELS,
         max_batch_items: 16,
         max_batch: 8,
         batch_window: Duration::ZERO,

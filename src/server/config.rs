@@ -98,6 +98,11 @@ pub struct ServeArgs {
     /// a larger frame answers 422 `frame` without being decoded.
     #[arg(long, env = "UNIDWM_MAX_IMAGE_PIXELS", default_value_t = unidwm_runtime::request::DEFAULT_MAX_IMAGE_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_image_pixels: u64,
+    /// Largest frame, in pixels, whose predict or reconstruct is answered: depth, points and
+    /// predicted frames come at the frames' size (6 floats a pixel), so a larger frame answers
+    /// 422 `frames`. Plans take any size.
+    #[arg(long, env = "UNIDWM_MAX_ANSWER_PIXELS", default_value_t = unidwm_runtime::request::DEFAULT_MAX_ANSWER_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_answer_pixels: u64,
     /// Most items (`B`) in one Open Inference Protocol request; more answer 422 `FRAMES`.
     #[arg(long, env = "UNIDWM_MAX_BATCH_ITEMS", default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_batch_items: u64,
@@ -125,6 +130,11 @@ pub struct ServeArgs {
     /// page cannot make a visitor's browser drive inference. `*` allows any.
     #[arg(long, env = "UNIDWM_CORS_ORIGIN", value_delimiter = ',')]
     pub cors_origin: Vec<String>,
+    /// Seconds between returns of the freed memory the allocator keeps to the system, so that
+    /// resident memory follows the work in flight rather than the highest peak of concurrent
+    /// work since start; 0 never returns it (a few percent fewer page faults under load).
+    #[arg(long, env = "UNIDWM_HEAP_TRIM_S", default_value_t = 10.0, value_parser = seconds_or_zero)]
+    pub heap_trim_s: f64,
     /// Log lines as text or JSON (on stderr).
     #[arg(long, env = "UNIDWM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -140,6 +150,14 @@ fn positive_seconds(s: &str) -> Result<f64, String> {
         return Err(format!("{v} is not in (0, 3600] seconds"));
     }
     Ok(v)
+}
+
+/// 0 (off), or a number of seconds as [`positive_seconds`] takes it.
+fn seconds_or_zero(s: &str) -> Result<f64, String> {
+    if s.trim().parse::<f64>() == Ok(0.0) {
+        return Ok(0.0);
+    }
+    positive_seconds(s)
 }
 
 impl ServeArgs {
@@ -161,6 +179,7 @@ impl ServeArgs {
     pub fn engine_settings(&self) -> EngineSettings {
         EngineSettings {
             max_image_pixels: self.max_image_pixels,
+            max_answer_pixels: self.max_answer_pixels,
             max_batch_items: self.max_batch_items as usize,
             max_batch: self.max_batch as usize,
             batch_window: Duration::from_millis(self.batch_window_ms),
@@ -168,6 +187,11 @@ impl ServeArgs {
             max_queued_work: self.max_queued_work,
             timeout: Duration::from_secs_f64(self.request_timeout_s.max(0.001)),
         }
+    }
+
+    /// How often the server returns kept heap memory (`--heap-trim-s`); `None` never.
+    pub fn heap_trim_every(&self) -> Option<Duration> {
+        (self.heap_trim_s > 0.0).then(|| Duration::from_secs_f64(self.heap_trim_s))
     }
 
     /// The bounds every connection is served under, on both ports.

@@ -26,6 +26,7 @@ pub const LIMITS: ModelLimits = ModelLimits {
     history_frames: 4,
     input_size: (16, 28),
     max_image_pixels: 1 << 20,
+    max_answer_pixels: unidwm_runtime::request::DEFAULT_MAX_ANSWER_PIXELS,
 };
 
 /// OIP B limit (`--max-batch-items`, at its default).

@@ -262,6 +262,21 @@ fn spawn_session_sweeper(sessions: Arc<Sessions>) {
     });
 }
 
+/// Returns the allocator's kept memory to the system every `every` (`--heap-trim-s`), on a
+/// thread of its own: `malloc_trim` takes each arena's lock for about a millisecond.
+fn spawn_heap_trimmer(every: Option<Duration>) {
+    let Some(every) = every else { return };
+    let spawned = std::thread::Builder::new()
+        .name("unidwm-heap".into())
+        .spawn(move || loop {
+            std::thread::sleep(every);
+            unidwm_core::memory::return_kept_memory();
+        });
+    if let Err(e) = spawned {
+        tracing::warn!("heap trimming not started ({e}): resident memory keeps its peaks");
+    }
+}
+
 /// On SIGTERM or Ctrl-C: refuse new requests and tell the servers to drain.
 fn spawn_signal_handler(state: &AppState, shutdown: watch::Sender<bool>) {
     let draining = state.draining.clone();
@@ -328,6 +343,7 @@ async fn run(args: ServeArgs, kernels: KernelChoice) -> Result<()> {
     let listeners = listen(&args).await?;
     let state = app_state(&args, &listeners);
     spawn_session_sweeper(state.sessions.clone());
+    spawn_heap_trimmer(args.heap_trim_every());
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     spawn_signal_handler(&state, shutdown_tx.clone());
     let servers = serve_listeners(&args, listeners, &state, shutdown_rx.clone());

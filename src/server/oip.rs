@@ -18,8 +18,8 @@ use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm_runtime::export::f32_le_bytes;
 use unidwm_runtime::pipeline::{FrameGeometry, PlanResponse, PredictResponse, ReconstructResponse};
 use unidwm_runtime::request::{
-    quote, quote_shape, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber, RawOptions,
-    RawRequest, ReconstructRequest, TaskInput, TaskKind,
+    quote, quote_shape, ModelLimits, PlanRequest, PredictRequest, RawEgo, RawFrame, RawNumber,
+    RawOptions, RawRequest, ReconstructRequest, TaskInput, TaskKind,
 };
 
 /// The extensions this server implements (OIP server metadata).
@@ -152,8 +152,9 @@ pub fn input_specs() -> Vec<TensorSpec> {
     ]
 }
 
+/// The outputs; maps are at the size of the request's frames (`H`, `W` = -1).
 pub fn output_specs(info: &ModelInfo) -> Vec<TensorSpec> {
-    let (h, w) = (info.height as i64, info.width as i64);
+    let (h, w) = (-1, -1);
     vec![
         ("TRAJECTORY", "FP32", vec![-1, info.poses as i64, 3]),
         ("DEPTH", "FP32", vec![-1, -1, h, w]),
@@ -167,7 +168,7 @@ pub fn output_specs(info: &ModelInfo) -> Vec<TensorSpec> {
 }
 
 /// Model metadata as the REST API's JSON.
-pub fn metadata_json(info: &ModelInfo) -> Value {
+pub fn metadata_json(info: &ModelInfo, limits: &ModelLimits) -> Value {
     let specs = |v: Vec<TensorSpec>| -> Vec<Value> {
         v.into_iter()
             .map(|(name, datatype, shape)| json!({"name": name, "datatype": datatype, "shape": shape}))
@@ -181,6 +182,7 @@ pub fn metadata_json(info: &ModelInfo) -> Value {
         "outputs": specs(output_specs(info)),
         "parameters": {"preset": info.preset, "trained": info.trained, "source": info.source,
                        "working_size": [info.height, info.width],
+                       "max_answer_pixels": limits.max_answer_pixels,
                        "precision": info.precision, "kernel": info.kernel,
                        "kernels": info.kernels},
     })
@@ -615,12 +617,10 @@ fn plan_outputs(plans: &[PlanResponse], info: &ModelInfo) -> Vec<OutTensor> {
 }
 
 fn reconstruct_outputs(recs: &[ReconstructResponse], info: &ModelInfo) -> Vec<OutTensor> {
-    let (b, n, h, w) = (
-        recs.len(),
-        recs.first().map_or(0, |r| r.frames.len()),
-        info.height,
-        info.width,
-    );
+    let first = recs.first().and_then(|r| r.frames.first());
+    let (b, n) = (recs.len(), recs.first().map_or(0, |r| r.frames.len()));
+    // The answers are at the frames' size, one size per request (FRAMES is one tensor).
+    let (h, w) = first.map_or((info.height, info.width), |g| (g.height, g.width));
     let cat = |f: fn(&FrameGeometry) -> &Vec<f32>| -> Vec<f32> {
         recs.iter()
             .flat_map(|r| r.frames.iter().flat_map(|g| f(g).iter().copied()))
@@ -640,12 +640,11 @@ fn reconstruct_outputs(recs: &[ReconstructResponse], info: &ModelInfo) -> Vec<Ou
 }
 
 fn predict_outputs(preds: &[PredictResponse], info: &ModelInfo) -> Vec<OutTensor> {
-    let (b, k, h, w) = (
-        preds.len(),
-        preds.first().map_or(0, |p| p.frames.len()),
-        info.height,
-        info.width,
-    );
+    let first = preds.first().and_then(|p| p.frames.first());
+    let (b, k) = (preds.len(), preds.first().map_or(0, |p| p.frames.len()));
+    let (h, w) = first.map_or((info.height, info.width), |f| {
+        (f.image.height, f.image.width)
+    });
     let frames = || preds.iter().flat_map(|p| p.frames.iter());
     vec![
         OutTensor {

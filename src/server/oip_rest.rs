@@ -42,7 +42,8 @@ pub async fn model_metadata(
     Path(model): Path<ModelPath>,
 ) -> Result<Json<Value>, ApiError> {
     check_model(&model.name, &model.version)?;
-    Ok(Json(metadata_json(state.engine()?.info())))
+    let engine = state.engine()?;
+    Ok(Json(metadata_json(engine.info(), &engine.limits())))
 }
 
 #[utoipa::path(get, path = "/v2/models/{name}/ready", tag = "oip", params(("name" = String, Path)),

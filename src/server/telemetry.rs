@@ -15,6 +15,7 @@ pub const IN_FLIGHT: &str = "unidwm_in_flight_requests";
 pub const MODEL_INFO: &str = "unidwm_model_info";
 pub const HEAP_IN_USE: &str = "unidwm_heap_in_use_bytes";
 pub const HEAP_KEPT_FREE: &str = "unidwm_heap_kept_free_bytes";
+pub const RESIDENT: &str = "unidwm_resident_memory_bytes";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
@@ -80,6 +81,9 @@ pub fn record_heap() {
         metrics::gauge!(HEAP_IN_USE).set(heap.in_use as f64);
         metrics::gauge!(HEAP_KEPT_FREE).set(heap.kept_free as f64);
     }
+    if let Some(resident) = unidwm_core::memory::resident_bytes() {
+        metrics::gauge!(RESIDENT).set(resident as f64);
+    }
 }
 
 fn describe() {
@@ -109,6 +113,11 @@ fn describe() {
         HEAP_KEPT_FREE,
         Unit::Bytes,
         "Freed heap bytes the allocator keeps for reuse (resident, not leaked)."
+    );
+    describe_gauge!(
+        RESIDENT,
+        Unit::Bytes,
+        "Resident memory of the process (/proc/self/statm), weights and code included."
     );
     describe_histogram!(BATCH_SIZE, "Requests per engine batch.");
     describe_counter!(BATCHES, "Engine batches run.");

@@ -36,6 +36,7 @@ pub fn tiny_at(compute: Compute) -> Pipeline {
 pub fn settings(queue_size: usize, batch_window_ms: u64, timeout: Duration) -> EngineSettings {
     EngineSettings {
         max_image_pixels: unidwm::request::DEFAULT_MAX_IMAGE_PIXELS,
+        max_answer_pixels: unidwm::request::DEFAULT_MAX_ANSWER_PIXELS,
         max_batch_items: 16,
         max_batch: 8,
         batch_window: Duration::from_millis(batch_window_ms),

@@ -10,9 +10,10 @@ use tonic::transport::Channel;
 use unidwm::server::proto::inference::grpc_inference_service_client::GrpcInferenceServiceClient;
 use unidwm::server::proto::unidwm::world_model_client::WorldModelClient;
 
-/// The embedded default model's input size `(H, W)`: outputs come at this resolution.
-pub const MODEL_H: usize = 64;
-pub const MODEL_W: usize = 112;
+/// The size of the fixture `astronaut_224x384.png` (height, width): maps and predicted frames
+/// are answered at the size the frames were sent.
+pub const ASTRONAUT_H: usize = 224;
+pub const ASTRONAUT_W: usize = 384;
 
 /// A running `unidwm serve` process, killed when dropped.
 pub struct Server {

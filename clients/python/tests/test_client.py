@@ -8,7 +8,7 @@ from PIL import Image
 
 from unidwm_client import AsyncClient, Client, Trajectory, UniDWMError
 
-H, W = 64, 112  # the embedded model's input size: outputs come at it
+H, W = 128, 224  # the sim sequence's frames: maps and predicted frames come at their size
 
 
 def test_health_and_metadata(client):

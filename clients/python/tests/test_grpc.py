@@ -9,7 +9,7 @@ import pytest
 from unidwm_client import UniDWMError
 from unidwm_client.grpc import GrpcClient, UniDWMGrpcError
 
-H, W = 64, 112  # the embedded model's input size: outputs come at it
+H, W = 128, 224  # the sim sequence's frames: maps and predicted frames come at their size
 
 
 def test_the_package_declares_the_grpc_extra():

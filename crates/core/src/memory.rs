@@ -21,6 +21,49 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// Caps the allocator's arenas at `arenas` (glibc's default is 8 per core). Each arena keeps its
+/// own freed memory and the top of its heap at its own high-water mark, which no trim returns;
+/// a server whose short-lived worker threads land on ever more arenas then holds the sum of
+/// every arena's peak, growing for as long as it runs (a 20-minute soak: +20 % RSS with the heap
+/// in use flat). Few arenas share their freed memory. Takes effect only before a second thread
+/// allocates: call it first thing.
+pub fn limit_arenas(arenas: usize) {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes an allocator parameter; any positive count is valid.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, arenas.clamp(1, 1 << 10) as libc::c_int);
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = arenas;
+}
+
+/// Gives the freed memory the allocator keeps (see [`keep_freed_memory`]) back to the kernel:
+/// the top of every arena, and every whole free page inside them (glibc's `malloc_trim`).
+/// Blocks in use are untouched; the next allocations fault their pages in again. A server calls
+/// it every few seconds, so that its resident memory follows the work in flight rather than the
+/// highest peak of concurrent work it ever had. Returns whether any memory went back.
+pub fn return_kept_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim takes each arena's lock in turn and only releases free pages.
+    unsafe {
+        libc::malloc_trim(0) == 1
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    false
+}
+
+/// The process's resident memory in bytes (`/proc/self/statm`); `None` off Linux.
+pub fn resident_bytes() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    #[cfg(unix)]
+    // SAFETY: sysconf only reads a system constant.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    #[cfg(not(unix))]
+    let page = 4096;
+    Some(pages * u64::try_from(page).ok()?)
+}
+
 /// The allocator's view of the heap: what the program holds, and what is kept for reuse.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct HeapUsage {
@@ -131,5 +174,38 @@ mod tests {
             after.in_use + (4 << 20) < held.in_use,
             "{held:?} -> {after:?}"
         );
+    }
+
+    #[test]
+    fn returning_kept_memory_lowers_the_resident_memory() {
+        let Some(start) = resident_bytes().filter(|_| heap_usage().is_some()) else {
+            println!("SKIPPED return_kept_memory: this allocator is not glibc's on Linux");
+            return;
+        };
+        keep_freed_memory();
+        // 96 blocks of 1 MiB, under the mmap threshold; every other one stays held, so the
+        // freed ones are holes inside the heap (as a server's are) that only a trim returns.
+        let mut blocks: Vec<Vec<u8>> = (0..96).map(|i| vec![i as u8 | 1; 1 << 20]).collect();
+        let held = resident_bytes().expect("read above");
+        let holes: Vec<Vec<u8>> = (0..48)
+            .map(|i| std::mem::take(&mut blocks[2 * i]))
+            .collect();
+        drop(std::hint::black_box(holes));
+        let kept = resident_bytes().expect("read above");
+        assert!(held >= start + (64 << 20), "{start} -> {held}");
+        assert!(
+            kept + (8 << 20) > held,
+            "freed blocks are kept: {held} -> {kept}"
+        );
+        assert!(
+            return_kept_memory(),
+            "48 MiB of holes, and nothing returned"
+        );
+        let trimmed = resident_bytes().expect("read above");
+        assert!(
+            trimmed + (40 << 20) < kept,
+            "{kept} -> {trimmed} after the trim"
+        );
+        drop(std::hint::black_box(blocks));
     }
 }

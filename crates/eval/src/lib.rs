@@ -12,7 +12,9 @@
 pub mod baselines;
 pub mod closed_loop;
 mod comfort;
+pub mod edges;
 mod footprints;
+pub mod image_quality;
 pub mod metrics;
 pub mod pdm;
 pub mod pictures;
@@ -26,9 +28,10 @@ use image::RgbImage;
 use serde::Serialize;
 
 use baselines::{constant_velocity, EgoMlp, EgoSample, HISTORY};
+use image_quality::{ImageQuality, ImageQualityAccumulator};
 use metrics::{
-    chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator, ImageQuality,
-    ImageQualityAccumulator, PoseErrorAccumulator, PsnrAccumulator, RgbView, MAX_DEPTH,
+    chamfer, depth_valid, points_at, Chamfer, ChamferAccumulator, DepthAccumulator,
+    PoseErrorAccumulator, PsnrAccumulator, RgbView, MAX_DEPTH,
 };
 use pdm::{PdmScores, PlannerAccumulator, PlannerScores};
 use unidwm_core::domain::{EgoInput, EgoStatus, ORIGIN};
@@ -47,6 +50,9 @@ pub const EGO_MLP_STEPS: usize = 4000;
 /// Seed of the Ego-MLP baseline's initialisation and batches.
 pub const EGO_MLP_SEED: u64 = 0;
 
+/// The longest rollout scored: the sim's truth reaches 4 s on ([`sim::LAST_FRAME`]).
+pub const MAX_EVAL_HORIZON: usize = sim::FUTURE_POSES;
+
 /// Options of [`run`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvalOptions {
@@ -56,6 +62,8 @@ pub struct EvalOptions {
     pub trajectory_steps: Option<usize>,
     /// Seed of the diffusion noise.
     pub sampling_seed: u64,
+    /// Frames each predict rolls out (1 to [`MAX_EVAL_HORIZON`]), each scored.
+    pub horizon: usize,
     /// Training data and steps of the Ego-MLP baseline.
     pub ego_mlp_train_seeds: Range<u64>,
     pub ego_mlp_steps: usize,
@@ -73,6 +81,7 @@ impl Default for EvalOptions {
             frame_steps: None,
             trajectory_steps: None,
             sampling_seed: 0,
+            horizon: 1,
             ego_mlp_train_seeds: EGO_MLP_TRAIN_SEEDS,
             ego_mlp_steps: EGO_MLP_STEPS,
             allow_train_seeds: false,
@@ -109,21 +118,35 @@ pub struct DepthReport {
     pub delta1: f32,
 }
 
-/// The next frame as `predict` gives it, against the true next frame.
+/// The next frames as `predict` gives them, against the true frames, at the camera's
+/// resolution (the size the frames were sent at, as a client reads the answer).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct NextFrameReport {
-    /// PSNR (dB), SSIM, and the sharpness and colourfulness ratios ([`metrics`]) of the
-    /// predicted next frame.
+    /// `[height, width]` every frame is scored at: the camera's.
+    pub resolution: [usize; 2],
+    /// PSNR (dB), SSIM, the sharpness and colourfulness ratios ([`metrics`]) and the edge F1
+    /// ([`edges`]) of the first predicted frame, 0.5 s on.
     #[serde(flatten)]
     pub quality: ImageQuality,
-    /// Mean of per-sequence PSNR of a copy of the last history frame.
-    pub copy_last_psnr: f32,
+    /// A copy of the last history frame against the same truth.
+    pub copy_last: ImageQuality,
     /// PSNR of the last history frame decoded from its own world state: what decoding z alone
     /// costs, a ceiling for any predicted frame.
     pub reconstruction_psnr: f32,
     /// Mean `(x, y)` distance (metres) between the decoded ego pose of the predicted frame and
     /// the true pose 0.5 s on, both in the current ego frame.
     pub ego_pose_error_m: f32,
+    /// Each frame of the rollout (`horizon` of them, the first included), beside copy-last.
+    pub steps: Vec<RolloutStep>,
+}
+
+/// One frame of a rollout, `step` frames (`seconds`) after the last history frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RolloutStep {
+    pub step: usize,
+    pub seconds: f32,
+    pub predicted: ImageQuality,
+    pub copy_last: ImageQuality,
 }
 
 /// The static autoencoder alone on the true next frame (encoded, then decoded; NaN for a
@@ -297,6 +320,13 @@ pub fn train_ego_mlp(opts: &EvalOptions, log: &dyn Fn(String)) -> Result<EgoMlp>
     Ok(ego_mlp)
 }
 
+/// One rollout step's figures: the predicted frame, and a copy of the last history frame.
+#[derive(Default)]
+struct StepScores {
+    predicted: ImageQualityAccumulator,
+    copy_last: ImageQualityAccumulator,
+}
+
 /// The figures accumulated over sequences.
 #[derive(Default)]
 struct Scores {
@@ -306,8 +336,10 @@ struct Scores {
     reference: PlannerAccumulator,
     depth: DepthAccumulator,
     points: ChamferAccumulator,
-    next_frame: ImageQualityAccumulator,
-    copy_psnr: PsnrAccumulator,
+    /// `[horizon]`.
+    rollout: Vec<StepScores>,
+    /// `(height, width)` of the camera frames, once one was scored.
+    camera: (usize, usize),
     recon_psnr: PsnrAccumulator,
     ego_pose: PoseErrorAccumulator,
     autoencoder: ImageQualityAccumulator,
@@ -403,72 +435,71 @@ impl Evaluator<'_> {
         score_last_frame_geometry(pipeline, &last_z, &seq.history[n - 1], scores)?;
         lap("geometry");
 
-        // Next frame, as `predict` with one future frame gives it (its plan, sampled with the
-        // model's default steps, is not scored; the one above is).
-        let request = PredictRequest::new(history, 1, self.frame_sampling)?;
+        // The next frames, as `predict` gives them at the camera's size (the rollout's plan,
+        // sampled with the model's default steps, is not scored; the one above is).
+        let horizon = scores.rollout.len();
+        let request = PredictRequest::new(history, horizon, self.frame_sampling)?;
         let predicted = pipeline.predict_encoded(&encoded, &request)?;
-        let frame = predicted
+        let first = predicted
             .frames
             .first()
             .ok_or_else(|| Error::internal("predict returned no frames"))?;
-        let (h, w) = (cfg.input.height, cfg.input.width);
-        if (frame.image.height, frame.image.width) != (h, w) {
-            return Err(Error::internal(format!(
-                "the predicted frame is {}x{}, the input {h}x{w}",
-                frame.image.height, frame.image.width
-            )));
+        scores.ego_pose.add(first.ego_pose, seq.future_poses[0]);
+        let mut truths = vec![sample.images[n].clone()];
+        truths.extend(sim::pictures(
+            seed,
+            cfg.input.height,
+            cfg.input.width,
+            n + 1..n + horizon,
+        )?);
+        let last_gt = &sample.images[n - 1];
+        let camera = (last_gt.height() as usize, last_gt.width() as usize);
+        scores.camera = camera;
+        let view = |data| RgbView::new(data, camera.0, camera.1);
+        for ((frame, truth), step) in predicted
+            .frames
+            .iter()
+            .zip(&truths)
+            .zip(&mut scores.rollout)
+        {
+            if (frame.image.height, frame.image.width) != camera {
+                return Err(Error::internal(format!(
+                    "the predicted frame is {}x{}, the camera's {}x{}",
+                    frame.image.height, frame.image.width, camera.0, camera.1
+                )));
+            }
+            step.predicted
+                .add(view(&frame.image.data), view(truth.as_raw()));
+            step.copy_last
+                .add(view(last_gt.as_raw()), view(truth.as_raw()));
         }
-        let next_gt = resize_rgb(&sample.images[n], h, w);
-        scores.next_frame.add(
-            RgbView::new(&frame.image.data, h, w),
-            RgbView::new(&next_gt, h, w),
-        );
-        scores.ego_pose.add(frame.ego_pose, seq.future_poses[0]);
-        let last_gt = resize_rgb(&sample.images[n - 1], h, w);
-        scores.copy_psnr.add(&last_gt, &next_gt);
-        let recon = to_rgb(&pipeline.rgb(&last_z)?.get(0)?.get(0)?)?;
-        scores.recon_psnr.add(&recon.data, &last_gt);
+        let recon = to_rgb(&pipeline.rgb(&last_z)?.get(0)?.get(0)?)?.resampled(camera);
+        scores.recon_psnr.add(&recon.data, last_gt.as_raw());
         lap("next frame");
 
         let model = pipeline.model();
+        let (h, w) = (cfg.input.height, cfg.input.width);
         let autoencoded = autoencode(
             &model.static_encoder,
             &sample.images[n],
-            &next_gt,
+            &resize_rgb(&sample.images[n], h, w),
             (h, w),
             &model.device,
             &mut scores.autoencoder,
         )?;
         lap("autoencoder");
         if let Some(dir) = &self.pictures {
-            let panels = [last_gt, next_gt, frame.image.data.clone()];
-            write_pictures(dir, seed, (h, w), panels, autoencoded)?;
+            let panels = [
+                RgbFrame::of(last_gt),
+                RgbFrame::of(&truths[0]),
+                first.image.clone(),
+                autoencoded
+                    .map_or_else(|| RgbFrame::black(camera), |frame| frame.resampled(camera)),
+            ];
+            pictures::write(&dir.join(format!("seed-{seed}.png")), &panels)?;
         }
         Ok(stages)
     }
-}
-
-/// The seed's picture: the last true frame, the true next frame, the prediction and the
-/// autoencoded next frame (black when the encoder cannot decode), side by side.
-fn write_pictures(
-    dir: &std::path::Path,
-    seed: u64,
-    (h, w): (usize, usize),
-    [last_gt, next_gt, predicted]: [Vec<u8>; 3],
-    autoencoded: Option<RgbFrame>,
-) -> Result<()> {
-    let rgb = |data: Vec<u8>| RgbFrame {
-        height: h,
-        width: w,
-        data,
-    };
-    let panels = [
-        rgb(last_gt),
-        rgb(next_gt),
-        rgb(predicted),
-        autoencoded.unwrap_or_else(|| rgb(vec![0; h * w * 3])),
-    ];
-    pictures::write(&dir.join(format!("seed-{seed}.png")), &panels)
 }
 
 /// Scores the geometry decoder's depth and points of the last history frame (`last_z`)
@@ -524,10 +555,22 @@ impl Scores {
             },
             points: self.points.mean(),
             next_frame: NextFrameReport {
-                quality: self.next_frame.mean(),
-                copy_last_psnr: self.copy_psnr.mean(),
+                resolution: [self.camera.0, self.camera.1],
+                quality: self.rollout[0].predicted.mean(),
+                copy_last: self.rollout[0].copy_last.mean(),
                 reconstruction_psnr: self.recon_psnr.mean(),
                 ego_pose_error_m: self.ego_pose.mean(),
+                steps: self
+                    .rollout
+                    .iter()
+                    .enumerate()
+                    .map(|(k, step)| RolloutStep {
+                        step: k + 1,
+                        seconds: (k + 1) as f32 / sim::FPS_HZ,
+                        predicted: step.predicted.mean(),
+                        copy_last: step.copy_last.mean(),
+                    })
+                    .collect(),
             },
             reconstruction: ReconstructionReport {
                 quality: self.autoencoder.mean(),
@@ -633,7 +676,16 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
     if let Some(dir) = &opts.pictures {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
-    let mut scores = Scores::default();
+    if !(1..=MAX_EVAL_HORIZON).contains(&opts.horizon) {
+        return Err(Error::invalid(format!(
+            "eval: --horizon {} is not in 1..={MAX_EVAL_HORIZON} (the sim's truth ends 4 s on)",
+            opts.horizon
+        )));
+    }
+    let mut scores = Scores {
+        rollout: (0..opts.horizon).map(|_| StepScores::default()).collect(),
+        ..Scores::default()
+    };
     let total = seeds.end - seeds.start;
     for (i, seed) in seeds.clone().enumerate() {
         let t = Instant::now();

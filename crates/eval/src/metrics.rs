@@ -1,6 +1,7 @@
 //! Evaluation metrics as pure functions: planning (ADE / FDE), depth (AbsRel, delta < 1.25),
 //! point maps (Chamfer accuracy / completeness, as DUSt3R and the UniDWM paper's Table 2) and
-//! image quality (PSNR, SSIM, sharpness, colourfulness), each with an accumulator over frames.
+//! image quality (PSNR, SSIM, sharpness, colourfulness), most with an accumulator over frames
+//! (images: [`crate::image_quality`]).
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -507,54 +508,6 @@ pub fn colorfulness(img: RgbView) -> f32 {
     (sum / 255.0 / (img.data.len() / 3) as f64) as f32
 }
 
-/// A predicted image set against the true one, over frames (NaN where no frame was added).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct ImageQuality {
-    /// Mean of per-frame PSNR (dB), each capped at [`PSNR_CAP`].
-    pub psnr: f32,
-    /// Mean of per-frame [`ssim`].
-    pub ssim: f32,
-    /// Mean [`sharpness`] of the predicted frames over that of the true ones.
-    pub sharpness: f32,
-    /// Mean [`colorfulness`] of the predicted frames over that of the true ones.
-    pub colorfulness: f32,
-}
-
-/// Accumulates [`ImageQuality`]. The ratios are of means over all frames, so a nearly flat
-/// true frame cannot dominate them.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct ImageQualityAccumulator {
-    psnr: PsnrAccumulator,
-    ssim_sum: f64,
-    /// Sums of sharpness and colourfulness: `[predicted, true]`.
-    sharpness: [f64; 2],
-    colorfulness: [f64; 2],
-}
-
-impl ImageQualityAccumulator {
-    pub fn add(&mut self, pred: RgbView, truth: RgbView) {
-        self.psnr.add(pred.data, truth.data);
-        self.ssim_sum += f64::from(ssim(pred, truth));
-        for (i, img) in [pred, truth].into_iter().enumerate() {
-            self.sharpness[i] += f64::from(sharpness(img));
-            self.colorfulness[i] += f64::from(colorfulness(img));
-        }
-    }
-
-    pub fn mean(&self) -> ImageQuality {
-        ImageQuality {
-            psnr: self.psnr.mean(),
-            ssim: (self.ssim_sum / self.psnr.frames() as f64) as f32,
-            sharpness: (self.sharpness[0] / self.sharpness[1]) as f32,
-            colorfulness: (self.colorfulness[0] / self.colorfulness[1]) as f32,
-        }
-    }
-
-    pub fn frames(&self) -> usize {
-        self.psnr.frames()
-    }
-}
-
 /// Mean `(x, y)` distance between predicted and true poses, metres (NaN when none was added).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct PoseErrorAccumulator {
@@ -794,28 +747,6 @@ mod tests {
         let half = image(h, w, |_, x| if x < 2 { [255, 0, 0] } else { [9; 3] });
         let c = colorfulness(RgbView::new(&half, h, w));
         assert!(close(c, 2f32.sqrt() / 6.0, 1e-6), "{c}");
-    }
-
-    #[test]
-    fn image_quality_ratios_are_of_means_over_frames() {
-        let (h, w) = (12, 12);
-        let ramp = |a: usize| image(h, w, move |_, x| [(a * x) as u8, 0, (a * x) as u8]);
-        let (r2, r4, r6) = (ramp(2), ramp(4), ramp(6));
-        let mut acc = ImageQualityAccumulator::default();
-        acc.add(RgbView::new(&r2, h, w), RgbView::new(&r4, h, w));
-        acc.add(RgbView::new(&r4, h, w), RgbView::new(&r6, h, w));
-        let q = acc.mean();
-        assert_eq!(acc.frames(), 2);
-        // Gradients 2 + 4 over 4 + 6; the colourfulness of a [v, 0, v] pixel is linear in v.
-        assert!(close(q.sharpness, 0.6, 1e-5), "{q:?}");
-        assert!(close(q.colorfulness, 0.6, 1e-5), "{q:?}");
-        assert!(q.ssim < 1.0 && q.psnr.is_finite(), "{q:?}");
-        let mut same = ImageQualityAccumulator::default();
-        same.add(RgbView::new(&r6, h, w), RgbView::new(&r6, h, w));
-        let q = same.mean();
-        assert_eq!((q.psnr, q.sharpness, q.colorfulness), (PSNR_CAP, 1.0, 1.0));
-        assert!(close(q.ssim, 1.0, 1e-6));
-        assert!(ImageQualityAccumulator::default().mean().ssim.is_nan());
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! `unidwm eval --pictures DIR`: one PNG per sequence with its frames side by side at the
-//! model's input resolution, each pixel enlarged to a `SCALE` x `SCALE` block (nearest
+//! camera's resolution (the size the frames were sent at, as the prediction is answered), each pixel enlarged to a `SCALE` x `SCALE` block (nearest
 //! neighbour, so nothing is smoothed or invented): the last history frame, the true next frame,
 //! the predicted next frame and the static autoencoder's reconstruction of the true next frame
-//! (black for a static encoder without a decoder).
+//! (made at the model's working size and resampled to the camera's, as a prediction is; black
+//! for a static encoder without a decoder).
 
 use std::path::Path;
 
@@ -13,7 +14,7 @@ use unidwm_runtime::export::png_bytes;
 use unidwm_runtime::pipeline::RgbFrame;
 
 /// How many pixels of the picture show one pixel of a frame.
-pub const SCALE: u32 = 3;
+pub const SCALE: u32 = 2;
 /// White columns between the panels, in picture pixels.
 pub const GAP: u32 = 4;
 

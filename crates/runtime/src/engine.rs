@@ -35,6 +35,8 @@ const IDLE_POLL: Duration = Duration::from_millis(50);
 pub struct EngineSettings {
     /// `--max-image-pixels`.
     pub max_image_pixels: u64,
+    /// `--max-answer-pixels`.
+    pub max_answer_pixels: u64,
     /// `--max-batch-items`: most items one request (an OIP batch) may queue.
     pub max_batch_items: usize,
     pub max_batch: usize,
@@ -107,6 +109,7 @@ pub struct Engine {
     queue: SyncSender<Job>,
     timeout: Duration,
     max_image_pixels: u64,
+    max_answer_pixels: u64,
     max_batch_items: usize,
     settings: Arc<EngineSettings>,
     info: Arc<ModelInfo>,
@@ -166,6 +169,7 @@ impl Engine {
             queue,
             timeout: settings.timeout,
             max_image_pixels: settings.max_image_pixels,
+            max_answer_pixels: settings.max_answer_pixels,
             max_batch_items: settings.max_batch_items,
             settings: Arc::new(settings.clone()),
             info: Arc::new(info),
@@ -206,6 +210,7 @@ impl Engine {
     pub fn limits(&self) -> ModelLimits {
         ModelLimits {
             max_image_pixels: self.max_image_pixels,
+            max_answer_pixels: self.max_answer_pixels,
             ..self.info.limits()
         }
     }

@@ -4,12 +4,12 @@
 use std::io::Write;
 use std::path::Path;
 
-use candle_core::Device;
 use image::RgbImage;
 
 use crate::pipeline::{FrameGeometry, ReconstructResponse};
+use crate::resample;
 use unidwm_core::error::{Error, Result};
-use unidwm_models::image_input::{frames_to_tensor, ModelFrame, PixelNorm};
+use unidwm_models::image_input::ModelFrame;
 
 pub(crate) fn crc32(data: &[u8]) -> u32 {
     let mut table = [0u32; 256];
@@ -217,17 +217,12 @@ pub fn reconstruction_ply(
             frames.len()
         )));
     }
-    if let Some(f) = frames.iter().find(|f| f.size() != (h, w)) {
-        return Err(Error::internal(format!(
-            "ply: frames of {:?} for a reconstruction of {h}x{w}",
-            f.size()
-        )));
-    }
-    let frames: Vec<&ModelFrame> = frames.iter().collect();
-    let colors = frames_to_tensor(&frames, PixelNorm::SignedUnit, &Device::Cpu)?;
-    let colors: Vec<f32> = ((colors.permute((0, 2, 3, 1))?.clamp(-1f32, 1f32)? + 1.0)? * 127.5)?
-        .flatten_all()?
-        .to_vec1()?;
+    // The points are at the answer's size (the camera's); the colours of the model's frames
+    // are resampled to it, as the maps were.
+    let colors: Vec<u8> = frames
+        .iter()
+        .flat_map(|f| resample::rgb(&f.to_rgb8(), f.size(), (h, w)))
+        .collect();
     let mut points = Vec::with_capacity(n * h * w);
     let mut cols = Vec::with_capacity(n * h * w);
     let pixels = rec.frames.iter().flat_map(|g| {
@@ -241,7 +236,7 @@ pub fn reconstruction_ply(
             continue;
         }
         points.push(p);
-        cols.push([c[0].round() as u8, c[1].round() as u8, c[2].round() as u8]);
+        cols.push([c[0], c[1], c[2]]);
     }
     ply_bytes(&points, &cols)
 }

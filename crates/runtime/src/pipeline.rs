@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::request::{
     History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
 };
+use crate::resample;
 use unidwm_core::domain::{
     compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
     ORIGIN,
@@ -66,8 +67,56 @@ pub struct RgbFrame {
 }
 
 impl RgbFrame {
+    pub fn of(image: &RgbImage) -> Self {
+        Self {
+            height: image.height() as usize,
+            width: image.width() as usize,
+            data: image.as_raw().clone(),
+        }
+    }
+
+    /// A black frame of `(height, width)`.
+    pub fn black((height, width): (usize, usize)) -> Self {
+        Self {
+            height,
+            width,
+            data: vec![0; height * width * 3],
+        }
+    }
+
     pub fn to_image(&self) -> Option<RgbImage> {
         RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
+    }
+
+    /// This frame at `(height, width)` ([`resample::rgb`]).
+    pub fn resampled(self, (height, width): (usize, usize)) -> Self {
+        if (self.height, self.width) == (height, width) {
+            return self;
+        }
+        Self {
+            data: resample::rgb(&self.data, (self.height, self.width), (height, width)),
+            height,
+            width,
+        }
+    }
+}
+
+impl FrameGeometry {
+    /// These maps at `(height, width)` ([`resample::bilinear`]).
+    pub fn resampled(self, size: (usize, usize)) -> Self {
+        let from = (self.height, self.width);
+        if from == size {
+            return self;
+        }
+        let map = |m: &[f32], channels| resample::bilinear(m, from, channels, size);
+        Self {
+            height: size.0,
+            width: size.1,
+            depth: map(&self.depth, 1),
+            depth_conf: map(&self.depth_conf, 1),
+            points: map(&self.points, 3),
+            points_conf: map(&self.points_conf, 1),
+        }
     }
 }
 
@@ -96,6 +145,10 @@ pub struct EncodedHistory {
     pub command: Tensor,
     /// The ego status the latent was encoded with, `[1, n, 8]`.
     pub ego_status: Tensor,
+    /// `(height, width)` of the frames, depth and point maps answered for it: the size its
+    /// frames arrived in ([`History::answer_size`]); the model's own size for a window of
+    /// tokens, or for a plan's history too large for maps (plans answer none).
+    pub answer_size: (usize, usize),
 }
 
 /// The world model behind the request API. It takes only requests that passed the contract
@@ -217,7 +270,25 @@ impl Pipeline {
 
     /// The dynamic encoder on static tokens already computed for the history.
     pub fn encode_tokens(&self, history: &History, tokens: &Tensor) -> Result<EncodedHistory> {
-        self.encode_window(tokens, history.ego(), history.command())
+        let encoded = self.encode_window(tokens, history.ego(), history.command())?;
+        Ok(self.answered_at_source_size(encoded, history))
+    }
+
+    /// `encoded` with the answer size of the history it encodes.
+    fn answered_at_source_size(
+        &self,
+        encoded: EncodedHistory,
+        history: &History,
+    ) -> EncodedHistory {
+        EncodedHistory {
+            answer_size: history.answer_size().unwrap_or(encoded.answer_size),
+            ..encoded
+        }
+    }
+
+    /// The model's working `(height, width)`.
+    pub fn working_size(&self) -> (usize, usize) {
+        (self.config().input.height, self.config().input.width)
     }
 
     /// The dynamic encoder over several histories of the same length as one batched forward
@@ -250,11 +321,13 @@ impl Pipeline {
             .into_iter()
             .enumerate()
             .map(|(i, (ego_status, command))| {
-                Ok(EncodedHistory {
+                let encoded = EncodedHistory {
                     latent: latent.narrow(0, i, 1)?,
                     command,
                     ego_status,
-                })
+                    answer_size: self.working_size(),
+                };
+                Ok(self.answered_at_source_size(encoded, items[i].0))
             })
             .collect()
     }
@@ -279,12 +352,25 @@ impl Pipeline {
             latent: self.dynamic(tokens, &ego)?,
             command,
             ego_status: ego,
+            answer_size: self.working_size(),
         })
     }
 
     /// Geometry decoder on z `[1, n, T, c]`: one [`FrameGeometry`] per frame. `poses[i]` is
     /// frame i's ego pose in the current ego frame (see [`Pipeline::place_points`]).
     pub fn geometry(&self, z: &Tensor, poses: &[Pose]) -> Result<Vec<FrameGeometry>> {
+        self.geometry_at(z, poses, self.working_size())
+    }
+
+    /// [`Pipeline::geometry`] at `size` `(height, width)`: the decoded maps resampled to it
+    /// before the points are placed, so that with a camera every point is its pixel's depth
+    /// unprojected at that size, as at the working size.
+    pub fn geometry_at(
+        &self,
+        z: &Tensor,
+        poses: &[Pose],
+        size: (usize, usize),
+    ) -> Result<Vec<FrameGeometry>> {
         let n = z.dim(1)?;
         if poses.len() != n {
             return Err(Error::internal(format!(
@@ -292,11 +378,12 @@ impl Pipeline {
                 poses.len()
             )));
         }
-        let mut frames = self.unplaced_geometry(z)?;
-        for (geometry, &pose) in frames.iter_mut().zip(poses) {
-            self.place_points(geometry, pose);
-        }
-        Ok(frames)
+        Ok(self
+            .unplaced_geometry(z)?
+            .into_iter()
+            .zip(poses)
+            .map(|(geometry, &pose)| self.placed(geometry.resampled(size), pose))
+            .collect())
     }
 
     /// The geometry decoder's output per frame of z `[1, n, T, c]`, its points those of the
@@ -336,6 +423,12 @@ impl Pipeline {
                 camera.unproject(&geometry.depth, geometry.height, geometry.width, pose);
             geometry.points_conf.clone_from(&geometry.depth_conf);
         }
+    }
+
+    /// [`Pipeline::place_points`] of a frame's own geometry.
+    fn placed(&self, mut geometry: FrameGeometry, pose: Pose) -> FrameGeometry {
+        self.place_points(&mut geometry, pose);
+        geometry
     }
 
     /// RGB decoder on z: images `[1, n, 3, H, W]` in [-1, 1] (unclipped).
@@ -593,14 +686,19 @@ impl Pipeline {
             })
             .collect();
         let mut frames = self
-            .geometry(&Tensor::cat(&latents, 1)?, &placements)?
-            .into_iter();
+            .unplaced_geometry(&Tensor::cat(&latents, 1)?)?
+            .into_iter()
+            .zip(placements);
         encoded
             .iter()
             .zip(ego_poses)
             .map(|(enc, ego_poses)| {
                 Ok(ReconstructResponse {
-                    frames: frames.by_ref().take(enc.latent.dim(1)?).collect(),
+                    frames: frames
+                        .by_ref()
+                        .take(enc.latent.dim(1)?)
+                        .map(|(g, pose)| self.placed(g.resampled(enc.answer_size), pose))
+                        .collect(),
                     ego_poses,
                 })
             })
@@ -664,13 +762,12 @@ impl Pipeline {
             .iter()
             .zip(decoded)
             .enumerate()
-            .map(|(k, (z, (image, mut geometry)))| {
-                self.place_points(&mut geometry, poses[k]);
+            .map(|(k, (z, (image, geometry)))| {
                 Ok(PredictedFrame {
                     latent_shape: [t, c],
                     latent: to_vec(z)?,
-                    image,
-                    geometry,
+                    image: image.resampled(enc.answer_size),
+                    geometry: self.placed(geometry.resampled(enc.answer_size), poses[k]),
                     ego_pose: poses[k],
                 })
             })

@@ -65,6 +65,12 @@ impl TaskKind {
     }
 }
 
+/// Pixels per frame that predict and reconstruct answer at by default (`--max-answer-pixels`):
+/// they answer at the size the frames arrived in, and each pixel of an answer holds 6 floats
+/// (depth, points, their confidences), so the request chooses the answer's memory: 1 MiP
+/// (1280 x 720 fits) is 24 MiB of floats per frame before encoding.
+pub const DEFAULT_MAX_ANSWER_PIXELS: u64 = 1 << 20;
+
 /// Pixels per frame accepted by default (`--max-image-pixels`): a 32-megapixel frame, four
 /// times a 4K camera's.
 pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 1 << 25;
@@ -78,6 +84,8 @@ pub struct ModelLimits {
     pub input_size: (usize, usize),
     /// Width x height of one frame, checked from the image header before decoding.
     pub max_image_pixels: u64,
+    /// Width x height of the frames whose predict or reconstruct is answered at their size.
+    pub max_answer_pixels: u64,
 }
 
 impl ModelLimits {
@@ -86,6 +94,7 @@ impl ModelLimits {
             history_frames,
             input_size,
             max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
+            max_answer_pixels: DEFAULT_MAX_ANSWER_PIXELS,
         }
     }
 }
@@ -147,6 +156,8 @@ pub struct History {
     frames: Vec<ModelFrame>,
     ego: Vec<EgoStatus>,
     command: DrivingCommand,
+    /// [`ModelLimits::max_answer_pixels`] of the limits it was checked against.
+    max_answer_pixels: u64,
 }
 
 impl History {
@@ -229,6 +240,7 @@ impl History {
             frames,
             ego,
             command,
+            max_answer_pixels: limits.max_answer_pixels,
         })
     }
 
@@ -240,6 +252,27 @@ impl History {
     /// `(width, height)` the frames arrived at.
     pub fn source_size(&self) -> (u32, u32) {
         self.frames[0].source_size()
+    }
+
+    /// `(height, width)` of the frames, depth and point maps that a predict or reconstruct of
+    /// this history answers with: the size the frames arrived in, refused beyond
+    /// [`ModelLimits::max_answer_pixels`].
+    pub fn answer_size(&self) -> Result<(usize, usize), RequestError> {
+        let (w, h) = self.source_size();
+        let pixels = u64::from(w) * u64::from(h);
+        if pixels > self.max_answer_pixels {
+            let (model_h, model_w) = self.frames[0].size();
+            return Err(RequestError::unacceptable(
+                "frames",
+                format!(
+                    "frames of {w}x{h} ({pixels} pixels): predict and reconstruct answer at the \
+                     frames' size, up to {} pixels a frame here (--max-answer-pixels); send \
+                     smaller frames (the model works at {model_w}x{model_h}; plan takes any size)",
+                    self.max_answer_pixels
+                ),
+            ));
+        }
+        Ok((h as usize, w as usize))
     }
 
     /// One status per frame.
@@ -299,6 +332,13 @@ pub struct ReconstructRequest {
     pub history: History,
 }
 
+impl ReconstructRequest {
+    pub fn new(history: History) -> Result<Self, RequestError> {
+        history.answer_size()?;
+        Ok(Self { history })
+    }
+}
+
 /// Predict: the next `horizon` frames (and the plan).
 #[derive(Clone, Debug)]
 pub struct PredictRequest {
@@ -311,6 +351,7 @@ pub struct PredictRequest {
 impl PredictRequest {
     pub fn new(history: History, horizon: usize, sampling: Sampling) -> Result<Self, RequestError> {
         in_range("horizon", horizon as u64, MAX_HORIZON)?;
+        history.answer_size()?;
         Ok(Self {
             history,
             horizon,
@@ -355,7 +396,7 @@ impl TaskInput for PlanRequest {
 impl TaskInput for ReconstructRequest {
     const KIND: TaskKind = TaskKind::Reconstruct;
     fn from_parts(history: History, _: &Options) -> Result<Self, RequestError> {
-        Ok(Self { history })
+        Self::new(history)
     }
     fn history(&self) -> &History {
         &self.history
@@ -646,6 +687,7 @@ mod tests {
         history_frames: 4,
         input_size: (4, 8),
         max_image_pixels: 64,
+        max_answer_pixels: 64,
     };
 
     fn frame(w: u32, h: u32) -> RawFrame {
@@ -657,6 +699,38 @@ mod tests {
             frames,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn maps_are_answered_at_the_frames_size_up_to_the_pixel_budget() {
+        let limits = ModelLimits {
+            max_image_pixels: 1 << 20,
+            max_answer_pixels: 32 * 16,
+            ..LIMITS
+        };
+        // 32 x 16 is the budget: answered at it, four times the 8 x 4 working size a side.
+        let r: ReconstructRequest = validate(raw(vec![frame(32, 16)]), &limits).unwrap();
+        assert_eq!(r.history.answer_size().unwrap(), (16, 32));
+        // One column more is refused for maps, with the budget said; a plan takes it.
+        for kind in ["reconstruct", "predict"] {
+            let request = raw(vec![frame(33, 16)]);
+            let e = match kind {
+                "reconstruct" => validate::<ReconstructRequest>(request, &limits).unwrap_err(),
+                _ => validate::<PredictRequest>(request, &limits).unwrap_err(),
+            };
+            assert_eq!(
+                (e.refusal, e.field.as_str()),
+                (Refusal::Unacceptable, "frames"),
+                "{kind}"
+            );
+            assert!(
+                e.message.contains("33x16") && e.message.contains("512 pixels"),
+                "{}",
+                e.message
+            );
+        }
+        let plan: PlanRequest = validate(raw(vec![frame(33, 16)]), &limits).unwrap();
+        assert!(plan.history.answer_size().is_err());
     }
 
     #[test]

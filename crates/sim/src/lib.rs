@@ -52,13 +52,13 @@ pub use generate::{generate, generate_motion, generate_motion_with};
 pub use options::SimOptions;
 pub use render::{Hit, HitKind, ObjectKind, Scene, SceneBox, Sphere, MAX_DISTANCE};
 pub use road::{Surface, RAISE};
-pub use sample::{sample, Sample, MAX_DEPTH_M};
+pub use sample::{pictures, sample, Sample, MAX_DEPTH_M};
 pub use scenario::{LeadMode, Scenario};
 pub use sequence::{EgoState, Frame, Motion, Sequence, FPS_HZ, FUTURE_POSES, HISTORY_FRAMES};
 pub use tracker::{track, PlanTracker};
 pub use truth::{Track, Truth};
 pub use vehicle::{CarLimits, CarState, SIM_CAR};
-pub use world::World;
+pub use world::{World, LAST_FRAME};
 
 pub use unidwm_core::camera::{transform_point, Camera};
 

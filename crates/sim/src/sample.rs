@@ -61,6 +61,28 @@ fn pose(m: &[f32; 12]) -> ([[f32; 3]; 3], [f32; 3]) {
     (r, [m[3], m[7], m[11]])
 }
 
+/// The camera frames `frames` of `seed` as [`Sample::images`] are: at twice the input size
+/// (as `unidwm sim` output is served), without depth. Frames past the next one (up to
+/// [`crate::world::LAST_FRAME`]) are the truth of a rollout.
+pub fn pictures(
+    seed: u64,
+    height: usize,
+    width: usize,
+    frames: impl IntoIterator<Item = usize>,
+) -> Result<Vec<RgbImage>> {
+    let world = World::new(seed, None)?;
+    let opts = SimOptions {
+        height: 2 * height,
+        width: 2 * width,
+        supersample: 2,
+        ..SimOptions::default()
+    };
+    frames
+        .into_iter()
+        .map(|f| world.render_rgb(f, &opts))
+        .collect()
+}
+
 /// Renders the sequence of `seed` for a model reading `height` x `width` frames.
 pub fn sample(seed: u64, height: usize, width: usize) -> Result<Sample> {
     let geometry = generate(
@@ -72,17 +94,7 @@ pub fn sample(seed: u64, height: usize, width: usize) -> Result<Sample> {
             ..SimOptions::default()
         },
     )?;
-    // The pictures, at twice the input size (as `unidwm sim` output is served), need no depth.
-    let world = World::new(seed, None)?;
-    let picture_opts = SimOptions {
-        height: 2 * height,
-        width: 2 * width,
-        supersample: 2,
-        ..SimOptions::default()
-    };
-    let images = (0..=HISTORY_FRAMES)
-        .map(|f| world.render_rgb(f, &picture_opts))
-        .collect::<Result<Vec<_>>>()?;
+    let images = pictures(seed, height, width, 0..=HISTORY_FRAMES)?;
     let n = geometry.history.len();
     let (r_last, t_last) = pose(&geometry.history[n - 1].cam_to_ref);
     let mut depth = Vec::with_capacity(n * height * width);

@@ -9,7 +9,7 @@ use super::options::{check_command, SimOptions};
 use super::random::Rand;
 use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DISTANCE};
 use super::road::{Piece, Roads, Surface, WALK_OUT};
-use super::sequence::{Frame, Motion, HISTORY_FRAMES};
+use super::sequence::{Frame, Motion, FUTURE_POSES, HISTORY_FRAMES};
 use unidwm_core::domain::DrivingCommand;
 use unidwm_core::error::{Error, Result};
 
@@ -252,6 +252,9 @@ fn camera_pose(x: f64, y: f64, yaw: f64) -> [f32; 12] {
     FRONT_CAMERA.camera_to_frame(x, y, yaw)
 }
 
+/// The last frame a world renders: 4 s (every future pose) after the last history frame.
+pub const LAST_FRAME: usize = HISTORY_FRAMES - 1 + FUTURE_POSES;
+
 impl World {
     /// Builds the world of `seed` (an intersection with that turn when `command` is given).
     pub fn new(seed: u64, command: Option<DrivingCommand>) -> Result<Self> {
@@ -295,9 +298,9 @@ impl World {
     }
 
     fn check_frame(frame: usize) -> Result<()> {
-        if frame > HISTORY_FRAMES {
+        if frame > LAST_FRAME {
             return Err(Error::invalid(format!(
-                "sim: frame {frame} out of range (0..=3 history, 4 next)"
+                "sim: frame {frame} out of range (0..=3 history, 4..={LAST_FRAME} future)"
             )));
         }
         Ok(())
@@ -401,7 +404,7 @@ impl World {
             .ok_or_else(|| Error::internal("the renderer returned an image of the wrong size"))
     }
 
-    /// Renders a frame (0..=3 history, 4 next).
+    /// Renders a frame (0..=3 history, 4 the next, up to [`LAST_FRAME`] 4 s on).
     pub fn render(&self, frame: usize, opts: &SimOptions) -> Result<Frame> {
         let (rgb, depth, points) = self.render_layers(frame, opts, true)?;
         Ok(Frame {
