@@ -2,7 +2,8 @@
 """The UI's Drive page in a real headless browser (Debian's `chromium`), against a real server.
 
 Starts `unidwm serve` on free loopback ports and headless Chromium with its DevTools port,
-opens `/ui`, follows its link to the Drive page, drives a short episode by filling the form
+opens `/ui` with a `unidwm sim` sequence and 4 frames of its truth, rolls out 4 frames and
+checks that each is drawn with its truth under it, then follows the page's link to the Drive page, drives a short episode by filling the form
 and pressing Drive, and checks what a person would see: one camera / bird's-eye frame per plan
 (decoded, of the animation's size), the score table with every term in [0, 1], the ending in
 the status line; then that a bad form value shows the server's message instead. Optionally
@@ -15,6 +16,8 @@ Needs `websocket-client` (tools/requirements-ui.txt) for the DevTools protocol.
 
 import argparse
 import base64
+import functools
+import http.server
 import json
 import os
 import pathlib
@@ -23,10 +26,13 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.request
 
 import websocket
+
+from ui_screenshot import CorsHandler
 
 SEED = 12000003
 STEPS = 6
@@ -123,6 +129,50 @@ def check_episode(page):
     return problems
 
 
+def check_rollout(page, base, unidwm, tmp):
+    """/ui with a sim sequence's 4 frames and 4 of its truth: predict rolls out 4 frames, drawn
+    in a row at the frames' size with the truth under them."""
+    seq = pathlib.Path(tmp) / "seq"
+    subprocess.run([unidwm, "sim", "--seed", "1000001", "--command", "left",
+                    "--future-frames", "4", "--out", str(seq)], check=True, capture_output=True)
+    meta = json.loads((seq / "sequence.json").read_text())
+    files = http.server.ThreadingHTTPServer(
+        ("127.0.0.1", 0), functools.partial(CorsHandler, directory=str(seq)))
+    threading.Thread(target=files.serve_forever, daemon=True).start()
+    try:
+        root = f"http://127.0.0.1:{files.server_address[1]}"
+        frames = ",".join(f"{root}/{name}" for name in meta["frames"] + meta["future"])
+        page.open(f"{base}/ui?frames={frames}&horizon=4&run=predict")
+        wait_for("the rollout", lambda: page.eval(
+            "document.body.dataset.done === 'predict' || "
+            "document.getElementById('status').className === 'error'"), 180)
+        shown = page.eval("""(() => {
+            const c = document.getElementById('rollout'), g = c.getContext('2d');
+            const lit = (x, y) => Array.from(g.getImageData(x, y, 1, 1).data.slice(0, 3))
+              .some((v) => v > 40);
+            const [w, h] = [224, 128], scale = Math.min(c.width / (4 * w + 18), 1.5);
+            const cells = [0, 1, 2, 3].map((i) => [i * (w + 6) * scale + w * scale / 2]);
+            return {
+              caption: document.getElementById('rollout-caption').textContent,
+              status: document.getElementById('status').textContent,
+              height: c.height,
+              predicted: cells.map(([x]) => lit(x, h * scale / 4)),
+              truth: cells.map(([x]) => lit(x, (h + 6) * scale + h * scale / 4)),
+            };
+        })()""")
+    finally:
+        files.shutdown()
+    print(f"ui_drive_check: the rollout shows {json.dumps(shown)}")
+    problems = []
+    if "4 predicted frame(s) of 224x128" not in shown["caption"]:
+        problems.append(f"the rollout is not 4 frames at the frames' 224 x 128: {shown}")
+    if "the truth below" not in shown["caption"] or not all(shown["truth"]):
+        problems.append(f"the truth is not drawn under the rollout: {shown}")
+    if not all(shown["predicted"]):
+        problems.append(f"a predicted frame is not drawn: {shown}")
+    return problems
+
+
 def run(args, tmp):
     http_port, grpc_port, devtools_port = free_port(), free_port(), free_port()
     base = f"http://127.0.0.1:{http_port}"
@@ -145,6 +195,7 @@ def run(args, tmp):
         page.call("Runtime.enable")
         page.call("Emulation.setDeviceMetricsOverride", width=1440, height=760,
                   deviceScaleFactor=1, mobile=False)
+        problems = check_rollout(page, base, args.unidwm, tmp)
         page.open(f"{base}/ui")
         link = page.eval("(document.querySelector('a[href=\"/ui/drive\"]') || {}).href")
         if link != f"{base}/ui/drive":
@@ -154,7 +205,7 @@ def run(args, tmp):
         if state != "ended":
             return [f"the drive ended in {state}: " + page.eval(
                 "document.getElementById('status').textContent")]
-        problems = check_episode(page)
+        problems += check_episode(page)
         state = drive(page, SEED, 99)
         message = page.eval("document.getElementById('status').textContent")
         if state != "error" or "400 steps" not in message or "1 to 40" not in message:
@@ -184,7 +235,8 @@ def main():
         print(f"ui_drive_check: FAIL: {problem}")
     if problems:
         sys.exit(1)
-    print("ui_drive_check: the Drive page drove an episode and showed its frames and scores")
+    print("ui_drive_check: /ui rolled out 4 frames over their truth; the Drive page drove an "
+          "episode and showed its frames and scores")
 
 
 if __name__ == "__main__":
