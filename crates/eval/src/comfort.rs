@@ -2,7 +2,7 @@
 //! longitudinal and lateral acceleration, jerk, longitudinal jerk, yaw rate and yaw
 //! acceleration. Shared by the open-loop PDM score and the closed loop's scores.
 
-use super::pdm::{State, INTERVAL_S};
+use super::states::{State, INTERVAL_S};
 
 /// navsim's comfort bounds (`pdm_comfort_metrics.py`).
 const MAX_LON_ACCEL: f64 = 2.40;

@@ -18,6 +18,7 @@ pub mod image_quality;
 pub mod metrics;
 pub mod pdm;
 pub mod pictures;
+pub mod states;
 
 use std::ops::Range;
 use std::path::PathBuf;

@@ -7,108 +7,17 @@ use std::f64::consts::{FRAC_PI_2, PI};
 use super::expert::{controls, ExpertCar, LeadSeen};
 use super::random::Rand;
 use super::road::{Path, Piece, Roads, JUNCTION_HALF, LANE_OFFSET};
+pub(crate) use super::route::{JunctionInfo, Lead, Mover, Route, Stop};
 use super::scenario::{LeadMode, Scenario};
-use super::sequence::{EgoState, Motion, HISTORY_FRAMES};
-use super::vehicle::advance;
+use super::sequence::{EgoState, Motion, DT, HISTORY_FRAMES, STEPS_PER_FRAME};
+use super::vehicle::{advance, EGO_FRONT, VEHICLE_HALF_LEN, WHEELBASE};
 use unidwm_core::domain::DrivingCommand;
 
-/// Simulation sub-step (20 Hz).
-pub const DT: f64 = 0.05;
-/// Sub-steps per 2 Hz frame.
-pub const STEPS_PER_FRAME: usize = 10;
-pub const WHEELBASE: f64 = 2.7;
-/// Steering limit (rad).
-pub const MAX_STEER: f64 = 0.6;
-/// Lateral acceleration limit of the speed planner (m/s^2).
-pub(crate) const A_LAT: f64 = 2.5;
-/// Comfortable deceleration towards slower parts of the route (m/s^2).
-pub(crate) const B_PLAN: f64 = 1.8;
-/// Ego front bumper ahead of the rear axle; half the length and width of every vehicle.
-pub const EGO_FRONT: f64 = 3.7;
-pub const VEHICLE_HALF_LEN: f64 = 2.25;
-pub const VEHICLE_HALF_WIDTH: f64 = 0.9;
-/// Ego rear bumper behind the rear axle: the ego is the same 4.5 m x 1.8 m car as the others.
-pub const EGO_REAR: f64 = 2.0 * VEHICLE_HALF_LEN - EGO_FRONT;
 /// Where the ego starts on its path (the road starts 25 m behind it).
 const START_S: f64 = 25.0;
 /// Substeps of history before the last history frame plus warm-up.
 const MIN_T0: usize = 90;
 const FUTURE_STEPS: usize = 8 * STEPS_PER_FRAME;
-
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Lead {
-    s0: f64,
-    v0: f64,
-    t_brake: f64,
-    decel: f64,
-    v_final: f64,
-}
-
-impl Lead {
-    pub(crate) fn speed(&self, t: f64) -> f64 {
-        if t < self.t_brake {
-            self.v0
-        } else {
-            (self.v0 - self.decel * (t - self.t_brake)).max(self.v_final)
-        }
-    }
-}
-
-/// Another moving (or waiting) vehicle, which does not interact with the ego.
-#[derive(Debug, Clone, Copy)]
-pub(crate) enum Mover {
-    /// In the oncoming lane of the ego's route, `s_rel` metres ahead of the ego (along its path)
-    /// at the last history frame, driving towards it at `v`.
-    OnPath { s_rel: f64, v: f64 },
-    /// Along a straight lane line through (x, y) in direction (dx, dy), at `q0` metres along it
-    /// at the last history frame, at speed `v`.
-    OnLine {
-        x: f64,
-        y: f64,
-        dx: f64,
-        dy: f64,
-        q0: f64,
-        v: f64,
-    },
-}
-
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct JunctionInfo {
-    pub entry_s: f64,
-    pub exit_s: f64,
-    pub turn: DrivingCommand,
-}
-
-enum Stop {
-    AtS(f64),
-    AtStep(usize),
-}
-
-pub(crate) struct Route {
-    pub path: Path,
-    pub roads: Roads,
-    pub junction: Option<JunctionInfo>,
-    pub lead: Option<Lead>,
-    pub movers: Vec<Mover>,
-    pub scenario: Scenario,
-    pub target_speed: f64,
-    stop: Stop,
-}
-
-impl Route {
-    /// The command at arc length `s` of the path: the junction's turn from 40 m before its
-    /// entry until its exit, straight elsewhere.
-    pub fn command_at(&self, s: f64) -> DrivingCommand {
-        match self.junction {
-            Some(j)
-                if j.turn != DrivingCommand::Straight && s <= j.exit_s && j.entry_s - s <= 40.0 =>
-            {
-                j.turn
-            }
-            _ => DrivingCommand::Straight,
-        }
-    }
-}
 
 fn left(h: f64) -> (f64, f64) {
     (-h.sin(), h.cos())
@@ -664,5 +573,48 @@ impl Drive {
             future_poses,
             next_speed: self.steps[self.frame_step(HISTORY_FRAMES)].v as f32,
         }
+    }
+}
+
+impl Drive {
+    /// The lead as the expert sees it at sub-step `i`.
+    fn lead_seen(&self, i: usize) -> Option<LeadSeen> {
+        let l = self.route.lead.as_ref()?;
+        Some(LeadSeen {
+            s: self.lead_s_at(i),
+            v: l.speed(i as f64 * DT),
+        })
+    }
+
+    /// The expert driven from `car` (world frame, at sub-step `i` of the drive) for `steps`
+    /// sub-steps: its world pose `(x, y, heading)` after each.
+    pub(crate) fn expert_from(&self, car: ExpertCar, i: usize, steps: usize) -> Vec<[f64; 3]> {
+        let path = &self.route.path;
+        let mut car = ExpertCar {
+            s: path.project(car.x, car.y, car.s),
+            ..car
+        };
+        let mut poses = Vec::with_capacity(steps);
+        for k in 0..steps {
+            let (delta, a) = controls(&self.route, &car, self.lead_seen(i + k));
+            let v_new = (car.v + a * DT).max(0.0);
+            let (x, y, yaw) = advance(
+                (car.x, car.y, car.yaw),
+                (car.v, v_new),
+                delta,
+                WHEELBASE,
+                DT,
+            );
+            car = ExpertCar {
+                x,
+                y,
+                yaw,
+                v: v_new,
+                delta,
+                s: path.project(x, y, car.s),
+            };
+            poses.push([x, y, yaw]);
+        }
+        poses
     }
 }

@@ -11,9 +11,10 @@
 
 use image::RgbImage;
 
-use super::ego::{add_straight, drive_route, sample_route, DT};
+use super::ego::{add_straight, drive_route, sample_route};
 use super::options::{check_command, SimOptions};
 use super::road::{wrap_angle, Surface};
+use super::sequence::DT;
 use super::truth::{Track, Truth};
 use super::vehicle::CarState;
 use super::world::World;

@@ -1,13 +1,18 @@
 //! The sim's expert driver as a control law: pure pursuit on the lane centre, the speed that
 //! curves, turns and the route's cap allow ahead (reachable at a comfortable deceleration), and
 //! IDM behind the lead vehicle. [`super::ego::drive_route`] drives the expert's recorded drive
-//! with it; [`Drive::expert_from`] runs it from any state (the closed loop's teacher: what the
-//! expert would do from where the ego actually is, at the gap it actually has).
+//! with it; `Drive::expert_from` (in [`super::ego`]) runs it from any state (the closed loop's
+//! teacher: what the expert would do from where the ego actually is, at the gap it actually
+//! has).
 
-use super::ego::{
-    Drive, Route, A_LAT, B_PLAN, DT, EGO_FRONT, MAX_STEER, VEHICLE_HALF_LEN, WHEELBASE,
-};
-use super::vehicle::advance;
+use super::route::Route;
+use super::sequence::DT;
+use super::vehicle::{EGO_FRONT, MAX_STEER, VEHICLE_HALF_LEN, WHEELBASE};
+
+/// Lateral acceleration limit of the speed planner (m/s^2).
+const A_LAT: f64 = 2.5;
+/// Comfortable deceleration towards slower parts of the route (m/s^2).
+const B_PLAN: f64 = 1.8;
 
 /// The expert's car at one sub-step: pose, speed, steering, arc length of its projection on
 /// the path.
@@ -60,47 +65,4 @@ pub(crate) fn controls(route: &Route, car: &ExpertCar, lead: Option<LeadSeen>) -
         a = a.min(a_idm);
     }
     (delta, a.clamp(-7.0, 2.0))
-}
-
-impl Drive {
-    /// The lead as the expert sees it at sub-step `i`.
-    fn lead_seen(&self, i: usize) -> Option<LeadSeen> {
-        let l = self.route.lead.as_ref()?;
-        Some(LeadSeen {
-            s: self.lead_s_at(i),
-            v: l.speed(i as f64 * DT),
-        })
-    }
-
-    /// The expert driven from `car` (world frame, at sub-step `i` of the drive) for `steps`
-    /// sub-steps: its world pose `(x, y, heading)` after each.
-    pub(crate) fn expert_from(&self, car: ExpertCar, i: usize, steps: usize) -> Vec<[f64; 3]> {
-        let path = &self.route.path;
-        let mut car = ExpertCar {
-            s: path.project(car.x, car.y, car.s),
-            ..car
-        };
-        let mut poses = Vec::with_capacity(steps);
-        for k in 0..steps {
-            let (delta, a) = controls(&self.route, &car, self.lead_seen(i + k));
-            let v_new = (car.v + a * DT).max(0.0);
-            let (x, y, yaw) = advance(
-                (car.x, car.y, car.yaw),
-                (car.v, v_new),
-                delta,
-                WHEELBASE,
-                DT,
-            );
-            car = ExpertCar {
-                x,
-                y,
-                yaw,
-                v: v_new,
-                delta,
-                s: path.project(x, y, car.s),
-            };
-            poses.push([x, y, yaw]);
-        }
-        poses
-    }
 }

@@ -33,6 +33,7 @@ mod options;
 mod random;
 mod render;
 mod road;
+mod route;
 mod sample;
 mod scenario;
 mod sequence;
@@ -44,9 +45,6 @@ mod world;
 pub use camera::{
     front_camera, mount_transform, CAMERA_FORWARD, CAMERA_HEIGHT, FRONT_CAMERA, HFOV_DEG,
 };
-pub use ego::{
-    DT, EGO_FRONT, EGO_REAR, MAX_STEER, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH, WHEELBASE,
-};
 pub use episode::{Episode, EPISODE_MARGIN_SECONDS, EPISODE_SECONDS};
 pub use generate::{generate, generate_motion, generate_motion_with};
 pub use options::SimOptions;
@@ -54,10 +52,13 @@ pub use render::{Hit, HitKind, ObjectKind, Scene, SceneBox, Sphere, MAX_DISTANCE
 pub use road::{Surface, RAISE};
 pub use sample::{pictures, sample, Sample, MAX_DEPTH_M};
 pub use scenario::{LeadMode, Scenario};
-pub use sequence::{EgoState, Frame, Motion, Sequence, FPS_HZ, FUTURE_POSES, HISTORY_FRAMES};
+pub use sequence::{EgoState, Frame, Motion, Sequence, DT, FPS_HZ, FUTURE_POSES, HISTORY_FRAMES};
 pub use tracker::{track, PlanTracker};
 pub use truth::{Track, Truth};
 pub use vehicle::{CarLimits, CarState, SIM_CAR};
+pub use vehicle::{
+    EGO_FRONT, EGO_REAR, MAX_STEER, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH, WHEELBASE,
+};
 pub use world::{World, LAST_FRAME};
 
 pub use unidwm_core::camera::{transform_point, Camera};

@@ -3,6 +3,11 @@
 use super::scenario::Scenario;
 use unidwm_core::domain::DrivingCommand;
 
+/// Simulation sub-step (20 Hz).
+pub const DT: f64 = 0.05;
+/// Sub-steps per 2 Hz frame.
+pub const STEPS_PER_FRAME: usize = 10;
+
 /// History and next frames are at 2 Hz.
 pub const FPS_HZ: f32 = 2.0;
 pub const HISTORY_FRAMES: usize = 4;

@@ -3,10 +3,12 @@
 //! privileged reference drive, all in the last history frame's ego frame (x forward, y left,
 //! origin at the rear axle) with t = 0 at that frame.
 
-use super::ego::{Drive, DT, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
+use super::ego::Drive;
 use super::render::ObjectKind;
 use super::road::Surface;
 use super::sequence::EgoState;
+use super::sequence::DT;
+use super::vehicle::{VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
 use super::world::World;
 use unidwm_core::domain::DrivingCommand;
 use unidwm_core::error::{Error, Result};

@@ -1,8 +1,18 @@
 //! The sim car as a kinematic bicycle model at the rear axle: its limits and one integration
 //! step. The expert's drive ([`super::ego`]) and the closed loop's ego move by the same step.
 
-use super::ego::{MAX_STEER, WHEELBASE};
 use super::sequence::EgoState;
+
+/// Rear axle to front axle (m).
+pub const WHEELBASE: f64 = 2.7;
+/// Steering limit (rad).
+pub const MAX_STEER: f64 = 0.6;
+/// Ego front bumper ahead of the rear axle; half the length and width of every vehicle.
+pub const EGO_FRONT: f64 = 3.7;
+pub const VEHICLE_HALF_LEN: f64 = 2.25;
+pub const VEHICLE_HALF_WIDTH: f64 = 0.9;
+/// Ego rear bumper behind the rear axle: the ego is the same 4.5 m x 1.8 m car as the others.
+pub const EGO_REAR: f64 = 2.0 * VEHICLE_HALF_LEN - EGO_FRONT;
 
 /// What the sim car can do.
 #[derive(Debug, Clone, Copy, PartialEq)]

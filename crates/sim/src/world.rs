@@ -4,12 +4,13 @@
 use image::RgbImage;
 
 use super::camera::{front_camera, FRONT_CAMERA};
-use super::ego::{drive, Drive, VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
+use super::ego::{drive, Drive};
 use super::options::{check_command, SimOptions};
 use super::random::Rand;
 use super::render::{render, ObjectKind, Palette, Scene, SceneBox, Sphere, MAX_DISTANCE};
 use super::road::{Piece, Roads, Surface, WALK_OUT};
 use super::sequence::{Frame, Motion, FUTURE_POSES, HISTORY_FRAMES};
+use super::vehicle::{VEHICLE_HALF_LEN, VEHICLE_HALF_WIDTH};
 use unidwm_core::domain::DrivingCommand;
 use unidwm_core::error::{Error, Result};
 

@@ -151,7 +151,7 @@ pub struct EpisodeRun<'a> {
 
 /// Simulated steps between two scored states (the PDM score's 0.1 s).
 fn per_score() -> usize {
-    (crate::pdm::INTERVAL_S / DT).round() as usize
+    (crate::states::INTERVAL_S / DT).round() as usize
 }
 
 impl<'a> EpisodeRun<'a> {

@@ -38,7 +38,8 @@ use serde::Serialize;
 use super::super::comfort::comfortable;
 use super::super::footprints::ego_center;
 use super::super::pdm::TTC_LOOKAHEAD;
-use super::super::pdm::{area, time_to_collision, Collisions, Scene, State, INTERVAL_S};
+use super::super::pdm::{area, time_to_collision, Collisions, Scene};
+use super::super::states::{State, INTERVAL_S};
 use unidwm_core::error::Result;
 use unidwm_sim::{CarState, Episode, Track, SIM_CAR};
 
