@@ -2,47 +2,16 @@
 //! where the encoder's time goes. `cargo run --release --example dinov3_ops_bench [-- bf16]`
 //! (the argument is a `--precision` value: f32, the default, bf16 or auto; a second argument
 //! keeps only the operations whose label contains it).
-use std::time::Instant;
+mod ops_timing;
 
 use candle_core::{Device, Tensor};
-use unidwm::bf16::Precision;
 use unidwm::models::layers::Linear;
 use unidwm::ops;
 
-fn time<T>(label: &str, flops: f64, mut f: impl FnMut() -> T) {
-    // An optional second argument keeps only the operations whose label contains it.
-    if let Some(only) = std::env::args().nth(2) {
-        if !label.contains(only.as_str()) {
-            return;
-        }
-    }
-    f();
-    let iters = 10;
-    let start = Instant::now();
-    for _ in 0..iters {
-        std::hint::black_box(f());
-    }
-    let s = start.elapsed().as_secs_f64() / iters as f64;
-    if flops > 0.0 {
-        println!(
-            "{label:<28} {:>8.2} ms  {:>6.1} GFLOP/s",
-            s * 1e3,
-            flops / s / 1e9
-        );
-    } else {
-        println!("{label:<28} {:>8.2} ms", s * 1e3);
-    }
-}
+use ops_timing::{compute_from_args, time};
 
 fn main() -> candle_core::Result<()> {
-    let precision = match std::env::args().nth(1).as_deref() {
-        None | Some("f32") => Precision::F32,
-        Some("bf16") => Precision::Bf16,
-        Some("auto") => Precision::Auto,
-        Some(other) => panic!("unknown precision `{other}`"),
-    };
-    let compute = precision.resolve().expect("precision");
-    println!("precision: {compute}");
+    let compute = compute_from_args();
     let dev = Device::Cpu;
     let (b, t, d, i, h) = (4usize, 341usize, 768usize, 3072usize, 12usize);
     let rows = (b * t) as f64;

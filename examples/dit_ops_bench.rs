@@ -2,39 +2,16 @@
 //! tokens and 8 poses, width 336, 8 heads of 42, MLP 1344), batch 1, to see where a plan's five
 //! trajectory steps go. `cargo run --release --example dit_ops_bench [-- bf16]` (a
 //! `--precision` value: f32, the default, bf16 or auto).
-use std::time::Instant;
+mod ops_timing;
 
 use candle_core::{Device, Module, Tensor};
-use unidwm::bf16::Precision;
 use unidwm::models::layers::Linear;
 use unidwm::ops;
 
-/// Prints the mean time of `f` over at least half a second of calls, after one warm-up.
-fn time<T>(label: &str, flops: f64, mut f: impl FnMut() -> T) {
-    f();
-    let (start, mut calls) = (Instant::now(), 0u32);
-    while calls < 5 || start.elapsed().as_secs_f64() < 0.5 {
-        std::hint::black_box(f());
-        calls += 1;
-    }
-    let s = start.elapsed().as_secs_f64() / f64::from(calls);
-    let speed = if flops > 0.0 {
-        format!("{:>7.1} GFLOP/s", flops / s / 1e9)
-    } else {
-        String::new()
-    };
-    println!("{label:<24} {:>8.3} ms {speed}", s * 1e3);
-}
+use ops_timing::{compute_from_args, time};
 
 fn main() -> candle_core::Result<()> {
-    let precision = match std::env::args().nth(1).as_deref() {
-        None | Some("f32") => Precision::F32,
-        Some("bf16") => Precision::Bf16,
-        Some("auto") => Precision::Auto,
-        Some(other) => panic!("unknown precision `{other}`"),
-    };
-    let compute = precision.resolve().expect("precision");
-    println!("precision: {compute}");
+    let compute = compute_from_args();
     let dev = Device::Cpu;
     let (t, d, hidden, heads) = (344usize, 336usize, 1344usize, 8usize);
     let rows = t as f64;
