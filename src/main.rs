@@ -256,10 +256,10 @@ fn main() -> ExitCode {
     unidwm_core::memory::keep_freed_memory();
     let cli = Cli::parse();
     if matches!(cli.command, Command::Serve(_)) {
-        // A long-running server holds every arena's peak: one arena per core bounds its
-        // resident memory (docs/reliability.md, "Memory").
+        // A long-running server holds every arena's peak: one arena per core, and arena tops
+        // given back past 8 MiB, bound its resident memory (docs/reliability.md, "Memory").
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        unidwm_core::memory::limit_arenas(cores);
+        unidwm_core::memory::bound_resident_memory(cores);
     }
     // `serve` installs its own logger (text or JSON, by its flag).
     if !matches!(cli.command, Command::Serve(_)) {

@@ -21,17 +21,26 @@ pub fn keep_freed_memory() {
     }
 }
 
-/// Caps the allocator's arenas at `arenas` (glibc's default is 8 per core). Each arena keeps its
-/// own freed memory and the top of its heap at its own high-water mark, which no trim returns;
-/// a server whose short-lived worker threads land on ever more arenas then holds the sum of
-/// every arena's peak, growing for as long as it runs (a 20-minute soak: +20 % RSS with the heap
-/// in use flat). Few arenas share their freed memory. Takes effect only before a second thread
+/// The freed memory at the top of an arena kept for reuse by a long-running server; above it,
+/// `free` gives the top back ([`bound_resident_memory`]).
+pub const SERVER_TRIM_THRESHOLD: usize = 8 << 20;
+
+/// Bounds what a long-running server keeps resident beyond what it holds: at most `arenas`
+/// arenas (glibc's default is 8 per core), and an arena's free top above
+/// [`SERVER_TRIM_THRESHOLD`] given back on `free`. Each arena keeps its own freed memory, and
+/// the top of a worker thread's arena is given back only by `free` past the trim threshold
+/// (which [`keep_freed_memory`] raises to 1 GiB; no `malloc_trim` reaches it). A server whose
+/// short-lived threads land on ever more arenas then holds the sum of every arena's peak,
+/// growing for as long as it runs (a 20-minute soak: +20 % RSS with the heap in use flat).
+/// Blocks up to 32 MiB still come from the heap. Takes effect only before a second thread
 /// allocates: call it first thing.
-pub fn limit_arenas(arenas: usize) {
+pub fn bound_resident_memory(arenas: usize) {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes an allocator parameter; any positive count is valid.
+    // SAFETY: mallopt only changes allocator parameters; any positive count and threshold are
+    // valid.
     unsafe {
         libc::mallopt(libc::M_ARENA_MAX, arenas.clamp(1, 1 << 10) as libc::c_int);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, SERVER_TRIM_THRESHOLD as libc::c_int);
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     let _ = arenas;
