@@ -68,7 +68,10 @@ async fn a_full_queue_answers_429_at_once() {
 async fn timeouts_answer_504_and_work_of_departed_clients_is_dropped() {
     // Long enough for the engine to take the second request before its own timeout on a
     // loaded machine; the first, of 3200 DiT steps, runs far past it.
-    let server = Server::start(&[&["--request-timeout-s", "5"][..], &ONE_AT_A_TIME].concat()).await;
+    // 16 frames of maps at the astronaut's 384 x 224 (1.4 MP) need more than the default answer
+    // budget.
+    let flags = ["--request-timeout-s", "5", "--max-answer-pixels", "2000000"];
+    let server = Server::start(&[&flags[..], &ONE_AT_A_TIME].concat()).await;
     let client = reqwest::Client::new();
     // A long predict runs past the timeout (504); another's client gives up once the engine
     // has its request (giving up on a clock instead raced the admission on a loaded machine:

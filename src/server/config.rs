@@ -98,9 +98,10 @@ pub struct ServeArgs {
     /// a larger frame answers 422 `frame` without being decoded.
     #[arg(long, env = "UNIDWM_MAX_IMAGE_PIXELS", default_value_t = unidwm_runtime::request::DEFAULT_MAX_IMAGE_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_image_pixels: u64,
-    /// Largest frame, in pixels, whose predict or reconstruct is answered: depth, points and
-    /// predicted frames come at the frames' size (6 floats a pixel), so a larger frame answers
-    /// 422 `frames`. Plans take any size.
+    /// Most pixels of maps one predict or reconstruct answers, over all its frames (a
+    /// reconstruct's history, a predict's horizon): depth, points and predicted frames come at
+    /// the frames' size (6 floats a pixel), so a larger answer is refused with 422 `frames`.
+    /// Plans take any size.
     #[arg(long, env = "UNIDWM_MAX_ANSWER_PIXELS", default_value_t = unidwm_runtime::request::DEFAULT_MAX_ANSWER_PIXELS, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_answer_pixels: u64,
     /// Most items (`B`) in one Open Inference Protocol request; more answer 422 `FRAMES`.

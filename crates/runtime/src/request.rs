@@ -65,10 +65,12 @@ impl TaskKind {
     }
 }
 
-/// Pixels per frame that predict and reconstruct answer at by default (`--max-answer-pixels`):
-/// they answer at the size the frames arrived in, and each pixel of an answer holds 6 floats
-/// (depth, points, their confidences), so the request chooses the answer's memory: 1 MiP
-/// (1280 x 720 fits) is 24 MiB of floats per frame before encoding.
+/// Pixels of maps one predict or reconstruct answers at most by default
+/// (`--max-answer-pixels`), over all its frames (the history's for a reconstruct, the horizon's
+/// for a predict): maps come at the size the frames arrived in, 6 floats a pixel (depth, points,
+/// their confidences), so the request's frame size, frame count and horizon choose the answer's
+/// memory. 1 MiP is 24 MiB of floats before encoding: 4 frames of 512 x 512, or one of 1280 x
+/// 720.
 pub const DEFAULT_MAX_ANSWER_PIXELS: u64 = 1 << 20;
 
 /// Pixels per frame accepted by default (`--max-image-pixels`): a 32-megapixel frame, four
@@ -84,7 +86,7 @@ pub struct ModelLimits {
     pub input_size: (usize, usize),
     /// Width x height of one frame, checked from the image header before decoding.
     pub max_image_pixels: u64,
-    /// Width x height of the frames whose predict or reconstruct is answered at their size.
+    /// Pixels of maps one predict or reconstruct may answer, over all its frames.
     pub max_answer_pixels: u64,
 }
 
@@ -255,19 +257,28 @@ impl History {
     }
 
     /// `(height, width)` of the frames, depth and point maps that a predict or reconstruct of
-    /// this history answers with: the size the frames arrived in, refused beyond
-    /// [`ModelLimits::max_answer_pixels`].
+    /// this history answers with: the size the frames arrived in. Refused where one frame of it
+    /// is over [`ModelLimits::max_answer_pixels`].
     pub fn answer_size(&self) -> Result<(usize, usize), RequestError> {
+        self.answer_size_for(1)
+    }
+
+    /// [`History::answer_size`] for an answer of `frames` frames, refused where their pixels
+    /// together are over [`ModelLimits::max_answer_pixels`]. Frames no larger than the model's
+    /// working size are never refused: their maps cost what the model's own do.
+    pub fn answer_size_for(&self, frames: usize) -> Result<(usize, usize), RequestError> {
         let (w, h) = self.source_size();
-        let pixels = u64::from(w) * u64::from(h);
-        if pixels > self.max_answer_pixels {
-            let (model_h, model_w) = self.frames[0].size();
+        let (model_h, model_w) = self.frames[0].size();
+        let frame_pixels = u64::from(w) * u64::from(h);
+        let pixels = (frames as u64).saturating_mul(frame_pixels);
+        if frame_pixels > (model_h * model_w) as u64 && pixels > self.max_answer_pixels {
             return Err(RequestError::unacceptable(
                 "frames",
                 format!(
-                    "frames of {w}x{h} ({pixels} pixels): predict and reconstruct answer at the \
-                     frames' size, up to {} pixels a frame here (--max-answer-pixels); send \
-                     smaller frames (the model works at {model_w}x{model_h}; plan takes any size)",
+                    "an answer of {frames} frame(s) of {w}x{h} is {pixels} pixels of maps: \
+                     predict and reconstruct answer at the frames' size, up to {} pixels an \
+                     answer here (--max-answer-pixels); send smaller frames, fewer of them or a \
+                     shorter horizon (the model works at {model_w}x{model_h}; plan takes any size)",
                     self.max_answer_pixels
                 ),
             ));
@@ -334,7 +345,7 @@ pub struct ReconstructRequest {
 
 impl ReconstructRequest {
     pub fn new(history: History) -> Result<Self, RequestError> {
-        history.answer_size()?;
+        history.answer_size_for(history.len())?;
         Ok(Self { history })
     }
 }
@@ -351,7 +362,7 @@ pub struct PredictRequest {
 impl PredictRequest {
     pub fn new(history: History, horizon: usize, sampling: Sampling) -> Result<Self, RequestError> {
         in_range("horizon", horizon as u64, MAX_HORIZON)?;
-        history.answer_size()?;
+        history.answer_size_for(horizon)?;
         Ok(Self {
             history,
             horizon,
@@ -731,6 +742,26 @@ mod tests {
         }
         let plan: PlanRequest = validate(raw(vec![frame(33, 16)]), &limits).unwrap();
         assert!(plan.history.answer_size().is_err());
+        // The budget is the answer's: two frames of half the pixels, or a horizon of two; frames
+        // of the working size are answered whatever the budget.
+        let tiny = ModelLimits {
+            max_answer_pixels: 1,
+            ..limits
+        };
+        let mut r = raw(vec![frame(8, 4), frame(8, 4)]);
+        r.options.horizon = Some(RawNumber::Int(16));
+        let p: PredictRequest = validate(r, &tiny).unwrap();
+        assert_eq!(p.history.answer_size_for(16).unwrap(), (4, 8));
+        let r: ReconstructRequest =
+            validate(raw(vec![frame(16, 16), frame(16, 16)]), &limits).unwrap();
+        assert_eq!(r.history.answer_size().unwrap(), (16, 16));
+        let e = validate::<ReconstructRequest>(raw(vec![frame(17, 16), frame(17, 16)]), &limits)
+            .unwrap_err();
+        assert!(e.message.contains("2 frame(s) of 17x16"), "{}", e.message);
+        let mut r = raw(vec![frame(32, 16)]);
+        r.options.horizon = Some(RawNumber::Int(2));
+        let e = validate::<PredictRequest>(r, &limits).unwrap_err();
+        assert!(e.message.contains("2 frame(s) of 32x16"), "{}", e.message);
     }
 
     #[test]
