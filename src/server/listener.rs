@@ -118,6 +118,22 @@ impl AsyncWrite for LimitedStream {
         Pin::new(&mut self.stream).poll_write(cx, buf)
     }
 
+    // Forwarded, so that hyper sees a vectored transport and queues a body's chunks for
+    // `writev`. Without it hyper copies every body into its connection's write buffer, which
+    // then keeps the capacity of the largest answer the connection ever sent: a soak's 12
+    // keep-alive connections held 210 MiB of it once answers came at the camera's size.
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        Pin::new(&mut self.stream).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.stream.is_write_vectored()
+    }
+
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
         Pin::new(&mut self.stream).poll_flush(cx)
     }
@@ -261,4 +277,35 @@ pub async fn serve(
     drop(close_rx);
     drop(listener);
     close_tx.closed().await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    /// hyper writes bodies with `writev` only through a transport that says it can; through
+    /// one that does not, it copies every body into a buffer that keeps its largest size.
+    #[tokio::test]
+    async fn a_limited_connection_writes_vectored_like_its_socket() {
+        let tcp = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = tcp.local_addr().unwrap();
+        let mut listener = LimitedListener::new(tcp, Arc::new(Semaphore::new(1)));
+        let mut client = TcpStream::connect(addr).await.unwrap();
+        let (mut io, _) = listener.accept().await;
+        assert!(
+            io.stream.is_write_vectored(),
+            "the socket itself writes vectored"
+        );
+        assert!(io.is_write_vectored());
+        let parts = [io::IoSlice::new(b"head "), io::IoSlice::new(b"body")];
+        let mut written = io.write_vectored(&parts).await.unwrap();
+        while written < 9 {
+            written += io.write(&b"head body"[written..]).await.unwrap();
+        }
+        io.shutdown().await.unwrap();
+        let mut got = Vec::new();
+        client.read_to_end(&mut got).await.unwrap();
+        assert_eq!(got, b"head body");
+    }
 }
