@@ -11,7 +11,6 @@ use serde::{Deserialize, Serialize};
 use crate::request::{
     History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
 };
-use crate::resample;
 use unidwm_core::domain::{
     compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
     ORIGIN,
@@ -86,37 +85,6 @@ impl RgbFrame {
 
     pub fn to_image(&self) -> Option<RgbImage> {
         RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
-    }
-
-    /// This frame at `(height, width)` ([`resample::rgb`]).
-    pub fn resampled(self, (height, width): (usize, usize)) -> Self {
-        if (self.height, self.width) == (height, width) {
-            return self;
-        }
-        Self {
-            data: resample::rgb(&self.data, (self.height, self.width), (height, width)),
-            height,
-            width,
-        }
-    }
-}
-
-impl FrameGeometry {
-    /// These maps at `(height, width)` ([`resample::bilinear`]).
-    pub fn resampled(self, size: (usize, usize)) -> Self {
-        let from = (self.height, self.width);
-        if from == size {
-            return self;
-        }
-        let map = |m: &[f32], channels| resample::bilinear(m, from, channels, size);
-        Self {
-            height: size.0,
-            width: size.1,
-            depth: map(&self.depth, 1),
-            depth_conf: map(&self.depth_conf, 1),
-            points: map(&self.points, 3),
-            points_conf: map(&self.points_conf, 1),
-        }
     }
 }
 

@@ -4,6 +4,8 @@
 
 use image::{imageops::FilterType, RgbImage};
 
+use crate::pipeline::{FrameGeometry, RgbFrame};
+
 /// Bilinear resampling of a row-major `[h, w, channels]` map to `[out_h, out_w, channels]`, pixel
 /// centres aligned (PyTorch's `interpolate(mode="bilinear", align_corners=False)` and OpenCV's
 /// `resize`), samples beyond the edge clamped to it. Depth, confidences and points are smooth
@@ -70,6 +72,39 @@ pub fn rgb(data: &[u8], (h, w): (usize, usize), (out_h, out_w): (usize, usize)) 
     let image = RgbImage::from_raw(w as u32, h as u32, data.to_vec())
         .expect("rgb: the image is not h x w x 3");
     image::imageops::resize(&image, out_w as u32, out_h as u32, FilterType::Lanczos3).into_raw()
+}
+
+impl RgbFrame {
+    /// This frame at `(height, width)` ([`rgb`]).
+    pub fn resampled(self, (height, width): (usize, usize)) -> Self {
+        if (self.height, self.width) == (height, width) {
+            return self;
+        }
+        Self {
+            data: rgb(&self.data, (self.height, self.width), (height, width)),
+            height,
+            width,
+        }
+    }
+}
+
+impl FrameGeometry {
+    /// These maps at `(height, width)` ([`bilinear`]).
+    pub fn resampled(self, size: (usize, usize)) -> Self {
+        let from = (self.height, self.width);
+        if from == size {
+            return self;
+        }
+        let map = |m: &[f32], channels| bilinear(m, from, channels, size);
+        Self {
+            height: size.0,
+            width: size.1,
+            depth: map(&self.depth, 1),
+            depth_conf: map(&self.depth_conf, 1),
+            points: map(&self.points, 3),
+            points_conf: map(&self.points_conf, 1),
+        }
+    }
 }
 
 #[cfg(test)]
