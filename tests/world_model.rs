@@ -586,16 +586,26 @@ fn init_save_load_round_trip() {
         loaded.reconstruct(&req.reconstruct()).unwrap(),
         fresh.reconstruct(&req.reconstruct()).unwrap()
     );
-    // The same counts from the directory as from the preset.
-    // (The kernel report's measured speeds differ from run to run: compared apart.)
+    // The same counts from the directory as from the preset. (The kernel report's measured
+    // speeds differ from run to run, and with them what `auto` picks on a busy machine: both
+    // run f32, and the report is compared apart.)
     let counts = |args: &[&str]| -> serde_json::Value {
         let mut v: serde_json::Value = serde_json::from_str(&unidwm(args).stdout).unwrap();
         let report = v.as_object_mut().unwrap().remove("kernels").unwrap();
         assert_eq!(report["self_check"]["passed"], true, "{report}");
         v
     };
-    let from_dir = counts(&["info", "--model", dir.to_str().unwrap()]);
-    assert_eq!(from_dir, counts(&["info", "--preset", "tiny"]));
+    let from_dir = counts(&[
+        "info",
+        "--precision",
+        "f32",
+        "--model",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        from_dir,
+        counts(&["info", "--precision", "f32", "--preset", "tiny"])
+    );
 }
 
 #[test]

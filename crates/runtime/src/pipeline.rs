@@ -327,18 +327,6 @@ impl Pipeline {
     /// Geometry decoder on z `[1, n, T, c]`: one [`FrameGeometry`] per frame. `poses[i]` is
     /// frame i's ego pose in the current ego frame (see [`Pipeline::place_points`]).
     pub fn geometry(&self, z: &Tensor, poses: &[Pose]) -> Result<Vec<FrameGeometry>> {
-        self.geometry_at(z, poses, self.working_size())
-    }
-
-    /// [`Pipeline::geometry`] at `size` `(height, width)`: the decoded maps resampled to it
-    /// before the points are placed, so that with a camera every point is its pixel's depth
-    /// unprojected at that size, as at the working size.
-    pub fn geometry_at(
-        &self,
-        z: &Tensor,
-        poses: &[Pose],
-        size: (usize, usize),
-    ) -> Result<Vec<FrameGeometry>> {
         let n = z.dim(1)?;
         if poses.len() != n {
             return Err(Error::internal(format!(
@@ -350,7 +338,7 @@ impl Pipeline {
             .unplaced_geometry(z)?
             .into_iter()
             .zip(poses)
-            .map(|(geometry, &pose)| self.placed(geometry.resampled(size), pose))
+            .map(|(geometry, &pose)| self.placed(geometry, pose))
             .collect())
     }
 
@@ -397,6 +385,23 @@ impl Pipeline {
     fn placed(&self, mut geometry: FrameGeometry, pose: Pose) -> FrameGeometry {
         self.place_points(&mut geometry, pose);
         geometry
+    }
+
+    /// A frame's unplaced geometry at its answer's `size`, placed at `pose`: the maps resampled
+    /// before the points are placed, so that with a camera every point is its pixel's depth
+    /// unprojected at that size. With a camera the point head's maps are not resampled, since
+    /// the placing replaces them.
+    fn answered(
+        &self,
+        mut geometry: FrameGeometry,
+        size: (usize, usize),
+        pose: Pose,
+    ) -> FrameGeometry {
+        if self.config().camera.is_some() {
+            geometry.points.clear();
+            geometry.points_conf.clear();
+        }
+        self.placed(geometry.resampled(size), pose)
     }
 
     /// RGB decoder on z: images `[1, n, 3, H, W]` in [-1, 1] (unclipped).
@@ -665,7 +670,7 @@ impl Pipeline {
                     frames: frames
                         .by_ref()
                         .take(enc.latent.dim(1)?)
-                        .map(|(g, pose)| self.placed(g.resampled(enc.answer_size), pose))
+                        .map(|(g, pose)| self.answered(g, enc.answer_size, pose))
                         .collect(),
                     ego_poses,
                 })
@@ -735,7 +740,7 @@ impl Pipeline {
                     latent_shape: [t, c],
                     latent: to_vec(z)?,
                     image: image.resampled(enc.answer_size),
-                    geometry: self.placed(geometry.resampled(enc.answer_size), poses[k]),
+                    geometry: self.answered(geometry, enc.answer_size, poses[k]),
                     ego_pose: poses[k],
                 })
             })

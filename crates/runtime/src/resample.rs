@@ -95,7 +95,11 @@ impl FrameGeometry {
         if from == size {
             return self;
         }
-        let map = |m: &[f32], channels| bilinear(m, from, channels, size);
+        // An empty map (one its caller replaces next) stays empty.
+        let map = |m: &[f32], channels| match m.is_empty() {
+            true => Vec::new(),
+            false => bilinear(m, from, channels, size),
+        };
         Self {
             height: size.0,
             width: size.1,
