@@ -149,7 +149,6 @@ pub unsafe fn matmul_packed(
     parallel: bool,
 ) {
     assert!(n <= rhs.n, "rhs has {} columns, {n} asked", rhs.n);
-    let k = rhs.k;
     if m == 0 || n == 0 {
         return;
     }
@@ -163,7 +162,69 @@ pub unsafe fn matmul_packed(
         read_dst,
         alpha,
         beta,
+        addend: Addend::NONE,
     };
+    packed_product(kernel, (m, n), &out, lhs, a_scale, rhs, parallel);
+}
+
+/// `dst = (residual + bias) + lhs rhs` on row-major buffers (`lhs` `m x rhs.k()`, `residual`
+/// and `dst` `m x n`, `bias` `n`; either addend optional), writing every element of `dst`
+/// without reading it: a linear layer's output needs no pass that fills it with its bias or
+/// residual first, and no pass that adds them after.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_packed_sum(
+    kernel: Kernel,
+    (m, n): (usize, usize),
+    dst: &mut [std::mem::MaybeUninit<f32>],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    lhs: &[f32],
+    rhs: &PackedB,
+    parallel: bool,
+) {
+    assert!(
+        dst.len() >= m * n
+            && lhs.len() >= m * rhs.k
+            && bias.is_none_or(|b| b.len() >= n)
+            && residual.is_none_or(|r| r.len() >= m * n),
+        "matmul buffers smaller than their shapes"
+    );
+    assert!(n <= rhs.n, "rhs has {} columns, {n} asked", rhs.n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let out = Out {
+        dst: SendMut(dst.as_mut_ptr() as *mut f32),
+        rs: n as isize,
+        cs: 1,
+        read_dst: false,
+        alpha: 1.0,
+        beta: 1.0,
+        addend: Addend {
+            bias: bias.map_or(std::ptr::null(), <[f32]>::as_ptr),
+            residual: residual.map_or(std::ptr::null(), <[f32]>::as_ptr),
+        },
+    };
+    let lhs = StridedMatrix::new(lhs.as_ptr(), 1, rhs.k as isize);
+    // SAFETY: the asserted sizes make every pointer cover its row-major matrix; `dst`,
+    // borrowed mutably, aliases none of the inputs, and is only written.
+    unsafe { packed_product(kernel, (m, n), &out, lhs, 1.0, rhs, parallel) }
+}
+
+/// The product of [`matmul_packed`] into `out`, the lhs packed (scaled by `a_scale`) here.
+///
+/// # Safety
+/// As for [`matmul_packed`]; `m` and `n` are not 0.
+unsafe fn packed_product(
+    kernel: Kernel,
+    (m, n): (usize, usize),
+    out: &Out,
+    lhs: StridedMatrix<*const f32>,
+    a_scale: f32,
+    rhs: &PackedB,
+    parallel: bool,
+) {
+    let k = rhs.k;
     if k == 0 {
         for i in 0..m {
             for j in 0..n {
@@ -174,10 +235,8 @@ pub unsafe fn matmul_packed(
     }
     let mut a = SCRATCH_A.take();
     pack_a_into(&mut a, m, k, lhs.ptr, lhs.rs, lhs.cs, a_scale, parallel);
-    // dst = dst + lhs rhs (or = lhs rhs): no scaling, so tiles can accumulate in dst.
-    let direct = dst.cs == 1 && beta == 1.0 && (alpha == 1.0 || !read_dst);
     let lhs = Lhs::Packed(&a);
-    run_product(kernel, (m, n), lhs, rhs, &out, direct, parallel);
+    run_product(kernel, (m, n), lhs, rhs, out, parallel);
     SCRATCH_A.set(a);
 }
 
@@ -218,9 +277,10 @@ pub unsafe fn matmul_bf16_rows(
         read_dst,
         alpha: 1.0,
         beta: 1.0,
+        addend: Addend::NONE,
     };
     let lhs = Lhs::Rows(BfRows { ptr: lhs, rs });
-    run_product(kernel, (m, n), lhs, rhs, &out, true, parallel);
+    run_product(kernel, (m, n), lhs, rhs, &out, parallel);
 }
 
 /// Runs the product over its register blocks, in parallel tasks when asked.
@@ -230,10 +290,11 @@ unsafe fn run_product(
     lhs: Lhs<'_>,
     rhs: &PackedB,
     out: &Out,
-    direct: bool,
     parallel: bool,
 ) {
     let (mblocks, nblocks) = (m.div_ceil(MR), n.div_ceil(NR));
+    // No scaling on the way to dst (`dst (+)= lhs rhs`), so whole blocks go straight there.
+    let direct = out.cs == 1 && out.beta == 1.0 && (out.alpha == 1.0 || !out.read_dst);
     let product = Product {
         kernel,
         lhs,
@@ -348,24 +409,29 @@ impl Product<'_> {
             for mb in ti * TASK_M..((ti + 1) * TASK_M).min(self.mblocks) {
                 let ap = self.lhs.panel(mb, kblocks);
                 let (rows, cols) = (MR.min(self.m - mb * MR), NR.min(self.n - nb * NR));
-                // AMX only: the AVX512-BF16 kernel accumulating onto dst itself (a bias and
-                // the earlier kernel rows of a convolution already there) tripled the DC-AE
-                // decoder's error against autocast's (`bf16_accuracy`), where computing the
-                // product alone and adding it after keeps it at autocast's.
-                if self.direct && self.kernel == Kernel::Amx {
-                    let out = self.out;
-                    let d = out
-                        .dst
-                        .get()
-                        .offset((mb * MR) as isize * out.rs + (nb * NR) as isize);
-                    self.block_in_dst(ap, bp, d, rows, cols, c);
-                    continue;
+                let whole = rows == MR && cols == NR;
+                // The AMX tiles accumulate in dst itself, so a product with an addend takes
+                // the scratch block (and the addend on the way out) there.
+                let no_addend =
+                    self.out.addend.bias.is_null() && self.out.addend.residual.is_null();
+                match (self.kernel, self.direct) {
+                    (Kernel::Amx, true) if no_addend => {
+                        let d = self.out.block_ptr(mb * MR, nb * NR);
+                        self.block_in_dst(ap, bp, d, rows, cols, c);
+                    }
+                    (Kernel::Avx512Bf16, true) if whole => {
+                        let sink = self.out.sink(mb * MR, nb * NR);
+                        avx512::block_to(ap, bp, kblocks, c.0.as_mut_ptr(), sink);
+                    }
+                    (Kernel::Amx, _) => {
+                        amx::block(ap, bp, kblocks, &mut c.0);
+                        self.out.store(mb * MR, nb * NR, rows, cols, &c.0);
+                    }
+                    (Kernel::Avx512Bf16, _) => {
+                        avx512::block(ap, bp, kblocks, &mut c.0);
+                        self.out.store(mb * MR, nb * NR, rows, cols, &c.0);
+                    }
                 }
-                match self.kernel {
-                    Kernel::Amx => amx::block(ap, bp, kblocks, &mut c.0),
-                    Kernel::Avx512Bf16 => avx512::block(ap, bp, kblocks, &mut c.0),
-                }
-                self.out.store(mb * MR, nb * NR, rows, cols, &c.0);
             }
         }
     }
@@ -422,7 +488,8 @@ impl Default for Block {
     }
 }
 
-/// Where and how results are written.
+/// Where and how results are written: `dst = alpha * dst + beta * AB` when `read_dst`, else
+/// `dst = addend + beta * AB`.
 struct Out {
     dst: SendMut,
     rs: isize,
@@ -430,23 +497,80 @@ struct Out {
     read_dst: bool,
     alpha: f32,
     beta: f32,
+    addend: Addend,
 }
 
-// SAFETY: `dst` is only written at disjoint blocks by concurrent tasks.
+/// `residual + bias` (either alone, or nothing), what a product is added onto when dst is not
+/// read: the residual laid out as dst, the bias one value per column; null when absent.
+#[derive(Clone, Copy)]
+struct Addend {
+    bias: *const f32,
+    residual: *const f32,
+}
+
+impl Addend {
+    const NONE: Addend = Addend {
+        bias: std::ptr::null(),
+        residual: std::ptr::null(),
+    };
+
+    /// The addend at element offset `at` (of dst's layout) and column `j`; `None` for none,
+    /// so that a product with nothing to add is stored as it is (`-0.0` included).
+    #[inline(always)]
+    unsafe fn at(&self, at: isize, j: usize) -> Option<f32> {
+        match (self.residual.is_null(), self.bias.is_null()) {
+            (true, true) => None,
+            (true, false) => Some(*self.bias.add(j)),
+            (false, true) => Some(*self.residual.offset(at)),
+            (false, false) => Some(*self.residual.offset(at) + *self.bias.add(j)),
+        }
+    }
+}
+
+// SAFETY: `dst` is only written at disjoint blocks by concurrent tasks; the addend is only read.
 unsafe impl Sync for Out {}
 
 impl Out {
     #[inline(always)]
     unsafe fn write(&self, i: usize, j: usize, acc: f32) {
-        let d = self
-            .dst
-            .get()
-            .offset(i as isize * self.rs + j as isize * self.cs);
+        let at = i as isize * self.rs + j as isize * self.cs;
+        let d = self.dst.get().offset(at);
         *d = if self.read_dst {
             self.alpha * *d + self.beta * acc
         } else {
-            self.beta * acc
+            match self.addend.at(at, j) {
+                Some(e) => e + self.beta * acc,
+                None => self.beta * acc,
+            }
         };
+    }
+
+    /// dst's element `(i, j)`.
+    unsafe fn block_ptr(&self, i: usize, j: usize) -> *mut f32 {
+        self.dst
+            .get()
+            .offset(i as isize * self.rs + j as isize * self.cs)
+    }
+
+    /// The AVX512-BF16 kernel's sink for the whole block at `(i, j)` of a direct product.
+    unsafe fn sink(&self, i: usize, j: usize) -> avx512::Sink {
+        let at = i as isize * self.rs + j as isize;
+        let addend = self.addend;
+        avx512::Sink {
+            d: self.dst.get().offset(at),
+            stride: self.rs,
+            read_dst: self.read_dst,
+            bias: if addend.bias.is_null() {
+                addend.bias
+            } else {
+                addend.bias.add(j)
+            },
+            residual: if addend.residual.is_null() {
+                addend.residual
+            } else {
+                addend.residual.offset(at)
+            },
+        }
     }
 
     /// Writes the top-left `rows x cols` of block `c` at `(i0, j0)`.
@@ -466,8 +590,14 @@ impl Out {
                         .iter_mut()
                         .zip(acc)
                         .for_each(|(d, a)| *d = alpha * *d + beta * a));
-                } else {
+                } else if self.addend.bias.is_null() && self.addend.residual.is_null() {
                     with_best_simd!(d.iter_mut().zip(acc).for_each(|(d, a)| *d = beta * a));
+                } else {
+                    let row = (i0 + r) as isize * self.rs + j0 as isize;
+                    for (c, (d, a)) in d.iter_mut().zip(acc).enumerate() {
+                        let e = self.addend.at(row + c as isize, j0 + c).unwrap_or(0.0);
+                        *d = e + beta * a;
+                    }
                 }
             } else {
                 for (c, a) in acc.iter().enumerate() {

@@ -7,8 +7,8 @@ use rayon::prelude::*;
 use crate::simd::with_best_simd;
 
 use super::{expand, fused};
-use crate::bf16::gemm::matmul_packed_row_major;
-use crate::bf16::{Compute, PackedB, PackedCache};
+use crate::bf16::gemm::matmul_packed_sum;
+use crate::bf16::{Compute, Kernel, PackedB, PackedCache};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
 
 /// `y = x W^T + b` as one GEMM that accumulates onto the bias (no separate broadcast pass).
@@ -47,56 +47,19 @@ fn linear_cpu(
     let dims = xl.shape().dims();
     let in_features = *dims.last().unwrap_or(&0);
     let rows = xl.shape().elem_count() / in_features.max(1);
-    let dst = output_onto(onto, rows, out_features)?;
-    let mut dst = dst;
-    let read_dst = !matches!(onto, Accumulate::Nothing);
-    match (rows > 0 && out_features > 0, op.compute) {
-        (false, _) => {}
-        (true, Compute::Bf16(kernel)) => {
-            let pack = || vec![PackedB::from_linear_weight(w, out_features, in_features)];
-            let per_call;
-            let packed = match &op.cache {
-                Some(cache) => &cache.get_or_pack(pack)[0],
-                None => {
-                    per_call = pack();
-                    &per_call[0]
-                }
-            };
-            matmul_packed_row_major(
-                kernel,
-                (rows, out_features),
-                &mut dst,
-                read_dst,
-                x,
-                packed,
-                true,
-            );
+    check_addend(onto, rows, out_features)?;
+    let dst = match op.compute {
+        _ if rows == 0 || out_features == 0 => Vec::new(),
+        Compute::Bf16(kernel) => {
+            bf16_linear(op, kernel, (rows, in_features, out_features), x, w, onto)
         }
-        (true, Compute::F32) => {
-            // `gemm` takes dot-product paths for tiny problems (one row, or rows x out <=
-            // 256), which sum in another order than its main kernel. Padding the rows keeps
-            // every call on the main kernel, so a row's result does not depend on how many
-            // rows are batched with it (the server batches requests).
-            let padded_rows = rows.max(2).max(256 / out_features + 1);
-            if padded_rows > rows {
-                let mut x_padded = vec![0f32; padded_rows * in_features];
-                x_padded[..x.len()].copy_from_slice(x);
-                let mut dst_padded = vec![0f32; padded_rows * out_features];
-                dst_padded[..dst.len()].copy_from_slice(&dst);
-                f32_linear_gemm(
-                    (padded_rows, in_features, out_features),
-                    &x_padded,
-                    w,
-                    &mut dst_padded,
-                    read_dst,
-                );
-                let used = dst.len();
-                dst.copy_from_slice(&dst_padded[..used]);
-            } else {
-                f32_linear_gemm((rows, in_features, out_features), x, w, &mut dst, read_dst);
-            }
+        Compute::F32 => {
+            let mut dst = output_onto(onto, rows, out_features);
+            let read_dst = !matches!(onto, Accumulate::Nothing);
+            f32_linear((rows, in_features, out_features), x, w, &mut dst, read_dst);
+            dst
         }
-    }
+    };
     let mut out_dims = dims.to_vec();
     *out_dims
         .last_mut()
@@ -104,21 +67,107 @@ fn linear_cpu(
     Ok((CpuStorage::F32(dst), Shape::from_dims(&out_dims)))
 }
 
-/// The output buffer, holding what the product is added onto: zeros (which the product
-/// overwrites), the bias in every row, or the residual plus the bias. The latter two are
-/// written into fresh memory rather than over zeros: zeroing a buffer only to overwrite it was
-/// a pass of its own (2-3 % of a bf16 DINOv3 forward, as `memset`).
-fn output_onto(onto: Accumulate, rows: usize, out_features: usize) -> CResult<Vec<f32>> {
-    let len = rows * out_features;
+/// Fails unless the bias has `out_features` values and the residual `rows x out_features`.
+fn check_addend(onto: Accumulate, rows: usize, out_features: usize) -> CResult<()> {
     let (bias, residual) = match onto {
-        Accumulate::Nothing => return Ok(vec![0f32; len]),
+        Accumulate::Nothing => (None, None),
         Accumulate::Bias(b) => (Some(b), None),
         Accumulate::Residual(r, b) => (b, Some(r)),
     };
-    if bias.is_some_and(|b| b.len() != out_features) || residual.is_some_and(|r| r.len() != len) {
+    if bias.is_some_and(|b| b.len() != out_features)
+        || residual.is_some_and(|r| r.len() != rows * out_features)
+    {
         candle_core::bail!(
             "linear: bias or residual of the wrong size for a [{rows}, {out_features}] output"
         );
+    }
+    Ok(())
+}
+
+/// `x W^T (+ residual + bias)` under bf16, the weight packed once in the op's cache (or per
+/// call without one). The GEMM adds the bias and residual to each finished block as it
+/// writes it, so the output is written once and never read.
+fn bf16_linear(
+    op: &LinearOp,
+    kernel: Kernel,
+    (rows, in_features, out_features): (usize, usize, usize),
+    x: &[f32],
+    w: &[f32],
+    onto: Accumulate,
+) -> Vec<f32> {
+    let pack = || vec![PackedB::from_linear_weight(w, out_features, in_features)];
+    let per_call;
+    let packed = match &op.cache {
+        Some(cache) => &cache.get_or_pack(pack)[0],
+        None => {
+            per_call = pack();
+            &per_call[0]
+        }
+    };
+    let (bias, residual) = match onto {
+        Accumulate::Nothing => (None, None),
+        Accumulate::Bias(b) => (Some(b), None),
+        Accumulate::Residual(r, b) => (b, Some(r)),
+    };
+    let len = rows * out_features;
+    let mut dst: Vec<f32> = Vec::with_capacity(len);
+    let spare = &mut dst.spare_capacity_mut()[..len];
+    matmul_packed_sum(
+        kernel,
+        (rows, out_features),
+        spare,
+        bias,
+        residual,
+        x,
+        packed,
+        true,
+    );
+    // SAFETY: `matmul_packed_sum` writes every element of its `rows x out_features` output.
+    unsafe { dst.set_len(len) };
+    dst
+}
+
+/// `dst (+)= x W^T` in f32, through `gemm`'s main kernel at any row count.
+fn f32_linear(
+    (rows, in_features, out_features): (usize, usize, usize),
+    x: &[f32],
+    w: &[f32],
+    dst: &mut [f32],
+    read_dst: bool,
+) {
+    // `gemm` takes dot-product paths for tiny problems (one row, or rows x out <= 256), which
+    // sum in another order than its main kernel. Padding the rows keeps every call on the
+    // main kernel, so a row's result does not depend on how many rows are batched with it
+    // (the server batches requests).
+    let padded_rows = rows.max(2).max(256 / out_features + 1);
+    if padded_rows > rows {
+        let mut x_padded = vec![0f32; padded_rows * in_features];
+        x_padded[..x.len()].copy_from_slice(x);
+        let mut dst_padded = vec![0f32; padded_rows * out_features];
+        dst_padded[..dst.len()].copy_from_slice(dst);
+        f32_linear_gemm(
+            (padded_rows, in_features, out_features),
+            &x_padded,
+            w,
+            &mut dst_padded,
+            read_dst,
+        );
+        let used = dst.len();
+        dst.copy_from_slice(&dst_padded[..used]);
+    } else {
+        f32_linear_gemm((rows, in_features, out_features), x, w, dst, read_dst);
+    }
+}
+
+/// The f32 output buffer, holding what the product is added onto: zeros (which the product
+/// overwrites), the bias in every row, or the residual plus the bias (sizes checked by
+/// [`check_addend`]). The latter two are written into fresh memory rather than over zeros:
+/// zeroing a buffer only to overwrite it was a pass of its own (2-3 % of a DINOv3 forward, as
+/// `memset`).
+fn output_onto(onto: Accumulate, rows: usize, out_features: usize) -> Vec<f32> {
+    let len = rows * out_features;
+    if matches!(onto, Accumulate::Nothing) {
+        return vec![0f32; len];
     }
     let rows_per_task = (CHUNK / out_features.max(1)).max(1);
     let mut dst: Vec<f32> = Vec::with_capacity(len);
@@ -150,9 +199,9 @@ fn output_onto(onto: Accumulate, rows: usize, out_features: usize) -> CResult<Ve
             }),
     }
     // SAFETY: every one of the `len` elements was written above (the bias has `out_features`
-    // values and the residual `len`, checked at the top).
+    // values and the residual `len`, checked by `check_addend`).
     unsafe { dst.set_len(len) };
-    Ok(dst)
+    dst
 }
 
 /// `dst (+)= x W^T` in f32 with `gemm`: `x` is `rows x in`, `w` is `[out, in]` and `dst` is

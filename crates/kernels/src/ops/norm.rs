@@ -25,20 +25,27 @@ impl F32Kernel<3> for LayerNormOp {
     ) -> CResult<(CpuStorage, Shape)> {
         let dim = weight.len();
         let eps = self.eps;
-        let mut dst = vec![0f32; x.len()];
+        if dim == 0 || !x.len().is_multiple_of(dim) {
+            candle_core::bail!("layer norm: {} values are not rows of {dim}", x.len());
+        }
+        // Written into fresh memory, not over zeros: zeroing it first was a pass of its own.
+        let mut dst: Vec<f32> = Vec::with_capacity(x.len());
         let rows_per_task = (CHUNK / dim).max(1);
         x.par_chunks(rows_per_task * dim)
-            .zip(dst.par_chunks_mut(rows_per_task * dim))
+            .zip(dst.spare_capacity_mut()[..x.len()].par_chunks_mut(rows_per_task * dim))
             .for_each(|(xs, ds)| {
                 with_best_simd!(
                     for (row, out) in xs.chunks_exact(dim).zip(ds.chunks_exact_mut(dim)) {
                         let (mean, inv_std) = row_stats(row, eps);
                         for (((o, v), w), b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
-                            *o = ((v - mean) * inv_std).mul_add(*w, *b);
+                            o.write(((v - mean) * inv_std).mul_add(*w, *b));
                         }
                     }
                 )
             });
+        // SAFETY: the rows above cover all `x.len()` elements (a whole number of rows of
+        // `dim`, checked first), each written once.
+        unsafe { dst.set_len(x.len()) };
         Ok((CpuStorage::F32(dst), l1.shape().clone()))
     }
 }

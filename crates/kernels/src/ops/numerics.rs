@@ -30,41 +30,51 @@ pub fn fast_exp(x: f32) -> f32 {
 pub(super) fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
     let n = row.len() as f32;
     let mean = lane_sum(row) / n;
-    let mut var_lanes = [0f32; 16];
-    for chunk in row.chunks(16) {
-        for (l, v) in var_lanes.iter_mut().zip(chunk) {
-            let c = v - mean;
-            *l = c.mul_add(c, *l);
-        }
-    }
+    // Padding the tail with the mean adds exact zeros to the lanes it falls in.
+    let var_lanes = fold_lanes(row, 0.0, mean, |l, v| {
+        let c = v - mean;
+        c.mul_add(c, l)
+    });
     let var = var_lanes.iter().sum::<f32>() / n;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// Folds `xs` into 16 lanes from `init`, element `i` into lane `i % 16`, with the last
+/// partial chunk padded by `pad` (a value `f` leaves a lane unchanged with). The lanes stay in
+/// registers: folding the tail element by element into an array kept them in memory, and the
+/// vector stores and scalar reloads between them took most of a softmax row's time.
+#[inline(always)]
+fn fold_lanes(xs: &[f32], init: f32, pad: f32, f: impl Fn(f32, f32) -> f32) -> [f32; 16] {
+    let mut lanes = [init; 16];
+    let chunks = xs.chunks_exact(16);
+    let mut tail = [pad; 16];
+    tail[..chunks.remainder().len()].copy_from_slice(chunks.remainder());
+    for chunk in chunks {
+        for (l, v) in lanes.iter_mut().zip(chunk) {
+            *l = f(*l, *v);
+        }
+    }
+    for (l, v) in lanes.iter_mut().zip(&tail) {
+        *l = f(*l, *v);
+    }
+    lanes
 }
 
 /// Sum in 16 independent lanes (vectorises, and is closer to PyTorch's pairwise-style sums
 /// than a single running total).
 #[inline(always)]
 pub(super) fn lane_sum(xs: &[f32]) -> f32 {
-    let mut lanes = [0f32; 16];
-    for chunk in xs.chunks(16) {
-        for (l, v) in lanes.iter_mut().zip(chunk) {
-            *l += v;
-        }
-    }
-    lanes.iter().sum()
+    fold_lanes(xs, 0.0, 0.0, |l, v| l + v).iter().sum()
 }
 
 /// Maximum in 16 independent lanes (a single running max does not vectorise); the same value
 /// as a sequential fold.
 #[inline(always)]
 pub(super) fn lane_max(xs: &[f32]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; 16];
-    for chunk in xs.chunks(16) {
-        for (l, v) in lanes.iter_mut().zip(chunk) {
-            *l = l.max(*v);
-        }
-    }
-    lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+    fold_lanes(xs, f32::NEG_INFINITY, f32::NEG_INFINITY, f32::max)
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max)
 }
 
 /// Softmax in place over the first `visible` entries of `row` (the keys a query sees), the

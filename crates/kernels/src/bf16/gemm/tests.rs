@@ -177,6 +177,8 @@ fn ragged_strided_and_transposed_shapes_match_f64() {
         (67, 70, 100),
         (130, 290, 65),
         (16, 16, 768),
+        // Whole blocks over several k chunks (8 blocks of 32 a chunk).
+        (64, 64, 600),
     ];
     each_compute(
         "ragged_strided_and_transposed_shapes_match_f64",
@@ -225,6 +227,49 @@ fn a_rows_result_does_not_depend_on_the_rows_beside_it() {
             };
             let (alone, together) = (run(29), run(58));
             assert_eq!(alone[..], together[..29 * out_f], "{kernel:?}");
+        },
+    );
+}
+
+/// `matmul_packed_sum` is the plain product with its addends added after, bit for bit, in
+/// whole blocks (written by the kernel) and edge ones (through the scratch block) alike, and a
+/// row's result does not depend on the rows beside it.
+#[test]
+fn a_sum_is_the_product_plus_its_addends_added_after() {
+    let (n, k) = (70, 300);
+    let x = values(64 * k, 6);
+    let w = values(n * k, 7);
+    let bias = values(n, 8);
+    let residual = values(64 * n, 9);
+    let packed = PackedB::from_linear_weight(&w, n, k);
+    each_kernel(
+        "a_sum_is_the_product_plus_its_addends_added_after",
+        |kernel| {
+            let sum = |m: usize, bias: Option<&[f32]>, residual: Option<&[f32]>| {
+                let mut y = vec![std::mem::MaybeUninit::new(f32::NAN); m * n];
+                matmul_packed_sum(kernel, (m, n), &mut y, bias, residual, &x, &packed, true);
+                y.iter()
+                    .map(|v| unsafe { v.assume_init() })
+                    .collect::<Vec<f32>>()
+            };
+            let mut product = vec![0f32; 64 * n];
+            matmul_packed_row_major(kernel, (64, n), &mut product, false, &x, &packed, true);
+            assert_eq!(sum(64, None, None), product, "{kernel:?}: no addend");
+            let with_bias: Vec<f32> = (0..64 * n).map(|i| bias[i % n] + product[i]).collect();
+            assert_eq!(sum(64, Some(&bias), None), with_bias, "{kernel:?}: bias");
+            let with_residual: Vec<f32> = (0..64 * n).map(|i| residual[i] + product[i]).collect();
+            assert_eq!(
+                sum(64, None, Some(&residual)),
+                with_residual,
+                "{kernel:?}: residual"
+            );
+            let with_both: Vec<f32> = (0..64 * n)
+                .map(|i| (residual[i] + bias[i % n]) + product[i])
+                .collect();
+            let both = sum(64, Some(&bias), Some(&residual));
+            assert_eq!(both, with_both, "{kernel:?}: residual and bias");
+            let alone = sum(29, Some(&bias), Some(&residual));
+            assert_eq!(alone[..], both[..29 * n], "{kernel:?}: 29 rows alone");
         },
     );
 }
