@@ -9,9 +9,10 @@ batch and times, in this one run, on the same folder and input:
   and `bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation; said not to run on a CPU
   without them);
 
-and prints each median and each of ours as a ratio to PyTorch's fastest setting.
+each setting once a round, and prints each median over the rounds and each of ours as the median
+of its ratios to PyTorch's fastest setting in the same round.
 
-  cargo build --release && python tools/bench_dinov3.py [--iters 5]
+  cargo build --release && python tools/bench_dinov3.py [--iters 5] [--rounds 3]
 """
 
 import argparse
@@ -34,6 +35,7 @@ OUT = os.path.join(ROOT, "tools", "out")
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--iters", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--unidwm", default=os.path.join(ROOT, "target", "release", "unidwm"))
     args = parser.parse_args()
@@ -60,12 +62,11 @@ def main() -> None:
         return statistics.median(times)
 
     sdpa = DINOv3ViTModel.from_pretrained(model_dir, attn_implementation="sdpa").eval()
-    torch_times = {
-        "f32 eager": torch_median(model, False),
-        "f32 SDPA": torch_median(sdpa, False),
-        "bf16 autocast + SDPA": torch_median(sdpa, True),
+    torch_settings = {
+        "f32 eager": (model, False),
+        "f32 SDPA": (sdpa, False),
+        "bf16 autocast + SDPA": (sdpa, True),
     }
-    del model, sdpa
 
     def ours(precision):
         out = subprocess.run(
@@ -77,19 +78,45 @@ def main() -> None:
             return None, out.stderr.strip().splitlines()[-1:]
         return json.loads(out.stdout), None
 
-    fastest = min(torch_times, key=torch_times.get)
+    # Every setting once a round, ours right after PyTorch's: the host's load drifts by 2-4x
+    # over minutes, so each ratio is taken within its round and the ratios' median reported.
+    torch_rounds = {name: [] for name in torch_settings}
+    our_rounds = {p: [] for p in PRECISIONS}
+    kernels, errors = {}, {}
+    for _ in range(args.rounds):
+        for name, (m, autocast) in torch_settings.items():
+            torch_rounds[name].append(torch_median(m, autocast))
+        for precision in PRECISIONS:
+            report, error = ours(precision)
+            if report is None:
+                errors[precision] = error
+                continue
+            kernels[precision] = report["kernel"]
+            our_rounds[precision].append(report["median_s"])
+    del model, sdpa
+    print_report(args, torch_rounds, our_rounds, kernels, errors)
+
+
+PRECISIONS = ("auto", "f32", "bf16")
+
+
+def print_report(args, torch_rounds, our_rounds, kernels, errors) -> None:
+    """Medians over the rounds, and each of ours against PyTorch's fastest in the same round."""
+    medians = {name: statistics.median(ts) for name, ts in torch_rounds.items()}
+    fastest = min(medians, key=medians.get)
     print(f"DINOv3 ViT-B/16, batch {args.batch} x 3 x 224 x 384, {torch.get_num_threads()} threads, "
-          f"median of {args.iters}; PyTorch {torch.__version__}")
-    for name, t in torch_times.items():
+          f"median of {args.iters} per round, {args.rounds} rounds; PyTorch {torch.__version__}")
+    for name, t in medians.items():
         print(f"  PyTorch {name}: {t:.3f} s" + ("  (fastest)" if name == fastest else ""))
-    for precision in ("auto", "f32", "bf16"):
-        report, error = ours(precision)
-        if report is None:
-            print(f"  unidwm --precision {precision}: not run here ({' '.join(error)})")
+    for precision in PRECISIONS:
+        if precision in errors:
+            print(f"  unidwm --precision {precision}: not run here ({' '.join(errors[precision])})")
             continue
-        ratio = report["median_s"] / torch_times[fastest]
-        print(f"  unidwm --precision {precision} ({report['kernel']}): {report['median_s']:.3f} s, "
-              f"{ratio:.2f}x PyTorch's fastest ({fastest})")
+        times = our_rounds[precision]
+        ratios = [ours / min(torch_rounds[n][i] for n in torch_rounds) for i, ours in enumerate(times)]
+        print(f"  unidwm --precision {precision} ({kernels[precision]}): "
+              f"{statistics.median(times):.3f} s, {statistics.median(ratios):.2f}x PyTorch's fastest "
+              f"of the same round (rounds: {', '.join(f'{r:.2f}' for r in ratios)})")
 
 
 if __name__ == "__main__":

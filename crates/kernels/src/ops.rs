@@ -23,7 +23,8 @@ pub use attention::{attention, packed_attention, packed_self_attention, rope_suf
 pub use elementwise::{add, glu_silu, Unary};
 pub use expand::expand;
 pub use linear::{
-    gemm_parallelism, linear, linear_cached, linear_residual, linear_residual_cached,
+    gemm_parallelism, linear, linear_activated, linear_cached, linear_residual,
+    linear_residual_cached,
 };
 pub use norm::{channel_affine, layer_norm, rms_norm};
 pub use numerics::fast_exp;

@@ -122,7 +122,7 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = Unary::GeluTanh.forward(&self.fc1.forward(x)?)?;
+        let h = self.fc1.forward_activated(x, Unary::GeluTanh)?;
         Ok(self.fc2.forward(&h)?)
     }
 }
@@ -279,7 +279,7 @@ impl TimestepEmbedder {
     pub fn forward(&self, t: &[f32], device: &Device) -> Result<Tensor> {
         let scaled: Vec<f32> = t.iter().map(|t| t * 1000.0).collect();
         let f = sincos_embedding(&scaled, TIMESTEP_FREQ_DIM, device)?;
-        let h = Unary::Silu.forward(&self.fc1.forward(&f)?)?;
+        let h = self.fc1.forward_activated(&f, Unary::Silu)?;
         Ok(self.fc2.forward(&h)?)
     }
 }

@@ -95,7 +95,7 @@ impl DynamicEncoder {
     /// Eq. 6: `z = concat(static tokens, MLP(ego status))`. `static_tokens`: `[B, n, l, c]`;
     /// `ego_status`: `[B, n, 8]`. Returns `[B, n, l + 1, c]` (the ego token last).
     pub fn tokens(&self, static_tokens: &Tensor, ego_status: &Tensor) -> Result<Tensor> {
-        let h = Unary::Silu.forward(&self.ego_fc1.forward(ego_status)?)?;
+        let h = self.ego_fc1.forward_activated(ego_status, Unary::Silu)?;
         let ego = self.ego_fc2.forward(&h)?.unsqueeze(2)?;
         Ok(Tensor::cat(&[static_tokens, &ego], 2)?)
     }

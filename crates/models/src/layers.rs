@@ -66,6 +66,18 @@ impl Linear {
         self.compute
     }
 
+    /// `act(x W^T + b)`, the activation fused into the GEMM ([`ops::linear_activated`]).
+    pub fn forward_activated(&self, x: &Tensor, act: Unary) -> candle_core::Result<Tensor> {
+        ops::linear_activated(
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            act,
+            self.compute,
+            Some(&self.packed),
+        )
+    }
+
     /// `residual + x W^T + b` in one GEMM pass ([`ops::linear_residual`]).
     pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
         ops::linear_residual_cached(
@@ -172,6 +184,11 @@ impl Activation {
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         self.0.forward(x)
+    }
+
+    /// The kernel that computes it.
+    pub fn unary(&self) -> Unary {
+        self.0
     }
 }
 

@@ -33,10 +33,26 @@ use crate::simd::with_best_simd;
 pub use self::layout::{from_bf16, to_bf16};
 pub use self::pack::{round_into, PackedB};
 
-/// Register blocks per parallel task: 4 x 8 blocks = 128 rows x 256 columns, so a task's
-/// A panels and B panels stay in L2 while it sweeps them.
+/// Register blocks per parallel task: up to 4 x 8 blocks = 128 rows x 256 columns. A task
+/// sweeps its B panels one by one, each over all its A panels, so those A panels and one B
+/// panel must stay in L2 together ([`task_rows`]).
 const TASK_M: usize = 4;
 const TASK_N: usize = 8;
+
+/// L2 bytes a task's panels may take: well under the 1 MiB per core of the CPUs this runs on
+/// (the packing buffers and the output rows need the rest).
+const TASK_L2_BYTES: usize = 640 * 1024;
+
+/// Register blocks of rows per task for `kblocks` k blocks: as many A panels as fit in
+/// [`TASK_L2_BYTES`] beside one B panel (a panel is 2 KiB per k block), at most [`TASK_M`].
+/// DINOv3's MLP down projection (k = 3072, 192 KiB panels) ran at 0.8x the speed of its up
+/// projection with 4: the four A panels and the B panel overflowed L2.
+fn task_rows(kblocks: usize) -> usize {
+    let panel = kblocks * LINES * std::mem::size_of::<Line>();
+    (TASK_L2_BYTES / panel.max(1))
+        .saturating_sub(1)
+        .clamp(1, TASK_M)
+}
 
 /// A GEMM's operand or result: a strided f32 matrix, element `(i, j)` at
 /// `ptr + i * rs + j * cs` (strides in elements).
@@ -163,21 +179,22 @@ pub unsafe fn matmul_packed(
         alpha,
         beta,
         addend: Addend::NONE,
+        post: None,
     };
     packed_product(kernel, (m, n), &out, lhs, a_scale, rhs, parallel);
 }
 
-/// `dst = (residual + bias) + lhs rhs` on row-major buffers (`lhs` `m x rhs.k()`, `residual`
-/// and `dst` `m x n`, `bias` `n`; either addend optional), writing every element of `dst`
-/// without reading it: a linear layer's output needs no pass that fills it with its bias or
-/// residual first, and no pass that adds them after.
+/// `dst = post((residual + bias) + lhs rhs)` on row-major buffers (`lhs` `m x rhs.k()`,
+/// `residual` and `dst` `m x n`, `bias` `n`; either addend and `post` optional), writing every
+/// element of `dst` without reading it: a linear layer's output needs no pass that fills it
+/// with its bias or residual first, no pass that adds them after, and none for its activation.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_packed_sum(
     kernel: Kernel,
     (m, n): (usize, usize),
     dst: &mut [std::mem::MaybeUninit<f32>],
-    bias: Option<&[f32]>,
-    residual: Option<&[f32]>,
+    (bias, residual): (Option<&[f32]>, Option<&[f32]>),
+    post: Option<RowPost<'_>>,
     lhs: &[f32],
     rhs: &PackedB,
     parallel: bool,
@@ -204,6 +221,7 @@ pub fn matmul_packed_sum(
             bias: bias.map_or(std::ptr::null(), <[f32]>::as_ptr),
             residual: residual.map_or(std::ptr::null(), <[f32]>::as_ptr),
         },
+        post,
     };
     let lhs = StridedMatrix::new(lhs.as_ptr(), 1, rhs.k as isize);
     // SAFETY: the asserted sizes make every pointer cover its row-major matrix; `dst`,
@@ -218,7 +236,7 @@ pub fn matmul_packed_sum(
 unsafe fn packed_product(
     kernel: Kernel,
     (m, n): (usize, usize),
-    out: &Out,
+    out: &Out<'_>,
     lhs: StridedMatrix<*const f32>,
     a_scale: f32,
     rhs: &PackedB,
@@ -278,6 +296,7 @@ pub unsafe fn matmul_bf16_rows(
         alpha: 1.0,
         beta: 1.0,
         addend: Addend::NONE,
+        post: None,
     };
     let lhs = Lhs::Rows(BfRows { ptr: lhs, rs });
     run_product(kernel, (m, n), lhs, rhs, &out, parallel);
@@ -289,7 +308,7 @@ unsafe fn run_product(
     (m, n): (usize, usize),
     lhs: Lhs<'_>,
     rhs: &PackedB,
-    out: &Out,
+    out: &Out<'_>,
     parallel: bool,
 ) {
     let (mblocks, nblocks) = (m.div_ceil(MR), n.div_ceil(NR));
@@ -305,10 +324,11 @@ unsafe fn run_product(
         mblocks,
         nblocks,
         task_cols: nblocks.div_ceil(TASK_N),
+        task_m: task_rows(rhs.kblocks()),
         direct,
         out,
     };
-    let tasks = mblocks.div_ceil(TASK_M) * product.task_cols;
+    let tasks = mblocks.div_ceil(product.task_m) * product.task_cols;
     if parallel && tasks > 1 {
         (0..tasks)
             .into_par_iter()
@@ -378,7 +398,7 @@ pub fn matmul_packed_row_major(
     unsafe { matmul_packed(kernel, m, n, dst, read_dst, lhs, rhs, 1.0, 1.0, parallel) }
 }
 
-/// One product `lhs rhs` over packed panels, split into tasks of `TASK_M x TASK_N` register
+/// One product `lhs rhs` over packed panels, split into tasks of `task_m x TASK_N` register
 /// blocks (row-major over a grid `task_cols` wide).
 struct Product<'a> {
     kernel: Kernel,
@@ -390,9 +410,11 @@ struct Product<'a> {
     mblocks: usize,
     nblocks: usize,
     task_cols: usize,
+    /// Register blocks of rows per task ([`task_rows`]).
+    task_m: usize,
     /// The results need no scaling on the way to dst (see [`matmul_packed`]).
     direct: bool,
-    out: &'a Out,
+    out: &'a Out<'a>,
 }
 
 impl Product<'_> {
@@ -406,7 +428,7 @@ impl Product<'_> {
         let _tiles = (self.kernel == Kernel::Amx).then(amx::Tiles::configure);
         for nb in tj * TASK_N..((tj + 1) * TASK_N).min(self.nblocks) {
             let bp = self.rhs.lines[nb * kblocks * LINES..].as_ptr();
-            for mb in ti * TASK_M..((ti + 1) * TASK_M).min(self.mblocks) {
+            for mb in ti * self.task_m..((ti + 1) * self.task_m).min(self.mblocks) {
                 let ap = self.lhs.panel(mb, kblocks);
                 let (rows, cols) = (MR.min(self.m - mb * MR), NR.min(self.n - nb * NR));
                 let whole = rows == MR && cols == NR;
@@ -433,6 +455,23 @@ impl Product<'_> {
                     }
                 }
             }
+        }
+        if let Some(post) = self.out.post {
+            self.post_task(post, ti, tj);
+        }
+    }
+
+    /// Runs `post` on each row of task `(ti, tj)`'s output, all of whose blocks are final.
+    ///
+    /// # Safety
+    /// As for [`Product::run_task`]; the output is row-major (`cs` = 1).
+    unsafe fn post_task(&self, post: RowPost<'_>, ti: usize, tj: usize) {
+        debug_assert_eq!(self.out.cs, 1, "a post-op needs a row-major output");
+        let rows = ti * self.task_m * MR..((ti + 1) * self.task_m * MR).min(self.m);
+        let cols = tj * TASK_N * NR..((tj + 1) * TASK_N * NR).min(self.n);
+        for i in rows {
+            let row = self.out.block_ptr(i, cols.start);
+            post(std::slice::from_raw_parts_mut(row, cols.len()));
         }
     }
 
@@ -490,7 +529,7 @@ impl Default for Block {
 
 /// Where and how results are written: `dst = alpha * dst + beta * AB` when `read_dst`, else
 /// `dst = addend + beta * AB`.
-struct Out {
+struct Out<'p> {
     dst: SendMut,
     rs: isize,
     cs: isize,
@@ -498,7 +537,15 @@ struct Out {
     alpha: f32,
     beta: f32,
     addend: Addend,
+    /// Applied to each row of each task's output once its values are final (an activation;
+    /// row-major products only).
+    post: Option<RowPost<'p>>,
 }
+
+/// A function over finished output values, run by each task on each of its rows (up to 256
+/// values, hot in L2) once its blocks are written: an activation fused into its linear layer.
+/// Per block row (32 values) the call itself cost more than the pass it saved.
+pub type RowPost<'p> = &'p (dyn Fn(&mut [f32]) + Sync);
 
 /// `residual + bias` (either alone, or nothing), what a product is added onto when dst is not
 /// read: the residual laid out as dst, the bias one value per column; null when absent.
@@ -528,9 +575,9 @@ impl Addend {
 }
 
 // SAFETY: `dst` is only written at disjoint blocks by concurrent tasks; the addend is only read.
-unsafe impl Sync for Out {}
+unsafe impl Sync for Out<'_> {}
 
-impl Out {
+impl Out<'_> {
     #[inline(always)]
     unsafe fn write(&self, i: usize, j: usize, acc: f32) {
         let at = i as isize * self.rs + j as isize * self.cs;

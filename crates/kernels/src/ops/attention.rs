@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use crate::simd::with_best_simd;
 
-use super::numerics::softmax_visible;
+use super::numerics::softmax_numerators;
 use crate::bf16::{self, Compute, StridedMatrix};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
 
@@ -33,8 +33,8 @@ impl F32Kernel<3> for AttentionOp {
         let mut out = vec![0f32; batch * t * dv];
         let (scale, causal) = (self.scale, self.causal);
         out.par_chunks_mut(t * dv).enumerate().for_each_init(
-            || vec![0f32; t * s],
-            |scores, (bi, o)| {
+            || (vec![0f32; t * s], vec![0f32; t]),
+            |(scores, inv_sums), (bi, o)| {
                 let qb = &q[bi * t * d..(bi + 1) * t * d];
                 let kb = &k[bi * s * d..(bi + 1) * s * d];
                 let vb = &v[bi * s * dv..(bi + 1) * s * dv];
@@ -57,7 +57,7 @@ impl F32Kernel<3> for AttentionOp {
                 with_best_simd!(for (i, row) in scores.chunks_exact_mut(s).enumerate() {
                     // Query i sees keys up to i + (s - t) when causal.
                     let visible = if causal { (i + 1 + s - t).min(s) } else { s };
-                    softmax_visible(row, visible);
+                    inv_sums[i] = softmax_numerators(row, visible);
                 });
                 // SAFETY: as above.
                 unsafe {
@@ -75,6 +75,8 @@ impl F32Kernel<3> for AttentionOp {
                         gemm::Parallelism::None,
                     );
                 }
+                // SAFETY: `o` is this task's t x dv block.
+                unsafe { normalise_rows(o.as_mut_ptr(), dv, dv, inv_sums) };
             },
         );
         let mut out_dims = qd.to_vec();
@@ -194,11 +196,15 @@ impl F32Kernel<3> for PackedSelfAttentionOp {
                 t - self.prefix
             );
         }
-        let mut out = vec![0f32; b * t * d];
+        // Every element is written below (each head's t x hd block of every batch), so the
+        // output is not zeroed first.
+        let mut out: Vec<f32> = Vec::with_capacity(b * t * d);
         let out_ptr = SendPtr(out.as_mut_ptr());
-        (0..b * h).into_par_iter().for_each_init(
-            || (vec![0f32; t * hd], vec![0f32; t * hd], vec![0f32; t * t]),
-            |(q, k, scores), task| {
+        (0..b * h).into_par_iter().for_each(|task| {
+            with_scratch(2 * t * hd + t * t + t, |scratch| {
+                let (q, rest) = scratch.split_at_mut(t * hd);
+                let (k, rest) = rest.split_at_mut(t * hd);
+                let (scores, inv_sums) = rest.split_at_mut(t * t);
                 let (bi, hi) = (task / h, task % h);
                 let base = bi * t * d3;
                 for r in 0..t {
@@ -226,11 +232,11 @@ impl F32Kernel<3> for PackedSelfAttentionOp {
                 }
                 let causal = self.causal;
                 with_best_simd!(for (i, row) in scores.chunks_exact_mut(t).enumerate() {
-                    softmax_visible(row, if causal { i + 1 } else { t });
+                    inv_sums[i] = softmax_numerators(row, if causal { i + 1 } else { t });
                 });
                 // SAFETY: v is read in place with row stride 3D; this task alone writes the
                 // [t, hd] block of `out` at rows of batch bi, columns of head hi.
-                unsafe {
+                let rows = unsafe {
                     let v = qkv.as_ptr().add(base + 2 * d + hi * hd);
                     let dst = { out_ptr }.0.add(bi * t * d + hi * hd);
                     bf16::matmul(
@@ -246,11 +252,49 @@ impl F32Kernel<3> for PackedSelfAttentionOp {
                         1.0,
                         gemm::Parallelism::None,
                     );
-                }
-            },
-        );
+                    dst
+                };
+                // SAFETY: the t rows of hd values at `rows`, d apart, are this task's block,
+                // written by the product above.
+                unsafe { normalise_rows(rows, d, hd, inv_sums) };
+            })
+        });
+        // SAFETY: the b x h tasks wrote every element (see above).
+        unsafe { out.set_len(b * t * d) };
         Ok((CpuStorage::F32(out), Shape::from_dims(&[b, t, d])))
     }
+}
+
+/// Scales row `i`, the `width` values at `first + i * stride`, by `inv_sums[i]`: the softmax
+/// normalisation of [`softmax_numerators`], on attention's output.
+///
+/// # Safety
+/// Each of the `inv_sums.len()` rows is initialised and written by no one else meanwhile
+/// (the memory between them may be another task's).
+#[inline(always)]
+unsafe fn normalise_rows(first: *mut f32, stride: usize, width: usize, inv_sums: &[f32]) {
+    for (i, inv) in inv_sums.iter().enumerate() {
+        let row = std::slice::from_raw_parts_mut(first.add(i * stride), width);
+        row.iter_mut().for_each(|x| *x *= inv);
+    }
+}
+
+thread_local! {
+    /// Per-thread working memory of [`PackedSelfAttentionOp`]: zeroed once when it grows, not
+    /// allocated and zeroed for every head (465 KiB of scores for DINOv3's 341 tokens).
+    static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's scratch of at least `len` values (taken, not borrowed, as a
+/// rayon worker may start another head inside `f`).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut scratch = SCRATCH.take();
+    if scratch.len() < len {
+        scratch.resize(len, 0.0);
+    }
+    let result = f(&mut scratch[..len]);
+    SCRATCH.set(scratch);
+    result
 }
 
 /// Applies rotate-half rotary embeddings to the last `P` tokens of `x` (`[B, H, T, d]`), leaving

@@ -87,6 +87,25 @@ impl Unary {
         })
     }
 
+    /// The function over `xs` in place, 16 lanes at a time. A GEMM calls it on each finished
+    /// row of 32: a plain loop, vectorised 64 wide, ran such short rows in its scalar tail.
+    pub(crate) fn apply_in_place(self, xs: &mut [f32]) {
+        #[inline(always)]
+        fn lanes(xs: &mut [f32], f: impl Fn(f32) -> f32) {
+            let mut chunks = xs.chunks_exact_mut(16);
+            for chunk in &mut chunks {
+                chunk.iter_mut().for_each(|x| *x = f(*x));
+            }
+            chunks.into_remainder().iter_mut().for_each(|x| *x = f(*x));
+        }
+        with_best_simd!(match self {
+            Unary::GeluErf => lanes(xs, gelu_erf_scalar),
+            Unary::GeluTanh => lanes(xs, gelu_tanh_scalar),
+            Unary::Silu => lanes(xs, silu_scalar),
+            Unary::Relu => lanes(xs, |x| x.max(0.0)),
+        })
+    }
+
     /// The same function composed from Candle operations.
     pub(crate) fn reference(self, x: &Tensor) -> CResult<Tensor> {
         match self {

@@ -6,8 +6,8 @@ use rayon::prelude::*;
 
 use crate::simd::with_best_simd;
 
-use super::{expand, fused};
-use crate::bf16::gemm::matmul_packed_sum;
+use super::{expand, fused, Unary};
+use crate::bf16::gemm::{matmul_packed_sum, RowPost};
 use crate::bf16::{Compute, Kernel, PackedB, PackedCache};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
 
@@ -16,6 +16,8 @@ use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
 struct LinearOp {
     compute: Compute,
     cache: Option<PackedCache>,
+    /// An activation applied to the output (inference only: the op has no backward with it).
+    act: Option<Unary>,
 }
 
 impl LinearOp {
@@ -23,6 +25,7 @@ impl LinearOp {
         Self {
             compute,
             cache: cache.cloned(),
+            act: None,
         }
     }
 }
@@ -57,6 +60,10 @@ fn linear_cpu(
             let mut dst = output_onto(onto, rows, out_features);
             let read_dst = !matches!(onto, Accumulate::Nothing);
             f32_linear((rows, in_features, out_features), x, w, &mut dst, read_dst);
+            if let Some(act) = op.act {
+                dst.par_chunks_mut(CHUNK)
+                    .for_each(|chunk| act.apply_in_place(chunk));
+            }
             dst
         }
     };
@@ -84,9 +91,9 @@ fn check_addend(onto: Accumulate, rows: usize, out_features: usize) -> CResult<(
     Ok(())
 }
 
-/// `x W^T (+ residual + bias)` under bf16, the weight packed once in the op's cache (or per
-/// call without one). The GEMM adds the bias and residual to each finished block as it
-/// writes it, so the output is written once and never read.
+/// `act(x W^T (+ residual + bias))` under bf16, the weight packed once in the op's cache (or
+/// per call without one). The GEMM adds the bias and residual to each finished block, and
+/// applies the activation, as it writes it, so the output is written once and never read.
 fn bf16_linear(
     op: &LinearOp,
     kernel: Kernel,
@@ -112,12 +119,17 @@ fn bf16_linear(
     let len = rows * out_features;
     let mut dst: Vec<f32> = Vec::with_capacity(len);
     let spare = &mut dst.spare_capacity_mut()[..len];
+    let act = op
+        .act
+        .map(|act| move |row: &mut [f32]| act.apply_in_place(row));
+    let post = act.as_ref().map(|f| f as RowPost<'_>);
+    let addends = (bias, residual);
     matmul_packed_sum(
         kernel,
         (rows, out_features),
         spare,
-        bias,
-        residual,
+        addends,
+        post,
         x,
         packed,
         true,
@@ -350,6 +362,34 @@ pub fn linear_cached(
         let mut out_dims = dims;
         *out_dims.last_mut().expect("rank >= 1") = weight.dim(0)?;
         y.reshape(out_dims)
+    }
+}
+
+/// `act(x W^T + b)`, the activation fused into the GEMM's writes under bf16 and run over the
+/// output in place under f32: no second pass over memory, no second buffer. Inference only;
+/// with gradients (training) it is the composition of [`linear_cached`] and `act`.
+pub fn linear_activated(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    act: Unary,
+    compute: Compute,
+    cache: Option<&PackedCache>,
+) -> CResult<Tensor> {
+    let mut all = vec![x, weight];
+    all.extend(bias);
+    if !fast_path(&all) {
+        return act.forward(&linear_cached(x, weight, bias, compute, cache)?);
+    }
+    let x = x.contiguous()?;
+    let weight = weight.contiguous()?;
+    let op = LinearOp {
+        act: Some(act),
+        ..LinearOp::new(compute, cache)
+    };
+    match bias {
+        Some(b) => x.apply_op3_no_bwd(&weight, &b.contiguous()?, &KernelOp(op)),
+        None => x.apply_op2_no_bwd(&weight, &KernelOp(op)),
     }
 }
 

@@ -88,3 +88,29 @@ pub(super) fn softmax_visible(row: &mut [f32], visible: usize) {
     let inv = 1.0 / lane_sum(kept);
     kept.iter_mut().for_each(|x| *x *= inv);
 }
+
+/// Softmax's numerators in place: `exp(x - max)` over the first `visible` entries of `row`
+/// (the keys a query sees), the rest set to zero; returns `1 / sum`, the normalisation left to
+/// the caller. Attention applies it to the product with v (`t x dv` values) rather than to the
+/// scores (`t x s`), and sums as it exponentiates: two passes over a row where
+/// [`softmax_visible`] makes four.
+#[inline(always)]
+pub(super) fn softmax_numerators(row: &mut [f32], visible: usize) -> f32 {
+    let (kept, masked) = row.split_at_mut(visible);
+    masked.iter_mut().for_each(|x| *x = 0.0);
+    let max = lane_max(kept);
+    // Element i into lane i % 16, as `lane_sum` adds them.
+    let mut lanes = [0f32; 16];
+    let mut chunks = kept.chunks_exact_mut(16);
+    for chunk in &mut chunks {
+        for (l, x) in lanes.iter_mut().zip(chunk.iter_mut()) {
+            *x = fast_exp(*x - max);
+            *l += *x;
+        }
+    }
+    for (l, x) in lanes.iter_mut().zip(chunks.into_remainder()) {
+        *x = fast_exp(*x - max);
+        *l += *x;
+    }
+    1.0 / lanes.iter().sum::<f32>()
+}

@@ -302,3 +302,35 @@ fn glu_silu_and_add_match_compositions() {
     let y = randn(&[4, 2, 18], 16);
     assert!(max_abs_diff(&add(&x, &y).unwrap(), &(&x + &y).unwrap()) < 1e-6);
 }
+
+/// The activation fused into a linear layer's writes is the layer and then the activation,
+/// bit for bit, on every compute path, with and without a bias, over whole and edge blocks.
+#[test]
+fn an_activated_linear_is_the_linear_then_its_activation() {
+    let x = randn(&[70, 300], 21);
+    let w = randn(&[45, 300], 22);
+    let b = randn(&[45], 23);
+    crate::testing::each_compute(
+        "an_activated_linear_is_the_linear_then_its_activation",
+        |compute| {
+            for act in [Unary::GeluErf, Unary::GeluTanh, Unary::Silu, Unary::Relu] {
+                for bias in [Some(&b), None] {
+                    let fused = linear_activated(&x, &w, bias, act, compute, None).unwrap();
+                    let composed = act
+                        .forward(&linear_cached(&x, &w, bias, compute, None).unwrap())
+                        .unwrap();
+                    let bits = |t: &Tensor| -> Vec<u32> {
+                        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                        v.iter().map(|v| v.to_bits()).collect()
+                    };
+                    assert_eq!(
+                        bits(&fused),
+                        bits(&composed),
+                        "{compute} {act:?} bias {}",
+                        bias.is_some()
+                    );
+                }
+            }
+        },
+    );
+}

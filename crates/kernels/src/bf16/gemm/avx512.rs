@@ -91,15 +91,21 @@ unsafe fn pass(
         let ap = a
             .ptr
             .offset(kb as isize * a.kblock + (g * 8) as isize * a.row);
+        // One pointer per row, each stepped on its own: addressing row r as `ap + r * row`
+        // made one serial chain of seven adds per k pair, as long as its 16 products.
+        let rows: [*const i32; 8] =
+            std::array::from_fn(|r| ap.offset(r as isize * a.row) as *const i32);
         let bp = b.add(kb * 32) as *const __m512i;
-        for kp in 0..16 {
-            let b0: __m512bh = std::mem::transmute(_mm512_load_si512(bp.add(kp)));
-            let b1: __m512bh = std::mem::transmute(_mm512_load_si512(bp.add(16 + kp)));
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let pair = (ap.offset(r as isize * a.row) as *const i32).add(kp);
-                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair.read_unaligned()));
-                acc[0] = _mm512_dpbf16_ps(acc[0], av, b0);
-                acc[1] = _mm512_dpbf16_ps(acc[1], av, b1);
+        for kq in 0..4 {
+            for kp in 4 * kq..4 * kq + 4 {
+                let b0: __m512bh = std::mem::transmute(_mm512_load_si512(bp.add(kp)));
+                let b1: __m512bh = std::mem::transmute(_mm512_load_si512(bp.add(16 + kp)));
+                for (acc, row) in acc.iter_mut().zip(rows) {
+                    let pair = row.add(kp).read_unaligned();
+                    let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+                    acc[0] = _mm512_dpbf16_ps(acc[0], av, b0);
+                    acc[1] = _mm512_dpbf16_ps(acc[1], av, b1);
+                }
             }
         }
     }
@@ -131,8 +137,17 @@ unsafe fn finish(acc: &Acc, sink: Sink, r0: usize) {
             _mm512_storeu_ps(d, _mm512_add_ps(_mm512_loadu_ps(d), acc[0]));
             _mm512_storeu_ps(d.add(16), _mm512_add_ps(_mm512_loadu_ps(d.add(16)), acc[1]));
         }
-        return;
+    } else {
+        finish_sum(acc, sink, r0);
     }
+}
+
+/// [`finish`] when dst is not read: `addend + AB`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn finish_sum(acc: &Acc, sink: Sink, r0: usize) {
+    use std::arch::x86_64::*;
+    let at = |r: usize| (r0 + r) as isize * sink.stride;
     let bias = (!sink.bias.is_null()).then(|| {
         [
             _mm512_loadu_ps(sink.bias),

@@ -247,7 +247,8 @@ fn a_sum_is_the_product_plus_its_addends_added_after() {
         |kernel| {
             let sum = |m: usize, bias: Option<&[f32]>, residual: Option<&[f32]>| {
                 let mut y = vec![std::mem::MaybeUninit::new(f32::NAN); m * n];
-                matmul_packed_sum(kernel, (m, n), &mut y, bias, residual, &x, &packed, true);
+                let addends = (bias, residual);
+                matmul_packed_sum(kernel, (m, n), &mut y, addends, None, &x, &packed, true);
                 y.iter()
                     .map(|v| unsafe { v.assume_init() })
                     .collect::<Vec<f32>>()
