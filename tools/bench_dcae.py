@@ -44,6 +44,9 @@ def main() -> None:
     parser.add_argument("--unidwm", default=os.path.join(ROOT, "target", "release", "unidwm"))
     parser.add_argument("--depthwise-bench",
                         default=os.path.join(ROOT, "target", "release", "examples", "depthwise_bench"))
+    parser.add_argument("--no-autocast", action="store_true",
+                        help="skip PyTorch's bf16 autocast (minutes per call on a CPU without "
+                             "bf16 instructions, where it is far the slowest); said in the output")
     args = parser.parse_args()
 
     model_dir = os.path.join(OUT, "dc-ae-f32c32-in-1.0-random")
@@ -61,7 +64,8 @@ def main() -> None:
         return latent, enc, dec
 
     latent, torch_enc, torch_dec = torch_times(False)
-    _, torch_enc16, torch_dec16 = torch_times(True)
+    if not args.no_autocast:
+        _, torch_enc16, torch_dec16 = torch_times(True)
     del model
 
     def ours(precision):
@@ -77,14 +81,18 @@ def main() -> None:
 
     print(f"DC-AE f32c32-in-1.0, encoder {tuple(pixels.shape)} -> decoder {tuple(latent.shape)}, "
           f"{torch.get_num_threads()} threads, median of {args.iters}; PyTorch {torch.__version__}")
-    theirs = {"encoder": {"f32 eager": torch_enc, "bf16 autocast": torch_enc16},
-              "decoder": {"f32 eager": torch_dec, "bf16 autocast": torch_dec16}}
+    theirs = {"encoder": {"f32 eager": torch_enc}, "decoder": {"f32 eager": torch_dec}}
+    if args.no_autocast:
+        print("  PyTorch bf16 autocast: skipped (--no-autocast)")
+    else:
+        theirs["encoder"]["bf16 autocast"] = torch_enc16
+        theirs["decoder"]["bf16 autocast"] = torch_dec16
+    results = {precision: ours(precision) for precision in ("auto", "f32", "bf16")}
     for part, times in theirs.items():
         fastest = min(times, key=times.get)
         for name, t in times.items():
             print(f"  {part}: PyTorch {name} {t:.3f} s" + ("  (fastest)" if name == fastest else ""))
-        for precision in ("auto", "f32", "bf16"):
-            result = ours(precision)
+        for precision, result in results.items():
             if result is None:
                 print(f"  {part}: unidwm --precision {precision}: not run here (no bf16 kernel)")
                 continue

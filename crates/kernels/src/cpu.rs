@@ -20,6 +20,19 @@ impl SendPtr {
     }
 }
 
+/// [`SendPtr`] for bf16 outputs.
+#[derive(Clone, Copy)]
+pub(crate) struct SendU16(pub(crate) *mut u16);
+// SAFETY: as for `SendPtr`.
+unsafe impl Send for SendU16 {}
+unsafe impl Sync for SendU16 {}
+
+impl SendU16 {
+    pub(crate) fn get(self) -> *mut u16 {
+        self.0
+    }
+}
+
 pub(crate) type CResult<T> = candle_core::Result<T>;
 
 /// Whether the fast CPU kernels apply: every tensor on the CPU, f32, and not tracked for
@@ -40,6 +53,20 @@ pub(crate) fn f32_slice<'a>(
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
         None => candle_core::bail!("{what} must be contiguous"),
+    }
+}
+
+/// Runs `f` on the elements of `t` (made contiguous), an f32 CPU tensor.
+pub(crate) fn with_f32<R>(
+    t: &Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32]) -> CResult<R>,
+) -> CResult<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(cpu) => f(f32_slice(cpu, layout, what)?),
+        _ => candle_core::bail!("{what} must be on the CPU"),
     }
 }
 

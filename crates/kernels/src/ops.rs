@@ -13,6 +13,7 @@ mod elementwise;
 mod expand;
 pub mod fused;
 mod linear;
+mod mlp;
 mod norm;
 mod numerics;
 mod sana_attention;
@@ -26,6 +27,7 @@ pub use linear::{
     gemm_parallelism, linear, linear_activated, linear_cached, linear_residual,
     linear_residual_cached,
 };
+pub use mlp::{mlp_residual, MlpLinear};
 pub use norm::{channel_affine, layer_norm, rms_norm};
 pub use numerics::fast_exp;
 pub use sana_attention::{sana_attention, sana_attention_reference};

@@ -125,6 +125,17 @@ impl Mlp {
         let h = self.fc1.forward_activated(x, Unary::GeluTanh)?;
         Ok(self.fc2.forward(&h)?)
     }
+
+    /// `residual + mlp(x)` in one op ([`layers::mlp_residual`]).
+    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        Ok(layers::mlp_residual(
+            &self.fc1,
+            Unary::GeluTanh,
+            &self.fc2,
+            x,
+            residual,
+        )?)
+    }
 }
 
 /// Pre-LN transformer block: `x + attn(norm1(x))`, then `x + mlp(norm2(x))`.
@@ -148,7 +159,7 @@ impl Block {
     /// `x`: `[..., S, D]`, attending along `S`.
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         let x = (x + self.attn.forward(&self.norm1.forward(x)?, causal)?)?;
-        Ok((&x + self.mlp.forward(&self.norm2.forward(&x)?)?)?)
+        self.mlp.forward_residual(&self.norm2.forward(&x)?, &x)
     }
 }
 

@@ -258,14 +258,20 @@ impl Mlp {
 
     /// `residual + layer_scale * mlp(x)`.
     fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        if !self.gated {
+            let (up, down) = (&self.input, &self.down_proj_scaled);
+            return Ok(layers::mlp_residual(
+                up,
+                self.act.unary(),
+                down,
+                x,
+                residual,
+            )?);
+        }
         let h = self.input.forward(x)?;
-        let h = if self.gated {
-            let gate = h.narrow(D::Minus1, 0, self.inter)?;
-            let up = h.narrow(D::Minus1, self.inter, self.inter)?;
-            (self.act.forward(&gate)? * up)?
-        } else {
-            self.act.forward(&h)?
-        };
+        let gate = h.narrow(D::Minus1, 0, self.inter)?;
+        let up = h.narrow(D::Minus1, self.inter, self.inter)?;
+        let h = (self.act.forward(&gate)? * up)?;
         Ok(self.down_proj_scaled.forward_residual(&h, residual)?)
     }
 }

@@ -78,6 +78,15 @@ impl Linear {
         )
     }
 
+    /// The layer as one of an MLP's two ([`mlp_residual`]).
+    fn mlp_part(&self) -> ops::MlpLinear<'_> {
+        ops::MlpLinear {
+            weight: &self.weight,
+            bias: self.bias.as_ref(),
+            cache: Some(&self.packed),
+        }
+    }
+
     /// `residual + x W^T + b` in one GEMM pass ([`ops::linear_residual`]).
     pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
         ops::linear_residual_cached(
@@ -89,6 +98,19 @@ impl Linear {
             Some(&self.packed),
         )
     }
+}
+
+/// `residual + down(act(up(x)))`, an MLP and its residual in one op ([`ops::mlp_residual`]):
+/// under bf16 the hidden goes from one GEMM to the next in bf16, never packed again. Runs at
+/// `up`'s precision.
+pub fn mlp_residual(
+    up: &Linear,
+    act: Unary,
+    down: &Linear,
+    x: &Tensor,
+    residual: &Tensor,
+) -> candle_core::Result<Tensor> {
+    ops::mlp_residual(x, up.mlp_part(), act, down.mlp_part(), residual, up.compute)
 }
 
 impl Module for Linear {

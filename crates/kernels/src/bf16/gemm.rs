@@ -10,7 +10,9 @@
 //!   layout `tdpbf16ps` expects for its B operand (and one `vdpbf16ps` operand per line).
 //!
 //! Ragged edges are zero-padded in the packed copies, so the kernels only ever see whole
-//! 32 x 32 x 32 blocks; results are written back through a 32 x 32 f32 scratch block.
+//! 32 x 32 x 32 blocks. Whole blocks of a product with no scaling go straight to dst, the
+//! bias or residual added on the way (AVX512-BF16) or accumulated in dst itself (AMX); edge
+//! blocks and scaled products are written back through a 32 x 32 f32 scratch block.
 //!
 //! Submodules: `layout` (the line and block sizes, bf16 conversion), `pack` (both sides into
 //! that layout), `amx` and `avx512` (the two block kernels). This file drives them: it splits
@@ -31,7 +33,7 @@ use super::precision::{Compute, Kernel};
 use crate::simd::with_best_simd;
 
 pub use self::layout::{from_bf16, to_bf16};
-pub use self::pack::{round_into, PackedB};
+pub use self::pack::{round_into, round_into_uninit, PackedB};
 
 /// Register blocks per parallel task: up to 4 x 8 blocks = 128 rows x 256 columns. A task
 /// sweeps its B panels one by one, each over all its A panels, so those A panels and one B
@@ -184,6 +186,16 @@ pub unsafe fn matmul_packed(
     packed_product(kernel, (m, n), &out, lhs, a_scale, rhs, parallel);
 }
 
+/// The lhs of [`matmul_packed_sum`], row-major `m x rhs.k()`: f32 rows, packed to bf16 for
+/// the call, or rows already in bf16 (an earlier product's [`RowPost`] wrote them), read
+/// where they lie. The bf16 rows need `k` a multiple of 32 and whole panels of 32 rows
+/// (`m` rounded up; the padding rows' results are discarded).
+#[derive(Clone, Copy)]
+pub enum RowsIn<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
+}
+
 /// `dst = post((residual + bias) + lhs rhs)` on row-major buffers (`lhs` `m x rhs.k()`,
 /// `residual` and `dst` `m x n`, `bias` `n`; either addend and `post` optional), writing every
 /// element of `dst` without reading it: a linear layer's output needs no pass that fills it
@@ -195,16 +207,21 @@ pub fn matmul_packed_sum(
     dst: &mut [std::mem::MaybeUninit<f32>],
     (bias, residual): (Option<&[f32]>, Option<&[f32]>),
     post: Option<RowPost<'_>>,
-    lhs: &[f32],
+    lhs: RowsIn<'_>,
     rhs: &PackedB,
     parallel: bool,
 ) {
+    let k = rhs.k;
+    let lhs_fits = match lhs {
+        RowsIn::F32(x) => x.len() >= m * k,
+        RowsIn::Bf16(x) => k.is_multiple_of(KB) && x.len() >= m.next_multiple_of(MR) * k,
+    };
     assert!(
         dst.len() >= m * n
-            && lhs.len() >= m * rhs.k
+            && lhs_fits
             && bias.is_none_or(|b| b.len() >= n)
             && residual.is_none_or(|r| r.len() >= m * n),
-        "matmul buffers smaller than their shapes"
+        "matmul buffers smaller than their shapes (or bf16 rows not whole blocks and panels)"
     );
     assert!(n <= rhs.n, "rhs has {} columns, {n} asked", rhs.n);
     if m == 0 || n == 0 {
@@ -223,10 +240,33 @@ pub fn matmul_packed_sum(
         },
         post,
     };
-    let lhs = StridedMatrix::new(lhs.as_ptr(), 1, rhs.k as isize);
-    // SAFETY: the asserted sizes make every pointer cover its row-major matrix; `dst`,
-    // borrowed mutably, aliases none of the inputs, and is only written.
-    unsafe { packed_product(kernel, (m, n), &out, lhs, 1.0, rhs, parallel) }
+    // SAFETY: the asserted sizes make every pointer cover its row-major matrix (bf16 rows
+    // up to whole panels); `dst`, borrowed mutably, aliases none of the inputs, and is only
+    // written.
+    unsafe {
+        match lhs {
+            RowsIn::F32(x) => {
+                let x = StridedMatrix::new(x.as_ptr(), 1, k as isize);
+                packed_product(kernel, (m, n), &out, x, 1.0, rhs, parallel)
+            }
+            RowsIn::Bf16(_) if k == 0 => packed_product(
+                kernel,
+                (m, n),
+                &out,
+                StridedMatrix::new(std::ptr::null(), 1, 0),
+                1.0,
+                rhs,
+                parallel,
+            ),
+            RowsIn::Bf16(x) => {
+                let rows = Lhs::Rows(BfRows {
+                    ptr: x.as_ptr(),
+                    rs: k as isize,
+                });
+                run_product(kernel, (m, n), rows, rhs, &out, parallel)
+            }
+        }
+    }
 }
 
 /// The product of [`matmul_packed`] into `out`, the lhs packed (scaled by `a_scale`) here.
@@ -247,6 +287,9 @@ unsafe fn packed_product(
         for i in 0..m {
             for j in 0..n {
                 out.write(i, j, 0.0);
+            }
+            if let Some(post) = out.post {
+                post(i, 0, std::slice::from_raw_parts_mut(out.block_ptr(i, 0), n));
             }
         }
         return;
@@ -471,7 +514,11 @@ impl Product<'_> {
         let cols = tj * TASK_N * NR..((tj + 1) * TASK_N * NR).min(self.n);
         for i in rows {
             let row = self.out.block_ptr(i, cols.start);
-            post(std::slice::from_raw_parts_mut(row, cols.len()));
+            post(
+                i,
+                cols.start,
+                std::slice::from_raw_parts_mut(row, cols.len()),
+            );
         }
     }
 
@@ -543,9 +590,11 @@ struct Out<'p> {
 }
 
 /// A function over finished output values, run by each task on each of its rows (up to 256
-/// values, hot in L2) once its blocks are written: an activation fused into its linear layer.
-/// Per block row (32 values) the call itself cost more than the pass it saved.
-pub type RowPost<'p> = &'p (dyn Fn(&mut [f32]) + Sync);
+/// values, hot in L2) once its blocks are written: an activation fused into its linear layer,
+/// or the rounding of its output to bf16 for the next product. It gets the row, the first
+/// column and the values `(i, j0..j0 + len)`. Per block row (32 values) the call itself cost
+/// more than the pass it saved.
+pub type RowPost<'p> = &'p (dyn Fn(usize, usize, &mut [f32]) + Sync);
 
 /// `residual + bias` (either alone, or nothing), what a product is added onto when dst is not
 /// read: the residual laid out as dst, the bias one value per column; null when absent.

@@ -28,4 +28,9 @@ impl PackedCache {
     pub fn get_or_pack(&self, pack: impl FnOnce() -> Vec<PackedB>) -> &[PackedB] {
         self.0.get_or_init(pack)
     }
+
+    /// The packed weights, if packed already.
+    pub fn get(&self) -> Option<&[PackedB]> {
+        self.0.get().map(Vec::as_slice)
+    }
 }

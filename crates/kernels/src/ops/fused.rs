@@ -16,7 +16,7 @@
 //! The composed forms in [`crate::ops`] and `unidwm_models::blocks` stay the reference: the
 //! tests check these gradients against them.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::simd::with_best_simd;
@@ -24,7 +24,7 @@ use crate::simd::with_best_simd;
 use super::expand::{sum_mid, Blocks};
 use super::numerics::{row_stats, softmax_visible};
 use crate::bf16::{self, Compute, StridedMatrix};
-use crate::cpu::{f32_slice, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
+use crate::cpu::{f32_slice, with_f32, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
 
 /// Rows per parallel task of the row-wise kernels.
 const ROWS_PER_TASK: usize = 64;
@@ -43,16 +43,6 @@ pub fn runs_on(tensors: &[&Tensor]) -> bool {
     tensors
         .iter()
         .all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32)
-}
-
-/// Runs `f` on the elements of `t` (made contiguous), an f32 CPU tensor.
-fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> CResult<R>) -> CResult<R> {
-    let t = t.contiguous()?;
-    let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        Storage::Cpu(cpu) => f(f32_slice(cpu, layout, what)?),
-        _ => candle_core::bail!("{what} must be on the CPU"),
-    }
 }
 
 fn tensor(data: Vec<f32>, shape: &Shape) -> CResult<Tensor> {

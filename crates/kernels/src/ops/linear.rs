@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use crate::simd::with_best_simd;
 
 use super::{expand, fused, Unary};
-use crate::bf16::gemm::{matmul_packed_sum, RowPost};
+use crate::bf16::gemm::{matmul_packed_sum, RowPost, RowsIn};
 use crate::bf16::{Compute, Kernel, PackedB, PackedCache};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
 
@@ -37,6 +37,17 @@ enum Accumulate<'a> {
     Bias(&'a [f32]),
     /// A residual stream (same shape as the output), plus the bias if any.
     Residual(&'a [f32], Option<&'a [f32]>),
+}
+
+impl<'a> Accumulate<'a> {
+    /// The bias and the residual, each if any.
+    fn bias_and_residual(self) -> (Option<&'a [f32]>, Option<&'a [f32]>) {
+        match self {
+            Accumulate::Nothing => (None, None),
+            Accumulate::Bias(b) => (Some(b), None),
+            Accumulate::Residual(r, b) => (b, Some(r)),
+        }
+    }
 }
 
 fn linear_cpu(
@@ -76,11 +87,7 @@ fn linear_cpu(
 
 /// Fails unless the bias has `out_features` values and the residual `rows x out_features`.
 fn check_addend(onto: Accumulate, rows: usize, out_features: usize) -> CResult<()> {
-    let (bias, residual) = match onto {
-        Accumulate::Nothing => (None, None),
-        Accumulate::Bias(b) => (Some(b), None),
-        Accumulate::Residual(r, b) => (b, Some(r)),
-    };
+    let (bias, residual) = onto.bias_and_residual();
     if bias.is_some_and(|b| b.len() != out_features)
         || residual.is_some_and(|r| r.len() != rows * out_features)
     {
@@ -111,17 +118,13 @@ fn bf16_linear(
             &per_call[0]
         }
     };
-    let (bias, residual) = match onto {
-        Accumulate::Nothing => (None, None),
-        Accumulate::Bias(b) => (Some(b), None),
-        Accumulate::Residual(r, b) => (b, Some(r)),
-    };
+    let (bias, residual) = onto.bias_and_residual();
     let len = rows * out_features;
     let mut dst: Vec<f32> = Vec::with_capacity(len);
     let spare = &mut dst.spare_capacity_mut()[..len];
     let act = op
         .act
-        .map(|act| move |row: &mut [f32]| act.apply_in_place(row));
+        .map(|act| move |_: usize, _: usize, row: &mut [f32]| act.apply_in_place(row));
     let post = act.as_ref().map(|f| f as RowPost<'_>);
     let addends = (bias, residual);
     matmul_packed_sum(
@@ -130,7 +133,7 @@ fn bf16_linear(
         spare,
         addends,
         post,
-        x,
+        RowsIn::F32(x),
         packed,
         true,
     );

@@ -334,3 +334,56 @@ fn an_activated_linear_is_the_linear_then_its_activation() {
         },
     );
 }
+
+/// The MLP in one op is its two linear layers composed, bit for bit, on every compute path:
+/// a hidden of whole k blocks (read by the down projection as the bf16 rows the up
+/// projection wrote) and a ragged one (packed from f32), with and without biases.
+#[test]
+fn an_mlp_in_one_op_is_its_two_layers_composed() {
+    let x = randn(&[2, 35, 40], 31);
+    let residual = randn(&[2, 35, 24], 32);
+    crate::testing::each_compute("an_mlp_in_one_op_is_its_two_layers_composed", |compute| {
+        for inter in [96, 70] {
+            let (w1, b1) = (randn(&[inter, 40], 33), randn(&[inter], 34));
+            let (w2, b2) = (randn(&[24, inter], 35), randn(&[24], 36));
+            for bias in [true, false] {
+                let up = MlpLinear {
+                    weight: &w1,
+                    bias: bias.then_some(&b1),
+                    cache: None,
+                };
+                let down = MlpLinear {
+                    weight: &w2,
+                    bias: bias.then_some(&b2),
+                    cache: None,
+                };
+                let act = Unary::GeluErf;
+                let fused = mlp_residual(&x, up, act, down, &residual, compute).unwrap();
+                let h = linear_activated(&x, &w1, up.bias, act, compute, None).unwrap();
+                let composed =
+                    linear_residual_cached(&h, &w2, down.bias, &residual, compute, None).unwrap();
+                let bits = |t: &Tensor| -> Vec<u32> {
+                    let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    v.iter().map(|v| v.to_bits()).collect()
+                };
+                assert_eq!(fused.dims(), composed.dims());
+                assert_eq!(
+                    bits(&fused),
+                    bits(&composed),
+                    "{compute} {inter} bias {bias}"
+                );
+            }
+        }
+        let w1 = randn(&[96, 40], 33);
+        let w2 = randn(&[24, 95], 35);
+        let layer = |weight| MlpLinear {
+            weight,
+            bias: None,
+            cache: None,
+        };
+        let err = mlp_residual(&x, layer(&w1), Unary::Relu, layer(&w2), &residual, compute)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("do not chain"), "{compute}: {err}");
+    });
+}

@@ -235,13 +235,20 @@ pub(super) unsafe fn pack_a_into(
 
 /// Rounds `src` to bf16 into `dst` (as long as `src`), as [`to_bf16`] does.
 pub fn round_into(src: &[f32], dst: &mut [u16]) {
+    // SAFETY: the same memory, only ever written with initialised values.
+    let dst = unsafe { &mut *(dst as *mut [u16] as *mut [std::mem::MaybeUninit<u16>]) };
+    round_into_uninit(src, dst)
+}
+
+/// [`round_into`] memory not yet written.
+pub fn round_into_uninit(src: &[f32], dst: &mut [std::mem::MaybeUninit<u16>]) {
     assert_eq!(
         src.len(),
         dst.len(),
         "bf16 rounding: buffers of different lengths"
     );
     with_best_simd!(for (d, v) in dst.iter_mut().zip(src) {
-        *d = to_bf16(*v);
+        *d = std::mem::MaybeUninit::new(to_bf16(*v));
     })
 }
 

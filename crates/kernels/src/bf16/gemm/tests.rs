@@ -248,7 +248,16 @@ fn a_sum_is_the_product_plus_its_addends_added_after() {
             let sum = |m: usize, bias: Option<&[f32]>, residual: Option<&[f32]>| {
                 let mut y = vec![std::mem::MaybeUninit::new(f32::NAN); m * n];
                 let addends = (bias, residual);
-                matmul_packed_sum(kernel, (m, n), &mut y, addends, None, &x, &packed, true);
+                matmul_packed_sum(
+                    kernel,
+                    (m, n),
+                    &mut y,
+                    addends,
+                    None,
+                    RowsIn::F32(&x),
+                    &packed,
+                    true,
+                );
                 y.iter()
                     .map(|v| unsafe { v.assume_init() })
                     .collect::<Vec<f32>>()
@@ -271,6 +280,60 @@ fn a_sum_is_the_product_plus_its_addends_added_after() {
             assert_eq!(both, with_both, "{kernel:?}: residual and bias");
             let alone = sum(29, Some(&bias), Some(&residual));
             assert_eq!(alone[..], both[..29 * n], "{kernel:?}: 29 rows alone");
+        },
+    );
+}
+
+/// An lhs already in bf16 rows (`RowsIn::Bf16`, padded to whole panels) gives the bits the
+/// f32 rows it rounds give, and the post-op sees every output row once, with its position.
+#[test]
+fn bf16_rows_in_match_f32_rows_and_the_post_sees_positions() {
+    let (m, n, k) = (45, 300, 320);
+    let x = values(m * k, 10);
+    let w = values(n * k, 11);
+    let bias = values(n, 12);
+    let packed = PackedB::from_linear_weight(&w, n, k);
+    let mut rows = vec![0u16; m.next_multiple_of(32) * k];
+    round_into(&x, &mut rows[..m * k]);
+    each_kernel(
+        "bf16_rows_in_match_f32_rows_and_the_post_sees_positions",
+        |kernel| {
+            let seen = std::sync::Mutex::new(vec![0u32; m * n]);
+            let post = |i: usize, j0: usize, row: &mut [f32]| {
+                let mut seen = seen.lock().unwrap();
+                for (j, v) in row.iter_mut().enumerate() {
+                    seen[i * n + j0 + j] += 1;
+                    *v = -*v;
+                }
+            };
+            let run = |lhs: RowsIn<'_>, post: Option<RowPost<'_>>| {
+                let mut y = vec![std::mem::MaybeUninit::new(f32::NAN); m * n];
+                matmul_packed_sum(
+                    kernel,
+                    (m, n),
+                    &mut y,
+                    (Some(&bias), None),
+                    post,
+                    lhs,
+                    &packed,
+                    true,
+                );
+                y.iter()
+                    .map(|v| unsafe { v.assume_init() })
+                    .collect::<Vec<f32>>()
+            };
+            let from_f32 = run(RowsIn::F32(&x), None);
+            assert_eq!(run(RowsIn::Bf16(&rows), None), from_f32, "{kernel:?}");
+            let negated: Vec<f32> = from_f32.iter().map(|v| -v).collect();
+            assert_eq!(
+                run(RowsIn::Bf16(&rows), Some(&post)),
+                negated,
+                "{kernel:?}: post"
+            );
+            assert!(
+                seen.lock().unwrap().iter().all(|&c| c == 1),
+                "{kernel:?}: rows seen once"
+            );
         },
     );
 }
