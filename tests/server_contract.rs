@@ -228,6 +228,7 @@ async fn real_requests_and_answers_match_the_generated_openapi_document() {
         ("post", "/v1/plan"),
         ("post", "/v1/reconstruct"),
         ("post", "/v1/predict"),
+        ("get", "/v1/drive"),
         ("post", "/v1/sessions"),
         ("get", "/v1/sessions/{id}"),
         ("delete", "/v1/sessions/{id}"),

@@ -21,7 +21,7 @@ use serde_json::{json, Value};
 use tokio::sync::mpsc;
 
 use super::error::ApiError;
-use super::AppState;
+use super::{wire, AppState};
 use crate::drive::{ModelPlanner, Waiter};
 use unidwm_core::error::Result;
 use unidwm_eval::closed_loop::{animation_frame, EpisodeOptions, EpisodeRun};
@@ -73,6 +73,18 @@ fn drive_query(query: &HashMap<String, String>) -> Result<(u64, usize), ApiError
     Ok((seed, steps as usize))
 }
 
+#[utoipa::path(
+    get, path = "/v1/drive", tag = "drive",
+    params(
+        ("seed" = u64, Query, description = "The episode's seed"),
+        ("steps" = Option<u64>, Query, description = "Plans of 0.5 s to drive (1 to the episode's 40, all by default)")
+    ),
+    responses(
+        (status = 200, content_type = "text/event-stream", body = String,
+         description = "Server-Sent Events: one `step` per plan (time, pose, speed, command, plan, the scores so far, the frame as a base64 PNG), then `end` (how it ended, the scores, the wall time) or `error`"),
+        wire::TaskErrors
+    )
+)]
 pub async fn drive(
     State(state): State<AppState>,
     Query(query): Query<HashMap<String, String>>,

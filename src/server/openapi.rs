@@ -4,7 +4,7 @@
 use axum::Json;
 use utoipa::OpenApi;
 
-use super::{health, oip_rest, session_routes, tasks, wire};
+use super::{drive_route, health, oip_rest, session_routes, tasks, wire};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -16,6 +16,7 @@ use super::{health, oip_rest, session_routes, tasks, wire};
         tasks::plan,
         tasks::reconstruct,
         tasks::predict,
+        drive_route::drive,
         session_routes::create,
         session_routes::describe,
         session_routes::delete,

@@ -2,7 +2,7 @@
 //! working size; a caller sent frames of its camera's size and reads the answers against them,
 //! pixel for pixel. These functions resample a decoded map to any size.
 
-use image::{imageops::FilterType, RgbImage};
+use image::imageops::FilterType;
 
 use crate::pipeline::{FrameGeometry, RgbFrame};
 
@@ -69,7 +69,8 @@ pub fn rgb(data: &[u8], (h, w): (usize, usize), (out_h, out_w): (usize, usize)) 
     if (h, w) == (out_h, out_w) {
         return data.to_vec();
     }
-    let image = RgbImage::from_raw(w as u32, h as u32, data.to_vec())
+    // A view of the caller's bytes: the filter reads them where they are, no copy first.
+    let image = image::ImageBuffer::<image::Rgb<u8>, &[u8]>::from_raw(w as u32, h as u32, data)
         .expect("rgb: the image is not h x w x 3");
     image::imageops::resize(&image, out_w as u32, out_h as u32, FilterType::Lanczos3).into_raw()
 }
