@@ -6,29 +6,16 @@
 use candle_core::{CpuStorage, DType, Layout, Shape, Tensor};
 
 /// A raw output pointer handed to parallel tasks, each of which writes a disjoint part of one
-/// live buffer.
+/// live buffer (of f32 values unless said otherwise: bf16 rows are `SendPtr<u16>`).
 #[derive(Clone, Copy)]
-pub(crate) struct SendPtr(pub(crate) *mut f32);
+pub(crate) struct SendPtr<T = f32>(pub(crate) *mut T);
 // SAFETY: only used for tasks that write disjoint index sets of one live buffer.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
+unsafe impl<T> Send for SendPtr<T> {}
+unsafe impl<T> Sync for SendPtr<T> {}
 
-impl SendPtr {
+impl<T> SendPtr<T> {
     /// A method call, so that closures capture the whole (Send) wrapper, not its field.
-    pub(crate) fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
-/// [`SendPtr`] for bf16 outputs.
-#[derive(Clone, Copy)]
-pub(crate) struct SendU16(pub(crate) *mut u16);
-// SAFETY: as for `SendPtr`.
-unsafe impl Send for SendU16 {}
-unsafe impl Sync for SendU16 {}
-
-impl SendU16 {
-    pub(crate) fn get(self) -> *mut u16 {
+    pub(crate) fn get(self) -> *mut T {
         self.0
     }
 }

@@ -13,7 +13,7 @@ use super::linear::{linear_activated, linear_residual_cached};
 use super::Unary;
 use crate::bf16::gemm::{matmul_packed_sum, round_into_uninit, RowPost, RowsIn};
 use crate::bf16::{Compute, Kernel, PackedB, PackedCache};
-use crate::cpu::{fast_path, with_f32, CResult, F32Inputs, F32Kernel, KernelOp, SendU16};
+use crate::cpu::{fast_path, with_f32, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
 
 /// One linear layer of an MLP: its weight `[out, in]`, its bias and where its bf16 packing
 /// is kept (packed per call without one).
@@ -127,7 +127,7 @@ impl F32Kernel<2> for MlpOp<'_> {
             let padding = &mut rounded.spare_capacity_mut()[rows * inter..padded];
             padding.fill(std::mem::MaybeUninit::new(0));
         }
-        let to = SendU16(rounded.as_mut_ptr());
+        let to = SendPtr(rounded.as_mut_ptr());
         let post = move |i: usize, j0: usize, row: &mut [f32]| {
             act.apply_in_place(row);
             if round {
