@@ -1,12 +1,15 @@
-//! GEMM throughput on the model's shapes: the f32 `gemm` crate path and each bf16 kernel this
-//! CPU has (weights pre-packed, as linear layers run them; activations converted per call).
+//! GEMM throughput on the model's shapes: the f32 `gemm` crate path, each bf16 kernel and each
+//! int8 kernel this CPU has (weights pre-packed, as linear layers run them; activations
+//! converted, or rounded to 7 bits, per call).
 //! Prints one JSON line per shape and path. `tools/bench_gemm.py` runs it next to
 //! `torch.matmul` in bf16.
 //!
 //! `cargo run --release --example bf16_gemm_bench [-- --iters 20 MxKxN ...]`
 use std::time::Instant;
 
-use unidwm::bf16::{self, gemm::matmul_packed_row_major, Compute, PackedB};
+use unidwm::bf16::{gemm::matmul_packed_row_major, PackedB};
+use unidwm::int8::{matmul_quantized, PackedI8};
+use unidwm::precision::{self, Compute};
 
 fn median_seconds(iters: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -37,7 +40,18 @@ fn main() {
         shapes = vec![(1344, 768, 3072), (1344, 3072, 768), (2048, 2048, 2048)];
     }
     let mut paths = vec![Compute::F32];
-    paths.extend(bf16::features().kernels().into_iter().map(Compute::Bf16));
+    paths.extend(
+        precision::features()
+            .kernels()
+            .into_iter()
+            .map(Compute::Bf16),
+    );
+    paths.extend(
+        precision::features()
+            .int8_kernels()
+            .into_iter()
+            .map(Compute::Int8),
+    );
     for (m, k, n) in shapes {
         // Values as a trained layer's: activations O(1), weights O(0.02).
         let x: Vec<f32> = (0..m * k)
@@ -47,6 +61,7 @@ fn main() {
             .map(|i| ((i % 89) as f32 - 44.0) / 2200.0)
             .collect();
         let packed = PackedB::from_linear_weight(&w, n, k);
+        let packed_int8 = PackedI8::from_linear_weight(&w, n, k);
         let mut y = vec![0f32; m * n];
         for &compute in &paths {
             let s = median_seconds(iters, || unsafe {
@@ -74,6 +89,23 @@ fn main() {
                     ),
                     Compute::Bf16(kernel) => {
                         matmul_packed_row_major(kernel, (m, n), &mut y, false, &x, &packed, true)
+                    }
+                    // The rows are rounded to 7 bits inside the call, as in a layer.
+                    Compute::Int8(kernel) => {
+                        let out = std::slice::from_raw_parts_mut(
+                            y.as_mut_ptr().cast::<std::mem::MaybeUninit<f32>>(),
+                            y.len(),
+                        );
+                        matmul_quantized(
+                            kernel,
+                            (m, n),
+                            out,
+                            (None, None),
+                            None,
+                            &x,
+                            &packed_int8,
+                            true,
+                        )
                     }
                 }
                 std::hint::black_box(&y);

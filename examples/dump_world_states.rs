@@ -25,7 +25,7 @@ fn main() -> Result<()> {
     let (model_dir, latents, out) = (Path::new(model_dir), Path::new(latents), Path::new(out));
     let sequences: usize = sequences.parse().map_err(|_| usage())?;
     let device = Device::Cpu;
-    let model = WorldModel::load(model_dir, &device, unidwm::bf16::Compute::F32)?;
+    let model = WorldModel::load(model_dir, &device, unidwm::precision::Compute::F32)?;
     let StaticEncoder::DcAe(autoencoder) = &model.static_encoder else {
         return Err(Error::invalid("the model's static encoder is not a DC-AE"));
     };

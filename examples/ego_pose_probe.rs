@@ -17,7 +17,7 @@ fn main() -> unidwm::Result<()> {
     let p = Pipeline::new(load_model(
         model_dir.as_deref(),
         &Device::Cpu,
-        unidwm::bf16::Compute::F32,
+        unidwm::precision::Compute::F32,
     )?);
     let (h, w) = (p.config().input.height, p.config().input.width);
     let mut history = PoseErrorAccumulator::default();

@@ -18,7 +18,7 @@ fn main() -> unidwm::Result<()> {
         load_model(
             model_dir.as_deref(),
             &Device::Cpu,
-            unidwm::bf16::Compute::F32,
+            unidwm::precision::Compute::F32,
         )
     };
     let with_camera = Pipeline::new(load()?);

@@ -85,7 +85,7 @@ async fn main() {
 /// `frame`.
 fn bare_plan_p50(frame: &[u8]) -> f64 {
     let pipeline = Pipeline::new(
-        embedded_model(&candle_core::Device::Cpu, unidwm::bf16::Compute::F32)
+        embedded_model(&candle_core::Device::Cpu, unidwm::precision::Compute::F32)
             .expect("embedded model"),
     );
     let history = History::from_images(

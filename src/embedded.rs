@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 
 use unidwm_core::error::{Error, Result};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_models::world_model::{WorldModel, WorldModelConfig};
 
 /// The embedded model's architecture preset.

@@ -20,7 +20,7 @@ pub mod server;
 pub use unidwm_core::{camera, domain, error, memory, rng};
 pub use unidwm_core::{Error, Result};
 pub use unidwm_eval as eval;
-pub use unidwm_kernels::{bf16, conv, ops, selection};
+pub use unidwm_kernels::{bf16, conv, int8, ops, precision, selection};
 pub use unidwm_models as models;
 pub use unidwm_models::{checkpoint, image_input, static_encoder, weights};
 pub use unidwm_runtime::{export, pipeline, request};

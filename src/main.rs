@@ -11,7 +11,7 @@ use clap::{Parser, Subcommand};
 
 use cli::timing::timed;
 use unidwm::{Error, Result};
-use unidwm_kernels::bf16::{Compute, Precision};
+use unidwm_kernels::precision::{Compute, Precision};
 use unidwm_models::image_input::read_image;
 use unidwm_models::static_encoder::StaticEncoder;
 
@@ -20,8 +20,10 @@ use unidwm_models::static_encoder::StaticEncoder;
 struct Cli {
     #[command(subcommand)]
     command: Command,
-    /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16) or auto (bf16 when
-    /// the CPU has it). Default: f32 for encode, train and sim, auto otherwise.
+    /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16), int8 (linear
+    /// layers dynamically quantised: int8 weights per channel, 8-bit activations per row, on
+    /// AVX2) or auto (the fastest of these measured on this CPU, never one slower than f32).
+    /// Default: f32 for encode, train and sim, auto otherwise.
     #[arg(long, global = true, env = "UNIDWM_PRECISION", value_parser = parse_precision)]
     precision: Option<Precision>,
 }
@@ -216,7 +218,7 @@ fn run(cli: Cli) -> Result<()> {
     };
     let precision = cli.precision.unwrap_or(default);
     let shapes = match (&cli.command, precision) {
-        (_, Precision::F32 | Precision::Bf16) => Vec::new(),
+        (_, Precision::F32 | Precision::Bf16 | Precision::Int8) => Vec::new(),
         (Command::Serve(args), _) => cli::kernels::shapes_of(args.model.as_deref(), None),
         (Command::World(c), _) => cli::kernels::shapes_of(c.model_dir(), c.preset()),
         (Command::Eval(args), _) => cli::kernels::shapes_of(args.model_dir(), None),

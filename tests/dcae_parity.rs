@@ -61,7 +61,7 @@ fn load(name: &str) -> StaticEncoder {
     StaticEncoder::load(
         &dcae_dir().join(name),
         &Device::Cpu,
-        unidwm::bf16::Compute::F32,
+        unidwm::precision::Compute::F32,
     )
     .unwrap()
 }

@@ -28,7 +28,7 @@ fn model_matches_transformers_on_reference_pixels() {
         let encoder = StaticEncoder::load(
             &dinov3_dir().join(name),
             &Device::Cpu,
-            unidwm::bf16::Compute::F32,
+            unidwm::precision::Compute::F32,
         )
         .unwrap();
         let features = encoder.encode_pixels(pixels).unwrap().features;
@@ -140,7 +140,7 @@ fn sharded_checkpoint_loads_the_same_model() {
 
     let reference = reference();
     let encoder =
-        StaticEncoder::load(dir.path(), &Device::Cpu, unidwm::bf16::Compute::F32).unwrap();
+        StaticEncoder::load(dir.path(), &Device::Cpu, unidwm::precision::Compute::F32).unwrap();
     let features = encoder
         .encode_pixels(&reference["pixel_values"])
         .unwrap()

@@ -4,8 +4,8 @@
 
 use std::time::{Duration, Instant};
 
-use unidwm::bf16::{Compute, Precision};
 use unidwm::domain::DrivingCommand;
+use unidwm::precision::{Compute, Precision};
 use unidwm::request::{PredictRequest, Sampling};
 use unidwm::server::engine::{Engine, ModelInfo, Submit};
 use unidwm::server::error::{ApiError, ErrorKind};

@@ -12,7 +12,7 @@ use unidwm::pipeline::Pipeline;
 #[test]
 fn eval_reports_every_metric() {
     let pipeline =
-        Pipeline::new(load_model(None, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap());
+        Pipeline::new(load_model(None, &Device::Cpu, unidwm::precision::Compute::F32).unwrap());
     let pictures =
         std::env::temp_dir().join(format!("unidwm-eval-pictures-{}", std::process::id()));
     let opts = EvalOptions {
@@ -129,7 +129,7 @@ fn eval_reports_every_metric() {
 #[test]
 fn eval_refuses_training_seeds() {
     let pipeline =
-        Pipeline::new(load_model(None, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap());
+        Pipeline::new(load_model(None, &Device::Cpu, unidwm::precision::Compute::F32).unwrap());
     let e = eval::run(&pipeline, 10..12, &EvalOptions::default()).unwrap_err();
     assert!(e.to_string().contains("training seeds"), "{e}");
     // The Ego-MLP trains on training seeds only, so it never sees the held-out ones.
@@ -163,7 +163,7 @@ fn eval_cli_rejects_bad_seed_ranges() {
 #[test]
 fn eval_autoencoder_scores_reconstruction_as_eval_does() {
     let pipeline =
-        Pipeline::new(load_model(None, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap());
+        Pipeline::new(load_model(None, &Device::Cpu, unidwm::precision::Compute::F32).unwrap());
     let opts = EvalOptions {
         frame_steps: Some(1),
         trajectory_steps: Some(1),

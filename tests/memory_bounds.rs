@@ -64,7 +64,7 @@ fn png(width: u32, height: u32, shift: u32) -> Vec<u8> {
 fn a_requests_memory_follows_the_model_size_not_the_cameras_pixels() {
     let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     let pipeline = Pipeline::new(
-        embedded_model(&candle_core::Device::Cpu, unidwm::bf16::Compute::F32).unwrap(),
+        embedded_model(&candle_core::Device::Cpu, unidwm::precision::Compute::F32).unwrap(),
     );
     let limits = pipeline.limits();
     let (width, height) = (4096u32, 3072u32);

@@ -56,7 +56,7 @@ async fn rest_metadata_health_and_json_infer() {
     // The size every frame is resized to, and the outputs come at.
     assert_eq!(parameters["working_size"], json!([64, 112]), "{parameters}");
     let kernel = parameters["kernel"].as_str().unwrap();
-    let here: Vec<&str> = unidwm::bf16::features()
+    let here: Vec<&str> = unidwm::precision::features()
         .kernels()
         .iter()
         .map(|k| k.name())

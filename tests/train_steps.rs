@@ -47,7 +47,7 @@ fn a_short_run_writes_a_loadable_model_and_resumes() {
     let model = unidwm::models::world_model::WorldModel::load(
         dir.path(),
         &Device::Cpu,
-        unidwm::bf16::Compute::F32,
+        unidwm::precision::Compute::F32,
     )
     .unwrap();
     assert!(model.config.trained);
@@ -163,8 +163,12 @@ fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_
         panic!("not a DC-AE")
     };
     assert_ne!(cfg.scaling_factor, 1.0);
-    unidwm::static_encoder::StaticEncoder::load(&enc_dir, &Device::Cpu, unidwm::bf16::Compute::F32)
-        .unwrap();
+    unidwm::static_encoder::StaticEncoder::load(
+        &enc_dir,
+        &Device::Cpu,
+        unidwm::precision::Compute::F32,
+    )
+    .unwrap();
     assert!(!dir.path().join("config.json").exists());
     // Resuming with another autoencoder is refused: the checkpoint is not its.
     let mut opts = options(dir.path(), steps);
@@ -180,7 +184,7 @@ fn a_stage_zero_run_of_another_autoencoder_writes_it_and_resumes_into_the_world_
     let model = unidwm::models::world_model::WorldModel::load(
         dir.path(),
         &Device::Cpu,
-        unidwm::bf16::Compute::F32,
+        unidwm::precision::Compute::F32,
     )
     .unwrap();
     assert_eq!(model.config.grid(), (8, 14));
@@ -252,7 +256,7 @@ fn an_f8_autoencoder_read_in_2x2_tokens_has_the_f16_grid_and_predicts_frames() {
     let model = unidwm::models::world_model::WorldModel::load(
         dir.path(),
         &Device::Cpu,
-        unidwm::bf16::Compute::F32,
+        unidwm::precision::Compute::F32,
     )
     .unwrap();
     // 8x14 latent cells of 16 channels: 4x7 tokens of 64.

@@ -46,7 +46,7 @@ fn tiny_with(cfg: WorldModelConfig, seed: u64) -> Pipeline {
             None,
             seed,
             &Device::Cpu,
-            unidwm::bf16::Compute::F32,
+            unidwm::precision::Compute::F32,
         )
         .unwrap()
         .model,
@@ -574,8 +574,9 @@ fn init_save_load_round_trip() {
     assert_eq!(cfg["trained"], false);
     assert_eq!(cfg["sampling"]["frame_steps"], 100);
     assert_eq!(cfg["sampling"]["trajectory_steps"], 5);
-    let loaded =
-        Pipeline::new(WorldModel::load(&dir, &Device::Cpu, unidwm::bf16::Compute::F32).unwrap());
+    let loaded = Pipeline::new(
+        WorldModel::load(&dir, &Device::Cpu, unidwm::precision::Compute::F32).unwrap(),
+    );
     let req = request(2, 0);
     let fresh = tiny(6);
     assert_eq!(

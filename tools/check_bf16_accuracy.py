@@ -31,10 +31,10 @@ def errors(x: torch.Tensor, ref: torch.Tensor, channel_dim: int) -> dict:
     return {"rel_max": rel_max, "cos_dist": 1.0 - cos}
 
 
-def unidwm_encode(exe, encoder_dir, decode=False):
+def unidwm_encode(exe, encoder_dir, decode=False, precision="bf16"):
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "out.safetensors")
-        cmd = [exe, "encode", "--precision", "bf16", "--encoder", encoder_dir, "--out", out]
+        cmd = [exe, "encode", "--precision", precision, "--encoder", encoder_dir, "--out", out]
         if decode:
             cmd.append("--decode")
         cmd += [os.path.join(IMAGES, n) for n in FIXTURE_IMAGES]

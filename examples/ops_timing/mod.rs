@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use unidwm::bf16::{Compute, Precision};
+use unidwm::precision::{Compute, Precision};
 
 /// The kernel of the first argument, a `--precision` value: f32 (the default), bf16 or auto.
 pub fn compute_from_args() -> Compute {

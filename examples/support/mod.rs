@@ -31,7 +31,7 @@ pub async fn serve(extra: &[String], ready_within: Duration) -> String {
     ];
     argv.extend_from_slice(extra);
     let serve = Serve::parse_from(argv);
-    let f32 = unidwm::selection::choose(unidwm::bf16::Precision::F32, &[]).expect("f32 runs");
+    let f32 = unidwm::selection::choose(unidwm::precision::Precision::F32, &[]).expect("f32 runs");
     std::thread::spawn(move || unidwm::server::serve(serve.args, f32).expect("server"));
     let base = format!("http://127.0.0.1:{http}");
     let client = reqwest::Client::new();

@@ -10,7 +10,7 @@ use super::drive_planners::{PlannerKind, PlannerSet, PlannerSetup};
 use unidwm::{Error, Result};
 use unidwm_eval::closed_loop::{run_episode, write_animation, EpisodeOptions};
 use unidwm_eval::{EvalOptions, EGO_MLP_STEPS};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_sim::Episode;
 
 #[derive(Args)]

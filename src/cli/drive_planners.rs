@@ -11,7 +11,7 @@ use unidwm_eval::closed_loop::{
     ConstantVelocityPlanner, EgoMlpPlanner, ExpertPlanner, Planner, ReferencePlanner,
 };
 use unidwm_eval::{train_ego_mlp, EvalOptions};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_sim::Episode;
 
 /// A planner by its name on the command line.

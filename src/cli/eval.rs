@@ -12,7 +12,7 @@ use crate::{parse_size, Size};
 use unidwm::embedded::load_model;
 use unidwm::{Error, Result};
 use unidwm_eval::{self as eval, EvalOptions, EGO_MLP_STEPS};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_models::static_encoder::StaticEncoder;
 use unidwm_models::world_model::StaticEncoderArch;
 use unidwm_runtime::pipeline::Pipeline;

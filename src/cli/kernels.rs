@@ -6,7 +6,7 @@ use std::path::Path;
 
 use unidwm::embedded::model_config;
 use unidwm::{Error, Result};
-use unidwm_kernels::bf16::Precision;
+use unidwm_kernels::precision::Precision;
 use unidwm_kernels::selection::{choose, GemmShape, KernelChoice};
 use unidwm_models::world_model::WorldModelConfig;
 

@@ -16,7 +16,7 @@ use unidwm::embedded::{embedded_model_dir, load_model};
 use unidwm::{Error, Result};
 use unidwm_eval::closed_loop::{run_episode, EpisodeOptions, ExpertPlanner};
 use unidwm_eval::parse_seed_range;
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_sim::{Episode, TRAIN_SEEDS};
 use unidwm_train::{tune_planner, PlannerItems, PlannerTuning};

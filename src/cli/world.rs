@@ -11,7 +11,7 @@ use unidwm::embedded::{load_model, EMBEDDED_PRESET};
 use unidwm_core::camera::CameraConfig;
 use unidwm_core::domain::{DrivingCommand, EgoInput};
 use unidwm_core::rng::Rng;
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_kernels::selection::KernelChoice;
 use unidwm_models::world_model::{
     model_static_arch, parameter_counts, preset_static_encoder, Component, StaticEncoderArch,

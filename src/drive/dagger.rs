@@ -176,7 +176,7 @@ mod tests {
     use crate::drive::InProcessModel;
     use crate::embedded::embedded_model;
     use unidwm_eval::closed_loop::{run_episode, EpisodeOptions, EpisodeRecord};
-    use unidwm_kernels::bf16::Compute;
+    use unidwm_kernels::precision::Compute;
     use unidwm_sim::{Episode, TRAIN_SEEDS};
 
     const STEPS: usize = 6;

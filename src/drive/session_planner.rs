@@ -12,7 +12,7 @@ use crate::embedded::{load_model, EMBEDDED_PRESET};
 use unidwm_core::domain::{DrivingCommand, EgoInput};
 use unidwm_core::error::{Error, Result};
 use unidwm_eval::closed_loop::{Observation, Plan, Planner};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_runtime::engine::{Engine, EngineSettings, ModelInfo};
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::{

@@ -75,3 +75,4 @@ pub fn assert_clean_failure(run: &Run, needles: &[&str]) {
         assert!(lines[0].contains(n), "`{n}` not in: {}", lines[0]);
     }
 }
+pub mod accuracy;

@@ -8,10 +8,10 @@ use std::time::Duration;
 use candle_core::Device;
 use image::RgbImage;
 
-use unidwm::bf16::Compute;
 use unidwm::domain::{DrivingCommand, EgoInput, EgoStatus};
 use unidwm::models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
 use unidwm::pipeline::Pipeline;
+use unidwm::precision::Compute;
 use unidwm::request::{History, PlanRequest, PredictRequest, ReconstructRequest, Sampling};
 use unidwm::server::engine::{Engine, EngineSettings, ModelInfo, Worker};
 

@@ -1,5 +1,5 @@
 //! Choosing what runs, by measurement: `--precision auto` times every compute path this CPU
-//! has (f32 and each bf16 kernel) on the model's own GEMM shapes, through the layers' own entry
+//! has (f32, each bf16 kernel and each int8 kernel) on the model's own GEMM shapes, through the layers' own entry
 //! point ([`linear_cached`]), and takes the fastest whose self-check passes; never one slower
 //! than f32. Every choice, `auto` or not, is checked first on a fixed problem against an f64
 //! product of the inputs as the kernel sees them, so a kernel that computes wrong numbers on
@@ -10,12 +10,17 @@ use std::time::{Duration, Instant};
 use candle_core::{Device, Tensor};
 
 use crate::bf16::gemm::{from_bf16, to_bf16};
-use crate::bf16::{features, Compute, Kernel, PackedCache, Precision};
+use crate::int8::{dequantized_rows, dequantized_weight};
 use crate::ops::linear_cached;
+use crate::packed::PackedCache;
+use crate::precision::{features, Compute, Kernel, Precision};
 
 /// How much faster than f32 a bf16 path must measure to be chosen: bf16 rounds the GEMM
 /// inputs, so a tie goes to the exact path.
 const BF16_MARGIN: f64 = 1.10;
+/// The same for int8, which rounds its inputs coarser (to 255 levels per row and column)
+/// than bf16 does (to 8 significant bits per value): it must be clearly faster.
+const INT8_MARGIN: f64 = 1.25;
 /// Time spent per candidate and shape in each round (after one warm-up call that also packs
 /// the weight), and the rounds: the candidates take turns, round by round, so that a burst of
 /// other work on the host slows every path alike rather than the one timed at that moment
@@ -94,12 +99,12 @@ pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice
     let check = self_check(fastest);
     let (compute, self_check, fallback) = match (check.passed, precision, fastest) {
         (true, ..) => (fastest, check, None),
-        (false, Precision::Auto, Compute::Bf16(k)) => (
+        (false, Precision::Auto, reduced) if reduced != Compute::F32 => (
             Compute::F32,
             self_check(Compute::F32),
             Some(format!(
                 "{} failed its self-check ({:.1}x the error bound): f32 instead",
-                k.name(),
+                reduced.kernel_name(),
                 check.worst_fraction_of_bound
             )),
         ),
@@ -121,20 +126,31 @@ pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice
     })
 }
 
-/// The paths `auto` times: f32, and every bf16 kernel here (only the forced one when
-/// `UNIDWM_BF16_KERNEL` names one, which `resolve` reported as `asked`).
+/// The paths `auto` times: f32, every bf16 kernel here (only the forced one when
+/// `UNIDWM_BF16_KERNEL` names one, which `resolve` reported as `asked`), and every int8 kernel
+/// here.
 fn paths(asked: Compute) -> Vec<Compute> {
-    let forced = std::env::var_os(crate::bf16::KERNEL_ENV).is_some_and(|v| !v.is_empty());
+    let forced = std::env::var_os(crate::precision::KERNEL_ENV).is_some_and(|v| !v.is_empty());
     let mut paths = vec![Compute::F32];
     match (forced, asked) {
         (true, Compute::Bf16(k)) => paths.push(Compute::Bf16(k)),
         _ => paths.extend(features().kernels().into_iter().map(Compute::Bf16)),
     }
+    paths.extend(features().int8_kernels().into_iter().map(Compute::Int8));
     paths
 }
 
-/// The measured fastest path (a bf16 one only by [`BF16_MARGIN`] over f32); `asked` when
-/// nothing was measured.
+/// How much faster than f32 `compute` must measure to be chosen.
+fn margin(compute: Compute) -> f64 {
+    match compute {
+        Compute::F32 => 1.0,
+        Compute::Bf16(_) => BF16_MARGIN,
+        Compute::Int8(_) => INT8_MARGIN,
+    }
+}
+
+/// The measured fastest path among f32 and those that beat it by their [`margin`]; `asked`
+/// when nothing was measured.
 fn fastest(asked: Compute, candidates: &[Candidate]) -> Compute {
     let Some(f32_speed) = candidates
         .iter()
@@ -145,7 +161,7 @@ fn fastest(asked: Compute, candidates: &[Candidate]) -> Compute {
     };
     candidates
         .iter()
-        .filter(|c| c.compute == Compute::F32 || c.gflops >= BF16_MARGIN * f32_speed)
+        .filter(|c| c.gflops >= margin(c.compute) * f32_speed)
         .max_by(|a, b| a.gflops.total_cmp(&b.gflops))
         .map_or(Compute::F32, |c| c.compute)
 }
@@ -280,16 +296,21 @@ fn worst_fraction_of_bound(compute: Compute, got: &[f32]) -> f64 {
         return f64::INFINITY;
     }
     let (x, w) = check_inputs();
-    let seen = |v: f32| match compute {
-        Compute::F32 => f64::from(v),
-        Compute::Bf16(_) => f64::from(from_bf16(to_bf16(v))),
+    // The inputs as the kernel sees them: rounded to bf16, or to int8 per row and column.
+    let (x, w) = match compute {
+        Compute::F32 => (x, w),
+        Compute::Bf16(_) => {
+            let round = |v: Vec<f32>| v.into_iter().map(|v| from_bf16(to_bf16(v))).collect();
+            (round(x), round(w))
+        }
+        Compute::Int8(_) => (dequantized_rows(&x, m, k), dequantized_weight(&w, n, k)),
     };
     let mut worst: f64 = 0.0;
     for (idx, g) in got.iter().enumerate() {
         let (i, j) = (idx / n, idx % n);
         let (mut exact, mut magnitude) = (0.0f64, 0.0f64);
         for p in 0..k {
-            let product = seen(x[i * k + p]) * seen(w[j * k + p]);
+            let product = f64::from(x[i * k + p]) * f64::from(w[j * k + p]);
             exact += product;
             magnitude += product.abs();
         }
@@ -380,10 +401,11 @@ fn used_features() -> Vec<&'static str> {
 }
 
 /// A kernel this build knows, for test reports.
-pub const ALL_COMPUTES: [Compute; 3] = [
+pub const ALL_COMPUTES: [Compute; 4] = [
     Compute::F32,
     Compute::Bf16(Kernel::Amx),
     Compute::Bf16(Kernel::Avx512Bf16),
+    Compute::Int8(crate::precision::Int8Kernel::Avx2),
 ];
 
 #[cfg(test)]

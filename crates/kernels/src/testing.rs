@@ -56,17 +56,16 @@ pub fn uniform(shape: &[usize], seed: u64, half_width: f32) -> Tensor {
 /// `SKIPPED` line (visible with `--nocapture`, and in the output of a failing run) for each
 /// path this build has that the CPU lacks: a kernel test never passes silently on a machine
 /// that could not run its subject, and never leaves out a kernel the machine has.
-pub fn each_compute(test: &str, mut check: impl FnMut(crate::bf16::Compute)) {
-    let here = crate::bf16::features().kernels();
+pub fn each_compute(test: &str, mut check: impl FnMut(crate::precision::Compute)) {
+    let here = crate::precision::features();
     for compute in crate::selection::ALL_COMPUTES {
-        match compute.kernel() {
-            Some(k) if !here.contains(&k) => {
-                println!(
-                    "SKIPPED {test} on {}: this CPU (or its OS) lacks it",
-                    k.name()
-                );
-            }
-            _ => check(compute),
+        if compute.available(here) {
+            check(compute);
+        } else {
+            println!(
+                "SKIPPED {test} on {}: this CPU (or its OS) lacks it",
+                compute.kernel_name()
+            );
         }
     }
 }

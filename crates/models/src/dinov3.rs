@@ -334,12 +334,14 @@ impl Dinov3 {
             cls
         };
         let pe = emb.pp("patch_embeddings");
-        // Conv2d with kernel = stride = patch is a linear layer over flattened patches.
+        // Conv2d with kernel = stride = patch is a linear layer over flattened patches; being
+        // a convolution in the checkpoint, int8 leaves it in f32 (rounding the pixels of each
+        // patch to 8 bits tripled the features' cosine error on the parity fixtures).
         let patch_embed = Linear::from_weights(
             pe.get((d, cfg.num_channels, p, p), "weight")?
                 .reshape((d, cfg.num_channels * p * p))?,
             Some(pe.get(d, "bias")?),
-            vb.compute(),
+            vb.compute().unquantized(),
         );
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| Layer::new(cfg, vb.pp(format!("layer.{i}"))))

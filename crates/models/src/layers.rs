@@ -6,9 +6,10 @@ use crate::vars::Vars;
 use candle_core::{Module, Tensor};
 
 use unidwm_core::error::{Error, Result};
-use unidwm_kernels::bf16::{Compute, PackedCache};
 use unidwm_kernels::conv;
 use unidwm_kernels::ops::{self, Unary};
+use unidwm_kernels::packed::PackedCache;
+use unidwm_kernels::precision::Compute;
 
 /// `y = x W^T + b`; `weight` is `[out, in]` as in PyTorch checkpoints.
 #[derive(Debug, Clone)]

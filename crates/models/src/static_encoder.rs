@@ -12,11 +12,11 @@ use crate::dinov3::{Dinov3, Dinov3Config};
 use crate::image_input::{frames_to_tensor, images_to_tensor, ModelFrame, PixelNorm};
 use crate::vars::Vars;
 use unidwm_core::error::{Error, Result};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 
 /// A loaded static encoder.
 pub enum StaticEncoder {
-    Dinov3(Dinov3),
+    Dinov3(Box<Dinov3>),
     /// diffusers `AutoencoderDC`; its decoder is the RGB decoder.
     DcAe(Box<DcAe>),
 }
@@ -87,7 +87,7 @@ impl StaticEncoder {
                     Vars::new(ckpt.var_builder(DType::F32, device), compute),
                 )?;
                 ckpt.finish(Dinov3::TRAINING_ONLY_TENSORS)?;
-                Ok(StaticEncoder::Dinov3(model))
+                Ok(StaticEncoder::Dinov3(Box::new(model)))
             }
             Some(other) => Err(Error::config(
                 &config_path,

@@ -7,7 +7,7 @@
 
 use candle_core::{Device, Shape, Tensor};
 use candle_nn::VarBuilder;
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 
 #[derive(Clone)]
 pub struct Vars<'a> {

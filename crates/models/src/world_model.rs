@@ -26,7 +26,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 
 use crate::vars::Vars;
 

@@ -5,7 +5,7 @@ use candle_core::Device;
 use image::RgbImage;
 
 use unidwm_core::domain::{DrivingCommand, EgoInput};
-use unidwm_kernels::bf16::{Compute, Precision};
+use unidwm_kernels::precision::{Compute, Precision};
 use unidwm_models::world_model::{preset_static_encoder, WorldModel, WorldModelConfig};
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::{History, PlanRequest, Sampling};

@@ -2,7 +2,7 @@
 //! encoder folder alone.
 
 use unidwm_core::error::{Error, Result};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_models::world_model::write_json;
 
 use crate::trainer::Trainer;

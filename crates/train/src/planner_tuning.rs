@@ -9,7 +9,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 
 use unidwm_core::error::{Error, Result};
-use unidwm_kernels::bf16::Compute;
+use unidwm_kernels::precision::Compute;
 use unidwm_models::trajectory_dit::TrajectoryDit;
 use unidwm_models::world_model::{Component, WorldModel, WorldModelConfig};
 

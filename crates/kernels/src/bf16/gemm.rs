@@ -29,7 +29,7 @@ use rayon::prelude::*;
 
 use self::layout::{APanel, Line, KB, LINES, MR, NR};
 use self::pack::{pack_a_into, pack_b_into};
-use super::precision::{Compute, Kernel};
+use crate::precision::{Compute, Kernel};
 use crate::simd::with_best_simd;
 
 pub use self::layout::{from_bf16, to_bf16};
@@ -95,7 +95,7 @@ thread_local! {
 
 /// `gemm::gemm` (minus the conjugation flags) with [`StridedMatrix`] operands:
 /// `dst = alpha * dst + beta * lhs * rhs` (`dst` only read when `read_dst`), with `lhs`
-/// `m x k`, `rhs` `k x n`. f32 runs `gemm::gemm` unchanged; bf16 packs both sides (rhs per
+/// `m x k`, `rhs` `k x n`. f32 (and int8, which quantises only linear layers) runs `gemm::gemm` unchanged; bf16 packs both sides (rhs per
 /// call; use [`matmul_packed`] for weights).
 ///
 /// # Safety
@@ -125,7 +125,8 @@ pub unsafe fn matmul(
             );
             SCRATCH_B.set(packed.lines);
         }
-        Compute::F32 => gemm::gemm(
+        // int8 quantises linear layers only; the products of attention and the like stay f32.
+        Compute::F32 | Compute::Int8(_) => gemm::gemm(
             m,
             n,
             k,

@@ -7,9 +7,10 @@ use super::im2col::im2col_conv2d;
 use super::kernel_rows::ConvSameOp;
 use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
 use super::winograd::{winograd_weights, WinogradOp};
-use crate::bf16::{Compute, PackedCache};
 use crate::cpu::{fast_path, CResult, KernelOp};
 use crate::ops;
+use crate::packed::PackedCache;
+use crate::precision::Compute;
 
 /// Dense 2D convolution with "same" padding (`k / 2`) on channel-last tensors.
 #[derive(Debug, Clone)]
@@ -41,14 +42,17 @@ enum ConvForm {
 
 impl Conv2d {
     /// From a PyTorch `Conv2d` weight `[C_out, C_in, k, k]` (odd k, padding k / 2).
-    /// `compute` is the precision it will run at, fixed here because it decides the weights'
-    /// form (Winograd only under f32).
+    /// `compute` is the precision it will run at (f32 for int8), fixed here because it decides
+    /// the weights' form (Winograd only under f32).
     pub fn from_torch(
         weight: &Tensor,
         bias: Option<&Tensor>,
         stride: usize,
         compute: Compute,
     ) -> CResult<Self> {
+        // int8 quantises linear layers only, as PyTorch's dynamic quantisation does: a
+        // convolution (1 x 1 ones included) runs in f32 under it.
+        let compute = compute.unquantized();
         let (co, ci, kh, kw) = weight.dims4()?;
         if kh != kw || kh % 2 == 0 || stride == 0 {
             candle_core::bail!("conv2d: only odd square kernels and positive strides supported");

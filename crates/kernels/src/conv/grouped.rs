@@ -4,8 +4,9 @@ use candle_core::{CpuStorage, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
-use crate::bf16::{self, Compute, StridedMatrix};
+use crate::bf16::{self, StridedMatrix};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
+use crate::precision::Compute;
 
 /// Grouped 1x1 convolution without bias on channel-last tensors: each of `groups` blocks of
 /// channels gets its own `[C_out/g, C_in/g]` matrix.

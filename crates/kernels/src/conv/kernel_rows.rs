@@ -5,8 +5,10 @@
 use candle_core::{CpuStorage, Shape};
 use rayon::prelude::*;
 
-use crate::bf16::{self, Compute, Kernel, PackedB, PackedCache, StridedMatrix};
+use crate::bf16::{self, PackedB, StridedMatrix};
 use crate::cpu::{CResult, F32Inputs, F32Kernel, SendPtr};
+use crate::packed::PackedCache;
+use crate::precision::{Compute, Kernel};
 
 pub(super) struct ConvSameOp<'a> {
     pub(super) kernel: usize,
@@ -99,11 +101,11 @@ impl F32Kernel<3> for ConvSameOp<'_> {
 
 impl ConvSameOp<'_> {
     /// Under bf16, the kernel and the k kernel-row slabs packed (once, on first use); `None`
-    /// under f32.
+    /// under f32, and under int8 (which quantises linear layers only: convolutions stay f32).
     fn packed_weights(&self, w: &[f32], g: &PaddedInput) -> Option<(Kernel, &[PackedB])> {
         let PaddedInput { ci, co, k, .. } = *g;
         match self.compute {
-            Compute::F32 => None,
+            Compute::F32 | Compute::Int8(_) => None,
             Compute::Bf16(kernel) => Some((
                 kernel,
                 self.packed.get_or_pack(|| {

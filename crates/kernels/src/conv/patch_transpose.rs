@@ -4,8 +4,9 @@
 use candle_core::Tensor;
 
 use super::rearrange::pixel_shuffle;
-use crate::bf16::{Compute, PackedCache};
 use crate::ops;
+use crate::packed::PackedCache;
+use crate::precision::Compute;
 
 use crate::cpu::CResult;
 
@@ -39,7 +40,8 @@ impl PatchConvTranspose2d {
             weight: weight.reshape((ci, co * kk))?.t()?.contiguous()?,
             bias: bias.map(|b| b.contiguous()).transpose()?,
             kernel: kh,
-            compute,
+            // A convolution: f32 under int8, which quantises linear layers only.
+            compute: compute.unquantized(),
             packed: PackedCache::default(),
         })
     }

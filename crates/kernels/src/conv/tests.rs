@@ -2,7 +2,7 @@ use super::im2col::im2col_conv2d;
 use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
 use super::rearrange::Rearrange;
 use super::*;
-use crate::bf16::Compute;
+use crate::precision::Compute;
 use crate::testing::{max_abs_diff, uniform};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
@@ -89,7 +89,7 @@ fn rounded_to_bf16(x: &Tensor) -> Tensor {
 /// Under each bf16 kernel, the dense convolution is Candle's convolution of the bf16-rounded
 /// input and weight, up to f32 summation order: with `k * C_in` a multiple of 32 its kernel
 /// rows read the padded bf16 input in place (several row blocks, ragged 32-row panels, two
-/// images), otherwise they pack it.
+/// images), otherwise they pack it. Under int8 (linear layers only) it is the f32 one.
 #[test]
 fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
     crate::testing::each_compute("dense_conv_in_bf16", |compute| {
@@ -102,6 +102,12 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
             let b = randn(&[co], 32);
             let conv = Conv2d::from_torch(&weight, Some(&b), 1, compute).unwrap();
             let fast = conv.forward(&x).unwrap();
+            if let Compute::Int8(_) = compute {
+                let f32_conv = Conv2d::from_torch(&weight, Some(&b), 1, Compute::F32).unwrap();
+                let exact = f32_conv.forward(&x).unwrap();
+                assert_eq!(max_abs_diff(&fast, &exact), 0.0, "{compute}: not the f32 result");
+                continue;
+            }
             let (xr, wr) = (rounded_to_bf16(&x), rounded_to_bf16(&weight));
             let reference = via_nchw(&xr, |x| {
                 with_channel_bias(x.conv2d(&wr, k / 2, 1, 1, 1).unwrap(), Some(&b))

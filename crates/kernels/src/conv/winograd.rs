@@ -3,8 +3,10 @@
 use candle_core::{CpuStorage, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::bf16::{self, Compute, Kernel, PackedB, PackedCache};
+use crate::bf16::{self, PackedB};
 use crate::cpu::{CResult, F32Inputs, F32Kernel, SendPtr};
+use crate::packed::PackedCache;
+use crate::precision::{Compute, Kernel};
 use crate::simd::with_best_simd;
 
 /// `U = G g G^T` for every (c_out, c_in) pair, with G = [[1,0,0],[.5,.5,.5],[.5,-.5,.5],[0,0,1]],
@@ -162,10 +164,11 @@ impl F32Kernel<3> for WinogradOp<'_> {
 }
 
 impl WinogradOp<'_> {
-    /// Under bf16, the kernel and the 16 `U[e]` packed (once, on first use); `None` under f32.
+    /// Under bf16, the kernel and the 16 `U[e]` packed (once, on first use); `None` under f32
+    /// and int8 (convolutions stay f32 under int8).
     fn packed_weights(&self, u: &[f32], ci: usize, co: usize) -> Option<(Kernel, &[PackedB])> {
         match self.compute {
-            Compute::F32 => None,
+            Compute::F32 | Compute::Int8(_) => None,
             Compute::Bf16(kernel) => Some((
                 kernel,
                 self.packed.get_or_pack(|| {

@@ -7,8 +7,9 @@ use rayon::prelude::*;
 use crate::simd::with_best_simd;
 
 use super::numerics::softmax_numerators;
-use crate::bf16::{self, Compute, StridedMatrix};
+use crate::bf16::{self, StridedMatrix};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
+use crate::precision::Compute;
 
 /// Scaled dot-product attention over `[..., T, d]` queries and `[..., S, d]` keys / values,
 /// one task per leading index, each running its own small GEMMs (no cross-thread split of

@@ -23,8 +23,9 @@ use crate::simd::with_best_simd;
 
 use super::expand::{sum_mid, Blocks};
 use super::numerics::{row_stats, softmax_visible};
-use crate::bf16::{self, Compute, StridedMatrix};
+use crate::bf16::{self, StridedMatrix};
 use crate::cpu::{f32_slice, with_f32, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
+use crate::precision::Compute;
 
 /// Rows per parallel task of the row-wise kernels.
 const ROWS_PER_TASK: usize = 64;

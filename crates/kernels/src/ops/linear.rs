@@ -1,5 +1,6 @@
 //! `y = x W^T + b` on one GEMM that accumulates onto the bias or a residual stream, in f32
-//! (gemm) or bf16 (the packed kernels of [`crate::bf16`]), with a backward pass for training.
+//! (gemm), bf16 (the packed kernels of [`crate::bf16`]) or int8 ([`crate::int8`]), with a
+//! backward pass for training.
 
 use candle_core::{CpuStorage, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -8,8 +9,11 @@ use crate::simd::with_best_simd;
 
 use super::{expand, fused, Unary};
 use crate::bf16::gemm::{matmul_packed_sum, RowPost, RowsIn};
-use crate::bf16::{Compute, Kernel, PackedB, PackedCache};
+use crate::bf16::PackedB;
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, CHUNK};
+use crate::int8::{self, PackedI8};
+use crate::packed::PackedCache;
+use crate::precision::{Compute, Int8Kernel, Kernel};
 
 /// `y = x W^T + b` as one GEMM that accumulates onto the bias (no separate broadcast pass).
 /// Under bf16 the GEMM reads the weight packed once in `cache` (or packed per call without one).
@@ -66,6 +70,9 @@ fn linear_cpu(
         _ if rows == 0 || out_features == 0 => Vec::new(),
         Compute::Bf16(kernel) => {
             bf16_linear(op, kernel, (rows, in_features, out_features), x, w, onto)
+        }
+        Compute::Int8(kernel) => {
+            int8_linear(op, kernel, (rows, in_features, out_features), x, w, onto)
         }
         Compute::F32 => {
             let mut dst = output_onto(onto, rows, out_features);
@@ -138,6 +145,48 @@ fn bf16_linear(
         true,
     );
     // SAFETY: `matmul_packed_sum` writes every element of its `rows x out_features` output.
+    unsafe { dst.set_len(len) };
+    dst
+}
+
+/// `act(x W^T (+ residual + bias))` under int8: the weight rounded and packed once in the op's
+/// cache (or per call without one), the rows rounded per call; the bias, residual and
+/// activation applied as each row of the product is scaled back to f32.
+fn int8_linear(
+    op: &LinearOp,
+    kernel: Int8Kernel,
+    (rows, in_features, out_features): (usize, usize, usize),
+    x: &[f32],
+    w: &[f32],
+    onto: Accumulate,
+) -> Vec<f32> {
+    let pack = || PackedI8::from_linear_weight(w, out_features, in_features);
+    let per_call;
+    let packed = match &op.cache {
+        Some(cache) => cache.get_or_pack_int8(pack),
+        None => {
+            per_call = pack();
+            &per_call
+        }
+    };
+    let len = rows * out_features;
+    let mut dst: Vec<f32> = Vec::with_capacity(len);
+    let spare = &mut dst.spare_capacity_mut()[..len];
+    let act = op
+        .act
+        .map(|act| move |_: usize, _: usize, row: &mut [f32]| act.apply_in_place(row));
+    let post = act.as_ref().map(|f| f as int8::RowPost<'_>);
+    int8::matmul_quantized(
+        kernel,
+        (rows, out_features),
+        spare,
+        onto.bias_and_residual(),
+        post,
+        x,
+        packed,
+        true,
+    );
+    // SAFETY: `matmul_quantized` writes every element of its `rows x out_features` output.
     unsafe { dst.set_len(len) };
     dst
 }

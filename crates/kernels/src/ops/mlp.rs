@@ -12,8 +12,10 @@ use candle_core::{CpuStorage, Shape, Tensor};
 use super::linear::{linear_activated, linear_residual_cached};
 use super::Unary;
 use crate::bf16::gemm::{matmul_packed_sum, round_into_uninit, RowPost, RowsIn};
-use crate::bf16::{Compute, Kernel, PackedB, PackedCache};
+use crate::bf16::PackedB;
 use crate::cpu::{fast_path, with_f32, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
+use crate::packed::PackedCache;
+use crate::precision::{Compute, Kernel};
 
 /// One linear layer of an MLP: its weight `[out, in]`, its bias and where its bf16 packing
 /// is kept (packed per call without one).

@@ -3,8 +3,9 @@
 
 use candle_core::Tensor;
 
-use crate::bf16::{Compute, StridedMatrix};
+use crate::bf16::StridedMatrix;
 use crate::cpu::SendPtr;
+use crate::precision::Compute;
 
 type Result<T> = candle_core::Result<T>;
 

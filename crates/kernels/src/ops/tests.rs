@@ -3,8 +3,8 @@
 use super::*;
 use candle_core::{DType, Tensor, D};
 
-use crate::bf16::Compute;
 use crate::cpu::CResult;
+use crate::precision::Compute;
 use crate::testing::{max_abs_diff, uniform};
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {
@@ -111,6 +111,39 @@ fn linear_rows_do_not_depend_on_the_batch() {
             "{rows}+{others} rows, {inp} -> {out}"
         );
     }
+}
+
+/// Under int8 each row is rounded on its own, so a row's result does not depend on the rows
+/// batched with it (the server batches requests) either; the residual form is the plain one
+/// plus the residual; and the result is f32's within the rounding of 7-bit rows and 8-bit
+/// weights.
+#[test]
+fn int8_linear_rows_stand_alone_and_stay_near_f32() {
+    crate::testing::each_compute("int8_linear_rows_stand_alone", |compute| {
+        if !matches!(compute, Compute::Int8(_)) {
+            return;
+        }
+        let (rows, others, inp, out) = (5, 70, 300, 90);
+        let x = randn(&[rows, inp], 11);
+        let more = Tensor::cat(&[&x, &randn(&[others, inp], 12)], 0).unwrap();
+        let w = (randn(&[out, inp], 13) * 0.05).unwrap();
+        let b = randn(&[out], 14);
+        let alone = linear_cached(&x, &w, Some(&b), compute, None).unwrap();
+        let batched = linear_cached(&more, &w, Some(&b), compute, None).unwrap();
+        let head = batched.narrow(0, 0, rows).unwrap();
+        assert_eq!(max_abs_diff(&alone, &head), 0.0, "{compute}: batch-dependent rows");
+        let residual = randn(&[rows + others, out], 15);
+        let summed = linear_residual_cached(&more, &w, Some(&b), &residual, compute, None).unwrap();
+        let composed = (&batched + &residual).unwrap();
+        assert!(max_abs_diff(&summed, &composed) < 1e-5, "{compute}: residual form");
+        let exact = linear(&more, &w, Some(&b)).unwrap();
+        let scale = exact.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let err = max_abs_diff(&batched, &exact);
+        // 7-bit rows of values in [-3, 3): steps of 6/127, errors of 0.024 at most per value,
+        // summed over 300 products of weights in [-0.15, 0.15) as a random walk.
+        assert!(err < 0.02 * scale, "{compute}: error {err} of {scale}");
+        assert!(err > 1e-4 * scale, "{compute}: the f32 result");
+    });
 }
 
 #[test]

@@ -81,7 +81,8 @@ pub(super) fn load_conv(
     Ok(Conv2d::from_torch(&w, b.as_ref(), stride, vb.compute())?)
 }
 
-/// A 1x1 convolution as a linear layer over channels.
+/// A 1x1 convolution as a linear layer over channels (in f32 under int8, which quantises
+/// linear layers only, as PyTorch's dynamic quantisation leaves `Conv2d`).
 pub(super) fn load_pointwise(vb: &Vars, cin: usize, cout: usize, bias: bool) -> Result<Linear> {
     let w = vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?;
     let b = if bias {
@@ -89,7 +90,7 @@ pub(super) fn load_pointwise(vb: &Vars, cin: usize, cout: usize, bias: bool) -> 
     } else {
         None
     };
-    Ok(Linear::from_weights(w, b, vb.compute()))
+    Ok(Linear::from_weights(w, b, vb.compute().unquantized()))
 }
 
 /// conv3x3 -> act -> conv3x3 (no bias) -> norm -> + x.

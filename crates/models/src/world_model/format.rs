@@ -271,7 +271,7 @@ impl StaticEncoderArch {
     pub fn build(&self, vb: Vars) -> Result<(StaticEncoder, Vec<String>)> {
         match self {
             Self::Dinov3(c) => Ok((
-                StaticEncoder::Dinov3(Dinov3::new(c, vb)?),
+                StaticEncoder::Dinov3(Box::new(Dinov3::new(c, vb)?)),
                 Dinov3::TRAINING_ONLY_TENSORS
                     .iter()
                     .map(|s| s.to_string())

@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 
 use super::layout::{to_bf16, Line, KB, LINES, MR, NR, ZERO_LINE};
-use crate::bf16::precision::features;
+use crate::precision::features;
 use crate::simd::with_best_simd;
 
 /// A right-hand side `[K, N]` in bf16, packed for the kernels.

@@ -1,5 +1,5 @@
 use super::*;
-use crate::bf16::features;
+use crate::precision::features;
 use crate::testing::each_compute;
 
 /// Deterministic values in [-1, 1).
@@ -118,7 +118,8 @@ fn check(
             par,
         )
     };
-    let quant = !matches!(compute, Compute::F32);
+    // int8 quantises linear layers only: its `matmul` is the f32 one.
+    let quant = matches!(compute, Compute::Bf16(_));
     for i in 0..m {
         for j in 0..ld {
             let got = dst[i * ld + j];

@@ -1,6 +1,6 @@
-//! What the user asks for ([`Precision`]), what runs ([`Compute`], on one [`Kernel`]), and
-//! the CPU features that decide between them. Below both `gemm` and the layers that hold a
-//! [`Compute`].
+//! What the user asks for ([`Precision`]), what runs ([`Compute`], on one bf16 [`Kernel`] or
+//! one [`Int8Kernel`]), and the CPU features that decide between them. Below the `bf16` and
+//! `int8` kernels and the layers that hold a [`Compute`].
 
 use std::sync::OnceLock;
 
@@ -15,7 +15,12 @@ pub enum Precision {
     F32,
     /// bf16 GEMMs with f32 accumulation; an error if the CPU has no bf16 instructions.
     Bf16,
-    /// bf16 where the CPU has AMX-BF16 or AVX512-BF16, else f32.
+    /// Dynamically quantised linear layers: int8 weights per output channel, 8-bit
+    /// activations per row, exact integer products (see `crate::int8`); everything else f32.
+    /// An error if the CPU has no int8 kernel.
+    Int8,
+    /// The fastest path measured on this CPU (`crate::selection`): f32, or a bf16 or int8
+    /// kernel that beats it by a margin and passes its self-check.
     Auto,
 }
 
@@ -45,34 +50,74 @@ impl Kernel {
     }
 }
 
-/// What runs: f32, or bf16 on one kernel.
+/// An int8 GEMM kernel. Every int8 kernel computes the same exact integer products, so the
+/// kernels agree bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Int8Kernel {
+    /// AVX2 `vpmaddwd`: activations and weights widened to 16 bits, pairs of products summed
+    /// into 32-bit lanes (no saturation: AVX2's 8-bit `vpmaddubsw` saturates at 16 bits).
+    Avx2,
+}
+
+impl Int8Kernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            Int8Kernel::Avx2 => "avx2-int8",
+        }
+    }
+}
+
+/// What runs: f32, bf16 on one kernel, or int8 linear layers on one kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Compute {
     F32,
     Bf16(Kernel),
+    Int8(Int8Kernel),
 }
 
 impl Compute {
-    /// `"f32"` or `"bf16"`.
+    /// `"f32"`, `"bf16"` or `"int8"`.
     pub fn precision_name(self) -> &'static str {
         match self {
             Compute::F32 => "f32",
             Compute::Bf16(_) => "bf16",
+            Compute::Int8(_) => "int8",
         }
     }
 
-    /// `"f32"`, `"amx"` or `"avx512-bf16"`.
+    /// `"f32"`, `"amx"`, `"avx512-bf16"` or `"avx2-int8"`.
     pub fn kernel_name(self) -> &'static str {
         match self {
             Compute::F32 => "f32",
             Compute::Bf16(k) => k.name(),
+            Compute::Int8(k) => k.name(),
         }
     }
 
+    /// The bf16 kernel, if this is bf16.
     pub fn kernel(self) -> Option<Kernel> {
         match self {
-            Compute::F32 => None,
             Compute::Bf16(k) => Some(k),
+            _ => None,
+        }
+    }
+
+    /// This path for a layer that int8 leaves in f32: int8 quantises linear layers only, so a
+    /// convolution computed as a linear layer (DINOv3's patch embedding) keeps f32 under it,
+    /// as PyTorch's dynamic quantisation keeps `Conv2d`. bf16 and f32 are unchanged.
+    pub fn unquantized(self) -> Compute {
+        match self {
+            Compute::Int8(_) => Compute::F32,
+            other => other,
+        }
+    }
+
+    /// Whether this CPU (and its OS) can run this path.
+    pub fn available(self, features: Features) -> bool {
+        match self {
+            Compute::F32 => true,
+            Compute::Bf16(k) => features.kernels().contains(&k),
+            Compute::Int8(k) => features.int8_kernels().contains(&k),
         }
     }
 }
@@ -82,6 +127,7 @@ impl std::fmt::Display for Compute {
         match self {
             Compute::F32 => write!(f, "f32"),
             Compute::Bf16(k) => write!(f, "bf16 ({})", k.name()),
+            Compute::Int8(k) => write!(f, "int8 ({})", k.name()),
         }
     }
 }
@@ -94,6 +140,8 @@ pub struct Features {
     pub amx: bool,
     /// CPUID reports AVX512F and AVX512-BF16 (and the OS saves zmm state).
     pub avx512_bf16: bool,
+    /// CPUID reports AVX2 (and the OS saves ymm state): the int8 kernel's instructions.
+    pub avx2: bool,
 }
 
 impl Features {
@@ -107,6 +155,15 @@ impl Features {
             k.push(Kernel::Avx512Bf16);
         }
         k
+    }
+
+    /// The int8 kernels usable here, fastest first.
+    pub fn int8_kernels(self) -> Vec<Int8Kernel> {
+        if self.avx2 {
+            vec![Int8Kernel::Avx2]
+        } else {
+            Vec::new()
+        }
     }
 }
 
@@ -136,7 +193,12 @@ fn detect() -> Features {
         lo & (0b11 << 17) == 0b11 << 17
     };
     let amx = cpu_amx && os_amx && request_tile_permission();
-    Features { amx, avx512_bf16 }
+    let avx2 = std::is_x86_feature_detected!("avx2");
+    Features {
+        amx,
+        avx512_bf16,
+        avx2,
+    }
 }
 
 #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
@@ -144,6 +206,7 @@ fn detect() -> Features {
     Features {
         amx: false,
         avx512_bf16: false,
+        avx2: false,
     }
 }
 
@@ -170,18 +233,20 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
+            "int8" => Ok(Precision::Int8),
             "auto" => Ok(Precision::Auto),
-            _ => Err(format!("`{s}`: expected f32, bf16 or auto")),
+            _ => Err(format!("`{s}`: expected f32, bf16, int8 or auto")),
         }
     }
 }
 
 impl Precision {
-    /// `"f32"`, `"bf16"` or `"auto"`, as `--precision` takes it.
+    /// `"f32"`, `"bf16"`, `"int8"` or `"auto"`, as `--precision` takes it.
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
             Precision::Auto => "auto",
         }
     }
@@ -199,8 +264,18 @@ fn resolve_with(
     features: Features,
     forced: Option<&str>,
 ) -> Result<Compute, String> {
-    if precision == Precision::F32 {
-        return Ok(Compute::F32);
+    match precision {
+        Precision::F32 => return Ok(Compute::F32),
+        Precision::Int8 => {
+            return features
+                .int8_kernels()
+                .first()
+                .map(|&k| Compute::Int8(k))
+                .ok_or_else(|| {
+                    "--precision int8: this CPU has no AVX2, which the int8 kernel needs".into()
+                })
+        }
+        Precision::Bf16 | Precision::Auto => {}
     }
     let available = features.kernels();
     let kernel = match forced {
@@ -236,14 +311,17 @@ mod tests {
     const BOTH: Features = Features {
         amx: true,
         avx512_bf16: true,
+        avx2: true,
     };
     const AVX_ONLY: Features = Features {
         amx: false,
         avx512_bf16: true,
+        avx2: true,
     };
     const NONE: Features = Features {
         amx: false,
         avx512_bf16: false,
+        avx2: false,
     };
 
     #[test]
@@ -269,6 +347,12 @@ mod tests {
         assert!(resolve_with(Bf16, BOTH, Some("tpu")).is_err());
         // f32 ignores the kernel override.
         assert_eq!(resolve_with(F32, NONE, Some("amx")), Ok(Compute::F32));
+        // int8 needs AVX2, and ignores the bf16 override.
+        let int8 = Ok(Compute::Int8(Int8Kernel::Avx2));
+        assert_eq!(resolve_with(Int8, BOTH, Some("amx")), int8);
+        let err = resolve_with(Int8, NONE, None).unwrap_err();
+        assert!(err.contains("AVX2"), "{err}");
+        assert_eq!("int8".parse::<Precision>(), Ok(Int8));
     }
 
     #[test]
@@ -281,6 +365,7 @@ mod tests {
                 std::is_x86_feature_detected!("avx512f")
                     && std::is_x86_feature_detected!("avx512bf16")
             );
+            assert_eq!(f.avx2, std::is_x86_feature_detected!("avx2"));
             let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
             if f.amx {
                 assert_eq!((edx >> 22) & 1, 1, "AMX-BF16 bit");

@@ -1,0 +1,87 @@
+//! The AVX2 register block: 4 rows x 16 columns of 32-bit sums in 8 registers. Per quad of k
+//! values it loads the panel's two registers of weights once, broadcasts each row's quad,
+//! and per register runs `vpmaddubsw` (32 u8 x s8 products summed in pairs to 16 bits),
+//! `vpmaddwd` with ones (pairs of those to 32 bits) and `vpaddd`: 32 exact multiply-adds per
+//! two multiplies, where an f32 FMA does 8 per one. On Zen 3 that is 1.3x the rate of
+//! `vpmaddwd` on 16-bit values, whose `vpaddd` per 16 products left the multipliers idle.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+use super::quantize::{MR, NR};
+
+/// `c[r, 0..16] (+)= sum over q < quads of a[r, 4q..4q + 4] . b[q]` for `r < 4`: `a` rows (u8,
+/// 0..=127) are `lda` bytes apart, `b` holds `quads` groups of 64 i8 (see `quantize`'s layout),
+/// `c` rows are `ldc` `i32`s apart; `accumulate` adds onto `c` instead of overwriting it.
+///
+/// # Safety
+/// The CPU must have AVX2; `a` must hold 4 rows of `4 * quads` values, `b` `64 * quads`
+/// values, and `c` 4 rows of 16. `a`'s values must be at most 127 and `b`'s at least -127, so
+/// that no pair sum saturates.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn block_4x16(
+    quads: usize,
+    a: *const u8,
+    lda: usize,
+    b: *const i8,
+    c: *mut i32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    const _: () = assert!(MR == 4 && NR == 16);
+    let ones = _mm256_set1_epi16(1);
+    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+    if accumulate {
+        for (r, row) in acc.iter_mut().enumerate() {
+            row[0] = _mm256_loadu_si256(c.add(r * ldc).cast());
+            row[1] = _mm256_loadu_si256(c.add(r * ldc + 8).cast());
+        }
+    }
+    for q in 0..quads {
+        let b0 = _mm256_loadu_si256(b.add(q * 4 * NR).cast());
+        let b1 = _mm256_loadu_si256(b.add(q * 4 * NR + 32).cast());
+        for (r, row) in acc.iter_mut().enumerate() {
+            let quad = a.add(r * lda + 4 * q).cast::<i32>().read_unaligned();
+            let av = _mm256_set1_epi32(quad);
+            let s0 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b0), ones);
+            let s1 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b1), ones);
+            row[0] = _mm256_add_epi32(row[0], s0);
+            row[1] = _mm256_add_epi32(row[1], s1);
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        _mm256_storeu_si256(c.add(r * ldc).cast(), row[0]);
+        _mm256_storeu_si256(c.add(r * ldc + 8).cast(), row[1]);
+    }
+}
+
+/// The same sums in plain integer arithmetic: the oracle of [`block_4x16`] in the tests.
+///
+/// # Safety
+/// As for [`block_4x16`], less the CPU feature.
+#[cfg(test)]
+pub(super) unsafe fn block_4x16_reference(
+    quads: usize,
+    a: *const u8,
+    lda: usize,
+    b: *const i8,
+    c: *mut i32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    for r in 0..MR {
+        for col in 0..NR {
+            let lane = (col / 8) * 32 + (col % 8) * 4;
+            let mut sum = if accumulate { *c.add(r * ldc + col) } else { 0 };
+            for q in 0..quads {
+                for e in 0..4 {
+                    let av = i32::from(*a.add(r * lda + 4 * q + e));
+                    let bv = i32::from(*b.add(q * 4 * NR + lane + e));
+                    sum += av * bv;
+                }
+            }
+            *c.add(r * ldc + col) = sum;
+        }
+    }
+}
