@@ -21,7 +21,7 @@ struct Cli {
     #[command(subcommand)]
     command: Command,
     /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16), int8 (linear
-    /// layers dynamically quantised: int8 weights per channel, 8-bit activations per row, on
+    /// layers dynamically quantised: int8 weights per channel, 7-bit activations per row, on
     /// AVX2) or auto (the fastest of these measured on this CPU, never one slower than f32).
     /// Default: f32 for encode, train and sim, auto otherwise.
     #[arg(long, global = true, env = "UNIDWM_PRECISION", value_parser = parse_precision)]
@@ -107,7 +107,8 @@ enum Command {
         /// A safetensors file holding `pixel_values` [N, 3, H, W]; random when absent.
         #[arg(long)]
         input: Option<PathBuf>,
-        /// Random input batch size (without --input).
+        /// Random input batch size (without --input); with `--precision auto`, the batch whose
+        /// GEMM shapes are timed.
         #[arg(long, default_value_t = 4)]
         batch: usize,
         /// Random input size (without --input).
@@ -223,6 +224,18 @@ fn run(cli: Cli) -> Result<()> {
         (Command::World(c), _) => cli::kernels::shapes_of(c.model_dir(), c.preset()),
         (Command::Eval(args), _) => cli::kernels::shapes_of(args.model_dir(), None),
         (Command::Drive(args), _) => cli::kernels::shapes_of(args.model_dir(), None),
+        // The encoder's own linear layers at the benchmarked batch and size (the embedded
+        // default's small GEMMs made int8's gain there a near tie with its margin).
+        (
+            Command::Bench {
+                encoder,
+                batch,
+                size,
+                ..
+            },
+            _,
+        ) => unidwm::static_encoder::gemm_shapes(encoder, *batch, (size.height, size.width))
+            .unwrap_or_else(|| cli::kernels::shapes_of(None, None)),
         _ => cli::kernels::shapes_of(None, None),
     };
     let kernels = cli::kernels::choose_logged(precision, &shapes)?;

@@ -4,7 +4,7 @@
 Builds a random-weight f32c32-in-1.0 folder in the diffusers layout (once, shared with
 `make_dcae_fixtures.py --full`), saves one random input batch, times diffusers' `encode` and
 `decode` (torch.inference_mode) in f32 and under `torch.autocast("cpu", dtype=torch.bfloat16)`,
-and `unidwm bench --precision auto` (the default), `f32` and `bf16` (where the CPU has a bf16
+and `unidwm bench --precision auto` (the default), `f32`, `bf16` and `int8` (where the CPU has a
 kernel) on the same folder and input, and prints the medians, each of ours as a ratio to
 PyTorch's faster setting. Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
 grouped conv2d) when its example binary is built.
@@ -87,14 +87,14 @@ def main() -> None:
     else:
         theirs["encoder"]["bf16 autocast"] = torch_enc16
         theirs["decoder"]["bf16 autocast"] = torch_dec16
-    results = {precision: ours(precision) for precision in ("auto", "f32", "bf16")}
+    results = {precision: ours(precision) for precision in ("auto", "f32", "bf16", "int8")}
     for part, times in theirs.items():
         fastest = min(times, key=times.get)
         for name, t in times.items():
             print(f"  {part}: PyTorch {name} {t:.3f} s" + ("  (fastest)" if name == fastest else ""))
         for precision, result in results.items():
             if result is None:
-                print(f"  {part}: unidwm --precision {precision}: not run here (no bf16 kernel)")
+                print(f"  {part}: unidwm --precision {precision}: not run here (no {precision} kernel)")
                 continue
             t = result[0] if part == "encoder" else result[1]
             print(f"  {part}: unidwm --precision {precision} ({result[2]}) {t:.3f} s, "

@@ -5,9 +5,9 @@ batch and times, in this one run, on the same folder and input:
 
 * PyTorch: transformers f32 eager, f32 SDPA, and SDPA under
   `torch.autocast("cpu", dtype=torch.bfloat16)` (torch.inference_mode);
-* unidwm: `unidwm bench --precision auto` (the default: the kernel chosen by measurement), `f32`
-  and `bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation; said not to run on a CPU
-  without them);
+* unidwm: `unidwm bench --precision auto` (the default: the kernel chosen by measurement), `f32`,
+  `bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation) and `int8` (dynamically quantised
+  linear layers on AVX2); each said not to run on a CPU without its kernel;
 
 each setting once a round, and prints each median over the rounds and each of ours as the median
 of its ratios to PyTorch's fastest setting in the same round.
@@ -97,7 +97,7 @@ def main() -> None:
     print_report(args, torch_rounds, our_rounds, kernels, errors)
 
 
-PRECISIONS = ("auto", "f32", "bf16")
+PRECISIONS = ("auto", "f32", "bf16", "int8")
 
 
 def print_report(args, torch_rounds, our_rounds, kernels, errors) -> None:

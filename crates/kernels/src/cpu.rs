@@ -20,6 +20,13 @@ impl<T> SendPtr<T> {
     }
 }
 
+/// A function over finished output values, run by each task of a GEMM (bf16 or int8) on each
+/// of its rows (up to 256 values, hot in L2) once its blocks are written: an activation fused
+/// into its linear layer, or the rounding of its output to bf16 for the next product. It gets
+/// the row, the first column and the values `(i, j0..j0 + len)`. Per block row (32 values)
+/// the call itself cost more than the pass it saved.
+pub type RowPost<'p> = &'p (dyn Fn(usize, usize, &mut [f32]) + Sync);
+
 pub(crate) type CResult<T> = candle_core::Result<T>;
 
 /// Whether the fast CPU kernels apply: every tensor on the CPU, f32, and not tracked for

@@ -15,7 +15,7 @@ pub enum Precision {
     F32,
     /// bf16 GEMMs with f32 accumulation; an error if the CPU has no bf16 instructions.
     Bf16,
-    /// Dynamically quantised linear layers: int8 weights per output channel, 8-bit
+    /// Dynamically quantised linear layers: int8 weights per output channel, 7-bit
     /// activations per row, exact integer products (see `crate::int8`); everything else f32.
     /// An error if the CPU has no int8 kernel.
     Int8,

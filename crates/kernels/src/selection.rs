@@ -18,7 +18,7 @@ use crate::precision::{features, Compute, Kernel, Precision};
 /// How much faster than f32 a bf16 path must measure to be chosen: bf16 rounds the GEMM
 /// inputs, so a tie goes to the exact path.
 const BF16_MARGIN: f64 = 1.10;
-/// The same for int8, which rounds its inputs coarser (to 255 levels per row and column)
+/// The same for int8, which rounds its inputs coarser (to 128 levels per row, 255 per column)
 /// than bf16 does (to 8 significant bits per value): it must be clearly faster.
 const INT8_MARGIN: f64 = 1.25;
 /// Time spent per candidate and shape in each round (after one warm-up call that also packs

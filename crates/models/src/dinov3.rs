@@ -11,6 +11,7 @@ use serde::Deserialize;
 use crate::layers::{self, Activation, LayerNorm, Linear};
 use unidwm_core::error::{Error, Result};
 use unidwm_kernels::ops;
+use unidwm_kernels::selection::GemmShape;
 
 fn default_true() -> bool {
     true
@@ -107,6 +108,19 @@ impl Dinov3Config {
 
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads
+    }
+
+    /// The linear layers' GEMMs of one forward over `images` images of `height x width`: per
+    /// layer, the fused q|k|v, the output projection, and the MLP (gate|up and down), at the
+    /// batch's token count (patches, class token and registers).
+    pub fn gemm_shapes(&self, images: usize, height: usize, width: usize) -> Vec<GemmShape> {
+        let p = self.patch_size.max(1);
+        let m = images * ((height / p) * (width / p) + 1 + self.num_register_tokens);
+        let (d, i) = (self.hidden_size, self.intermediate_size);
+        let up = if self.use_gated_mlp { 2 * i } else { i };
+        [(d, 3 * d), (d, d), (d, up), (i, d)]
+            .map(|(k, n)| GemmShape { m, k, n })
+            .to_vec()
     }
 
     /// Checks the invariants the architecture relies on.

@@ -13,6 +13,7 @@ use crate::image_input::{frames_to_tensor, images_to_tensor, ModelFrame, PixelNo
 use crate::vars::Vars;
 use unidwm_core::error::{Error, Result};
 use unidwm_kernels::precision::Compute;
+use unidwm_kernels::selection::GemmShape;
 
 /// A loaded static encoder.
 pub enum StaticEncoder {
@@ -60,6 +61,22 @@ pub fn weight_files(dir: &Path, name: &str) -> Result<Vec<PathBuf>> {
         dir,
         format!("no `{name}` (or `{name}.index.json`) in the model folder"),
     ))
+}
+
+/// The GEMMs of the linear layers of the encoder in `dir` on `images` images of `height x
+/// width`, what `--precision auto` should time for it: DINOv3's; `None` for DC-AE (mostly
+/// convolutions) or a folder whose config cannot be read.
+pub fn gemm_shapes(
+    dir: &Path,
+    images: usize,
+    (height, width): (usize, usize),
+) -> Option<Vec<GemmShape>> {
+    let config = read_json(&dir.join("config.json")).ok()?;
+    if config.get("model_type").and_then(|v| v.as_str()) != Some("dinov3_vit") {
+        return None;
+    }
+    let cfg: Dinov3Config = serde_json::from_value(config).ok()?;
+    Some(cfg.gemm_shapes(images, height, width))
 }
 
 impl StaticEncoder {

@@ -155,7 +155,11 @@ impl WorldModel {
         let frame_dit = weights.build("frame_dit", device, compute, |vb| {
             FrameDit::new(&cfg.frame_dit, vb)
         })?;
-        let trajectory_dit = weights.build("trajectory_dit", device, compute, |vb| {
+        // The planner's head keeps f32 under int8: its sampler carries the rounding of 7-bit
+        // rows into the plan (validation seeds 2000000..2000300: ADE 0.223 m against f32's
+        // 0.202 with it quantised, 0.2018 without), and it is a small part of a plan's time.
+        let trajectory_compute = compute.unquantized();
+        let trajectory_dit = weights.build("trajectory_dit", device, trajectory_compute, |vb| {
             TrajectoryDit::new(&cfg.trajectory_dit, vb)
         })?;
         Ok(Self {

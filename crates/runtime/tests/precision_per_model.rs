@@ -37,34 +37,63 @@ fn request(pipeline: &Pipeline) -> PlanRequest {
     }
 }
 
-#[test]
-fn models_at_two_precisions_run_side_by_side_in_one_process() {
+/// An f32 model and one at `precision` (bf16 or int8) in one process: each runs at its own,
+/// the reduced one visibly rounds and stays close. Says so when the CPU lacks `precision`.
+fn side_by_side(precision: Precision) {
     let f32_model = tiny(Compute::F32);
     let reference = f32_model.plan(&request(&f32_model)).unwrap();
     assert_eq!(f32_model.model().compute, Compute::F32);
-    let bf16 = match Precision::Bf16.resolve() {
+    let reduced = match precision.resolve() {
         Ok(compute) => compute,
         Err(why) => {
             // The f32 half still runs: a second f32 model must not disturb the first.
             let again = tiny(Compute::F32).plan(&request(&f32_model)).unwrap();
             assert_eq!(again, reference);
-            eprintln!("skipped the bf16 half: this CPU has no bf16 GEMM ({why})");
+            println!("SKIPPED the {} half: {why}", precision.name());
             return;
         }
     };
-    let bf16_model = tiny(bf16);
-    assert_eq!(bf16_model.model().compute, bf16);
-    let low = bf16_model.plan(&request(&bf16_model)).unwrap();
-    // The f32 model, run again after the bf16 one was built and ran, is bit for bit as before.
+    let name = precision.name();
+    let reduced_model = tiny(reduced);
+    assert_eq!(reduced_model.model().compute, reduced);
+    let low = reduced_model.plan(&request(&reduced_model)).unwrap();
+    // The f32 model, run again after the other one was built and ran, is bit for bit as before.
     assert_eq!(f32_model.plan(&request(&f32_model)).unwrap(), reference);
-    // The bf16 model really ran its GEMMs in bf16 (the rounding shows), and stayed close.
+    // The other model really ran its GEMMs at its precision (the rounding shows), and stayed
+    // close.
     let (a, b) = (&reference.trajectory.poses, &low.trajectory.poses);
-    assert_ne!(a, b, "the bf16 model computed exactly the f32 numbers");
+    assert_ne!(a, b, "the {name} model computed exactly the f32 numbers");
     let worst = a
         .iter()
         .flatten()
         .zip(b.iter().flatten())
         .map(|(x, y)| (x - y).abs())
         .fold(0f32, f32::max);
-    assert!(worst < 0.5, "bf16 and f32 plans differ by {worst} m");
+    let extent = a.iter().flatten().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(
+        worst < bound(precision, extent),
+        "{name} and f32 plans differ by {worst} m (plan extent {extent} m)"
+    );
+}
+
+/// How far a plan of this random model (poses out to `extent` metres) may move from f32's.
+/// bf16 rounds each GEMM input to 8 significant bits: 0.5 m. int8 rounds each row of
+/// activations to 128 levels of its range, which for most values is coarser, and the sampler
+/// carries that through every layer: 3 % of the plan's extent (1.5 % measured on this model,
+/// 0.53 m of 36.5).
+fn bound(precision: Precision, extent: f32) -> f32 {
+    match precision {
+        Precision::Int8 => 0.03 * extent,
+        _ => 0.5,
+    }
+}
+
+#[test]
+fn models_at_two_precisions_run_side_by_side_in_one_process() {
+    side_by_side(Precision::Bf16);
+}
+
+#[test]
+fn an_int8_model_runs_beside_an_f32_one() {
+    side_by_side(Precision::Int8);
 }

@@ -590,12 +590,7 @@ struct Out<'p> {
     post: Option<RowPost<'p>>,
 }
 
-/// A function over finished output values, run by each task on each of its rows (up to 256
-/// values, hot in L2) once its blocks are written: an activation fused into its linear layer,
-/// or the rounding of its output to bf16 for the next product. It gets the row, the first
-/// column and the values `(i, j0..j0 + len)`. Per block row (32 values) the call itself cost
-/// more than the pass it saved.
-pub type RowPost<'p> = &'p (dyn Fn(usize, usize, &mut [f32]) + Sync);
+pub use crate::cpu::RowPost;
 
 /// `residual + bias` (either alone, or nothing), what a product is added onto when dst is not
 /// read: the residual laid out as dst, the bias one value per column; null when absent.

@@ -105,7 +105,11 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
             if let Compute::Int8(_) = compute {
                 let f32_conv = Conv2d::from_torch(&weight, Some(&b), 1, Compute::F32).unwrap();
                 let exact = f32_conv.forward(&x).unwrap();
-                assert_eq!(max_abs_diff(&fast, &exact), 0.0, "{compute}: not the f32 result");
+                assert_eq!(
+                    max_abs_diff(&fast, &exact),
+                    0.0,
+                    "{compute}: not the f32 result"
+                );
                 continue;
             }
             let (xr, wr) = (rounded_to_bf16(&x), rounded_to_bf16(&weight));

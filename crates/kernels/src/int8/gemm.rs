@@ -20,8 +20,7 @@ const TASK_PANELS: usize = 8;
 const CHUNK_QUADS: usize = 256;
 const TILE: usize = TASK_ROWS * TASK_PANELS * NR;
 
-/// A row's post-op: `(row, first column, the row's values from that column)`.
-pub type RowPost<'p> = &'p (dyn Fn(usize, usize, &mut [f32]) + Sync);
+pub use crate::cpu::RowPost;
 
 thread_local! {
     /// Each thread's 32-bit tile, reused across tasks and calls.

@@ -57,6 +57,9 @@ pub fn quantize_rows(x: &[f32], rows: usize, k: usize) -> QuantizedRows {
             .par_chunks_mut(kq)
             .zip(scales.par_iter_mut().zip(zeros.par_iter_mut()))
             .zip(x.par_chunks(k))
+            // Rows in tasks of at least 16 Ki values: one rayon task per row cost more than
+            // the rounding on the small GEMMs of a world model.
+            .with_min_len(((16 << 10) / k).max(1))
             .for_each(|((out, (scale, zero)), row)| {
                 (*scale, *zero) = quantize_row(row, &mut out[..k]);
             });

@@ -125,28 +125,16 @@ fn bf16_linear(
             &per_call[0]
         }
     };
-    let (bias, residual) = onto.bias_and_residual();
     let len = rows * out_features;
-    let mut dst: Vec<f32> = Vec::with_capacity(len);
-    let spare = &mut dst.spare_capacity_mut()[..len];
-    let act = op
-        .act
-        .map(|act| move |_: usize, _: usize, row: &mut [f32]| act.apply_in_place(row));
-    let post = act.as_ref().map(|f| f as RowPost<'_>);
-    let addends = (bias, residual);
-    matmul_packed_sum(
-        kernel,
-        (rows, out_features),
-        spare,
-        addends,
-        post,
-        RowsIn::F32(x),
-        packed,
-        true,
-    );
     // SAFETY: `matmul_packed_sum` writes every element of its `rows x out_features` output.
-    unsafe { dst.set_len(len) };
-    dst
+    unsafe {
+        written_output(op.act, len, |out, post| {
+            let rows_in = RowsIn::F32(x);
+            let addends = onto.bias_and_residual();
+            let size = (rows, out_features);
+            matmul_packed_sum(kernel, size, out, addends, post, rows_in, packed, true);
+        })
+    }
 }
 
 /// `act(x W^T (+ residual + bias))` under int8: the weight rounded and packed once in the op's
@@ -170,23 +158,33 @@ fn int8_linear(
         }
     };
     let len = rows * out_features;
-    let mut dst: Vec<f32> = Vec::with_capacity(len);
-    let spare = &mut dst.spare_capacity_mut()[..len];
-    let act = op
-        .act
-        .map(|act| move |_: usize, _: usize, row: &mut [f32]| act.apply_in_place(row));
-    let post = act.as_ref().map(|f| f as int8::RowPost<'_>);
-    int8::matmul_quantized(
-        kernel,
-        (rows, out_features),
-        spare,
-        onto.bias_and_residual(),
-        post,
-        x,
-        packed,
-        true,
-    );
     // SAFETY: `matmul_quantized` writes every element of its `rows x out_features` output.
+    unsafe {
+        written_output(op.act, len, |out, post| {
+            let addends = onto.bias_and_residual();
+            let size = (rows, out_features);
+            int8::matmul_quantized(kernel, size, out, addends, post, x, packed, true);
+        })
+    }
+}
+
+/// A fresh output of `len` values that `product` writes, handed the activation (if any) as
+/// the GEMM's row post-op: the reduced-precision GEMMs apply it as they write each row.
+///
+/// # Safety
+/// `product` must write every element of the slice it gets.
+unsafe fn written_output(
+    act: Option<Unary>,
+    len: usize,
+    product: impl FnOnce(&mut [std::mem::MaybeUninit<f32>], Option<RowPost<'_>>),
+) -> Vec<f32> {
+    let mut dst: Vec<f32> = Vec::with_capacity(len);
+    let act = act.map(|act| move |_: usize, _: usize, row: &mut [f32]| act.apply_in_place(row));
+    product(
+        &mut dst.spare_capacity_mut()[..len],
+        act.as_ref().map(|f| f as RowPost<'_>),
+    );
+    // SAFETY: `product` wrote every element (the caller's promise).
     unsafe { dst.set_len(len) };
     dst
 }

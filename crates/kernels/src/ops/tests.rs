@@ -131,13 +131,26 @@ fn int8_linear_rows_stand_alone_and_stay_near_f32() {
         let alone = linear_cached(&x, &w, Some(&b), compute, None).unwrap();
         let batched = linear_cached(&more, &w, Some(&b), compute, None).unwrap();
         let head = batched.narrow(0, 0, rows).unwrap();
-        assert_eq!(max_abs_diff(&alone, &head), 0.0, "{compute}: batch-dependent rows");
+        assert_eq!(
+            max_abs_diff(&alone, &head),
+            0.0,
+            "{compute}: batch-dependent rows"
+        );
         let residual = randn(&[rows + others, out], 15);
         let summed = linear_residual_cached(&more, &w, Some(&b), &residual, compute, None).unwrap();
         let composed = (&batched + &residual).unwrap();
-        assert!(max_abs_diff(&summed, &composed) < 1e-5, "{compute}: residual form");
+        assert!(
+            max_abs_diff(&summed, &composed) < 1e-5,
+            "{compute}: residual form"
+        );
         let exact = linear(&more, &w, Some(&b)).unwrap();
-        let scale = exact.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let scale = exact
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         let err = max_abs_diff(&batched, &exact);
         // 7-bit rows of values in [-3, 3): steps of 6/127, errors of 0.024 at most per value,
         // summed over 300 products of weights in [-0.15, 0.15) as a random walk.
