@@ -89,24 +89,30 @@ def main() -> None:
                 "unidwm": errors(ours["reconstruction"][one], expected, 1),
             }
 
-    print(f"bf16 vs the f32 reference (torch {torch.__version__}); bar: unidwm <= {BAR}x autocast")
+    report(checks, "autocast", f"bf16 vs the f32 reference (torch {torch.__version__})",
+           "bf16_autocast_errors.json" if args.write else None)
+
+
+def report(checks, theirs, title, write_to=None) -> None:
+    """Prints each check's errors, PyTorch's (key `theirs`) beside unidwm's, against the bar;
+    with `write_to`, stores PyTorch's in that fixture file for the Rust test."""
+    print(f"{title}; bar: unidwm <= {BAR}x {theirs}")
     ok = True
     for check, e in checks.items():
         for metric in ["rel_max", "cos_dist"]:
-            a, u = e["autocast"][metric], e["unidwm"][metric]
-            ratio = u / a if a > 0 else float("inf")
+            t, u = e[theirs][metric], e["unidwm"][metric]
+            ratio = u / t if t > 0 else float("inf")
             ok &= ratio <= BAR
-            print(f"  {check:<34} {metric:<8} autocast {a:.3e}  unidwm {u:.3e}  ratio {ratio:.2f}"
+            print(f"  {check:<34} {metric:<8} {theirs} {t:.3e}  unidwm {u:.3e}  ratio {ratio:.2f}"
                   f"{'' if ratio <= BAR else '  FAIL'}")
     print("all within the bar" if ok else "some checks exceed the bar")
-    if args.write:
-        path = os.path.join(FIXTURES, "bf16_autocast_errors.json")
+    if write_to:
+        path = os.path.join(FIXTURES, write_to)
         with open(path, "w") as f:
             json.dump({"torch": torch.__version__, "bar": BAR,
-                       "checks": {k: v["autocast"] for k, v in checks.items()}}, f, indent=2)
+                       "checks": {k: v[theirs] for k, v in checks.items()}}, f, indent=2)
             f.write("\n")
         print(f"wrote {path}")
-
 
 if __name__ == "__main__":
     main()

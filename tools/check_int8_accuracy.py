@@ -13,13 +13,12 @@ unidwm against without Python.
 """
 
 import argparse
-import json
 import os
 
 import torch
 from safetensors.torch import load_file
 
-from check_bf16_accuracy import BAR, errors, unidwm_encode
+from check_bf16_accuracy import errors, report, unidwm_encode
 from common import FIXTURES, ROOT
 
 
@@ -62,25 +61,8 @@ def main() -> None:
             "unidwm": errors(ours["latent"], ref[f"{name}.latent"], 1),
         }
 
-    print(f"int8 vs the f32 reference (torch {torch.__version__}, quantize_dynamic); "
-          f"bar: unidwm <= {BAR}x torch")
-    ok = True
-    for check, e in checks.items():
-        for metric in ["rel_max", "cos_dist"]:
-            t, u = e["torch"][metric], e["unidwm"][metric]
-            ratio = u / t if t > 0 else float("inf")
-            ok &= ratio <= BAR
-            print(f"  {check:<34} {metric:<8} torch {t:.3e}  unidwm {u:.3e}  ratio {ratio:.2f}"
-                  f"{'' if ratio <= BAR else '  FAIL'}")
-    print("all within the bar" if ok else "some checks exceed the bar")
-    if args.write:
-        path = os.path.join(FIXTURES, "int8_dynamic_errors.json")
-        with open(path, "w") as f:
-            json.dump({"torch": torch.__version__, "bar": BAR,
-                       "checks": {k: v["torch"] for k, v in checks.items()}}, f, indent=2)
-            f.write("\n")
-        print(f"wrote {path}")
-
+    report(checks, "torch", f"int8 vs the f32 reference (torch {torch.__version__}, quantize_dynamic)",
+           "int8_dynamic_errors.json" if args.write else None)
 
 if __name__ == "__main__":
     main()

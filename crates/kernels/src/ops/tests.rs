@@ -144,18 +144,11 @@ fn int8_linear_rows_stand_alone_and_stay_near_f32() {
             "{compute}: residual form"
         );
         let exact = linear(&more, &w, Some(&b)).unwrap();
-        let scale = exact
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        let err = max_abs_diff(&batched, &exact);
         // 7-bit rows of values in [-3, 3): steps of 6/127, errors of 0.024 at most per value,
         // summed over 300 products of weights in [-0.15, 0.15) as a random walk.
-        assert!(err < 0.02 * scale, "{compute}: error {err} of {scale}");
-        assert!(err > 1e-4 * scale, "{compute}: the f32 result");
+        crate::testing::assert_close(&batched, &exact, 0.02, &format!("{compute} vs f32"));
+        let err = max_abs_diff(&batched, &exact);
+        assert!(err > 1e-3, "{compute}: the f32 result ({err})");
     });
 }
 
