@@ -28,7 +28,9 @@ fn encode_in_int8_is_as_accurate_as_torch_dynamic_quantization() {
     let bar = bar("int8_dynamic_errors.json");
     let dinov3 = load_tensors(&fixtures().join("dinov3").join("reference.safetensors"));
     let dcae = load_tensors(&fixtures().join("dcae").join("reference.safetensors"));
-    // One int8 kernel per CPU: `resolve` takes the first (there is no override to force one).
+    // `resolve` takes the first int8 kernel, and there is no override to force another: the
+    // kernels agree bit for bit (the kernels crate's `the_int8_product_is_exact_on_the_rounded_
+    // inputs` runs each one this CPU has), so the first stands for all of them here.
     let kernel = kernels[0];
     for name in ["registers-gelu", "gated-silu"] {
         let ours = encode(("int8", ""), &fixtures().join("dinov3").join(name), false);

@@ -7,7 +7,7 @@ batch and times, in this one run, on the same folder and input:
   `torch.autocast("cpu", dtype=torch.bfloat16)` (torch.inference_mode);
 * unidwm: `unidwm bench --precision auto` (the default: the kernel chosen by measurement), `f32`,
   `bf16` (bf16 GEMMs on AMX / AVX512-BF16, f32 accumulation) and `int8` (dynamically quantised
-  linear layers on AVX2); each said not to run on a CPU without its kernel;
+  linear layers on AVX2 or VNNI); each said not to run on a CPU without its kernel;
 
 each setting once a round, and prints each median over the rounds and each of ours as the median
 of its ratios to PyTorch's fastest setting in the same round.

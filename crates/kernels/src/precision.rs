@@ -54,17 +54,31 @@ impl Kernel {
 /// kernels agree bit for bit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Int8Kernel {
-    /// AVX2 `vpmaddwd`: activations and weights widened to 16 bits, pairs of products summed
-    /// into 32-bit lanes (no saturation: AVX2's 8-bit `vpmaddubsw` saturates at 16 bits).
+    /// AVX512-VNNI `vpdpbusd` on zmm: 16 lanes of 4-element u8 x s8 dot products added in
+    /// one instruction.
+    Avx512Vnni,
+    /// AVX-VNNI `vpdpbusd` on ymm (the VEX form, also on CPUs without AVX-512).
+    AvxVnni,
+    /// AVX2 `vpmaddubsw` (pairs of u8 x s8 products into 16 bits, which the 7-bit activations
+    /// keep from saturating), `vpmaddwd` with ones (pairs of those into 32 bits), `vpaddd`.
     Avx2,
 }
 
 impl Int8Kernel {
     pub fn name(self) -> &'static str {
         match self {
+            Int8Kernel::Avx512Vnni => "avx512-vnni",
+            Int8Kernel::AvxVnni => "avx-vnni",
             Int8Kernel::Avx2 => "avx2-int8",
         }
     }
+
+    /// Every int8 kernel this build has, fastest first.
+    pub const ALL: [Int8Kernel; 3] = [
+        Int8Kernel::Avx512Vnni,
+        Int8Kernel::AvxVnni,
+        Int8Kernel::Avx2,
+    ];
 }
 
 /// What runs: f32, bf16 on one kernel, or int8 linear layers on one kernel.
@@ -85,7 +99,7 @@ impl Compute {
         }
     }
 
-    /// `"f32"`, `"amx"`, `"avx512-bf16"` or `"avx2-int8"`.
+    /// `"f32"`, a bf16 kernel's name or an int8 kernel's.
     pub fn kernel_name(self) -> &'static str {
         match self {
             Compute::F32 => "f32",
@@ -140,8 +154,12 @@ pub struct Features {
     pub amx: bool,
     /// CPUID reports AVX512F and AVX512-BF16 (and the OS saves zmm state).
     pub avx512_bf16: bool,
-    /// CPUID reports AVX2 (and the OS saves ymm state): the int8 kernel's instructions.
+    /// CPUID reports AVX2 (and the OS saves ymm state): the AVX2 int8 kernel's instructions.
     pub avx2: bool,
+    /// CPUID reports AVX512F and AVX512-VNNI.
+    pub avx512_vnni: bool,
+    /// CPUID reports AVX2 and AVX-VNNI.
+    pub avx_vnni: bool,
 }
 
 impl Features {
@@ -159,11 +177,14 @@ impl Features {
 
     /// The int8 kernels usable here, fastest first.
     pub fn int8_kernels(self) -> Vec<Int8Kernel> {
-        if self.avx2 {
-            vec![Int8Kernel::Avx2]
-        } else {
-            Vec::new()
-        }
+        Int8Kernel::ALL
+            .into_iter()
+            .filter(|k| match k {
+                Int8Kernel::Avx512Vnni => self.avx512_vnni,
+                Int8Kernel::AvxVnni => self.avx_vnni,
+                Int8Kernel::Avx2 => self.avx2,
+            })
+            .collect()
     }
 }
 
@@ -198,6 +219,9 @@ fn detect() -> Features {
         amx,
         avx512_bf16,
         avx2,
+        avx512_vnni: std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512vnni"),
+        avx_vnni: avx2 && std::is_x86_feature_detected!("avxvnni"),
     }
 }
 
@@ -207,6 +231,8 @@ fn detect() -> Features {
         amx: false,
         avx512_bf16: false,
         avx2: false,
+        avx512_vnni: false,
+        avx_vnni: false,
     }
 }
 
@@ -272,7 +298,9 @@ fn resolve_with(
                 .first()
                 .map(|&k| Compute::Int8(k))
                 .ok_or_else(|| {
-                    "--precision int8: this CPU has no AVX2, which the int8 kernel needs".into()
+                    "--precision int8: this CPU has none of AVX2, AVX-VNNI and AVX512-VNNI, \
+                     one of which the int8 kernels need"
+                        .into()
                 })
         }
         Precision::Bf16 | Precision::Auto => {}
@@ -312,16 +340,22 @@ mod tests {
         amx: true,
         avx512_bf16: true,
         avx2: true,
+        avx512_vnni: true,
+        avx_vnni: true,
     };
     const AVX_ONLY: Features = Features {
         amx: false,
         avx512_bf16: true,
         avx2: true,
+        avx512_vnni: false,
+        avx_vnni: false,
     };
     const NONE: Features = Features {
         amx: false,
         avx512_bf16: false,
         avx2: false,
+        avx512_vnni: false,
+        avx_vnni: false,
     };
 
     #[test]
@@ -347,9 +381,18 @@ mod tests {
         assert!(resolve_with(Bf16, BOTH, Some("tpu")).is_err());
         // f32 ignores the kernel override.
         assert_eq!(resolve_with(F32, NONE, Some("amx")), Ok(Compute::F32));
-        // int8 needs AVX2, and ignores the bf16 override.
-        let int8 = Ok(Compute::Int8(Int8Kernel::Avx2));
+        // int8 takes the fastest int8 kernel, needs at least AVX2, and ignores the bf16
+        // override.
+        let int8 = Ok(Compute::Int8(Int8Kernel::Avx512Vnni));
         assert_eq!(resolve_with(Int8, BOTH, Some("amx")), int8);
+        let int8 = Ok(Compute::Int8(Int8Kernel::Avx2));
+        assert_eq!(resolve_with(Int8, AVX_ONLY, None), int8);
+        let laptop = Features {
+            avx_vnni: true,
+            ..AVX_ONLY
+        };
+        let int8 = Ok(Compute::Int8(Int8Kernel::AvxVnni));
+        assert_eq!(resolve_with(Int8, laptop, None), int8);
         let err = resolve_with(Int8, NONE, None).unwrap_err();
         assert!(err.contains("AVX2"), "{err}");
         assert_eq!("int8".parse::<Precision>(), Ok(Int8));
@@ -366,6 +409,15 @@ mod tests {
                     && std::is_x86_feature_detected!("avx512bf16")
             );
             assert_eq!(f.avx2, std::is_x86_feature_detected!("avx2"));
+            assert_eq!(
+                f.avx512_vnni,
+                std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512vnni")
+            );
+            assert_eq!(
+                f.avx_vnni,
+                f.avx2 && std::is_x86_feature_detected!("avxvnni")
+            );
             let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
             if f.amx {
                 assert_eq!((edx >> 22) & 1, 1, "AMX-BF16 bit");
@@ -376,6 +428,8 @@ mod tests {
                 let flags = info.lines().find(|l| l.starts_with("flags")).unwrap_or("");
                 let has = |f: &str| flags.split_whitespace().any(|x| x == f);
                 assert_eq!(f.avx512_bf16, has("avx512_bf16") && has("avx512f"));
+                assert_eq!(f.avx512_vnni, has("avx512_vnni") && has("avx512f"));
+                assert_eq!(f.avx_vnni, has("avx_vnni") && has("avx2"));
                 if has("amx_bf16") && has("amx_tile") {
                     // The kernel lists AMX only when it manages tile state, so the permission
                     // request must succeed.

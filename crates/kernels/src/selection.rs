@@ -13,7 +13,7 @@ use crate::bf16::gemm::{from_bf16, to_bf16};
 use crate::int8::{dequantized_rows, dequantized_weight};
 use crate::ops::linear_cached;
 use crate::packed::PackedCache;
-use crate::precision::{features, Compute, Kernel, Precision};
+use crate::precision::{features, Compute, Int8Kernel, Kernel, Precision};
 
 /// How much faster than f32 a bf16 path must measure to be chosen: bf16 rounds the GEMM
 /// inputs, so a tie goes to the exact path.
@@ -382,13 +382,15 @@ fn brand_string() -> String {
 
 #[cfg(target_arch = "x86_64")]
 fn used_features() -> Vec<&'static str> {
-    let bf16 = features();
+    let f = features();
     [
-        ("avx2", std::is_x86_feature_detected!("avx2")),
+        ("avx2", f.avx2),
         ("fma", std::is_x86_feature_detected!("fma")),
         ("avx512f", std::is_x86_feature_detected!("avx512f")),
-        ("avx512bf16", bf16.avx512_bf16),
-        ("amx-bf16", bf16.amx),
+        ("avx512bf16", f.avx512_bf16),
+        ("amx-bf16", f.amx),
+        ("avxvnni", f.avx_vnni),
+        ("avx512vnni", f.avx512_vnni),
     ]
     .into_iter()
     .filter_map(|(name, has)| has.then_some(name))
@@ -401,11 +403,13 @@ fn used_features() -> Vec<&'static str> {
 }
 
 /// A kernel this build knows, for test reports.
-pub const ALL_COMPUTES: [Compute; 4] = [
+pub const ALL_COMPUTES: [Compute; 6] = [
     Compute::F32,
     Compute::Bf16(Kernel::Amx),
     Compute::Bf16(Kernel::Avx512Bf16),
-    Compute::Int8(crate::precision::Int8Kernel::Avx2),
+    Compute::Int8(Int8Kernel::ALL[0]),
+    Compute::Int8(Int8Kernel::ALL[1]),
+    Compute::Int8(Int8Kernel::ALL[2]),
 ];
 
 #[cfg(test)]

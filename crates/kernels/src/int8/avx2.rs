@@ -8,7 +8,10 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-use super::quantize::{MR, NR};
+use super::quantize::NR;
+
+/// Rows of the block (one panel of [`NR`] columns).
+pub(super) const ROWS: usize = 4;
 
 /// `c[r, 0..16] (+)= sum over q < quads of a[r, 4q..4q + 4] . b[q]` for `r < 4`: `a` rows (u8,
 /// 0..=127) are `lda` bytes apart, `b` holds `quads` groups of 64 i8 (see `quantize`'s layout),
@@ -29,9 +32,9 @@ pub(super) unsafe fn block_4x16(
     ldc: usize,
     accumulate: bool,
 ) {
-    const _: () = assert!(MR == 4 && NR == 16);
+    const _: () = assert!(NR == 16);
     let ones = _mm256_set1_epi16(1);
-    let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+    let mut acc = [[_mm256_setzero_si256(); 2]; ROWS];
     if accumulate {
         for (r, row) in acc.iter_mut().enumerate() {
             row[0] = _mm256_loadu_si256(c.add(r * ldc).cast());
@@ -53,35 +56,5 @@ pub(super) unsafe fn block_4x16(
     for (r, row) in acc.iter().enumerate() {
         _mm256_storeu_si256(c.add(r * ldc).cast(), row[0]);
         _mm256_storeu_si256(c.add(r * ldc + 8).cast(), row[1]);
-    }
-}
-
-/// The same sums in plain integer arithmetic: the oracle of [`block_4x16`] in the tests.
-///
-/// # Safety
-/// As for [`block_4x16`], less the CPU feature.
-#[cfg(test)]
-pub(super) unsafe fn block_4x16_reference(
-    quads: usize,
-    a: *const u8,
-    lda: usize,
-    b: *const i8,
-    c: *mut i32,
-    ldc: usize,
-    accumulate: bool,
-) {
-    for r in 0..MR {
-        for col in 0..NR {
-            let lane = (col / 8) * 32 + (col % 8) * 4;
-            let mut sum = if accumulate { *c.add(r * ldc + col) } else { 0 };
-            for q in 0..quads {
-                for e in 0..4 {
-                    let av = i32::from(*a.add(r * lda + 4 * q + e));
-                    let bv = i32::from(*b.add(q * 4 * NR + lane + e));
-                    sum += av * bv;
-                }
-            }
-            *c.add(r * ldc + col) = sum;
-        }
     }
 }

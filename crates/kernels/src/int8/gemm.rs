@@ -8,7 +8,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::quantize::{quantize_rows, PackedI8, QuantizedRows, MAX_K, MR, NR};
+use super::quantize::{quantize_rows, PackedI8, QuantizedRows, MAX_K, NR, ROW_PADDING};
 use crate::cpu::SendPtr;
 use crate::precision::Int8Kernel;
 
@@ -102,29 +102,40 @@ fn sum_tile(
         tile.fill(0);
         return;
     }
+    let (block_rows, block_panels) = block_shape(kernel);
     let rows = qa.scales.len();
-    let blocks = (rows - row0).min(TASK_ROWS).div_ceil(MR);
+    let blocks = (rows - row0).min(TASK_ROWS).div_ceil(block_rows);
     let panels = (w.n.div_ceil(NR) - panel0).min(TASK_PANELS);
     let ldc = TASK_PANELS * NR;
     for chunk0 in (0..quads).step_by(CHUNK_QUADS) {
         let chunk = CHUNK_QUADS.min(quads - chunk0);
-        for p in 0..panels {
-            let b = w.panel_from(panel0 + p, chunk0);
+        for p in (0..panels).step_by(block_panels) {
+            let count = block_panels.min(panels - p);
+            let b = w.panels_from(panel0 + p, count, chunk0);
             for blk in 0..blocks {
-                let a = &qa.values[(row0 + blk * MR) * qa.kq + 4 * chunk0..];
-                let c = &mut tile[blk * MR * ldc + p * NR..];
-                debug_assert!(b.len() >= chunk * 4 * NR && c.len() >= (MR - 1) * ldc + NR);
-                // SAFETY: the quantised rows are padded to whole blocks of MR rows of `kq`
-                // values (at most 127), `b` holds the panel's quads from `chunk0` (at least
-                // -127), and `c` reaches MR rows of NR columns of the tile (debug-asserted
-                // above); the kernel's feature is the one `kernel` names, which the caller
-                // resolved against this CPU.
+                let a = &qa.values[(row0 + blk * block_rows) * qa.kq + 4 * chunk0..];
+                let c = &mut tile[blk * block_rows * ldc + p * NR..];
+                debug_assert!(
+                    a.len() >= (block_rows - 1) * qa.kq + 4 * chunk
+                        && b.len() >= (count - 1) * w.panel_stride() + chunk * 4 * NR
+                        && c.len() >= (block_rows - 1) * ldc + count * NR
+                );
+                let panels = Panels {
+                    b: b.as_ptr(),
+                    stride: w.panel_stride(),
+                    count,
+                };
+                // SAFETY: the quantised rows are padded to whole blocks of ROW_PADDING rows (a
+                // multiple of the block's) of `kq` values (at most 127), `b` holds `count`
+                // panels' quads from `chunk0` (at least -127), and `c` reaches the block's rows
+                // and columns of the tile (debug-asserted above); the kernel's features are
+                // the ones `kernel` names, which the caller resolved against this CPU.
                 unsafe {
                     block(
                         kernel,
                         chunk,
                         (a.as_ptr(), qa.kq),
-                        b.as_ptr(),
+                        panels,
                         (c.as_mut_ptr(), ldc),
                         chunk0 > 0,
                     )
@@ -134,23 +145,60 @@ fn sum_tile(
     }
 }
 
-/// One register block on `kernel`.
+/// Rows and weight panels of `kernel`'s register block. The rows divide [`ROW_PADDING`] and
+/// [`TASK_ROWS`], the panels [`TASK_PANELS`].
+pub(super) fn block_shape(kernel: Int8Kernel) -> (usize, usize) {
+    let shape = match kernel {
+        Int8Kernel::Avx512Vnni => (super::vnni::AVX512_ROWS, super::vnni::AVX512_PANELS),
+        Int8Kernel::AvxVnni => (super::vnni::AVX_ROWS, 1),
+        Int8Kernel::Avx2 => (super::avx2::ROWS, 1),
+    };
+    debug_assert!(ROW_PADDING.is_multiple_of(shape.0) && TASK_ROWS.is_multiple_of(shape.0));
+    debug_assert!(TASK_PANELS.is_multiple_of(shape.1));
+    shape
+}
+
+/// The weight panels one block reads: `count` panels, `stride` values apart, from `b`.
+#[derive(Clone, Copy)]
+struct Panels {
+    b: *const i8,
+    stride: usize,
+    count: usize,
+}
+
+/// One register block on `kernel`: `a`'s rows (the block's), `panels.count` panels (at most
+/// the block's), over `quads` quads, into `c`.
 ///
 /// # Safety
-/// As for `avx2::block_4x16`.
+/// As for the kernel's block function (`avx2::block_4x16`, `vnni::block_avx512`,
+/// `vnni::block_avx`); `panels.count` is 1 for the one-panel kernels.
 unsafe fn block(
     kernel: Int8Kernel,
     quads: usize,
     (a, lda): (*const u8, usize),
-    b: *const i8,
+    panels: Panels,
     (c, ldc): (*mut i32, usize),
     accumulate: bool,
 ) {
-    match kernel {
-        #[cfg(target_arch = "x86_64")]
-        Int8Kernel::Avx2 => super::avx2::block_4x16(quads, a, lda, b, c, ldc, accumulate),
-        #[cfg(not(target_arch = "x86_64"))]
-        Int8Kernel::Avx2 => unreachable!("no int8 kernel off x86-64"),
+    #[cfg(target_arch = "x86_64")]
+    {
+        use super::{avx2, vnni};
+        let Panels { b, stride, count } = panels;
+        match (kernel, count) {
+            (Int8Kernel::Avx512Vnni, 2) => {
+                vnni::block_avx512::<2>(quads, a, lda, b, stride, c, ldc, accumulate)
+            }
+            (Int8Kernel::Avx512Vnni, _) => {
+                vnni::block_avx512::<1>(quads, a, lda, b, stride, c, ldc, accumulate)
+            }
+            (Int8Kernel::AvxVnni, _) => vnni::block_avx(quads, a, lda, b, c, ldc, accumulate),
+            (Int8Kernel::Avx2, _) => avx2::block_4x16(quads, a, lda, b, c, ldc, accumulate),
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (quads, a, lda, panels, c, ldc, accumulate);
+        unreachable!("no int8 kernel off x86-64: {kernel:?}")
     }
 }
 

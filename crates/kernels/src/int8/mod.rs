@@ -14,13 +14,15 @@
 //! * `quantize`: the two roundings, the packed weight ([`PackedI8`]), and their inverses for
 //!   the self-check and the tests.
 //! * `gemm`: the driver that splits the product into parallel tasks and writes the output.
-//! * `avx2`: the register-blocked kernel (`vpmaddubsw`, `vpmaddwd`).
+//! * `avx2`: the AVX2 register block (`vpmaddubsw`, `vpmaddwd`).
+//! * `vnni`: the AVX512-VNNI and AVX-VNNI register blocks (`vpdpbusd`).
 
 mod avx2;
 mod gemm;
 mod quantize;
 #[cfg(test)]
 mod tests;
+mod vnni;
 
 pub use gemm::{matmul_quantized, RowPost};
 pub use quantize::{dequantized_rows, dequantized_weight, quantize_rows, PackedI8, QuantizedRows};

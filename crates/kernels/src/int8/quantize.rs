@@ -17,8 +17,9 @@ use rayon::prelude::*;
 
 /// Output columns per weight panel (two 8-lane registers).
 pub(super) const NR: usize = 16;
-/// Activation rows per register block; the quantised rows are padded to a multiple of it.
-pub(super) const MR: usize = 4;
+/// The quantised rows are padded to a multiple of this: the rows of every kernel's register
+/// block divide it, so a block never reads past the padding.
+pub(super) const ROW_PADDING: usize = 8;
 /// The largest activation level (7 bits) and weight magnitude (8 bits).
 pub(super) const ACT_MAX: f32 = 127.0;
 pub(super) const WEIGHT_MAX: f32 = 127.0;
@@ -29,7 +30,7 @@ pub(super) const MAX_K: usize = (i32::MAX as usize) / (2 * 127 * 127);
 /// Activations rounded to 7 bits per row.
 #[derive(Debug, Clone)]
 pub struct QuantizedRows {
-    /// `rows.next_multiple_of(MR) x kq`, row-major; padding rows and columns are zero.
+    /// `rows.next_multiple_of(ROW_PADDING) x kq`, row-major; padding rows and columns are zero.
     pub(super) values: Vec<u8>,
     /// One scale per row (0 for a row of zeros).
     pub(super) scales: Vec<f32>,
@@ -48,7 +49,7 @@ pub fn quantize_rows(x: &[f32], rows: usize, k: usize) -> QuantizedRows {
         "quantize_rows: input smaller than its shape"
     );
     let kq = k.next_multiple_of(4);
-    let padded = rows.next_multiple_of(MR);
+    let padded = rows.next_multiple_of(ROW_PADDING);
     let mut values = vec![0u8; padded * kq];
     let mut scales = vec![0f32; rows];
     let mut zeros = vec![0i32; rows];
@@ -165,10 +166,17 @@ impl PackedI8 {
         self.n
     }
 
-    /// One panel's values from quad `quad0` on, as the kernel reads them.
-    pub(super) fn panel_from(&self, panel: usize, quad0: usize) -> &[i8] {
-        let quads = self.k.div_ceil(4);
-        &self.panels[(panel * quads + quad0) * 4 * NR..(panel + 1) * quads * 4 * NR]
+    /// `count` panels' values from panel `panel`'s quad `quad0` on, as the kernel reads
+    /// them: panel `panel + p`'s quads start [`Self::panel_stride`] values after panel
+    /// `panel`'s.
+    pub(super) fn panels_from(&self, panel: usize, count: usize, quad0: usize) -> &[i8] {
+        let stride = self.panel_stride();
+        &self.panels[panel * stride + quad0 * 4 * NR..(panel + count) * stride]
+    }
+
+    /// Values from one panel's start to the next's.
+    pub(super) fn panel_stride(&self) -> usize {
+        self.k.div_ceil(4) * 4 * NR
     }
 }
 

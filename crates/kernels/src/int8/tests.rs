@@ -1,4 +1,4 @@
-use super::quantize::{MR, NR};
+use super::quantize::NR;
 use super::*;
 use crate::precision::{features, Int8Kernel};
 use crate::testing::uniform;
@@ -6,7 +6,7 @@ use crate::testing::uniform;
 /// Every int8 kernel this build has, with a `SKIPPED` line for each the CPU lacks.
 fn kernels_here(test: &str) -> Vec<Int8Kernel> {
     let here = features().int8_kernels();
-    for k in [Int8Kernel::Avx2] {
+    for k in Int8Kernel::ALL {
         if !here.contains(&k) {
             println!("SKIPPED {test} on {}: this CPU lacks it", k.name());
         }
@@ -22,47 +22,115 @@ fn values(shape: &[usize], seed: u64, half_width: f32) -> Vec<f32> {
         .unwrap()
 }
 
+/// The block's sums in plain integer arithmetic, the oracle of every kernel's block: `rows`
+/// rows of `a` (`lda` apart) by `panels` panels of `b` (`stride` apart, each in `quantize`'s
+/// layout), onto or into `c` (`ldc` apart).
+#[allow(clippy::too_many_arguments)]
+fn block_reference(
+    (rows, panels): (usize, usize),
+    quads: usize,
+    a: &[u8],
+    lda: usize,
+    b: &[i8],
+    stride: usize,
+    c: &mut [i32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    for r in 0..rows {
+        for col in 0..panels * NR {
+            let (p, j) = (col / NR, col % NR);
+            let lane = (j / 8) * 32 + (j % 8) * 4;
+            let mut sum = if accumulate { c[r * ldc + col] } else { 0 };
+            for q in 0..quads {
+                for e in 0..4 {
+                    let av = i32::from(a[r * lda + 4 * q + e]);
+                    let bv = i32::from(b[p * stride + q * 4 * NR + lane + e]);
+                    sum += av * bv;
+                }
+            }
+            c[r * ldc + col] = sum;
+        }
+    }
+}
+
+/// One block of `kernel` with `panels` panels (1, or 2 for the AVX512-VNNI block).
+#[allow(clippy::too_many_arguments)]
+fn run_block(
+    kernel: Int8Kernel,
+    panels: usize,
+    quads: usize,
+    a: &[u8],
+    lda: usize,
+    b: &[i8],
+    stride: usize,
+    c: &mut [i32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    let (rows, most) = gemm::block_shape(kernel);
+    assert!(panels <= most);
+    assert!(a.len() >= (rows - 1) * lda + 4 * quads);
+    assert!(b.len() >= (panels - 1) * stride + 64 * quads);
+    assert!(c.len() >= (rows - 1) * ldc + panels * NR);
+    let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    // SAFETY: the buffers hold the block's rows and panels (asserted above), and `kernel`
+    // came from this CPU's features.
+    unsafe {
+        match (kernel, panels) {
+            (Int8Kernel::Avx2, _) => avx2::block_4x16(quads, a, lda, b, c, ldc, accumulate),
+            (Int8Kernel::AvxVnni, _) => vnni::block_avx(quads, a, lda, b, c, ldc, accumulate),
+            (Int8Kernel::Avx512Vnni, 1) => {
+                vnni::block_avx512::<1>(quads, a, lda, b, stride, c, ldc, accumulate)
+            }
+            (Int8Kernel::Avx512Vnni, _) => {
+                vnni::block_avx512::<2>(quads, a, lda, b, stride, c, ldc, accumulate)
+            }
+        }
+    }
+}
+
 #[test]
-fn the_avx2_block_is_integer_arithmetic() {
-    for kernel in kernels_here("the_avx2_block_is_integer_arithmetic") {
+fn every_block_is_integer_arithmetic() {
+    for kernel in kernels_here("every_block_is_integer_arithmetic") {
+        let (rows, most) = gemm::block_shape(kernel);
         let quads = 37;
         let lda = 4 * quads + 6;
-        let ldc = NR + 5;
+        let ldc = 2 * NR + 5;
+        let stride = quads * 4 * NR + 64;
         // The extremes of both ranges: pairs of 127 x -127 and 127 x 127, the largest pair
-        // sums that do not saturate 16 bits.
-        let a: Vec<u8> = (0..MR * lda)
+        // sums that do not saturate AVX2's 16 bits.
+        let a: Vec<u8> = (0..rows * lda)
             .map(|i| [127u8, 127, 7, 1, 0][i % 5].saturating_sub((i % 3 == 2) as u8))
             .collect();
-        let b: Vec<i8> = (0..quads * 4 * NR)
+        let b: Vec<i8> = (0..2 * stride)
             .map(|i| [127i8, 127, -127, -127, 3, 0][i % 6].saturating_add((i % 7 == 1) as i8 * 2))
             .collect();
-        for accumulate in [false, true] {
-            let start: Vec<i32> = (0..MR * ldc).map(|i| i as i32 * 1001 - 40_000).collect();
-            let (mut got, mut want) = (start.clone(), start);
-            // SAFETY: the buffers hold MR rows of `lda` / `ldc` and `quads` groups of 64.
-            unsafe {
-                match kernel {
-                    Int8Kernel::Avx2 => super::avx2::block_4x16(
-                        quads,
-                        a.as_ptr(),
-                        lda,
-                        b.as_ptr(),
-                        got.as_mut_ptr(),
-                        ldc,
-                        accumulate,
-                    ),
-                }
-                super::avx2::block_4x16_reference(
+        for panels in 1..=most {
+            for accumulate in [false, true] {
+                let start: Vec<i32> = (0..rows * ldc).map(|i| i as i32 * 1001 - 40_000).collect();
+                let (mut got, mut want) = (start.clone(), start);
+                run_block(
+                    kernel, panels, quads, &a, lda, &b, stride, &mut got, ldc, accumulate,
+                );
+                block_reference(
+                    (rows, panels),
                     quads,
-                    a.as_ptr(),
+                    &a,
                     lda,
-                    b.as_ptr(),
-                    want.as_mut_ptr(),
+                    &b,
+                    stride,
+                    &mut want,
                     ldc,
                     accumulate,
                 );
+                assert_eq!(
+                    got,
+                    want,
+                    "{} panels={panels} accumulate={accumulate}",
+                    kernel.name()
+                );
             }
-            assert_eq!(got, want, "{} accumulate={accumulate}", kernel.name());
         }
     }
 }
