@@ -50,7 +50,7 @@ fn main() {
         precision::features()
             .int8_kernels()
             .into_iter()
-            .map(Compute::Int8),
+            .map(Compute::int8),
     );
     for (m, k, n) in shapes {
         // Values as a trained layer's: activations O(1), weights O(0.02).
@@ -91,7 +91,7 @@ fn main() {
                         matmul_packed_row_major(kernel, (m, n), &mut y, false, &x, &packed, true)
                     }
                     // The rows are rounded to 7 bits inside the call, as in a layer.
-                    Compute::Int8(kernel) => {
+                    Compute::Int8 { kernel, .. } => {
                         let out = std::slice::from_raw_parts_mut(
                             y.as_mut_ptr().cast::<std::mem::MaybeUninit<f32>>(),
                             y.len(),

@@ -22,8 +22,9 @@ struct Cli {
     command: Command,
     /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16), int8 (linear
     /// layers dynamically quantised: int8 weights per channel, 7-bit activations per row, on
-    /// AVX2) or auto (the fastest of these measured on this CPU, never one slower than f32).
-    /// Default: f32 for encode, train and sim, auto otherwise.
+    /// AVX512-VNNI, AVX-VNNI or AVX2; the rest f32), int8+bf16 (the rest bf16) or auto (the
+    /// fastest of these measured on this CPU, never one slower than f32). Default: f32 for
+    /// encode, train and sim, auto otherwise.
     #[arg(long, global = true, env = "UNIDWM_PRECISION", value_parser = parse_precision)]
     precision: Option<Precision>,
 }
@@ -151,6 +152,7 @@ fn bench(
         "threads": rayon::current_num_threads(),
         "precision": compute.precision_name(),
         "kernel": compute.kernel_name(),
+        "unquantized_kernel": compute.unquantized().kernel_name(),
     });
     if encoder.can_decode() {
         let decoded = timed(iters, || encoder.decode(&features))?;
@@ -219,7 +221,7 @@ fn run(cli: Cli) -> Result<()> {
     };
     let precision = cli.precision.unwrap_or(default);
     let shapes = match (&cli.command, precision) {
-        (_, Precision::F32 | Precision::Bf16 | Precision::Int8) => Vec::new(),
+        (_, Precision::F32 | Precision::Bf16 | Precision::Int8 | Precision::Int8Bf16) => Vec::new(),
         (Command::Serve(args), _) => cli::kernels::shapes_of(args.model.as_deref(), None),
         (Command::World(c), _) => cli::kernels::shapes_of(c.model_dir(), c.preset()),
         (Command::Eval(args), _) => cli::kernels::shapes_of(args.model_dir(), None),

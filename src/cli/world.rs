@@ -497,6 +497,7 @@ fn bench(
             "threads": rayon::current_num_threads(),
             "precision": compute.precision_name(),
             "kernel": compute.kernel_name(),
+            "unquantized_kernel": compute.unquantized().kernel_name(),
             "random_init_s": (init_s * 100.0).round() / 100.0,
             "median_s": stages,
             "parameters": counts,

@@ -19,6 +19,9 @@ pub enum Precision {
     /// activations per row, exact integer products (see `crate::int8`); everything else f32.
     /// An error if the CPU has no int8 kernel.
     Int8,
+    /// int8 linear layers, and what int8 leaves unquantised in bf16 (what `auto` picks where
+    /// both win); an error if the CPU lacks either kernel.
+    Int8Bf16,
     /// The fastest path measured on this CPU (`crate::selection`): f32, or a bf16 or int8
     /// kernel that beats it by a margin and passes its self-check.
     Auto,
@@ -86,16 +89,31 @@ impl Int8Kernel {
 pub enum Compute {
     F32,
     Bf16(Kernel),
-    Int8(Int8Kernel),
+    /// Linear layers in int8 on `kernel`; what int8 leaves unquantised (convolutions,
+    /// attention's products, the planner's head) in bf16 on `unquantized_bf16`, or in f32
+    /// without one. `--precision int8` leaves them f32, as PyTorch's dynamic quantisation
+    /// does; `auto` runs them in bf16 where bf16 measured faster than f32 (see `selection`).
+    Int8 {
+        kernel: Int8Kernel,
+        unquantized_bf16: Option<Kernel>,
+    },
 }
 
 impl Compute {
+    /// int8 linear layers on `kernel`, everything else in f32.
+    pub const fn int8(kernel: Int8Kernel) -> Compute {
+        Compute::Int8 {
+            kernel,
+            unquantized_bf16: None,
+        }
+    }
+
     /// `"f32"`, `"bf16"` or `"int8"`.
     pub fn precision_name(self) -> &'static str {
         match self {
             Compute::F32 => "f32",
             Compute::Bf16(_) => "bf16",
-            Compute::Int8(_) => "int8",
+            Compute::Int8 { .. } => "int8",
         }
     }
 
@@ -104,7 +122,7 @@ impl Compute {
         match self {
             Compute::F32 => "f32",
             Compute::Bf16(k) => k.name(),
-            Compute::Int8(k) => k.name(),
+            Compute::Int8 { kernel, .. } => kernel.name(),
         }
     }
 
@@ -116,12 +134,17 @@ impl Compute {
         }
     }
 
-    /// This path for a layer that int8 leaves in f32: int8 quantises linear layers only, so a
-    /// convolution computed as a linear layer (DINOv3's patch embedding) keeps f32 under it,
-    /// as PyTorch's dynamic quantisation keeps `Conv2d`. bf16 and f32 are unchanged.
+    /// This path for a layer that int8 leaves unquantised: int8 quantises linear layers only,
+    /// so a convolution computed as a linear layer (DINOv3's patch embedding) keeps f32 (or
+    /// the companion bf16 kernel) under it, as PyTorch's dynamic quantisation keeps `Conv2d`.
+    /// bf16 and f32 are unchanged.
     pub fn unquantized(self) -> Compute {
         match self {
-            Compute::Int8(_) => Compute::F32,
+            Compute::Int8 {
+                unquantized_bf16: Some(k),
+                ..
+            } => Compute::Bf16(k),
+            Compute::Int8 { .. } => Compute::F32,
             other => other,
         }
     }
@@ -131,7 +154,13 @@ impl Compute {
         match self {
             Compute::F32 => true,
             Compute::Bf16(k) => features.kernels().contains(&k),
-            Compute::Int8(k) => features.int8_kernels().contains(&k),
+            Compute::Int8 {
+                kernel,
+                unquantized_bf16,
+            } => {
+                features.int8_kernels().contains(&kernel)
+                    && unquantized_bf16.is_none_or(|k| features.kernels().contains(&k))
+            }
         }
     }
 }
@@ -141,7 +170,19 @@ impl std::fmt::Display for Compute {
         match self {
             Compute::F32 => write!(f, "f32"),
             Compute::Bf16(k) => write!(f, "bf16 ({})", k.name()),
-            Compute::Int8(k) => write!(f, "int8 ({})", k.name()),
+            Compute::Int8 {
+                kernel,
+                unquantized_bf16: None,
+            } => write!(f, "int8 ({})", kernel.name()),
+            Compute::Int8 {
+                kernel,
+                unquantized_bf16: Some(k),
+            } => write!(
+                f,
+                "int8 ({}; unquantised layers bf16 on {})",
+                kernel.name(),
+                k.name()
+            ),
         }
     }
 }
@@ -260,19 +301,23 @@ impl std::str::FromStr for Precision {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
             "int8" => Ok(Precision::Int8),
+            "int8+bf16" => Ok(Precision::Int8Bf16),
             "auto" => Ok(Precision::Auto),
-            _ => Err(format!("`{s}`: expected f32, bf16, int8 or auto")),
+            _ => Err(format!(
+                "`{s}`: expected f32, bf16, int8, int8+bf16 or auto"
+            )),
         }
     }
 }
 
 impl Precision {
-    /// `"f32"`, `"bf16"`, `"int8"` or `"auto"`, as `--precision` takes it.
+    /// `"f32"`, `"bf16"`, `"int8"`, `"int8+bf16"` or `"auto"`, as `--precision` takes it.
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
             Precision::Int8 => "int8",
+            Precision::Int8Bf16 => "int8+bf16",
             Precision::Auto => "auto",
         }
     }
@@ -290,46 +335,53 @@ fn resolve_with(
     features: Features,
     forced: Option<&str>,
 ) -> Result<Compute, String> {
-    match precision {
-        Precision::F32 => return Ok(Compute::F32),
-        Precision::Int8 => {
-            return features
-                .int8_kernels()
-                .first()
-                .map(|&k| Compute::Int8(k))
-                .ok_or_else(|| {
-                    "--precision int8: this CPU has none of AVX2, AVX-VNNI and AVX512-VNNI, \
-                     one of which the int8 kernels need"
-                        .into()
-                })
-        }
-        Precision::Bf16 | Precision::Auto => {}
-    }
-    let available = features.kernels();
-    let kernel = match forced {
-        Some(name) => {
-            let k = Kernel::from_name(name).ok_or_else(|| {
-                format!("{KERNEL_ENV}=`{name}`: unknown kernel (expected amx or avx512-bf16)")
-            })?;
-            if !available.contains(&k) {
-                return Err(format!(
-                    "{KERNEL_ENV}=`{name}`: this CPU (or the OS) does not provide {}",
-                    k.name()
-                ));
-            }
-            Some(k)
-        }
-        None => available.first().copied(),
+    let int8_kernel = || {
+        features.int8_kernels().first().copied().ok_or_else(|| {
+            format!(
+                "--precision {}: this CPU has none of AVX2, AVX-VNNI and AVX512-VNNI, one of \
+                 which the int8 kernels need",
+                precision.name()
+            )
+        })
     };
-    match (kernel, precision) {
-        (Some(k), _) => Ok(Compute::Bf16(k)),
-        (None, Precision::Auto) => Ok(Compute::F32),
-        (None, _) => Err(
-            "--precision bf16: this CPU has neither AMX-BF16 (with the OS's tile permission) \
-             nor AVX512-BF16"
-                .into(),
-        ),
+    let required_bf16 = || {
+        bf16_kernel(features, forced)?.ok_or_else(|| {
+            format!(
+                "--precision {}: this CPU has neither AMX-BF16 (with the OS's tile \
+                 permission) nor AVX512-BF16",
+                precision.name()
+            )
+        })
+    };
+    match precision {
+        Precision::F32 => Ok(Compute::F32),
+        Precision::Int8 => Ok(Compute::int8(int8_kernel()?)),
+        Precision::Int8Bf16 => Ok(Compute::Int8 {
+            kernel: int8_kernel()?,
+            unquantized_bf16: Some(required_bf16()?),
+        }),
+        Precision::Bf16 => Ok(Compute::Bf16(required_bf16()?)),
+        Precision::Auto => Ok(bf16_kernel(features, forced)?.map_or(Compute::F32, Compute::Bf16)),
     }
+}
+
+/// The bf16 kernel [`KERNEL_ENV`] names (an error if this CPU lacks it), else the fastest
+/// this CPU has, if any.
+fn bf16_kernel(features: Features, forced: Option<&str>) -> Result<Option<Kernel>, String> {
+    let available = features.kernels();
+    let Some(name) = forced else {
+        return Ok(available.first().copied());
+    };
+    let k = Kernel::from_name(name).ok_or_else(|| {
+        format!("{KERNEL_ENV}=`{name}`: unknown kernel (expected amx or avx512-bf16)")
+    })?;
+    if !available.contains(&k) {
+        return Err(format!(
+            "{KERNEL_ENV}=`{name}`: this CPU (or the OS) does not provide {}",
+            k.name()
+        ));
+    }
+    Ok(Some(k))
 }
 
 #[cfg(test)]
@@ -383,19 +435,48 @@ mod tests {
         assert_eq!(resolve_with(F32, NONE, Some("amx")), Ok(Compute::F32));
         // int8 takes the fastest int8 kernel, needs at least AVX2, and ignores the bf16
         // override.
-        let int8 = Ok(Compute::Int8(Int8Kernel::Avx512Vnni));
+        let int8 = Ok(Compute::int8(Int8Kernel::Avx512Vnni));
         assert_eq!(resolve_with(Int8, BOTH, Some("amx")), int8);
-        let int8 = Ok(Compute::Int8(Int8Kernel::Avx2));
+        let int8 = Ok(Compute::int8(Int8Kernel::Avx2));
         assert_eq!(resolve_with(Int8, AVX_ONLY, None), int8);
         let laptop = Features {
             avx_vnni: true,
             ..AVX_ONLY
         };
-        let int8 = Ok(Compute::Int8(Int8Kernel::AvxVnni));
+        let int8 = Ok(Compute::int8(Int8Kernel::AvxVnni));
         assert_eq!(resolve_with(Int8, laptop, None), int8);
         let err = resolve_with(Int8, NONE, None).unwrap_err();
         assert!(err.contains("AVX2"), "{err}");
         assert_eq!("int8".parse::<Precision>(), Ok(Int8));
+        // int8+bf16 needs both kernels, and takes the bf16 override.
+        let mixed = |kernel, bf16| {
+            Ok(Compute::Int8 {
+                kernel,
+                unquantized_bf16: Some(bf16),
+            })
+        };
+        assert_eq!(
+            resolve_with(Int8Bf16, BOTH, None),
+            mixed(Int8Kernel::Avx512Vnni, Kernel::Amx)
+        );
+        assert_eq!(
+            resolve_with(Int8Bf16, BOTH, Some("avx512-bf16")),
+            mixed(Int8Kernel::Avx512Vnni, Kernel::Avx512Bf16)
+        );
+        let no_bf16 = Features {
+            avx2: true,
+            avx_vnni: true,
+            ..NONE
+        };
+        let err = resolve_with(Int8Bf16, no_bf16, None).unwrap_err();
+        assert!(
+            err.contains("--precision int8+bf16") && err.contains("AVX512-BF16"),
+            "{err}"
+        );
+        let err = resolve_with(Int8Bf16, NONE, None).unwrap_err();
+        assert!(err.contains("AVX2"), "{err}");
+        assert_eq!("int8+bf16".parse::<Precision>(), Ok(Int8Bf16));
+        assert_eq!(Int8Bf16.name(), "int8+bf16");
     }
 
     #[test]

@@ -95,7 +95,10 @@ pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice
         Precision::Auto => measure_in_turns(&paths(asked), shapes),
         _ => Vec::new(),
     };
-    let fastest = fastest(asked, &candidates);
+    let fastest = match precision {
+        Precision::Auto => with_unquantized_path(fastest(asked, &candidates), &candidates),
+        _ => asked,
+    };
     let check = self_check(fastest);
     let (compute, self_check, fallback) = match (check.passed, precision, fastest) {
         (true, ..) => (fastest, check, None),
@@ -136,7 +139,7 @@ fn paths(asked: Compute) -> Vec<Compute> {
         (true, Compute::Bf16(k)) => paths.push(Compute::Bf16(k)),
         _ => paths.extend(features().kernels().into_iter().map(Compute::Bf16)),
     }
-    paths.extend(features().int8_kernels().into_iter().map(Compute::Int8));
+    paths.extend(features().int8_kernels().into_iter().map(Compute::int8));
     paths
 }
 
@@ -145,7 +148,7 @@ fn margin(compute: Compute) -> f64 {
     match compute {
         Compute::F32 => 1.0,
         Compute::Bf16(_) => BF16_MARGIN,
-        Compute::Int8(_) => INT8_MARGIN,
+        Compute::Int8 { .. } => INT8_MARGIN,
     }
 }
 
@@ -164,6 +167,24 @@ fn fastest(asked: Compute, candidates: &[Candidate]) -> Compute {
         .filter(|c| c.gflops >= margin(c.compute) * f32_speed)
         .max_by(|a, b| a.gflops.total_cmp(&b.gflops))
         .map_or(Compute::F32, |c| c.compute)
+}
+
+/// An int8 choice with what it leaves unquantised (convolutions, attention's products, the
+/// planner's head) on the fastest of the other measured paths: bf16 where a bf16 kernel beat
+/// f32 by its margin, f32 otherwise (and without measurements).
+fn with_unquantized_path(chosen: Compute, candidates: &[Candidate]) -> Compute {
+    let Compute::Int8 { kernel, .. } = chosen else {
+        return chosen;
+    };
+    let others: Vec<Candidate> = candidates
+        .iter()
+        .filter(|c| !matches!(c.compute, Compute::Int8 { .. }))
+        .cloned()
+        .collect();
+    Compute::Int8 {
+        kernel,
+        unquantized_bf16: fastest(Compute::F32, &others).kernel(),
+    }
 }
 
 /// Deterministic values in [-1, 1) (a 64-bit LCG), the same on every machine.
@@ -268,8 +289,23 @@ fn check_inputs() -> (Vec<f32>, Vec<f32>) {
 }
 
 /// Runs `compute` on the fixed problem and compares it with the f64 product of the inputs as
-/// the kernel sees them.
+/// the kernel sees them; int8 with a bf16 companion checks both kernels, and reports the
+/// worse.
 pub fn self_check(compute: Compute) -> SelfCheck {
+    if let Compute::Int8 {
+        kernel,
+        unquantized_bf16: Some(bf16),
+    } = compute
+    {
+        let worst = self_check(Compute::int8(kernel))
+            .worst_fraction_of_bound
+            .max(self_check(Compute::Bf16(bf16)).worst_fraction_of_bound);
+        return SelfCheck {
+            compute,
+            worst_fraction_of_bound: worst,
+            passed: worst <= 1.0,
+        };
+    }
     let GemmShape { m, k, n } = CHECK_SHAPE;
     let (x, w) = check_inputs();
     let got = Tensor::from_vec(x, (m, k), &Device::Cpu)
@@ -303,7 +339,7 @@ fn worst_fraction_of_bound(compute: Compute, got: &[f32]) -> f64 {
             let round = |v: Vec<f32>| v.into_iter().map(|v| from_bf16(to_bf16(v))).collect();
             (round(x), round(w))
         }
-        Compute::Int8(_) => (dequantized_rows(&x, m, k), dequantized_weight(&w, n, k)),
+        Compute::Int8 { .. } => (dequantized_rows(&x, m, k), dequantized_weight(&w, n, k)),
     };
     let mut worst: f64 = 0.0;
     for (idx, g) in got.iter().enumerate() {
@@ -407,9 +443,9 @@ pub const ALL_COMPUTES: [Compute; 6] = [
     Compute::F32,
     Compute::Bf16(Kernel::Amx),
     Compute::Bf16(Kernel::Avx512Bf16),
-    Compute::Int8(Int8Kernel::ALL[0]),
-    Compute::Int8(Int8Kernel::ALL[1]),
-    Compute::Int8(Int8Kernel::ALL[2]),
+    Compute::int8(Int8Kernel::ALL[0]),
+    Compute::int8(Int8Kernel::ALL[1]),
+    Compute::int8(Int8Kernel::ALL[2]),
 ];
 
 #[cfg(test)]
@@ -423,6 +459,17 @@ mod tests {
             let check = self_check(compute);
             assert!(check.passed, "{compute}: {check:?}");
         });
+        let (int8, bf16) = (features().int8_kernels(), features().kernels());
+        match (int8.first(), bf16.first()) {
+            (Some(&kernel), Some(&k)) => {
+                let mixed = Compute::Int8 {
+                    kernel,
+                    unquantized_bf16: Some(k),
+                };
+                assert!(self_check(mixed).passed, "{mixed}");
+            }
+            _ => println!("SKIPPED self_check of int8 with bf16: this CPU lacks one of them"),
+        }
     }
 
     #[test]
@@ -457,6 +504,16 @@ mod tests {
     }
 
     #[test]
+    fn an_explicit_precision_is_what_runs() {
+        for precision in [Precision::F32, Precision::Int8, Precision::Int8Bf16] {
+            match precision.resolve() {
+                Ok(asked) => assert_eq!(choose(precision, &[]).unwrap().compute, asked),
+                Err(why) => println!("SKIPPED choose({}): {why}", precision.name()),
+            }
+        }
+    }
+
+    #[test]
     fn auto_times_every_path_and_never_picks_a_slower_one() {
         // Two shapes, so that each keeps a packed weight of its own.
         let shapes = [
@@ -481,7 +538,12 @@ mod tests {
                 .find(|x| x.compute == c)
                 .map_or(0.0, |x| x.gflops)
         };
-        assert!(speed(choice.compute) >= speed(Compute::F32), "{choice:?}");
+        // An int8 choice was timed on its linear layers alone.
+        let timed = match choice.compute {
+            Compute::Int8 { kernel, .. } => Compute::int8(kernel),
+            other => other,
+        };
+        assert!(speed(timed) >= speed(Compute::F32), "{choice:?}");
         assert!(choice.self_check.passed, "{choice:?}");
         assert!(!choice.cpu.model.is_empty());
     }
@@ -503,5 +565,30 @@ mod tests {
             Compute::F32
         );
         assert_eq!(fastest(bf16, &[]), bf16);
+    }
+
+    #[test]
+    fn int8_leaves_the_rest_on_the_faster_of_f32_and_bf16() {
+        let c = |compute, gflops| Candidate { compute, gflops };
+        let (avx512, vnni) = (Kernel::Avx512Bf16, Int8Kernel::Avx512Vnni);
+        let (bf16, int8) = (Compute::Bf16(avx512), Compute::int8(vnni));
+        let pick = |measured: &[Candidate]| {
+            with_unquantized_path(fastest(Compute::F32, measured), measured)
+        };
+        let mixed = Compute::Int8 {
+            kernel: vnni,
+            unquantized_bf16: Some(avx512),
+        };
+        let measured = [c(Compute::F32, 100.0), c(bf16, 200.0), c(int8, 400.0)];
+        assert_eq!(pick(&measured), mixed);
+        assert_eq!(mixed.unquantized(), bf16);
+        // bf16 within its margin of f32: the rest stays f32.
+        let measured = [c(Compute::F32, 100.0), c(bf16, 105.0), c(int8, 400.0)];
+        assert_eq!(pick(&measured), int8);
+        assert_eq!(int8.unquantized(), Compute::F32);
+        // bf16 the fastest: no int8 at all; nothing measured: f32 rest.
+        let measured = [c(Compute::F32, 100.0), c(bf16, 500.0), c(int8, 400.0)];
+        assert_eq!(pick(&measured), bf16);
+        assert_eq!(with_unquantized_path(int8, &[]), int8);
     }
 }

@@ -79,6 +79,9 @@ pub fn kernel_report(choice: &KernelChoice) -> Value {
         "requested": choice.requested.name(),
         "precision": choice.compute.precision_name(),
         "kernel": choice.compute.kernel_name(),
+        // What int8 leaves unquantised (convolutions, attention's products, the planner's
+        // head) runs on: f32 or a bf16 kernel; the same as `kernel` for f32 and bf16.
+        "unquantized_kernel": choice.compute.unquantized().kernel_name(),
         "candidates": candidates,
         "self_check": {
             "kernel": choice.self_check.compute.kernel_name(),

@@ -28,6 +28,11 @@ mod tests;
 use rayon::prelude::*;
 
 use self::layout::{APanel, Line, KB, LINES, MR, NR};
+
+/// The kernels' block width in k and in output columns: a product whose k or n it does not
+/// divide is padded to whole blocks.
+pub(crate) const BLOCK_WIDTH: usize = KB;
+const _: () = assert!(KB == NR);
 use self::pack::{pack_a_into, pack_b_into};
 use crate::precision::{Compute, Kernel};
 use crate::simd::with_best_simd;
@@ -95,8 +100,9 @@ thread_local! {
 
 /// `gemm::gemm` (minus the conjugation flags) with [`StridedMatrix`] operands:
 /// `dst = alpha * dst + beta * lhs * rhs` (`dst` only read when `read_dst`), with `lhs`
-/// `m x k`, `rhs` `k x n`. f32 (and int8, which quantises only linear layers) runs `gemm::gemm` unchanged; bf16 packs both sides (rhs per
-/// call; use [`matmul_packed`] for weights).
+/// `m x k`, `rhs` `k x n`. f32 runs `gemm::gemm` unchanged; bf16 packs both sides (rhs per
+/// call; use [`matmul_packed`] for weights); int8, which quantises only linear layers, runs
+/// its unquantised path.
 ///
 /// # Safety
 /// The pointers and strides must describe valid matrices; `dst` must not alias the inputs.
@@ -114,7 +120,9 @@ pub unsafe fn matmul(
     beta: f32,
     parallelism: gemm::Parallelism,
 ) {
-    match compute {
+    // int8 quantises linear layers only: the products of attention and the like run on its
+    // unquantised path (f32, or its companion bf16 kernel).
+    match compute.unquantized() {
         Compute::Bf16(kernel) => {
             let mut b = SCRATCH_B.take();
             pack_b_into(&mut b, k, n, rhs.ptr, rhs.rs, rhs.cs);
@@ -125,8 +133,7 @@ pub unsafe fn matmul(
             );
             SCRATCH_B.set(packed.lines);
         }
-        // int8 quantises linear layers only; the products of attention and the like stay f32.
-        Compute::F32 | Compute::Int8(_) => gemm::gemm(
+        Compute::F32 | Compute::Int8 { .. } => gemm::gemm(
             m,
             n,
             k,

@@ -105,7 +105,7 @@ impl ConvSameOp<'_> {
     fn packed_weights(&self, w: &[f32], g: &PaddedInput) -> Option<(Kernel, &[PackedB])> {
         let PaddedInput { ci, co, k, .. } = *g;
         match self.compute {
-            Compute::F32 | Compute::Int8(_) => None,
+            Compute::F32 | Compute::Int8 { .. } => None,
             Compute::Bf16(kernel) => Some((
                 kernel,
                 self.packed.get_or_pack(|| {

@@ -102,7 +102,7 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
             let b = randn(&[co], 32);
             let conv = Conv2d::from_torch(&weight, Some(&b), 1, compute).unwrap();
             let fast = conv.forward(&x).unwrap();
-            if let Compute::Int8(_) = compute {
+            if let Compute::Int8 { .. } = compute {
                 let f32_conv = Conv2d::from_torch(&weight, Some(&b), 1, Compute::F32).unwrap();
                 let exact = f32_conv.forward(&x).unwrap();
                 assert_eq!(

@@ -168,7 +168,7 @@ impl WinogradOp<'_> {
     /// and int8 (convolutions stay f32 under int8).
     fn packed_weights(&self, u: &[f32], ci: usize, co: usize) -> Option<(Kernel, &[PackedB])> {
         match self.compute {
-            Compute::F32 | Compute::Int8(_) => None,
+            Compute::F32 | Compute::Int8 { .. } => None,
             Compute::Bf16(kernel) => Some((
                 kernel,
                 self.packed.get_or_pack(|| {

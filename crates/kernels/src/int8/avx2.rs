@@ -34,27 +34,66 @@ pub(super) unsafe fn block_4x16(
 ) {
     const _: () = assert!(NR == 16);
     let ones = _mm256_set1_epi16(1);
-    let mut acc = [[_mm256_setzero_si256(); 2]; ROWS];
-    if accumulate {
-        for (r, row) in acc.iter_mut().enumerate() {
-            row[0] = _mm256_loadu_si256(c.add(r * ldc).cast());
-            row[1] = _mm256_loadu_si256(c.add(r * ldc + 8).cast());
-        }
+    // SAFETY: the caller's guarantees are `ymm_block_4x16`'s; the features are enabled here.
+    unsafe {
+        ymm_block_4x16(
+            quads,
+            a,
+            lda,
+            b,
+            c,
+            ldc,
+            accumulate,
+            |sums, quad, weights| {
+                let pairs = _mm256_madd_epi16(_mm256_maddubs_epi16(quad, weights), ones);
+                _mm256_add_epi32(sums, pairs)
+            },
+        )
     }
-    for q in 0..quads {
-        let b0 = _mm256_loadu_si256(b.add(q * 4 * NR).cast());
-        let b1 = _mm256_loadu_si256(b.add(q * 4 * NR + 32).cast());
-        for (r, row) in acc.iter_mut().enumerate() {
-            let quad = a.add(r * lda + 4 * q).cast::<i32>().read_unaligned();
-            let av = _mm256_set1_epi32(quad);
-            let s0 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b0), ones);
-            let s1 = _mm256_madd_epi16(_mm256_maddubs_epi16(av, b1), ones);
-            row[0] = _mm256_add_epi32(row[0], s0);
-            row[1] = _mm256_add_epi32(row[1], s1);
+}
+
+/// The frame of a 4 x 16 block in 8 ymm accumulators, shared by the AVX2 and AVX-VNNI blocks:
+/// loads (or zeroes) the sums; per quad loads the panel's two weight registers, broadcasts
+/// each row's quad and adds `dot(sums, quad, weights)` of each register; stores the sums.
+/// Always inlined into a caller with the features enabled, so that its intrinsics compile
+/// there.
+///
+/// # Safety
+/// The CPU must have AVX2 and whatever `dot` uses; the operands as for [`block_4x16`].
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn ymm_block_4x16(
+    quads: usize,
+    a: *const u8,
+    lda: usize,
+    b: *const i8,
+    c: *mut i32,
+    ldc: usize,
+    accumulate: bool,
+    dot: impl Fn(__m256i, __m256i, __m256i) -> __m256i,
+) {
+    // SAFETY: the caller guarantees the features and that the pointers reach the block.
+    unsafe {
+        let mut acc = [[_mm256_setzero_si256(); 2]; ROWS];
+        if accumulate {
+            for (r, row) in acc.iter_mut().enumerate() {
+                row[0] = _mm256_loadu_si256(c.add(r * ldc).cast());
+                row[1] = _mm256_loadu_si256(c.add(r * ldc + 8).cast());
+            }
         }
-    }
-    for (r, row) in acc.iter().enumerate() {
-        _mm256_storeu_si256(c.add(r * ldc).cast(), row[0]);
-        _mm256_storeu_si256(c.add(r * ldc + 8).cast(), row[1]);
+        for q in 0..quads {
+            let b0 = _mm256_loadu_si256(b.add(q * 4 * NR).cast());
+            let b1 = _mm256_loadu_si256(b.add(q * 4 * NR + 32).cast());
+            for (r, row) in acc.iter_mut().enumerate() {
+                let quad = _mm256_set1_epi32(a.add(r * lda + 4 * q).cast::<i32>().read_unaligned());
+                row[0] = dot(row[0], quad, b0);
+                row[1] = dot(row[1], quad, b1);
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            _mm256_storeu_si256(c.add(r * ldc).cast(), row[0]);
+            _mm256_storeu_si256(c.add(r * ldc + 8).cast(), row[1]);
+        }
     }
 }

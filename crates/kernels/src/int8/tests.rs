@@ -22,53 +22,54 @@ fn values(shape: &[usize], seed: u64, half_width: f32) -> Vec<f32> {
         .unwrap()
 }
 
-/// The block's sums in plain integer arithmetic, the oracle of every kernel's block: `rows`
-/// rows of `a` (`lda` apart) by `panels` panels of `b` (`stride` apart, each in `quantize`'s
-/// layout), onto or into `c` (`ldc` apart).
-#[allow(clippy::too_many_arguments)]
-fn block_reference(
-    (rows, panels): (usize, usize),
+/// One register block's operands: `a` rows (u8) `lda` apart, weight panels (each in
+/// `quantize`'s layout) `stride` apart, `c` rows `ldc` apart.
+struct BlockOperands<'a> {
     quads: usize,
-    a: &[u8],
+    a: &'a [u8],
     lda: usize,
-    b: &[i8],
+    b: &'a [i8],
     stride: usize,
-    c: &mut [i32],
     ldc: usize,
     accumulate: bool,
-) {
+}
+
+/// The block's sums in plain integer arithmetic, the oracle of every kernel's block: `rows`
+/// rows of `a` by `panels` panels of `b`, onto or into `c`.
+fn block_reference((rows, panels): (usize, usize), op: &BlockOperands, c: &mut [i32]) {
     for r in 0..rows {
         for col in 0..panels * NR {
             let (p, j) = (col / NR, col % NR);
             let lane = (j / 8) * 32 + (j % 8) * 4;
-            let mut sum = if accumulate { c[r * ldc + col] } else { 0 };
-            for q in 0..quads {
+            let mut sum = if op.accumulate {
+                c[r * op.ldc + col]
+            } else {
+                0
+            };
+            for q in 0..op.quads {
                 for e in 0..4 {
-                    let av = i32::from(a[r * lda + 4 * q + e]);
-                    let bv = i32::from(b[p * stride + q * 4 * NR + lane + e]);
+                    let av = i32::from(op.a[r * op.lda + 4 * q + e]);
+                    let bv = i32::from(op.b[p * op.stride + q * 4 * NR + lane + e]);
                     sum += av * bv;
                 }
             }
-            c[r * ldc + col] = sum;
+            c[r * op.ldc + col] = sum;
         }
     }
 }
 
 /// One block of `kernel` with `panels` panels (1, or 2 for the AVX512-VNNI block).
-#[allow(clippy::too_many_arguments)]
-fn run_block(
-    kernel: Int8Kernel,
-    panels: usize,
-    quads: usize,
-    a: &[u8],
-    lda: usize,
-    b: &[i8],
-    stride: usize,
-    c: &mut [i32],
-    ldc: usize,
-    accumulate: bool,
-) {
+fn run_block(kernel: Int8Kernel, panels: usize, op: &BlockOperands, c: &mut [i32]) {
     let (rows, most) = gemm::block_shape(kernel);
+    let BlockOperands {
+        quads,
+        a,
+        lda,
+        b,
+        stride,
+        ldc,
+        accumulate,
+    } = *op;
     assert!(panels <= most);
     assert!(a.len() >= (rows - 1) * lda + 4 * quads);
     assert!(b.len() >= (panels - 1) * stride + 64 * quads);
@@ -108,22 +109,19 @@ fn every_block_is_integer_arithmetic() {
             .collect();
         for panels in 1..=most {
             for accumulate in [false, true] {
-                let start: Vec<i32> = (0..rows * ldc).map(|i| i as i32 * 1001 - 40_000).collect();
-                let (mut got, mut want) = (start.clone(), start);
-                run_block(
-                    kernel, panels, quads, &a, lda, &b, stride, &mut got, ldc, accumulate,
-                );
-                block_reference(
-                    (rows, panels),
+                let op = BlockOperands {
                     quads,
-                    &a,
+                    a: &a,
                     lda,
-                    &b,
+                    b: &b,
                     stride,
-                    &mut want,
                     ldc,
                     accumulate,
-                );
+                };
+                let start: Vec<i32> = (0..rows * ldc).map(|i| i as i32 * 1001 - 40_000).collect();
+                let (mut got, mut want) = (start.clone(), start);
+                run_block(kernel, panels, &op, &mut got);
+                block_reference((rows, panels), &op, &mut want);
                 assert_eq!(
                     got,
                     want,

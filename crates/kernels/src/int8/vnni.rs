@@ -97,24 +97,11 @@ pub(super) unsafe fn block_avx(
     ldc: usize,
     accumulate: bool,
 ) {
-    let mut acc = [[_mm256_setzero_si256(); 2]; AVX_ROWS];
-    if accumulate {
-        for (r, row) in acc.iter_mut().enumerate() {
-            row[0] = _mm256_loadu_si256(c.add(r * ldc).cast());
-            row[1] = _mm256_loadu_si256(c.add(r * ldc + 8).cast());
-        }
-    }
-    for q in 0..quads {
-        let b0 = _mm256_loadu_si256(b.add(q * 4 * NR).cast());
-        let b1 = _mm256_loadu_si256(b.add(q * 4 * NR + 32).cast());
-        for (r, row) in acc.iter_mut().enumerate() {
-            let av = _mm256_set1_epi32(a.add(r * lda + 4 * q).cast::<i32>().read_unaligned());
-            row[0] = _mm256_dpbusd_avx_epi32(row[0], av, b0);
-            row[1] = _mm256_dpbusd_avx_epi32(row[1], av, b1);
-        }
-    }
-    for (r, row) in acc.iter().enumerate() {
-        _mm256_storeu_si256(c.add(r * ldc).cast(), row[0]);
-        _mm256_storeu_si256(c.add(r * ldc + 8).cast(), row[1]);
+    const _: () = assert!(AVX_ROWS == super::avx2::ROWS);
+    // SAFETY: the caller's guarantees are `ymm_block_4x16`'s; the features are enabled here.
+    unsafe {
+        super::avx2::ymm_block_4x16(quads, a, lda, b, c, ldc, accumulate, |sums, quad, w| {
+            _mm256_dpbusd_avx_epi32(sums, quad, w)
+        })
     }
 }

@@ -7,6 +7,7 @@ use rayon::prelude::*;
 use crate::simd::with_best_simd;
 
 use super::numerics::softmax_numerators;
+use crate::bf16::gemm::BLOCK_WIDTH;
 use crate::bf16::{self, StridedMatrix};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
 use crate::precision::Compute;
@@ -86,11 +87,14 @@ impl F32Kernel<3> for AttentionOp {
     }
 }
 
-/// The precision of an attention's products for `t` queries and `s` keys: f32 below 16 of
-/// either (temporal attention over a few frames), where a 32 x 32 bf16 block would be under
-/// half full and packing costs more than f32 multiplies.
-fn products_compute(t: usize, s: usize, compute: Compute) -> Compute {
-    if t < 16 || s < 16 {
+/// The precision of an attention's products for `t` queries and `s` keys of `head_dim`
+/// values: f32 below 16 queries or keys (temporal attention over a few frames), where a
+/// 32 x 32 bf16 block would be under half full and packing costs more than f32 multiplies,
+/// and f32 for a head width that the bf16 blocks do not divide (the k of q k^T and the columns
+/// of p v), which pads to whole blocks: the trajectory DiT's heads of 42, padded to 64, ran
+/// slower in bf16 than in f32 (`dit_ops_bench`, Zen 5: 1.39 ms against 1.27 per block).
+pub(super) fn products_compute(t: usize, s: usize, head_dim: usize, compute: Compute) -> Compute {
+    if t < 16 || s < 16 || !head_dim.is_multiple_of(BLOCK_WIDTH) {
         Compute::F32
     } else {
         compute
@@ -111,7 +115,8 @@ pub fn attention(
         candle_core::bail!("attention: q, k, v must have the same rank >= 2");
     }
     if fast_path(&[q, k, v]) {
-        let compute = products_compute(q.dim(D::Minus2)?, k.dim(D::Minus2)?, compute);
+        let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+        let compute = products_compute(t, s, q.dim(D::Minus1)?, compute);
         q.contiguous()?.apply_op3_no_bwd(
             &k.contiguous()?,
             &v.contiguous()?,
@@ -338,7 +343,7 @@ pub fn packed_self_attention(
             prefix,
             scale: scale as f32,
             causal: false,
-            compute: products_compute(t, t, compute),
+            compute: products_compute(t, t, hd, compute),
         };
         return qkv.contiguous()?.apply_op3_no_bwd(
             &cos.contiguous()?,
@@ -379,7 +384,7 @@ pub fn packed_attention(
         prefix: t,
         scale: 1.0 / (hd as f32).sqrt(),
         causal,
-        compute: products_compute(t, t, compute),
+        compute: products_compute(t, t, hd, compute),
     };
     qkv.contiguous()?
         .apply_op3_no_bwd(&no_rope, &no_rope, &KernelOp(op))

@@ -71,7 +71,7 @@ fn linear_cpu(
         Compute::Bf16(kernel) => {
             bf16_linear(op, kernel, (rows, in_features, out_features), x, w, onto)
         }
-        Compute::Int8(kernel) => {
+        Compute::Int8 { kernel, .. } => {
             int8_linear(op, kernel, (rows, in_features, out_features), x, w, onto)
         }
         Compute::F32 => {

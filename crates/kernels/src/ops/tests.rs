@@ -120,7 +120,7 @@ fn linear_rows_do_not_depend_on_the_batch() {
 #[test]
 fn int8_linear_rows_stand_alone_and_stay_near_f32() {
     crate::testing::each_compute("int8_linear_rows_stand_alone", |compute| {
-        if !matches!(compute, Compute::Int8(_)) {
+        if !matches!(compute, Compute::Int8 { .. }) {
             return;
         }
         let (rows, others, inp, out) = (5, 70, 300, 90);
@@ -425,4 +425,19 @@ fn an_mlp_in_one_op_is_its_two_layers_composed() {
             .to_string();
         assert!(err.contains("do not chain"), "{compute}: {err}");
     });
+}
+
+#[test]
+fn attention_products_leave_bf16_where_its_blocks_would_be_mostly_padding() {
+    use crate::precision::Kernel;
+    let products = super::attention::products_compute;
+    let bf16 = Compute::Bf16(Kernel::Avx512Bf16);
+    // DINOv3 and the paper's encoders and frame DiT: heads of 64 over hundreds of tokens.
+    assert_eq!(products(1364, 1364, 64, bf16), bf16);
+    assert_eq!(products(344, 344, 32, bf16), bf16);
+    // The paper's trajectory DiT: heads of 42 (padded to 64 in bf16).
+    assert_eq!(products(344, 344, 42, bf16), Compute::F32);
+    // Temporal attention over 4 frames.
+    assert_eq!(products(4, 4, 64, bf16), Compute::F32);
+    assert_eq!(products(344, 344, 42, Compute::F32), Compute::F32);
 }
