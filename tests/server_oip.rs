@@ -50,25 +50,27 @@ async fn rest_metadata_health_and_json_infer() {
     assert_eq!(names("inputs"), ["FRAMES", "EGO", "COMMAND"]);
     assert!(names("outputs").contains(&"TRAJECTORY".to_string()));
     assert_eq!(meta["parameters"]["trained"], true);
-    // The GEMM precision in force: `auto` by default, which timed f32 and every bf16 kernel
-    // here and took the fastest that passed its self-check.
+    // The GEMM precision in force: `auto` by default, which timed f32 and every bf16 and int8
+    // kernel here and took the fastest that passed its self-check.
     let parameters = &meta["parameters"];
     // The size every frame is resized to, and the outputs come at.
     assert_eq!(parameters["working_size"], json!([64, 112]), "{parameters}");
     let kernel = parameters["kernel"].as_str().unwrap();
-    let here: Vec<&str> = unidwm::precision::features()
-        .kernels()
-        .iter()
-        .map(|k| k.name())
-        .collect();
-    assert!(kernel == "f32" || here.contains(&kernel), "{parameters}");
-    let precision = if kernel == "f32" { "f32" } else { "bf16" };
-    assert_eq!(parameters["precision"], precision);
+    let features = unidwm::precision::features();
+    let bf16: Vec<&str> = features.kernels().iter().map(|k| k.name()).collect();
+    let int8: Vec<&str> = features.int8_kernels().iter().map(|k| k.name()).collect();
+    let precision = match kernel {
+        "f32" => "f32",
+        k if bf16.contains(&k) => "bf16",
+        k if int8.contains(&k) => "int8",
+        _ => panic!("a kernel this CPU lacks: {parameters}"),
+    };
+    assert_eq!(parameters["precision"], precision, "{parameters}");
     assert_eq!(parameters["kernels"]["kernel"], kernel, "{parameters}");
     assert_eq!(parameters["kernels"]["self_check"]["passed"], true);
     assert_eq!(
         parameters["kernels"]["candidates"].as_array().map(Vec::len),
-        Some(1 + here.len()),
+        Some(1 + bf16.len() + int8.len()),
         "{parameters}"
     );
 
