@@ -15,6 +15,12 @@ use unidwm_kernels::precision::{Compute, Precision};
 use unidwm_models::image_input::read_image;
 use unidwm_models::static_encoder::StaticEncoder;
 
+/// Freed blocks above glibc's mmap ceiling (DC-AE's full-resolution activations) are kept for
+/// the next tensor of their size rather than unmapped and faulted in again.
+#[global_allocator]
+static ALLOCATOR: unidwm_core::large_blocks::KeepLargeBlocks =
+    unidwm_core::large_blocks::KeepLargeBlocks;
+
 #[derive(Parser)]
 #[command(name = "unidwm", version, about = "UniDWM driving world model")]
 struct Cli {

@@ -6,10 +6,10 @@ Builds a random-weight f32c32-in-1.0 folder in the diffusers layout (once, share
 `decode` (torch.inference_mode) in f32 and under `torch.autocast("cpu", dtype=torch.bfloat16)`,
 and `unidwm bench --precision auto` (the default), `f32`, `bf16` and `int8` (where the CPU has a
 kernel) on the same folder and input, and prints the medians, each of ours as a ratio to
-PyTorch's faster setting. Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
+PyTorch's faster setting in the same round (`--rounds`). Then runs the depthwise-convolution micro-benchmark (ours vs Candle's
 grouped conv2d) when its example binary is built.
 
-  cargo build --release --bin unidwm --example depthwise_bench && python tools/bench_dcae.py [--iters 3]
+  cargo build --release --bin unidwm --example depthwise_bench && python tools/bench_dcae.py [--iters 3] [--rounds 2]
 """
 
 import argparse
@@ -23,7 +23,7 @@ import torch
 from diffusers import AutoencoderDC
 from safetensors.torch import save_file
 
-from common import ROOT
+from common import ROOT, round_ratios
 from make_dcae_fixtures import F32C32_IN_1_0, OUT, make_model
 
 
@@ -37,9 +37,21 @@ def timed(fn, iters):
     return out, statistics.median(times)
 
 
+PRECISIONS = ("auto", "f32", "bf16", "int8")
+
+
+def kernel_name(report: dict) -> str:
+    """The kernel a report ran, and the one for what int8 left unquantised where it differs."""
+    rest = report.get("unquantized_kernel")
+    return report["kernel"] + (f" + {rest}" if rest and rest != report["kernel"] else "")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--iters", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--precisions", default=",".join(PRECISIONS),
+                        help="ours to time, comma-separated (fewer make shorter rounds)")
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--unidwm", default=os.path.join(ROOT, "target", "release", "unidwm"))
     parser.add_argument("--depthwise-bench",
@@ -57,16 +69,17 @@ def main() -> None:
     input_path = os.path.join(OUT, "bench_dcae_pixels.safetensors")
     save_file({"pixel_values": pixels}, input_path)
 
-    def torch_times(autocast):
+    def torch_median(fn, autocast):
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-            latent, enc = timed(lambda: model.encode(pixels).latent, args.iters)
-            _, dec = timed(lambda: model.decode(latent).sample, args.iters)
-        return latent, enc, dec
+            return timed(fn, args.iters)[1]
 
-    latent, torch_enc, torch_dec = torch_times(False)
-    if not args.no_autocast:
-        _, torch_enc16, torch_dec16 = torch_times(True)
-    del model
+    with torch.inference_mode():
+        latent = model.encode(pixels).latent
+    torch_settings = {"f32 eager": False} if args.no_autocast else {"f32 eager": False, "bf16 autocast": True}
+    parts = {
+        "encoder": lambda: model.encode(pixels).latent,
+        "decoder": lambda: model.decode(latent).sample,
+    }
 
     def ours(precision):
         out = subprocess.run(
@@ -77,28 +90,47 @@ def main() -> None:
         if out.returncode != 0:
             return None
         r = json.loads(out.stdout)
-        return r["median_s"], r["decode_median_s"], r["kernel"]
+        return {"encoder": r["median_s"], "decoder": r["decode_median_s"]}, kernel_name(r)
+
+    # Every setting once a round, ours right after PyTorch's, and each ratio taken within its
+    # round (as bench_dinov3.py does).
+    theirs = {part: {name: [] for name in torch_settings} for part in parts}
+    precisions = args.precisions.split(",")
+    mine = {part: {p: [] for p in precisions} for part in parts}
+    kernels = {}
+    for _ in range(args.rounds):
+        for part, fn in parts.items():
+            for name, autocast in torch_settings.items():
+                theirs[part][name].append(torch_median(fn, autocast))
+        for precision in precisions:
+            result = ours(precision)
+            if result is None:
+                kernels[precision] = None
+                continue
+            times, kernels[precision] = result
+            for part in parts:
+                mine[part][precision].append(times[part])
+    del model
 
     print(f"DC-AE f32c32-in-1.0, encoder {tuple(pixels.shape)} -> decoder {tuple(latent.shape)}, "
-          f"{torch.get_num_threads()} threads, median of {args.iters}; PyTorch {torch.__version__}")
-    theirs = {"encoder": {"f32 eager": torch_enc}, "decoder": {"f32 eager": torch_dec}}
+          f"{torch.get_num_threads()} threads, median of {args.iters} per round, {args.rounds} "
+          f"rounds; PyTorch {torch.__version__}")
     if args.no_autocast:
         print("  PyTorch bf16 autocast: skipped (--no-autocast)")
-    else:
-        theirs["encoder"]["bf16 autocast"] = torch_enc16
-        theirs["decoder"]["bf16 autocast"] = torch_dec16
-    results = {precision: ours(precision) for precision in ("auto", "f32", "bf16", "int8")}
-    for part, times in theirs.items():
-        fastest = min(times, key=times.get)
-        for name, t in times.items():
+    for part in parts:
+        medians = {name: statistics.median(ts) for name, ts in theirs[part].items()}
+        fastest = min(medians, key=medians.get)
+        for name, t in medians.items():
             print(f"  {part}: PyTorch {name} {t:.3f} s" + ("  (fastest)" if name == fastest else ""))
-        for precision, result in results.items():
-            if result is None:
+        for precision in precisions:
+            if kernels.get(precision) is None:
                 print(f"  {part}: unidwm --precision {precision}: not run here (no {precision} kernel)")
                 continue
-            t = result[0] if part == "encoder" else result[1]
-            print(f"  {part}: unidwm --precision {precision} ({result[2]}) {t:.3f} s, "
-                  f"{t / times[fastest]:.2f}x PyTorch's fastest ({fastest})")
+            times = mine[part][precision]
+            ratios = round_ratios(theirs[part], times)
+            print(f"  {part}: unidwm --precision {precision} ({kernels[precision]}) "
+                  f"{statistics.median(times):.3f} s, {statistics.median(ratios):.2f}x PyTorch's "
+                  f"fastest of the same round (rounds: {', '.join(f'{r:.2f}' for r in ratios)})")
 
     if os.path.exists(args.depthwise_bench):
         print(subprocess.run([args.depthwise_bench], check=True, capture_output=True, text=True).stdout, end="")

@@ -26,7 +26,7 @@ import torch
 from safetensors.torch import save_file
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
-from common import ROOT, perturb_
+from common import ROOT, perturb_, round_ratios
 from make_dinov3_fixtures import VIT_B16
 
 OUT = os.path.join(ROOT, "tools", "out")
@@ -113,7 +113,7 @@ def print_report(args, torch_rounds, our_rounds, kernels, errors) -> None:
             print(f"  unidwm --precision {precision}: not run here ({' '.join(errors[precision])})")
             continue
         times = our_rounds[precision]
-        ratios = [ours / min(torch_rounds[n][i] for n in torch_rounds) for i, ours in enumerate(times)]
+        ratios = round_ratios(torch_rounds, times)
         print(f"  unidwm --precision {precision} ({kernels[precision]}): "
               f"{statistics.median(times):.3f} s, {statistics.median(ratios):.2f}x PyTorch's fastest "
               f"of the same round (rounds: {', '.join(f'{r:.2f}' for r in ratios)})")

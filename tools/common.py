@@ -47,3 +47,9 @@ def load_images(names=FIXTURE_IMAGES):
 
 def max_abs(a: torch.Tensor, b: torch.Tensor) -> float:
     return (a.double() - b.double()).abs().max().item()
+
+
+def round_ratios(torch_rounds: dict, ours: list) -> list:
+    """Each of our times over PyTorch's fastest setting in the same round (the host's load
+    drifts by 2-4x over minutes, so a ratio is only taken within its round)."""
+    return [t / min(times[i] for times in torch_rounds.values()) for i, t in enumerate(ours)]

@@ -5,6 +5,7 @@
 pub mod camera;
 pub mod domain;
 pub mod error;
+pub mod large_blocks;
 pub mod memory;
 pub mod refusal;
 pub mod rng;

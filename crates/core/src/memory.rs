@@ -5,7 +5,9 @@
 //! page-faults its memory in again (zeroed by the kernel, with TLB shootdowns on both cores):
 //! a `perf` profile of a frame-DiT training step spent about a fifth of its time in page faults
 //! and the kernel's page clearing. Keeping freed blocks in the heap lets the next tensor reuse
-//! them.
+//! them; blocks above the heap's ceiling are kept by [`crate::large_blocks`].
+
+use crate::large_blocks::LARGE_BLOCKS;
 
 /// Serves blocks of up to 32 MiB (glibc's ceiling for this setting) from the heap and keeps
 /// up to 1 GiB of freed memory at its top instead of returning it to the kernel. Calling it
@@ -51,14 +53,15 @@ pub fn bound_resident_memory(arenas: usize) {
 /// Blocks in use are untouched; the next allocations fault their pages in again. A server calls
 /// it every few seconds, so that its resident memory follows the work in flight rather than the
 /// highest peak of concurrent work it ever had. Returns whether any memory went back.
+/// The large blocks [`KeepLargeBlocks`](crate::large_blocks::KeepLargeBlocks) keeps go back too.
 pub fn return_kept_memory() -> bool {
+    let large = LARGE_BLOCKS.release_all() > 0;
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: malloc_trim takes each arena's lock in turn and only releases free pages.
-    unsafe {
-        libc::malloc_trim(0) == 1
-    }
+    let trimmed = unsafe { libc::malloc_trim(0) == 1 };
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-    false
+    let trimmed = false;
+    large || trimmed
 }
 
 /// The process's resident memory in bytes (`/proc/self/statm`); `None` off Linux.
@@ -90,7 +93,13 @@ pub struct HeapUsage {
 pub fn heap_usage() -> Option<HeapUsage> {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        parse_malloc_info(&malloc_info_xml()?)
+        // glibc counts the large blocks kept for reuse as mmapped, in use.
+        let kept_large = LARGE_BLOCKS.kept_bytes() as u64;
+        let usage = parse_malloc_info(&malloc_info_xml()?)?;
+        Some(HeapUsage {
+            in_use: usage.in_use.saturating_sub(kept_large),
+            kept_free: usage.kept_free + kept_large,
+        })
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     None

@@ -58,17 +58,7 @@ impl Attention {
         prefix: Option<&KvPrefix>,
     ) -> Result<(Tensor, KvPrefix)> {
         let dims = x.dims().to_vec();
-        let (s, d) = (dims[dims.len() - 2], dims[dims.len() - 1]);
-        let n: usize = dims[..dims.len() - 2].iter().product();
-        let hd = d / self.heads;
-        let qkv = self
-            .qkv
-            .forward(&x.reshape((n, s, d))?)?
-            .reshape((n, s, 3, self.heads, hd))?
-            .permute((2, 0, 3, 1, 4))?; // [3, N, H, S, hd]
-        let q = qkv.get(0)?.contiguous()?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
+        let [q, k, v] = self.heads_of(x)?;
         let own = KvPrefix {
             k: k.clone(),
             v: v.clone(),
@@ -77,11 +67,53 @@ impl Attention {
             Some(p) => (Tensor::cat(&[&p.k, &k], 2)?, Tensor::cat(&[&p.v, &v], 2)?),
             None => (k, v),
         };
-        let out = layers::attention(&q, &k, &v, causal, self.qkv.compute())?
+        Ok((self.attend_and_project(&q, &k, &v, causal, dims)?, own))
+    }
+
+    /// The (non-causal) output for the tokens `rows` of `x` alone, every token still a key and
+    /// a value: what a last block computes when only some of its tokens are read.
+    pub fn forward_rows(&self, x: &Tensor, rows: std::ops::Range<usize>) -> Result<Tensor> {
+        let mut dims = x.dims().to_vec();
+        let [q, k, v] = self.heads_of(x)?;
+        let q = q.narrow(2, rows.start, rows.len())?.contiguous()?;
+        let axis = dims.len() - 2;
+        dims[axis] = rows.len();
+        self.attend_and_project(&q, &k, &v, false, dims)
+    }
+
+    /// q, k and v of `x` (`[..., S, D]`, leading dims flattened to N), each `[N, H, S, hd]`.
+    fn heads_of(&self, x: &Tensor) -> Result<[Tensor; 3]> {
+        let dims = x.dims();
+        let (s, d) = (dims[dims.len() - 2], dims[dims.len() - 1]);
+        let n: usize = dims[..dims.len() - 2].iter().product();
+        let qkv = self
+            .qkv
+            .forward(&x.reshape((n, s, d))?)?
+            .reshape((n, s, 3, self.heads, d / self.heads))?
+            .permute((2, 0, 3, 1, 4))?; // [3, N, H, S, hd]
+        Ok([
+            qkv.get(0)?.contiguous()?,
+            qkv.get(1)?.contiguous()?,
+            qkv.get(2)?.contiguous()?,
+        ])
+    }
+
+    /// Attention of `q` over `k`, `v` (`[N, H, S, hd]`), heads merged and projected, shaped
+    /// `dims` (`[..., S_q, D]`).
+    fn attend_and_project(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        causal: bool,
+        dims: Vec<usize>,
+    ) -> Result<Tensor> {
+        let (n, _, s, _) = q.dims4()?;
+        let d = dims[dims.len() - 1];
+        let out = layers::attention(q, k, v, causal, self.qkv.compute())?
             .transpose(1, 2)?
             .reshape((n, s, d))?;
-        let out = self.proj.forward(&out)?.reshape(dims)?;
-        Ok((out, own))
+        Ok(self.proj.forward(&out)?.reshape(dims)?)
     }
 
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
@@ -208,7 +240,7 @@ impl DitBlock {
         prefix: Option<&KvPrefix>,
     ) -> Result<(Tensor, KvPrefix)> {
         let mut kv = None;
-        let y = self.run(x, cond, |h| {
+        let y = self.run(x, cond, None, |h| {
             let (out, own) = self.attn.forward_with_prefix(h, causal, prefix)?;
             kv = Some(own);
             Ok(out)
@@ -219,13 +251,29 @@ impl DitBlock {
     /// As [`Self::forward_with_prefix`] without a prefix, keeping no keys and values (which
     /// lets training take the fused attention).
     pub fn forward(&self, x: &Tensor, cond: &Tensor, causal: bool) -> Result<Tensor> {
-        self.run(x, cond, |h| self.attn.forward(h, causal))
+        self.run(x, cond, None, |h| self.attn.forward(h, causal))
     }
 
+    /// The (non-causal) block's output for the tokens `rows` alone: the others are still
+    /// attended to, but get no queries, residuals or MLP. The same numbers as those rows of
+    /// [`Self::forward`], for the cost of a key/value projection of the rest.
+    pub fn forward_rows(
+        &self,
+        x: &Tensor,
+        cond: &Tensor,
+        rows: std::ops::Range<usize>,
+    ) -> Result<Tensor> {
+        self.run(x, cond, Some(rows.clone()), |h| {
+            self.attn.forward_rows(h, rows.clone())
+        })
+    }
+
+    /// `attend` gives the attention's output for `rows` of the tokens (all when `None`).
     fn run(
         &self,
         x: &Tensor,
         cond: &Tensor,
+        rows: Option<std::ops::Range<usize>>,
         mut attend: impl FnMut(&Tensor) -> Result<Tensor>,
     ) -> Result<Tensor> {
         let m = self.modulation.forward(cond)?;
@@ -234,7 +282,11 @@ impl DitBlock {
         let (shift2, scale2, gate2) = (part(3)?, part(4)?, part(5)?);
         let h = self.norm.forward_modulated(x, &shift1, &scale1)?;
         let h = attend(&h)?;
-        let x = gated_residual(x, &h, &gate1)?;
+        let x = match rows {
+            Some(rows) => x.narrow(D::Minus2, rows.start, rows.len())?,
+            None => x.clone(),
+        };
+        let x = gated_residual(&x, &h, &gate1)?;
         let h = self.norm.forward_modulated(&x, &shift2, &scale2)?;
         let h = self.mlp.forward(&h)?;
         gated_residual(&x, &h, &gate2)
@@ -348,4 +400,71 @@ pub fn to_temporal(x: &Tensor) -> Result<Tensor> {
 /// Inverse of [`to_temporal`].
 pub fn from_temporal(x: &Tensor) -> Result<Tensor> {
     Ok(x.transpose(1, 2)?.contiguous()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use candle_core::{DType, IndexOp};
+    use candle_nn::VarBuilder;
+    use unidwm_kernels::precision::Compute;
+
+    use super::*;
+
+    /// A DiT block of width 16 (2 heads, MLP 32) with random weights.
+    fn random_dit_block() -> DitBlock {
+        let (d, hidden) = (16, 32);
+        let shapes: [(&str, &[usize]); 10] = [
+            ("adaLN_modulation.weight", &[6 * d, d]),
+            ("adaLN_modulation.bias", &[6 * d]),
+            ("attn.qkv.weight", &[3 * d, d]),
+            ("attn.qkv.bias", &[3 * d]),
+            ("attn.proj.weight", &[d, d]),
+            ("attn.proj.bias", &[d]),
+            ("mlp.fc1.weight", &[hidden, d]),
+            ("mlp.fc1.bias", &[hidden]),
+            ("mlp.fc2.weight", &[d, hidden]),
+            ("mlp.fc2.bias", &[d]),
+        ];
+        let tensors: HashMap<String, Tensor> = shapes
+            .iter()
+            .map(|(name, shape)| {
+                let t = Tensor::randn(0f32, 0.3, *shape, &Device::Cpu).unwrap();
+                (name.to_string(), t)
+            })
+            .collect();
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+        DitBlock::new(d, 2, 2.0, Vars::new(vb, Compute::F32)).unwrap()
+    }
+
+    #[test]
+    fn a_blocks_rows_alone_are_those_rows_of_the_whole_block() {
+        let block = random_dit_block();
+        let x = Tensor::randn(0f32, 1.0, (2, 12, 16), &Device::Cpu).unwrap();
+        let cond = Tensor::randn(0f32, 1.0, (2, 1, 16), &Device::Cpu).unwrap();
+        let whole = block.forward(&x, &cond, false).unwrap();
+        let rows = block.forward_rows(&x, &cond, 9..12).unwrap();
+        assert_eq!(rows.dims(), [2, 3, 16]);
+        let expected = whole.i((.., 9..12, ..)).unwrap();
+        let diff = (rows - &expected)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        let diff = diff.to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "rows differ from the whole block's by {diff}");
+        // The other rows mattered: they are keys and values of the attended rows.
+        let alone = block
+            .forward(&x.i((.., 9..12, ..)).unwrap(), &cond, false)
+            .unwrap();
+        let apart = (alone - expected)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert!(apart.to_scalar::<f32>().unwrap() > 1e-3);
+    }
 }

@@ -195,10 +195,14 @@ impl TrajectoryDit {
             cond = cond.broadcast_add(ego)?;
         }
         let cond = blocks::silu(&cond)?.unsqueeze(1)?; // [B, 1, d]
-        for b in &self.blocks {
+        let (last, first) = self.blocks.split_last().expect("depth >= 1 (validated)");
+        for b in first {
             h = b.forward(&h, &cond, false)?;
         }
-        let h = h.narrow(1, cond_tokens, self.cfg.poses)?;
+        // Only the poses are read from the last block: its latent tokens are keys and values,
+        // without queries or MLP (about 5 % of a step at the paper preset's 16 blocks).
+        let poses = cond_tokens..cond_tokens + self.cfg.poses;
+        let h = last.forward_rows(&h, &cond, poses)?;
         self.final_layer.forward(&h, &cond)
     }
 }
