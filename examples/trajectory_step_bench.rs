@@ -9,6 +9,7 @@
 #[allow(dead_code)]
 mod ops_timing;
 
+use std::collections::HashMap;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -20,16 +21,28 @@ use unidwm::precision::Compute;
 
 use ops_timing::compute_from_args;
 
-/// The trajectory DiT at `compute` with random weights (normal, std 0.02).
+/// The trajectory DiT at `compute` with random weights (normal, std 0.02), as plain tensors:
+/// the variables of a `VarMap` are tracked for gradients, and tracked weights take the training
+/// kernels (f32 attention), which is not what a server runs.
 fn random_dit(cfg: &TrajectoryDitConfig, compute: Compute) -> candle_core::Result<TrajectoryDit> {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-    let dit = TrajectoryDit::new(cfg, Vars::new(vb, compute)).map_err(candle_core::Error::wrap)?;
-    // Filled before the first call, when the linear layers pack their weights.
-    for var in varmap.all_vars() {
-        var.set(&Tensor::randn(0f32, 0.02, var.shape(), &Device::Cpu)?)?;
-    }
-    Ok(dit)
+    // Built once only to learn the parameters' names and shapes.
+    TrajectoryDit::new(cfg, Vars::new(vb, Compute::F32)).map_err(candle_core::Error::wrap)?;
+    let weights = varmap
+        .data()
+        .lock()
+        .expect("the var map")
+        .iter()
+        .map(|(name, var)| {
+            Ok((
+                name.clone(),
+                Tensor::randn(0f32, 0.02, var.shape(), &Device::Cpu)?,
+            ))
+        })
+        .collect::<candle_core::Result<HashMap<_, _>>>()?;
+    let vb = VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);
+    TrajectoryDit::new(cfg, Vars::new(vb, compute)).map_err(candle_core::Error::wrap)
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {

@@ -14,6 +14,7 @@ mod expand;
 pub mod fused;
 mod linear;
 mod mlp;
+mod narrow_heads;
 mod norm;
 mod numerics;
 mod sana_attention;

@@ -10,7 +10,9 @@ use super::numerics::softmax_numerators;
 use crate::bf16::gemm::BLOCK_WIDTH;
 use crate::bf16::{self, StridedMatrix};
 use crate::cpu::{fast_path, CResult, F32Inputs, F32Kernel, KernelOp, SendPtr};
-use crate::precision::Compute;
+use crate::precision::{Compute, Kernel};
+
+use super::narrow_heads::{self, HeadRows, HeadShape};
 
 /// Scaled dot-product attention over `[..., T, d]` queries and `[..., S, d]` keys / values,
 /// one task per leading index, each running its own small GEMMs (no cross-thread split of
@@ -18,7 +20,7 @@ use crate::precision::Compute;
 struct AttentionOp {
     scale: f32,
     causal: bool,
-    compute: Compute,
+    products: HeadProducts,
 }
 
 impl F32Kernel<3> for AttentionOp {
@@ -33,71 +35,118 @@ impl F32Kernel<3> for AttentionOp {
         let dv = l3.dims()[r - 1];
         let batch = q.len() / (t * d).max(1);
         let mut out = vec![0f32; batch * t * dv];
-        let (scale, causal) = (self.scale, self.causal);
-        out.par_chunks_mut(t * dv).enumerate().for_each_init(
-            || (vec![0f32; t * s], vec![0f32; t]),
-            |(scores, inv_sums), (bi, o)| {
-                let qb = &q[bi * t * d..(bi + 1) * t * d];
-                let kb = &k[bi * s * d..(bi + 1) * s * d];
-                let vb = &v[bi * s * dv..(bi + 1) * s * dv];
-                // SAFETY: buffers are contiguous row-major with the sizes used below.
-                unsafe {
-                    bf16::matmul(
-                        self.compute,
-                        t,
-                        s,
-                        d,
-                        StridedMatrix::new(scores.as_mut_ptr(), 1, s as isize),
-                        false,
-                        StridedMatrix::new(qb.as_ptr(), 1, d as isize),
-                        StridedMatrix::new(kb.as_ptr(), d as isize, 1),
-                        0.0,
-                        scale,
-                        gemm::Parallelism::None,
-                    );
-                }
-                with_best_simd!(for (i, row) in scores.chunks_exact_mut(s).enumerate() {
-                    // Query i sees keys up to i + (s - t) when causal.
-                    let visible = if causal { (i + 1 + s - t).min(s) } else { s };
-                    inv_sums[i] = softmax_numerators(row, visible);
-                });
-                // SAFETY: as above.
-                unsafe {
-                    bf16::matmul(
-                        self.compute,
-                        t,
-                        dv,
-                        s,
-                        StridedMatrix::new(o.as_mut_ptr(), 1, dv as isize),
-                        false,
-                        StridedMatrix::new(scores.as_ptr(), 1, s as isize),
-                        StridedMatrix::new(vb.as_ptr(), 1, dv as isize),
-                        0.0,
-                        1.0,
-                        gemm::Parallelism::None,
-                    );
-                }
-                // SAFETY: `o` is this task's t x dv block.
-                unsafe { normalise_rows(o.as_mut_ptr(), dv, dv, inv_sums) };
-            },
-        );
+        let shape = HeadShape {
+            t,
+            s,
+            width: d,
+            scale: self.scale,
+            causal: self.causal,
+        };
+        out.par_chunks_mut(t * dv).enumerate().for_each(|(bi, o)| {
+            let rows = |x: &[f32], n: usize, w: usize| HeadRows {
+                ptr: x[bi * n * w..].as_ptr(),
+                stride: w,
+            };
+            let qkv = [rows(q, t, d), rows(k, s, d), rows(v, s, dv)];
+            // SAFETY: the three are this batch's contiguous rows; `o` is its t x dv block.
+            unsafe { attend_head(self.products, shape, qkv, dv, (o.as_mut_ptr(), dv)) };
+        });
         let mut out_dims = qd.to_vec();
         out_dims[r - 1] = dv;
         Ok((CpuStorage::F32(out), Shape::from_dims(&out_dims)))
     }
 }
 
-/// The precision of an attention's products for `t` queries and `s` keys of `head_dim`
-/// values: f32 below 16 queries or keys (temporal attention over a few frames), where a
-/// 32 x 32 bf16 block would be under half full and packing costs more than f32 multiplies,
-/// and f32 for a head width that the bf16 blocks do not divide (the k of q k^T and the columns
-/// of p v), which pads to whole blocks: the trajectory DiT's heads of 42, padded to 64, ran
-/// slower in bf16 than in f32 (`dit_ops_bench`, Zen 5: 1.39 ms against 1.27 per block).
-pub(super) fn products_compute(t: usize, s: usize, head_dim: usize, compute: Compute) -> Compute {
-    if t < 16 || s < 16 || !head_dim.is_multiple_of(BLOCK_WIDTH) {
-        Compute::F32
+/// One head, `out` rows (`out_stride` apart) = softmax(q k^T * scale [+ mask]) v for values
+/// `dv` wide, on the products' path (the narrow-head kernel only where v is as wide as q).
+///
+/// # Safety
+/// `q` holds `shape.t` rows, `k` and `v` `shape.s` rows (of `width`, `width` and `dv` f32);
+/// `out` `t` rows of `dv` writable, touched by no one else meanwhile; the narrow path only when
+/// [`narrow_heads::available`].
+unsafe fn attend_head(
+    products: HeadProducts,
+    shape: HeadShape,
+    [q, k, v]: [HeadRows; 3],
+    dv: usize,
+    (out, out_stride): (*mut f32, usize),
+) {
+    let (t, s, d) = (shape.t, shape.s, shape.width);
+    let compute = match products {
+        HeadProducts::NarrowBf16 if dv == d => {
+            return with_scratch(&NARROW_SCRATCH, shape.scratch_len(), |scratch| {
+                narrow_heads::attend_head(shape, [q, k, v], out, out_stride, scratch)
+            });
+        }
+        HeadProducts::NarrowBf16 => Compute::F32,
+        HeadProducts::Gemm(compute) => compute,
+    };
+    with_scratch(&SCRATCH, t * s + t, |scratch| {
+        let (scores, inv_sums) = scratch.split_at_mut(t * s);
+        bf16::matmul(
+            compute,
+            t,
+            s,
+            d,
+            StridedMatrix::new(scores.as_mut_ptr(), 1, s as isize),
+            false,
+            StridedMatrix::new(q.ptr, 1, q.stride as isize),
+            StridedMatrix::new(k.ptr, k.stride as isize, 1),
+            0.0,
+            shape.scale,
+            gemm::Parallelism::None,
+        );
+        let causal = shape.causal;
+        with_best_simd!(for (i, row) in scores.chunks_exact_mut(s).enumerate() {
+            // Query i sees keys up to i + (s - t) when causal.
+            let visible = if causal { (i + 1 + s - t).min(s) } else { s };
+            inv_sums[i] = softmax_numerators(row, visible);
+        });
+        bf16::matmul(
+            compute,
+            t,
+            dv,
+            s,
+            StridedMatrix::new(out, 1, out_stride as isize),
+            false,
+            StridedMatrix::new(scores.as_ptr(), 1, s as isize),
+            StridedMatrix::new(v.ptr, 1, v.stride as isize),
+            0.0,
+            1.0,
+            gemm::Parallelism::None,
+        );
+        normalise_rows(out, out_stride, dv, inv_sums);
+    })
+}
+
+/// How one head's two products (`q k^T`, `p v`) run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum HeadProducts {
+    /// Through [`bf16::matmul`] at this precision.
+    Gemm(Compute),
+    /// The AVX512-BF16 kernel for head widths the GEMM's blocks do not divide
+    /// ([`narrow_heads`]).
+    NarrowBf16,
+}
+
+/// How an attention's products run for `t` queries and `s` keys of `head_dim` values: f32
+/// below 16 queries or keys (temporal attention over a few frames), where a 32 x 32 bf16 block
+/// would be under half full and packing costs more than f32 multiplies; the GEMM at `compute`
+/// for a head width its 32-wide blocks divide; else, under AVX512-BF16, the narrow-head
+/// kernel, since the GEMM would pad the width to whole blocks (the trajectory DiT's heads of
+/// 42, padded to 64, ran slower in bf16 than in f32: `dit_ops_bench`, Zen 5, 1.39 ms against
+/// 1.27 per block), and f32 on the other kernels.
+pub(super) fn head_products(t: usize, s: usize, head_dim: usize, compute: Compute) -> HeadProducts {
+    if t < 16 || s < 16 {
+        HeadProducts::Gemm(Compute::F32)
+    } else if head_dim.is_multiple_of(BLOCK_WIDTH) {
+        HeadProducts::Gemm(compute)
+    } else if compute.unquantized() == Compute::Bf16(Kernel::Avx512Bf16)
+        && narrow_heads::available()
+    {
+        HeadProducts::NarrowBf16
     } else {
-        compute
+        HeadProducts::Gemm(Compute::F32)
     }
 }
 
@@ -116,14 +165,14 @@ pub fn attention(
     }
     if fast_path(&[q, k, v]) {
         let (t, s) = (q.dim(D::Minus2)?, k.dim(D::Minus2)?);
-        let compute = products_compute(t, s, q.dim(D::Minus1)?, compute);
+        let products = head_products(t, s, q.dim(D::Minus1)?, compute);
         q.contiguous()?.apply_op3_no_bwd(
             &k.contiguous()?,
             &v.contiguous()?,
             &KernelOp(AttentionOp {
                 scale: scale as f32,
                 causal,
-                compute,
+                products,
             }),
         )
     } else {
@@ -166,7 +215,7 @@ struct PackedSelfAttentionOp {
     scale: f32,
     /// Token i sees tokens `..= i`.
     causal: bool,
-    compute: Compute,
+    products: HeadProducts,
 }
 
 impl PackedSelfAttentionOp {
@@ -206,63 +255,45 @@ impl F32Kernel<3> for PackedSelfAttentionOp {
         // output is not zeroed first.
         let mut out: Vec<f32> = Vec::with_capacity(b * t * d);
         let out_ptr = SendPtr(out.as_mut_ptr());
+        let shape = HeadShape {
+            t,
+            s: t,
+            width: hd,
+            scale: self.scale,
+            causal: self.causal,
+        };
         (0..b * h).into_par_iter().for_each(|task| {
-            with_scratch(2 * t * hd + t * t + t, |scratch| {
-                let (q, rest) = scratch.split_at_mut(t * hd);
-                let (k, rest) = rest.split_at_mut(t * hd);
-                let (scores, inv_sums) = rest.split_at_mut(t * t);
-                let (bi, hi) = (task / h, task % h);
-                let base = bi * t * d3;
+            let (bi, hi) = (task / h, task % h);
+            let head = |part: usize| HeadRows {
+                ptr: qkv[bi * t * d3 + part * d + hi * hd..].as_ptr(),
+                stride: d3,
+            };
+            let dst = (
+                // SAFETY: this task alone writes the [t, hd] block of `out` at rows of batch
+                // bi, columns of head hi.
+                unsafe { { out_ptr }.0.add(bi * t * d + hi * hd) },
+                d,
+            );
+            if self.prefix >= t {
+                // SAFETY: q, k and v are read in place, rows 3D apart.
+                unsafe { attend_head(self.products, shape, [head(0), head(1), head(2)], hd, dst) };
+                return;
+            }
+            with_scratch(&ROTATED, 2 * t * hd, |rotated| {
+                let (q, k) = rotated.split_at_mut(t * hd);
                 for r in 0..t {
-                    let row = base + r * d3 + hi * hd;
+                    let row = bi * t * d3 + r * d3 + hi * hd;
                     q[r * hd..(r + 1) * hd].copy_from_slice(&qkv[row..row + hd]);
                     k[r * hd..(r + 1) * hd].copy_from_slice(&qkv[row + d..row + d + hd]);
                 }
                 self.rope(q, hd, cos, sin);
                 self.rope(k, hd, cos, sin);
-                // SAFETY: q, k and scores are contiguous row-major [t, hd], [t, hd], [t, t].
-                unsafe {
-                    bf16::matmul(
-                        self.compute,
-                        t,
-                        t,
-                        hd,
-                        StridedMatrix::new(scores.as_mut_ptr(), 1, t as isize),
-                        false,
-                        StridedMatrix::new(q.as_ptr(), 1, hd as isize),
-                        StridedMatrix::new(k.as_ptr(), hd as isize, 1),
-                        0.0,
-                        self.scale,
-                        gemm::Parallelism::None,
-                    );
-                }
-                let causal = self.causal;
-                with_best_simd!(for (i, row) in scores.chunks_exact_mut(t).enumerate() {
-                    inv_sums[i] = softmax_numerators(row, if causal { i + 1 } else { t });
-                });
-                // SAFETY: v is read in place with row stride 3D; this task alone writes the
-                // [t, hd] block of `out` at rows of batch bi, columns of head hi.
-                let rows = unsafe {
-                    let v = qkv.as_ptr().add(base + 2 * d + hi * hd);
-                    let dst = { out_ptr }.0.add(bi * t * d + hi * hd);
-                    bf16::matmul(
-                        self.compute,
-                        t,
-                        hd,
-                        t,
-                        StridedMatrix::new(dst, 1, d as isize),
-                        false,
-                        StridedMatrix::new(scores.as_ptr(), 1, t as isize),
-                        StridedMatrix::new(v, 1, d3 as isize),
-                        0.0,
-                        1.0,
-                        gemm::Parallelism::None,
-                    );
-                    dst
+                let rows = |x: &[f32]| HeadRows {
+                    ptr: x.as_ptr(),
+                    stride: hd,
                 };
-                // SAFETY: the t rows of hd values at `rows`, d apart, are this task's block,
-                // written by the product above.
-                unsafe { normalise_rows(rows, d, hd, inv_sums) };
+                // SAFETY: the rotated q, k are [t, hd]; v is read in place as above.
+                unsafe { attend_head(self.products, shape, [rows(q), rows(k), head(2)], hd, dst) };
             })
         });
         // SAFETY: the b x h tasks wrote every element (see above).
@@ -286,20 +317,29 @@ unsafe fn normalise_rows(first: *mut f32, stride: usize, width: usize, inv_sums:
 }
 
 thread_local! {
-    /// Per-thread working memory of [`PackedSelfAttentionOp`]: zeroed once when it grows, not
-    /// allocated and zeroed for every head (465 KiB of scores for DINOv3's 341 tokens).
+    /// Per-thread working memory of one head's scores (f32 products): zeroed once when it
+    /// grows, not allocated and zeroed for every head (465 KiB of scores for DINOv3's 341
+    /// tokens).
     static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    /// The same for the rotated q and k of [`PackedSelfAttentionOp`].
+    static ROTATED: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    /// The same for the narrow-head kernel's packed operands.
+    static NARROW_SCRATCH: std::cell::Cell<Vec<u32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
-/// Runs `f` on this thread's scratch of at least `len` values (taken, not borrowed, as a
+/// Runs `f` on this thread's `cell` of at least `len` values (taken, not borrowed, as a
 /// rayon worker may start another head inside `f`).
-fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut scratch = SCRATCH.take();
+fn with_scratch<T: Copy + Default, R>(
+    cell: &'static std::thread::LocalKey<std::cell::Cell<Vec<T>>>,
+    len: usize,
+    f: impl FnOnce(&mut [T]) -> R,
+) -> R {
+    let mut scratch = cell.take();
     if scratch.len() < len {
-        scratch.resize(len, 0.0);
+        scratch.resize(len, T::default());
     }
     let result = f(&mut scratch[..len]);
-    SCRATCH.set(scratch);
+    cell.set(scratch);
     result
 }
 
@@ -343,7 +383,7 @@ pub fn packed_self_attention(
             prefix,
             scale: scale as f32,
             causal: false,
-            compute: products_compute(t, t, hd, compute),
+            products: head_products(t, t, hd, compute),
         };
         return qkv.contiguous()?.apply_op3_no_bwd(
             &cos.contiguous()?,
@@ -384,7 +424,7 @@ pub fn packed_attention(
         prefix: t,
         scale: 1.0 / (hd as f32).sqrt(),
         causal,
-        compute: products_compute(t, t, hd, compute),
+        products: head_products(t, t, hd, compute),
     };
     qkv.contiguous()?
         .apply_op3_no_bwd(&no_rope, &no_rope, &KernelOp(op))

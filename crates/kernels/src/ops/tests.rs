@@ -428,16 +428,29 @@ fn an_mlp_in_one_op_is_its_two_layers_composed() {
 }
 
 #[test]
-fn attention_products_leave_bf16_where_its_blocks_would_be_mostly_padding() {
+fn attention_products_leave_the_bf16_gemm_where_its_blocks_would_be_mostly_padding() {
+    use super::attention::{head_products, HeadProducts};
     use crate::precision::Kernel;
-    let products = super::attention::products_compute;
     let bf16 = Compute::Bf16(Kernel::Avx512Bf16);
+    let gemm = HeadProducts::Gemm;
     // DINOv3 and the paper's encoders and frame DiT: heads of 64 over hundreds of tokens.
-    assert_eq!(products(1364, 1364, 64, bf16), bf16);
-    assert_eq!(products(344, 344, 32, bf16), bf16);
-    // The paper's trajectory DiT: heads of 42 (padded to 64 in bf16).
-    assert_eq!(products(344, 344, 42, bf16), Compute::F32);
+    assert_eq!(head_products(1364, 1364, 64, bf16), gemm(bf16));
+    assert_eq!(head_products(344, 344, 32, bf16), gemm(bf16));
+    // The paper's trajectory DiT: heads of 42, which the GEMM pads to 64.
+    let narrow = if super::narrow_heads::available() {
+        HeadProducts::NarrowBf16
+    } else {
+        gemm(Compute::F32)
+    };
+    assert_eq!(head_products(344, 344, 42, bf16), narrow);
+    assert_eq!(
+        head_products(344, 344, 42, Compute::Bf16(Kernel::Amx)),
+        gemm(Compute::F32)
+    );
     // Temporal attention over 4 frames.
-    assert_eq!(products(4, 4, 64, bf16), Compute::F32);
-    assert_eq!(products(344, 344, 42, Compute::F32), Compute::F32);
+    assert_eq!(head_products(4, 4, 64, bf16), gemm(Compute::F32));
+    assert_eq!(
+        head_products(344, 344, 42, Compute::F32),
+        gemm(Compute::F32)
+    );
 }
