@@ -8,20 +8,14 @@ mod ops_timing;
 
 use candle_core::{Device, Tensor};
 use unidwm::models::geometry_decoder::GeometryDecoder;
-use unidwm::models::world_model::{preset_static_encoder, WorldModelConfig};
 use unidwm::precision::Compute;
 
-use ops_timing::{compute_from_args, paired, random_network};
+use ops_timing::{compute_from_args, paired, pairs_from_args, paper_preset, random_network};
 
 fn main() -> candle_core::Result<()> {
     let compute = compute_from_args();
-    let pairs: usize = std::env::args()
-        .nth(2)
-        .map_or(5, |p| p.parse().expect("PAIRS: a count"));
-    let preset = "unidwm-dinov3-b";
-    let arch = preset_static_encoder(preset).map_err(candle_core::Error::wrap)?;
-    let cfg = WorldModelConfig::preset(preset, &arch, "static_encoder", None)
-        .map_err(candle_core::Error::wrap)?;
+    let pairs = pairs_from_args(5);
+    let cfg = paper_preset()?;
     let (grid, size) = (cfg.grid(), (cfg.input.height, cfg.input.width));
     let decoder = |compute| {
         random_network(

@@ -9,22 +9,15 @@ mod ops_timing;
 
 use candle_core::{Device, Tensor};
 use unidwm::models::trajectory_dit::TrajectoryDit;
-use unidwm::models::world_model::{preset_static_encoder, WorldModelConfig};
 use unidwm::precision::Compute;
 
-use ops_timing::{compute_from_args, paired, random_network};
+use ops_timing::{compute_from_args, paired, pairs_from_args, paper_preset, random_network};
 
 fn main() -> candle_core::Result<()> {
     // As the world model builds it: what int8 leaves unquantised.
     let compute = compute_from_args().unquantized();
-    let pairs: usize = std::env::args()
-        .nth(2)
-        .map_or(30, |p| p.parse().expect("PAIRS: a count"));
-    let preset = "unidwm-dinov3-b";
-    let arch = preset_static_encoder(preset).map_err(candle_core::Error::wrap)?;
-    let cfg = WorldModelConfig::preset(preset, &arch, "static_encoder", None)
-        .map_err(candle_core::Error::wrap)?
-        .trajectory_dit;
+    let pairs = pairs_from_args(30);
+    let cfg = paper_preset()?.trajectory_dit;
     let dev = Device::Cpu;
     let tokens = 14 * 24;
     let frame = Tensor::randn(0f32, 1.0, (1, tokens, cfg.latent_dim), &dev)?;

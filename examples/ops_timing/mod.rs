@@ -11,6 +11,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use unidwm::models::vars::Vars;
+use unidwm::models::world_model::{preset_static_encoder, WorldModelConfig};
 use unidwm::precision::{Compute, Precision};
 
 /// The server's allocator (`src/main.rs`), so that the benchmarks see the memory it runs with:
@@ -30,6 +31,21 @@ pub fn compute_from_args() -> Compute {
     let compute = precision.resolve().expect("precision");
     println!("precision: {compute}");
     compute
+}
+
+/// The count of the second argument (`PAIRS`), or `default` without one.
+pub fn pairs_from_args(default: usize) -> usize {
+    std::env::args()
+        .nth(2)
+        .map_or(default, |p| p.parse().expect("PAIRS: a count"))
+}
+
+/// The world-model configuration of the paper preset, `unidwm-dinov3-b`.
+pub fn paper_preset() -> candle_core::Result<WorldModelConfig> {
+    let preset = "unidwm-dinov3-b";
+    let arch = preset_static_encoder(preset).map_err(candle_core::Error::wrap)?;
+    WorldModelConfig::preset(preset, &arch, "static_encoder", None)
+        .map_err(candle_core::Error::wrap)
 }
 
 /// Prints the mean time of `f` over at least 5 calls and half a second, after one warm-up,

@@ -52,6 +52,24 @@ pub fn uniform(shape: &[usize], seed: u64, half_width: f32) -> Tensor {
     Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
 }
 
+/// The q, k and v heads of a packed `[B, T, 3 * heads * hd]` projection (per token
+/// `[3, heads, hd]`), each `[B, heads, T, hd]`.
+pub fn split_qkv(qkv: &Tensor, heads: usize) -> [Tensor; 3] {
+    let (b, t, d3) = qkv.dims3().unwrap();
+    let parts = qkv
+        .reshape((b, t, 3, heads, d3 / 3 / heads))
+        .unwrap()
+        .permute((2, 0, 3, 1, 4))
+        .unwrap();
+    std::array::from_fn(|i| parts.get(i).unwrap().contiguous().unwrap())
+}
+
+/// Heads `[B, heads, T, hd]` side by side again, `[B, T, heads * hd]`.
+pub fn merge_heads(x: &Tensor) -> Tensor {
+    let (b, h, t, hd) = x.dims4().unwrap();
+    x.transpose(1, 2).unwrap().reshape((b, t, h * hd)).unwrap()
+}
+
 /// Runs `check` on every compute path this CPU has, f32 and each bf16 kernel, and prints a
 /// `SKIPPED` line (visible with `--nocapture`, and in the output of a failing run) for each
 /// path this build has that the CPU lacks: a kernel test never passes silently on a machine

@@ -37,6 +37,7 @@ use self::pack::{pack_a_into, pack_b_into};
 use crate::precision::{Compute, Kernel};
 use crate::simd::with_best_simd;
 
+pub(crate) use self::layout::PAIR_INTERLEAVE;
 pub use self::layout::{from_bf16, to_bf16};
 pub use self::pack::{round_into, round_into_uninit, PackedB};
 

@@ -11,6 +11,7 @@
 
 use std::arch::x86_64::*;
 
+use crate::bf16::gemm::PAIR_INTERLEAVE;
 use crate::precision::features;
 
 /// Queries per pass (8 rows of accumulators).
@@ -319,16 +320,7 @@ fn group_keys(k_rows: &[u32], s: usize, wp: usize, kp: &mut [u32]) {
 /// for column `c = 16 g + l` (zero past the last row or column).
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 unsafe fn pack_values(v: HeadRows, shape: HeadShape, vp: &mut [u32]) {
-    const ORDER: [u16; 32] = {
-        let mut o = [0u16; 32];
-        let mut i = 0;
-        while i < 32 {
-            o[i] = (i / 2 + (i % 2) * 16) as u16;
-            i += 1;
-        }
-        o
-    };
-    let idx = _mm512_loadu_si512(ORDER.as_ptr() as *const __m512i);
+    let idx = _mm512_loadu_si512(PAIR_INTERLEAVE.as_ptr() as *const __m512i);
     let groups = shape.column_groups();
     for jp in 0..shape.key_pairs() {
         let (r0, r1) = (2 * jp, 2 * jp + 1);
@@ -413,7 +405,7 @@ mod tests {
 
     use crate::ops::{attention, packed_attention};
     use crate::precision::{Compute, Kernel};
-    use crate::testing::{max_abs_diff, uniform};
+    use crate::testing::{max_abs_diff, merge_heads, split_qkv, uniform};
 
     /// What the kernel computes, composed in Candle: q, k, v rounded to bf16, f32 scores,
     /// softmax numerators rounded to bf16 for `p v`, divided by the sum of the unrounded ones.
@@ -546,24 +538,12 @@ mod tests {
         }
         let (b, t, heads, hd) = (2, 344, 8, 42);
         let qkv = uniform(&[b, t, 3 * heads * hd], 4, V_MAX);
-        let parts = qkv
-            .reshape((b, t, 3, heads, hd))
-            .unwrap()
-            .permute((2, 0, 3, 1, 4))
-            .unwrap();
-        let part = |i: usize| parts.get(i).unwrap().contiguous().unwrap();
+        let [q, k, v] = split_qkv(&qkv, heads);
         for causal in [false, true] {
             let packed = packed_attention(&qkv, heads, causal, BF16)
                 .unwrap()
                 .unwrap();
-            let merge = |x: Tensor| {
-                x.transpose(1, 2)
-                    .unwrap()
-                    .reshape((b, t, heads * hd))
-                    .unwrap()
-            };
-            let (q, k, v) = (part(0), part(1), part(2));
-            let reference = merge(rounded_reference(&q, &k, &v, causal));
+            let reference = merge_heads(&rounded_reference(&q, &k, &v, causal));
             let f32 = packed_attention(&qkv, heads, causal, Compute::F32)
                 .unwrap()
                 .unwrap();

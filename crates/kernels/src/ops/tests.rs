@@ -247,23 +247,15 @@ fn packed_attention_matches_split_attention_and_merge() {
     crate::testing::each_compute("packed_attention", |compute| {
         for (b, t, heads, hd) in [(2, 7, 3, 8), (1, 40, 2, 32)] {
             let qkv = randn(&[b, t, 3 * heads * hd], 17);
-            let parts = qkv
-                .reshape((b, t, 3, heads, hd))
-                .unwrap()
-                .permute((2, 0, 3, 1, 4))
-                .unwrap();
-            let part = |i: usize| parts.get(i).unwrap().contiguous().unwrap();
+            let [q, k, v] = crate::testing::split_qkv(&qkv, heads);
             for causal in [false, true] {
                 let fast = packed_attention(&qkv, heads, causal, compute)
                     .unwrap()
                     .unwrap();
                 let scale = 1.0 / (hd as f64).sqrt();
-                let reference = attention(&part(0), &part(1), &part(2), scale, causal, compute)
-                    .unwrap()
-                    .transpose(1, 2)
-                    .unwrap()
-                    .reshape((b, t, heads * hd))
-                    .unwrap();
+                let reference = crate::testing::merge_heads(
+                    &attention(&q, &k, &v, scale, causal, compute).unwrap(),
+                );
                 let err = max_abs_diff(&fast, &reference);
                 assert!(err < 1e-5, "{compute} t={t} causal={causal}: {err}");
             }

@@ -38,6 +38,18 @@ impl APanel {
     }
 }
 
+/// The `vpermw` indices that interleave two rows of 16 bf16 (the lower and upper halves of one
+/// `vcvtne2ps2bf16` result) into 16 pairs `(r0[c], r1[c])`: one VNNI line of a B operand.
+pub(crate) const PAIR_INTERLEAVE: [u16; 32] = {
+    let mut o = [0u16; 32];
+    let mut i = 0;
+    while i < 32 {
+        o[i] = (i / 2 + (i % 2) * 16) as u16;
+        i += 1;
+    }
+    o
+};
+
 /// f32 -> bf16 with round-to-nearest-even, as `vcvtne2ps2bf16` and PyTorch round (NaNs stay
 /// quiet NaNs).
 #[inline(always)]

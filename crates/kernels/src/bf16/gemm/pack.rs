@@ -3,7 +3,7 @@
 
 use rayon::prelude::*;
 
-use super::layout::{to_bf16, Line, KB, LINES, MR, NR, ZERO_LINE};
+use super::layout::{to_bf16, Line, KB, LINES, MR, NR, PAIR_INTERLEAVE, ZERO_LINE};
 use crate::precision::features;
 use crate::simd::with_best_simd;
 
@@ -147,21 +147,12 @@ fn simd_interleave() -> bool {
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 unsafe fn interleave_rows(r0: *const f32, r1: *const f32, line: &mut Line) {
     use std::arch::x86_64::*;
-    const ORDER: [u16; 32] = {
-        let mut o = [0u16; 32];
-        let mut i = 0;
-        while i < 32 {
-            o[i] = (i / 2 + (i % 2) * 16) as u16;
-            i += 1;
-        }
-        o
-    };
     // Lower half row 0, upper half row 1.
     let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(
         _mm512_loadu_ps(r1),
         _mm512_loadu_ps(r0),
     ));
-    let idx = _mm512_loadu_si512(ORDER.as_ptr() as *const __m512i);
+    let idx = _mm512_loadu_si512(PAIR_INTERLEAVE.as_ptr() as *const __m512i);
     _mm512_store_si512(
         line.0.as_mut_ptr() as *mut __m512i,
         _mm512_permutexvar_epi16(idx, both),
