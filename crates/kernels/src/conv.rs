@@ -1,10 +1,11 @@
 //! Convolutions on channel-last (`[N, H, W, C]`) f32 tensors, with CPU kernels for the cases
 //! where Candle's generic path is slow:
 //!
-//! * [`Conv2d`]: dense k x k convolution (stride 1, "same" padding) as k GEMMs over a padded
-//!   copy of the input, without an im2col buffer: in channel-last layout the k taps of one
-//!   kernel row are contiguous in memory, so each kernel row is one GEMM with K = k * C_in whose
-//!   left-hand rows overlap. A 1x1 convolution is a single GEMM ([`ops::linear`]).
+//! * [`Conv2d`]: dense k x k convolution ("same" padding) as k GEMMs over a padded copy of
+//!   the input, without an im2col buffer: in channel-last layout the k taps of one kernel row
+//!   are contiguous in memory, so each kernel row is one GEMM with K = k * C_in whose
+//!   left-hand rows overlap. A 1x1 convolution is a single GEMM ([`ops::linear`]); a strided
+//!   one is one GEMM over the im2col patches of the pixels it keeps.
 //! * [`DepthwiseConv2d`]: groups == channels. Candle's grouped convolution runs one convolution
 //!   per group (thousands of calls for GLUMBConv); here every output pixel is a vectorised
 //!   multiply-add over all channels, rows split over threads.
@@ -15,8 +16,8 @@
 //! against.
 //!
 //! One idea per submodule: [`Conv2d`] chooses among its kernels (Winograd for 3x3, GEMMs over
-//! kernel rows for other sizes, im2col for training); the other layers, the channel-last
-//! rearrangements and the bilinear resize stand alone. This file only declares them and
+//! kernel rows for other sizes, a strided im2col for stride > 1, im2col for training); the
+//! other layers, the channel-last rearrangements and the bilinear resize stand alone. This file only declares them and
 //! re-exports their public items.
 //!
 //! [`ops::linear`]: crate::ops::linear

@@ -3,7 +3,7 @@
 
 use candle_core::Tensor;
 
-use super::im2col::im2col_conv2d;
+use super::im2col::{im2col_conv2d, strided_patches};
 use super::kernel_rows::ConvSameOp;
 use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
 use super::winograd::{winograd_weights, WinogradOp};
@@ -29,9 +29,13 @@ pub struct Conv2d {
 /// The weight, prepared once for the kernel that will run it.
 #[derive(Debug, Clone)]
 enum ConvForm {
-    /// PyTorch's `[C_out, C_in, k, k]`, run by Candle's conv2d (strided convolutions, devices
-    /// and dtypes without a fast kernel).
+    /// PyTorch's `[C_out, C_in, k, k]`, run by Candle's conv2d (devices and dtypes without a
+    /// fast kernel) or, for training, by `im2col_conv2d`.
     Torch(Tensor),
+    /// Stride > 1: `[C_out, k * k * C_in]` (taps `(ky, kx, c)`), a linear layer over each
+    /// output pixel's strided im2col patch. Candle's conv2d took 71 ms for the paper geometry
+    /// decoder's stride-2 1024-channel convolution, in f32 whatever the layer's precision.
+    Strided(Tensor),
     /// k = 1: `[C_out, C_in]`, a linear layer over channels.
     Linear(Tensor),
     /// k = 3: Winograd F(2x2, 3x3) weights `U = G g G^T`, `[16, C_in, C_out]`.
@@ -61,8 +65,15 @@ impl Conv2d {
             Some(b) => b.contiguous()?,
             None => Tensor::zeros(co, weight.dtype(), weight.device())?,
         };
-        let form = if stride != 1 || !fast_path(&[weight, &bias]) {
+        let form = if !fast_path(&[weight, &bias]) {
             ConvForm::Torch(weight.contiguous()?)
+        } else if stride != 1 {
+            ConvForm::Strided(
+                weight
+                    .permute((0, 2, 3, 1))?
+                    .reshape((co, kh * kw * ci))?
+                    .contiguous()?,
+            )
         } else if kh == 1 {
             ConvForm::Linear(weight.reshape((co, ci))?.contiguous()?)
         } else if kh == 3 && compute == Compute::F32 {
@@ -111,6 +122,13 @@ impl Conv2d {
             ConvForm::Linear(w) => {
                 ops::linear_cached(x, w, Some(&self.bias), self.compute, Some(&self.packed))
             }
+            ConvForm::Strided(w) => ops::linear_cached(
+                &strided_patches(&fast()?, self.kernel, self.stride)?,
+                w,
+                Some(&self.bias),
+                self.compute,
+                Some(&self.packed),
+            ),
             ConvForm::Winograd(u) => fast()?.apply_op3_no_bwd(
                 u,
                 &self.bias,

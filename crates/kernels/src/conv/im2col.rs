@@ -1,5 +1,5 @@
 //! The training convolution: im2col (with col2im as its backward pass) and one matmul, all
-//! differentiable.
+//! differentiable; and the strided im2col that inference runs strided convolutions on.
 
 use candle_core::{CpuStorage, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -20,7 +20,10 @@ pub(super) fn im2col_conv2d(
     let (co, _, k, _) = weight.dims4()?;
     let cols = x
         .contiguous()?
-        .apply_op1(Im2Col { kernel: k })?
+        .apply_op1(Im2Col {
+            kernel: k,
+            stride: 1,
+        })?
         .reshape((n * h * w, k * k * ci))?;
     // [C_out, C_in, k, k] -> [(ky, kx, C_in), C_out], the column order of `cols`.
     let wmat = weight.permute((2, 3, 1, 0))?.reshape((k * k * ci, co))?;
@@ -38,11 +41,20 @@ pub(super) fn im2col_conv2d(
     y.index_select(&keep(h)?, 1)?.index_select(&keep(w)?, 2)
 }
 
-/// `[N, H, W, C]` -> `[N, H, W, k*k*C]`: for each pixel, its `k x k` zero-padded neighbourhood
-/// (tap-major, channels inner).
+/// The `k x k` zero-padded neighbourhoods of every `stride`-th pixel of `[N, H, W, C]` (rows
+/// and columns `0, s, 2s, ...`, those a "same" convolution of that stride centres on):
+/// `[N, ceil(H / s), ceil(W / s), k*k*C]`, tap-major, channels inner. Inference only.
+pub(super) fn strided_patches(x: &Tensor, kernel: usize, stride: usize) -> CResult<Tensor> {
+    x.contiguous()?.apply_op1_no_bwd(&Im2Col { kernel, stride })
+}
+
+/// `[N, H, W, C]` -> `[N, H', W', k*k*C]` (`H' = ceil(H / stride)`): for each `stride`-th
+/// pixel, its `k x k` zero-padded neighbourhood (tap-major, channels inner). Its backward pass
+/// (col2im) is for stride 1, the only one training uses.
 #[derive(Clone, Copy)]
 struct Im2Col {
     kernel: usize,
+    stride: usize,
 }
 
 /// The adjoint of [`Im2Col`]: sums each tap's columns back onto the pixel it was read from.
@@ -59,21 +71,22 @@ impl candle_core::CustomOp1 for Im2Col {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> CResult<(CpuStorage, Shape)> {
         let x = f32_slice(storage, layout, "im2col input")?;
         let (n, h, w, c) = layout.shape().dims4()?;
-        let k = self.kernel;
+        let (k, s) = (self.kernel, self.stride);
         let p = (k / 2) as isize;
-        let row = w * k * k * c;
-        let mut out = vec![0f32; n * h * row];
+        let (ho, wo) = (h.div_ceil(s), w.div_ceil(s));
+        let row = wo * k * k * c;
+        let mut out = vec![0f32; n * ho * row];
         out.par_chunks_mut(row).enumerate().for_each(|(ny, dst)| {
-            let (img, y) = (ny / h, ny % h);
+            let (img, y) = (ny / ho, (ny % ho) * s);
             for dy in 0..k {
                 let sy = y as isize + dy as isize - p;
                 if sy < 0 || sy >= h as isize {
                     continue;
                 }
                 let src_row = &x[(img * h + sy as usize) * w * c..][..w * c];
-                for xo in 0..w {
+                for xo in 0..wo {
                     for dx in 0..k {
-                        let sx = xo as isize + dx as isize - p;
+                        let sx = (xo * s) as isize + dx as isize - p;
                         if sx < 0 || sx >= w as isize {
                             continue;
                         }
@@ -85,11 +98,14 @@ impl candle_core::CustomOp1 for Im2Col {
         });
         Ok((
             CpuStorage::F32(out),
-            Shape::from_dims(&[n, h, w, k * k * c]),
+            Shape::from_dims(&[n, ho, wo, k * k * c]),
         ))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> CResult<Option<Tensor>> {
+        if self.stride != 1 {
+            candle_core::bail!("im2col: no backward pass for stride {}", self.stride);
+        }
         Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im {
             kernel: self.kernel,
         })?))

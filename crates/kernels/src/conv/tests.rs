@@ -65,16 +65,22 @@ fn depthwise_matches_candle_grouped_conv() {
 
 #[test]
 fn dense_conv_matches_candle_conv() {
-    for (k, ci, co) in [(3, 5, 7), (1, 6, 4), (5, 3, 2)] {
+    for (k, ci, co, stride) in [
+        (3, 5, 7, 1),
+        (1, 6, 4, 1),
+        (5, 3, 2, 1),
+        (3, 5, 7, 2),
+        (1, 6, 4, 3),
+    ] {
         let x = randn(&[2, 6, 9, ci], 4);
         let weight = randn(&[co, ci, k, k], 5);
         let b = randn(&[co], 6);
-        let conv = Conv2d::from_torch(&weight, Some(&b), 1, Compute::F32).unwrap();
+        let conv = Conv2d::from_torch(&weight, Some(&b), stride, Compute::F32).unwrap();
         let fast = conv.forward(&x).unwrap();
         let reference = via_nchw(&x, |x| {
-            with_channel_bias(x.conv2d(&weight, k / 2, 1, 1, 1).unwrap(), Some(&b))
+            with_channel_bias(x.conv2d(&weight, k / 2, stride, 1, 1).unwrap(), Some(&b))
         });
-        assert_near(&fast, &reference, 1e-4, &format!("k={k}"));
+        assert_near(&fast, &reference, 1e-4, &format!("k={k} stride={stride}"));
     }
 }
 
@@ -96,14 +102,19 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
         if compute == Compute::F32 {
             return;
         }
-        for (k, ci, co, h, w) in [(3, 64, 512, 20, 30), (5, 32, 40, 6, 9), (3, 5, 7, 6, 9)] {
+        for (k, ci, co, h, w, stride) in [
+            (3, 64, 512, 20, 30, 1),
+            (5, 32, 40, 6, 9, 1),
+            (3, 5, 7, 6, 9, 1),
+            (3, 64, 48, 13, 24, 2),
+        ] {
             let x = randn(&[2, h, w, ci], 30);
             let weight = randn(&[co, ci, k, k], 31);
             let b = randn(&[co], 32);
-            let conv = Conv2d::from_torch(&weight, Some(&b), 1, compute).unwrap();
+            let conv = Conv2d::from_torch(&weight, Some(&b), stride, compute).unwrap();
             let fast = conv.forward(&x).unwrap();
             if let Compute::Int8 { .. } = compute {
-                let f32_conv = Conv2d::from_torch(&weight, Some(&b), 1, Compute::F32).unwrap();
+                let f32_conv = Conv2d::from_torch(&weight, Some(&b), stride, Compute::F32).unwrap();
                 let exact = f32_conv.forward(&x).unwrap();
                 assert_eq!(
                     max_abs_diff(&fast, &exact),
@@ -114,13 +125,13 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
             }
             let (xr, wr) = (rounded_to_bf16(&x), rounded_to_bf16(&weight));
             let reference = via_nchw(&xr, |x| {
-                with_channel_bias(x.conv2d(&wr, k / 2, 1, 1, 1).unwrap(), Some(&b))
+                with_channel_bias(x.conv2d(&wr, k / 2, stride, 1, 1).unwrap(), Some(&b))
             });
             // |terms| <= 1 and k * k * ci of them: f32 reordering stays far below 1e-3.
-            let what = format!("{compute} k={k} ci={ci} co={co}");
+            let what = format!("{compute} k={k} ci={ci} co={co} stride={stride}");
             assert_near(&fast, &reference, 1e-3, &what);
             let unrounded = via_nchw(&x, |x| {
-                with_channel_bias(x.conv2d(&weight, k / 2, 1, 1, 1).unwrap(), Some(&b))
+                with_channel_bias(x.conv2d(&weight, k / 2, stride, 1, 1).unwrap(), Some(&b))
             });
             assert!(
                 max_abs_diff(&fast, &unrounded) > 1e-3,
