@@ -22,6 +22,7 @@ import json
 import os
 import pathlib
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -184,7 +185,7 @@ def run(args, tmp):
         [args.chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
          f"--remote-debugging-port={devtools_port}", f"--user-data-dir={tmp}/profile",
          "about:blank"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         wait_for("the server's readiness", lambda: urllib.request.urlopen(
             f"{base}/health/ready", timeout=2).status == 200, 120)
@@ -217,10 +218,29 @@ def run(args, tmp):
             print(f"ui_drive_check: wrote {args.screenshot} (a full 20 s episode)")
         return problems
     finally:
-        browser.terminate()
         server.terminate()
-        browser.wait(timeout=30)
+        stop_process_group(browser)
         server.wait(timeout=30)
+
+
+def stop_process_group(process, timeout=30):
+    """Ends `process` and every process of its group (its own session): Chromium's renderer
+    and utility processes outlive the browser process for a moment and went on writing to the
+    profile while its directory was being removed (a CI run failed on "Directory not empty")."""
+    group = process.pid  # a session leader: its group's id is its pid
+    try:
+        os.killpg(group, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    process.wait(timeout=timeout)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(group, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.killpg(group, signal.SIGKILL)
 
 
 def main():
