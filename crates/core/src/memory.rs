@@ -151,6 +151,15 @@ fn parse_malloc_info(xml: &str) -> Option<HeapUsage> {
 mod tests {
     use super::*;
 
+    /// Held by each test that measures the process's heap or resident memory: the test harness
+    /// runs tests on parallel threads, and one test's 96 MiB of blocks and `mallopt` settings
+    /// moved the other's heap figures (a CI run saw an 8 MiB block's release as 3 MiB).
+    static PROCESS_MEMORY: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn measuring_process_memory() -> std::sync::MutexGuard<'static, ()> {
+        PROCESS_MEMORY.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     #[test]
     fn malloc_info_totals_are_read_after_the_last_arena() {
         let xml = r#"<malloc version="1">
@@ -176,6 +185,7 @@ mod tests {
 
     #[test]
     fn holding_a_block_shows_in_the_heap_in_use() {
+        let _alone = measuring_process_memory();
         let Some(before) = heap_usage() else {
             println!("SKIPPED heap_usage: this allocator is not glibc's");
             return;
@@ -196,6 +206,7 @@ mod tests {
 
     #[test]
     fn returning_kept_memory_lowers_the_resident_memory() {
+        let _alone = measuring_process_memory();
         let Some(start) = resident_bytes().filter(|_| heap_usage().is_some()) else {
             println!("SKIPPED return_kept_memory: this allocator is not glibc's on Linux");
             return;
