@@ -15,10 +15,11 @@
 //! does not apply (another device or dtype); that path is the reference the kernels are tested
 //! against.
 //!
-//! One idea per submodule: [`Conv2d`] chooses among its kernels (Winograd for 3x3, GEMMs over
-//! kernel rows for other sizes, a strided im2col for stride > 1, im2col for training); the
-//! other layers, the channel-last rearrangements and the bilinear resize stand alone. This file only declares them and
-//! re-exports their public items.
+//! One idea per submodule: [`Conv2d`] chooses among its kernels (for 3x3, Winograd F(2x2, 3x3)
+//! under f32 and F(2, 3) down the columns under AVX512-BF16; GEMMs over kernel rows for other
+//! sizes and AMX; a strided im2col for stride > 1; im2col for training); the other layers,
+//! the channel-last rearrangements and the bilinear resize stand alone. This file only
+//! declares them and re-exports their public items.
 //!
 //! [`ops::linear`]: crate::ops::linear
 
@@ -31,6 +32,7 @@ mod nchw;
 mod patch_transpose;
 mod rearrange;
 mod resize;
+mod row_pairs;
 #[cfg(test)]
 mod tests;
 mod winograd;

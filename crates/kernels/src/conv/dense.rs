@@ -6,11 +6,12 @@ use candle_core::Tensor;
 use super::im2col::{im2col_conv2d, strided_patches};
 use super::kernel_rows::ConvSameOp;
 use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
+use super::row_pairs::{self, row_pair_weights, RowPairsOp};
 use super::winograd::{winograd_weights, WinogradOp};
 use crate::cpu::{fast_path, CResult, KernelOp};
 use crate::ops;
 use crate::packed::PackedCache;
-use crate::precision::Compute;
+use crate::precision::{Compute, Kernel};
 
 /// Dense 2D convolution with "same" padding (`k / 2`) on channel-last tensors.
 #[derive(Debug, Clone)]
@@ -38,8 +39,11 @@ enum ConvForm {
     Strided(Tensor),
     /// k = 1: `[C_out, C_in]`, a linear layer over channels.
     Linear(Tensor),
-    /// k = 3: Winograd F(2x2, 3x3) weights `U = G g G^T`, `[16, C_in, C_out]`.
+    /// k = 3 under f32: Winograd F(2x2, 3x3) weights `U = G g G^T`, `[16, C_in, C_out]`.
     Winograd(Tensor),
+    /// k = 3 under AVX512-BF16, `C_in` a multiple of 32: Winograd F(2, 3) down the kernel
+    /// columns, `[4, 3 C_in, C_out]` ([`row_pairs`]).
+    RowPairs(Tensor, Kernel),
     /// Other k: `[k, k * C_in, C_out]`; row `dx * C_in + c` of slab `dy` is `w[:, c, dy, dx]`.
     Rows(Tensor),
 }
@@ -47,7 +51,7 @@ enum ConvForm {
 impl Conv2d {
     /// From a PyTorch `Conv2d` weight `[C_out, C_in, k, k]` (odd k, padding k / 2).
     /// `compute` is the precision it will run at (f32 for int8), fixed here because it decides
-    /// the weights' form (Winograd only under f32).
+    /// the weights' form (F(2x2, 3x3) Winograd only under f32).
     pub fn from_torch(
         weight: &Tensor,
         bias: Option<&Tensor>,
@@ -77,9 +81,12 @@ impl Conv2d {
         } else if kh == 1 {
             ConvForm::Linear(weight.reshape((co, ci))?.contiguous()?)
         } else if kh == 3 && compute == Compute::F32 {
-            // Not under bf16: Winograd's transformed operands lose more to bf16 rounding than
-            // a direct convolution does (DC-AE decoder error 1.7x autocast's; docs/precision.md).
             ConvForm::Winograd(winograd_weights(weight)?)
+        } else if kh == 3 && compute == Compute::Bf16(Kernel::Avx512Bf16) && row_pairs::fits(ci) {
+            // Not F(2x2, 3x3) under bf16: its transformed operands lose more to bf16 rounding
+            // (DC-AE decoder error 1.7x autocast's; docs/precision.md). Not on AMX, whose
+            // tiles make the extra multiplies of the direct form cheap.
+            ConvForm::RowPairs(row_pair_weights(weight)?, Kernel::Avx512Bf16)
         } else {
             ConvForm::Rows(weight.permute((2, 3, 1, 0))?.contiguous()?.reshape((
                 kh,
@@ -134,6 +141,14 @@ impl Conv2d {
                 &self.bias,
                 &KernelOp(WinogradOp {
                     compute: self.compute,
+                    packed: &self.packed,
+                }),
+            ),
+            ConvForm::RowPairs(u, kernel) => fast()?.apply_op3_no_bwd(
+                u,
+                &self.bias,
+                &KernelOp(RowPairsOp {
+                    kernel: *kernel,
                     packed: &self.packed,
                 }),
             ),

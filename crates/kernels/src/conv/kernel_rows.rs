@@ -139,7 +139,7 @@ enum PaddedRows {
 }
 
 /// Rows of slack after the last bf16 image (a GEMM panel's height).
-const PANEL_ROWS: usize = 32;
+pub(super) const PANEL_ROWS: usize = 32;
 
 impl PaddedRows {
     /// bf16 when the GEMMs run in bf16 and a kernel row is whole 32-value k blocks

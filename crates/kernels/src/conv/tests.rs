@@ -92,10 +92,11 @@ fn rounded_to_bf16(x: &Tensor) -> Tensor {
     Tensor::from_vec(r, x.dims(), x.device()).unwrap()
 }
 
-/// Under each bf16 kernel, the dense convolution is Candle's convolution of the bf16-rounded
+/// Under each bf16 kernel, the direct convolution is Candle's convolution of the bf16-rounded
 /// input and weight, up to f32 summation order: with `k * C_in` a multiple of 32 its kernel
 /// rows read the padded bf16 input in place (several row blocks, ragged 32-row panels, two
-/// images), otherwise they pack it. Under int8 (linear layers only) it is the f32 one.
+/// images), otherwise they pack it. Under int8 (linear layers only) it is the f32 one. (3x3
+/// ones with 32-multiple `C_in` take the row-pair form under AVX512-BF16, tested below.)
 #[test]
 fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
     crate::testing::each_compute("dense_conv_in_bf16", |compute| {
@@ -103,7 +104,7 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
             return;
         }
         for (k, ci, co, h, w, stride) in [
-            (3, 64, 512, 20, 30, 1),
+            (5, 32, 256, 20, 30, 1),
             (5, 32, 40, 6, 9, 1),
             (3, 5, 7, 6, 9, 1),
             (3, 64, 48, 13, 24, 2),
@@ -139,6 +140,118 @@ fn dense_conv_in_bf16_matches_candle_on_rounded_operands() {
             );
         }
     });
+}
+
+/// Rows `i, i + 2, i + 4, ...` (`pairs` of them) of the NHWC `x` along H.
+fn every_other_row(x: &Tensor, i: usize, pairs: usize) -> Tensor {
+    let (n, _, w, c) = x.dims4().unwrap();
+    x.narrow(1, i, 2 * pairs)
+        .unwrap()
+        .reshape((n, pairs, 2, w, c))
+        .unwrap()
+        .narrow(2, 0, 1)
+        .unwrap()
+        .squeeze(2)
+        .unwrap()
+}
+
+/// The row-pair form composed of Candle operations on NCHW data, rounding what it rounds:
+/// the transformed input rows `B^T d` (padded input rows 2q .. 2q + 3) and weights `G g`
+/// (down each kernel column) to bf16, four 1x3 convolutions, then `A^T M` interleaved back
+/// into rows.
+fn row_pairs_by_candle(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Tensor {
+    let (n, h, w, _) = x.dims4().unwrap();
+    let co = weight.dim(0).unwrap();
+    let pairs = h.div_ceil(2);
+    // Padded to 2 * pairs + 3 rows, so that row 2q + 3 exists for every pair.
+    let xp = x
+        .pad_with_zeros(1, 1, 2 * pairs + 2 - h)
+        .unwrap()
+        .pad_with_zeros(2, 1, 1)
+        .unwrap();
+    let d: Vec<Tensor> = (0..4).map(|i| every_other_row(&xp, i, pairs)).collect();
+    let v = [
+        (&d[0] - &d[2]).unwrap(),
+        (&d[1] + &d[2]).unwrap(),
+        (&d[2] - &d[1]).unwrap(),
+        (&d[1] - &d[3]).unwrap(),
+    ];
+    let g: Vec<Tensor> = (0..3).map(|dy| weight.narrow(2, dy, 1).unwrap()).collect();
+    let half_sum = |sign: f64| {
+        ((&g[0] + g[1].affine(sign, 0.0).unwrap()).unwrap() + &g[2])
+            .unwrap()
+            .affine(0.5, 0.0)
+            .unwrap()
+    };
+    let u = [g[0].clone(), half_sum(1.0), half_sum(-1.0), g[2].clone()];
+    let m: Vec<Tensor> = v
+        .iter()
+        .zip(&u)
+        .map(|(v, u)| {
+            let v = nhwc_to_nchw(&rounded_to_bf16(v)).unwrap();
+            v.conv2d(&rounded_to_bf16(u), 0, 1, 1, 1).unwrap()
+        })
+        .collect();
+    let even = ((&m[0] + &m[1]).unwrap() + &m[2]).unwrap();
+    let odd = ((&m[1] - &m[2]).unwrap() - &m[3]).unwrap();
+    let y = Tensor::stack(&[even, odd], 3)
+        .unwrap()
+        .reshape((n, co, 2 * pairs, w))
+        .unwrap()
+        .narrow(2, 0, h)
+        .unwrap();
+    nchw_to_nhwc(&with_channel_bias(y, Some(bias))).unwrap()
+}
+
+/// Mean |a - b|.
+fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+/// Under AVX512-BF16, 3x3 convolutions with `C_in` a multiple of 32 run in the row-pair form
+/// (Winograd F(2, 3) down the columns): the Candle composition of the same roundings, up to
+/// f32 summation order (odd and even heights, several row blocks, two images), and within
+/// 1.5x the direct bf16 convolution's error against f32 (`row_pairs`' module docs predict
+/// 1.29x).
+#[test]
+fn row_pair_conv_matches_its_candle_composition() {
+    let here = crate::precision::features();
+    let compute = Compute::Bf16(crate::precision::Kernel::Avx512Bf16);
+    if !compute.available(here) {
+        println!("SKIPPED row_pair_conv on avx512-bf16: this CPU (or its OS) lacks it");
+        return;
+    }
+    for (ci, co, h, w) in [(64, 48, 13, 24), (32, 512, 20, 30), (96, 32, 7, 5)] {
+        let x = randn(&[2, h, w, ci], 40);
+        let weight = randn(&[co, ci, 3, 3], 41).affine(0.1, 0.0).unwrap();
+        let b = randn(&[co], 42);
+        let conv = Conv2d::from_torch(&weight, Some(&b), 1, compute).unwrap();
+        let fast = conv.forward(&x).unwrap();
+        let what = format!("ci={ci} co={co} {h}x{w}");
+        // |terms| <= 0.1 and 9 ci of them: f32 reordering stays far below 1e-3.
+        assert_near(&fast, &row_pairs_by_candle(&x, &weight, &b), 1e-3, &what);
+        let exact = via_nchw(&x, |x| {
+            with_channel_bias(x.conv2d(&weight, 1, 1, 1, 1).unwrap(), Some(&b))
+        });
+        let direct = via_nchw(&rounded_to_bf16(&x), |x| {
+            let y = x.conv2d(&rounded_to_bf16(&weight), 1, 1, 1, 1).unwrap();
+            with_channel_bias(y, Some(&b))
+        });
+        let (ours, theirs) = (mean_abs_diff(&fast, &exact), mean_abs_diff(&direct, &exact));
+        println!("{what}: mean error {ours:.3e}, direct bf16 {theirs:.3e}");
+        assert!(ours > 0.0, "{what}: the bf16 path gave the f32 result");
+        assert!(
+            ours < 1.5 * theirs,
+            "{what}: error {ours} against direct {theirs}"
+        );
+    }
 }
 
 /// The training convolution (im2col / col2im) gives Candle's values and gradients.
