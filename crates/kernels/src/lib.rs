@@ -3,6 +3,7 @@
 //! and AVX512-BF16. Which of them runs is a [`precision::Compute`] value that the caller holds and
 //! passes in; nothing here keeps a process-wide choice.
 
+mod amx;
 pub mod bf16;
 pub mod conv;
 mod cpu;

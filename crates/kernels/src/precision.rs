@@ -57,6 +57,10 @@ impl Kernel {
 /// kernels agree bit for bit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Int8Kernel {
+    /// AMX-INT8 `tdpbusd` on 16 x 64 by 64 x 16 byte tiles (a 32 x 32 block per four
+    /// instructions), with the AVX512-VNNI block for a chunk's last k quads that do not fill
+    /// a tile.
+    AmxInt8,
     /// AVX512-VNNI `vpdpbusd` on zmm: 16 lanes of 4-element u8 x s8 dot products added in
     /// one instruction.
     Avx512Vnni,
@@ -70,6 +74,7 @@ pub enum Int8Kernel {
 impl Int8Kernel {
     pub fn name(self) -> &'static str {
         match self {
+            Int8Kernel::AmxInt8 => "amx-int8",
             Int8Kernel::Avx512Vnni => "avx512-vnni",
             Int8Kernel::AvxVnni => "avx-vnni",
             Int8Kernel::Avx2 => "avx2-int8",
@@ -77,7 +82,8 @@ impl Int8Kernel {
     }
 
     /// Every int8 kernel this build has, fastest first.
-    pub const ALL: [Int8Kernel; 3] = [
+    pub const ALL: [Int8Kernel; 4] = [
+        Int8Kernel::AmxInt8,
         Int8Kernel::Avx512Vnni,
         Int8Kernel::AvxVnni,
         Int8Kernel::Avx2,
@@ -193,6 +199,9 @@ pub struct Features {
     /// CPUID reports AMX-TILE and AMX-BF16, the OS enables tile state in XCR0, and the kernel
     /// granted this process the tile-data permission (`arch_prctl(ARCH_REQ_XCOMP_PERM)`).
     pub amx: bool,
+    /// All that `amx` needs, CPUID reports AMX-INT8 too, and AVX512-VNNI (for the k quads that
+    /// do not fill a tile).
+    pub amx_int8: bool,
     /// CPUID reports AVX512F and AVX512-BF16 (and the OS saves zmm state).
     pub avx512_bf16: bool,
     /// CPUID reports AVX2 (and the OS saves ymm state): the AVX2 int8 kernel's instructions.
@@ -221,6 +230,7 @@ impl Features {
         Int8Kernel::ALL
             .into_iter()
             .filter(|k| match k {
+                Int8Kernel::AmxInt8 => self.amx_int8,
                 Int8Kernel::Avx512Vnni => self.avx512_vnni,
                 Int8Kernel::AvxVnni => self.avx_vnni,
                 Int8Kernel::Avx2 => self.avx2,
@@ -256,12 +266,14 @@ fn detect() -> Features {
     };
     let amx = cpu_amx && os_amx && request_tile_permission();
     let avx2 = std::is_x86_feature_detected!("avx2");
+    let avx512_vnni =
+        std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vnni");
     Features {
         amx,
+        amx_int8: amx && (leaf7.edx >> 25) & 1 == 1 && avx512_vnni,
         avx512_bf16,
         avx2,
-        avx512_vnni: std::is_x86_feature_detected!("avx512f")
-            && std::is_x86_feature_detected!("avx512vnni"),
+        avx512_vnni,
         avx_vnni: avx2 && std::is_x86_feature_detected!("avxvnni"),
     }
 }
@@ -270,6 +282,7 @@ fn detect() -> Features {
 fn detect() -> Features {
     Features {
         amx: false,
+        amx_int8: false,
         avx512_bf16: false,
         avx2: false,
         avx512_vnni: false,
@@ -390,6 +403,7 @@ mod tests {
 
     const BOTH: Features = Features {
         amx: true,
+        amx_int8: true,
         avx512_bf16: true,
         avx2: true,
         avx512_vnni: true,
@@ -397,6 +411,7 @@ mod tests {
     };
     const AVX_ONLY: Features = Features {
         amx: false,
+        amx_int8: false,
         avx512_bf16: true,
         avx2: true,
         avx512_vnni: false,
@@ -404,6 +419,7 @@ mod tests {
     };
     const NONE: Features = Features {
         amx: false,
+        amx_int8: false,
         avx512_bf16: false,
         avx2: false,
         avx512_vnni: false,
@@ -435,8 +451,14 @@ mod tests {
         assert_eq!(resolve_with(F32, NONE, Some("amx")), Ok(Compute::F32));
         // int8 takes the fastest int8 kernel, needs at least AVX2, and ignores the bf16
         // override.
-        let int8 = Ok(Compute::int8(Int8Kernel::Avx512Vnni));
+        let int8 = Ok(Compute::int8(Int8Kernel::AmxInt8));
         assert_eq!(resolve_with(Int8, BOTH, Some("amx")), int8);
+        let no_amx_int8 = Features {
+            amx_int8: false,
+            ..BOTH
+        };
+        let int8 = Ok(Compute::int8(Int8Kernel::Avx512Vnni));
+        assert_eq!(resolve_with(Int8, no_amx_int8, None), int8);
         let int8 = Ok(Compute::int8(Int8Kernel::Avx2));
         assert_eq!(resolve_with(Int8, AVX_ONLY, None), int8);
         let laptop = Features {
@@ -457,11 +479,11 @@ mod tests {
         };
         assert_eq!(
             resolve_with(Int8Bf16, BOTH, None),
-            mixed(Int8Kernel::Avx512Vnni, Kernel::Amx)
+            mixed(Int8Kernel::AmxInt8, Kernel::Amx)
         );
         assert_eq!(
             resolve_with(Int8Bf16, BOTH, Some("avx512-bf16")),
-            mixed(Int8Kernel::Avx512Vnni, Kernel::Avx512Bf16)
+            mixed(Int8Kernel::AmxInt8, Kernel::Avx512Bf16)
         );
         let no_bf16 = Features {
             avx2: true,
@@ -504,6 +526,10 @@ mod tests {
                 assert_eq!((edx >> 22) & 1, 1, "AMX-BF16 bit");
                 assert_eq!((edx >> 24) & 1, 1, "AMX-TILE bit");
             }
+            if f.amx_int8 {
+                assert!(f.amx && f.avx512_vnni, "AMX-INT8 without tiles or VNNI");
+                assert_eq!((edx >> 25) & 1, 1, "AMX-INT8 bit");
+            }
             // /proc/cpuinfo is what `lscpu` reads; on Linux it must agree with CPUID.
             if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
                 let flags = info.lines().find(|l| l.starts_with("flags")).unwrap_or("");
@@ -515,6 +541,12 @@ mod tests {
                     // The kernel lists AMX only when it manages tile state, so the permission
                     // request must succeed.
                     assert!(f.amx, "cpuinfo lists AMX but detection refused it");
+                    if has("amx_int8") && f.avx512_vnni {
+                        assert!(
+                            f.amx_int8,
+                            "cpuinfo lists AMX-INT8 but detection refused it"
+                        );
+                    }
                 }
             }
         }

@@ -425,6 +425,7 @@ fn used_features() -> Vec<&'static str> {
         ("avx512f", std::is_x86_feature_detected!("avx512f")),
         ("avx512bf16", f.avx512_bf16),
         ("amx-bf16", f.amx),
+        ("amx-int8", f.amx_int8),
         ("avxvnni", f.avx_vnni),
         ("avx512vnni", f.avx512_vnni),
     ]
@@ -439,13 +440,14 @@ fn used_features() -> Vec<&'static str> {
 }
 
 /// A kernel this build knows, for test reports.
-pub const ALL_COMPUTES: [Compute; 6] = [
+pub const ALL_COMPUTES: [Compute; 7] = [
     Compute::F32,
     Compute::Bf16(Kernel::Amx),
     Compute::Bf16(Kernel::Avx512Bf16),
     Compute::int8(Int8Kernel::ALL[0]),
     Compute::int8(Int8Kernel::ALL[1]),
     Compute::int8(Int8Kernel::ALL[2]),
+    Compute::int8(Int8Kernel::ALL[3]),
 ];
 
 #[cfg(test)]

@@ -477,7 +477,7 @@ impl Product<'_> {
     unsafe fn run_task(&self, task: usize, c: &mut Block) {
         let (ti, tj) = (task / self.task_cols, task % self.task_cols);
         let kblocks = self.kblocks;
-        let _tiles = (self.kernel == Kernel::Amx).then(amx::Tiles::configure);
+        let _tiles = (self.kernel == Kernel::Amx).then(crate::amx::Tiles::configure);
         for nb in tj * TASK_N..((tj + 1) * TASK_N).min(self.nblocks) {
             let bp = self.rhs.lines[nb * kblocks * LINES..].as_ptr();
             for mb in ti * self.task_m..((ti + 1) * self.task_m).min(self.mblocks) {

@@ -103,6 +103,7 @@ fn sum_tile(
         return;
     }
     let (block_rows, block_panels) = block_shape(kernel);
+    let _tiles = (kernel == Int8Kernel::AmxInt8).then(crate::amx::Tiles::configure);
     let rows = qa.scales.len();
     let blocks = (rows - row0).min(TASK_ROWS).div_ceil(block_rows);
     let panels = (w.n.div_ceil(NR) - panel0).min(TASK_PANELS);
@@ -149,6 +150,7 @@ fn sum_tile(
 /// [`TASK_ROWS`], the panels [`TASK_PANELS`].
 pub(super) fn block_shape(kernel: Int8Kernel) -> (usize, usize) {
     let shape = match kernel {
+        Int8Kernel::AmxInt8 => (super::amx::ROWS, super::amx::PANELS),
         Int8Kernel::Avx512Vnni => (super::vnni::AVX512_ROWS, super::vnni::AVX512_PANELS),
         Int8Kernel::AvxVnni => (super::vnni::AVX_ROWS, 1),
         Int8Kernel::Avx2 => (super::avx2::ROWS, 1),
@@ -170,8 +172,9 @@ struct Panels {
 /// the block's), over `quads` quads, into `c`.
 ///
 /// # Safety
-/// As for the kernel's block function (`avx2::block_4x16`, `vnni::block_avx512`,
-/// `vnni::block_avx`); `panels.count` is 1 for the one-panel kernels.
+/// As for the kernel's block function (`amx::block`, with the tiles configured,
+/// `avx2::block_4x16`, `vnni::block_avx512`, `vnni::block_avx`); `panels.count` is 1 for the
+/// one-panel kernels.
 unsafe fn block(
     kernel: Int8Kernel,
     quads: usize,
@@ -182,9 +185,12 @@ unsafe fn block(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        use super::{avx2, vnni};
+        use super::{amx, avx2, vnni};
         let Panels { b, stride, count } = panels;
         match (kernel, count) {
+            (Int8Kernel::AmxInt8, _) => {
+                amx::block(quads, a, lda, b, stride, count, c, ldc, accumulate)
+            }
             (Int8Kernel::Avx512Vnni, 2) => {
                 vnni::block_avx512::<2>(quads, a, lda, b, stride, c, ldc, accumulate)
             }

@@ -16,7 +16,9 @@
 //! * `gemm`: the driver that splits the product into parallel tasks and writes the output.
 //! * `avx2`: the AVX2 register block (`vpmaddubsw`, `vpmaddwd`).
 //! * `vnni`: the AVX512-VNNI and AVX-VNNI register blocks (`vpdpbusd`).
+//! * `amx`: the AMX-INT8 register block (`tdpbusd`), with `vnni`'s for the last quads.
 
+mod amx;
 mod avx2;
 mod gemm;
 mod quantize;

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 pub(super) const NR: usize = 16;
 /// The quantised rows are padded to a multiple of this: the rows of every kernel's register
 /// block divide it, so a block never reads past the padding.
-pub(super) const ROW_PADDING: usize = 8;
+pub(super) const ROW_PADDING: usize = 32;
 /// The largest activation level (7 bits) and weight magnitude (8 bits).
 pub(super) const ACT_MAX: f32 = 127.0;
 pub(super) const WEIGHT_MAX: f32 = 127.0;

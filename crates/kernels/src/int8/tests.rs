@@ -79,6 +79,10 @@ fn run_block(kernel: Int8Kernel, panels: usize, op: &BlockOperands, c: &mut [i32
     // came from this CPU's features.
     unsafe {
         match (kernel, panels) {
+            (Int8Kernel::AmxInt8, _) => {
+                let _tiles = crate::amx::Tiles::configure();
+                amx::block(quads, a, lda, b, stride, panels, c, ldc, accumulate)
+            }
             (Int8Kernel::Avx2, _) => avx2::block_4x16(quads, a, lda, b, c, ldc, accumulate),
             (Int8Kernel::AvxVnni, _) => vnni::block_avx(quads, a, lda, b, c, ldc, accumulate),
             (Int8Kernel::Avx512Vnni, 1) => {

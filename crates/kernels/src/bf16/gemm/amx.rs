@@ -1,47 +1,7 @@
 //! The AMX kernel: tiles 0-3 accumulate the 2 x 2 blocks of 16 x 16 f32, tiles 4-5 hold the
-//! two A tiles and 6-7 the two B tiles of one k block.
+//! two A tiles and 6-7 the two B tiles of one k block (configured by [`crate::amx::Tiles`]).
 
 use super::layout::{APanel, Line};
-
-/// Palette 1, all eight tiles 16 rows x 64 bytes.
-#[repr(C, align(64))]
-struct Config {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
-}
-
-const CONFIG: Config = Config {
-    palette: 1,
-    start_row: 0,
-    reserved: [0; 14],
-    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
-    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
-};
-
-/// The tile configuration for this thread while alive; released on drop so that the OS
-/// need not save 8 KiB of tile data on every context switch.
-pub struct Tiles(());
-
-impl Tiles {
-    pub fn configure() -> Self {
-        // SAFETY: only reachable with `Kernel::Amx`, which `features()` grants after the
-        // CPU, the OS and the tile-data permission were all checked.
-        unsafe {
-            std::arch::asm!("ldtilecfg [{0}]", in(reg) &CONFIG, options(nostack, readonly));
-        }
-        Tiles(())
-    }
-}
-
-impl Drop for Tiles {
-    fn drop(&mut self) {
-        // SAFETY: as in `configure`.
-        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
-    }
-}
 
 /// `d (+)= A B` straight in the destination: a whole 32 x 32 f32 block at `d` with rows
 /// `stride` bytes apart, loaded first when `accumulate`. Requirements as for [`block`].
@@ -112,7 +72,7 @@ pub unsafe fn block_in_place(
 }
 
 /// `c = A B` for one 32-row A panel and one 32-column B panel over `kblocks` k blocks.
-/// Requires a live [`Tiles`] on this thread and `kblocks >= 1`.
+/// Requires a live [`crate::amx::Tiles`] on this thread and `kblocks >= 1`.
 #[inline]
 pub fn block(a: APanel, b: *const Line, kblocks: usize, c: &mut [f32; 1024]) {
     // SAFETY: c is one 32 x 32 f32 block with 128-byte rows; the panels and the tiles are
