@@ -62,6 +62,19 @@ fn task_rows(kblocks: usize) -> usize {
         .clamp(1, TASK_M)
 }
 
+/// The register blocks per task, `(rows, columns)`: at most [`task_rows`] x [`TASK_N`], the
+/// tasks of each dimension evened out, and at least two per thread where the grid allows. A
+/// trajectory-DiT projection (11 x 11 blocks) made tasks of 8 and 3 column blocks, and one
+/// thread waited while the other finished the large ones.
+fn task_grid(mblocks: usize, nblocks: usize, kblocks: usize, threads: usize) -> (usize, usize) {
+    let mut row_tasks = mblocks.div_ceil(task_rows(kblocks));
+    let col_tasks = nblocks.div_ceil(TASK_N);
+    while row_tasks * col_tasks < 2 * threads && row_tasks < mblocks {
+        row_tasks += 1;
+    }
+    (mblocks.div_ceil(row_tasks), nblocks.div_ceil(col_tasks))
+}
+
 /// A GEMM's operand or result: a strided f32 matrix, element `(i, j)` at
 /// `ptr + i * rs + j * cs` (strides in elements).
 #[derive(Clone, Copy, Debug)]
@@ -364,6 +377,12 @@ unsafe fn run_product(
     parallel: bool,
 ) {
     let (mblocks, nblocks) = (m.div_ceil(MR), n.div_ceil(NR));
+    let threads = if parallel {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    let (task_m, task_n) = task_grid(mblocks, nblocks, rhs.kblocks(), threads);
     // No scaling on the way to dst (`dst (+)= lhs rhs`), so whole blocks go straight there.
     let direct = out.cs == 1 && out.beta == 1.0 && (out.alpha == 1.0 || !out.read_dst);
     let product = Product {
@@ -375,8 +394,9 @@ unsafe fn run_product(
         n,
         mblocks,
         nblocks,
-        task_cols: nblocks.div_ceil(TASK_N),
-        task_m: task_rows(rhs.kblocks()),
+        task_cols: nblocks.div_ceil(task_n),
+        task_m,
+        task_n,
         direct,
         out,
     };
@@ -450,7 +470,7 @@ pub fn matmul_packed_row_major(
     unsafe { matmul_packed(kernel, m, n, dst, read_dst, lhs, rhs, 1.0, 1.0, parallel) }
 }
 
-/// One product `lhs rhs` over packed panels, split into tasks of `task_m x TASK_N` register
+/// One product `lhs rhs` over packed panels, split into tasks of `task_m x task_n` register
 /// blocks (row-major over a grid `task_cols` wide).
 struct Product<'a> {
     kernel: Kernel,
@@ -462,8 +482,9 @@ struct Product<'a> {
     mblocks: usize,
     nblocks: usize,
     task_cols: usize,
-    /// Register blocks of rows per task ([`task_rows`]).
+    /// Register blocks of rows and of columns per task ([`task_grid`]).
     task_m: usize,
+    task_n: usize,
     /// The results need no scaling on the way to dst (see [`matmul_packed`]).
     direct: bool,
     out: &'a Out<'a>,
@@ -478,7 +499,7 @@ impl Product<'_> {
         let (ti, tj) = (task / self.task_cols, task % self.task_cols);
         let kblocks = self.kblocks;
         let _tiles = (self.kernel == Kernel::Amx).then(crate::amx::Tiles::configure);
-        for nb in tj * TASK_N..((tj + 1) * TASK_N).min(self.nblocks) {
+        for nb in tj * self.task_n..((tj + 1) * self.task_n).min(self.nblocks) {
             let bp = self.rhs.lines[nb * kblocks * LINES..].as_ptr();
             for mb in ti * self.task_m..((ti + 1) * self.task_m).min(self.mblocks) {
                 let ap = self.lhs.panel(mb, kblocks);
@@ -520,7 +541,7 @@ impl Product<'_> {
     unsafe fn post_task(&self, post: RowPost<'_>, ti: usize, tj: usize) {
         debug_assert_eq!(self.out.cs, 1, "a post-op needs a row-major output");
         let rows = ti * self.task_m * MR..((ti + 1) * self.task_m * MR).min(self.m);
-        let cols = tj * TASK_N * NR..((tj + 1) * TASK_N * NR).min(self.n);
+        let cols = tj * self.task_n * NR..((tj + 1) * self.task_n * NR).min(self.n);
         for i in rows {
             let row = self.out.block_ptr(i, cols.start);
             post(
