@@ -47,3 +47,33 @@ impl Drop for Tiles {
         };
     }
 }
+
+/// Tiles 0-3 (the 2 x 2 accumulator blocks of 16 x 16 32-bit values, f32 or i32) loaded from
+/// the 32 x 32 block at `top` (rows `stride` bytes apart), or zeroed.
+///
+/// # Safety
+/// A live [`Tiles`] on this thread; with `accumulate`, `top` must point at 32 rows of 128
+/// readable bytes, `stride` apart.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub(crate) unsafe fn start_accumulators(top: *const u8, stride: isize, accumulate: bool) {
+    if accumulate {
+        let lower = top.offset(16 * stride);
+        std::arch::asm!(
+            "tileloadd tmm0, [{t} + {s}*1]",
+            "tileloadd tmm1, [{t} + {s}*1 + 64]",
+            "tileloadd tmm2, [{l} + {s}*1]",
+            "tileloadd tmm3, [{l} + {s}*1 + 64]",
+            t = in(reg) top, l = in(reg) lower, s = in(reg) stride,
+            options(nostack, readonly),
+        );
+    } else {
+        std::arch::asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+    }
+}

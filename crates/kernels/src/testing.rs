@@ -19,6 +19,18 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 
 /// Asserts `ours` is within `rel` of `theirs`, relative to the largest magnitude in `theirs`
 /// (at least 1): the tolerance of a gradient computed in another summation order.
+/// Mean |a - b| over every element.
+pub fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 pub fn assert_close(ours: &Tensor, theirs: &Tensor, rel: f32, what: &str) {
     let scale = theirs
         .abs()

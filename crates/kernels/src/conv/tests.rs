@@ -3,7 +3,7 @@ use super::nchw::{nchw_to_nhwc, nhwc_to_nchw};
 use super::rearrange::Rearrange;
 use super::*;
 use crate::precision::Compute;
-use crate::testing::{max_abs_diff, uniform};
+use crate::testing::{max_abs_diff, mean_abs_diff, uniform};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
 
@@ -201,18 +201,6 @@ fn row_pairs_by_candle(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Tensor {
         .narrow(2, 0, h)
         .unwrap();
     nchw_to_nhwc(&with_channel_bias(y, Some(bias))).unwrap()
-}
-
-/// Mean |a - b|.
-fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .mean_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 /// Under AVX512-BF16, 3x3 convolutions with `C_in` a multiple of 32 run in the row-pair form

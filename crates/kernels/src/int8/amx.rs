@@ -80,24 +80,7 @@ unsafe fn tile_block(
 ) {
     let ldc_bytes = ldc * 4;
     let lower = c.add(16 * ldc);
-    if accumulate {
-        std::arch::asm!(
-            "tileloadd tmm0, [{c} + {s}*1]",
-            "tileloadd tmm1, [{c} + {s}*1 + 64]",
-            "tileloadd tmm2, [{l} + {s}*1]",
-            "tileloadd tmm3, [{l} + {s}*1 + 64]",
-            c = in(reg) c, l = in(reg) lower, s = in(reg) ldc_bytes,
-            options(nostack, readonly),
-        );
-    } else {
-        std::arch::asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack, nomem)
-        );
-    }
+    crate::amx::start_accumulators(c as *const u8, ldc_bytes as isize, accumulate);
     // Per tile of k: the A tiles are rows 0..16 and 16..32, 64 bytes (16 quads) of each; a
     // panel's 16 quads are 16 consecutive 64-byte rows, so its B tile has a 64-byte stride.
     std::arch::asm!(

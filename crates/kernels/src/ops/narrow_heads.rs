@@ -405,7 +405,7 @@ mod tests {
 
     use crate::ops::{attention, packed_attention};
     use crate::precision::{Compute, Kernel};
-    use crate::testing::{max_abs_diff, merge_heads, split_qkv, uniform};
+    use crate::testing::{max_abs_diff, mean_abs_diff, merge_heads, split_qkv, uniform};
 
     /// What the kernel computes, composed in Candle: q, k, v rounded to bf16, f32 scores,
     /// softmax numerators rounded to bf16 for `p v`, divided by the sum of the unrounded ones.
@@ -444,17 +444,6 @@ mod tests {
             .matmul(&round(v))
             .unwrap()
             .broadcast_div(&sums)
-            .unwrap()
-    }
-
-    fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .mean_all()
-            .unwrap()
-            .to_scalar::<f32>()
             .unwrap()
     }
 

@@ -19,24 +19,7 @@ pub unsafe fn block_in_place(
 ) {
     debug_assert!(kblocks >= 1);
     let lower = d.offset(16 * stride / 4);
-    if accumulate {
-        std::arch::asm!(
-            "tileloadd tmm0, [{d} + {s}*1]",
-            "tileloadd tmm1, [{d} + {s}*1 + 64]",
-            "tileloadd tmm2, [{l} + {s}*1]",
-            "tileloadd tmm3, [{l} + {s}*1 + 64]",
-            d = in(reg) d, l = in(reg) lower, s = in(reg) stride,
-            options(nostack, readonly),
-        );
-    } else {
-        std::arch::asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack, nomem)
-        );
-    }
+    crate::amx::start_accumulators(d as *const u8, stride, accumulate);
     // The two A tiles: rows 0..16 and 16..32 of the panel, each `a.row` bytes apart.
     std::arch::asm!(
         "2:",
