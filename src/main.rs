@@ -28,7 +28,7 @@ struct Cli {
     command: Command,
     /// GEMM precision: f32, bf16 (f32 accumulation, on AMX or AVX512-BF16), int8 (linear
     /// layers dynamically quantised: int8 weights per channel, 7-bit activations per row, on
-    /// AVX512-VNNI, AVX-VNNI or AVX2; the rest f32), int8+bf16 (the rest bf16) or auto (the
+    /// AMX-INT8, AVX512-VNNI, AVX-VNNI or AVX2; the rest f32), int8+bf16 (the rest bf16) or auto (the
     /// fastest of these measured on this CPU, never one slower than f32). Default: f32 for
     /// encode, train and sim, auto otherwise.
     #[arg(long, global = true, env = "UNIDWM_PRECISION", value_parser = parse_precision)]
