@@ -137,7 +137,7 @@ impl F32Kernel<3> for RowPairsOp<'_> {
                 let rows = block.min(g.ext_rows() - r0);
                 let image = &x[img * h * wd * ci..(img + 1) * h * wd * ci];
                 let pixels = r0..r0 + PairGrid::block_pixels(rows);
-                for_transformed_rows(&g, image, pixels, planes, plane_len);
+                transform_rows(&g, image, pixels, planes, plane_len);
                 let m = &mut m[..POSITIONS * rows * co];
                 for (j, mj) in m.chunks_exact_mut(rows * co).enumerate() {
                     // SAFETY: the block's plane j holds the `block_pixels(rows)` pixels that
@@ -185,7 +185,7 @@ impl RowPairsOp<'_> {
 /// the four planes of `planes` (`plane_len` elements apart, pixel `pixels.start` first). Each
 /// value is rounded once, after the exact sum or difference of two input values; padding
 /// pixels, and those past the last row pair, are zero.
-fn for_transformed_rows(
+fn transform_rows(
     g: &PairGrid,
     image: &[f32],
     pixels: std::ops::Range<usize>,
