@@ -174,6 +174,27 @@ async fn predict_json_and_png() {
     let bytes = r.bytes().await.unwrap();
     // The same seed gives the same first frame.
     assert_eq!(bytes.as_ref(), png.as_slice());
+
+    // `render=decoded` answers the RGB decoder's frame: another image, the same size.
+    let r = server
+        .post_form(
+            &client,
+            "/v1/predict?format=png&steps=1&seed=7&render=decoded",
+            straight(),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    let decoded = r.bytes().await.unwrap();
+    let img = image::load_from_memory(&decoded).unwrap();
+    assert_eq!((img.width() as usize, img.height() as usize), (A_W, A_H));
+    assert_ne!(decoded.as_ref(), png.as_slice());
+    let r = server
+        .post_form(&client, "/v1/predict?render=sharp", straight())
+        .await;
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["field"], "render", "{v}");
+    assert!(v["error"].as_str().unwrap().contains("`sharp`"), "{v}");
 }
 
 /// Plan forms the server refuses: each answers its status, naming its field (and the problem).

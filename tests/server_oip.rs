@@ -223,11 +223,35 @@ async fn assert_world_model_answers_and_refuses(server: &Server) {
             input: Some(input.clone()),
             horizon: 1,
             steps: 1,
+            render: String::new(),
         })
         .await
         .unwrap()
         .into_inner();
     assert!(pred.frames[0].png.starts_with(b"\x89PNG"));
+    // `render` as the HTTP option reads it: `decoded` draws another frame, a typo is refused.
+    let decoded = world
+        .predict(pb::PredictRequest {
+            input: Some(input.clone()),
+            horizon: 1,
+            steps: 1,
+            render: "decoded".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_ne!(decoded.frames[0].png, pred.frames[0].png);
+    let status = world
+        .predict(pb::PredictRequest {
+            input: Some(input.clone()),
+            horizon: 1,
+            steps: 1,
+            render: "sharp".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert!(status.message().contains("render"), "{}", status.message());
 
     // Errors: INVALID_ARGUMENT naming the problem.
     let mut bad_command = input.clone();

@@ -15,7 +15,7 @@ use unidwm::models::world_model::{
 };
 use unidwm::pipeline::Pipeline;
 use unidwm::request::{
-    History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
+    FrameRender, History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
 };
 
 /// The tiny preset's config over the tiny static encoder, with the simulator's front camera.
@@ -91,6 +91,11 @@ impl Req {
         let sampling = Sampling::new(Some(3), self.seed).unwrap();
         PredictRequest::new(self.history.clone(), horizon, sampling).unwrap()
     }
+
+    /// [`Req::predict`] answered with the RGB decoder's frames at their decoded poses.
+    fn predict_decoded(&self, horizon: usize) -> PredictRequest {
+        self.predict(horizon).rendered(FrameRender::Decoded)
+    }
 }
 
 fn request(n: usize, seed: u64) -> Req {
@@ -160,14 +165,14 @@ fn component_shapes() {
     assert_ne!(pred.frames[0].latent, pred.frames[1].latent);
 }
 
-/// Each generated frame's pose comes from a window of the 4 latest frames ending at it, as the
+/// A decoded frame's pose comes from a window of the 4 latest frames ending at it, as the
 /// ego decoder was trained: its motion from the previous frame, chained from the current frame.
 #[test]
 fn generated_ego_poses_are_decoded_in_training_shaped_windows() {
     let p = tiny(1);
     let req = request(4, 0);
     let enc = p.encode(&req.history).unwrap();
-    let pred = p.predict(&req.predict(2)).unwrap();
+    let pred = p.predict(&req.predict_decoded(2)).unwrap();
     let latent = |k: usize| {
         let [t, c] = pred.frames[k].latent_shape;
         Tensor::from_vec(pred.frames[k].latent.clone(), (1, 1, t, c), &Device::Cpu).unwrap()
@@ -191,8 +196,73 @@ fn generated_ego_poses_are_decoded_in_training_shaped_windows() {
         pred.frames[1].ego_pose
     );
     // A frame's pose does not depend on the frames generated after it.
-    let one = p.predict(&req.predict(1)).unwrap();
+    let one = p.predict(&req.predict_decoded(1)).unwrap();
     assert_eq!(one.frames[0].ego_pose, pred.frames[0].ego_pose);
+}
+
+/// A reprojected frame is drawn at the plan's pose for its time, from the newest frame as it
+/// arrived: the same latents and depth as the decoded answer, a different image, and the
+/// decoded frames wherever there is nothing to draw from (no camera, no kept frame).
+#[test]
+fn reprojected_frames_are_drawn_at_the_plans_poses_from_the_newest_frame() {
+    let p = tiny(1);
+    let req = request(4, 0);
+    let drawn = p.predict(&req.predict(2)).unwrap();
+    let decoded = p.predict(&req.predict_decoded(2)).unwrap();
+    assert_eq!(drawn.trajectory, decoded.trajectory);
+    for (k, (a, b)) in drawn.frames.iter().zip(&decoded.frames).enumerate() {
+        assert_eq!(a.ego_pose, drawn.trajectory.poses[k], "frame {k}");
+        assert_eq!(a.latent, b.latent, "frame {k}: the same rollout");
+        assert_eq!(a.geometry.depth, b.geometry.depth, "frame {k}");
+        assert_eq!(
+            (a.image.height, a.image.width),
+            (b.image.height, b.image.width)
+        );
+        assert_ne!(a.image.data, b.image.data, "frame {k} was drawn");
+    }
+    // The pixels drawn come from the newest frame: a frame whose pixels all share one colour
+    // paints every drawn pixel that colour.
+    let flat: Vec<RgbImage> = (0..4)
+        .map(|_| RgbImage::from_pixel(96, 160, image::Rgb([200, 30, 90])))
+        .collect();
+    let limits = p.limits();
+    let ego = EgoInput::One(EgoStatus::default());
+    let history = History::from_images(&flat, ego, DrivingCommand::Straight, &limits).unwrap();
+    let sampling = Sampling::new(Some(3), 0).unwrap();
+    let flat_pred = p
+        .predict(&PredictRequest::new(history.clone(), 1, sampling).unwrap())
+        .unwrap();
+    let flat_decoded = p
+        .predict(
+            &PredictRequest::new(history, 1, sampling)
+                .unwrap()
+                .rendered(FrameRender::Decoded),
+        )
+        .unwrap();
+    let pixels = |d: &[u8]| {
+        d.chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect::<Vec<_>>()
+    };
+    let (ours, theirs) = (
+        pixels(&flat_pred.frames[0].image.data),
+        pixels(&flat_decoded.frames[0].image.data),
+    );
+    let drawn_pixels = ours.iter().zip(&theirs).filter(|(a, b)| a != b).count();
+    assert!(drawn_pixels > 0, "no pixel was drawn from the newest frame");
+    assert!(ours
+        .iter()
+        .zip(&theirs)
+        .all(|(a, b)| a == b || *a == [200, 30, 90]));
+
+    // Without a camera there is no pose to draw at: the decoded frames stand.
+    let mut cfg = tiny_config();
+    cfg.camera = None;
+    let headless = tiny_with(cfg, 1);
+    let a = headless.predict(&req.predict(1)).unwrap();
+    let b = headless.predict(&req.predict_decoded(1)).unwrap();
+    assert_eq!(a.frames[0].image, b.frames[0].image);
+    assert_eq!(a.frames[0].ego_pose, b.frames[0].ego_pose);
 }
 
 /// With a camera, every point map is the frame's depth unprojected through it and placed in the

@@ -16,6 +16,7 @@ use unidwm_kernels::precision::Compute;
 use unidwm_models::static_encoder::StaticEncoder;
 use unidwm_models::world_model::StaticEncoderArch;
 use unidwm_runtime::pipeline::Pipeline;
+use unidwm_runtime::request::FrameRender;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -37,6 +38,10 @@ pub struct EvalArgs {
     /// 8 (4 s, where the sim's truth ends).
     #[arg(long, default_value_t = 1)]
     horizon: usize,
+    /// How each predict draws its frames: `reprojected` (the newest frame carried to the
+    /// predicted pose through the predicted depth) or `decoded` (the RGB decoder's frame).
+    #[arg(long, default_value = "reprojected", value_parser = parse_render)]
+    render: FrameRender,
     /// Sampling temperature of the frame DiT (default: the model's).
     #[arg(long)]
     frame_temperature: Option<f32>,
@@ -152,6 +157,7 @@ pub fn run(args: EvalArgs, compute: Compute) -> Result<()> {
         trajectory_steps: args.trajectory_steps,
         sampling_seed: args.seed,
         horizon: args.horizon,
+        render: args.render,
         ego_mlp_steps: args.ego_mlp_steps,
         ego_mlp_train_seeds,
         allow_train_seeds: args.allow_train_seeds,
@@ -202,4 +208,9 @@ pub fn run_autoencoder(args: EvalAutoencoderArgs, compute: Compute) -> Result<()
         .map_err(|e| Error::invalid(format!("eval-autoencoder: cannot serialise ({e})")))?;
     println!("{text}");
     Ok(())
+}
+
+/// `--render`, as a predict request's `render` option reads it.
+fn parse_render(text: &str) -> Result<FrameRender, String> {
+    FrameRender::parse(text).map_err(|e| e.to_string())
 }

@@ -99,6 +99,11 @@ pub enum WorldCommand {
         /// Future frames to roll out, 0.5 s apart (`--frames` is the old name).
         #[arg(long, visible_alias = "frames", default_value_t = 1)]
         horizon: usize,
+        /// `reprojected`: the newest frame carried to each predicted frame's pose through its
+        /// predicted depth, the decoded frame where the camera did not see; `decoded`: the RGB
+        /// decoder's frame alone.
+        #[arg(long, default_value = "reprojected")]
+        render: String,
     },
     /// Copy a model directory with its weights in f16 (half the size; loads as f32), as the
     /// shipped default in `weights/default` is stored.
@@ -191,8 +196,9 @@ pub fn run(cmd: WorldCommand, kernels: &KernelChoice) -> Result<()> {
             request,
             out,
             horizon,
+            render,
         } => {
-            predict(&request, &out, horizon, compute)?;
+            predict(&request, &out, (horizon, render), compute)?;
             note_embedded(&request);
             Ok(())
         }
@@ -347,6 +353,7 @@ fn refusal(e: RequestError, args: &RequestArgs) -> Error {
         },
         "steps" => "--steps".to_string(),
         "horizon" => "--horizon".to_string(),
+        "render" => "--render".to_string(),
         _ => return e.into(),
     };
     Error::invalid(format!("{flag}: {}", e.message))
@@ -414,12 +421,19 @@ fn depth_image(depth: &[f32], h: usize, w: usize) -> RgbImage {
     RgbImage::from_raw(w as u32, h as u32, data).expect("depth image buffer matches its size")
 }
 
-fn predict(args: &RequestArgs, out: &Path, future: usize, compute: Compute) -> Result<()> {
-    let horizon = RawOptions {
+/// `unidwm predict`: `(horizon, render)` are its options.
+fn predict(
+    args: &RequestArgs,
+    out: &Path,
+    (future, render): (usize, String),
+    compute: Compute,
+) -> Result<()> {
+    let options = RawOptions {
         horizon: Some(RawNumber::Unsigned(future as u64)),
+        render: Some(render),
         ..RawOptions::default()
     };
-    let (pipeline, request) = prepare::<PredictRequest>(args, horizon, compute)?;
+    let (pipeline, request) = prepare::<PredictRequest>(args, options, compute)?;
     let pred = pipeline.predict(&request)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let mut files = Vec::new();

@@ -478,6 +478,7 @@ impl WorldModel for WorldModelService {
             let mut raw = raw_request(r.input)?;
             raw.options.horizon = nonzero(r.horizon);
             raw.options.steps = nonzero(r.steps);
+            raw.options.render = Some(r.render).filter(|s| !s.is_empty());
             let p = self.run::<PredictRequest>(raw).await?;
             Ok(pb::PredictResponse {
                 frames: p

@@ -211,8 +211,8 @@ pub fn check_model(name: &str, version: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
-/// The task (`task` parameter, default plan) and its options (`horizon`, `steps`, `seed`),
-/// as the contract reads them. Other parameters (Triton clients send some) are ignored.
+/// The task (`task` parameter, default plan) and its options (`horizon`, `steps`, `seed`,
+/// `render`), as the contract reads them. Other parameters (Triton clients send some) are ignored.
 pub(super) fn task_options(
     params: &HashMap<String, Param>,
 ) -> Result<(TaskKind, RawOptions), ApiError> {
@@ -228,11 +228,17 @@ pub(super) fn task_options(
             Param::Bool(b) => RawNumber::Other(format!("the boolean {b}")),
         })
     };
+    let render = match params.get("render") {
+        None => None,
+        Some(Param::Str(s)) => Some(s.clone()),
+        Some(_) => return Err(ApiError::bad_request("render", "render: expected a string")),
+    };
     let options = RawOptions {
         horizon: number("horizon"),
         steps: number("steps"),
         seed: number("seed"),
         include: None,
+        render,
     };
     Ok((task, options))
 }
@@ -743,11 +749,18 @@ mod tests {
             ("horizon", Param::Int(3)),
             ("steps", Param::Str("2".into())),
             ("sequence_id", Param::Int(9)),
+            ("render", Param::Str("decoded".into())),
         ]))
         .unwrap();
         assert_eq!(task, TaskKind::Predict);
         assert_eq!(options.horizon, Some(RawNumber::Int(3)));
         assert_eq!(options.steps, Some(RawNumber::Text("2".into())));
+        assert_eq!(options.render.as_deref(), Some("decoded"));
+        let e = task_options(&params(&[("render", Param::Int(1))])).unwrap_err();
+        assert_eq!(
+            (e.kind, e.field.as_deref()),
+            (ErrorKind::BadRequest, Some("render"))
+        );
         let e = task_options(&params(&[("task", Param::Str("dream".into()))])).unwrap_err();
         assert_eq!(e.kind, ErrorKind::BadRequest);
     }

@@ -239,6 +239,7 @@ fn parse_query(
         steps: text("steps"),
         seed: text("seed"),
         include: query.get("include").cloned(),
+        render: query.get("render").cloned(),
     };
     Ok((RenderOptions { format, min_conf }, options))
 }

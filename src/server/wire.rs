@@ -262,6 +262,10 @@ pub struct PredictQuery {
     /// Euler steps of the frame DiT (1 to 200).
     steps: Option<u32>,
     seed: Option<u64>,
+    /// `reprojected` (default: the newest frame carried to each predicted frame's pose
+    /// through its predicted depth, the decoded frame where the camera did not see) or
+    /// `decoded` (the RGB decoder's frame alone).
+    render: Option<String>,
 }
 
 /// Query of `POST /v1/sessions/{id}/frames`.

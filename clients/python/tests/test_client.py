@@ -66,6 +66,12 @@ def test_predict_returns_frames_depth_and_the_plan(client, sequence):
     again = client.predict(sequence["frames"], horizon=2, steps=2, seed=1,
                            ego=sequence["meta"]["ego"], command="left")
     np.testing.assert_array_equal(again.frames, p.frames)
+    # The decoder's own frames: the same size and plan, other pixels.
+    decoded = client.predict(sequence["frames"], horizon=2, steps=2, seed=1,
+                             ego=sequence["meta"]["ego"], command="left", render="decoded")
+    assert decoded.frames.shape == p.frames.shape
+    np.testing.assert_array_equal(decoded.trajectory, p.trajectory)
+    assert not np.array_equal(decoded.frames, p.frames)
 
 
 @pytest.mark.parametrize(
@@ -75,6 +81,7 @@ def test_predict_returns_frames_depth_and_the_plan(client, sequence):
         (lambda c, f: c.plan(f, command="backwards"), 400, "command"),
         (lambda c, f: c.plan(f, ego=[{"velocity": [1, 0]}] * 2), 422, "ego"),
         (lambda c, f: c.predict(f, horizon=99), 422, "horizon"),
+        (lambda c, f: c.predict(f, render="sharp"), 400, "render"),
         (lambda c, f: c.plan([b"not an image"]), 400, "frame"),
     ],
 )

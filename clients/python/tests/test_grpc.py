@@ -37,6 +37,11 @@ def test_plan_reconstruct_predict_match_http(grpc_client, client, sequence):
     np.testing.assert_allclose(rec["depth"], client.reconstruct(frames[-2:])["depth"], atol=1e-5)
     pred = grpc_client.predict(frames, horizon=1, steps=1, seed=1)
     assert pred.frames.shape == (1, H, W, 3) and pred.frames.dtype == np.uint8
+    over_http = client.predict(frames, horizon=1, steps=1, seed=1)
+    np.testing.assert_array_equal(pred.frames, over_http.frames)
+    decoded = grpc_client.predict(frames, horizon=1, steps=1, seed=1, render="decoded")
+    np.testing.assert_array_equal(
+        decoded.frames, client.predict(frames, horizon=1, steps=1, seed=1, render="decoded").frames)
 
 
 def test_a_drive_session_answers_the_stateless_plans(grpc_client, client, sequence):

@@ -40,7 +40,7 @@ use unidwm_core::error::{Error, Result};
 use unidwm_models::image_input::resize_rgb;
 use unidwm_models::static_encoder::StaticEncoder;
 use unidwm_runtime::pipeline::{to_rgb, Pipeline, RgbFrame};
-use unidwm_runtime::request::{History, PredictRequest, Sampling};
+use unidwm_runtime::request::{FrameRender, History, PredictRequest, Sampling};
 use unidwm_sim::{self as sim, Sequence};
 pub use unidwm_sim::{TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
 
@@ -65,6 +65,8 @@ pub struct EvalOptions {
     pub sampling_seed: u64,
     /// Frames each predict rolls out (1 to [`MAX_EVAL_HORIZON`]), each scored.
     pub horizon: usize,
+    /// How the predicts draw their frames.
+    pub render: FrameRender,
     /// Training data and steps of the Ego-MLP baseline.
     pub ego_mlp_train_seeds: Range<u64>,
     pub ego_mlp_steps: usize,
@@ -83,6 +85,7 @@ impl Default for EvalOptions {
             trajectory_steps: None,
             sampling_seed: 0,
             horizon: 1,
+            render: FrameRender::default(),
             ego_mlp_train_seeds: EGO_MLP_TRAIN_SEEDS,
             ego_mlp_steps: EGO_MLP_STEPS,
             allow_train_seeds: false,
@@ -125,6 +128,8 @@ pub struct DepthReport {
 pub struct NextFrameReport {
     /// `[height, width]` every frame is scored at: the camera's.
     pub resolution: [usize; 2],
+    /// How `predict` drew the frames (its `render` option): `reprojected` or `decoded`.
+    pub render: &'static str,
     /// PSNR (dB), SSIM, the sharpness and colourfulness ratios ([`metrics`]) and the edge F1
     /// ([`edges`]) of the first predicted frame, 0.5 s on.
     #[serde(flatten)]
@@ -134,8 +139,10 @@ pub struct NextFrameReport {
     /// PSNR of the last history frame decoded from its own world state: what decoding z alone
     /// costs, a ceiling for any predicted frame.
     pub reconstruction_psnr: f32,
-    /// Mean `(x, y)` distance (metres) between the decoded ego pose of the predicted frame and
-    /// the true pose 0.5 s on, both in the current ego frame.
+    /// Mean `(x, y)` distance (metres) between the ego pose of the first predicted frame
+    /// (`predict`'s `ego_pose`, the pose the frame shows: the plan's for a reprojected frame,
+    /// the decoded one for a decoded frame) and the true pose 0.5 s on, both in the current
+    /// ego frame.
     pub ego_pose_error_m: f32,
     /// Each frame of the rollout (`horizon` of them, the first included), beside copy-last.
     pub steps: Vec<RolloutStep>,
@@ -341,6 +348,7 @@ struct Scores {
     rollout: Vec<StepScores>,
     /// `(height, width)` of the camera frames, once one was scored.
     camera: (usize, usize),
+    render: FrameRender,
     recon_psnr: PsnrAccumulator,
     ego_pose: PoseErrorAccumulator,
     autoencoder: ImageQualityAccumulator,
@@ -382,6 +390,7 @@ struct Evaluator<'a> {
     ego_mlp: &'a EgoMlp,
     plan_sampling: Sampling,
     frame_sampling: Sampling,
+    render: FrameRender,
     pictures: Option<PathBuf>,
 }
 
@@ -439,7 +448,8 @@ impl Evaluator<'_> {
         // The next frames, as `predict` gives them at the camera's size (the rollout's plan,
         // sampled with the model's default steps, is not scored; the one above is).
         let horizon = scores.rollout.len();
-        let request = PredictRequest::new(history, horizon, self.frame_sampling)?;
+        let request =
+            PredictRequest::new(history, horizon, self.frame_sampling)?.rendered(self.render);
         let predicted = pipeline.predict_encoded(&encoded, &request)?;
         let first = predicted
             .frames
@@ -557,6 +567,7 @@ impl Scores {
             points: self.points.mean(),
             next_frame: NextFrameReport {
                 resolution: [self.camera.0, self.camera.1],
+                render: self.render.name(),
                 quality: self.rollout[0].predicted.mean(),
                 copy_last: self.rollout[0].copy_last.mean(),
                 reconstruction_psnr: self.recon_psnr.mean(),
@@ -672,6 +683,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         ego_mlp: &ego_mlp,
         plan_sampling: Sampling::new(opts.trajectory_steps, opts.sampling_seed)?,
         frame_sampling: Sampling::new(opts.frame_steps, opts.sampling_seed)?,
+        render: opts.render,
         pictures: opts.pictures.clone(),
     };
     if let Some(dir) = &opts.pictures {
@@ -685,6 +697,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
     }
     let mut scores = Scores {
         rollout: (0..opts.horizon).map(|_| StepScores::default()).collect(),
+        render: opts.render,
         ..Scores::default()
     };
     let total = seeds.end - seeds.start;

@@ -20,6 +20,7 @@ pub mod input;
 pub mod metrics;
 pub mod pipeline;
 pub mod push;
+pub mod reproject;
 pub mod request;
 pub mod resample;
 mod scheduler;

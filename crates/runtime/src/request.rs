@@ -4,6 +4,8 @@
 //! format to a [`RawRequest`]; every check and every limit lives here, so the transports cannot
 //! drift apart, and the pipeline takes only what passed.
 
+use std::sync::Arc;
+
 use image::RgbImage;
 
 use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus};
@@ -43,7 +45,7 @@ impl TaskKind {
         match self {
             TaskKind::Plan => &["steps", "seed"],
             TaskKind::Reconstruct => &[],
-            TaskKind::Predict => &["horizon", "steps", "seed"],
+            TaskKind::Predict => &["horizon", "steps", "seed", "render"],
             TaskKind::SessionFrame => &["steps", "seed", "include"],
         }
     }
@@ -120,6 +122,8 @@ pub struct RawOptions {
     pub seed: Option<RawNumber>,
     /// What a session frame's answer adds (`depth` or `points`).
     pub include: Option<String>,
+    /// How a predict draws its frames (`reprojected` or `decoded`, [`FrameRender`]).
+    pub render: Option<String>,
 }
 
 /// One history frame as a transport carried it.
@@ -156,6 +160,9 @@ pub struct RawRequest {
 #[derive(Clone, Debug)]
 pub struct History {
     frames: Vec<ModelFrame>,
+    /// The newest frame as it arrived, kept where a predict draws its frames from it
+    /// ([`FrameRender::Reprojected`]): the one frame a request holds at its full size.
+    last_image: Option<Arc<RgbImage>>,
     ego: Vec<EgoStatus>,
     command: DrivingCommand,
     /// [`ModelLimits::max_answer_pixels`] of the limits it was checked against.
@@ -179,7 +186,21 @@ impl History {
                 Ok(model_frame(image, limits))
             })
             .collect::<Result<_, RequestError>>()?;
-        Self::new(frames, ego, command, limits)
+        let last = images.last().map(|image| Arc::new(image.clone()));
+        Ok(Self::new(frames, ego, command, limits)?.with_last_image(last))
+    }
+
+    /// This history keeping `image` as its newest frame at its full size (it must be the
+    /// image the newest frame was resized from).
+    fn with_last_image(mut self, image: Option<Arc<RgbImage>>) -> Self {
+        self.last_image = image;
+        self
+    }
+
+    /// The newest frame as it arrived, where the history kept it (every history built from
+    /// images, and a predict's).
+    pub fn last_image(&self) -> Option<&Arc<RgbImage>> {
+        self.last_image.as_ref()
     }
 
     /// The one check of a history, whatever built it (a transport, the CLI, the evaluator).
@@ -240,6 +261,7 @@ impl History {
         }
         Ok(Self {
             frames,
+            last_image: None,
             ego,
             command,
             max_answer_pixels: limits.max_answer_pixels,
@@ -357,9 +379,11 @@ pub struct PredictRequest {
     horizon: usize,
     /// Of the frame DiT; the plan uses the model's default steps and the same seed.
     pub sampling: Sampling,
+    pub render: FrameRender,
 }
 
 impl PredictRequest {
+    /// A predict whose frames are [`FrameRender::Reprojected`] (see [`PredictRequest::rendered`]).
     pub fn new(history: History, horizon: usize, sampling: Sampling) -> Result<Self, RequestError> {
         in_range("horizon", horizon as u64, MAX_HORIZON)?;
         history.answer_size_for(horizon)?;
@@ -367,7 +391,14 @@ impl PredictRequest {
             history,
             horizon,
             sampling,
+            render: FrameRender::default(),
         })
+    }
+
+    /// This predict drawing its frames as `render` says.
+    pub fn rendered(mut self, render: FrameRender) -> Self {
+        self.render = render;
+        self
     }
 
     pub fn horizon(&self) -> usize {
@@ -432,7 +463,7 @@ impl TaskInput for PredictRequest {
     const KIND: TaskKind = TaskKind::Predict;
     fn from_parts(history: History, options: &Options) -> Result<Self, RequestError> {
         let sampling = Sampling::new(options.steps, options.seed)?;
-        PredictRequest::new(history, options.horizon, sampling)
+        Ok(PredictRequest::new(history, options.horizon, sampling)?.rendered(options.render))
     }
     fn history(&self) -> &History {
         &self.history
@@ -448,8 +479,9 @@ pub fn validate<T: TaskInput>(raw: RawRequest, limits: &ModelLimits) -> Result<T
     let ego = parse_ego(raw.ego)?;
     check_session_frame(T::KIND, raw.frames.len())?;
     check_frame_count(raw.frames.len(), limits)?;
-    let frames = decode_frames(raw.frames, limits)?;
-    let history = History::new(frames, ego, command, limits)?;
+    let keep_last = T::KIND == TaskKind::Predict && options.render == FrameRender::Reprojected;
+    let (frames, last_image) = decode_frames(raw.frames, limits, keep_last)?;
+    let history = History::new(frames, ego, command, limits)?.with_last_image(last_image);
     T::from_parts(history, &options)
 }
 
@@ -506,29 +538,36 @@ fn model_frame(image: &RgbImage, limits: &ModelLimits) -> ModelFrame {
 }
 
 /// Decodes and resizes the frames one at a time, each full-size image dropped as soon as it is
-/// resized: a request then holds model-size frames, and at most one frame at its full size.
+/// resized, except the newest where `keep_last` asks for it: a request then holds model-size
+/// frames, and at most one frame at its full size (two while the newest is decoded).
 fn decode_frames(
     frames: Vec<RawFrame>,
     limits: &ModelLimits,
-) -> Result<Vec<ModelFrame>, RequestError> {
-    frames
-        .into_iter()
-        .map(|f| match f {
+    keep_last: bool,
+) -> Result<(Vec<ModelFrame>, Option<Arc<RgbImage>>), RequestError> {
+    let n = frames.len();
+    let mut last = None;
+    let mut resized = Vec::with_capacity(n);
+    for (i, f) in frames.into_iter().enumerate() {
+        let image = match f {
             RawFrame::Encoded { name, bytes } => {
                 let malformed =
                     |e: unidwm_core::Error| RequestError::malformed("frame", e.to_string());
                 let size = image_size(&bytes, &name).map_err(malformed)?;
                 check_frame_size(&name, size, limits.max_image_pixels)?;
-                let image = decode_image(&bytes, &name).map_err(malformed)?;
-                drop(bytes);
-                Ok(model_frame(&image, limits))
+                decode_image(&bytes, &name).map_err(malformed)?
             }
             RawFrame::Decoded(image) => {
                 check_frame_size("frame", image.dimensions(), limits.max_image_pixels)?;
-                Ok(model_frame(&image, limits))
+                image
             }
-        })
-        .collect()
+        };
+        resized.push(model_frame(&image, limits));
+        if keep_last && i + 1 == n {
+            last = Some(Arc::new(image));
+        }
+    }
+    Ok((resized, last))
 }
 
 /// The checked options of a task (defaults filled in).
@@ -537,6 +576,7 @@ pub struct Options {
     steps: Option<usize>,
     seed: u64,
     include: Include,
+    render: FrameRender,
 }
 
 impl Options {
@@ -546,6 +586,7 @@ impl Options {
             ("steps", raw.steps.is_some()),
             ("seed", raw.seed.is_some()),
             ("include", raw.include.is_some()),
+            ("render", raw.render.is_some()),
         ];
         if let Some((name, _)) = given
             .iter()
@@ -577,11 +618,13 @@ impl Options {
             None => 0,
         };
         let include = Include::parse(raw.include.as_deref().unwrap_or(""))?;
+        let render = FrameRender::parse(raw.render.as_deref().unwrap_or(""))?;
         Ok(Self {
             horizon,
             steps,
             seed,
             include,
+            render,
         })
     }
 }
@@ -605,6 +648,39 @@ impl Include {
                 "include",
                 format!("include: `{}` is not depth or points", quote(text)),
             )),
+        }
+    }
+}
+
+/// How a predict draws its frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum FrameRender {
+    /// The newest camera frame carried to each predicted frame's pose through its predicted
+    /// depth, the decoded frame only where the camera did not see
+    /// ([`crate::reproject`]); the decoded frame for a model without a camera.
+    #[default]
+    Reprojected,
+    /// The RGB decoder's frame at the model's working size, resampled to the camera's.
+    Decoded,
+}
+
+impl FrameRender {
+    pub fn parse(text: &str) -> Result<Self, RequestError> {
+        match text.trim().to_ascii_lowercase().as_str() {
+            "" | "reprojected" => Ok(FrameRender::Reprojected),
+            "decoded" => Ok(FrameRender::Decoded),
+            _ => Err(RequestError::malformed(
+                "render",
+                format!("render: `{}` is not reprojected or decoded", quote(text)),
+            )),
+        }
+    }
+
+    /// As the option names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameRender::Reprojected => "reprojected",
+            FrameRender::Decoded => "decoded",
         }
     }
 }

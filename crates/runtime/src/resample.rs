@@ -90,6 +90,11 @@ impl RgbFrame {
 }
 
 impl FrameGeometry {
+    /// The depth map at `size` ([`bilinear`]).
+    pub fn depth_at(&self, size: (usize, usize)) -> Vec<f32> {
+        bilinear(&self.depth, (self.height, self.width), 1, size)
+    }
+
     /// These maps at `(height, width)` ([`bilinear`]).
     pub fn resampled(self, size: (usize, usize)) -> Self {
         let from = (self.height, self.width);

@@ -552,8 +552,12 @@ fn decode_step(pipeline: &Pipeline, mut active: Active) -> Outcome {
     let Stage::PredictDecode(d) = std::mem::replace(&mut active.stage, Stage::Encode) else {
         unreachable!("checked above")
     };
+    let Work::Predict(request, _) = &active.job.work else {
+        unreachable!("decode steps run on predicts")
+    };
+    let render = request.render;
     let result: Result<PredictResponse, RuntimeError> =
-        guarded(|| pipeline.predicted(&d.encoded, d.trajectory, &d.latents, d.decoded));
+        guarded(|| pipeline.predicted(&d.encoded, render, d.trajectory, &d.latents, d.decoded));
     finish(active, |work| match work {
         Work::Predict(_, tx) => Some((result, tx)),
         _ => None,

@@ -230,9 +230,10 @@ class _Calls:
         return Call("POST", "/v1/reconstruct", _npz, {"format": "npz"}, files, data)
 
     @staticmethod
-    def predict(frames, horizon=1, steps=None, seed=None, ego=None, command=None) -> Call:
+    def predict(frames, horizon=1, steps=None, seed=None, ego=None, command=None,
+                render=None) -> Call:
         files, data = _form(encode_frames(frames), ego_json(ego), command)
-        params = _options(horizon=horizon, steps=steps, seed=seed)
+        params = _options(horizon=horizon, steps=steps, seed=seed, render=render)
         return Call("POST", "/v1/predict", _prediction, params, files, data)
 
     @staticmethod
@@ -311,8 +312,10 @@ class Client(_ClosedOnExit):
         return self._run(_Calls.reconstruct(frames, ego, command))
 
     def predict(self, frames, horizon=1, steps=None, seed=None, ego=None,
-                command=None) -> Prediction:
-        return self._run(_Calls.predict(frames, horizon, steps, seed, ego, command))
+                command=None, render=None) -> Prediction:
+        """The next `horizon` frames and the plan. `render="decoded"` asks for the RGB
+        decoder's frames instead of the newest frame drawn at each predicted pose."""
+        return self._run(_Calls.predict(frames, horizon, steps, seed, ego, command, render))
 
     def health(self) -> Dict[str, bool]:
         return _health(self._http.get("/health/live"), self._http.get("/health/ready"))
@@ -434,8 +437,9 @@ class AsyncClient:
         return await self._run(_Calls.reconstruct(frames, ego, command))
 
     async def predict(self, frames, horizon=1, steps=None, seed=None, ego=None,
-                      command=None) -> Prediction:
-        return await self._run(_Calls.predict(frames, horizon, steps, seed, ego, command))
+                      command=None, render=None) -> Prediction:
+        return await self._run(_Calls.predict(frames, horizon, steps, seed, ego, command,
+                                              render))
 
     async def health(self) -> Dict[str, bool]:
         return _health(await self._http.get("/health/live"),

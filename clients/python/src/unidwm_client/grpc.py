@@ -134,9 +134,10 @@ class GrpcClient(_ClosedOnExit):
         return out
 
     def predict(self, frames, horizon=1, steps=None, seed=None, ego=None,
-                command=None) -> Prediction:
+                command=None, render=None) -> Prediction:
         r = self._unary("Predict", pb.PredictRequest(input=_input(frames, ego, command, seed),
-                                                     horizon=horizon, steps=steps or 0),
+                                                     horizon=horizon, steps=steps or 0,
+                                                     render=render or ""),
                         pb.PredictResponse)
         return Prediction(
             frames=np.stack([decode_png(f.png) for f in r.frames]),

@@ -84,6 +84,42 @@ fn a_plan_takes_steps_and_seed_and_predict_a_horizon() {
     assert_eq!(p.horizon(), 2);
 }
 
+/// A predict draws its frames from its newest frame unless it asks for `decoded`; only then
+/// does the request keep that frame at its full size, and no other task keeps one.
+#[test]
+fn a_predict_keeps_its_newest_frame_to_draw_from_unless_it_renders_decoded() {
+    let newest = RgbImage::from_pixel(8, 4, image::Rgb([9, 8, 7]));
+    let two = || raw(vec![frame(8, 4), RawFrame::Decoded(newest.clone())]);
+    let p: PredictRequest = validate(two(), &LIMITS).unwrap();
+    assert_eq!(p.render, FrameRender::Reprojected);
+    assert_eq!(p.history.last_image().map(|i| &**i), Some(&newest));
+    for name in ["decoded", " Decoded "] {
+        let mut r = two();
+        r.options.render = Some(name.into());
+        let p: PredictRequest = validate(r, &LIMITS).unwrap();
+        assert_eq!(p.render, FrameRender::Decoded, "{name}");
+        assert!(p.history.last_image().is_none(), "{name}");
+    }
+    let plan: PlanRequest = validate(two(), &LIMITS).unwrap();
+    assert!(plan.history.last_image().is_none());
+    let mut r = two();
+    r.options.render = Some("sharp".into());
+    let e = validate::<PredictRequest>(r, &LIMITS).unwrap_err();
+    assert_eq!(
+        (e.field.as_str(), e.refusal),
+        ("render", Refusal::Malformed)
+    );
+    assert!(
+        e.message.contains("`sharp` is not reprojected or decoded"),
+        "{e}"
+    );
+    let mut r = two();
+    r.options.render = Some("decoded".into());
+    let e = validate::<PlanRequest>(r, &LIMITS).unwrap_err();
+    assert_eq!(e.field, "render");
+    assert!(e.message.contains("plan takes no `render` option"), "{e}");
+}
+
 #[test]
 fn each_problem_names_its_field_and_refusal() {
     let check = |task, r: RawRequest, field: &str, refusal| {
