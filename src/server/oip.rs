@@ -3,7 +3,7 @@
 //!
 //! Inputs: `FRAMES` UINT8 `[B, n, H, W, 3]` (any H, W; resized), optional `EGO` FP32 `[B, 4]`
 //! or `[B, n, 4]` (vx, vy, ax, ay), optional `COMMAND` BYTES `[B]` or `[1]`. Parameters: `task`
-//! (plan | reconstruct | predict, default plan), `horizon`, `steps`, `seed`.
+//! (plan | reconstruct | predict, default plan), `horizon`, `steps`, `seed`, `render`.
 
 use std::collections::HashMap;
 

@@ -3,8 +3,9 @@
 //! - [`request`]: the request contract, one validated request type per task, built by one
 //!   function from a transport-neutral raw request; [`input`] validates off the async threads.
 //! - [`pipeline`]: the stages of a plan, a reconstruction and a prediction over a loaded world
-//!   model; [`resample`]: its maps at the camera's size; [`export`]: the encodings of its
-//!   answers (PNG, PLY, raw tensors).
+//!   model; [`resample`]: its maps at the camera's size; [`reproject`]: predicted frames
+//!   drawn from the newest camera frame; [`export`]: the encodings of its answers (PNG, PLY,
+//!   raw tensors).
 //! - [`engine`]: admission by cost, the bounded queue and the worker that owns the pipeline;
 //!   [`scheduler`]: the requests in flight, advanced one stage at a time with the same stage of
 //!   different requests batched; [`work`]: the unit they hand around; [`sessions`] and
