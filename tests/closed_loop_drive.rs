@@ -187,13 +187,85 @@ fn a_baseline_drives_a_full_episode() {
     let steps = e["steps"].as_array().unwrap().len();
     let poses = e["poses"].as_array().unwrap().len();
     assert_eq!(poses, steps.min(40) * 10 + 1, "end {}", e["end"]);
+    assert!(e["collision"].is_null(), "ended {}", e["end"]);
+}
+
+/// Constant velocity never brakes: on this seed it runs into a car stopped in its lane, and
+/// the episode says what it hit, where and how fast.
+#[test]
+fn an_episode_ended_by_a_collision_says_what_was_hit() {
+    let dir = tempfile::tempdir().unwrap();
+    let seed = (CLOSED_LOOP_DEV_SEEDS.start + 6).to_string();
+    let out = dir.path().join("cv");
+    let run = drive(&[
+        "--seed",
+        &seed,
+        "--planner",
+        "constant-velocity",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let e = episode(&out);
+    assert_eq!(e["end"], "at_fault_collision");
+    let c = &e["collision"];
+    assert_eq!(c["kind"], "stopped_ahead", "{c}");
+    assert_eq!(c["other_speed"], 0.0, "{c}");
+    let ahead = c["relative_position"][0].as_f64().unwrap();
+    assert!(ahead > 0.0 && ahead < 8.0, "{c}");
+    assert!(c["ego_speed"].as_f64().unwrap() > 1.0, "{c}");
+    let t = c["t"].as_f64().unwrap();
+    assert!((t - e["duration_s"].as_f64().unwrap()).abs() <= 0.5, "{c}");
+}
+
+/// `--imagine`: after the first real frame the model plans on frames it imagines, and each
+/// imagined step is scored against the sim's render of the same state.
+#[test]
+fn the_model_drives_on_frames_it_imagines() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("imagine");
+    let (seed, steps) = (
+        (CLOSED_LOOP_DEV_SEEDS.start + 3).to_string(),
+        STEPS.to_string(),
+    );
+    let run = drive(&[
+        "--seed",
+        &seed,
+        "--steps",
+        &steps,
+        "--imagine",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let e = episode(&out);
+    assert_eq!(e["planner"], "model (imagining)");
+    let planned = e["steps"].as_array().unwrap().len();
+    let imagined = e["imagination"]["steps"].as_array().unwrap();
+    assert_eq!(imagined.len(), planned - 1, "every plan after t = 0");
+    for s in imagined {
+        let psnr = s["psnr_db"].as_f64().unwrap();
+        let apart = s["plan_divergence_m"].as_f64().unwrap();
+        assert!(psnr > 8.0 && psnr < 60.0, "{s}");
+        assert!(apart.is_finite() && apart >= 0.0, "{s}");
+    }
+    let pair = image::open(out.join("imagined-01.png")).unwrap();
+    assert_eq!(
+        (pair.width(), pair.height()),
+        (224, 256),
+        "imagined above real"
+    );
+    assert!(!e["imagination"]["per_second"]
+        .as_array()
+        .unwrap()
+        .is_empty());
 }
 
 #[test]
 fn bad_flags_fail_with_one_clear_line() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().to_str().unwrap();
-    let cases: [(&[&str], &[&str]); 4] = [
+    let cases: [(&[&str], &[&str]); 5] = [
         (
             &["--seed", "1", "--planner", "pid", "--out", out],
             &["--planner pid", "constant-velocity"],
@@ -226,6 +298,18 @@ fn bad_flags_fail_with_one_clear_line() {
             ],
             &["--server https://127.0.0.1:1", "grpc://HOST:PORT"],
         ),
+        (
+            &[
+                "--seed",
+                "1",
+                "--planner",
+                "ego-mlp",
+                "--imagine",
+                "--out",
+                out,
+            ],
+            &["--imagine", "only the model"],
+        ),
     ];
     for (args, needles) in cases {
         common::assert_clean_failure(&drive(args), needles);
@@ -253,9 +337,21 @@ fn eval_closed_loop_prints_a_row_per_planner() {
         "--planners",
         "constant-velocity,reference",
     ]);
-    assert_eq!(run.code, Some(0), "{}", run.stderr);
-    let rows: Vec<&str> = run.stdout.lines().filter(|l| l.starts_with("| ")).collect();
+    assert_eq!(run.code, Some(0), "{}", run.stdout);
+    let (scores, collisions) = run
+        .stdout
+        .split_once("At-fault collisions by what was hit")
+        .expect("a table of collisions by kind");
+    let rows: Vec<&str> = scores.lines().filter(|l| l.starts_with("| ")).collect();
     assert_eq!(rows.len(), 3, "{}", run.stdout);
+    let by_kind: Vec<&str> = collisions.lines().filter(|l| l.starts_with("| ")).collect();
+    assert_eq!(by_kind.len(), 3, "{collisions}");
+    assert!(by_kind[0].contains("stopped ahead") && by_kind[0].contains("oncoming"));
+    assert!(
+        by_kind[2].starts_with("| reference | 0% |"),
+        "{}",
+        by_kind[2]
+    );
     assert!(rows[0].contains("composite") && rows[0].contains("open-loop PDMS"));
     assert!(
         rows[1].starts_with("| constant-velocity | 2 |"),

@@ -10,7 +10,8 @@ use std::time::Instant;
 use super::drive_planners::{PlannerKind, PlannerSet, PlannerSetup};
 use unidwm::{Error, Result};
 use unidwm_eval::closed_loop::{
-    markdown_table, run_episode, ClosedLoopAccumulator, ClosedLoopRow, EpisodeOptions,
+    collision_table, markdown_table, run_episode, ClosedLoopAccumulator, ClosedLoopRow,
+    EpisodeOptions,
 };
 use unidwm_sim::{Episode, CLOSED_LOOP_DEV_SEEDS, CLOSED_LOOP_TEST_SEEDS};
 
@@ -82,6 +83,8 @@ pub fn run(run: ClosedLoopRun<'_>) -> Result<()> {
         run.seeds.start, run.seeds.end, opts.steps
     );
     print!("{}", markdown_table(&rows));
+    println!("\nAt-fault collisions by what was hit (shares of the episodes):\n");
+    print!("{}", collision_table(&rows));
     if let Some(path) = run.json {
         let json = serde_json::json!({"seeds": [run.seeds.start, run.seeds.end], "rows": rows});
         std::fs::write(path, json.to_string()).map_err(|e| Error::io(path, e))?;

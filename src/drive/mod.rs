@@ -7,6 +7,7 @@
 //! - [`http_planner`]: a running server, through `/v1/sessions` over HTTP.
 //! - [`grpc_planner`]: a running server, through one `Drive` stream over gRPC.
 //! - [`dagger`]: the model driving while a privileged teacher labels its states, for training.
+//! - [`imagine`]: the model driving on frames it imagines, the world model as the simulator.
 //!
 //! All push the same frame (the sim's render, losslessly: PNG over HTTP), the same ego status
 //! and command, and read the same plan, so the same seed gives the same episode either way.
@@ -14,11 +15,13 @@
 pub mod dagger;
 pub mod grpc_planner;
 pub mod http_planner;
+pub mod imagine;
 pub mod session_planner;
 
 pub use dagger::DaggerPlanner;
 pub use grpc_planner::GrpcPlanner;
 pub use http_planner::ServerPlanner;
+pub use imagine::{ImaginedStep, ImaginingPlanner};
 pub use session_planner::{InProcessModel, ModelPlanner, Waiter};
 
 use unidwm_core::domain::{EgoStatus, Pose};

@@ -39,7 +39,7 @@ pub(crate) const TTC_LOOKAHEAD: [usize; 4] = [0, 3, 6, 9];
 /// Below this ego speed (m/s) navsim skips the TTC check.
 const TTC_STOPPED_SPEED: f64 = 5e-3;
 /// At most this speed (m/s) an ego or a track counts as stopped in a collision.
-const STOPPED_SPEED: f64 = 5e-2;
+pub(crate) const STOPPED_SPEED: f64 = 5e-2;
 /// EP is 1 for everyone when no plan progresses more than this (m).
 const PROGRESS_THRESHOLD: f64 = 5.0;
 const WEIGHT_EP: f64 = 5.0;
@@ -345,7 +345,17 @@ impl Collisions {
     /// The worst at-fault collision at one state: 0 with a vehicle, 0.5 with a static object,
     /// None without one.
     pub(crate) fn check(&mut self, s: &State, a: &Area, tracks: &[Track]) -> Option<f64> {
-        let mut worst: Option<f64> = None;
+        self.worst_hit(s, a, tracks).map(|(score, _)| score)
+    }
+
+    /// [`Collisions::check`], with the object of that worst collision.
+    pub(crate) fn worst_hit<'t>(
+        &mut self,
+        s: &State,
+        a: &Area,
+        tracks: &'t [Track],
+    ) -> Option<(f64, &'t Track)> {
+        let mut worst: Option<(f64, &'t Track)> = None;
         for t in tracks {
             let corners = track_corners(t);
             if self.ignored.contains(&t.id) || !intersects(&a.corners, &corners) {
@@ -366,7 +376,9 @@ impl Collisions {
             };
             if at_fault {
                 let score = if t.vehicle { 0.0 } else { 0.5 };
-                worst = Some(worst.map_or(score, |w: f64| w.min(score)));
+                if worst.is_none_or(|(w, _)| score < w) {
+                    worst = Some((score, t));
+                }
             } else {
                 self.ignored.push(t.id);
             }

@@ -6,12 +6,14 @@
 //! at-fault collision or on leaving the drivable area.
 //!
 //! - [`runner`]: the loop and what it records ([`EpisodeRecord`]).
-//! - [`scores`]: the score of an episode, term by term ([`ClosedLoopScores`]).
+//! - [`scores`]: the score of an episode, term by term ([`ClosedLoopScores`]);
+//!   [`collision`]: what its at-fault collision was ([`CollisionRecord`]).
 //! - [`planners`]: constant velocity, the Ego-MLP and the privileged reference.
 //! - [`animation`]: the episode as an APNG (camera with the plan, bird's-eye view).
 //! - [`table`]: the means over episodes, per planner, beside the open-loop PDM score.
 
 pub mod animation;
+pub mod collision;
 pub mod planners;
 pub mod runner;
 pub mod scores;
@@ -24,13 +26,16 @@ use unidwm_core::error::Result;
 use unidwm_sim::EgoState;
 
 pub use animation::{animation_frame, write_animation};
+pub use collision::{CollisionKind, CollisionRecord};
 pub use planners::{ConstantVelocityPlanner, EgoMlpPlanner, ExpertPlanner, ReferencePlanner};
 pub use runner::{
     run_episode, EpisodeOptions, EpisodeRecord, EpisodeRun, StepRecord, PLAN_INTERVAL_S,
     PLAN_STEP_S,
 };
 pub use scores::{ClosedLoopScores, EpisodeEnd};
-pub use table::{markdown_table, open_loop_pdms, ClosedLoopAccumulator, ClosedLoopRow};
+pub use table::{
+    collision_table, markdown_table, open_loop_pdms, ClosedLoopAccumulator, ClosedLoopRow,
+};
 
 /// A plan: 8 rear-axle poses `(x, y, heading)` at 0.5 s in the ego frame of the frame it was
 /// planned at (x forward, y left).

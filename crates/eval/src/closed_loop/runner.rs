@@ -4,6 +4,7 @@
 
 use serde::Serialize;
 
+use super::collision::CollisionRecord;
 use super::scores::{score_episode, scored_state, ClosedLoopScores, EpisodeEnd, SafetyMonitor};
 use super::{Observation, Plan, Planner};
 use crate::footprints::ego_center;
@@ -73,6 +74,8 @@ pub struct EpisodeRecord {
     pub speeds: Vec<f64>,
     pub steps: Vec<StepRecord>,
     pub scores: ClosedLoopScores,
+    /// The at-fault collision that ended the episode, if one did.
+    pub collision: Option<CollisionRecord>,
 }
 
 fn check_plan(plan: &Plan, planner: &str) -> Result<()> {
@@ -254,6 +257,12 @@ impl<'a> EpisodeRun<'a> {
             speeds: self.cars.iter().map(|c| c.v).collect(),
             steps: self.steps.clone(),
             scores,
+            // The loop drives out the plan in progress after the end; a collision there did
+            // not end the episode.
+            collision: match self.end {
+                EpisodeEnd::AtFaultCollision => self.monitor.collision,
+                _ => None,
+            },
         })
     }
 }

@@ -40,6 +40,7 @@ use super::super::footprints::ego_center;
 use super::super::pdm::TTC_LOOKAHEAD;
 use super::super::pdm::{area, time_to_collision, Collisions, Scene};
 use super::super::states::{State, INTERVAL_S};
+use super::collision::CollisionRecord;
 use unidwm_core::error::Result;
 use unidwm_sim::{CarState, Episode, Track, SIM_CAR};
 
@@ -124,6 +125,8 @@ pub(crate) struct SafetyMonitor {
     collisions: Collisions,
     /// Time and NC score of the first at-fault collision.
     pub at_fault: Option<(f64, f64)>,
+    /// What that collision was.
+    pub collision: Option<CollisionRecord>,
     pub off_road_at: Option<f64>,
 }
 
@@ -133,6 +136,7 @@ impl SafetyMonitor {
         Self {
             collisions: Collisions::new(initial),
             at_fault: None,
+            collision: None,
             off_road_at: None,
         }
     }
@@ -140,8 +144,11 @@ impl SafetyMonitor {
     /// Checks the state at time `t`; the end it brings, if any.
     pub fn check(&mut self, episode: &Episode, t: f64, state: &State) -> Option<EpisodeEnd> {
         let a = area(episode, state.pose);
-        if let Some(score) = self.collisions.check(state, &a, &episode.tracks(t)) {
+        let tracks = episode.tracks(t);
+        if let Some((score, other)) = self.collisions.worst_hit(state, &a, &tracks) {
             self.at_fault.get_or_insert((t, score));
+            self.collision
+                .get_or_insert_with(|| CollisionRecord::new(t, state, other, a.multiple_lanes));
             return Some(EpisodeEnd::AtFaultCollision);
         }
         if a.off_road {

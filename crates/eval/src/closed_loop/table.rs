@@ -3,9 +3,11 @@
 //! score of the same planner's first plan (at t = 0 the planner has seen exactly the seed's
 //! open-loop history, so that plan is the seed's open-loop plan, scored as `unidwm eval` does).
 
+use std::collections::BTreeMap;
+
 use serde::Serialize;
 
-use super::{EpisodeEnd, EpisodeRecord, PLAN_INTERVAL_S};
+use super::{CollisionKind, EpisodeEnd, EpisodeRecord, PLAN_INTERVAL_S};
 use crate::pdm::score_plan;
 use unidwm_core::error::{Error, Result};
 use unidwm_sim::Truth;
@@ -29,6 +31,8 @@ pub struct ClosedLoopRow {
     pub off_road_rate: f64,
     /// The open-loop PDM score of the planner's first plan of each episode.
     pub open_loop_pdms: f64,
+    /// Episodes that ended on an at-fault collision, by its kind.
+    pub collisions_by_kind: BTreeMap<CollisionKind, usize>,
 }
 
 /// Sums of one planner's episodes.
@@ -37,6 +41,7 @@ pub struct ClosedLoopAccumulator {
     planner: String,
     sums: [f64; 12],
     episodes: usize,
+    collisions: BTreeMap<CollisionKind, usize>,
 }
 
 impl ClosedLoopAccumulator {
@@ -73,6 +78,9 @@ impl ClosedLoopAccumulator {
         for (sum, v) in self.sums.iter_mut().zip(values) {
             *sum += v;
         }
+        if let Some(c) = &record.collision {
+            *self.collisions.entry(c.kind).or_default() += 1;
+        }
         self.episodes += 1;
         Ok(())
     }
@@ -94,6 +102,7 @@ impl ClosedLoopAccumulator {
             collision_rate: m(9),
             off_road_rate: m(10),
             open_loop_pdms: m(11),
+            collisions_by_kind: self.collisions.clone(),
         }
     }
 }
@@ -136,6 +145,30 @@ pub fn markdown_table(rows: &[ClosedLoopRow]) -> String {
             100.0 * r.off_road_rate,
             r.open_loop_pdms
         ));
+    }
+    out
+}
+
+/// The at-fault collisions of each row by kind ([`CollisionKind`]), as shares of its episodes,
+/// as a Markdown table.
+pub fn collision_table(rows: &[ClosedLoopRow]) -> String {
+    let mut out = String::from("| planner | collisions |");
+    for kind in CollisionKind::ALL {
+        out.push_str(&format!(" {} |", kind.name()));
+    }
+    out.push_str(&format!(
+        "\n|---|---|{}\n",
+        "---|".repeat(CollisionKind::ALL.len())
+    ));
+    for r in rows {
+        let share = |n: usize| 100.0 * n as f64 / r.episodes.max(1) as f64;
+        let total: usize = r.collisions_by_kind.values().sum();
+        out.push_str(&format!("| {} | {:.0}% |", r.planner, share(total)));
+        for kind in CollisionKind::ALL {
+            let n = r.collisions_by_kind.get(&kind).copied().unwrap_or(0);
+            out.push_str(&format!(" {:.0}% |", share(n)));
+        }
+        out.push('\n');
     }
     out
 }
