@@ -11,7 +11,7 @@ use super::drive_planners::{parse_planners, PlannerSetup};
 use crate::{parse_size, Size};
 use unidwm::embedded::load_model;
 use unidwm::{Error, Result};
-use unidwm_eval::{self as eval, EvalOptions, EGO_MLP_STEPS};
+use unidwm_eval::{self as eval, EgoStatusInput, EvalOptions, EGO_MLP_STEPS};
 use unidwm_kernels::precision::Compute;
 use unidwm_models::static_encoder::StaticEncoder;
 use unidwm_models::world_model::StaticEncoderArch;
@@ -42,6 +42,11 @@ pub struct EvalArgs {
     /// predicted pose through the predicted depth) or `decoded` (the RGB decoder's frame).
     #[arg(long, default_value = "reprojected", value_parser = parse_render)]
     render: FrameRender,
+    /// The ego status the model is given: `recorded`, or `steady` (a probe: every history
+    /// frame at the current velocity with no acceleration, so the plan's braking and turning
+    /// must come from the frames). The baselines read the recorded status either way.
+    #[arg(long, default_value = "recorded", value_parser = parse_ego_status)]
+    ego_status: EgoStatusInput,
     /// Sampling temperature of the frame DiT (default: the model's).
     #[arg(long)]
     frame_temperature: Option<f32>,
@@ -158,6 +163,7 @@ pub fn run(args: EvalArgs, compute: Compute) -> Result<()> {
         sampling_seed: args.seed,
         horizon: args.horizon,
         render: args.render,
+        ego_status: args.ego_status,
         ego_mlp_steps: args.ego_mlp_steps,
         ego_mlp_train_seeds,
         allow_train_seeds: args.allow_train_seeds,
@@ -213,4 +219,9 @@ pub fn run_autoencoder(args: EvalAutoencoderArgs, compute: Compute) -> Result<()
 /// `--render`, as a predict request's `render` option reads it.
 fn parse_render(text: &str) -> Result<FrameRender, String> {
     FrameRender::parse(text).map_err(|e| e.to_string())
+}
+
+/// `--ego-status`.
+fn parse_ego_status(text: &str) -> Result<EgoStatusInput, String> {
+    EgoStatusInput::parse(text).map_err(|e| e.to_string())
 }

@@ -67,6 +67,8 @@ pub struct EvalOptions {
     pub horizon: usize,
     /// How the predicts draw their frames.
     pub render: FrameRender,
+    /// The ego status the model is given (the baselines always read the recorded one).
+    pub ego_status: EgoStatusInput,
     /// Training data and steps of the Ego-MLP baseline.
     pub ego_mlp_train_seeds: Range<u64>,
     pub ego_mlp_steps: usize,
@@ -86,6 +88,7 @@ impl Default for EvalOptions {
             sampling_seed: 0,
             horizon: 1,
             render: FrameRender::default(),
+            ego_status: EgoStatusInput::default(),
             ego_mlp_train_seeds: EGO_MLP_TRAIN_SEEDS,
             ego_mlp_steps: EGO_MLP_STEPS,
             allow_train_seeds: false,
@@ -103,6 +106,8 @@ pub struct PlanningBaselines {
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PlanningReport {
+    /// The ego status the model was given: `recorded` or `steady` ([`EgoStatusInput`]).
+    pub ego_status: &'static str,
     /// Mean over sequences of the mean (ADE) / final (FDE) (x, y) error over 4 s, metres.
     pub ade: f32,
     pub fde: f32,
@@ -349,14 +354,71 @@ struct Scores {
     /// `(height, width)` of the camera frames, once one was scored.
     camera: (usize, usize),
     render: FrameRender,
+    ego_input: EgoStatusInput,
     recon_psnr: PsnrAccumulator,
     ego_pose: PoseErrorAccumulator,
     autoencoder: ImageQualityAccumulator,
 }
 
+/// The ego status a sequence is evaluated with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum EgoStatusInput {
+    /// As recorded, frame by frame.
+    #[default]
+    Recorded,
+    /// A probe of what the planner reads: every frame given the current frame's velocity and
+    /// no acceleration, as if the car had driven steadily through the history. A planner that
+    /// reads its braking and turning from the camera plans as before; one that extrapolates
+    /// the recorded status does not.
+    Steady,
+}
+
+impl EgoStatusInput {
+    pub fn parse(text: &str) -> Result<Self> {
+        match text {
+            "recorded" => Ok(Self::Recorded),
+            "steady" => Ok(Self::Steady),
+            _ => Err(Error::invalid(format!(
+                "--ego-status {text}: expected recorded or steady"
+            ))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Recorded => "recorded",
+            Self::Steady => "steady",
+        }
+    }
+
+    /// `ego` (oldest first) as this input gives it.
+    fn applied(self, ego: Vec<EgoStatus>) -> Vec<EgoStatus> {
+        match (self, ego.last()) {
+            (Self::Steady, Some(current)) => {
+                let steady = EgoStatus {
+                    velocity: current.velocity,
+                    acceleration: [0.0, 0.0],
+                    command: None,
+                };
+                vec![steady; ego.len()]
+            }
+            _ => ego,
+        }
+    }
+}
+
 /// A sample's last `history_frames` frames with their ego status and command, as a client
 /// would send them (the frames at twice the input size, resized by the pipeline).
 pub fn served_history(sample: &sim::Sample, pipeline: &Pipeline) -> Result<History> {
+    served_history_with(sample, pipeline, EgoStatusInput::Recorded)
+}
+
+/// [`served_history`] with the ego status as `ego_input` gives it.
+fn served_history_with(
+    sample: &sim::Sample,
+    pipeline: &Pipeline,
+    ego_input: EgoStatusInput,
+) -> Result<History> {
     let seq = &sample.sequence;
     let n = seq.history.len();
     if n == 0 || n != seq.ego.len() || sample.images.len() < n {
@@ -378,7 +440,7 @@ pub fn served_history(sample: &sim::Sample, pipeline: &Pipeline) -> Result<Histo
         .collect();
     Ok(History::from_images(
         &sample.images[first..n],
-        EgoInput::PerFrame(ego),
+        EgoInput::PerFrame(ego_input.applied(ego)),
         seq.command,
         &pipeline.limits(),
     )?)
@@ -391,6 +453,7 @@ struct Evaluator<'a> {
     plan_sampling: Sampling,
     frame_sampling: Sampling,
     render: FrameRender,
+    ego_input: EgoStatusInput,
     pictures: Option<PathBuf>,
 }
 
@@ -409,7 +472,7 @@ impl Evaluator<'_> {
             stages.push((name, t.elapsed().as_secs_f64() - total));
         };
         let n = seq.history.len();
-        let history = served_history(&sample, pipeline)?;
+        let history = served_history_with(&sample, pipeline, self.ego_input)?;
         let encoded = pipeline.encode(&history)?;
         lap("encode");
 
@@ -551,6 +614,7 @@ impl Scores {
             seeds: [seeds.start, seeds.end],
             sequences: self.plan.count(),
             planning: PlanningReport {
+                ego_status: self.ego_input.name(),
                 ade: model.ade,
                 fde: model.fde,
                 pdm: model.pdm,
@@ -684,6 +748,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
         plan_sampling: Sampling::new(opts.trajectory_steps, opts.sampling_seed)?,
         frame_sampling: Sampling::new(opts.frame_steps, opts.sampling_seed)?,
         render: opts.render,
+        ego_input: opts.ego_status,
         pictures: opts.pictures.clone(),
     };
     if let Some(dir) = &opts.pictures {
@@ -698,6 +763,7 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
     let mut scores = Scores {
         rollout: (0..opts.horizon).map(|_| StepScores::default()).collect(),
         render: opts.render,
+        ego_input: opts.ego_status,
         ..Scores::default()
     };
     let total = seeds.end - seeds.start;
@@ -726,6 +792,26 @@ pub fn run(pipeline: &Pipeline, seeds: Range<u64>, opts: &EvalOptions) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_steady_probe_gives_every_frame_the_current_velocity_and_no_acceleration() {
+        let status = |v: f32, a: f32| EgoStatus {
+            velocity: [v, 0.1 * v],
+            acceleration: [a, -a],
+            command: None,
+        };
+        let recorded = vec![status(9.0, -2.0), status(8.0, -2.0), status(7.0, -1.5)];
+        assert_eq!(EgoStatusInput::Recorded.applied(recorded.clone()), recorded);
+        let steady = EgoStatusInput::Steady.applied(recorded);
+        assert_eq!(steady, vec![status(7.0, 0.0); 3]);
+        assert!(EgoStatusInput::Steady.applied(Vec::new()).is_empty());
+        assert_eq!(EgoStatusInput::parse("steady").unwrap().name(), "steady");
+        let e = EgoStatusInput::parse("flat").unwrap_err().to_string();
+        assert!(
+            e.contains("--ego-status flat") && e.contains("recorded or steady"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn seed_ranges_parse_or_explain() {
