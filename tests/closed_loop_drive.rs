@@ -168,10 +168,10 @@ async fn the_server_drives_an_episode_and_streams_each_plan_as_it_is_made() {
     }
 }
 
-#[test]
-fn a_baseline_drives_a_full_episode() {
+/// The full episode of constant velocity on the development seed `start + offset`.
+fn constant_velocity_episode(offset: u64) -> Value {
     let dir = tempfile::tempdir().unwrap();
-    let seed = (CLOSED_LOOP_DEV_SEEDS.start + 5).to_string();
+    let seed = (CLOSED_LOOP_DEV_SEEDS.start + offset).to_string();
     let out = dir.path().join("cv");
     let run = drive(&[
         "--seed",
@@ -182,7 +182,12 @@ fn a_baseline_drives_a_full_episode() {
         out.to_str().unwrap(),
     ]);
     assert_eq!(run.code, Some(0), "{}", run.stderr);
-    let e = episode(&out);
+    episode(&out)
+}
+
+#[test]
+fn a_baseline_drives_a_full_episode() {
+    let e = constant_velocity_episode(5);
     assert_eq!(e["planner"], "constant-velocity");
     let steps = e["steps"].as_array().unwrap().len();
     let poses = e["poses"].as_array().unwrap().len();
@@ -194,19 +199,7 @@ fn a_baseline_drives_a_full_episode() {
 /// the episode says what it hit, where and how fast.
 #[test]
 fn an_episode_ended_by_a_collision_says_what_was_hit() {
-    let dir = tempfile::tempdir().unwrap();
-    let seed = (CLOSED_LOOP_DEV_SEEDS.start + 6).to_string();
-    let out = dir.path().join("cv");
-    let run = drive(&[
-        "--seed",
-        &seed,
-        "--planner",
-        "constant-velocity",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert_eq!(run.code, Some(0), "{}", run.stderr);
-    let e = episode(&out);
+    let e = constant_velocity_episode(6);
     assert_eq!(e["end"], "at_fault_collision");
     let c = &e["collision"];
     assert_eq!(c["kind"], "stopped_ahead", "{c}");

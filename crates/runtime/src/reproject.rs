@@ -152,19 +152,24 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn at_the_same_pose_every_pixel_is_its_own() {
-        let (h, w) = (8, 12);
-        let last = pattern(h, w);
-        let r = Reprojection {
+    /// A reprojection from `last` (`h x w`) with no occlusion test.
+    fn plain(last: &[u8], h: usize, w: usize) -> Reprojection<'_> {
+        Reprojection {
             camera: &CAM,
             last: RgbPixels {
-                data: &last,
+                data: last,
                 height: h,
                 width: w,
             },
             last_depth: None,
-        };
+        }
+    }
+
+    #[test]
+    fn at_the_same_pose_every_pixel_is_its_own() {
+        let (h, w) = (8, 12);
+        let last = pattern(h, w);
+        let r = plain(&last, h, w);
         let depth: Vec<f32> = (0..h * w).map(|i| 2.0 + (i % 7) as f32).collect();
         let (out, carried) = r.draw(&depth, [0.0; 3], &vec![0; h * w * 3]);
         assert_eq!(carried, h * w);
@@ -177,15 +182,7 @@ mod tests {
         // the new frame at offset d from the centre shows the last frame's pixel at d / 2.
         let (h, w) = (16, 16);
         let last = pattern(h, w);
-        let r = Reprojection {
-            camera: &CAM,
-            last: RgbPixels {
-                data: &last,
-                height: h,
-                width: w,
-            },
-            last_depth: None,
-        };
+        let r = plain(&last, h, w);
         let (out, carried) = r.draw(&vec![5.0; h * w], [5.0, 0.0, 0.0], &vec![0; h * w * 3]);
         assert_eq!(
             carried,
@@ -211,15 +208,7 @@ mod tests {
         let last = pattern(h, w);
         let decoded = vec![7; h * w * 3];
         // Backing away 5 m from a wall 10 m off: the new frame's rim lies outside the last.
-        let r = Reprojection {
-            camera: &CAM,
-            last: RgbPixels {
-                data: &last,
-                height: h,
-                width: w,
-            },
-            last_depth: None,
-        };
+        let r = plain(&last, h, w);
         let (out, carried) = r.draw(&vec![15.0; h * w], [-5.0, 0.0, 0.0], &decoded);
         assert!(carried > 0 && carried < h * w, "{carried}");
         assert_eq!(
