@@ -3,7 +3,7 @@
 //! - [`request`]: the request contract, one validated request type per task, built by one
 //!   function from a transport-neutral raw request; [`input`] validates off the async threads.
 //! - [`pipeline`]: the stages of a plan, a reconstruction and a prediction over a loaded world
-//!   model; [`resample`]: its maps at the camera's size; [`reproject`]: predicted frames
+//!   model, answering the plain data of [`answer`]; [`resample`]: its maps at the camera's size; [`reproject`]: predicted frames
 //!   drawn from the newest camera frame; [`export`]: the encodings of its answers (PNG, PLY,
 //!   raw tensors).
 //! - [`engine`]: admission by cost, the bounded queue and the worker that owns the pipeline;
@@ -13,6 +13,7 @@
 //! - [`error`]: why a request failed and whose fault that is. Transports map it to their
 //!   statuses; nothing here names an HTTP or gRPC status.
 
+pub mod answer;
 pub mod engine;
 pub mod error;
 pub mod export;

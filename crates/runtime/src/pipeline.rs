@@ -8,13 +8,11 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use image::RgbImage;
-use serde::{Deserialize, Serialize};
 
-use crate::reproject::{Reprojection, RgbPixels};
+use crate::reproject::ReprojectionSource;
 use crate::request::{
     FrameRender, History, ModelLimits, PlanRequest, PredictRequest, ReconstructRequest, Sampling,
 };
-use unidwm_core::camera::CameraConfig;
 use unidwm_core::domain::{
     compose_poses, invert_pose, DrivingCommand, EgoStatus, Pose, COMMAND_DIM, EGO_STATUS_DIM,
     ORIGIN,
@@ -28,86 +26,10 @@ use unidwm_models::static_encoder::StaticEncoder;
 use unidwm_models::trajectory_dit::TrajectoryContext;
 use unidwm_models::world_model::{RgbDecoder, WorldModel, WorldModelConfig};
 
-/// `poses[i]` = `(x forward, y left, heading rad)` at `(i + 1) * interval_s` seconds, in the
-/// current ego frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Trajectory {
-    pub poses: Vec<Pose>,
-    pub interval_s: f32,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlanResponse {
-    pub trajectory: Trajectory,
-}
-
-/// Geometry of one frame at the model's input resolution, row-major.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FrameGeometry {
-    pub height: usize,
-    pub width: usize,
-    /// `[H * W]`, metres.
-    pub depth: Vec<f32>,
-    pub depth_conf: Vec<f32>,
-    /// `[H * W * 3]`, in the current (last history) frame's camera frame (OpenCV axes).
-    pub points: Vec<f32>,
-    pub points_conf: Vec<f32>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ReconstructResponse {
-    pub frames: Vec<FrameGeometry>,
-    /// `(x, y, heading)` per input frame, in the current ego frame.
-    pub ego_poses: Vec<Pose>,
-}
-
-/// An RGB image, row-major `[H * W * 3]` bytes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RgbFrame {
-    pub height: usize,
-    pub width: usize,
-    pub data: Vec<u8>,
-}
-
-impl RgbFrame {
-    pub fn of(image: &RgbImage) -> Self {
-        Self {
-            height: image.height() as usize,
-            width: image.width() as usize,
-            data: image.as_raw().clone(),
-        }
-    }
-
-    /// A black frame of `(height, width)`.
-    pub fn black((height, width): (usize, usize)) -> Self {
-        Self {
-            height,
-            width,
-            data: vec![0; height * width * 3],
-        }
-    }
-
-    pub fn to_image(&self) -> Option<RgbImage> {
-        RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PredictedFrame {
-    /// `[tokens, channels]`, the generated latent z (ego token last).
-    pub latent_shape: [usize; 2],
-    pub latent: Vec<f32>,
-    pub image: RgbFrame,
-    pub geometry: FrameGeometry,
-    /// The decoded ego pose of the frame, in the current ego frame.
-    pub ego_pose: Pose,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PredictResponse {
-    pub frames: Vec<PredictedFrame>,
-    pub trajectory: Trajectory,
-}
+pub use crate::answer::{
+    FrameGeometry, PlanResponse, PredictResponse, PredictedFrame, ReconstructResponse, RgbFrame,
+    Trajectory,
+};
 
 /// A history after the static and dynamic encoders.
 pub struct EncodedHistory {
@@ -828,32 +750,6 @@ impl Pipeline {
             poses.push(pose);
         }
         Ok(poses)
-    }
-}
-
-/// The newest camera frame and its depth, which a predict's reprojected frames are drawn from.
-struct ReprojectionSource {
-    camera: CameraConfig,
-    last: Arc<RgbImage>,
-    /// At the frame's size.
-    last_depth: Vec<f32>,
-}
-
-impl ReprojectionSource {
-    /// A frame of `depth` (at the frame's size) at ego `pose`, `decoded` where the newest
-    /// frame did not see ([`Reprojection::draw`]).
-    fn draw(&self, depth: &[f32], pose: Pose, decoded: RgbFrame) -> RgbFrame {
-        let reprojection = Reprojection {
-            camera: &self.camera,
-            last: RgbPixels {
-                data: self.last.as_raw(),
-                height: decoded.height,
-                width: decoded.width,
-            },
-            last_depth: Some(&self.last_depth),
-        };
-        let (data, _) = reprojection.draw(depth, pose, &decoded.data);
-        RgbFrame { data, ..decoded }
     }
 }
 

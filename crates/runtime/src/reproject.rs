@@ -7,6 +7,11 @@
 //! What the last frame cannot show (a pixel that falls outside it, behind it, or behind a
 //! nearer surface of the last frame's own depth) keeps the decoded frame's colour.
 
+use std::sync::Arc;
+
+use image::RgbImage;
+
+use crate::answer::RgbFrame;
 use unidwm_core::camera::{Camera, CameraConfig};
 use unidwm_core::domain::Pose;
 
@@ -126,6 +131,32 @@ impl Reprojection<'_> {
             }
         }
         Some(self.last.bicubic(x, y))
+    }
+}
+
+/// The newest camera frame and its depth, which a predict's reprojected frames are drawn from.
+pub struct ReprojectionSource {
+    pub camera: CameraConfig,
+    pub last: Arc<RgbImage>,
+    /// At the frame's size.
+    pub last_depth: Vec<f32>,
+}
+
+impl ReprojectionSource {
+    /// A frame of `depth` (at the frame's size) at ego `pose`, `decoded` where the newest
+    /// frame did not see ([`Reprojection::draw`]).
+    pub fn draw(&self, depth: &[f32], pose: Pose, decoded: RgbFrame) -> RgbFrame {
+        let reprojection = Reprojection {
+            camera: &self.camera,
+            last: RgbPixels {
+                data: self.last.as_raw(),
+                height: decoded.height,
+                width: decoded.width,
+            },
+            last_depth: Some(&self.last_depth),
+        };
+        let (data, _) = reprojection.draw(depth, pose, &decoded.data);
+        RgbFrame { data, ..decoded }
     }
 }
 

@@ -4,7 +4,7 @@
 
 use image::imageops::FilterType;
 
-use crate::pipeline::{FrameGeometry, RgbFrame};
+use crate::answer::{FrameGeometry, RgbFrame};
 
 /// Bilinear resampling of a row-major `[h, w, channels]` map to `[out_h, out_w, channels]`, pixel
 /// centres aligned (PyTorch's `interpolate(mode="bilinear", align_corners=False)` and OpenCV's
