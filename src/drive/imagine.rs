@@ -20,13 +20,12 @@ use image::RgbImage;
 use serde::Serialize;
 
 use super::{ego_status, observed_frame, InProcessModel, ModelPlanner, MODEL_PLANNER};
-use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus, Pose, ORIGIN};
+use unidwm_core::domain::{DrivingCommand, EgoInput, EgoStatus, Pose};
 use unidwm_core::error::{Error, Result};
 use unidwm_eval::closed_loop::{Observation, Plan, Planner};
 use unidwm_eval::metrics::psnr;
 use unidwm_runtime::pipeline::Pipeline;
-use unidwm_runtime::reproject::{Reprojection, RgbPixels};
-use unidwm_runtime::request::{FrameRender, History, PredictRequest, Sampling};
+use unidwm_runtime::request::{History, Sampling};
 
 /// One imagined step: the imagined frame against the sim's render of the same state, and the
 /// plan made on it against the plan made on the render.
@@ -85,7 +84,9 @@ impl<'a> ImaginingPlanner<'a> {
         &self.pairs
     }
 
-    /// The next frame of the window, imagined at `pose` (episode frame).
+    /// The next frame of the window, imagined at `pose` (episode frame): the frame DiT's next
+    /// latent, its decoded depth carrying the newest frame's pixels there
+    /// ([`Pipeline::reprojection_source`], as a reprojected predict draws its frames).
     fn imagine(&self, pose: [f64; 3], command: DrivingCommand) -> Result<RgbImage> {
         let newest_pose = self
             .newest_pose
@@ -97,42 +98,27 @@ impl<'a> ImaginingPlanner<'a> {
             command,
             &self.pipeline.limits(),
         )?;
+        let encoded = self.pipeline.encode(&history)?;
+        let source = self
+            .pipeline
+            .reprojection_source(&encoded)?
+            .ok_or_else(|| Error::internal("--imagine: nothing to draw the next frame from"))?;
         let sampling = Sampling::new(None, 0)?;
-        let request = PredictRequest::new(history, 1, sampling)?.rendered(FrameRender::Decoded);
-        let encoded = self.pipeline.encode(&request.history)?;
-        let predicted = self.pipeline.predict_encoded(&encoded, &request)?;
-        let next = predicted
-            .frames
+        let next = self
+            .pipeline
+            .rollout(&encoded.latent, &encoded.command, 1, &sampling)?;
+        let z = next
             .first()
-            .ok_or_else(|| Error::internal("--imagine: predict returned no frame"))?;
-        let newest = &frames[frames.len() - 1];
-        let size = (newest.height() as usize, newest.width() as usize);
-        let n = encoded.latent.dim(1)?;
-        let newest_depth = self
-            .pipeline
-            .geometry(&encoded.latent.narrow(1, n - 1, 1)?, &[ORIGIN])?
-            .remove(0)
-            .depth_at(size);
-        let camera = self
-            .pipeline
-            .config()
-            .camera
-            .ok_or_else(|| Error::internal("--imagine: the camera went missing"))?;
-        let reprojection = Reprojection {
-            camera: &camera,
-            last: RgbPixels {
-                data: newest.as_raw(),
-                height: size.0,
-                width: size.1,
-            },
-            last_depth: Some(&newest_depth),
-        };
-        let (data, _) = reprojection.draw(
-            &next.geometry.depth,
+            .ok_or_else(|| Error::internal("--imagine: the rollout made no frame"))?;
+        let (image, geometry) = self.pipeline.decode_generated(z)?;
+        let size = encoded.answer_size;
+        let drawn = source.draw(
+            &geometry.depth_at(size),
             relative_pose(newest_pose, pose),
-            &next.image.data,
+            image.resampled(size),
         );
-        RgbImage::from_raw(size.1 as u32, size.0 as u32, data)
+        drawn
+            .to_image()
             .ok_or_else(|| Error::internal("--imagine: the drawn frame has the wrong size"))
     }
 

@@ -706,7 +706,7 @@ impl Pipeline {
     /// What a reprojected frame of `enc` is drawn from: its newest frame as it arrived and
     /// that frame's own depth at the same size. `None` where the model has no camera or the
     /// history kept no frame at the answer's size: the decoded frames stand.
-    fn reprojection_source(&self, enc: &EncodedHistory) -> Result<Option<ReprojectionSource>> {
+    pub fn reprojection_source(&self, enc: &EncodedHistory) -> Result<Option<ReprojectionSource>> {
         let (Some(camera), Some(last)) = (self.config().camera, enc.last_image.clone()) else {
             return Ok(None);
         };
