@@ -65,9 +65,10 @@ fn content_hash() -> u64 {
     h
 }
 
-/// `$UNIDWM_CACHE_DIR`, else `$XDG_CACHE_HOME/unidwm`, else `~/.cache/unidwm`, else the system
-/// temporary directory.
-fn cache_root() -> PathBuf {
+/// Where unidwm keeps what it writes for itself (the embedded model's files, the kernel
+/// timings): `$UNIDWM_CACHE_DIR`, else `$XDG_CACHE_HOME/unidwm`, else `~/.cache/unidwm`, else
+/// the system temporary directory.
+pub fn cache_root() -> PathBuf {
     let var = |k: &str| {
         std::env::var_os(k)
             .filter(|v| !v.is_empty())

@@ -33,6 +33,12 @@ struct Cli {
     /// encode, train and sim, auto otherwise.
     #[arg(long, global = true, env = "UNIDWM_PRECISION", value_parser = parse_precision)]
     precision: Option<Precision>,
+    /// Where `auto` keeps the kernel timings it measured on this machine, so that later
+    /// processes make the same choice without timing again: a file, or `off`. Default:
+    /// `kernels.json` in the cache directory (`$UNIDWM_CACHE_DIR`, else
+    /// `$XDG_CACHE_HOME/unidwm`, else `~/.cache/unidwm`).
+    #[arg(long, global = true, env = "UNIDWM_KERNEL_CACHE")]
+    kernel_cache: Option<String>,
 }
 
 fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
@@ -246,7 +252,8 @@ fn run(cli: Cli) -> Result<()> {
             .unwrap_or_else(|| cli::kernels::shapes_of(None, None)),
         _ => cli::kernels::shapes_of(None, None),
     };
-    let kernels = cli::kernels::choose_logged(precision, &shapes)?;
+    let cache = cli::kernel_cache::KernelCache::from_flag(cli.kernel_cache.as_deref());
+    let kernels = cli::kernels::choose_logged(precision, &shapes, &cache)?;
     let compute = kernels.compute;
     match cli.command {
         Command::World(c) => cli::world::run(c, &kernels),

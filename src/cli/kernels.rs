@@ -1,13 +1,16 @@
 //! The compute path each command runs on: resolved once, from `--precision`, by
 //! [`unidwm_kernels::selection::choose`] on the GEMM shapes of the model the command will
-//! load, and passed down as a value.
+//! load (timed once per machine and cached: [`super::kernel_cache`]), and passed down as a
+//! value.
 
 use std::path::Path;
 
 use unidwm::embedded::model_config;
 use unidwm::{Error, Result};
 use unidwm_kernels::precision::Precision;
-use unidwm_kernels::selection::{choose, GemmShape, KernelChoice};
+use unidwm_kernels::selection::{choose_timed, GemmShape, KernelChoice};
+
+use super::kernel_cache::KernelCache;
 use unidwm_models::world_model::WorldModelConfig;
 
 /// The shapes `auto` times: those of the model in `dir` (the embedded default when `None`),
@@ -31,9 +34,21 @@ fn distinct_shapes(cfg: &WorldModelConfig) -> Vec<GemmShape> {
     shapes
 }
 
-/// Chooses the compute path and logs the choice (and any fallback, as a warning).
-pub fn choose_logged(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice> {
-    let choice = choose(precision, shapes).map_err(Error::invalid)?;
+/// Chooses the compute path, `auto` from the timings `cache` keeps for this machine or timed
+/// now, and logs the choice (and any fallback, as a warning).
+pub fn choose_logged(
+    precision: Precision,
+    shapes: &[GemmShape],
+    cache: &KernelCache,
+) -> Result<KernelChoice> {
+    let mut cached_in = None;
+    let mut choice = choose_timed(precision, |paths| {
+        let (candidates, from) = cache.candidates(paths, shapes);
+        cached_in = from;
+        candidates
+    })
+    .map_err(Error::invalid)?;
+    choice.timings_from = cached_in.map(|p| p.display().to_string());
     let measured: Vec<String> = choice
         .candidates
         .iter()
@@ -44,6 +59,7 @@ pub fn choose_logged(precision: Precision, shapes: &[GemmShape]) -> Result<Kerne
         cpu = %choice.cpu.model,
         measured = %measured.join(", "),
         self_check = choice.self_check.passed,
+        timings_from = choice.timings_from.as_deref().unwrap_or("timed now"),
         "precision"
     );
     if let Some(why) = &choice.fallback {

@@ -4,6 +4,7 @@ pub mod closed_loop_eval;
 pub mod drive;
 pub mod drive_planners;
 pub mod eval;
+pub mod kernel_cache;
 pub mod kernels;
 pub mod sim;
 pub mod timing;

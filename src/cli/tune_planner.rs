@@ -15,7 +15,7 @@ use unidwm::drive::DaggerPlanner;
 use unidwm::embedded::{embedded_model_dir, load_model};
 use unidwm::{Error, Result};
 use unidwm_eval::closed_loop::{run_episode, EpisodeOptions, ExpertPlanner};
-use unidwm_eval::parse_seed_range;
+use unidwm_eval::{parse_seed_range, EgoStatusInput};
 use unidwm_kernels::precision::Compute;
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_sim::{Episode, TRAIN_SEEDS};
@@ -41,6 +41,12 @@ pub struct TunePlannerArgs {
     /// the planner keeps what it knew; 0: closed-loop states only.
     #[arg(long, default_value_t = 3000)]
     expert_sequences: u64,
+    /// The open-loop sequences once more as a further share of every batch, with a steady ego
+    /// status (every history frame at the current velocity, no acceleration): at these states
+    /// the status no longer shows the expert braking or turning, so the planner must read it
+    /// from the camera, as in the loop, where the status is the car's own.
+    #[arg(long)]
+    steady_status: bool,
     /// Optimiser steps of each round's tuning.
     #[arg(long, default_value_t = 2000)]
     steps: usize,
@@ -119,26 +125,44 @@ fn collect(model_dir: &Path, seeds: Range<u64>, teacher_share: f64) -> Result<Pl
 /// `--seeds` range one would drive).
 const EXPERT_SEEDS_START: u64 = 700_000;
 
-/// The open-loop sequences' items under the base model, rendered once into `out`.
-fn expert_set(base: &Path, out: &Path, count: u64) -> Result<Option<PlannerItems>> {
+/// The open-loop sequences' items under the base model, one set per ego-status input of
+/// `inputs`, each rendered once into `out`.
+fn expert_sets(
+    base: &Path,
+    out: &Path,
+    count: u64,
+    inputs: &[EgoStatusInput],
+) -> Result<Vec<PlannerItems>> {
     if count == 0 {
-        return Ok(None);
+        return Ok(Vec::new());
     }
-    let path = out.join("expert-items.safetensors");
-    if path.is_file() {
-        return PlannerItems::load(&path, &Device::Cpu).map(Some);
+    let path = |input: EgoStatusInput| match input {
+        EgoStatusInput::Recorded => out.join("expert-items.safetensors"),
+        other => out.join(format!("expert-items-{}.safetensors", other.name())),
+    };
+    let missing: Vec<EgoStatusInput> = inputs
+        .iter()
+        .copied()
+        .filter(|&input| !path(input).is_file())
+        .collect();
+    if !missing.is_empty() {
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+        let t = Instant::now();
+        let pipeline = Pipeline::new(load_model(Some(base), &Device::Cpu, Compute::F32)?);
+        let seeds = EXPERT_SEEDS_START..EXPERT_SEEDS_START + count;
+        let sets = unidwm::drive::dagger::expert_items(&pipeline, seeds, &missing)?;
+        for (input, items) in missing.iter().zip(&sets) {
+            items.save(&path(*input))?;
+        }
+        eprintln!(
+            "tune-planner: {count} open-loop sequences encoded in {:.0} s",
+            t.elapsed().as_secs_f64()
+        );
     }
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let t = Instant::now();
-    let pipeline = Pipeline::new(load_model(Some(base), &Device::Cpu, Compute::F32)?);
-    let seeds = EXPERT_SEEDS_START..EXPERT_SEEDS_START + count;
-    let items = unidwm::drive::dagger::expert_items(&pipeline, seeds)?;
-    items.save(&path)?;
-    eprintln!(
-        "tune-planner: {count} open-loop sequences encoded in {:.0} s",
-        t.elapsed().as_secs_f64()
-    );
-    Ok(Some(items))
+    inputs
+        .iter()
+        .map(|&input| PlannerItems::load(&path(input), &Device::Cpu))
+        .collect()
 }
 
 pub fn run(args: TunePlannerArgs) -> Result<()> {
@@ -154,7 +178,11 @@ pub fn run(args: TunePlannerArgs) -> Result<()> {
         lr: args.lr,
         seed: 0x7475_6e65,
     };
-    let expert = expert_set(&base, &args.out, args.expert_sequences)?;
+    let mut inputs = vec![EgoStatusInput::Recorded];
+    if args.steady_status {
+        inputs.push(EgoStatusInput::Steady);
+    }
+    let expert = expert_sets(&base, &args.out, args.expert_sequences, &inputs)?;
     let mut driver = base.clone();
     let mut all: Vec<PlannerItems> = Vec::new();
     for (round, seeds) in round_seeds(&seeds, args.rounds).into_iter().enumerate() {
@@ -174,7 +202,7 @@ pub fn run(args: TunePlannerArgs) -> Result<()> {
         if !model.join("config.json").is_file() {
             let items = PlannerItems::cat(&all.iter().collect::<Vec<_>>())?;
             let mut sets = vec![&items];
-            sets.extend(expert.as_ref());
+            sets.extend(expert.iter());
             let t = Instant::now();
             let losses = tune_planner(&base, &model, &sets, &tuning, &Device::Cpu)?;
             let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len().max(1) as f32;
@@ -183,7 +211,7 @@ pub fn run(args: TunePlannerArgs) -> Result<()> {
                 "tune-planner: round {round} tuned on {} closed-loop states and {} sequences in \
                  {:.0} s, loss {:.4} -> {:.4}",
                 items.len(),
-                expert.as_ref().map_or(0, PlannerItems::len),
+                expert.iter().map(PlannerItems::len).sum::<usize>(),
                 t.elapsed().as_secs_f64(),
                 mean(&losses[..tenth]),
                 mean(&losses[losses.len() - tenth..])

@@ -21,6 +21,7 @@ use unidwm_core::domain::EgoStatus;
 use unidwm_core::error::{Error, Result};
 use unidwm_core::rng::Rng;
 use unidwm_eval::closed_loop::{ExpertPlanner, Observation, Plan, Planner};
+use unidwm_eval::EgoStatusInput;
 use unidwm_runtime::pipeline::Pipeline;
 use unidwm_runtime::request::Sampling;
 use unidwm_train::PlannerItems;
@@ -129,43 +130,85 @@ impl Planner for DaggerPlanner<'_> {
 
 /// The open-loop data the model was trained on, as planner items: the sim sequences of
 /// `seeds` (the expert's states, with the sim's own future poses as the targets), encoded by
-/// `pipeline`'s model as stage 2 encoded them. Tuning on these beside the closed-loop states
-/// keeps what the planner knew of the expert's own states.
-pub fn expert_items(pipeline: &Pipeline, seeds: std::ops::Range<u64>) -> Result<PlannerItems> {
+/// `pipeline`'s model as stage 2 encoded them, once per ego-status input of `inputs` (the
+/// static tokens computed once). Tuning on these beside the closed-loop states keeps what the
+/// planner knew of the expert's own states; with [`EgoStatusInput::Steady`] the same states
+/// come without the trend of the recorded status, so braking and turning must be read from the
+/// camera, as in the loop, where the status is the car's own.
+pub fn expert_items(
+    pipeline: &Pipeline,
+    seeds: std::ops::Range<u64>,
+    inputs: &[EgoStatusInput],
+) -> Result<Vec<PlannerItems>> {
     use rayon::prelude::*;
     let cfg = pipeline.config();
     let (height, width) = (cfg.input.height, cfg.input.width);
     let seeds: Vec<u64> = seeds.collect();
-    let mut parts = Vec::new();
+    let mut parts: Vec<Vec<PlannerItems>> = inputs.iter().map(|_| Vec::new()).collect();
     for chunk in seeds.chunks(32) {
         let samples: Vec<unidwm_sim::Sample> = chunk
             .par_iter()
             .map(|&seed| unidwm_sim::sample(seed, height, width))
             .collect::<Result<_>>()?;
         for sample in &samples {
-            parts.push(expert_item(pipeline, sample)?);
+            for (set, item) in parts.iter_mut().zip(expert_item(pipeline, sample, inputs)?) {
+                set.push(item);
+            }
         }
     }
-    PlannerItems::cat(&parts.iter().collect::<Vec<_>>())
+    parts
+        .iter()
+        .map(|set| PlannerItems::cat(&set.iter().collect::<Vec<_>>()))
+        .collect()
 }
 
-/// One sequence's item: its history through the static and dynamic encoders, its command and
-/// its future.
-fn expert_item(pipeline: &Pipeline, sample: &unidwm_sim::Sample) -> Result<PlannerItems> {
+/// One sequence's items, one per input of `inputs`: its history through the static and
+/// dynamic encoders with the ego status as the input gives it, its command and its future.
+fn expert_item(
+    pipeline: &Pipeline,
+    sample: &unidwm_sim::Sample,
+    inputs: &[EgoStatusInput],
+) -> Result<Vec<PlannerItems>> {
     let n = sample.images.len() - 1;
     let frames = pipeline.model_frames(&sample.images[..n]);
     let tokens = pipeline.static_tokens(&frames)?;
     let device = tokens.device();
     let dim = unidwm_core::domain::EGO_STATUS_DIM;
-    let ego = Tensor::from_vec(sample.ego[..n * dim].to_vec(), (1, n, dim), device)?;
-    let z = pipeline.dynamic(&tokens, &ego)?;
     let poses = sample.future.len() / 3;
-    Ok(PlannerItems {
-        z: z.narrow(1, n - 1, 1)?.squeeze(1)?,
-        ego,
-        command: Tensor::from_vec(sample.command.one_hot().to_vec(), (1, 4), device)?,
-        future: Tensor::from_vec(sample.future.clone(), (1, poses, 3), device)?,
-    })
+    let command = Tensor::from_vec(sample.command.one_hot().to_vec(), (1, 4), device)?;
+    let future = Tensor::from_vec(sample.future.clone(), (1, poses, 3), device)?;
+    inputs
+        .iter()
+        .map(|input| {
+            let ego = Tensor::from_vec(
+                status_rows(&sample.ego[..n * dim], *input),
+                (1, n, dim),
+                device,
+            )?;
+            let z = pipeline.dynamic(&tokens, &ego)?;
+            Ok(PlannerItems {
+                z: z.narrow(1, n - 1, 1)?.squeeze(1)?,
+                ego,
+                command: command.clone(),
+                future: future.clone(),
+            })
+        })
+        .collect()
+}
+
+/// Rows of the model's ego-status input (motion, then the command's one-hot) with the motion
+/// as `input` gives it; the commands stay.
+fn status_rows(rows: &[f32], input: EgoStatusInput) -> Vec<f32> {
+    let dim = unidwm_core::domain::EGO_STATUS_DIM;
+    let motion: Vec<EgoStatus> = rows
+        .chunks_exact(dim)
+        .map(|r| EgoStatus::from_values([r[0], r[1], r[2], r[3]]))
+        .collect();
+    let mut out = rows.to_vec();
+    for (row, status) in out.chunks_exact_mut(dim).zip(input.applied(motion)) {
+        row[..4].copy_from_slice(&status.values());
+    }
+    out
 }
 
 #[cfg(test)]
@@ -241,7 +284,8 @@ mod tests {
     }
 
     /// An open-loop item holds what the served planner reads when the sequence's frames, ego
-    /// statuses and command arrive as a plan request: the same z, ego status and command.
+    /// statuses and command arrive as a plan request: the same z, ego status and command, with
+    /// the statuses as recorded or made steady.
     #[test]
     fn expert_items_hold_what_a_plan_request_of_the_sequence_reads() {
         use unidwm_core::domain::{EgoInput, EgoStatus};
@@ -249,7 +293,10 @@ mod tests {
 
         let pipeline = Pipeline::new(embedded_model(&Device::Cpu, Compute::F32).unwrap());
         let seed = TRAIN_SEEDS.start + 700_003;
-        let items = expert_items(&pipeline, seed..seed + 2).unwrap();
+        let inputs = [EgoStatusInput::Recorded, EgoStatusInput::Steady];
+        let mut sets = expert_items(&pipeline, seed..seed + 2, &inputs).unwrap();
+        assert_eq!(sets.len(), 2, "one set per input");
+        let (steady, items) = (sets.pop().unwrap(), sets.pop().unwrap());
         assert_eq!(items.len(), 2);
         let cfg = pipeline.config();
         let sample = unidwm_sim::sample(seed, cfg.input.height, cfg.input.width).unwrap();
@@ -261,43 +308,57 @@ mod tests {
                 acceleration: [r[2], r[3]],
                 command: None,
             })
-            .collect();
-        let raw = RawRequest {
-            frames: sample.images[..n]
-                .iter()
-                .map(|i| RawFrame::Decoded(i.clone()))
-                .collect(),
-            ego: RawEgo::Given(EgoInput::PerFrame(statuses)),
-            command: Some(sample.command.name().to_string()),
-            options: Default::default(),
-        };
-        let request: PlanRequest = validate(raw, &pipeline.limits()).unwrap();
-        let enc = pipeline.encode(&request.history).unwrap();
-        let close = |a: &Tensor, b: &Tensor, what: &str| {
-            let gap = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-            let gap = gap.to_scalar::<f32>().unwrap();
-            assert!(gap <= 1e-5, "{what} differs by {gap}");
-        };
-        let z = enc.latent.narrow(1, n - 1, 1).unwrap().squeeze(1).unwrap();
-        close(&items.z.narrow(0, 0, 1).unwrap(), &z, "z");
-        close(
-            &items.ego.narrow(0, 0, 1).unwrap(),
-            &enc.ego_status,
-            "the ego status",
-        );
-        close(
-            &items.command.narrow(0, 0, 1).unwrap(),
-            &enc.command,
-            "the command",
-        );
-        let future: Vec<f32> = items
-            .future
-            .get(0)
+            .collect::<Vec<EgoStatus>>();
+        for (items, input) in [(&items, inputs[0]), (&steady, inputs[1])] {
+            let raw = RawRequest {
+                frames: sample.images[..n]
+                    .iter()
+                    .map(|i| RawFrame::Decoded(i.clone()))
+                    .collect(),
+                ego: RawEgo::Given(EgoInput::PerFrame(input.applied(statuses.clone()))),
+                command: Some(sample.command.name().to_string()),
+                options: Default::default(),
+            };
+            let request: PlanRequest = validate(raw, &pipeline.limits()).unwrap();
+            let enc = pipeline.encode(&request.history).unwrap();
+            let close = |a: &Tensor, b: &Tensor, what: &str| {
+                let gap = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+                let gap = gap.to_scalar::<f32>().unwrap();
+                assert!(
+                    gap <= 1e-5,
+                    "{} input: {what} differs by {gap}",
+                    input.name()
+                );
+            };
+            let z = enc.latent.narrow(1, n - 1, 1).unwrap().squeeze(1).unwrap();
+            close(&items.z.narrow(0, 0, 1).unwrap(), &z, "z");
+            close(
+                &items.ego.narrow(0, 0, 1).unwrap(),
+                &enc.ego_status,
+                "the ego status",
+            );
+            close(
+                &items.command.narrow(0, 0, 1).unwrap(),
+                &enc.command,
+                "the command",
+            );
+            let future: Vec<f32> = items
+                .future
+                .get(0)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert_eq!(future, sample.future);
+        }
+        // The steady input is a different state: the same frames, another z.
+        let gap = (&items.z - &steady.z)
             .unwrap()
-            .flatten_all()
+            .abs()
             .unwrap()
-            .to_vec1()
+            .max_all()
             .unwrap();
-        assert_eq!(future, sample.future);
+        assert!(gap.to_scalar::<f32>().unwrap() > 1e-3);
     }
 }

@@ -7,6 +7,7 @@ pub mod domain;
 pub mod error;
 pub mod large_blocks;
 pub mod memory;
+pub mod plan_guard;
 pub mod refusal;
 pub mod rng;
 

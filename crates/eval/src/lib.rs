@@ -392,7 +392,7 @@ impl EgoStatusInput {
     }
 
     /// `ego` (oldest first) as this input gives it.
-    fn applied(self, ego: Vec<EgoStatus>) -> Vec<EgoStatus> {
+    pub fn applied(self, ego: Vec<EgoStatus>) -> Vec<EgoStatus> {
         match (self, ego.last()) {
             (Self::Steady, Some(current)) => {
                 let steady = EgoStatus {

@@ -84,15 +84,28 @@ pub struct KernelChoice {
     pub self_check: SelfCheck,
     /// Why `compute` is not what was measured fastest or asked for, if it is not.
     pub fallback: Option<String>,
+    /// Where `candidates` were read from when an earlier process on this machine timed them
+    /// (a cache file); `None` when they were timed here, or not at all.
+    pub timings_from: Option<String>,
 }
 
 /// Resolves `precision` on this CPU: `auto` by timing `shapes` (the model's own), an explicit
 /// precision as asked; then self-checks the choice. `auto` falls back to f32 (with a warning in
 /// `fallback`) when the chosen bf16 kernel fails its check; `bf16` is an error then.
 pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice, String> {
+    choose_timed(precision, |paths| measure_in_turns(paths, shapes))
+}
+
+/// [`choose`] with `auto`'s candidates from `time`, given the paths to time (f32 first): a
+/// caller may answer from an earlier process's measurements on this machine instead of timing
+/// anew. The self-check always runs.
+pub fn choose_timed(
+    precision: Precision,
+    time: impl FnOnce(&[Compute]) -> Vec<Candidate>,
+) -> Result<KernelChoice, String> {
     let asked = precision.resolve()?;
     let candidates = match precision {
-        Precision::Auto => measure_in_turns(&paths(asked), shapes),
+        Precision::Auto => time(&paths(asked)),
         _ => Vec::new(),
     };
     let fastest = match precision {
@@ -126,6 +139,7 @@ pub fn choose(precision: Precision, shapes: &[GemmShape]) -> Result<KernelChoice
         candidates,
         self_check,
         fallback,
+        timings_from: None,
     })
 }
 
@@ -206,8 +220,9 @@ fn matrix(rows: usize, cols: usize, seed: u64) -> Tensor {
 }
 
 /// Each path's speed over `shapes`, through the layers' entry point with a packed weight:
-/// every shape's fastest call over [`ROUNDS`] rounds in which the paths take turns.
-fn measure_in_turns(paths: &[Compute], shapes: &[GemmShape]) -> Vec<Candidate> {
+/// every shape's fastest call over [`ROUNDS`] rounds in which the paths take turns (about a
+/// second for a model's shapes).
+pub fn measure_in_turns(paths: &[Compute], shapes: &[GemmShape]) -> Vec<Candidate> {
     let problems: Vec<(GemmShape, Tensor, Tensor)> = shapes
         .iter()
         .enumerate()

@@ -6,6 +6,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use unidwm_core::domain::Pose;
+use unidwm_core::plan_guard::GuardOutcome;
 
 /// `poses[i]` = `(x forward, y left, heading rad)` at `(i + 1) * interval_s` seconds, in the
 /// current ego frame.
@@ -13,6 +14,10 @@ use unidwm_core::domain::Pose;
 pub struct Trajectory {
     pub poses: Vec<Pose>,
     pub interval_s: f32,
+    /// With the model's plan guard: the obstacle it found on the path, and whether it slowed
+    /// the plan for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guard: Option<GuardOutcome>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

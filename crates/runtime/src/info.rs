@@ -83,6 +83,9 @@ pub fn kernel_report(choice: &KernelChoice) -> Value {
         // head) runs on: f32 or a bf16 kernel; the same as `kernel` for f32 and bf16.
         "unquantized_kernel": choice.compute.unquantized().kernel_name(),
         "candidates": candidates,
+        // A file: the candidates were timed by an earlier process on this machine and read
+        // from it; null: timed by this one (or not timed, for an explicit precision).
+        "timings_from": choice.timings_from,
         "self_check": {
             "kernel": choice.self_check.compute.kernel_name(),
             "passed": choice.self_check.passed,

@@ -18,6 +18,7 @@ use unidwm_core::domain::{
     ORIGIN,
 };
 use unidwm_core::error::{Error, Result};
+use unidwm_core::plan_guard::{guard_plan, obstacle_points, PlanGuardConfig};
 use unidwm_models::flow::{seeded_noise, Euler};
 use unidwm_models::frame_dit::FrameContext;
 use unidwm_models::geometry_decoder::Geometry;
@@ -404,7 +405,29 @@ impl Pipeline {
             euler: Euler::new(noise, steps)?,
             context,
             command: enc.command.clone(),
+            guard: self.guard_input(enc)?,
         })
+    }
+
+    /// What the model's plan guard reads of a history, with a `plan_guard` section: what
+    /// stands on the road in the newest frame's predicted depth, and the ego's speed.
+    fn guard_input(&self, enc: &EncodedHistory) -> Result<Option<GuardInput>> {
+        let cfg = self.config();
+        let (Some(guard), Some(camera)) = (cfg.plan_guard, cfg.camera) else {
+            return Ok(None);
+        };
+        let n = enc.latent.dim(1)?;
+        let newest = self.unplaced_geometry(&enc.latent.narrow(1, n - 1, 1)?)?;
+        let Some(newest) = newest.first() else {
+            return Ok(None);
+        };
+        let size = (newest.height, newest.width);
+        let status = enc.ego_status.get(0)?.get(n - 1)?.to_vec1::<f32>()?;
+        Ok(Some(GuardInput {
+            config: guard,
+            points: obstacle_points(&camera, &guard, &newest.depth, size),
+            speed: status[0].hypot(status[1]),
+        }))
     }
 
     /// One Euler step of each sampler that is not done, as one batched forward pass. A
@@ -449,9 +472,25 @@ impl Pipeline {
                 "the trajectory DiT produced non-finite poses",
             ));
         }
+        let interval_s = cfg.trajectory.interval_s;
+        let (poses, guard) = match &sampler.guard {
+            Some(g) => {
+                let (poses, outcome) =
+                    guard_plan(&g.config, &poses, interval_s, g.speed, &g.points);
+                tracing::debug!(
+                    speed = g.speed,
+                    obstacle_m = ?outcome.obstacle_m,
+                    braked = outcome.braked,
+                    "plan guard"
+                );
+                (poses, Some(outcome))
+            }
+            None => (poses, None),
+        };
         Ok(Trajectory {
             poses,
-            interval_s: cfg.trajectory.interval_s,
+            interval_s,
+            guard,
         })
     }
 
@@ -758,6 +797,16 @@ pub struct TrajectorySampler {
     euler: Euler,
     context: TrajectoryContext,
     command: Tensor,
+    guard: Option<GuardInput>,
+}
+
+/// What a sampled plan is checked against ([`unidwm_core::plan_guard`]).
+struct GuardInput {
+    config: PlanGuardConfig,
+    /// Ground positions of what stands on the road in the newest frame.
+    points: Vec<[f32; 2]>,
+    /// The ego's speed at the newest frame, m/s.
+    speed: f32,
 }
 
 impl TrajectorySampler {

@@ -44,6 +44,7 @@ mod world;
 
 pub use camera::{
     front_camera, mount_transform, CAMERA_FORWARD, CAMERA_HEIGHT, FRONT_CAMERA, HFOV_DEG,
+    SIM_PLAN_GUARD,
 };
 pub use episode::{Episode, EPISODE_MARGIN_SECONDS, EPISODE_SECONDS};
 pub use generate::{generate, generate_motion, generate_motion_with};

@@ -83,6 +83,7 @@ impl Trainer {
             return Err(Error::invalid("training needs the DC-AE RGB decoder"));
         }
         config.seed = Some(opts.seed);
+        config.plan_guard = Some(unidwm_sim::SIM_PLAN_GUARD);
         let static_params = Params::init(
             Rng::for_name(opts.seed, "static_encoder").next_u64(),
             device,

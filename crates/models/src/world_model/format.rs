@@ -18,6 +18,7 @@ use crate::static_encoder::{weight_files, StaticEncoder};
 use crate::trajectory_dit::TrajectoryDitConfig;
 use unidwm_core::camera::CameraConfig;
 use unidwm_core::error::{Error, Result};
+use unidwm_core::plan_guard::PlanGuardConfig;
 use unidwm_kernels::selection::GemmShape;
 
 pub const FORMAT: &str = "unidwm";
@@ -188,6 +189,11 @@ pub struct WorldModelConfig {
     /// model does not know), the point head's output.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<CameraConfig>,
+    /// The plan checked against the newest frame's predicted depth through `camera`: slowed
+    /// to stop short of what stands on its path ([`unidwm_core::plan_guard`]). Absent: the
+    /// trajectory DiT's plan as sampled.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan_guard: Option<PlanGuardConfig>,
 }
 
 /// The static encoder's architecture, as its Hugging Face `config.json` describes it.
@@ -328,6 +334,14 @@ impl WorldModelConfig {
         self.geometry_decoder.validate()?;
         if let Some(camera) = &self.camera {
             camera.validate()?;
+        }
+        if let Some(guard) = &self.plan_guard {
+            guard.validate()?;
+            if self.camera.is_none() {
+                return Err(
+                    "plan_guard needs the camera section: it reads depth through it".into(),
+                );
+            }
         }
         self.ego_decoder.validate()?;
         self.frame_dit.validate()?;

@@ -175,6 +175,7 @@ impl WorldModelConfig {
                 pose_scale: [20.0, 5.0, 0.5],
             },
             camera,
+            plan_guard: None,
         };
         config.validate().map_err(Error::invalid)?;
         Ok(config)
