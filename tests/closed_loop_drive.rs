@@ -211,6 +211,27 @@ fn an_episode_ended_by_a_collision_says_what_was_hit() {
     assert!((t - e["duration_s"].as_f64().unwrap()).abs() <= 0.5, "{c}");
 }
 
+/// The same car standing in the lane, with the shipped default planning: its plan guard reads
+/// the car from the model's own depth and stops short of it, and the episode runs its full
+/// 20 s without a collision.
+#[test]
+fn the_default_stops_for_the_car_constant_velocity_runs_into() {
+    let dir = tempfile::tempdir().unwrap();
+    let seed = (CLOSED_LOOP_DEV_SEEDS.start + 6).to_string();
+    let run = drive(&["--seed", &seed, "--out", dir.path().to_str().unwrap()]);
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let e = episode(dir.path());
+    assert_eq!(e["end"], "completed", "{}", e["collision"]);
+    assert!(e["collision"].is_null());
+    // It came to a stop on the way (the car stands for the whole episode).
+    let speeds = e["speeds"].as_array().unwrap();
+    let slowest = speeds
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert!(slowest < 0.5, "slowest {slowest} m/s");
+}
+
 /// `--imagine`: after the first real frame the model plans on frames it imagines, and each
 /// imagined step is scored against the sim's render of the same state.
 #[test]

@@ -880,8 +880,8 @@ fn bad_requests_fail_cleanly() {
 }
 
 /// `unidwm train --out DIR` writes the shipped default's configuration: the `sim` preset for
-/// the preset's autoencoder is `weights/default/config.json` field for field (architecture,
-/// 2x2 token patch, sampling), bar the training seed.
+/// the preset's autoencoder, with the sim car's plan guard, is `weights/default/config.json`
+/// field for field (architecture, 2x2 token patch, sampling, guard), bar the training seed.
 #[test]
 fn the_sim_preset_is_the_shipped_default() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/default");
@@ -895,6 +895,8 @@ fn the_sim_preset_is_the_shipped_default() {
     )
     .unwrap();
     (preset.trained, preset.seed) = (shipped.trained, shipped.seed);
+    // Training adds the sim car's plan guard.
+    preset.plan_guard = Some(unidwm::sim::SIM_PLAN_GUARD);
     assert_eq!(preset, shipped);
     // The shipped autoencoder is the preset's, its scaling factor calibrated by stage 0.
     let [mut folder, mut expected] = [shipped_arch.hf_config(), arch.hf_config()];
@@ -902,4 +904,57 @@ fn the_sim_preset_is_the_shipped_default() {
         cfg.as_object_mut().unwrap().remove("scaling_factor");
     }
     assert_eq!(folder, expected);
+}
+
+/// With a `plan_guard` section the plan reports what the guard found, and it is the unguarded
+/// plan when nothing was braked for, or the same path driven no further; a guard without a
+/// camera is refused by name.
+#[test]
+fn the_plan_guard_keeps_the_path_and_only_ever_shortens_it() {
+    let mut guarded_cfg = tiny_config();
+    guarded_cfg.plan_guard = Some(unidwm::sim::SIM_PLAN_GUARD);
+    guarded_cfg.validate().unwrap();
+    for seed in [3, 4, 5] {
+        let req = request(4, seed);
+        let plain = tiny(seed).plan(&req.plan()).unwrap().trajectory;
+        let guarded = tiny_with(guarded_cfg.clone(), seed)
+            .plan(&req.plan())
+            .unwrap()
+            .trajectory;
+        assert_eq!(plain.guard, None);
+        let outcome = guarded.guard.expect("the guard reports");
+        if !outcome.braked {
+            assert_eq!(guarded.poses, plain.poses, "seed {seed}");
+            continue;
+        }
+        assert!(outcome.obstacle_m.is_some());
+        // Each guarded pose lies on the unguarded path, no further along it.
+        let path: Vec<[f32; 3]> = std::iter::once([0.0; 3])
+            .chain(plain.poses.clone())
+            .collect();
+        let arc = |p: &[f32; 3]| -> (f32, f32) {
+            let (mut s, mut best) = (0.0f32, (f32::INFINITY, 0.0));
+            for w in path.windows(2) {
+                let (dx, dy) = (w[1][0] - w[0][0], w[1][1] - w[0][1]);
+                let len = dx.hypot(dy).max(1e-6);
+                let t = (((p[0] - w[0][0]) * dx + (p[1] - w[0][1]) * dy) / len).clamp(0.0, len);
+                let (qx, qy) = (w[0][0] + dx * t / len, w[0][1] + dy * t / len);
+                let off = (p[0] - qx).hypot(p[1] - qy);
+                if off < best.0 {
+                    best = (off, s + t);
+                }
+                s += len;
+            }
+            best
+        };
+        for (g, p) in guarded.poses.iter().zip(&plain.poses) {
+            let (off, at) = arc(g);
+            assert!(off < 1e-3, "seed {seed}: {g:?} is off the path");
+            assert!(at <= arc(p).1 + 1e-3, "seed {seed}: {g:?} beyond {p:?}");
+        }
+    }
+    let mut no_camera = guarded_cfg;
+    no_camera.camera = None;
+    let err = no_camera.validate().unwrap_err();
+    assert!(err.contains("plan_guard"), "{err}");
 }

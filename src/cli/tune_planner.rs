@@ -41,12 +41,16 @@ pub struct TunePlannerArgs {
     /// the planner keeps what it knew; 0: closed-loop states only.
     #[arg(long, default_value_t = 3000)]
     expert_sequences: u64,
-    /// The open-loop sequences once more as a further share of every batch, with a steady ego
-    /// status (every history frame at the current velocity, no acceleration): at these states
+    /// The open-loop sequences once more, beside them in their share of every batch, with a
+    /// steady ego status (every history frame at the current velocity, no acceleration): at these states
     /// the status no longer shows the expert braking or turning, so the planner must read it
     /// from the camera, as in the loop, where the status is the car's own.
     #[arg(long)]
     steady_status: bool,
+    /// Share of every batch from the open-loop sequences (split evenly between the recorded
+    /// and the steady status with `--steady-status`); the rest are closed-loop states.
+    #[arg(long, default_value_t = 0.5)]
+    expert_share: f64,
     /// Optimiser steps of each round's tuning.
     #[arg(long, default_value_t = 2000)]
     steps: usize,
@@ -85,6 +89,12 @@ fn check_args(args: &TunePlannerArgs, seeds: &Range<u64>) -> Result<()> {
             "--seeds {}..{}: the closed-loop seeds end before {EXPERT_SEEDS_START}, where the \
              open-loop sequences mixed in begin",
             seeds.start, seeds.end
+        )));
+    }
+    if !(args.expert_share > 0.0 && args.expert_share < 1.0) {
+        return Err(Error::invalid(format!(
+            "--expert-share {}: a share of the batch strictly between 0 and 1",
+            args.expert_share
         )));
     }
     if args.rounds == 0 || (seeds.end - seeds.start) < args.rounds as u64 {
@@ -165,6 +175,22 @@ fn expert_sets(
         .collect()
 }
 
+/// The closed-loop states and the open-loop sets, weighted so that the open-loop sets together
+/// make `expert_share` of a batch (the closed-loop states all of it without them).
+fn weighted_sets<'a>(
+    closed_loop: &'a PlannerItems,
+    expert: &'a [PlannerItems],
+    expert_share: f64,
+) -> Vec<(&'a PlannerItems, f64)> {
+    if expert.is_empty() {
+        return vec![(closed_loop, 1.0)];
+    }
+    let each = expert_share / expert.len() as f64;
+    std::iter::once((closed_loop, 1.0 - expert_share))
+        .chain(expert.iter().map(|set| (set, each)))
+        .collect()
+}
+
 pub fn run(args: TunePlannerArgs) -> Result<()> {
     let seeds = parse_seed_range("--seeds", &args.seeds)?;
     check_args(&args, &seeds)?;
@@ -201,8 +227,7 @@ pub fn run(args: TunePlannerArgs) -> Result<()> {
         let model = dir.join("model");
         if !model.join("config.json").is_file() {
             let items = PlannerItems::cat(&all.iter().collect::<Vec<_>>())?;
-            let mut sets = vec![&items];
-            sets.extend(expert.iter());
+            let sets = weighted_sets(&items, &expert, args.expert_share);
             let t = Instant::now();
             let losses = tune_planner(&base, &model, &sets, &tuning, &Device::Cpu)?;
             let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len().max(1) as f32;

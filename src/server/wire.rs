@@ -56,6 +56,20 @@ pub struct Plan {
     #[schema(value_type = Vec<[f32; 3]>)]
     pub poses: Vec<Pose>,
     pub interval_s: f32,
+    /// Present when the model checks its plans against its own depth (a `plan_guard` section
+    /// in its config, as the shipped default has).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub guard: Option<PlanGuard>,
+}
+
+/// What the plan guard found on the plan's path in the newest frame's predicted depth.
+#[derive(Serialize, ToSchema)]
+pub struct PlanGuard {
+    /// Distance along the path from the ego's front to the first obstacle, metres; null when
+    /// nothing stands on the path.
+    pub obstacle_m: Option<f32>,
+    /// Whether the plan was slowed to stop short of it (its path kept).
+    pub braked: bool,
 }
 
 impl From<&Trajectory> for Plan {
@@ -63,6 +77,10 @@ impl From<&Trajectory> for Plan {
         Self {
             poses: t.poses.clone(),
             interval_s: t.interval_s,
+            guard: t.guard.map(|g| PlanGuard {
+                obstacle_m: g.obstacle_m,
+                braked: g.braked,
+            }),
         }
     }
 }

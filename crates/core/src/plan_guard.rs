@@ -6,8 +6,14 @@
 //! slows its timing to a braking curve that stops short of the first obstacle on it, as a
 //! path-speed decomposition does; a plan that already stops in time is left as it is.
 //!
-//! Every obstacle is taken as standing still: one frame's depth has no speed in it. Behind a
-//! moving lead the guard therefore keeps the gap a stop of that lead would need.
+//! Every obstacle is taken as standing still. Behind a moving lead the guard therefore keeps
+//! the gap a sudden stop of that lead would need, and in an open-loop plan it brakes where the
+//! lead drives on (re-planned every half second, the closed loop drives only the first step of
+//! that). Two ways of measuring an obstacle's speed from the model's own depth were built and
+//! dropped: from the frame before, and a line through all four history frames. At the shipped
+//! default's 64 x 112 the depth of a car 20-40 m ahead is 10-40 % long and its error moves
+//! from frame to frame, so standing cars read as moving and the closed loop collided more
+//! (`docs/closed_loop.md`).
 
 use serde::{Deserialize, Serialize};
 

@@ -166,8 +166,12 @@ fn margin(compute: Compute) -> f64 {
     }
 }
 
-/// The measured fastest path among f32 and those that beat it by their [`margin`]; `asked`
-/// when nothing was measured.
+/// The measured fastest path among f32 and those that beat it by their [`margin`], each
+/// speed discounted by its margin: a coarser path must also beat a more exact one by the
+/// ratio of their margins (int8 a bf16 kernel by 1.25 / 1.10). On the embedded default's small
+/// GEMMs avx512-vnni and avx512-bf16 measure within a few per cent of each other, and without
+/// the discount the choice, and the numbers every later process computed, flipped between
+/// them from one build to the next. `asked` when nothing was measured.
 fn fastest(asked: Compute, candidates: &[Candidate]) -> Compute {
     let Some(f32_speed) = candidates
         .iter()
@@ -176,10 +180,11 @@ fn fastest(asked: Compute, candidates: &[Candidate]) -> Compute {
     else {
         return asked;
     };
+    let discounted = |c: &Candidate| c.gflops / margin(c.compute);
     candidates
         .iter()
         .filter(|c| c.gflops >= margin(c.compute) * f32_speed)
-        .max_by(|a, b| a.gflops.total_cmp(&b.gflops))
+        .max_by(|a, b| discounted(a).total_cmp(&discounted(b)))
         .map_or(Compute::F32, |c| c.compute)
 }
 
@@ -582,6 +587,25 @@ mod tests {
             Compute::F32
         );
         assert_eq!(fastest(bf16, &[]), bf16);
+    }
+
+    /// int8 rounds coarser than bf16: it must beat the bf16 kernel by the ratio of their
+    /// margins (1.25 / 1.10, about 14 %), not by a hair.
+    #[test]
+    fn a_near_tie_between_int8_and_bf16_goes_to_bf16() {
+        let c = |compute, gflops| Candidate { compute, gflops };
+        let bf16 = Compute::Bf16(Kernel::Avx512Bf16);
+        let int8 = Compute::int8(Int8Kernel::Avx512Vnni);
+        let pick = |b: f64, i: f64| {
+            fastest(
+                Compute::F32,
+                &[c(Compute::F32, 80.0), c(bf16, b), c(int8, i)],
+            )
+        };
+        assert_eq!(pick(153.0, 157.0), bf16);
+        assert_eq!(pick(169.0, 190.0), bf16);
+        assert_eq!(pick(169.0, 200.0), int8);
+        assert_eq!(pick(50.0, 157.0), int8);
     }
 
     #[test]

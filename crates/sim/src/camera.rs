@@ -30,11 +30,13 @@ pub fn mount_transform() -> [f32; 12] {
 
 /// The sim car as a model's `plan_guard` section: its width with 0.1 m either side (with 0.3,
 /// depth errors of a few per cent put cars parked beside the lane into the corridor), its
-/// front, and its brakes (3 m/s^2 when there is room, the car's 7 at most).
+/// front, a stop 4 m short (the shipped default's depth puts a car 10-40 % further than it
+/// is; with 2 m, a tenth of development episodes still ended against a standing car) and its
+/// brakes (3 m/s^2 when there is room, the car's 7 at most).
 pub const SIM_PLAN_GUARD: PlanGuardConfig = PlanGuardConfig {
     corridor_half_width_m: VEHICLE_HALF_WIDTH as f32 + 0.1,
     front_m: EGO_FRONT as f32,
-    stop_gap_m: 2.0,
+    stop_gap_m: 4.0,
     min_height_m: 0.5,
     max_height_m: 2.5,
     min_points: 3,

@@ -56,24 +56,38 @@ fn planner_params(model_dir: &Path, device: &Device) -> Result<Params> {
     Params::from_tensors(as_f32, device)
 }
 
-/// Tunes the trajectory DiT of `model_dir` on `sets` of items, each an equal share of every
-/// batch, and writes the model, the tuned planner in f32 and every other file copied unchanged,
-/// to `out`. Returns each step's loss.
+/// Items per batch from each set of `weights`: the batch shared out in proportion, at least
+/// one each.
+fn batch_shares(weights: &[f64], batch: usize) -> Result<Vec<usize>> {
+    let total: f64 = weights.iter().sum();
+    if weights.is_empty()
+        || batch < weights.len()
+        || weights.iter().any(|w| !(w.is_finite() && *w > 0.0))
+    {
+        return Err(Error::invalid(format!(
+            "planner tuning: {} sets of items (weights {weights:?}) for batches of {batch}",
+            weights.len()
+        )));
+    }
+    Ok(weights
+        .iter()
+        .map(|w| ((batch as f64 * w / total).round() as usize).max(1))
+        .collect())
+}
+
+/// Tunes the trajectory DiT of `model_dir` on `sets` of items, each `(items, weight)` a share
+/// of every batch in proportion to its weight, and writes the model, the tuned planner in f32
+/// and every other file copied unchanged, to `out`. Returns each step's loss.
 pub fn tune_planner(
     model_dir: &Path,
     out: &Path,
-    sets: &[&PlannerItems],
+    sets: &[(&PlannerItems, f64)],
     opts: &PlannerTuning,
     device: &Device,
 ) -> Result<Vec<f32>> {
     opts.validate()?;
-    if sets.is_empty() || opts.batch < sets.len() {
-        return Err(Error::invalid(format!(
-            "planner tuning: {} sets of items for batches of {}",
-            sets.len(),
-            opts.batch
-        )));
-    }
+    let weights: Vec<f64> = sets.iter().map(|(_, w)| *w).collect();
+    let shares = batch_shares(&weights, opts.batch)?;
     let config = WorldModelConfig::read(model_dir)?;
     let params = planner_params(model_dir, device)?;
     let mut adam = AdamW::new(
@@ -87,11 +101,11 @@ pub fn tune_planner(
     let mut losses = Vec::with_capacity(opts.steps);
     for step in 0..opts.steps {
         let seed = opts.seed.wrapping_add(step as u64);
-        let share = opts.batch / sets.len();
         let parts = sets
             .iter()
+            .zip(&shares)
             .enumerate()
-            .map(|(i, set)| set.draw(share, seed ^ ((i as u64) << 48)))
+            .map(|(i, ((set, _), &share))| set.draw(share, seed ^ ((i as u64) << 48)))
             .collect::<Result<Vec<_>>>()?;
         let batch = PlannerItems::cat(&parts.iter().collect::<Vec<_>>())?;
         let dit = TrajectoryDit::new(&config.trajectory_dit, params.var_builder())?;
@@ -183,7 +197,8 @@ mod tests {
             lr: 3e-3,
             seed: 5,
         };
-        let losses = tune_planner(&base, &out, &[&loaded, &b], &opts, &Device::Cpu).unwrap();
+        let sets = [(&loaded, 1.0), (&b, 1.0)];
+        let losses = tune_planner(&base, &out, &sets, &opts, &Device::Cpu).unwrap();
         let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
         let (first, last) = (mean(&losses[..10]), mean(&losses[50..]));
         assert!(last < 0.8 * first, "the loss went from {first} to {last}");
@@ -199,6 +214,17 @@ mod tests {
             assert_eq!(same, name != planner, "{name}");
         }
         let bad = PlannerTuning { batch: 1, ..opts };
-        assert!(tune_planner(&base, &out, &[&a, &b], &bad, &Device::Cpu).is_err());
+        assert!(tune_planner(&base, &out, &[(&a, 1.0), (&b, 1.0)], &bad, &Device::Cpu).is_err());
+        assert!(tune_planner(&base, &out, &[(&a, 0.0)], &opts, &Device::Cpu).is_err());
+    }
+
+    #[test]
+    fn batches_are_shared_out_by_weight() {
+        assert_eq!(batch_shares(&[1.0, 1.0], 64).unwrap(), vec![32, 32]);
+        assert_eq!(batch_shares(&[1.0, 2.0], 63).unwrap(), vec![21, 42]);
+        assert_eq!(batch_shares(&[100.0, 1.0], 8).unwrap(), vec![8, 1]);
+        assert!(batch_shares(&[1.0, 1.0, 1.0], 2).is_err());
+        assert!(batch_shares(&[], 8).is_err());
+        assert!(batch_shares(&[f64::NAN], 8).is_err());
     }
 }

@@ -40,17 +40,22 @@ class UniDWMError(Exception):
 
 class Trajectory(np.ndarray):
     """The planned ego poses, `(8, 3)` float32 (x forward, y left, heading in rad, in the current
-    ego frame), one every `interval_s` seconds."""
+    ego frame), one every `interval_s` seconds. `guard`, over HTTP from a model with a plan
+    guard (the shipped default): `{"obstacle_m": metres from the ego's front to the first
+    obstacle on the path, or None, "braked": whether the plan was slowed for it}`; else None."""
 
     interval_s: float
+    guard: Optional[Mapping[str, Any]]
 
-    def __new__(cls, poses: Any, interval_s: float):
+    def __new__(cls, poses: Any, interval_s: float, guard: Optional[Mapping[str, Any]] = None):
         obj = np.asarray(poses, dtype=np.float32).view(cls)
         obj.interval_s = float(interval_s)
+        obj.guard = guard
         return obj
 
     def __array_finalize__(self, obj: Any) -> None:
         self.interval_s = getattr(obj, "interval_s", 0.5)
+        self.guard = getattr(obj, "guard", None)
 
 
 @dataclass
@@ -94,7 +99,7 @@ def tensor(v: Mapping[str, Any]) -> np.ndarray:
 
 
 def trajectory(v: Mapping[str, Any]) -> Trajectory:
-    return Trajectory(v["poses"], v["interval_s"])
+    return Trajectory(v["poses"], v["interval_s"], v.get("guard"))
 
 
 @dataclass
