@@ -26,6 +26,9 @@ def test_plan_takes_paths_bytes_pil_and_arrays_alike(client, sequence):
     assert poses.shape == (8, 3) and poses.dtype == np.float32
     assert poses.interval_s == 0.5
     assert np.all(np.isfinite(poses))
+    # The shipped default checks its plans against its own depth, and says what it found.
+    assert set(poses.guard) == {"obstacle_m", "braked"}
+    assert isinstance(poses.guard["braked"], bool)
     images = [Image.open(p) for p in paths]
     others = [
         [p.read_bytes() for p in paths],
